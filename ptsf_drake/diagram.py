@@ -1,0 +1,341 @@
+"""The paper's closed loop as a Drake diagram, and its simulation.
+
+    reference --> nominal controller --tau_nom--> safety filter --tau_safe--> plant
+                       ^                             ^                         |
+                       +------------- state ---------+-------------------------+
+
+Simulation choice: the arm is a *discrete* ``MultibodyPlant`` (time step
+``Scenario.time_step_s``, 1 ms by default; joint damping is integrated
+implicitly), and the filter is a zero-order hold sampled every
+``Scenario.control_period_s``. A continuous plant is stiff here (the wrist's
+inertia of 5e-4 kg m^2 against 0.7 N m s/rad damping gives a 0.7 ms time
+constant), which makes error-controlled integrators crawl.
+
+Timing: discrete updates at one instant read the same pre-update values, so
+the torque the filter computes from the state at tick k reaches the plant at
+step k + 1 (one control period of delay, as on a real sampled controller).
+The logs of :func:`simulate` are indexed by tick: row k holds the state at
+t_k and what the filter computed from it.
+"""
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from pydrake.multibody.plant import MultibodyPlant
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import Diagram, DiagramBuilder
+from pydrake.systems.primitives import LogVectorOutput
+
+from ptsf_drake.baxter import (
+    TOOL_FRAME,
+    AddBaxterPlantSceneGraph,
+    MakeBaxterPlant,
+)
+from ptsf_drake.barriers import PlaneBarrier, SphereBarrier
+from ptsf_drake.errors import ConfigurationError
+from ptsf_drake.nominal import PrescribedTimeController
+from ptsf_drake.reference import ParabolicReference
+from ptsf_drake.robot_terms import ControlPoint, RobotTerms
+from ptsf_drake.safety_filter import PointBarrier, SafetyFilter
+from ptsf_drake.scenario import Scenario
+from ptsf_drake.schedules import (
+    ExponentialSchedule,
+    GainSchedule,
+    PrescribedTimeSchedule,
+)
+
+
+def make_filter_schedule(scenario: Scenario) -> GainSchedule:
+    """The filter's gains: PTSf (T, c, mu2_max) or ESf (rho)."""
+    if scenario.filter == "esf":
+        return ExponentialSchedule(rho=scenario.rho)
+    return PrescribedTimeSchedule(
+        T=scenario.duration_s,
+        c=scenario.c,
+        mu2_max=scenario.mu2_max,
+        blend=scenario.mu2_blend,
+    )
+
+
+def make_nominal_schedule(scenario: Scenario) -> GainSchedule:
+    """The nominal controller's gains: prescribed time with gain k, same clip."""
+    return PrescribedTimeSchedule(
+        T=scenario.duration_s,
+        c=scenario.nominal_k,
+        mu2_max=scenario.mu2_max,
+        blend=scenario.mu2_blend,
+    )
+
+
+def make_barriers(scenario: Scenario) -> list[PointBarrier]:
+    """Every obstacle on every control point (spheres first, then planes)."""
+    if scenario.filter == "none":
+        return []
+    shapes = [
+        SphereBarrier(center_m=s.center_m, radius_m=s.radius_m, name=f"sphere{i}")
+        for i, s in enumerate(scenario.spheres)
+    ] + [
+        PlaneBarrier(normal=p.normal, offset_m=p.offset_m, name=f"plane{i}")
+        for i, p in enumerate(scenario.planes)
+    ]
+    points = [
+        ControlPoint(frame=cp.frame, p_BQ=tuple(cp.p_BQ_m))
+        for cp in scenario.control_points
+    ]
+    many = len(points) > 1
+    return [
+        PointBarrier(
+            barrier=shape,
+            point=point,
+            name=f"{shape.name}@{point.frame}#{j}" if many else shape.name,
+        )
+        for shape in shapes
+        for j, point in enumerate(points)
+    ]
+
+
+@dataclass
+class StudyDiagram:
+    """The built diagram and handles to its parts."""
+
+    diagram: Diagram
+    plant: MultibodyPlant
+    controller_plant: MultibodyPlant
+    reference: ParabolicReference
+    nominal: PrescribedTimeController
+    safety_filter: SafetyFilter
+    scenario: Scenario
+    loggers: dict = field(default_factory=dict)
+
+
+def MakeStudyDiagram(
+    scenario: Scenario | None = None,
+    *,
+    controller_plant: MultibodyPlant | None = None,
+    meshcat=None,
+) -> StudyDiagram:
+    """Builds the closed loop of ``scenario`` (default: the paper's).
+
+    Args:
+        scenario: the run; validated here.
+        controller_plant: the model the controller and the filter use
+            (default: the same arm as the simulated plant, continuous).
+        meshcat: if given, a ``MeshcatVisualizer`` is added for it.
+    """
+    scenario = (scenario or Scenario()).validate()
+    builder = DiagramBuilder()
+    plant, scene_graph = AddBaxterPlantSceneGraph(builder, scenario.time_step_s)
+    if not scenario.torque_saturation:
+        for index in plant.GetJointActuatorIndices():
+            plant.get_joint_actuator(index).set_effort_limit(np.inf)
+    plant.Finalize()
+    plant.SetDefaultPositions(
+        np.asarray(scenario.q_start) + np.asarray(scenario.initial_offset_rad)
+    )
+    if controller_plant is None:
+        controller_plant = MakeBaxterPlant()
+    n = plant.num_velocities()
+    if controller_plant.num_velocities() != n:
+        raise ConfigurationError(
+            f"controller_plant has {controller_plant.num_velocities()} velocities; "
+            f"the simulated plant has {n}"
+        )
+
+    reference = builder.AddNamedSystem(
+        "reference",
+        ParabolicReference(
+            q_start=scenario.q_start,
+            q_apex=scenario.q_apex,
+            q_goal=scenario.q_goal,
+            duration_s=scenario.duration_s,
+        ),
+    )
+    nominal = builder.AddNamedSystem(
+        "nominal_controller",
+        PrescribedTimeController(
+            plant=controller_plant, schedule=make_nominal_schedule(scenario)
+        ),
+    )
+    safety_filter = builder.AddNamedSystem(
+        "safety_filter",
+        SafetyFilter(
+            plant=controller_plant,
+            barriers=make_barriers(scenario),
+            schedule=make_filter_schedule(scenario),
+            period_s=scenario.control_period_s,
+        ),
+    )
+    state = plant.get_state_output_port()
+    builder.Connect(state, nominal.get_state_input_port())
+    builder.Connect(reference.get_q_desired_output_port(), nominal.GetInputPort("q_desired"))
+    builder.Connect(reference.get_v_desired_output_port(), nominal.GetInputPort("v_desired"))
+    builder.Connect(
+        reference.get_vdot_desired_output_port(), nominal.GetInputPort("vdot_desired")
+    )
+    builder.Connect(state, safety_filter.get_state_input_port())
+    builder.Connect(
+        nominal.get_torque_output_port(), safety_filter.get_nominal_torque_input_port()
+    )
+    builder.Connect(
+        safety_filter.get_safe_torque_output_port(), plant.get_actuation_input_port()
+    )
+    period = scenario.control_period_s
+    loggers = {
+        "state": LogVectorOutput(state, builder, period),
+        "safe_torque": LogVectorOutput(
+            safety_filter.get_safe_torque_output_port(), builder, period
+        ),
+        "diagnostics": LogVectorOutput(
+            safety_filter.get_diagnostics_output_port(), builder, period
+        ),
+    }
+    for name in ("state", "safe_torque", "diagnostics"):
+        loggers[name].set_name(f"log_{name}")
+    if meshcat is not None:
+        from ptsf_drake.visualization import AddStudyVisualization
+
+        AddStudyVisualization(builder, scene_graph, meshcat, scenario)
+    diagram = builder.Build()
+    diagram.set_name("ptsf_baxter")
+    return StudyDiagram(
+        diagram=diagram,
+        plant=plant,
+        controller_plant=controller_plant,
+        reference=reference,
+        nominal=nominal,
+        safety_filter=safety_filter,
+        scenario=scenario,
+        loggers=loggers,
+    )
+
+
+@dataclass
+class SimulationLog:
+    """One run, one row per control tick, SI units.
+
+    ``tau_nominal[k]``, ``tau_safe[k]`` and ``h[k]`` are what the filter computed
+    from the state ``q[k], v[k]`` at ``t[k]``.
+    """
+
+    t: np.ndarray
+    q: np.ndarray
+    v: np.ndarray
+    q_desired: np.ndarray
+    v_desired: np.ndarray
+    vdot_desired: np.ndarray
+    tau_nominal: np.ndarray
+    tau_safe: np.ndarray
+    h: np.ndarray
+    hdot: np.ndarray
+    active: np.ndarray
+    qp_status: np.ndarray
+    delta_tau_norm: np.ndarray
+    sigma_min_J: np.ndarray
+    p_tool: np.ndarray
+    p_tool_desired: np.ndarray
+    barrier_names: list[str]
+    qp_failures: int
+    wall_time_s: float
+    tick_durations_s: np.ndarray
+    scenario: Scenario
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The arrays written to ``log.npz``."""
+        names = (
+            "t q v q_desired v_desired vdot_desired tau_nominal tau_safe h hdot "
+            "active qp_status delta_tau_norm sigma_min_J p_tool p_tool_desired"
+        ).split()
+        return {name: getattr(self, name) for name in names}
+
+
+def simulate(
+    scenario: Scenario | None = None,
+    *,
+    controller_plant: MultibodyPlant | None = None,
+    meshcat=None,
+    progress=None,
+    study: StudyDiagram | None = None,
+) -> SimulationLog:
+    """Builds and runs the closed loop; returns the per-tick logs.
+
+    Args:
+        progress: optional callable ``progress(t)`` called about 100 times.
+        study: a diagram already built by :func:`MakeStudyDiagram` (then
+            ``scenario`` and ``controller_plant`` are ignored).
+    """
+    if study is None:
+        study = MakeStudyDiagram(
+            scenario, controller_plant=controller_plant, meshcat=meshcat
+        )
+    scenario = study.scenario
+    simulator = Simulator(study.diagram)
+    context = simulator.get_mutable_context()
+    period = scenario.control_period_s
+    n_ticks = int(round(scenario.sim_duration_s / period))
+    # One more tick so the filter's output for the last state is logged.
+    t_end = (n_ticks + 1) * period
+    wall_start = time.perf_counter()
+    simulator.Initialize()
+    if progress is None:
+        simulator.AdvanceTo(t_end)
+    else:
+        for t in np.linspace(0.0, t_end, 101)[1:]:
+            simulator.AdvanceTo(t)
+            progress(min(t, scenario.sim_duration_s))
+    wall = time.perf_counter() - wall_start
+    return _collect(study, simulator, n_ticks, wall)
+
+
+def _collect(study: StudyDiagram, simulator: Simulator, n_ticks: int, wall: float):
+    context = simulator.get_context()
+    logs = {k: v.FindLog(context) for k, v in study.loggers.items()}
+    t_raw = logs["state"].sample_times()
+    period = study.scenario.control_period_s
+    expected = np.arange(n_ticks + 2) * period
+    if t_raw.shape != expected.shape or not np.allclose(t_raw, expected, atol=1e-9):
+        raise RuntimeError(
+            f"unexpected log times: {t_raw.size} samples, expected {expected.size}"
+        )
+    n = study.plant.num_velocities()
+    x = logs["state"].data().T[: n_ticks + 1]
+    # The filter's state logged at t_{k+1} was computed from the state at t_k.
+    tau = logs["safe_torque"].data().T[1 : n_ticks + 2]
+    diag = logs["diagnostics"].data().T[1 : n_ticks + 2]
+    sl = study.safety_filter.diagnostics_slices()
+    t = expected[: n_ticks + 1]
+    ref = study.reference
+    refs = [ref.Evaluate(ti) for ti in t]
+    q_d = np.array([r[0] for r in refs])
+    q = x[:, :n]
+    tool = RobotTerms(
+        study.controller_plant, [ControlPoint(frame=TOOL_FRAME)]
+    )
+    p_tool = np.array([tool.Update(qi, np.zeros(n), dynamics=False).points[0].p
+                       for qi in q])
+    p_tool_d = np.array([tool.Update(qi, np.zeros(n), dynamics=False).points[0].p
+                         for qi in q_d])
+    filter_context = study.safety_filter.GetMyContextFromRoot(context)
+    return SimulationLog(
+        t=t,
+        q=q,
+        v=x[:, n:],
+        q_desired=q_d,
+        v_desired=np.array([r[1] for r in refs]),
+        vdot_desired=np.array([r[2] for r in refs]),
+        tau_nominal=diag[:, sl["nominal_torque"]],
+        tau_safe=tau,
+        h=diag[:, sl["h"]],
+        hdot=diag[:, sl["hdot"]],
+        active=diag[:, sl["active"]] > 0.5,
+        qp_status=diag[:, sl["qp_status"]][:, 0].astype(int),
+        delta_tau_norm=diag[:, sl["delta_tau_norm"]][:, 0],
+        sigma_min_J=diag[:, sl["sigma_min_J"]][:, 0],
+        p_tool=p_tool,
+        p_tool_desired=p_tool_d,
+        barrier_names=[b.label for b in study.safety_filter.barriers],
+        qp_failures=int(diag[-1, sl["qp_failures"]][0]),
+        wall_time_s=wall,
+        tick_durations_s=study.safety_filter.tick_durations_s(filter_context),
+        scenario=study.scenario,
+    )

@@ -1,0 +1,13 @@
+"""The project's exceptions, rooted in one class."""
+
+
+class PtsfError(Exception):
+    """Base class of every error ptsf_drake raises on purpose."""
+
+
+class ConfigurationError(PtsfError, ValueError):
+    """A parameter, scenario or initial state is outside what is allowed."""
+
+
+class UnsafeInitialStateError(ConfigurationError):
+    """Some barrier is not positive at the initial state (h_i(0) <= 0)."""
