@@ -1,0 +1,222 @@
+"""Runs the paper's Baxter study: the PTSf, the ESf or the nominal controller.
+
+Simulates Baxter's right arm following the 6-s parabolic task past a sphere
+and down onto a table, prints a summary table and writes into the output
+directory:
+
+  summary.json  the figures of merit and the whole scenario as run
+  log.npz       per-tick arrays (t, q, v, q_desired, v_desired, tau_nominal,
+                tau_safe, h, p_tool, ...), SI units
+
+Examples:
+
+  python -m ptsf_drake.run --filter ptsf
+  python -m ptsf_drake.run --filter esf --rho 1.5
+  python -m ptsf_drake.run --filter ptsf --sphere-dz -0.12
+  python -m ptsf_drake.run --scenario my_scenario.yaml --output-dir out/mine
+"""
+
+import argparse
+import json
+import math
+import os
+import shutil
+import sys
+import tempfile
+from datetime import datetime
+from pathlib import Path
+
+import numpy as np
+
+from ptsf_drake.errors import PtsfError
+from ptsf_drake.scenario import FILTERS, Scenario, load_scenario
+
+_DEFAULTS = Scenario()
+
+
+def _finite_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"{text!r} is not finite")
+    return value
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m ptsf_drake.run",
+        description=__doc__.split("\n\n")[0],
+        epilog="\n\n".join(__doc__.split("\n\n")[1:]),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument(
+        "--filter", choices=FILTERS, default=None,
+        help=f"safety filter (default: the scenario's, {_DEFAULTS.filter})",
+    )
+    parser.add_argument(
+        "--rho", type=_finite_float, default=None,
+        help=f"ESf gain rho, eq. 58 (default {_DEFAULTS.rho})",
+    )
+    parser.add_argument(
+        "--c", type=_finite_float, default=None,
+        help=f"PTSf gain c, eq. 12 (default {_DEFAULTS.c})",
+    )
+    parser.add_argument(
+        "--mu2-max", type=_finite_float, default=None,
+        help=f"saturation of mu2 (default {_DEFAULTS.mu2_max})",
+    )
+    parser.add_argument(
+        "--sphere-dz", type=_finite_float, default=0.0, metavar="METRES",
+        help="shift every sphere's centre vertically (Fig. 10: -0.12, -0.067)",
+    )
+    parser.add_argument(
+        "--scenario", type=Path, default=None, metavar="FILE.yaml",
+        help="scenario file (default: the paper's scenario)",
+    )
+    parser.add_argument(
+        "--output-dir", type=Path, default=None, metavar="DIR",
+        help="where to write (default: a new directory under out/)",
+    )
+    parser.add_argument(
+        "--overwrite", action="store_true",
+        help="replace the output directory if it exists",
+    )
+    parser.add_argument(
+        "--quiet", action="store_true", help="no progress bar",
+    )
+    return parser
+
+
+
+def scenario_from_args(args: argparse.Namespace) -> Scenario:
+    """The scenario file (or the default) with the command-line changes."""
+    scenario = load_scenario(args.scenario) if args.scenario else Scenario()
+    changes = {}
+    if args.filter is not None:
+        changes["filter"] = args.filter
+    if args.rho is not None:
+        changes["rho"] = args.rho
+    if args.c is not None:
+        changes["c"] = args.c
+    if args.mu2_max is not None:
+        changes["mu2_max"] = args.mu2_max
+    scenario = scenario.replace(**changes)
+    for sphere in scenario.spheres:
+        sphere.center_m[2] += args.sphere_dz
+    return scenario.validate()
+
+
+def default_output_dir(scenario: Scenario, root: Path = Path("out")) -> Path:
+    stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
+    base = root / f"{scenario.filter}-{stamp}"
+    candidate, i = base, 1
+    while candidate.exists():
+        i += 1
+        candidate = Path(f"{base}-{i}")
+    return candidate
+
+
+def check_output_dir(path: Path, overwrite: bool) -> None:
+    if path.exists() and not path.is_dir():
+        raise PtsfError(f"--output-dir {str(path)!r} exists and is not a directory")
+    if path.is_dir() and any(path.iterdir()) and not overwrite:
+        raise PtsfError(
+            f"--output-dir {str(path)!r} already holds files; pass --overwrite "
+            "to replace them, or choose another directory"
+        )
+
+
+def write_outputs(path: Path, files: dict, overwrite: bool) -> None:
+    """Writes every file into a temporary sibling, then moves it into place."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
+    try:
+        for name, writer in files.items():
+            writer(tmp / name)
+        if path.exists():
+            if not overwrite and any(path.iterdir()):
+                raise PtsfError(f"{str(path)!r} appeared while running; not replaced")
+            shutil.rmtree(path)
+        os.replace(tmp, path)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def format_summary(summary: dict) -> str:
+    """A short human-readable table of one run."""
+
+    def mm(x):
+        return "n/a" if x is None else f"{x * 1e3:8.2f} mm"
+
+    act = summary["activation_time_s"]
+    rows = [
+        ("filter", summary["filter"]),
+        ("min distance to sphere", mm(summary["min_sphere_distance_m"])),
+        ("min table gap", mm(summary["min_table_gap_m"])),
+        ("table gap at T", mm(summary["final_table_gap_m"])),
+        ("tool error at T", mm(summary["final_tool_error_m"])),
+        (
+            "max joint error at T",
+            f"{max(abs(e) for e in summary['final_joint_error_deg']):8.3f} deg",
+        ),
+        ("activation time", "never" if act is None else f"{act:8.3f} s"),
+        ("QP failures", f"{summary['qp_failures']:8d}"),
+        ("wall time", f"{summary['wall_time_s']:8.2f} s"),
+    ]
+    if summary["filter_tick_median_us"] is not None:
+        rows.append(("filter tick (median)", f"{summary['filter_tick_median_us']:8.1f} us"))
+    width = max(len(k) for k, _ in rows)
+    return "\n".join(f"  {k:<{width}}  {v}" for k, v in rows)
+
+
+def run_one(scenario: Scenario, *, quiet: bool = False):
+    """Simulates one scenario with a progress bar; returns (log, summary)."""
+    from ptsf_drake.diagram import simulate
+    from ptsf_drake.metrics import summarize
+
+    if quiet:
+        log = simulate(scenario)
+    else:
+        from tqdm import tqdm
+
+        with tqdm(
+            total=scenario.sim_duration_s, unit="s", desc=f"{scenario.filter:>4}",
+            bar_format="{desc} {bar} {n:.2f}/{total:.2f} s sim [{elapsed}]",
+            file=sys.stderr, leave=False,
+        ) as bar:
+            log = simulate(scenario, progress=lambda t: bar.update(t - bar.n))
+    return log, summarize(log)
+
+
+def save_run(path: Path, log, summary: dict, overwrite: bool) -> None:
+    write_outputs(
+        path,
+        {
+            "summary.json": lambda p: p.write_text(json.dumps(summary, indent=2) + "\n"),
+            "log.npz": lambda p: np.savez_compressed(p, **log.arrays()),
+        },
+        overwrite,
+    )
+
+
+def main(argv=None) -> int:
+    parser = _parser()
+    args = parser.parse_args(argv)
+    try:
+        scenario = scenario_from_args(args)
+        out = args.output_dir or default_output_dir(scenario)
+        check_output_dir(out, args.overwrite)
+        log, summary = run_one(scenario, quiet=args.quiet)
+        save_run(out, log, summary, args.overwrite)
+    except PtsfError as e:
+        parser.exit(2, f"{parser.prog}: error: {e}\n")
+    print(format_summary(summary))
+    print(f"  wrote {out}/summary.json and log.npz")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
