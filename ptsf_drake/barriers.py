@@ -118,6 +118,331 @@ class PlaneBarrier(Barrier):
         return self.value(p)
 
     def __repr__(self):
+        return f"PlaneBarrier(normal={self.normal.tolist()}, offset_m={self.offset_m})"
+
+
+# ---- smooth shapes: box, capsule, cylinder ---------------------------------
+#
+# The squared Euclidean distance to a convex set is convex but only C1 (its
+# Hessian jumps where the closest feature changes: face to edge, side to cap).
+# The shapes below replace each ``max(s, 0)^2`` in it by the C2 convex spline
+# ``psi_delta`` (zero for s <= -delta, cubic on |s| < delta, s^2 + delta^2/3
+# beyond), with ``max(s,0)^2 <= psi(s) <= max(s,0)^2 + delta^2/3``. Every
+# ``s`` is a convex function of p, so ``sum psi(s_k)`` is convex and C2.
+# Subtracting ``n delta^2/3 + r^2`` (n terms) makes ``h >= 0`` imply a
+# distance >= r whatever the mix of faces, edges and corners.
+
+
+def smooth_square(s: float, delta: float) -> tuple[float, float, float]:
+    r"""``psi(s)``, ``psi'(s)``, ``psi''(s)``: a C2, convex ``max(s, 0)^2``.
+
+    .. math:: \psi(s) = \begin{cases} 0 & s \le -\delta \\
+              (s + \delta)^3 / (6 \delta) & |s| < \delta \\
+              s^2 + \delta^2 / 3 & s \ge \delta \end{cases}
+
+    ``psi''`` rises linearly from 0 to 2 on ``[-delta, delta]``.
+    """
+    if s <= -delta:
+        return 0.0, 0.0, 0.0
+    if s >= delta:
+        return s * s + delta * delta / 3.0, 2.0 * s, 2.0
+    u = s + delta
+    return u**3 / (6.0 * delta), u * u / (2.0 * delta), u / delta
+
+
+def _as_rotation(value, name: str) -> np.ndarray:
+    if hasattr(value, "matrix"):  # pydrake RotationMatrix
+        value = value.matrix()
+    R = np.asarray(value, dtype=float)
+    if R.shape != (3, 3) or not np.all(np.isfinite(R)):
+        raise ConfigurationError(f"{name}={value!r} must be a 3x3 rotation matrix")
+    err = float(np.abs(R.T @ R - np.eye(3)).max())
+    if err > 1e-9 or np.linalg.det(R) < 0:
+        raise ConfigurationError(
+            f"{name} must be a proper rotation (R'R = I within 1e-9, det +1); "
+            f"its R'R - I is {err:.3g} and det {np.linalg.det(R):.6g}"
+        )
+    return R
+
+
+def _as_nonnegative(value, name: str) -> float:
+    x = _as_finite(value, name)
+    if x < 0:
+        raise ConfigurationError(f"{name}={value!r} must be >= 0")
+    return x
+
+
+class BoxBarrier(Barrier):
+    r"""Keeps a point outside an (oriented) box, with a clearance.
+
+    In the box frame B (centre ``center_m``, axes the columns of ``R_WB``,
+    identity = axis-aligned), ``x = R_WB' (p - c)`` and ``s_k = |x_k| - a_k``
+    with half-extents ``a``:
+
+    .. math:: h(p) = \sum_{k=1}^{3} \psi_\delta(s_k) - \delta^2 - r^2
+
+    where ``psi_delta`` is :func:`smooth_square` (delta = ``smoothing_m``) and r
+    = ``clearance_m``. The exact squared distance ``d^2 = sum max(s_k, 0)^2``
+    is only C1; this h is C2 and convex (each ``psi(|x_k| - a_k)`` is convex:
+    psi is convex and non-decreasing, and it vanishes near ``x_k = 0`` since
+    ``delta < a_k``). Its zero level set lies between the two rounded boxes
+
+    .. math:: d(p) = r \quad\text{and}\quad d(p) = \sqrt{r^2 + \delta^2},
+
+    so ``h >= 0`` implies ``distance(p) >= r`` (the whole box, corners
+    included, is unsafe), and every point farther than ``sqrt(r^2 +
+    delta^2)`` is safe (on a face, far from edges, the zero set is at
+    ``sqrt(r^2 + 2 delta^2/3)``). With r = 0 the gradient on the zero set is only
+    about delta in size; a clearance ``r`` of a few centimetres gives a
+    barrier that behaves like the sphere's near its surface.
+    """
+
+    def __init__(
+        self,
+        *,
+        center_m,
+        half_extents_m,
+        R_WB=None,
+        clearance_m: float = 0.0,
+        smoothing_m: float = 0.01,
+        name: str = "box",
+    ):
+        self.center_m = _as_vector3(center_m, "center_m")
+        self.half_extents_m = _as_vector3(half_extents_m, "half_extents_m")
+        self.R_WB = np.eye(3) if R_WB is None else _as_rotation(R_WB, "R_WB")
+        self.clearance_m = _as_nonnegative(clearance_m, "clearance_m")
+        self.smoothing_m = _as_finite(smoothing_m, "smoothing_m")
+        a_min = float(self.half_extents_m.min())
+        if a_min <= 0:
+            raise ConfigurationError(
+                f"half_extents_m={self.half_extents_m.tolist()} must all be > 0"
+            )
+        if not 0 < self.smoothing_m < a_min:
+            raise ConfigurationError(
+                f"smoothing_m={smoothing_m!r} must be in (0, {a_min:g}) (the "
+                "smallest half-extent)"
+            )
+        self.name = name
+        d = self.smoothing_m
+        self._offset = d * d + self.clearance_m**2
+
+    def _terms(self, p):
+        x = self.R_WB.T @ (np.asarray(p, dtype=float) - self.center_m)
+        sign = np.where(x >= 0, 1.0, -1.0)
+        vals = [
+            smooth_square(float(abs(x[k]) - self.half_extents_m[k]), self.smoothing_m)
+            for k in range(3)
+        ]
+        return sign, np.array(vals)
+
+    def value(self, p):
+        _, vals = self._terms(p)
+        return float(vals[:, 0].sum() - self._offset)
+
+    def gradient(self, p):
+        sign, vals = self._terms(p)
+        return self.R_WB @ (sign * vals[:, 1])
+
+    def hessian(self, p):
+        _, vals = self._terms(p)
+        return (self.R_WB * vals[:, 2]) @ self.R_WB.T
+
+    def distance(self, p):
+        """Exact signed distance to the box (not to the clearance surface)."""
+        x = self.R_WB.T @ (np.asarray(p, dtype=float) - self.center_m)
+        s = np.abs(x) - self.half_extents_m
+        outside = float(np.linalg.norm(np.maximum(s, 0.0)))
+        return outside if outside > 0 else float(s.max())
+
+    def __repr__(self):
         return (
-            f"PlaneBarrier(normal={self.normal.tolist()}, offset_m={self.offset_m})"
+            f"BoxBarrier(center_m={self.center_m.tolist()}, "
+            f"half_extents_m={self.half_extents_m.tolist()}, "
+            f"R_WB={self.R_WB.tolist()}, clearance_m={self.clearance_m}, "
+            f"smoothing_m={self.smoothing_m})"
+        )
+
+
+class _SegmentShape(Barrier):
+    """Shared geometry of shapes around a segment from ``start_m`` to ``end_m``."""
+
+    def __init__(self, start_m, end_m, radius_m, smoothing_m, name):
+        self.start_m = _as_vector3(start_m, "start_m")
+        self.end_m = _as_vector3(end_m, "end_m")
+        axis = self.end_m - self.start_m
+        self.length_m = float(np.linalg.norm(axis))
+        if self.length_m < 1e-9:
+            raise ConfigurationError(
+                f"start_m={self.start_m.tolist()} and end_m={self.end_m.tolist()} "
+                "must differ"
+            )
+        self.axis = axis / self.length_m
+        self.radius_m = _as_finite(radius_m, "radius_m")
+        if self.radius_m <= 0:
+            raise ConfigurationError(f"radius_m={radius_m!r} must be > 0")
+        self.smoothing_m = _as_finite(smoothing_m, "smoothing_m")
+        self.name = name
+        self._P = np.eye(3) - np.outer(self.axis, self.axis)  # onto the normal plane
+
+    def _split(self, p):
+        """Axial coordinate t (0 at start) and the radial vector w."""
+        r = np.asarray(p, dtype=float) - self.start_m
+        t = float(self.axis @ r)
+        return t, r - t * self.axis
+
+
+class CapsuleBarrier(_SegmentShape):
+    r"""Keeps a point outside a capsule (a segment swept by a ball).
+
+    With the axial coordinate ``t = u' (p - p0)`` (u the unit axis, L the
+    length) and the radial part ``w = (I - u u') (p - p0)``, the squared
+    distance to the segment is ``|w|^2 + max(t - L, 0)^2 + max(-t, 0)^2``
+    (C1: its Hessian jumps from ``2 (I - u u')`` to ``2 I`` at the caps).
+    Here
+
+    .. math:: h(p) = |w|^2 + \psi_\delta(t - L) + \psi_\delta(-t)
+              - R^2 - \delta^2/3,
+
+    C2 and convex (:func:`smooth_square`, delta = ``smoothing_m`` <= L/2).
+    With ``d_s`` the distance to the segment, ``d_s^2 - R^2 - delta^2/3 <= h
+    <= d_s^2 - R^2``: ``h >= 0`` implies ``distance(p) >= 0`` (the capsule
+    is unsafe), and points with ``d_s >= sqrt(R^2 + delta^2/3)`` (a margin
+    of about ``delta^2 / (6 R)``) are safe.
+    """
+
+    def __init__(
+        self,
+        *,
+        start_m,
+        end_m,
+        radius_m: float,
+        smoothing_m: float = 0.01,
+        name: str = "capsule",
+    ):
+        super().__init__(start_m, end_m, radius_m, smoothing_m, name)
+        if not 0 < self.smoothing_m <= 0.5 * self.length_m:
+            raise ConfigurationError(
+                f"smoothing_m={smoothing_m!r} must be in (0, {0.5 * self.length_m:g}]"
+                " (half the capsule's length)"
+            )
+        d = self.smoothing_m
+        self._offset = self.radius_m**2 + d * d / 3.0
+
+    def _caps(self, t):
+        return (
+            smooth_square(t - self.length_m, self.smoothing_m),
+            smooth_square(-t, self.smoothing_m),
+        )
+
+    def value(self, p):
+        t, w = self._split(p)
+        hi, lo = self._caps(t)
+        return float(w @ w + hi[0] + lo[0] - self._offset)
+
+    def gradient(self, p):
+        t, w = self._split(p)
+        hi, lo = self._caps(t)
+        return 2.0 * w + (hi[1] - lo[1]) * self.axis
+
+    def hessian(self, p):
+        t, _ = self._split(p)
+        hi, lo = self._caps(t)
+        return 2.0 * self._P + (hi[2] + lo[2]) * np.outer(self.axis, self.axis)
+
+    def distance(self, p):
+        """Exact signed distance to the capsule."""
+        t, w = self._split(p)
+        axial = max(t - self.length_m, -t, 0.0)
+        return float(math.hypot(np.linalg.norm(w), axial) - self.radius_m)
+
+    def __repr__(self):
+        return (
+            f"CapsuleBarrier(start_m={self.start_m.tolist()}, "
+            f"end_m={self.end_m.tolist()}, radius_m={self.radius_m}, "
+            f"smoothing_m={self.smoothing_m})"
+        )
+
+
+class CylinderBarrier(_SegmentShape):
+    r"""Keeps a point outside a solid cylinder with flat ends, with a clearance.
+
+    With ``rho = |w|`` the distance to the axis, ``t`` the axial coordinate
+    measured from the middle and ``L/2`` the half-length, ``s_1 = rho - R``
+    and ``s_2 = |t| - L/2`` (both convex in p), the exact squared distance is
+    ``max(s_1, 0)^2 + max(s_2, 0)^2`` and
+
+    .. math:: h(p) = \psi_\delta(s_1) + \psi_\delta(s_2) - 2\delta^2/3 - r^2,
+
+    C2 and convex for ``delta < min(R, L/2)`` (then psi vanishes where
+    ``rho`` or ``|t|`` is not smooth). ``h >= 0`` implies ``distance(p) >=
+    r``, and points farther than ``sqrt(r^2 + 2 delta^2/3)`` are safe.
+    """
+
+    def __init__(
+        self,
+        *,
+        start_m,
+        end_m,
+        radius_m: float,
+        clearance_m: float = 0.0,
+        smoothing_m: float = 0.01,
+        name: str = "cylinder",
+    ):
+        super().__init__(start_m, end_m, radius_m, smoothing_m, name)
+        limit = min(self.radius_m, 0.5 * self.length_m)
+        if not 0 < self.smoothing_m < limit:
+            raise ConfigurationError(
+                f"smoothing_m={smoothing_m!r} must be in (0, {limit:g}) (the "
+                "smaller of the radius and the half-length)"
+            )
+        self.clearance_m = _as_nonnegative(clearance_m, "clearance_m")
+        d = self.smoothing_m
+        self._offset = 2.0 * d * d / 3.0 + self.clearance_m**2
+
+    def _terms(self, p):
+        t, w = self._split(p)
+        t -= 0.5 * self.length_m
+        rho = float(np.linalg.norm(w))
+        radial = smooth_square(rho - self.radius_m, self.smoothing_m)
+        axial = smooth_square(abs(t) - 0.5 * self.length_m, self.smoothing_m)
+        return t, w, rho, radial, axial
+
+    def value(self, p):
+        *_, radial, axial = self._terms(p)
+        return float(radial[0] + axial[0] - self._offset)
+
+    def gradient(self, p):
+        t, w, rho, radial, axial = self._terms(p)
+        g = math.copysign(axial[1], t) * self.axis
+        if radial[1] > 0.0:  # then rho > R - delta > 0
+            g = g + radial[1] * w / rho
+        return g
+
+    def hessian(self, p):
+        _, w, rho, radial, axial = self._terms(p)
+        H = axial[2] * np.outer(self.axis, self.axis)
+        if radial[1] > 0.0 or radial[2] > 0.0:
+            n = w / rho
+            # d2 psi(rho) = psi'' n n' + psi' (P - n n') / rho
+            H = H + radial[2] * np.outer(n, n)
+            H = H + (radial[1] / rho) * (self._P - np.outer(n, n))
+        return H
+
+    def distance(self, p):
+        """Exact signed distance to the cylinder (not to the clearance surface)."""
+        t, w = self._split(p)
+        s = np.array(
+            [
+                np.linalg.norm(w) - self.radius_m,
+                abs(t - 0.5 * self.length_m) - 0.5 * self.length_m,
+            ]
+        )
+        outside = float(np.linalg.norm(np.maximum(s, 0.0)))
+        return outside if outside > 0 else float(s.max())
+
+    def __repr__(self):
+        return (
+            f"CylinderBarrier(start_m={self.start_m.tolist()}, "
+            f"end_m={self.end_m.tolist()}, radius_m={self.radius_m}, "
+            f"clearance_m={self.clearance_m}, smoothing_m={self.smoothing_m})"
         )

@@ -1,0 +1,298 @@
+"""Barrier shapes: derivatives, convexity, smoothness and the documented bounds.
+
+Every shape is checked against central finite differences (gradient from h,
+Hessian from the gradient), for a PSD Hessian and midpoint convexity, for a C2
+junction where the smoothing spline changes piece, and for the bounds its
+docstring states between the zero set of h and the exact distance, with the
+exact distance itself checked against Drake's signed-distance query.
+"""
+
+import math
+
+import numpy as np
+import pytest
+from pydrake.geometry import (
+    Box,
+    Capsule,
+    Cylinder,
+    GeometryInstance,
+    ProximityProperties,
+    SceneGraph,
+)
+from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
+
+from ptsf_drake.barriers import (
+    BoxBarrier,
+    CapsuleBarrier,
+    CylinderBarrier,
+    PlaneBarrier,
+    SphereBarrier,
+    smooth_square,
+)
+from ptsf_drake.errors import ConfigurationError
+
+R_TILT = RollPitchYaw(0.3, -0.5, 0.9).ToRotationMatrix()
+
+
+def _box_aa():
+    return BoxBarrier(center_m=[0.5, -0.2, 0.1], half_extents_m=[0.1, 0.2, 0.05])
+
+
+def _box_tilted():
+    return BoxBarrier(
+        center_m=[0.2, 0.1, -0.3],
+        half_extents_m=[0.15, 0.05, 0.1],
+        R_WB=R_TILT,
+        clearance_m=0.03,
+        smoothing_m=0.02,
+    )
+
+
+def _capsule():
+    return CapsuleBarrier(
+        start_m=[0.1, 0.2, 0.0],
+        end_m=[0.4, -0.1, 0.3],
+        radius_m=0.07,
+        smoothing_m=0.02,
+    )
+
+
+def _cylinder():
+    return CylinderBarrier(
+        start_m=[0.0, 0.0, -0.2],
+        end_m=[0.1, 0.3, 0.2],
+        radius_m=0.08,
+        clearance_m=0.02,
+        smoothing_m=0.015,
+    )
+
+
+SHAPES = {
+    "box": _box_aa,
+    "box_tilted": _box_tilted,
+    "capsule": _capsule,
+    "cylinder": _cylinder,
+    "sphere": lambda: SphereBarrier(center_m=[0.1, 0.2, 0.3], radius_m=0.1),
+    "plane": lambda: PlaneBarrier(normal=[0.2, 0.1, 1.0], offset_m=-0.05),
+}
+SMOOTH = ("box", "box_tilted", "capsule", "cylinder")
+# Documented safe-set bounds: h >= 0 implies distance >= lo; distance >= hi
+# implies h >= 0.
+BOUNDS = {
+    "box": lambda b: (0.0, b.smoothing_m),
+    "box_tilted": lambda b: (b.clearance_m, math.hypot(b.clearance_m, b.smoothing_m)),
+    "capsule": lambda b: (
+        0.0,
+        math.sqrt(b.radius_m**2 + b.smoothing_m**2 / 3) - b.radius_m,
+    ),
+    "cylinder": lambda b: (
+        b.clearance_m,
+        math.sqrt(b.clearance_m**2 + 2 * b.smoothing_m**2 / 3),
+    ),
+}
+
+
+def _centre(b) -> np.ndarray:
+    if hasattr(b, "start_m"):
+        return 0.5 * (b.start_m + b.end_m)
+    return getattr(b, "center_m", np.zeros(3))
+
+
+def _samples(b, n=400, seed=0) -> np.ndarray:
+    """Points in a shell around the shape, dense near its surface and features."""
+    rng = np.random.default_rng(seed)
+    c = _centre(b)
+    pts = c + rng.uniform(-0.35, 0.35, size=(n, 3))
+    near = [p for p in pts if abs(b.distance(p)) < 0.05]
+    return np.array(list(pts) + near)
+
+
+def _fd_gradient(b, p, eps=1e-6):
+    return np.array(
+        [(b.value(p + eps * e) - b.value(p - eps * e)) / (2 * eps) for e in np.eye(3)]
+    )
+
+
+def _fd_hessian(b, p, eps=1e-6):
+    cols = [
+        (b.gradient(p + eps * e) - b.gradient(p - eps * e)) / (2 * eps)
+        for e in np.eye(3)
+    ]
+    return np.array(cols).T
+
+
+@pytest.mark.parametrize("name", sorted(SHAPES))
+def test_gradient_and_hessian_match_finite_differences(name):
+    dut = SHAPES[name]()
+    for p in _samples(dut):
+        g = dut.gradient(p)
+        assert g.shape == (3,)
+        np.testing.assert_allclose(g, _fd_gradient(dut, p), rtol=1e-6, atol=1e-8)
+        H = dut.hessian(p)
+        assert H.shape == (3, 3)
+        np.testing.assert_allclose(H, _fd_hessian(dut, p), rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("name", sorted(SHAPES))
+def test_hessian_is_symmetric_psd_and_h_is_convex(name):
+    dut = SHAPES[name]()
+    pts = _samples(dut, seed=1)
+    for p in pts:
+        H = dut.hessian(p)
+        np.testing.assert_allclose(H, H.T, atol=1e-12)
+        assert np.linalg.eigvalsh(H).min() >= -1e-12
+    rng = np.random.default_rng(2)
+    for _ in range(300):
+        x, y = pts[rng.integers(len(pts), size=2)]
+        mid = dut.value(0.5 * (x + y))
+        assert mid <= 0.5 * (dut.value(x) + dut.value(y)) + 1e-12
+
+
+def test_smooth_square_is_c2_convex_and_bounded():
+    d = 0.01
+    for s0 in (-d, d):  # the spline's junctions
+        below, above = smooth_square(s0 - 1e-12, d), smooth_square(s0 + 1e-12, d)
+        np.testing.assert_allclose(below, above, atol=1e-9)
+    s = np.linspace(-3 * d, 3 * d, 2001)
+    psi = np.array([smooth_square(x, d) for x in s])
+    exact = np.maximum(s, 0.0) ** 2
+    assert np.all(psi[:, 2] >= 0) and np.all(np.diff(psi[:, 0]) >= 0)
+    assert np.all(psi[:, 0] >= exact - 1e-15)
+    assert np.all(psi[:, 0] <= exact + d * d / 3 + 1e-15)
+    np.testing.assert_allclose(psi[s >= d, 0], exact[s >= d] + d * d / 3)
+
+
+@pytest.mark.parametrize("name", SMOOTH)
+def test_hessian_is_continuous_across_the_spline_junctions(name):
+    """C2: the Hessian has no jump where a face meets an edge or a cap."""
+    dut = SHAPES[name]()
+    rng = np.random.default_rng(3)
+    worst = 0.0
+    for p in _samples(dut, n=300, seed=4):
+        step = rng.normal(size=3) * 1e-7
+        worst = max(worst, np.abs(dut.hessian(p + step) - dut.hessian(p)).max())
+    # A jump (the exact squared distance's) would be ~2; C2 keeps it ~|step|/delta.
+    assert worst < 1e-3
+
+
+@pytest.mark.parametrize("name", SMOOTH)
+def test_zero_set_lies_between_the_documented_distances(name):
+    dut = SHAPES[name]()
+    lo, hi = BOUNDS[name](dut)
+    rng = np.random.default_rng(5)
+    c = _centre(dut)
+    pts = c + rng.uniform(-0.4, 0.4, size=(20000, 3))
+    d = np.array([dut.distance(p) for p in pts])
+    h = np.array([dut.value(p) for p in pts])
+    assert np.all(d[h >= 0] >= lo - 1e-12), "a safe point is closer than documented"
+    assert np.all(h[d >= hi] >= -1e-12), "a far point is not safe"
+    assert np.all(h[d <= 0] < 0), "a point of the obstacle is safe"
+    # The band is really used: points inside it exist on both sides.
+    band = (d > lo) & (d < hi)
+    assert band.any()
+
+
+def _drake_distance(shape, X_WG):
+    sg = SceneGraph()
+    source = sg.RegisterSource("test")
+    gid = sg.RegisterAnchoredGeometry(source, GeometryInstance(X_WG, shape, "g"))
+    sg.AssignRole(source, gid, ProximityProperties())
+    context = sg.CreateDefaultContext()
+    query = sg.get_query_output_port().Eval(context)
+
+    def distance(p, _keep_alive=(sg, context)):
+        # The query object refers to the context and the system: keep them.
+        return query.ComputeSignedDistanceToPoint(p)[0].distance
+
+    return distance
+
+
+def _along(start, end):
+    """A transform at the segment's midpoint with z along the segment."""
+    z = (end - start) / np.linalg.norm(end - start)
+    return RigidTransform(RotationMatrix.MakeFromOneVector(z, 2), 0.5 * (start + end))
+
+
+@pytest.mark.parametrize("name", SMOOTH)
+def test_distance_matches_drakes_signed_distance(name):
+    dut = SHAPES[name]()
+    if name.startswith("box"):
+        drake = _drake_distance(
+            Box(*(2 * dut.half_extents_m)),
+            RigidTransform(RotationMatrix(dut.R_WB), dut.center_m),
+        )
+    elif name == "capsule":
+        drake = _drake_distance(
+            Capsule(dut.radius_m, dut.length_m), _along(dut.start_m, dut.end_m)
+        )
+    else:
+        drake = _drake_distance(
+            Cylinder(dut.radius_m, dut.length_m), _along(dut.start_m, dut.end_m)
+        )
+    for p in _samples(dut, n=200, seed=6):
+        assert dut.distance(p) == pytest.approx(drake(p), abs=1e-9)
+
+
+def test_tilted_box_is_the_rotated_axis_aligned_box():
+    aligned = BoxBarrier(
+        center_m=[0, 0, 0],
+        half_extents_m=[0.15, 0.05, 0.1],
+        clearance_m=0.03,
+        smoothing_m=0.02,
+    )
+    tilted = _box_tilted()
+    R = R_TILT.matrix()
+    for x in np.random.default_rng(7).uniform(-0.3, 0.3, size=(50, 3)):
+        p = tilted.center_m + R @ x
+        assert tilted.value(p) == pytest.approx(aligned.value(x), abs=1e-14)
+        np.testing.assert_allclose(
+            tilted.gradient(p), R @ aligned.gradient(x), atol=1e-12
+        )
+
+
+@pytest.mark.parametrize(
+    "make, match",
+    [
+        (
+            lambda: BoxBarrier(center_m=[0, 0, 0], half_extents_m=[0.1, 0.0, 0.1]),
+            "half_extents_m",
+        ),
+        (
+            lambda: BoxBarrier(
+                center_m=[0, 0, 0], half_extents_m=[0.1] * 3, smoothing_m=0.2
+            ),
+            r"smoothing_m=0\.2 must be in \(0, 0\.1\)",
+        ),
+        (
+            lambda: BoxBarrier(
+                center_m=[0, 0, 0], half_extents_m=[0.1] * 3, R_WB=2 * np.eye(3)
+            ),
+            "proper rotation",
+        ),
+        (
+            lambda: BoxBarrier(
+                center_m=[0, 0, 0], half_extents_m=[0.1] * 3, clearance_m=-1
+            ),
+            "clearance_m=-1",
+        ),
+        (
+            lambda: CapsuleBarrier(start_m=[0, 0, 0], end_m=[0, 0, 0], radius_m=0.1),
+            "must differ",
+        ),
+        (
+            lambda: CapsuleBarrier(start_m=[0, 0, 0], end_m=[0, 0, 0.01], radius_m=0.1),
+            "half the capsule's length",
+        ),
+        (
+            lambda: CylinderBarrier(start_m=[0, 0, 0], end_m=[0, 0, 1], radius_m=0.01),
+            "smaller of the radius",
+        ),
+        (
+            lambda: CylinderBarrier(start_m=[0, 0, 0], end_m=[0, 0, 1], radius_m=-1),
+            "radius_m=-1",
+        ),
+    ],
+)
+def test_bad_parameters_are_named(make, match):
+    with pytest.raises(ConfigurationError, match=match):
+        make()
