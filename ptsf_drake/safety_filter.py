@@ -54,6 +54,7 @@ from pydrake.systems.framework import (
 
 from ptsf_drake.barriers import Barrier
 from ptsf_drake.errors import ConfigurationError, UnsafeInitialStateError
+from ptsf_drake.joint_limits import JointLimitBarrier
 from ptsf_drake.robot_terms import ControlPoint, PointKinematics, RobotTerms
 from ptsf_drake.schedules import GainSchedule
 
@@ -148,7 +149,8 @@ class SafetyFilter(LeafSystem):
     Args:
         plant: the controller's model: a finalized, fully actuated plant
             (usually continuous). It may differ from the simulated plant.
-        barriers: the barriers, each on a control point of ``plant``.
+        barriers: the barriers, each on a control point of ``plant``
+            (``PointBarrier``) or on a joint (``JointLimitBarrier``).
         schedule: ``PrescribedTimeSchedule`` (PTSf) or ``ExponentialSchedule``
             (ESf).
         period_s: the sampling period of the filter.
@@ -184,8 +186,10 @@ class SafetyFilter(LeafSystem):
             )
         self._barriers = list(barriers)
         for item in self._barriers:
-            if not isinstance(item, PointBarrier):
-                raise TypeError(f"{item!r} is not a PointBarrier")
+            if not isinstance(item, PointBarrier | JointLimitBarrier):
+                raise TypeError(
+                    f"{item!r} is not a PointBarrier or a JointLimitBarrier"
+                )
         self._schedule = schedule
         self.period_s = float(period_s)
         self._tol = float(active_tolerance)
@@ -196,7 +200,12 @@ class SafetyFilter(LeafSystem):
         # Distinct control points; each barrier refers to one by index.
         self._points: list[ControlPoint] = []
         self._point_of_barrier = []
-        for item in self._barriers:
+        self._joint_of_barrier = {}  # barrier index -> joint index in q and v
+        for i, item in enumerate(self._barriers):
+            if isinstance(item, JointLimitBarrier):
+                self._joint_of_barrier[i] = item.resolve(plant)
+                self._point_of_barrier.append(None)
+                continue
             if item.point not in self._points:
                 self._points.append(item.point)
             self._point_of_barrier.append(self._points.index(item.point))
@@ -286,7 +295,12 @@ class SafetyFilter(LeafSystem):
         m, n = self._m, self._n
         A, a = np.zeros((m, n)), np.zeros(m)
         h, hdot = np.zeros(m), np.zeros(m)
+        q = terms.plant.GetPositions(terms.context) if self._joint_of_barrier else None
         for i, item in enumerate(self._barriers):
+            if i in self._joint_of_barrier:
+                j = self._joint_of_barrier[i]
+                a[i], A[i], h[i], hdot[i] = item.row(j, q, v, k1, k0)
+                continue
             kin = terms.points[self._point_of_barrier[i]]
             a[i], A[i], h[i], hdot[i] = barrier_row(item.barrier, kin, v, k1, k0)
         return A, a, h, hdot
@@ -384,13 +398,18 @@ class SafetyFilter(LeafSystem):
 
     def _feasible_point(self, terms, v, k1, A, a):
         """Eq. 29 with the stacked Jacobian; returns (nu, satisfies_rows)."""
-        J = np.vstack([p.J for p in terms.points])
-        Jdot_v = np.concatenate([p.Jdot_v for p in terms.points])
-        nu = -k1 * v - np.linalg.pinv(J) @ Jdot_v
+        if terms.points:
+            J = np.vstack([p.J for p in terms.points])
+            Jdot_v = np.concatenate([p.Jdot_v for p in terms.points])
+            nu = -k1 * v - np.linalg.pinv(J) @ Jdot_v
+        else:  # joint-limit rows only: b' nu - a = k0 h >= 0 exactly
+            nu = -k1 * v
         ok = bool(np.all(A @ nu - a >= -1e-9 * (1.0 + np.abs(a))))
         return nu, ok
 
 
 def _sigma_min(terms: RobotTerms) -> float:
+    if not terms.points:  # joint-limit rows only: no Jacobian
+        return math.nan
     J = np.vstack([p.J for p in terms.points])
     return float(math.sqrt(max(np.linalg.eigvalsh(J @ J.T)[0], 0.0)))

@@ -1,0 +1,165 @@
+"""Joint-limit barriers: the row's math, their construction, and a closed loop.
+
+The closed loop drives a joint of the 4-dof arm towards a goal beyond its
+guarded bound, with only joint-limit rows in the filter (no Jacobian at all),
+under both schedules: the bound holds and the other joints still reach their
+goals; without the filter the joint goes past it.
+"""
+
+import numpy as np
+import pytest
+from pydrake.multibody.parsing import Parser
+from pydrake.multibody.plant import AddMultibodyPlantSceneGraph, MultibodyPlant
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.controllers import InverseDynamicsController
+from pydrake.systems.framework import DiagramBuilder
+from pydrake.systems.primitives import ConstantVectorSource, LogVectorOutput
+
+import ptsf_drake as pd
+from ptsf_drake.baxter import JOINT_NAMES
+
+
+def _add_arm4(plant):
+    parser = Parser(plant)
+    pd.ConfigureParser(parser)
+    parser.AddModels(url="package://ptsf_drake/arm4.urdf")
+    plant.Finalize()
+
+
+@pytest.mark.parametrize("side, sigma", [("lower", 1.0), ("upper", -1.0)])
+def test_row_is_the_second_order_cbf_condition(side, sigma):
+    """b' nu - a == hddot + k1 hdot + k0 h with h = sigma (q_j - limit)."""
+    dut = pd.JointLimitBarrier(joint="j3", side=side, limit=0.4)
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        q, v, nu = rng.normal(size=(3, 4))
+        k1, k0 = rng.uniform(0.1, 10.0, size=2)
+        a, b, h, hdot = dut.row(2, q, v, k1, k0)
+        assert h == pytest.approx(sigma * (q[2] - 0.4))
+        assert hdot == pytest.approx(sigma * v[2])
+        hddot = sigma * nu[2]
+        assert b @ nu - a == pytest.approx(hddot + k1 * hdot + k0 * h)
+        assert np.count_nonzero(b) == 1
+
+
+def test_barriers_follow_the_models_limits():
+    plant = pd.MakeBaxterPlant()
+    rows = pd.joint_limit_barriers(plant, margin_rad=0.05)
+    assert [r.label for r in rows] == [
+        f"{j}:{side}" for j in JOINT_NAMES for side in ("lower", "upper")
+    ]
+    lo = plant.GetPositionLowerLimits()
+    hi = plant.GetPositionUpperLimits()
+    np.testing.assert_allclose([r.limit for r in rows[::2]], lo + 0.05)
+    np.testing.assert_allclose([r.limit for r in rows[1::2]], hi - 0.05)
+    # The elbow e1's range [-0.05, 2.618] (URDF).
+    assert rows[6].limit == pytest.approx(-0.05 + 0.05)
+
+
+def test_filter_rows_for_joint_limits_are_unit_rows():
+    plant = pd.MakeBaxterPlant()
+    rows = pd.joint_limit_barriers(plant, joints=["right_e1"])
+    dut = pd.SafetyFilter(
+        plant=plant, barriers=rows, schedule=pd.ExponentialSchedule(rho=2.0)
+    )
+    q = np.full(7, 0.3)
+    v = np.linspace(-0.5, 0.5, 7)
+    A, a, h, hdot = dut.CalcRows(0.0, q, v)
+    np.testing.assert_array_equal(A[0], np.eye(7)[3])
+    np.testing.assert_array_equal(A[1], -np.eye(7)[3])
+    np.testing.assert_allclose(h, [0.3 + 0.05, 2.618 - 0.3])
+    np.testing.assert_allclose(a, -6.0 * hdot - 8.0 * h)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"joints": ["elbow"]}, "joint='elbow' is not a joint"),
+        ({"margin_rad": -0.1}, "margin_rad=-0.1 must be >= 0"),
+        ({"margin_rad": 1.4}, "less than half of joint 'right_e1'"),
+    ],
+)
+def test_bad_arguments_are_named(kwargs, match):
+    with pytest.raises(pd.ConfigurationError, match=match):
+        pd.joint_limit_barriers(pd.MakeBaxterPlant(), **kwargs)
+
+
+def test_side_must_be_lower_or_upper():
+    with pytest.raises(pd.ConfigurationError, match="side='above'"):
+        pd.JointLimitBarrier(joint="j1", side="above", limit=0.0)
+
+
+def _closed_loop(schedule, *, filtered=True, q0=(0.0, 0.3, 0.5, 0.0)):
+    builder = DiagramBuilder()
+    plant, _ = AddMultibodyPlantSceneGraph(builder, time_step=1e-3)
+    _add_arm4(plant)
+    plant.SetDefaultPositions(list(q0))
+    controller = builder.AddSystem(
+        InverseDynamicsController(
+            plant,
+            kp=[25.0] * 4,
+            ki=[0.0] * 4,
+            kd=[10.0] * 4,
+            has_reference_acceleration=False,
+        )
+    )
+    # j3's goal 2.45 lies beyond its guarded bound 2.5 - 0.2 = 2.3.
+    q_goal = np.array([0.6, -0.4, 2.45, -0.5])
+    goal = builder.AddSystem(ConstantVectorSource(np.concatenate([q_goal, [0] * 4])))
+    builder.Connect(
+        plant.get_state_output_port(), controller.get_input_port_estimated_state()
+    )
+    builder.Connect(goal.get_output_port(), controller.get_input_port_desired_state())
+    tau = controller.get_output_port_generalized_force()
+    if filtered:
+        pd.AddSafetyFilter(
+            builder=builder,
+            plant=plant,
+            nominal_torque=tau,
+            barriers=pd.joint_limit_barriers(plant, margin_rad=0.2),
+            schedule=schedule,
+        )
+    else:
+        builder.Connect(tau, plant.get_actuation_input_port())
+    log = LogVectorOutput(plant.get_state_output_port(), builder, 1e-3)
+    simulator = Simulator(builder.Build())
+    simulator.AdvanceTo(3.0)
+    return log.FindLog(simulator.get_context()).data()[:4].T, q_goal
+
+
+SCHEDULES = {
+    "ptsf": pd.PrescribedTimeSchedule(T=2.0, c=2.0, mu2_max=6.25, blend=2.5),
+    "esf": pd.ExponentialSchedule(rho=4.0),
+}
+
+
+def test_without_the_filter_the_joint_passes_its_bound():
+    q, _ = _closed_loop(None, filtered=False)
+    assert q[:, 2].max() > 2.4
+
+
+@pytest.mark.parametrize("name", sorted(SCHEDULES))
+def test_the_filter_holds_the_bound_and_the_other_joints_converge(name):
+    q, q_goal = _closed_loop(SCHEDULES[name])
+    bound = 2.5 - 0.2
+    # Sampled-data overshoot of a 1 ms hold stays far below a millimetre-radian.
+    assert q[:, 2].max() <= bound + 5e-4
+    assert q[-1, 2] == pytest.approx(bound, abs=2e-3)  # pressed against it
+    others = [0, 1, 3]
+    np.testing.assert_allclose(q[-1, others], q_goal[others], atol=2e-3)
+
+
+def test_an_initial_state_past_a_bound_is_refused():
+    with pytest.raises(pd.UnsafeInitialStateError, match="j3:upper"):
+        _closed_loop(SCHEDULES["esf"], q0=(0.0, 0.3, 2.4, 0.0))
+
+
+def test_joint_limit_rows_on_an_unknown_joint_are_refused():
+    plant = MultibodyPlant(0.0)
+    _add_arm4(plant)
+    with pytest.raises(pd.ConfigurationError, match="joint='right_e1'"):
+        pd.SafetyFilter(
+            plant=plant,
+            barriers=[pd.JointLimitBarrier(joint="right_e1", side="lower", limit=0)],
+            schedule=SCHEDULES["esf"],
+        )
