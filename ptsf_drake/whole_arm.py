@@ -1,0 +1,119 @@
+"""Whole-arm protection: guarding the tool alone lets the arm hit the obstacle.
+
+The paper guards one point, the tool. The arm above it is not guarded: on the
+paper's own scenario the tool passes beside the sphere while the hand (0.165 m
+above the tool) and the wrist go through it; with the sphere raised into the
+forearm's path (``FOREARM_SPHERE``) the tool never comes near it and the
+filter does nothing while the wrist and the forearm go through. Guarding
+several points along the arm (``ARM_POINTS``, every obstacle on every point,
+one QP) keeps all of them out.
+
+Distances are measured from the logged joint angles with the model's forward
+kinematics, for every guarded point, whatever the filter guarded.
+
+  python -m ptsf_drake.whole_arm            # both cases, a table in mm
+"""
+
+import argparse
+import sys
+from dataclasses import dataclass
+
+import numpy as np
+
+from ptsf_drake.baxter import MakeBaxterPlant
+from ptsf_drake.diagram import SimulationLog, simulate
+from ptsf_drake.metrics import summarize
+from ptsf_drake.robot_terms import resolve_frame
+from ptsf_drake.scenario import Point, Scenario, Sphere
+
+ARM_POINTS = (
+    Point(frame="right_tool"),
+    Point(frame="right_hand"),
+    Point(frame="right_wrist"),
+    Point(frame="right_lower_forearm"),
+    Point(frame="right_upper_forearm", p_BQ_m=[0.0, 0.0, 0.135]),
+)
+"""Tool, hand, wrist, forearm (its w1 joint and the middle of its upper link)."""
+
+ARM_POINT_NAMES = ("tool", "hand", "wrist", "lower forearm", "mid forearm")
+
+FOREARM_SPHERE = Sphere(center_m=[0.70, -0.45, 0.50], radius_m=0.12)
+"""The paper's sphere moved 0.27 m up and 0.03 m aside and shrunk to 0.12 m:
+it is on the forearm's path, far above the tool's."""
+
+
+def point_distances(
+    log: SimulationLog, points=ARM_POINTS, *, stride: int = 1
+) -> np.ndarray:
+    """Distance of each point to the nearest sphere surface, per tick.
+
+    Computed from ``log.q`` with the controller's model; shape (ticks, points).
+    """
+    plant = MakeBaxterPlant()
+    context = plant.CreateDefaultContext()
+    frames = [resolve_frame(plant, p.frame) for p in points]
+    offsets = [np.asarray(p.p_BQ_m, dtype=float).reshape(3, 1) for p in points]
+    world = plant.world_frame()
+    centres = np.array([s.center_m for s in log.scenario.spheres])
+    radii = np.array([s.radius_m for s in log.scenario.spheres])
+    out = []
+    for q in log.q[::stride]:
+        plant.SetPositions(context, q)
+        pos = np.array(
+            [
+                plant.CalcPointsPositions(context, f, p_BQ, world)[:, 0]
+                for f, p_BQ in zip(frames, offsets, strict=True)
+            ]
+        )
+        d = np.linalg.norm(pos[:, None, :] - centres[None], axis=2) - radii
+        out.append(d.min(axis=1))
+    return np.array(out)
+
+
+@dataclass
+class Case:
+    """One obstacle layout run with the tool guarded, then the arm guarded."""
+
+    name: str
+    scenario: Scenario
+
+    def run(self, guarded_points) -> tuple[SimulationLog, dict]:
+        log = simulate(self.scenario.replace(control_points=list(guarded_points)))
+        return log, summarize(log)
+
+
+def cases(filter_name: str = "ptsf") -> list[Case]:
+    base = Scenario(filter=filter_name)
+    return [
+        Case("paper scenario", base),
+        Case("sphere in the forearm's path", base.replace(spheres=[FOREARM_SPHERE])),
+    ]
+
+
+def _main(argv=None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m ptsf_drake.whole_arm",
+        description=__doc__.split("\n\n")[0],
+    )
+    parser.add_argument("--filter", choices=("ptsf", "esf"), default="ptsf")
+    args = parser.parse_args(argv)
+    header = "".join(f"{n:>15}" for n in ARM_POINT_NAMES)
+    for case in cases(args.filter):
+        print(f"{case.name} ({args.filter}): min distance to the sphere, mm")
+        print(f"  {'guarded':<12}{header}{'gap at T':>12}{'tool err':>10}")
+        for label, guarded in (
+            ("tool only", ARM_POINTS[:1]),
+            ("whole arm", ARM_POINTS),
+        ):
+            log, summary = case.run(guarded)
+            d = point_distances(log).min(axis=0) * 1e3
+            cells = "".join(f"{x:15.2f}" for x in d)
+            print(
+                f"  {label:<12}{cells}{summary['final_table_gap_m'] * 1e3:12.2f}"
+                f"{summary['final_tool_error_m'] * 1e3:10.2f}"
+            )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(_main())
