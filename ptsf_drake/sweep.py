@@ -1,0 +1,637 @@
+"""Scenario sweeps: many variants of the study through any Executor.
+
+Runs variants of a scenario (a grid or random draws over any of its numbers:
+sphere position and radius, table height, filter gains, random initial
+errors) through a ``concurrent.futures.Executor`` -- a local process pool by
+default, or Dask's distributed scheduler -- with a progress bar, and writes
+into the output directory:
+
+  results.csv   one row per run: the swept values, status, outcome and the
+                figures of merit of ``metrics.summarize``
+  outcomes.png  the outcome of every run over the swept parameters (a
+                generalised Fig. 10)
+  sweep.json    the sweep itself: variants, executor, workers, wall time
+
+A run that raises is recorded (status ``error`` and the message), not fatal.
+Parameters are dotted paths into ``Scenario`` (list items by index), e.g.
+``c``, ``rho``, ``spheres.0.radius_m``, ``spheres.0.center_m.2``,
+``planes.0.offset_m``; and ``initial_offset_seed`` (with
+``initial_offset_std_rad``, default 0.01) draws a random initial joint error.
+
+Examples:
+
+  python -m ptsf_drake.sweep --grid spheres.0.center_m.2=0.05:0.23:10 \\
+      --grid filter=ptsf,esf --workers 2
+  python -m ptsf_drake.sweep --random 100 --seed 1 \\
+      --uniform spheres.0.center_m.2=0.05:0.25 --uniform spheres.0.radius_m=0.1:0.18
+  python -m ptsf_drake.sweep --grid c=0.8,1.2,1.6 --dask local    # LocalCluster
+  python -m ptsf_drake.sweep --grid c=0.8,1.2,1.6 --dask tcp://10.0.0.5:8786
+"""
+
+import argparse
+import concurrent.futures as cf
+import csv
+import dataclasses
+import itertools
+import json
+import math
+import multiprocessing
+import os
+import socket
+import sys
+import time
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from ptsf_drake.errors import ConfigurationError, PtsfError
+from ptsf_drake.scenario import Scenario, load_scenario
+
+SEED_KEY = "initial_offset_seed"
+STD_KEY = "initial_offset_std_rad"
+DEFAULT_OFFSET_STD_RAD = 0.01
+
+SAFETY_TOLERANCE_M = 5e-4
+"""A run "collided" when the tool came closer than -0.5 mm to an obstacle."""
+REACHED_TOLERANCE_M = 5e-3
+"""A safe run "reached" the goal when its tool error at T is within 5 mm."""
+OUTCOMES = ("reached", "not reached", "collided", "error")
+
+SUMMARY_COLUMNS = (
+    "min_sphere_distance_m",
+    "min_table_gap_m",
+    "final_table_gap_m",
+    "final_tool_error_m",
+    "max_final_joint_error_deg",
+    "activation_time_s",
+    "qp_failures",
+    "min_sigma_min_J",
+    "wall_time_s",
+    "filter_tick_median_us",
+)
+
+
+# ---- variants ---------------------------------------------------------------
+
+
+def _walk(obj, part: str, path: str):
+    if isinstance(obj, list):
+        if not part.isdigit() or int(part) >= len(obj):
+            raise ConfigurationError(
+                f"parameter {path!r}: index {part!r} is not in 0..{len(obj) - 1}"
+            )
+        return obj[int(part)]
+    if not dataclasses.is_dataclass(obj) or not hasattr(obj, part):
+        fields = (
+            [f.name for f in dataclasses.fields(obj)]
+            if dataclasses.is_dataclass(obj)
+            else []
+        )
+        raise ConfigurationError(
+            f"parameter {path!r}: {part!r} is not a field"
+            + (f"; fields are: {', '.join(fields)}" if fields else "")
+        )
+    return getattr(obj, part)
+
+
+def _coerce(old, value, path: str):
+    if isinstance(old, bool):
+        if isinstance(value, str):
+            if value.lower() not in ("true", "false"):
+                raise ConfigurationError(f"{path}={value!r} must be true or false")
+            return value.lower() == "true"
+        return bool(value)
+    if isinstance(old, int | float):
+        try:
+            return float(value)
+        except (TypeError, ValueError):
+            raise ConfigurationError(f"{path}={value!r} must be a number") from None
+    if isinstance(old, str):
+        return str(value)
+    if isinstance(old, list) and all(isinstance(x, int | float) for x in old):
+        if isinstance(value, str) or not hasattr(value, "__len__"):
+            raise ConfigurationError(f"{path}={value!r} must be a list of numbers")
+        return [_coerce(0.0, x, f"{path}[{i}]") for i, x in enumerate(value)]
+    raise ConfigurationError(f"parameter {path!r} is not a number, flag or name")
+
+
+def set_parameter(scenario: Scenario, path: str, value) -> None:
+    """Sets the field at a dotted ``path`` (e.g. ``spheres.0.center_m.2``)."""
+    parts = path.split(".")
+    obj = scenario
+    for part in parts[:-1]:
+        obj = _walk(obj, part, path)
+    leaf = parts[-1]
+    old = _walk(obj, leaf, path)
+    if isinstance(obj, list):
+        obj[int(leaf)] = _coerce(old, value, path)
+    else:
+        setattr(obj, leaf, _coerce(old, value, path))
+
+
+def apply_variant(
+    base: Scenario, variant: Mapping, *, validate: bool = True
+) -> Scenario:
+    """A copy of ``base`` with the variant's values set (validated by default).
+
+    Raises:
+        ConfigurationError: a path is not a field of the scenario, a value has
+            the wrong type, or (with ``validate``) a value is out of range.
+    """
+    scenario = base.replace()
+    for path, value in variant.items():
+        if path in (SEED_KEY, STD_KEY):
+            continue
+        set_parameter(scenario, path, value)
+    if SEED_KEY in variant:
+        std = float(variant.get(STD_KEY, DEFAULT_OFFSET_STD_RAD))
+        rng = np.random.default_rng(int(variant[SEED_KEY]))
+        scenario.initial_offset_rad = rng.normal(
+            0.0, std, len(scenario.q_start)
+        ).tolist()
+    return scenario.validate() if validate else scenario
+
+
+def grid(parameters: Mapping[str, Sequence]) -> list[dict]:
+    """Every combination of the given values (the last parameter varies fastest)."""
+    names = list(parameters)
+    for name in names:
+        if len(parameters[name]) == 0:
+            raise ConfigurationError(f"parameter {name!r} has no values")
+    return [
+        dict(zip(names, values, strict=True))
+        for values in itertools.product(*(parameters[n] for n in names))
+    ]
+
+
+def random_draws(
+    ranges: Mapping[str, tuple[float, float]], n: int, *, seed: int = 0
+) -> list[dict]:
+    """``n`` variants drawn uniformly in each ``(low, high)`` range."""
+    if not isinstance(n, int) or n < 1:
+        raise ConfigurationError(f"n={n!r} must be a positive integer")
+    rng = np.random.default_rng(seed)
+    for name, (lo, hi) in ranges.items():
+        if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
+            raise ConfigurationError(
+                f"range of {name!r}=({lo}, {hi}) needs low <= high"
+            )
+    return [
+        {name: float(rng.uniform(lo, hi)) for name, (lo, hi) in ranges.items()}
+        for _ in range(n)
+    ]
+
+
+# ---- one run ----------------------------------------------------------------
+
+
+def classify(summary: Mapping) -> str:
+    """The outcome of a run: ``reached``, ``not reached`` or ``collided``."""
+    distances = [
+        x
+        for x in (summary["min_sphere_distance_m"], summary["min_table_gap_m"])
+        if x is not None
+    ]
+    if min(distances, default=math.inf) < -SAFETY_TOLERANCE_M:
+        return "collided"
+    if summary["final_tool_error_m"] <= REACHED_TOLERANCE_M:
+        return "reached"
+    return "not reached"
+
+
+def run_variant(base: Scenario, variant: Mapping, index: int) -> dict:
+    """Simulates one variant; never raises: a failure is a row with its message.
+
+    Module-level so that process pools and Dask workers can pickle it.
+    """
+    row = {"run": index, **dict(variant)}
+    start = time.perf_counter()
+    try:
+        from ptsf_drake.diagram import simulate
+        from ptsf_drake.metrics import summarize
+
+        summary = summarize(simulate(apply_variant(base, variant)))
+        row.update({k: summary[k] for k in SUMMARY_COLUMNS if k in summary})
+        row["max_final_joint_error_deg"] = float(
+            np.max(np.abs(summary["final_joint_error_deg"]))
+        )
+        row["status"] = "ok"
+        row["outcome"] = classify(summary)
+        row["error"] = ""
+    except Exception as e:  # recorded, not fatal: the sweep goes on
+        row["status"] = "error"
+        row["outcome"] = "error"
+        row["error"] = f"{type(e).__name__}: {e}".replace("\n", " ")[:500]
+    row["run_seconds"] = time.perf_counter() - start
+    row["worker"] = f"{socket.gethostname()}:{os.getpid()}"
+    return row
+
+
+# ---- executors --------------------------------------------------------------
+
+
+class SerialExecutor(cf.Executor):
+    """Runs every task at submission, in this process (for debugging and tests)."""
+
+    def submit(self, fn, /, *args, **kwargs):
+        future = cf.Future()
+        try:
+            future.set_result(fn(*args, **kwargs))
+        except BaseException as e:
+            future.set_exception(e)
+        return future
+
+
+def process_pool(max_workers: int | None = None) -> cf.ProcessPoolExecutor:
+    """The default executor: a local pool of ``spawn`` ed processes.
+
+    ``spawn`` (not ``fork``): a forked copy of a process that has started
+    Drake's or Dask's threads can deadlock.
+    """
+    return cf.ProcessPoolExecutor(
+        max_workers=max_workers, mp_context=multiprocessing.get_context("spawn")
+    )
+
+
+# ---- the sweep --------------------------------------------------------------
+
+
+def run_sweep(
+    variants: Sequence[Mapping],
+    *,
+    base: Scenario | None = None,
+    executor: cf.Executor | None = None,
+    max_workers: int | None = None,
+    progress: bool = True,
+    on_row: Callable[[dict], None] | None = None,
+) -> list[dict]:
+    """Runs every variant of ``base`` through ``executor``; returns the rows.
+
+    Args:
+        variants: dicts of ``parameter path -> value`` (see :func:`grid`,
+            :func:`random_draws`).
+        base: the scenario varied (default: the paper's).
+        executor: any ``concurrent.futures.Executor``, e.g. Dask's
+            ``distributed.Client(...).get_executor()``. Default: a local
+            process pool of ``max_workers`` (shut down at the end; an executor
+            you pass is left running).
+        progress: show a progress bar (tqdm, on stderr).
+        on_row: called with each row as it completes (in completion order).
+
+    Rows come back in variant order. Every variant's paths are checked before
+    any run starts (a typo is an error at once); a value out of range, a run
+    that raises, or a worker that dies is a row with status ``error``.
+    """
+    base = (base or Scenario()).validate()
+    variants = [dict(v) for v in variants]
+    for v in variants:
+        apply_variant(base, v, validate=False)  # fail fast on a bad path
+    own = executor is None
+    if own:
+        executor = process_pool(max_workers)
+    rows: list[dict | None] = [None] * len(variants)
+    try:
+        futures = {
+            executor.submit(run_variant, base, v, i): i for i, v in enumerate(variants)
+        }
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=len(futures), unit="run", file=sys.stderr, desc="sweep")
+        for future in cf.as_completed(futures):
+            i = futures[future]
+            try:
+                row = future.result()
+            except Exception as e:  # the worker itself died or was lost
+                row = {
+                    "run": i,
+                    **variants[i],
+                    "status": "error",
+                    "outcome": "error",
+                    "error": f"{type(e).__name__}: {e}"[:500],
+                }
+            rows[i] = row
+            if on_row is not None:
+                on_row(row)
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix_str(
+                    f"errors {sum(r is not None and r['status'] != 'ok' for r in rows)}"
+                )
+        if bar is not None:
+            bar.close()
+    finally:
+        if own:
+            executor.shutdown(wait=True, cancel_futures=True)
+    return rows  # type: ignore[return-value]
+
+
+def write_csv(rows: Sequence[Mapping], path: str | Path) -> None:
+    """One table: the columns of every row, in first-seen order."""
+    columns: list[str] = []
+    for row in rows:
+        columns += [k for k in row if k not in columns]
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=columns, restval="")
+        writer.writeheader()
+        for row in rows:
+            writer.writerow({k: ("" if v is None else v) for k, v in row.items()})
+
+
+def read_csv(path: str | Path) -> list[dict]:
+    """The rows of :func:`write_csv`, numbers parsed back (empty -> None)."""
+
+    def parse(text: str):
+        if text == "":
+            return None
+        try:
+            return float(text)
+        except ValueError:
+            return text
+
+    with open(path, newline="") as f:
+        return [{k: parse(v) for k, v in row.items()} for row in csv.DictReader(f)]
+
+
+_COLOURS = {
+    "reached": "tab:green",
+    "not reached": "tab:orange",
+    "collided": "tab:red",
+    "error": "black",
+}
+
+
+def plot_outcomes(rows: Sequence[Mapping], parameters: Sequence[str], path) -> None:
+    """Outcome of every run over the first two swept numeric parameters.
+
+    With one parameter: the closest approach and the tool error at T against
+    it. A generalised Fig. 10 of the paper.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    numeric = [
+        p for p in parameters if all(isinstance(r.get(p), int | float) for r in rows)
+    ]
+    fig, ax = plt.subplots(figsize=(6.4, 4.8), constrained_layout=True)
+    if len(numeric) >= 2:
+        px, py = numeric[:2]
+        for outcome in OUTCOMES:
+            sel = [r for r in rows if r["outcome"] == outcome]
+            if sel:
+                ax.scatter(
+                    [r[px] for r in sel],
+                    [r[py] for r in sel],
+                    c=_COLOURS[outcome],
+                    label=f"{outcome} ({len(sel)})",
+                    s=30,
+                )
+        ax.set_xlabel(px)
+        ax.set_ylabel(py)
+        others = [p for p in parameters if p not in (px, py)]
+        if others:
+            ax.set_title(f"outcomes (also swept: {', '.join(others)})", fontsize=9)
+    elif numeric:
+        (px,) = numeric
+        for outcome in OUTCOMES:
+            sel = [r for r in rows if r["outcome"] == outcome]
+            if sel and outcome != "error":
+                ax.scatter(
+                    [r[px] for r in sel],
+                    [1e3 * r["final_tool_error_m"] for r in sel],
+                    c=_COLOURS[outcome],
+                    label=f"{outcome} ({len(sel)})",
+                )
+            elif sel:
+                for r in sel:
+                    ax.axvline(r[px], color="black", lw=0.8)
+        ax.set_xlabel(px)
+        ax.set_ylabel("tool error at T (mm)")
+        ax.set_yscale("symlog", linthresh=1.0)
+    else:
+        counts = [sum(r["outcome"] == o for r in rows) for o in OUTCOMES]
+        ax.bar(OUTCOMES, counts, color=[_COLOURS[o] for o in OUTCOMES])
+        ax.set_ylabel("runs")
+    ax.legend(fontsize=8)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+# ---- command line -----------------------------------------------------------
+
+
+def _parse_values(text: str) -> tuple[str, list]:
+    """``name=a,b,c`` or ``name=start:stop:count`` (inclusive linspace)."""
+    name, sep, spec = text.partition("=")
+    if not sep or not name or not spec:
+        raise argparse.ArgumentTypeError(
+            f"{text!r} must be NAME=V1,V2,... or NAME=START:STOP:COUNT"
+        )
+    if spec.count(":") == 2:
+        start, stop, count = spec.split(":")
+        try:
+            values = np.linspace(float(start), float(stop), int(count)).tolist()
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"{text!r}: START:STOP:COUNT must be two numbers and an integer"
+            ) from None
+        if int(count) < 1:
+            raise argparse.ArgumentTypeError(f"{text!r}: COUNT must be >= 1")
+        return name, values
+    values = []
+    for item in spec.split(","):
+        try:
+            values.append(float(item))
+        except ValueError:
+            values.append(item)
+    return name, values
+
+
+def _parse_range(text: str) -> tuple[str, tuple[float, float]]:
+    name, sep, spec = text.partition("=")
+    try:
+        lo, hi = (float(x) for x in spec.split(":"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} must be NAME=LOW:HIGH") from None
+    if not sep or not name:
+        raise argparse.ArgumentTypeError(f"{text!r} must be NAME=LOW:HIGH")
+    return name, (lo, hi)
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text!r} must be >= 1")
+    return value
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m ptsf_drake.sweep",
+        description=__doc__.split("\n\n")[0],
+        epilog="\n\n".join(__doc__.split("\n\n")[1:]),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument(
+        "--scenario",
+        type=Path,
+        metavar="FILE.yaml",
+        help="the base scenario (default: the paper's)",
+    )
+    parser.add_argument(
+        "--grid",
+        type=_parse_values,
+        action="append",
+        default=[],
+        metavar="NAME=VALUES",
+        help="a grid axis: NAME=V1,V2,... or NAME=START:STOP:COUNT",
+    )
+    parser.add_argument(
+        "--random",
+        type=_positive_int,
+        metavar="N",
+        help="draw N variants uniformly in the --uniform ranges "
+        "(each combined with every --grid point)",
+    )
+    parser.add_argument(
+        "--uniform",
+        type=_parse_range,
+        action="append",
+        default=[],
+        metavar="NAME=LOW:HIGH",
+        help="a range for --random",
+    )
+    parser.add_argument("--seed", type=int, default=0, help="seed of --random")
+    parser.add_argument(
+        "--workers",
+        type=_positive_int,
+        default=None,
+        help="processes (or Dask LocalCluster workers); default: the CPU count",
+    )
+    parser.add_argument(
+        "--executor",
+        choices=("process", "serial"),
+        default="process",
+        help="local executor when --dask is not given",
+    )
+    parser.add_argument(
+        "--dask",
+        metavar="ADDRESS",
+        help="run on Dask: 'local' starts a LocalCluster on "
+        "127.0.0.1, anything else is a scheduler address",
+    )
+    parser.add_argument(
+        "--output-dir",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="where to write (default: a new out/sweep-* directory)",
+    )
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    return parser
+
+
+def variants_from_args(args) -> tuple[list[dict], list[str]]:
+    """The variants of the command line, and the names of the swept parameters."""
+    axes = dict(args.grid)
+    points = grid(axes) if axes else [{}]
+    if args.random is not None:
+        if not args.uniform:
+            raise ConfigurationError("--random needs at least one --uniform range")
+        draws = random_draws(dict(args.uniform), args.random, seed=args.seed)
+        points = [{**p, **d} for p in points for d in draws]
+    elif args.uniform:
+        raise ConfigurationError("--uniform needs --random N")
+    if points == [{}]:
+        raise ConfigurationError("nothing to sweep: give --grid or --random")
+    names = list(axes) + [name for name, _ in args.uniform]
+    return points, names
+
+
+def _dask_executor(address: str, workers: int | None):
+    try:
+        from distributed import Client, LocalCluster
+    except ImportError:
+        raise PtsfError(
+            "--dask needs dask[distributed]: pip install 'ptsf_drake[sweep]'"
+        ) from None
+    if address == "local":
+        cluster = LocalCluster(
+            n_workers=workers or os.cpu_count() or 1,
+            threads_per_worker=1,
+            processes=True,
+            host="127.0.0.1",
+            dashboard_address=None,
+        )
+        client = Client(cluster)
+        return client, [client.close, cluster.close]
+    client = Client(address)
+    return client, [client.close]
+
+
+def main(argv=None) -> int:
+    parser = _parser()
+    args = parser.parse_args(argv)
+    closers = []
+    try:
+        base = load_scenario(args.scenario) if args.scenario else Scenario()
+        variants, names = variants_from_args(args)
+        out = args.output_dir or Path("out") / time.strftime("sweep-%Y%m%d-%H%M%S")
+        if out.exists() and any(out.iterdir()):
+            raise PtsfError(f"--output-dir {str(out)!r} already holds files")
+        out.mkdir(parents=True, exist_ok=True)
+        if args.dask:
+            client, closers = _dask_executor(args.dask, args.workers)
+            executor, kind = client.get_executor(), f"dask {args.dask}"
+            workers = len(client.scheduler_info()["workers"])
+        elif args.executor == "serial":
+            executor, kind, workers = SerialExecutor(), "serial", 1
+        else:
+            workers = args.workers or os.cpu_count() or 1
+            executor, kind = process_pool(workers), "process pool"
+            closers = [executor.shutdown]
+        start = time.perf_counter()
+        rows = run_sweep(
+            variants, base=base, executor=executor, progress=not args.quiet
+        )
+        wall = time.perf_counter() - start
+    except PtsfError as e:
+        parser.exit(2, f"{parser.prog}: error: {e}\n")
+    finally:
+        for close in closers:
+            close()
+    write_csv(rows, out / "results.csv")
+    plot_outcomes(rows, names, out / "outcomes.png")
+    counts = {o: sum(r["outcome"] == o for r in rows) for o in OUTCOMES}
+    (out / "sweep.json").write_text(
+        json.dumps(
+            {
+                "runs": len(rows),
+                "outcomes": counts,
+                "executor": kind,
+                "workers": workers,
+                "wall_time_s": wall,
+                "parameters": names,
+                "variants": variants,
+            },
+            indent=2,
+        )
+        + "\n"
+    )
+    print(
+        f"{len(rows)} runs on {kind} ({workers} workers) in {wall:.1f} s: "
+        + ", ".join(f"{n} {o}" for o, n in counts.items())
+    )
+    print(f"wrote {out}/results.csv, outcomes.png and sweep.json")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
