@@ -316,10 +316,9 @@ def run_sweep(
             if on_row is not None:
                 on_row(row)
             if bar is not None:
+                failed = sum(r is not None and r["status"] != "ok" for r in rows)
+                bar.set_postfix_str(f"errors {failed}", refresh=False)
                 bar.update(1)
-                bar.set_postfix_str(
-                    f"errors {sum(r is not None and r['status'] != 'ok' for r in rows)}"
-                )
         if bar is not None:
             bar.close()
     finally:
@@ -364,59 +363,172 @@ _COLOURS = {
 
 
 def plot_outcomes(rows: Sequence[Mapping], parameters: Sequence[str], path) -> None:
-    """Outcome of every run over the first two swept numeric parameters.
+    """The outcome of every run over the swept parameters (a generalised Fig. 10).
 
-    With one parameter: the closest approach and the tool error at T against
-    it. A generalised Fig. 10 of the paper.
+    Two or more numeric parameters: the first two are the axes, the colour is
+    the tool error at T and the marker the outcome, one panel per combination
+    of the swept non-numeric values (e.g. the filter). One numeric parameter:
+    the tool error at T and the closest approach against it, coloured by
+    outcome. None: the count of each outcome.
     """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
 
     numeric = [
         p for p in parameters if all(isinstance(r.get(p), int | float) for r in rows)
     ]
-    fig, ax = plt.subplots(figsize=(6.4, 4.8), constrained_layout=True)
+    labels = [p for p in parameters if p not in numeric]
+    markers = "osD^v<>PX*"
+    groups = sorted({tuple(str(r.get(p)) for p in labels) for r in rows})
+    marker_of = {g: markers[i % len(markers)] for i, g in enumerate(groups)}
+
+    def closest_mm(r):
+        d = [r.get("min_sphere_distance_m"), r.get("min_table_gap_m")]
+        d = [x for x in d if isinstance(x, int | float)]
+        return 1e3 * min(d) if d else math.nan
+
+    def scatter(ax, x, y):
+        for r in rows:
+            g = tuple(str(r.get(p)) for p in labels)
+            ax.scatter(
+                x(r),
+                y(r),
+                c=_COLOURS[r["outcome"]],
+                marker=marker_of[g],
+                s=28,
+                edgecolors="none",
+            )
+
     if len(numeric) >= 2:
-        px, py = numeric[:2]
-        for outcome in OUTCOMES:
-            sel = [r for r in rows if r["outcome"] == outcome]
-            if sel:
-                ax.scatter(
-                    [r[px] for r in sel],
-                    [r[py] for r in sel],
-                    c=_COLOURS[outcome],
-                    label=f"{outcome} ({len(sel)})",
-                    s=30,
-                )
-        ax.set_xlabel(px)
-        ax.set_ylabel(py)
-        others = [p for p in parameters if p not in (px, py)]
-        if others:
-            ax.set_title(f"outcomes (also swept: {', '.join(others)})", fontsize=9)
-    elif numeric:
+        return _plot_plane(rows, numeric, labels, groups, path)
+    if numeric:
         (px,) = numeric
-        for outcome in OUTCOMES:
-            sel = [r for r in rows if r["outcome"] == outcome]
-            if sel and outcome != "error":
-                ax.scatter(
-                    [r[px] for r in sel],
-                    [1e3 * r["final_tool_error_m"] for r in sel],
-                    c=_COLOURS[outcome],
-                    label=f"{outcome} ({len(sel)})",
-                )
-            elif sel:
-                for r in sel:
-                    ax.axvline(r[px], color="black", lw=0.8)
-        ax.set_xlabel(px)
-        ax.set_ylabel("tool error at T (mm)")
-        ax.set_yscale("symlog", linthresh=1.0)
+        fig, axes = plt.subplots(
+            2, 1, figsize=(6.4, 6.0), sharex=True, constrained_layout=True
+        )
+
+        def err_mm(r):
+            ok = r["status"] == "ok"
+            return 1e3 * r["final_tool_error_m"] if ok else math.nan
+
+        scatter(axes[0], lambda r: r[px], err_mm)
+        axes[0].set_ylabel("tool error at T (mm)")
+        axes[0].axhline(1e3 * REACHED_TOLERANCE_M, color="grey", lw=0.8, ls="--")
+        scatter(axes[1], lambda r: r[px], closest_mm)
+        axes[1].set_ylabel("closest approach (mm)")
+        axes[1].axhline(-1e3 * SAFETY_TOLERANCE_M, color="grey", lw=0.8, ls="--")
+        axes[1].set_xlabel(px)
+        for r in rows:
+            if r["status"] != "ok":
+                for ax in axes:
+                    ax.axvline(r[px], color="black", lw=0.6)
     else:
+        fig, ax = plt.subplots(figsize=(6.4, 4.8), constrained_layout=True)
         counts = [sum(r["outcome"] == o for r in rows) for o in OUTCOMES]
         ax.bar(OUTCOMES, counts, color=[_COLOURS[o] for o in OUTCOMES])
         ax.set_ylabel("runs")
-    ax.legend(fontsize=8)
+        axes = [ax]
+    handles = [
+        Line2D(
+            [],
+            [],
+            ls="",
+            marker="o",
+            color=_COLOURS[o],
+            label=f"{o} ({sum(r['outcome'] == o for r in rows)})",
+        )
+        for o in OUTCOMES
+        if any(r["outcome"] == o for r in rows)
+    ]
+    if labels:
+        handles += [
+            Line2D(
+                [],
+                [],
+                ls="",
+                marker=marker_of[g],
+                color="grey",
+                label=", ".join(f"{p}={v}" for p, v in zip(labels, g, strict=True)),
+            )
+            for g in groups
+        ]
+    axes[0].legend(handles=handles, fontsize=8)
+    axes[0].set_title(f"{len(rows)} runs", fontsize=10)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+_MARKERS = {"reached": "o", "not reached": "s", "collided": "X", "error": "x"}
+
+
+def _plot_plane(rows, numeric, labels, groups, path) -> None:
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import LogNorm
+    from matplotlib.lines import Line2D
+
+    px, py = numeric[:2]
+    errors = [
+        1e3 * r["final_tool_error_m"]
+        for r in rows
+        if r["status"] == "ok" and r["final_tool_error_m"] > 0
+    ]
+    norm = LogNorm(min(errors, default=0.1), max(max(errors, default=1.0), 1e-3))
+    fig, axes = plt.subplots(
+        1,
+        len(groups),
+        figsize=(5.2 * len(groups) + 1.2, 4.6),
+        squeeze=False,
+        sharey=True,
+        constrained_layout=True,
+    )
+    mappable = None
+    for ax, g in zip(axes[0], groups, strict=True):
+        sel = [r for r in rows if tuple(str(r.get(p)) for p in labels) == g]
+        for outcome in OUTCOMES:
+            pts = [r for r in sel if r["outcome"] == outcome]
+            if not pts:
+                continue
+            if outcome == "error":
+                ax.scatter(
+                    [r[px] for r in pts],
+                    [r[py] for r in pts],
+                    marker="x",
+                    c="black",
+                    s=30,
+                )
+                continue
+            mappable = ax.scatter(
+                [r[px] for r in pts],
+                [r[py] for r in pts],
+                c=[max(1e3 * r["final_tool_error_m"], norm.vmin) for r in pts],
+                norm=norm,
+                cmap="viridis",
+                marker=_MARKERS[outcome],
+                s=34,
+                edgecolors="red" if outcome == "collided" else "none",
+            )
+        ax.set_xlabel(px)
+        title = ", ".join(f"{p}={v}" for p, v in zip(labels, g, strict=True))
+        ax.set_title(f"{title or 'all runs'} ({len(sel)})", fontsize=10)
+    axes[0][0].set_ylabel(py)
+    if mappable is not None:
+        fig.colorbar(mappable, ax=axes[0].tolist(), label="tool error at T (mm)")
+    handles = [
+        Line2D(
+            [],
+            [],
+            ls="",
+            marker=_MARKERS[o],
+            color="grey",
+            label=f"{o} ({sum(r['outcome'] == o for r in rows)})",
+        )
+        for o in OUTCOMES
+        if any(r["outcome"] == o for r in rows)
+    ]
+    axes[0][0].legend(handles=handles, fontsize=8)
     fig.savefig(path, dpi=120)
     plt.close(fig)
 
