@@ -7,9 +7,9 @@ of every point are recomputed from the logged q with forward kinematics.
 import numpy as np
 import pytest
 
+import ptsf_drake as pd
 from ptsf_drake.whole_arm import ARM_POINT_NAMES, ARM_POINTS, cases, point_distances
 
-pytestmark = pytest.mark.slow
 TOL_M = 5e-4  # the project's safety tolerance (DESIGN.md, claim 1)
 
 
@@ -26,11 +26,13 @@ def runs():
     return out
 
 
+@pytest.mark.slow
 def test_kinematic_tool_distance_agrees_with_the_logged_tool(runs):
     _, summary, d = runs["paper scenario", "tool"]
     assert d["tool"] == pytest.approx(summary["min_sphere_distance_m"], abs=1e-9)
 
 
+@pytest.mark.slow
 def test_paper_scenario_tool_only_lets_the_hand_and_wrist_through(runs):
     _, _, d = runs["paper scenario", "tool"]
     assert d["tool"] >= -TOL_M
@@ -38,6 +40,7 @@ def test_paper_scenario_tool_only_lets_the_hand_and_wrist_through(runs):
     assert d["wrist"] < -0.01
 
 
+@pytest.mark.slow
 def test_paper_scenario_whole_arm_keeps_every_point_out_and_finishes(runs):
     log, summary, d = runs["paper scenario", "arm"]
     assert min(d.values()) >= -TOL_M
@@ -48,6 +51,7 @@ def test_paper_scenario_whole_arm_keeps_every_point_out_and_finishes(runs):
     assert len(log.barrier_names) == 10
 
 
+@pytest.mark.slow
 def test_forearm_sphere_is_invisible_to_the_tool_only_filter(runs):
     log, _, d = runs["sphere in the forearm's path", "tool"]
     assert d["tool"] > 0.15  # the tool is never near it ...
@@ -58,6 +62,7 @@ def test_forearm_sphere_is_invisible_to_the_tool_only_filter(runs):
     assert not log.active[:, sphere_row].any()
 
 
+@pytest.mark.slow
 def test_forearm_sphere_whole_arm_keeps_every_point_out(runs):
     log, summary, d = runs["sphere in the forearm's path", "arm"]
     assert min(d.values()) >= -TOL_M
@@ -67,3 +72,54 @@ def test_forearm_sphere_whole_arm_keeps_every_point_out(runs):
     assert summary["final_tool_error_m"] <= 1e-2
     rows = [i for i, n in enumerate(log.barrier_names) if n.startswith("sphere0")]
     assert np.any(log.active[:, rows])
+
+
+@pytest.mark.parametrize(
+    "shape",
+    [
+        pd.SphereBarrier(center_m=[0.7, -0.4, 0.2], radius_m=0.15),
+        pd.PlaneBarrier(normal=[0, 0.3, 1], offset_m=-0.05),
+        pd.CapsuleBarrier(start_m=[0.5, 0, 0], end_m=[0.8, 0.1, 0.3], radius_m=0.05),
+    ],
+)
+def test_inflated_obstacle_keeps_a_ball_of_the_link_radius_out(shape):
+    """For the exact shapes, h_inflated(p) >= 0 exactly when distance(p) >= r."""
+    r = 0.06
+    grown = pd.inflated(shape, r)
+    rng = np.random.default_rng(0)
+    pts = np.array([0.65, -0.2, 0.1]) + rng.uniform(-0.4, 0.4, size=(3000, 3))
+    d = np.array([shape.distance(p) for p in pts])
+    h = np.array([grown.value(p) for p in pts])
+    far = np.abs(d - r) > 2e-3  # away from the capsule's smoothing band
+    assert np.array_equal((h >= 0)[far], (d >= r)[far])
+
+
+def test_inflated_box_adds_to_its_clearance():
+    box = pd.BoxBarrier(center_m=[0, 0, 0], half_extents_m=[0.1] * 3, clearance_m=0.01)
+    assert pd.inflated(box, 0.05).clearance_m == pytest.approx(0.06)
+    with pytest.raises(pd.ConfigurationError, match=r"radius_m=-0\.1"):
+        pd.inflated(box, -0.1)
+
+
+def test_whole_arm_barriers_pairs_every_obstacle_with_every_point():
+    ball = pd.SphereBarrier(center_m=[0, 0, 0], radius_m=0.1)
+    table = pd.PlaneBarrier(offset_m=0.0, name="table")
+    points = [
+        pd.ControlPoint("right_tool"),
+        pd.ControlPoint("right_upper_forearm"),
+        pd.ControlPoint("right_upper_forearm", (0, 0, 0.135)),
+    ]
+    rows = pd.whole_arm_barriers([ball, table], points, radii_m=[0, 0.06, 0.06])
+    assert [r.label for r in rows] == [
+        "sphere@right_tool",
+        "sphere@right_upper_forearm#0",
+        "sphere@right_upper_forearm#1",
+        "table@right_tool",
+        "table@right_upper_forearm#0",
+        "table@right_upper_forearm#1",
+    ]
+    assert rows[1].barrier.radius_m == pytest.approx(0.16)
+    assert rows[0].barrier is ball
+    assert rows[5].point == points[2]
+    with pytest.raises(pd.ConfigurationError, match="one per point"):
+        pd.whole_arm_barriers([ball], points, radii_m=[0.1])
