@@ -21,8 +21,8 @@ DOC = Path(__file__).resolve().parent.parent / "docs" / "api.md"
 
 
 def _example_code() -> str:
-    (code,) = re.findall(r"```python\n(.*?)```", DOC.read_text(), re.S)
-    return code
+    """The first Python block of docs/api.md: the wiring example."""
+    return re.findall(r"```python\n(.*?)```", DOC.read_text(), re.S)[0]
 
 
 def _run(code: str) -> dict:
