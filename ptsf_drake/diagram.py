@@ -34,6 +34,7 @@ from ptsf_drake.baxter import (
 )
 from ptsf_drake.barriers import PlaneBarrier, SphereBarrier
 from ptsf_drake.errors import ConfigurationError
+from ptsf_drake.joint_limits import joint_limit_barriers
 from ptsf_drake.nominal import PrescribedTimeController
 from ptsf_drake.reference import ParabolicReference
 from ptsf_drake.robot_terms import ControlPoint, RobotTerms
@@ -93,6 +94,13 @@ def make_barriers(scenario: Scenario) -> list[PointBarrier]:
         for shape in shapes
         for j, point in enumerate(points)
     ]
+
+
+def make_joint_limit_barriers(scenario: Scenario, plant: MultibodyPlant) -> list:
+    """The joint-limit rows when ``scenario.joint_limits`` is set (issue 7)."""
+    if scenario.filter == "none" or not scenario.joint_limits:
+        return []
+    return joint_limit_barriers(plant, margin_rad=scenario.joint_limit_margin_rad)
 
 
 @dataclass
@@ -161,7 +169,8 @@ def MakeStudyDiagram(
         "safety_filter",
         SafetyFilter(
             plant=controller_plant,
-            barriers=make_barriers(scenario),
+            barriers=make_barriers(scenario)
+            + make_joint_limit_barriers(scenario, controller_plant),
             schedule=make_filter_schedule(scenario),
             period_s=scenario.control_period_s,
         ),

@@ -91,6 +91,12 @@ class Scenario:
     torque_saturation: bool = False
     """Clamp the plant's actuation at the model's effort limits (50/15 N m)."""
 
+    # -- reuse (issue 7): optional joint-limit rows in the filter's QP --
+    joint_limits: bool = False
+    """Add a lower and an upper joint-limit barrier for every joint."""
+    joint_limit_margin_rad: float = 0.05
+    """How far inside the model's joint limits those barriers sit."""
+
     def validate(self) -> "Scenario":
         """Raises ConfigurationError naming the first value out of range."""
         if self.filter not in FILTERS:

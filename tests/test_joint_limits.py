@@ -163,3 +163,24 @@ def test_joint_limit_rows_on_an_unknown_joint_are_refused():
             barriers=[pd.JointLimitBarrier(joint="right_e1", side="lower", limit=0)],
             schedule=SCHEDULES["esf"],
         )
+
+
+@pytest.mark.slow
+def test_baxter_study_with_joint_limits_stops_w1_at_its_bound():
+    """The scenario option: the reference's goal puts w1 past its guarded bound."""
+    from ptsf_drake.diagram import simulate
+    from ptsf_drake.scenario import Q_GOAL, Scenario
+
+    goal = list(Q_GOAL)
+    goal[5] = 2.05  # w1's limit is 2.094; the bound 2.094 - 0.1
+    base = Scenario(spheres=[], planes=[], q_goal=goal, joint_limit_margin_rad=0.1)
+    free = simulate(base)
+    held = simulate(base.replace(joint_limits=True))
+    assert free.q[:, 5].max() > 2.04
+    assert len(held.barrier_names) == 14 and held.qp_failures == 0
+    bound = 2.094 - 0.1
+    assert held.q[:, 5].max() <= bound + 1e-4
+    assert held.q[-1, 5] == pytest.approx(bound, abs=1e-3)
+    # The other joints still track: only w1 is held back.
+    others = [0, 1, 2, 3, 4, 6]
+    np.testing.assert_allclose(held.q[-1, others], np.array(goal)[others], atol=2e-3)
