@@ -6,70 +6,60 @@ fully actuated ``MultibodyPlant``, its rows (:class:`PointBarrier` on a
 gain schedules of the PTSf and the ESf, :func:`AddSafetyFilter` to wire it
 between a controller and a plant, and the Baxter study (:class:`Scenario`,
 :func:`simulate`, :func:`summarize`, ``ptsf_drake.sweep``).
+
+Names are imported on first use (PEP 562), so ``import ptsf_drake.errors``
+or a command line's ``--help`` does not load Drake.
 """
+
+import importlib
 
 __version__ = "0.2.0"
 
-from ptsf_drake.barriers import (
-    Barrier,
-    BoxBarrier,
-    CapsuleBarrier,
-    CylinderBarrier,
-    PlaneBarrier,
-    SphereBarrier,
-)
-from ptsf_drake.baxter import ConfigureParser, MakeBaxterPlant
-from ptsf_drake.diagram import MakeStudyDiagram, SimulationLog, simulate
-from ptsf_drake.errors import (
-    ConfigurationError,
-    PtsfError,
-    UnsafeInitialStateError,
-)
-from ptsf_drake.joint_limits import JointLimitBarrier, joint_limit_barriers
-from ptsf_drake.metrics import summarize
-from ptsf_drake.nominal import PrescribedTimeController
-from ptsf_drake.reference import ParabolicReference
-from ptsf_drake.robot_terms import ControlPoint, RobotTerms
-from ptsf_drake.safety_filter import PointBarrier, SafetyFilter
-from ptsf_drake.scenario import Scenario, load_scenario
-from ptsf_drake.schedules import (
-    ExponentialSchedule,
-    GainSchedule,
-    PrescribedTimeSchedule,
-)
-from ptsf_drake.wiring import AddSafetyFilter, inflated, whole_arm_barriers
+_MODULE_OF = {
+    "AddSafetyFilter": "wiring",
+    "Barrier": "barriers",
+    "BoxBarrier": "barriers",
+    "CapsuleBarrier": "barriers",
+    "ConfigurationError": "errors",
+    "ConfigureParser": "baxter",
+    "ControlPoint": "robot_terms",
+    "CylinderBarrier": "barriers",
+    "ExponentialSchedule": "schedules",
+    "GainSchedule": "schedules",
+    "JointLimitBarrier": "joint_limits",
+    "MakeBaxterPlant": "baxter",
+    "MakeStudyDiagram": "diagram",
+    "ParabolicReference": "reference",
+    "PlaneBarrier": "barriers",
+    "PointBarrier": "safety_filter",
+    "PrescribedTimeController": "nominal",
+    "PrescribedTimeSchedule": "schedules",
+    "PtsfError": "errors",
+    "RobotTerms": "robot_terms",
+    "SafetyFilter": "safety_filter",
+    "Scenario": "scenario",
+    "SimulationLog": "diagram",
+    "SphereBarrier": "barriers",
+    "UnsafeInitialStateError": "errors",
+    "inflated": "wiring",
+    "joint_limit_barriers": "joint_limits",
+    "load_scenario": "scenario",
+    "simulate": "diagram",
+    "summarize": "metrics",
+    "whole_arm_barriers": "wiring",
+}
 
-__all__ = [
-    "AddSafetyFilter",
-    "Barrier",
-    "BoxBarrier",
-    "CapsuleBarrier",
-    "ConfigurationError",
-    "ConfigureParser",
-    "ControlPoint",
-    "CylinderBarrier",
-    "ExponentialSchedule",
-    "GainSchedule",
-    "JointLimitBarrier",
-    "MakeBaxterPlant",
-    "MakeStudyDiagram",
-    "ParabolicReference",
-    "PlaneBarrier",
-    "PointBarrier",
-    "PrescribedTimeController",
-    "PrescribedTimeSchedule",
-    "PtsfError",
-    "RobotTerms",
-    "SafetyFilter",
-    "Scenario",
-    "SimulationLog",
-    "SphereBarrier",
-    "UnsafeInitialStateError",
-    "__version__",
-    "inflated",
-    "joint_limit_barriers",
-    "load_scenario",
-    "simulate",
-    "summarize",
-    "whole_arm_barriers",
-]
+__all__ = ["__version__", *sorted(_MODULE_OF)]
+
+
+def __getattr__(name: str):
+    module = _MODULE_OF.get(name)
+    if module is None:
+        raise AttributeError(f"module 'ptsf_drake' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"ptsf_drake.{module}"), name)
+    globals()[name] = value  # later look-ups skip this function
+    return value
+
+
+def __dir__():
+    return sorted([*globals(), *_MODULE_OF])

@@ -1,0 +1,32 @@
+"""The public API: every exported name resolves, is documented, and the
+version is the CHANGELOG's; importing the package does not load Drake."""
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import ptsf_drake as pd
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def test_every_exported_name_resolves_and_has_a_docstring():
+    for name in pd.__all__:
+        value = getattr(pd, name)
+        if name != "__version__":
+            assert (value.__doc__ or "").strip(), f"{name} has no docstring"
+    assert sorted(set(pd.__all__)) == sorted(pd.__all__)
+
+
+def test_version_is_the_changelogs_newest():
+    newest = re.search(
+        r"^## (\d+\.\d+\.\d+)", (ROOT / "CHANGELOG.md").read_text(), re.M
+    )
+    assert newest and newest.group(1) == pd.__version__
+
+
+def test_importing_the_package_does_not_load_drake():
+    code = "import sys, ptsf_drake, ptsf_drake.errors; print('pydrake' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.stdout.strip() == "False", out.stderr
