@@ -7,8 +7,10 @@ must drop by exactly the radius added; and every executor must reproduce, to
 the last digit, what a direct ``simulate`` of the same scenario gives.
 """
 
+import concurrent.futures as cf
 import subprocess
 import sys
+from concurrent.futures.process import BrokenProcessPool
 
 import numpy as np
 import pytest
@@ -190,3 +192,34 @@ def test_cli_bad_arguments_exit_2_with_one_line(args, message, tmp_path):
     errors = [line for line in lines if "error:" in line]
     assert len(errors) == 1 and message in errors[0] and errors[0] == lines[-1]
     assert "Traceback" not in r.stderr
+
+
+class _LosesRunOne(SerialExecutor):
+    """An executor whose second task dies with its worker."""
+
+    def __init__(self):
+        self.count = 0
+
+    def submit(self, fn, /, *args, **kwargs):
+        self.count += 1
+        if self.count == 2:
+            future = cf.Future()
+            future.set_exception(BrokenProcessPool("worker died"))
+            return future
+        return super().submit(fn, *args, **kwargs)
+
+
+def test_a_lost_worker_is_a_recorded_failure():
+    variants = grid({"filter": ["none"], "spheres.0.radius_m": RADII})
+    seen = []
+    rows = run_sweep(
+        variants,
+        base=SHORT,
+        executor=_LosesRunOne(),
+        progress=False,
+        on_row=seen.append,
+    )
+    assert [r["status"] for r in rows] == ["ok", "error", "ok"]
+    assert "BrokenProcessPool: worker died" in rows[1]["error"]
+    assert rows[1]["spheres.0.radius_m"] == RADII[1]
+    assert sorted(r["run"] for r in seen) == [0, 1, 2]
