@@ -25,7 +25,7 @@ Examples:
   python -m ptsf_drake.sweep --random 100 --seed 1 \\
       --uniform spheres.0.center_m.2=0.05:0.25 --uniform spheres.0.radius_m=0.1:0.18
   python -m ptsf_drake.sweep --grid c=0.8,1.2,1.6 --dask local    # LocalCluster
-  python -m ptsf_drake.sweep --grid c=0.8,1.2,1.6 --dask tcp://10.0.0.5:8786
+  python -m ptsf_drake.sweep --grid c=0.8,1.2,1.6 --dask tcp://scheduler.example:8786
 """
 
 import argparse
