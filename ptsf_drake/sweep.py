@@ -211,8 +211,20 @@ def run_variant(base: Scenario, variant: Mapping, index: int) -> dict:
         from ptsf_drake.diagram import simulate
         from ptsf_drake.metrics import summarize
 
-        summary = summarize(simulate(apply_variant(base, variant)))
+        scenario = apply_variant(base, variant)
+        log = simulate(scenario)
+        summary = summarize(log)
         row.update({k: summary[k] for k in SUMMARY_COLUMNS if k in summary})
+        if len(scenario.control_points) > 1 and scenario.spheres:
+            from ptsf_drake.whole_arm import point_distances
+
+            # Every guarded point, from the logged q (summarize: the tool only).
+            closest = float(point_distances(log, scenario.control_points).min())
+            row["min_point_sphere_distance_m"] = closest
+            summary = {
+                **summary,
+                "min_sphere_distance_m": min(closest, summary["min_sphere_distance_m"]),
+            }
         row["max_final_joint_error_deg"] = float(
             np.max(np.abs(summary["final_joint_error_deg"]))
         )

@@ -223,3 +223,22 @@ def test_a_lost_worker_is_a_recorded_failure():
     assert "BrokenProcessPool: worker died" in rows[1]["error"]
     assert rows[1]["spheres.0.radius_m"] == RADII[1]
     assert sorted(r["run"] for r in seen) == [0, 1, 2]
+
+
+def test_runs_guarding_several_points_report_every_points_distance():
+    """The forearm sphere: the tool stays clear, the unguarded forearm does not."""
+    from ptsf_drake.whole_arm import ARM_POINTS, FOREARM_SPHERE
+
+    base = Scenario(spheres=[FOREARM_SPHERE])
+    points = [ARM_POINTS[0], ARM_POINTS[3]]  # tool and lower forearm
+    # Nominal controller: the tool passes far from the sphere, the forearm not.
+    rows = run_sweep(
+        [{"filter": "none"}],
+        base=base.replace(control_points=points),
+        executor=SerialExecutor(),
+        progress=False,
+    )
+    (row,) = rows
+    assert row["min_sphere_distance_m"] > 0.15  # the tool, as summarize has it
+    assert row["min_point_sphere_distance_m"] < -0.01  # the forearm goes in
+    assert row["outcome"] == "collided"
