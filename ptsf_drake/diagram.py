@@ -11,11 +11,14 @@ implicitly), and the filter is a zero-order hold sampled every
 inertia of 5e-4 kg m^2 against 0.7 N m s/rad damping gives a 0.7 ms time
 constant), which makes error-controlled integrators crawl.
 
-Timing: discrete updates at one instant read the same pre-update values, so
-the torque the filter computes from the state at tick k reaches the plant at
-step k + 1 (one control period of delay, as on a real sampled controller).
-The logs of :func:`simulate` are indexed by tick: row k holds the state at
-t_k and what the filter computed from it.
+Timing (measured, see tests/test_safety_filter.py): at each instant t_k
+Drake's discrete MultibodyPlant advances x_k -> x_{k+1} before the other
+discrete updates of that instant read its state port, so the filter's tick at
+t_k sees x_{k+1}, and its torque drives the plant's very next step: there is no
+transport delay, and the controller's clock (used for the gains and the
+reference) runs one control period behind the state it sees. The logs of
+:func:`simulate` are indexed by tick: row k holds the state at t_k and the
+torque computed from it, which the plant applies from t_k to t_{k+1}.
 """
 
 import time
@@ -273,8 +276,7 @@ def simulate(
     context = simulator.get_mutable_context()
     period = scenario.control_period_s
     n_ticks = int(round(scenario.sim_duration_s / period))
-    # One more tick so the filter's output for the last state is logged.
-    t_end = (n_ticks + 1) * period
+    t_end = n_ticks * period
     wall_start = time.perf_counter()
     simulator.Initialize()
     if progress is None:
@@ -292,16 +294,16 @@ def _collect(study: StudyDiagram, simulator: Simulator, n_ticks: int, wall: floa
     logs = {k: v.FindLog(context) for k, v in study.loggers.items()}
     t_raw = logs["state"].sample_times()
     period = study.scenario.control_period_s
-    expected = np.arange(n_ticks + 2) * period
+    expected = np.arange(n_ticks + 1) * period
     if t_raw.shape != expected.shape or not np.allclose(t_raw, expected, atol=1e-9):
         raise RuntimeError(
             f"unexpected log times: {t_raw.size} samples, expected {expected.size}"
         )
     n = study.plant.num_velocities()
-    x = logs["state"].data().T[: n_ticks + 1]
-    # The filter's state logged at t_{k+1} was computed from the state at t_k.
-    tau = logs["safe_torque"].data().T[1 : n_ticks + 2]
-    diag = logs["diagnostics"].data().T[1 : n_ticks + 2]
+    # Row k of every log: the state at t_k and what the filter computed from it.
+    x = logs["state"].data().T
+    tau = logs["safe_torque"].data().T
+    diag = logs["diagnostics"].data().T
     sl = study.safety_filter.diagnostics_slices()
     t = expected[: n_ticks + 1]
     ref = study.reference

@@ -1,0 +1,79 @@
+"""The parabolic reference: smoothness, the waypoints and the table."""
+
+import numpy as np
+import pytest
+
+from ptsf_drake.baxter import TOOL_FRAME, MakeBaxterPlant
+from ptsf_drake.reference import ParabolicReference, phase
+from ptsf_drake.robot_terms import ControlPoint, RobotTerms
+from ptsf_drake.scenario import Q_APEX, Q_GOAL, Q_START, Scenario
+
+T = 6.0
+
+
+@pytest.fixture(scope="module")
+def dut():
+    return ParabolicReference(q_start=Q_START, q_apex=Q_APEX, q_goal=Q_GOAL, duration_s=T)
+
+
+def test_derivatives_match_finite_differences(dut):
+    eps = 1e-5
+    for t in np.linspace(0.05, 5.95, 37):
+        q0, v0, a0, j0 = dut.Evaluate(t)
+        qp, vp, ap, _ = dut.Evaluate(t + eps)
+        qm, vm, am, _ = dut.Evaluate(t - eps)
+        np.testing.assert_allclose((qp - qm) / (2 * eps), v0, atol=1e-8)
+        np.testing.assert_allclose((vp - vm) / (2 * eps), a0, atol=1e-7)
+        np.testing.assert_allclose((ap - am) / (2 * eps), j0, atol=1e-6)
+
+
+def test_rest_to_rest_and_C3_at_the_ends(dut):
+    for t in (0.0, T):
+        _, v, a, j = dut.Evaluate(t)
+        np.testing.assert_array_equal(v, 0.0)
+        np.testing.assert_array_equal(a, 0.0)
+        np.testing.assert_array_equal(j, 0.0)
+    # Approaching the ends, velocity, acceleration and jerk go to zero
+    # continuously (C3), not just at the end points.
+    for t0, sign in ((0.0, 1.0), (T, -1.0)):
+        j_far = np.max(np.abs(dut.Evaluate(t0 + sign * 1e-2)[3]))
+        j_near = np.max(np.abs(dut.Evaluate(t0 + sign * 1e-3)[3]))
+        assert j_near < 0.15 * j_far  # jerk vanishes linearly at the ends
+
+
+def test_waypoints_and_phase(dut):
+    np.testing.assert_allclose(dut.Evaluate(0.0)[0], Q_START)
+    np.testing.assert_allclose(dut.Evaluate(T / 2)[0], Q_APEX, atol=1e-12)
+    np.testing.assert_allclose(dut.Evaluate(T)[0], Q_GOAL)
+    np.testing.assert_allclose(dut.Evaluate(T + 1.0)[0], Q_GOAL)
+    s = [phase(t, T)[0] for t in np.linspace(0, T, 200)]
+    assert np.all(np.diff(s) >= 0)
+
+
+def test_tool_path_rises_turns_and_lands_on_the_table(dut):
+    terms = RobotTerms(MakeBaxterPlant(), [ControlPoint(frame=TOOL_FRAME)])
+    scenario = Scenario()
+
+    def tool(q):
+        return terms.Update(q, np.zeros(7), dynamics=False).points[0].p
+
+    np.testing.assert_allclose(tool(dut.Evaluate(0)[0]), [0.60, -0.70, 0.00], atol=1e-4)
+    np.testing.assert_allclose(tool(dut.Evaluate(T / 2)[0]), [0.68, -0.43, 0.20], atol=1e-4)
+    np.testing.assert_allclose(tool(dut.Evaluate(T)[0]), [0.75, -0.15, -0.05], atol=1e-4)
+    z = np.array([tool(dut.Evaluate(t)[0])[2] for t in np.linspace(0, T, 241)])
+    table = scenario.planes[0].offset_m
+    assert z.max() == pytest.approx(0.20, abs=0.005)
+    assert np.all(z >= table - 1e-4)  # the reference never goes through the table
+    # The reference passes through the sphere (it is in the way).
+    c, R = np.array(scenario.spheres[0].center_m), scenario.spheres[0].radius_m
+    d = [np.linalg.norm(tool(dut.Evaluate(t)[0]) - c) - R for t in np.linspace(0, T, 241)]
+    assert min(d) < -0.1
+
+
+def test_output_ports(dut):
+    context = dut.CreateDefaultContext()
+    context.SetTime(2.0)
+    q, v, a, _ = dut.Evaluate(2.0)
+    np.testing.assert_array_equal(dut.get_q_desired_output_port().Eval(context), q)
+    np.testing.assert_array_equal(dut.get_v_desired_output_port().Eval(context), v)
+    np.testing.assert_array_equal(dut.get_vdot_desired_output_port().Eval(context), a)
