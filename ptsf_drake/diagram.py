@@ -9,7 +9,13 @@ Simulation choice: the arm is a *discrete* ``MultibodyPlant`` (time step
 implicitly), and the filter is a zero-order hold sampled every
 ``Scenario.control_period_s``. A continuous plant is stiff here (the wrist's
 inertia of 5e-4 kg m^2 against 0.7 N m s/rad damping gives a 0.7 ms time
-constant), which makes error-controlled integrators crawl.
+constant), which makes error-controlled integrators crawl. The same time
+constant limits the discrete model on the wrist joint w2: with a step h the
+implicit damping realizes about 1 / (1 + h D / M) of a commanded acceleration
+there (42 % at 1 ms), so w2 tracks less tightly than the other joints; its error
+at T halves with the step (0.05 deg at 1 ms, 0.025 deg at 0.5 ms). The figures
+of the tool point do not move by more than 0.04 mm when the step is halved
+(tests/test_nominal_and_steps.py).
 
 Timing (measured, see tests/test_safety_filter.py): at each instant t_k
 Drake's discrete MultibodyPlant advances x_k -> x_{k+1} before the other
