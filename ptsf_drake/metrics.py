@@ -1,8 +1,11 @@
 """Figures of merit of a run (the numbers of ``summary.json``)."""
 
 import numpy as np
+from pydrake.multibody.plant import MultibodyPlant
 
 from ptsf_drake.diagram import SimulationLog
+from ptsf_drake.reference import ParabolicReference
+from ptsf_drake.robot_terms import RobotTerms
 from ptsf_drake.scenario import scenario_to_dict
 
 ACTIVATION_THRESHOLD_NM = 0.05
@@ -83,5 +86,160 @@ def summarize(log: SimulationLog) -> dict:
             float(np.percentile(ticks, 99) * 1e6) if ticks.size else None
         ),
         "time_at_T_s": float(log.t[k_T]),
+        **jerk_summary(log),
         "scenario": scenario_to_dict(sc),
     }
+
+
+# ---- jerk (paper Fig. 9) ------------------------------------------------------
+
+
+def commanded_acceleration(
+    log: SimulationLog, plant: MultibodyPlant | None = None
+) -> np.ndarray:
+    """The filter's commanded joint acceleration nu_safe per tick, rad/s^2.
+
+    Inverts eq. 28 on the controller-side model:
+    ``nu_safe[k] = M(q_k)^-1 (B tau_safe[k] - C v - G - F)`` at ``(q_k, v_k)``,
+    which is exactly the QP's solution of tick k (the filter computes
+    ``tau_safe = tau_nom + M (nu_safe - nu_nom)`` from the same terms).
+
+    Args:
+        plant: the controller's model (default: the Baxter arm the diagram
+            uses for the controller).
+    """
+    if plant is None:
+        from ptsf_drake.baxter import MakeBaxterPlant
+
+        plant = MakeBaxterPlant()
+    terms = RobotTerms(plant)
+    nu = np.empty_like(log.q)
+    for k in range(log.t.size):
+        terms.Update(log.q[k], log.v[k], kinematics=False)
+        nu[k] = np.linalg.solve(terms.M, terms.actuation @ log.tau_safe[k] - terms.bias)
+    return nu
+
+
+def joint_jerk(
+    log: SimulationLog, nu: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Joint jerk, the commanded acceleration differenced at the control rate.
+
+    ``jerk[k] = (nu_safe[k] - nu_safe[k-1]) / period`` at ``t[k]``, k >= 1,
+    rad/s^3; returns ``(t[1:], jerk)``.
+
+    How and why: the filter decides the joint acceleration ``nu_safe`` (the
+    QP's solution, eq. 25) and the plant integrates it held over one period,
+    so the arm's jerk is the rate of change of ``nu_safe``. It is recovered
+    exactly from the logged torque (eq. 28 inverted,
+    :func:`commanded_acceleration`) and differenced *once*: the error of a
+    first difference is ``period/2 * d4q/dt4`` (well under 1 % here), and
+    a jump of the jerk (a constraint switching on sharply, the ESf's
+    signature) shows at the tick it happens. Differencing the logged q three
+    times (or v twice) would divide the plant's step-to-step integration
+    residue, and on hardware the sensor noise, by ``period^2`` or
+    ``period^3``, and it adds the discrete plant's own effects (one period of
+    delay, the implicit joint damping), which are not the filter's.
+    """
+    if nu is None:
+        nu = commanded_acceleration(log)
+    period = log.scenario.control_period_s
+    return log.t[1:], np.diff(nu, axis=0) / period
+
+
+def reference_jerk(log: SimulationLog) -> np.ndarray:
+    """The reference's analytic joint jerk ``d3 q_d/dt3`` per tick, rad/s^3."""
+    sc = log.scenario
+    ref = ParabolicReference(
+        q_start=sc.q_start,
+        q_apex=sc.q_apex,
+        q_goal=sc.q_goal,
+        duration_s=sc.duration_s,
+    )
+    return np.array([ref.Evaluate(float(t))[3] for t in log.t])
+
+
+def filter_active(log: SimulationLog, threshold_nm=ACTIVATION_THRESHOLD_NM):
+    """Per tick: does the filter act, ``||tau_safe - tau_nom|| > threshold``?"""
+    return log.delta_tau_norm > threshold_nm
+
+
+def peak_jerk_in_window(
+    log: SimulationLog,
+    jerk: np.ndarray,
+    *,
+    start_s: float = 0.0,
+    end_s: float | None = None,
+    threshold_nm: float = ACTIVATION_THRESHOLD_NM,
+) -> float | None:
+    """``max_j max_k |jerk[k, j]|`` over the ticks k >= 1 with
+    ``start_s <= t_k < end_s`` (default end: T/2) at which the filter acts;
+    None if it never acts there. ``jerk`` is aligned as :func:`joint_jerk`'s.
+    """
+    if end_s is None:
+        end_s = 0.5 * log.scenario.duration_s
+    t = log.t[1:]
+    mask = filter_active(log, threshold_nm)[1:] & (t >= start_s) & (t < end_s)
+    return float(np.abs(jerk[mask]).max()) if mask.any() else None
+
+
+def jerk_summary(
+    log: SimulationLog,
+    nu: np.ndarray | None = None,
+    nominal_jerk: np.ndarray | None = None,
+) -> dict:
+    """Jerk figures of merit (rad/s^3), over the ticks where the filter acts.
+
+    ``peak_early_jerk``: max over joints of |jerk| (:func:`joint_jerk`) while
+    the filter acts before the apex turn, ``t < T/2`` (3 s: the paper's
+    "beginning of the task", when the tool first meets the sphere; Fig. 9).
+    ``peak_active_jerk``: the same over the whole run.
+
+    With ``nominal_jerk``, the :func:`joint_jerk` of the nominal controller
+    alone on the same scenario (a paired run, same ticks), also
+    ``peak_early_filter_jerk``: the same maximum of ``|jerk - nominal_jerk|``,
+    the jerk the filter adds. Before the filter first acts the two runs are
+    identical, so this isolates the filter from the jerk of the reference and
+    of the nominal loop (on this model the wrist joint 7 lags its reference
+    by up to 2 deg without any filter, and its jerk near t = 3 s is larger
+    than the PTSf's early effect on joints 1-6).
+
+    All values are None when the filter never acts.
+    """
+    _, jerk = joint_jerk(log, nu)
+    acts = filter_active(log).any()
+    out = {
+        "peak_early_jerk_rad_s3": peak_jerk_in_window(log, jerk) if acts else None,
+        "peak_active_jerk_rad_s3": (
+            peak_jerk_in_window(log, jerk, end_s=np.inf) if acts else None
+        ),
+    }
+    if nominal_jerk is not None:
+        if nominal_jerk.shape != jerk.shape:
+            raise ValueError(
+                f"nominal_jerk has shape {nominal_jerk.shape}; the run's jerk has "
+                f"{jerk.shape}: the paired run must have the same ticks"
+            )
+        out["peak_early_filter_jerk_rad_s3"] = (
+            peak_jerk_in_window(log, jerk - nominal_jerk) if acts else None
+        )
+    return out
+
+
+def torque_beyond_gravity(
+    log: SimulationLog, plant: MultibodyPlant | None = None
+) -> np.ndarray:
+    """``tau_safe - tau_g(q)`` per tick (N m): the torque Baxter's own gravity
+    compensation does not supply (the paper's Fig. 8 limits exclude gravity).
+    """
+    if plant is None:
+        from ptsf_drake.baxter import MakeBaxterPlant
+
+        plant = MakeBaxterPlant()
+    terms = RobotTerms(plant)
+    out = np.empty_like(log.tau_safe)
+    for k in range(log.t.size):
+        terms.SetState(log.q[k], np.zeros_like(log.v[k]))
+        g = -plant.CalcGravityGeneralizedForces(terms.context)
+        out[k] = log.tau_safe[k] - terms.actuation_inverse @ g
+    return out

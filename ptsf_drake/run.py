@@ -14,6 +14,8 @@ Examples:
   python -m ptsf_drake.run --filter esf --rho 1.5
   python -m ptsf_drake.run --filter ptsf --sphere-dz -0.12
   python -m ptsf_drake.run --scenario my_scenario.yaml --output-dir out/mine
+  python -m ptsf_drake.run --compare            # Figs. 3-9 and the table
+  python -m ptsf_drake.run --height-study       # Fig. 10
 """
 
 import argparse
@@ -85,6 +87,20 @@ def _parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--quiet", action="store_true", help="no progress bar",
+    )
+    parser.add_argument(
+        "--compare", action="store_true",
+        help="run the PTSf, the ESf with rho = 4 and 1.5 and the nominal "
+        "controller alone; write Figs. 3-9 and a comparison table",
+    )
+    parser.add_argument(
+        "--height-study", action="store_true",
+        help="the PTSf with the sphere lowered from 0 to -0.15 m (Fig. 10; "
+        "ptsf_drake/height_study.py)",
+    )
+    parser.add_argument(
+        "--dz-step", type=_finite_float, default=0.005, metavar="METRES",
+        help="with --height-study: step of the sphere shift (default 0.005)",
     )
     return parser
 
@@ -205,6 +221,14 @@ def save_run(path: Path, log, summary: dict, overwrite: bool) -> None:
 def main(argv=None) -> int:
     parser = _parser()
     args = parser.parse_args(argv)
+    if args.compare:
+        from ptsf_drake.compare import main_compare
+
+        return main_compare(parser, args)
+    if args.height_study:
+        from ptsf_drake.height_study import main_height_study
+
+        return main_height_study(parser, args)
     try:
         scenario = scenario_from_args(args)
         out = args.output_dir or default_output_dir(scenario)

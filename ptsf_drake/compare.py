@@ -1,0 +1,349 @@
+"""The paper's comparison (Section V): PTSf, high- and low-gain ESf.
+
+Runs the same scenario with each method, then writes the figures (the
+paper's Figs. 3-9, see ``plots.py``) and a table of the figures of merit as
+Markdown and CSV. From the command line::
+
+    python -m ptsf_drake.run --compare [--output-dir DIR]
+
+The nominal controller without a filter is always run too: it is drawn as
+the "what the filter prevents" baseline, and the jerk the filter adds is
+measured against it (``metrics.jerk_summary``).
+
+writes into DIR::
+
+    table.md, table.csv     one row per method
+    figures/               fig3_tool_path ... fig9_jerk, .png and .svg
+    runs/<method>/         summary.json and log.npz of each run
+"""
+
+import csv
+import io
+import json
+import sys
+from collections.abc import Sequence
+from dataclasses import dataclass
+from datetime import datetime
+from pathlib import Path
+
+import numpy as np
+
+from ptsf_drake.baxter import EFFORT_LIMITS_NM
+from ptsf_drake.diagram import SimulationLog
+from ptsf_drake.errors import PtsfError
+from ptsf_drake.metrics import (
+    commanded_acceleration,
+    jerk_summary,
+    joint_jerk,
+    torque_beyond_gravity,
+)
+from ptsf_drake.scenario import Scenario
+
+
+@dataclass(frozen=True)
+class Method:
+    """A method of the comparison: which filter, which gain, how drawn."""
+
+    key: str
+    """Short name: the run's directory and the table's first column."""
+    label: str
+    """Legend label."""
+    filter: str
+    """``ptsf``, ``esf`` or ``none``."""
+    colour: str
+    """Its colour in every figure."""
+    rho: float | None = None
+    """The ESf gain (None: the scenario's)."""
+
+    def scenario(self, base: Scenario) -> Scenario:
+        """``base`` run with this method (the base's obstacles, T, gains c...)."""
+        changes = {"filter": self.filter}
+        if self.rho is not None:
+            changes["rho"] = self.rho
+        return base.replace(**changes).validate()
+
+
+PTSF = Method("ptsf", "PTSf", "ptsf", "#1f77b4")
+ESF_HIGH = Method("esf_high", "high-gain ESf (rho = 4)", "esf", "#d62728", 4.0)
+ESF_LOW = Method("esf_low", "low-gain ESf (rho = 1.5)", "esf", "#2ca02c", 1.5)
+NOMINAL = Method("nominal", "nominal, no filter", "none", "#7f7f7f")
+PAPER_METHODS = (PTSF, ESF_HIGH, ESF_LOW)
+"""The three methods of the paper's Section V, with its gains."""
+ALL_METHODS = (*PAPER_METHODS, NOMINAL)
+"""The paper's methods and the nominal controller alone."""
+
+
+@dataclass
+class MethodRun:
+    """One method's run: the log, its summary and the derived jerk."""
+
+    method: Method
+    log: SimulationLog
+    summary: dict
+    jerk_t: np.ndarray
+    jerk: np.ndarray
+    torque_beyond_gravity: np.ndarray
+
+    def series(self):
+        from ptsf_drake.plots import Series
+
+        return Series(
+            label=self.method.label,
+            colour=self.method.colour,
+            log=self.log,
+            jerk_t=self.jerk_t,
+            jerk=self.jerk,
+        )
+
+
+def run_methods(
+    base: Scenario | None = None,
+    methods: Sequence[Method] = ALL_METHODS,
+    *,
+    quiet: bool = False,
+) -> dict[str, MethodRun]:
+    """Runs each method on ``base`` (default: the paper's scenario).
+
+    Shows one progress bar per run unless ``quiet``. Returns the runs by key.
+    If a method without a filter is among them (it runs first), every
+    filtered run's summary also gets ``peak_early_filter_jerk_rad_s3``, the
+    jerk beyond that paired run's (``metrics.jerk_summary``).
+    """
+    from ptsf_drake.run import run_one
+
+    base = (base or Scenario()).validate()
+    keys = [m.key for m in methods]
+    if len(set(keys)) != len(keys):
+        raise PtsfError(f"method keys {keys} must be distinct")
+    order = sorted(methods, key=lambda m: m.filter != "none")
+    runs, nominal_jerk = {}, None
+    for method in order:
+        log, summary = run_one(method.scenario(base), quiet=quiet)
+        nu = commanded_acceleration(log)
+        jerk_t, jerk = joint_jerk(log, nu)
+        if method.filter == "none" and nominal_jerk is None:
+            nominal_jerk = jerk
+        elif nominal_jerk is not None:
+            summary.update(jerk_summary(log, nu, nominal_jerk))
+        runs[method.key] = MethodRun(
+            method=method,
+            log=log,
+            summary=summary,
+            jerk_t=jerk_t,
+            jerk=jerk,
+            torque_beyond_gravity=torque_beyond_gravity(log),
+        )
+        if not quiet:
+            print(f"  {method.label}: done in {log.wall_time_s:.1f} s", file=sys.stderr)
+    return {m.key: runs[m.key] for m in methods}
+
+
+# ---- the table -----------------------------------------------------------------
+
+
+def _mm(x):
+    return None if x is None else 1e3 * x
+
+
+def _columns():
+    """(CSV key, Markdown header, value of a MethodRun, Markdown format)."""
+    limits = np.asarray(EFFORT_LIMITS_NM)
+    return [
+        (
+            "min_sphere_distance_mm",
+            "min dist. sphere (mm)",
+            lambda r: _mm(r.summary["min_sphere_distance_m"]),
+            "{:.2f}",
+        ),
+        (
+            "min_table_gap_mm",
+            "min table gap (mm)",
+            lambda r: _mm(r.summary["min_table_gap_m"]),
+            "{:.2f}",
+        ),
+        (
+            "table_gap_at_T_mm",
+            "table gap at T (mm)",
+            lambda r: _mm(r.summary["final_table_gap_m"]),
+            "{:.2f}",
+        ),
+        (
+            "tool_error_at_T_mm",
+            "tool error at T (mm)",
+            lambda r: _mm(r.summary["final_tool_error_m"]),
+            "{:.2f}",
+        ),
+        (
+            "max_joint_error_at_T_deg",
+            "max joint error at T (deg)",
+            lambda r: float(np.max(np.abs(r.summary["final_joint_error_deg"]))),
+            "{:.3f}",
+        ),
+        (
+            "joint_of_max_error",
+            "joint",
+            lambda r: int(np.argmax(np.abs(r.summary["final_joint_error_deg"]))) + 1,
+            "{:d}",
+        ),
+        (
+            "activation_time_s",
+            "activation (s)",
+            lambda r: r.summary["activation_time_s"],
+            "{:.3f}",
+        ),
+        (
+            "peak_early_jerk_rad_s3",
+            "peak early jerk (rad/s^3)",
+            lambda r: r.summary["peak_early_jerk_rad_s3"],
+            "{:.2f}",
+        ),
+        (
+            "peak_early_filter_jerk_rad_s3",
+            "peak early jerk added by the filter (rad/s^3)",
+            lambda r: r.summary.get("peak_early_filter_jerk_rad_s3"),
+            "{:.2f}",
+        ),
+        (
+            "peak_torque_nm",
+            "peak abs torque (N m)",
+            lambda r: float(np.max(r.summary["max_abs_torque_nm"])),
+            "{:.1f}",
+        ),
+        (
+            "peak_torque_beyond_gravity_fraction",
+            "peak abs torque - gravity / limit",
+            lambda r: float(
+                np.max(np.abs(r.torque_beyond_gravity).max(axis=0) / limits)
+            ),
+            "{:.2f}",
+        ),
+        ("qp_failures", "QP failures", lambda r: r.summary["qp_failures"], "{:d}"),
+    ]
+
+
+def comparison_rows(runs: dict[str, MethodRun]) -> list[dict]:
+    """One dict per run: ``method`` and the figures of merit (CSV keys, units
+    in the names; None where a quantity does not apply)."""
+    rows = []
+    for key, run in runs.items():
+        row = {"method": key}
+        for name, _, fn, _ in _columns():
+            row[name] = fn(run)
+        rows.append(row)
+    return rows
+
+
+def format_markdown(rows: Sequence[dict], runs: dict[str, MethodRun]) -> str:
+    """The comparison as a Markdown table (methods as rows)."""
+    cols = _columns()
+    header = ["method"] + [c[1] for c in cols]
+    lines = [
+        "| " + " | ".join(header) + " |",
+        "|" + "|".join(["---"] + ["---:"] * len(cols)) + "|",
+    ]
+    for row in rows:
+        cells = [runs[row["method"]].method.label]
+        for name, _, _, fmt in cols:
+            value = row[name]
+            cells.append("n/a" if value is None else fmt.format(value))
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def format_csv(rows: Sequence[dict]) -> str:
+    """The comparison as CSV (empty cells where a quantity does not apply)."""
+    buffer = io.StringIO()
+    writer = csv.DictWriter(buffer, fieldnames=list(rows[0]), lineterminator="\n")
+    writer.writeheader()
+    for row in rows:
+        writer.writerow({k: "" if v is None else v for k, v in row.items()})
+    return buffer.getvalue()
+
+
+# ---- figures and files -----------------------------------------------------------
+
+
+def write_figures(
+    runs: dict[str, MethodRun], directory: Path, formats: Sequence[str] = ("png", "svg")
+) -> list[Path]:
+    """Figs. 3-9 of the runs into ``directory``; returns the files written."""
+    from ptsf_drake import plots
+
+    series = [r.series() for r in runs.values()]
+    filtered = [r.series() for r in runs.values() if r.method.filter != "none"]
+    figures = {
+        "fig3_tool_path": plots.plot_tool_path(series),
+        "fig4_distance": plots.plot_distance(series),
+        "fig5_filter_torque": plots.plot_filter_torque(filtered),
+        "fig6_joints": plots.plot_joints(series),
+        "fig7_errors": plots.plot_errors(series),
+        "fig8_torques": plots.plot_torques(series, EFFORT_LIMITS_NM),
+        "fig9_jerk": plots.plot_jerk(filtered),
+    }
+    paths = []
+    for name, fig in figures.items():
+        paths += plots.save_figure(fig, directory, name, formats)
+    return paths
+
+
+def stamped_dir(prefix: str, root: Path = Path("out")) -> Path:
+    """A new directory name ``root/prefix-YYYYmmdd-HHMMSS[-i]``."""
+    stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
+    base = root / f"{prefix}-{stamp}"
+    candidate, i = base, 1
+    while candidate.exists():
+        i += 1
+        candidate = Path(f"{base}-{i}")
+    return candidate
+
+
+def save_comparison(path: Path, runs: dict[str, MethodRun], overwrite: bool) -> str:
+    """Writes the table, the figures and every run into ``path``; returns the
+    Markdown table."""
+    from ptsf_drake.run import write_outputs
+
+    rows = comparison_rows(runs)
+    table = format_markdown(rows, runs)
+
+    def write_runs(directory: Path):
+        for key, run in runs.items():
+            d = directory / key
+            d.mkdir(parents=True)
+            (d / "summary.json").write_text(json.dumps(run.summary, indent=2) + "\n")
+            np.savez_compressed(d / "log.npz", **run.log.arrays())
+
+    write_outputs(
+        path,
+        {
+            "table.md": lambda p: p.write_text(table),
+            "table.csv": lambda p: p.write_text(format_csv(rows)),
+            "runs": write_runs,
+            "figures": lambda p: write_figures(runs, p),
+        },
+        overwrite,
+    )
+    return table
+
+
+def main_compare(parser, args) -> int:
+    """``python -m ptsf_drake.run --compare``: see the module docstring."""
+    from ptsf_drake.run import check_output_dir, scenario_from_args
+
+    try:
+        if args.filter is not None or args.rho is not None:
+            raise PtsfError(
+                "--compare runs the PTSf and the ESf with rho = 4 and 1.5; "
+                "do not combine it with --filter or --rho"
+            )
+        if getattr(args, "height_study", False):
+            raise PtsfError("--compare and --height-study are separate runs")
+        base = scenario_from_args(args)
+        out = args.output_dir or stamped_dir("compare")
+        check_output_dir(out, args.overwrite)
+        runs = run_methods(base, ALL_METHODS, quiet=args.quiet)
+        table = save_comparison(out, runs, args.overwrite)
+    except PtsfError as e:
+        parser.exit(2, f"{parser.prog}: error: {e}\n")
+    print(table, end="")
+    print(f"  wrote {out}/table.md, table.csv, figures/ and runs/")
+    return 0

@@ -1,0 +1,417 @@
+"""The paper's figures (Figs. 3-10) from simulation logs, with matplotlib.
+
+Every function takes a list of :class:`Series` (one run each, with its label
+and colour, so a method has the same colour in every figure) and returns a
+``matplotlib.figure.Figure``; :func:`save_figure` writes it as PNG and a
+vector format. Uses the non-interactive Agg backend: no display needed.
+
+Figure numbers refer to the paper (Section V):
+
+- Fig. 3 :func:`plot_tool_path` tool path in 3-D, the sphere and the table
+- Fig. 4 :func:`plot_distance` distance to the nearest obstacle
+- Fig. 5 :func:`plot_filter_torque` ``||tau_safe - tau_nom||``
+- Fig. 6 :func:`plot_joints` joint trajectories and the reference
+- Fig. 7 :func:`plot_errors` tracking errors
+- Fig. 8 :func:`plot_torques` joint torques with the effort limits
+- Fig. 9 :func:`plot_jerk` joint jerks while the filter acts
+- Fig. 10 :func:`plot_height_paths`, :func:`plot_height_outcomes`
+"""
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+
+import matplotlib.pyplot as plt
+import numpy as np
+from matplotlib.figure import Figure
+
+from ptsf_drake.diagram import SimulationLog
+from ptsf_drake.metrics import (
+    ACTIVATION_THRESHOLD_NM,
+    filter_active,
+    obstacle_distance,
+)
+
+REFERENCE_STYLE = {"color": "black", "linestyle": "--", "linewidth": 1.0}
+"""How the reference is drawn in every figure."""
+
+
+@dataclass
+class Series:
+    """One run to draw: its log, legend label and colour.
+
+    ``jerk_t`` and ``jerk`` (from :func:`ptsf_drake.metrics.joint_jerk`) are
+    needed by :func:`plot_jerk` only.
+    """
+
+    label: str
+    colour: str
+    log: SimulationLog
+    jerk_t: np.ndarray | None = None
+    jerk: np.ndarray | None = None
+
+
+def save_figure(
+    fig: Figure,
+    directory: Path,
+    name: str,
+    formats: Sequence[str] = ("png", "svg"),
+    *,
+    dpi: int = 90,
+) -> list[Path]:
+    """Writes ``directory/name.<format>`` for each format; returns the paths."""
+    directory.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for fmt in formats:
+        path = directory / f"{name}.{fmt}"
+        fig.savefig(path, dpi=dpi, bbox_inches="tight")
+        paths.append(path)
+    plt.close(fig)
+    return paths
+
+
+def _joint_grid(title: str, ylabel: str, n: int = 7):
+    """A 4 x 2 grid: one panel per joint, the last cell for the legend."""
+    fig, axes = plt.subplots(4, 2, figsize=(9.0, 9.0), sharex=True)
+    axes = axes.ravel()
+    for j in range(n):
+        axes[j].set_title(f"joint {j + 1}", fontsize=9, pad=2)
+        axes[j].set_ylabel(ylabel, fontsize=8)
+        axes[j].tick_params(labelsize=8)
+        axes[j].grid(alpha=0.3)
+    for ax in axes[n - 2 : n]:
+        ax.set_xlabel("time (s)", fontsize=8)
+        ax.tick_params(labelbottom=True)
+    axes[-1].axis("off")
+    fig.suptitle(title, fontsize=11)
+    return fig, axes
+
+
+def _legend_in_spare_cell(fig, axes, n: int = 7):
+    handles, labels = axes[0].get_legend_handles_labels()
+    axes[-1].legend(handles, labels, loc="center", fontsize=9, frameon=False)
+    fig.tight_layout(rect=(0, 0, 1, 0.97))
+
+
+def _mark_turn(ax, log: SimulationLog):
+    """A faint vertical line at T/2, where the reference turns (the apex)."""
+    ax.axvline(0.5 * log.scenario.duration_s, color="0.7", linewidth=0.8, zorder=0)
+
+
+# ---- Fig. 3 -------------------------------------------------------------------
+
+
+def _sphere_mesh(center, radius, n=18):
+    u, w = np.meshgrid(np.linspace(0, 2 * np.pi, n), np.linspace(0, np.pi, n // 2))
+    return (
+        center[0] + radius * np.cos(u) * np.sin(w),
+        center[1] + radius * np.sin(u) * np.sin(w),
+        center[2] + radius * np.cos(w),
+    )
+
+
+def _draw_obstacles_3d(ax, log: SimulationLog, extent):
+    for s in log.scenario.spheres:
+        ax.plot_wireframe(
+            *_sphere_mesh(s.center_m, s.radius_m),
+            color="0.55",
+            linewidth=0.4,
+            alpha=0.6,
+        )
+    (x0, x1), (y0, y1) = extent
+    for p in log.scenario.planes:
+        normal = np.asarray(p.normal, dtype=float) / np.linalg.norm(p.normal)
+        if abs(normal[2]) < 0.9:
+            continue  # only horizontal planes (tables) are drawn
+        X, Y = np.meshgrid([x0, x1], [y0, y1])
+        Z = (p.offset_m - normal[0] * X - normal[1] * Y) / normal[2]
+        ax.plot_surface(X, Y, Z, color="tan", alpha=0.35, linewidth=0)
+
+
+def plot_tool_path(series: Sequence[Series], *, title: str | None = None) -> Figure:
+    """Fig. 3: the tool path of each run, the reference, the sphere and table.
+
+    Left: 3-D view. Right: side view onto the base frame's y-z plane, where
+    the sphere's outline is a circle and the table a line.
+    """
+    log0 = series[0].log
+    fig = plt.figure(figsize=(11.0, 5.0))
+    ax = fig.add_subplot(1, 2, 1, projection="3d")
+    side = fig.add_subplot(1, 2, 2)
+    pts = np.concatenate([s.log.p_tool for s in series] + [log0.p_tool_desired])
+    lo, hi = pts.min(axis=0) - 0.05, pts.max(axis=0) + 0.05
+    for s in log0.scenario.spheres:
+        c, r = np.asarray(s.center_m), s.radius_m
+        lo, hi = np.minimum(lo, c - r), np.maximum(hi, c + r)
+    _draw_obstacles_3d(ax, log0, ((lo[0], hi[0]), (lo[1], hi[1])))
+    ax.plot(*log0.p_tool_desired.T, label="reference", **REFERENCE_STYLE)
+    side.plot(log0.p_tool_desired[:, 1], log0.p_tool_desired[:, 2], **REFERENCE_STYLE)
+    for s in series:
+        p = s.log.p_tool
+        ax.plot(*p.T, color=s.colour, linewidth=1.6, label=s.label)
+        side.plot(p[:, 1], p[:, 2], color=s.colour, linewidth=1.6)
+    start, goal = log0.p_tool_desired[0], log0.p_tool_desired[-1]
+    for a, b, m, name in (
+        (start, start, "o", "A (t = 0)"),
+        (goal, goal, "s", "C (t = T)"),
+    ):
+        ax.scatter(*a, color="black", marker=m, s=25, label=name)
+        side.scatter(b[1], b[2], color="black", marker=m, s=25)
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
+    ax.set_zlim(lo[2], hi[2])
+    ax.set_box_aspect(hi - lo)
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_zlabel("z (m)")
+    ax.view_init(elev=18, azim=-60)
+    ax.legend(loc="upper left", fontsize=8)
+    for s in log0.scenario.spheres:
+        side.add_patch(
+            plt.Circle(
+                (s.center_m[1], s.center_m[2]),
+                s.radius_m,
+                facecolor="0.85",
+                edgecolor="0.5",
+                zorder=0,
+            )
+        )
+    for p in log0.scenario.planes:
+        normal = np.asarray(p.normal, dtype=float) / np.linalg.norm(p.normal)
+        if abs(normal[2]) >= 0.9 and abs(normal[1]) < 1e-9:
+            side.axhline(p.offset_m / normal[2], color="tan", linewidth=3, zorder=0)
+    side.set_aspect("equal")
+    side.set_xlabel("y (m)")
+    side.set_ylabel("z (m)")
+    side.set_title("side view (y-z); grey: the sphere's outline", fontsize=9)
+    side.grid(alpha=0.3)
+    fig.suptitle(title or "Tool path (Fig. 3)", fontsize=11)
+    fig.tight_layout()
+    return fig
+
+
+# ---- Figs. 4 and 5 ------------------------------------------------------------
+
+
+def plot_distance(series: Sequence[Series]) -> Figure:
+    """Fig. 4: distance of the tool to the nearest obstacle surface (mm).
+
+    Right: the last half of the task, zoomed on the first 30 mm.
+    """
+    fig, (ax, zoom) = plt.subplots(1, 2, figsize=(11.0, 4.0))
+    for s in series:
+        d = obstacle_distance(s.log) * 1e3
+        ax.plot(s.log.t, d, color=s.colour, label=s.label)
+        zoom.plot(s.log.t, d, color=s.colour)
+    T = series[0].log.scenario.duration_s
+    for a in (ax, zoom):
+        a.axhline(0.0, color="black", linewidth=0.8)
+        a.set_xlabel("time (s)")
+        a.set_ylabel("distance to nearest obstacle (mm)")
+        a.grid(alpha=0.3)
+        _mark_turn(a, series[0].log)
+    zoom.set_xlim(0.5 * T, series[0].log.t[-1])
+    zoom.set_ylim(-1.0, 30.0)
+    zoom.set_title("zoom: t >= T/2, 0-30 mm", fontsize=9)
+    ax.legend(fontsize=8)
+    fig.suptitle("Distance to the nearest obstacle (Fig. 4)", fontsize=11)
+    fig.tight_layout()
+    return fig
+
+
+def plot_filter_torque(series: Sequence[Series]) -> Figure:
+    """Fig. 5: ``||tau_safe - tau_nom||`` (N m); dots mark activation."""
+    fig, ax = plt.subplots(figsize=(8.0, 4.0))
+    for s in series:
+        ax.plot(s.log.t, s.log.delta_tau_norm, color=s.colour, label=s.label)
+        on = np.flatnonzero(filter_active(s.log))
+        if on.size:
+            ax.plot(s.log.t[on[0]], 0.0, "o", color=s.colour, markersize=6)
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel(r"$\|\tau_{safe} - \tau_{nom}\|$ (N m)")
+    ax.grid(alpha=0.3)
+    _mark_turn(ax, series[0].log)
+    ax.legend(
+        fontsize=8,
+        title=f"dots: first time above {ACTIVATION_THRESHOLD_NM} N m",
+        title_fontsize=8,
+    )
+    ax.set_title("Torque added by the filter (Fig. 5)", fontsize=11)
+    fig.tight_layout()
+    return fig
+
+
+# ---- Figs. 6-9: one panel per joint --------------------------------------------
+
+
+def plot_joints(series: Sequence[Series]) -> Figure:
+    """Fig. 6: joint angles (deg) against the reference."""
+    fig, axes = _joint_grid("Joint trajectories (Fig. 6)", "angle (deg)")
+    log0 = series[0].log
+    for j in range(log0.q.shape[1]):
+        axes[j].plot(
+            log0.t,
+            np.degrees(log0.q_desired[:, j]),
+            label="reference",
+            **REFERENCE_STYLE,
+        )
+        for s in series:
+            axes[j].plot(
+                s.log.t,
+                np.degrees(s.log.q[:, j]),
+                color=s.colour,
+                label=s.label,
+                linewidth=1.2,
+            )
+        _mark_turn(axes[j], log0)
+    _legend_in_spare_cell(fig, axes)
+    return fig
+
+
+def plot_errors(series: Sequence[Series]) -> Figure:
+    """Fig. 7: tracking errors ``q - q_d`` (deg)."""
+    fig, axes = _joint_grid("Tracking errors q - q_d (Fig. 7)", "error (deg)")
+    for j in range(series[0].log.q.shape[1]):
+        for s in series:
+            e = np.degrees(s.log.q[:, j] - s.log.q_desired[:, j])
+            axes[j].plot(s.log.t, e, color=s.colour, label=s.label, linewidth=1.2)
+        axes[j].axhline(0.0, color="black", linewidth=0.6)
+        _mark_turn(axes[j], series[0].log)
+    _legend_in_spare_cell(fig, axes)
+    return fig
+
+
+def plot_torques(series: Sequence[Series], limits_nm: Sequence[float]) -> Figure:
+    """Fig. 8: the joint torques applied (``tau_safe``, N m) and +-limits."""
+    fig, axes = _joint_grid(
+        "Joint torques (Fig. 8); dashed: effort limits", "torque (N m)"
+    )
+    for j in range(series[0].log.q.shape[1]):
+        for s in series:
+            axes[j].plot(
+                s.log.t,
+                s.log.tau_safe[:, j],
+                color=s.colour,
+                label=s.label,
+                linewidth=1.2,
+            )
+        for sign in (-1, 1):
+            axes[j].axhline(sign * limits_nm[j], color="0.3", linestyle=":")
+        _mark_turn(axes[j], series[0].log)
+    _legend_in_spare_cell(fig, axes)
+    return fig
+
+
+def plot_jerk(series: Sequence[Series]) -> Figure:
+    """Fig. 9: joint jerk (rad/s^3) at the ticks where the filter acts.
+
+    The y axis is symmetric-logarithmic (linear within +-1 rad/s^3), so the
+    early onset and the larger jerk of the turn are both visible.
+    """
+    fig, axes = _joint_grid(
+        "Joint jerk while the filter acts (Fig. 9); symlog scale",
+        r"jerk (rad/s$^3$)",
+    )
+    for s in series:
+        if s.jerk is None:
+            raise ValueError(f"series {s.label!r} has no jerk; compute it first")
+    for j in range(series[0].log.q.shape[1]):
+        for s in series:
+            on = filter_active(s.log)[1:]
+            y = np.where(on, s.jerk[:, j], np.nan)
+            axes[j].plot(s.jerk_t, y, color=s.colour, label=s.label, linewidth=1.0)
+        axes[j].set_yscale("symlog", linthresh=1.0)
+        _mark_turn(axes[j], series[0].log)
+    _legend_in_spare_cell(fig, axes)
+    return fig
+
+
+# ---- Fig. 10 --------------------------------------------------------------------
+
+
+def plot_height_paths(cases: Sequence[tuple[str, Series]]) -> Figure:
+    """Fig. 10 (a), (b): 3-D tool paths of a few sphere heights.
+
+    Args:
+        cases: (panel title, series) pairs; each series' own scenario gives
+            its sphere.
+    """
+    fig = plt.figure(figsize=(5.5 * len(cases), 5.0))
+    for i, (title, s) in enumerate(cases):
+        ax = fig.add_subplot(1, len(cases), i + 1, projection="3d")
+        log = s.log
+        pts = np.concatenate([log.p_tool, log.p_tool_desired])
+        lo, hi = pts.min(axis=0) - 0.05, pts.max(axis=0) + 0.05
+        for sp in log.scenario.spheres:
+            c, r = np.asarray(sp.center_m), sp.radius_m
+            lo, hi = np.minimum(lo, c - r), np.maximum(hi, c + r)
+        _draw_obstacles_3d(ax, log, ((lo[0], hi[0]), (lo[1], hi[1])))
+        ax.plot(*log.p_tool_desired.T, label="reference", **REFERENCE_STYLE)
+        ax.plot(*log.p_tool.T, color=s.colour, linewidth=1.6, label=s.label)
+        ax.scatter(
+            *log.p_tool_desired[-1], color="black", marker="s", s=25, label="goal C"
+        )
+        ax.set_xlim(lo[0], hi[0])
+        ax.set_ylim(lo[1], hi[1])
+        ax.set_zlim(lo[2], hi[2])
+        ax.set_box_aspect(hi - lo)
+        ax.set_xlabel("x (m)")
+        ax.set_ylabel("y (m)")
+        ax.set_zlabel("z (m)")
+        ax.view_init(elev=18, azim=-60)
+        ax.set_title(title, fontsize=9)
+        ax.legend(loc="upper left", fontsize=8)
+    fig.suptitle("PTSf with the sphere lowered (Fig. 10)", fontsize=11)
+    fig.tight_layout()
+    return fig
+
+
+OUTCOME_COLOURS = {"under": "#1f77b4", "over": "#ff7f0e", "stuck": "#d62728"}
+"""Marker colour of each outcome of the height study."""
+
+
+def plot_height_outcomes(rows: Sequence[dict]) -> Figure:
+    """Outcome of the height study against the sphere's shift.
+
+    Top: the tool's height relative to the sphere centre where it passes the
+    sphere (its sign is "over" or "under"). Bottom: the tool error at T
+    (log scale; "stuck" runs miss the goal).
+
+    Args:
+        rows: dicts with ``sphere_dz_m``, ``outcome``, ``crossing_dz_m``,
+            ``final_tool_error_m`` (see ``ptsf_drake.height_study``).
+    """
+    fig, (top, bottom) = plt.subplots(2, 1, figsize=(8.0, 6.0), sharex=True)
+    dz = np.array([r["sphere_dz_m"] for r in rows]) * 1e3
+    for outcome, colour in OUTCOME_COLOURS.items():
+        sel = [i for i, r in enumerate(rows) if r["outcome"] == outcome]
+        if not sel:
+            continue
+        top.scatter(
+            dz[sel],
+            [rows[i]["crossing_dz_m"] * 1e3 for i in sel],
+            color=colour,
+            label=f"passes {outcome}" if outcome != "stuck" else "stuck",
+            zorder=3,
+        )
+        bottom.scatter(
+            dz[sel],
+            [max(rows[i]["final_tool_error_m"], 1e-6) * 1e3 for i in sel],
+            color=colour,
+            zorder=3,
+        )
+    top.axhline(0.0, color="black", linewidth=0.8)
+    top.set_ylabel("tool height above the sphere\ncentre where it passes (mm)")
+    top.legend(fontsize=8)
+    bottom.set_yscale("log")
+    bottom.set_ylabel("tool error at T (mm)")
+    bottom.set_xlabel("sphere centre shift dz (mm)")
+    for a in (top, bottom):
+        a.grid(alpha=0.3)
+    top.set_title("Obstacle-height study, PTSf (Fig. 10)", fontsize=11)
+    fig.tight_layout()
+    return fig
