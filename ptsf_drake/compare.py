@@ -278,6 +278,7 @@ def write_figures(
         "fig6_joints": plots.plot_joints(series),
         "fig7_errors": plots.plot_errors(series),
         "fig8_torques": plots.plot_torques(series, EFFORT_LIMITS_NM),
+        "fig8_torque_detail": plots.plot_torque_detail(series),
         "fig9_jerk": plots.plot_jerk(filtered),
     }
     paths = []

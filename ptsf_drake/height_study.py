@@ -167,7 +167,10 @@ def write_figures(rows, logs, directory: Path, formats=("png", "svg")) -> list[P
     from ptsf_drake.compare import PTSF
 
     paths = plots.save_figure(
-        plots.plot_height_outcomes(rows), directory, "fig10_outcomes", formats
+        plots.plot_height_outcomes(rows, featured_dz_m=FEATURED_DZ_M),
+        directory,
+        "fig10_outcomes",
+        formats,
     )
     by_dz = {r["sphere_dz_m"]: r for r in rows}
     cases = []

@@ -36,7 +36,12 @@ from ptsf_drake.metrics import (
     obstacle_distance,
 )
 
-REFERENCE_STYLE = {"color": "black", "linestyle": "--", "linewidth": 1.0}
+REFERENCE_STYLE = {
+    "color": "black",
+    "linestyle": "--",
+    "linewidth": 1.0,
+    "zorder": 5,
+}
 """How the reference is drawn in every figure."""
 
 
@@ -53,6 +58,11 @@ class Series:
     log: SimulationLog
     jerk_t: np.ndarray | None = None
     jerk: np.ndarray | None = None
+
+
+def _z(i: int, n: int) -> float:
+    """Drawing order: the first series (the PTSf) on top of the others."""
+    return 2.0 + 0.1 * (n - i)
 
 
 def save_figure(
@@ -150,10 +160,18 @@ def plot_tool_path(series: Sequence[Series], *, title: str | None = None) -> Fig
     _draw_obstacles_3d(ax, log0, ((lo[0], hi[0]), (lo[1], hi[1])))
     ax.plot(*log0.p_tool_desired.T, label="reference", **REFERENCE_STYLE)
     side.plot(log0.p_tool_desired[:, 1], log0.p_tool_desired[:, 2], **REFERENCE_STYLE)
-    for s in series:
+    for i, s in enumerate(series):
         p = s.log.p_tool
-        ax.plot(*p.T, color=s.colour, linewidth=1.6, label=s.label)
-        side.plot(p[:, 1], p[:, 2], color=s.colour, linewidth=1.6)
+        ax.plot(
+            *p.T,
+            color=s.colour,
+            zorder=_z(i, len(series)),
+            linewidth=1.6,
+            label=s.label,
+        )
+        side.plot(
+            p[:, 1], p[:, 2], color=s.colour, zorder=_z(i, len(series)), linewidth=1.6
+        )
     start, goal = log0.p_tool_desired[0], log0.p_tool_desired[-1]
     for a, b, m, name in (
         (start, start, "o", "A (t = 0)"),
@@ -169,7 +187,8 @@ def plot_tool_path(series: Sequence[Series], *, title: str | None = None) -> Fig
     ax.set_ylabel("y (m)")
     ax.set_zlabel("z (m)")
     ax.view_init(elev=18, azim=-60)
-    ax.legend(loc="upper left", fontsize=8)
+    handles, labels = ax.get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=4, fontsize=8, frameon=False)
     for s in log0.scenario.spheres:
         side.add_patch(
             plt.Circle(
@@ -190,7 +209,7 @@ def plot_tool_path(series: Sequence[Series], *, title: str | None = None) -> Fig
     side.set_title("side view (y-z); grey: the sphere's outline", fontsize=9)
     side.grid(alpha=0.3)
     fig.suptitle(title or "Tool path (Fig. 3)", fontsize=11)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.12, 1, 1))
     return fig
 
 
@@ -203,10 +222,10 @@ def plot_distance(series: Sequence[Series]) -> Figure:
     Right: the last half of the task, zoomed on the first 30 mm.
     """
     fig, (ax, zoom) = plt.subplots(1, 2, figsize=(11.0, 4.0))
-    for s in series:
+    for i, s in enumerate(series):
         d = obstacle_distance(s.log) * 1e3
-        ax.plot(s.log.t, d, color=s.colour, label=s.label)
-        zoom.plot(s.log.t, d, color=s.colour)
+        ax.plot(s.log.t, d, color=s.colour, zorder=_z(i, len(series)), label=s.label)
+        zoom.plot(s.log.t, d, color=s.colour, zorder=_z(i, len(series)))
     T = series[0].log.scenario.duration_s
     for a in (ax, zoom):
         a.axhline(0.0, color="black", linewidth=0.8)
@@ -226,11 +245,24 @@ def plot_distance(series: Sequence[Series]) -> Figure:
 def plot_filter_torque(series: Sequence[Series]) -> Figure:
     """Fig. 5: ``||tau_safe - tau_nom||`` (N m); dots mark activation."""
     fig, ax = plt.subplots(figsize=(8.0, 4.0))
-    for s in series:
-        ax.plot(s.log.t, s.log.delta_tau_norm, color=s.colour, label=s.label)
+    for i, s in enumerate(series):
+        ax.plot(
+            s.log.t,
+            s.log.delta_tau_norm,
+            color=s.colour,
+            zorder=_z(i, len(series)),
+            label=s.label,
+        )
         on = np.flatnonzero(filter_active(s.log))
         if on.size:
-            ax.plot(s.log.t[on[0]], 0.0, "o", color=s.colour, markersize=6)
+            ax.plot(
+                s.log.t[on[0]],
+                0.0,
+                "o",
+                color=s.colour,
+                zorder=_z(i, len(series)),
+                markersize=6,
+            )
     ax.set_xlabel("time (s)")
     ax.set_ylabel(r"$\|\tau_{safe} - \tau_{nom}\|$ (N m)")
     ax.grid(alpha=0.3)
@@ -241,6 +273,16 @@ def plot_filter_torque(series: Sequence[Series]) -> Figure:
         title_fontsize=8,
     )
     ax.set_title("Torque added by the filter (Fig. 5)", fontsize=11)
+    inset = ax.inset_axes((0.05, 0.45, 0.3, 0.45))
+    for i, s in enumerate(series):
+        inset.plot(
+            s.log.t, s.log.delta_tau_norm, color=s.colour, zorder=_z(i, len(series))
+        )
+    inset.set_xlim(1.0, 0.45 * series[0].log.scenario.duration_s)
+    inset.set_ylim(-0.1, 2.5)
+    inset.set_title("onset", fontsize=8, pad=2)
+    inset.tick_params(labelsize=7)
+    inset.grid(alpha=0.3)
     fig.tight_layout()
     return fig
 
@@ -259,11 +301,12 @@ def plot_joints(series: Sequence[Series]) -> Figure:
             label="reference",
             **REFERENCE_STYLE,
         )
-        for s in series:
+        for i, s in enumerate(series):
             axes[j].plot(
                 s.log.t,
                 np.degrees(s.log.q[:, j]),
                 color=s.colour,
+                zorder=_z(i, len(series)),
                 label=s.label,
                 linewidth=1.2,
             )
@@ -276,9 +319,16 @@ def plot_errors(series: Sequence[Series]) -> Figure:
     """Fig. 7: tracking errors ``q - q_d`` (deg)."""
     fig, axes = _joint_grid("Tracking errors q - q_d (Fig. 7)", "error (deg)")
     for j in range(series[0].log.q.shape[1]):
-        for s in series:
+        for i, s in enumerate(series):
             e = np.degrees(s.log.q[:, j] - s.log.q_desired[:, j])
-            axes[j].plot(s.log.t, e, color=s.colour, label=s.label, linewidth=1.2)
+            axes[j].plot(
+                s.log.t,
+                e,
+                color=s.colour,
+                zorder=_z(i, len(series)),
+                label=s.label,
+                linewidth=1.2,
+            )
         axes[j].axhline(0.0, color="black", linewidth=0.6)
         _mark_turn(axes[j], series[0].log)
     _legend_in_spare_cell(fig, axes)
@@ -288,14 +338,15 @@ def plot_errors(series: Sequence[Series]) -> Figure:
 def plot_torques(series: Sequence[Series], limits_nm: Sequence[float]) -> Figure:
     """Fig. 8: the joint torques applied (``tau_safe``, N m) and +-limits."""
     fig, axes = _joint_grid(
-        "Joint torques (Fig. 8); dashed: effort limits", "torque (N m)"
+        "Joint torques (Fig. 8); dotted: effort limits", "torque (N m)"
     )
     for j in range(series[0].log.q.shape[1]):
-        for s in series:
+        for i, s in enumerate(series):
             axes[j].plot(
                 s.log.t,
                 s.log.tau_safe[:, j],
                 color=s.colour,
+                zorder=_z(i, len(series)),
                 label=s.label,
                 linewidth=1.2,
             )
@@ -306,10 +357,28 @@ def plot_torques(series: Sequence[Series], limits_nm: Sequence[float]) -> Figure
     return fig
 
 
+def plot_torque_detail(series: Sequence[Series]) -> Figure:
+    """Fig. 8 zoomed: the same torques on each joint's own scale (no limits)."""
+    fig, axes = _joint_grid("Joint torques, each on its own scale", "torque (N m)")
+    for j in range(series[0].log.q.shape[1]):
+        for i, s in enumerate(series):
+            axes[j].plot(
+                s.log.t,
+                s.log.tau_safe[:, j],
+                color=s.colour,
+                zorder=_z(i, len(series)),
+                label=s.label,
+                linewidth=1.2,
+            )
+        _mark_turn(axes[j], series[0].log)
+    _legend_in_spare_cell(fig, axes)
+    return fig
+
+
 def plot_jerk(series: Sequence[Series]) -> Figure:
     """Fig. 9: joint jerk (rad/s^3) at the ticks where the filter acts.
 
-    The y axis is symmetric-logarithmic (linear within +-1 rad/s^3), so the
+    The y axis is symmetric-logarithmic (linear within +-0.5 rad/s^3), so the
     early onset and the larger jerk of the turn are both visible.
     """
     fig, axes = _joint_grid(
@@ -320,11 +389,22 @@ def plot_jerk(series: Sequence[Series]) -> Figure:
         if s.jerk is None:
             raise ValueError(f"series {s.label!r} has no jerk; compute it first")
     for j in range(series[0].log.q.shape[1]):
-        for s in series:
+        for i, s in enumerate(series):
             on = filter_active(s.log)[1:]
             y = np.where(on, s.jerk[:, j], np.nan)
-            axes[j].plot(s.jerk_t, y, color=s.colour, label=s.label, linewidth=1.0)
-        axes[j].set_yscale("symlog", linthresh=1.0)
+            axes[j].plot(
+                s.jerk_t,
+                y,
+                color=s.colour,
+                zorder=_z(i, len(series)),
+                label=s.label,
+                linewidth=1.0,
+            )
+        axes[j].set_yscale("symlog", linthresh=0.5, linscale=1.5)
+        lo, hi = axes[j].get_ylim()
+        ticks = [v for v in (-100, -10, -1, 0, 1, 10, 100) if lo <= v <= hi]
+        axes[j].set_yticks(ticks, [f"{v:g}" for v in ticks])
+        axes[j].minorticks_off()
         _mark_turn(axes[j], series[0].log)
     _legend_in_spare_cell(fig, axes)
     return fig
@@ -374,7 +454,12 @@ OUTCOME_COLOURS = {"under": "#1f77b4", "over": "#ff7f0e", "stuck": "#d62728"}
 """Marker colour of each outcome of the height study."""
 
 
-def plot_height_outcomes(rows: Sequence[dict]) -> Figure:
+def plot_height_outcomes(
+    rows: Sequence[dict],
+    *,
+    stuck_tolerance_m: float = 0.02,
+    featured_dz_m: Sequence[float] = (),
+) -> Figure:
     """Outcome of the height study against the sphere's shift.
 
     Top: the tool's height relative to the sphere centre where it passes the
@@ -407,8 +492,35 @@ def plot_height_outcomes(rows: Sequence[dict]) -> Figure:
     top.axhline(0.0, color="black", linewidth=0.8)
     top.set_ylabel("tool height above the sphere\ncentre where it passes (mm)")
     top.legend(fontsize=8)
+    bottom.axhline(
+        stuck_tolerance_m * 1e3,
+        color=OUTCOME_COLOURS["stuck"],
+        linestyle="--",
+        linewidth=1.0,
+    )
+    bottom.text(
+        dz.min(),
+        stuck_tolerance_m * 1e3 * 1.15,
+        "above this: stuck (misses the goal)",
+        fontsize=8,
+        color=OUTCOME_COLOURS["stuck"],
+    )
     bottom.set_yscale("log")
+    bottom.set_ylim(0.05, 500.0)
     bottom.set_ylabel("tool error at T (mm)")
+    for v in featured_dz_m:
+        for a in (top, bottom):
+            a.axvline(v * 1e3, color="0.6", linestyle=":", linewidth=1.0)
+        bottom.annotate(
+            f"paper: {v * 1e3:g} mm",
+            (v * 1e3, 0.97),
+            xycoords=("data", "axes fraction"),
+            fontsize=7,
+            ha="right",
+            va="top",
+            rotation=90,
+            color="0.4",
+        )
     bottom.set_xlabel("sphere centre shift dz (mm)")
     for a in (top, bottom):
         a.grid(alpha=0.3)
