@@ -138,7 +138,7 @@ def run_methods(
     return {m.key: runs[m.key] for m in methods}
 
 
-# ---- the table -----------------------------------------------------------------
+# ---- the table ---------------------------------------------------------------
 
 
 def _mm(x):
@@ -260,7 +260,7 @@ def format_csv(rows: Sequence[dict]) -> str:
     return buffer.getvalue()
 
 
-# ---- figures and files -----------------------------------------------------------
+# ---- figures and files -------------------------------------------------------
 
 
 def write_figures(

@@ -91,7 +91,7 @@ def summarize(log: SimulationLog) -> dict:
     }
 
 
-# ---- jerk (paper Fig. 9) ------------------------------------------------------
+# ---- jerk (paper Fig. 9) -----------------------------------------------------
 
 
 def commanded_acceleration(

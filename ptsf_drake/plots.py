@@ -112,7 +112,7 @@ def _mark_turn(ax, log: SimulationLog):
     ax.axvline(0.5 * log.scenario.duration_s, color="0.7", linewidth=0.8, zorder=0)
 
 
-# ---- Fig. 3 -------------------------------------------------------------------
+# ---- Fig. 3 ------------------------------------------------------------------
 
 
 def _sphere_mesh(center, radius, n=18):
@@ -213,7 +213,7 @@ def plot_tool_path(series: Sequence[Series], *, title: str | None = None) -> Fig
     return fig
 
 
-# ---- Figs. 4 and 5 ------------------------------------------------------------
+# ---- Figs. 4 and 5 -----------------------------------------------------------
 
 
 def plot_distance(series: Sequence[Series]) -> Figure:
@@ -287,7 +287,7 @@ def plot_filter_torque(series: Sequence[Series]) -> Figure:
     return fig
 
 
-# ---- Figs. 6-9: one panel per joint --------------------------------------------
+# ---- Figs. 6-9: one panel per joint ------------------------------------------
 
 
 def plot_joints(series: Sequence[Series]) -> Figure:
@@ -410,7 +410,7 @@ def plot_jerk(series: Sequence[Series]) -> Figure:
     return fig
 
 
-# ---- Fig. 10 --------------------------------------------------------------------
+# ---- Fig. 10 -----------------------------------------------------------------
 
 
 def plot_height_paths(cases: Sequence[tuple[str, Series]]) -> Figure:
