@@ -181,7 +181,7 @@ def _columns():
         ),
         (
             "joint_of_max_error",
-            "joint",
+            "joint of the max error at T",
             lambda r: int(np.argmax(np.abs(r.summary["final_joint_error_deg"]))) + 1,
             "{:d}",
         ),
@@ -234,19 +234,16 @@ def comparison_rows(runs: dict[str, MethodRun]) -> list[dict]:
 
 
 def format_markdown(rows: Sequence[dict], runs: dict[str, MethodRun]) -> str:
-    """The comparison as a Markdown table (methods as rows)."""
-    cols = _columns()
-    header = ["method"] + [c[1] for c in cols]
+    """The comparison as a Markdown table: one row per figure of merit, one
+    column per method (the CSV has the transpose)."""
+    labels = [runs[row["method"]].method.label for row in rows]
     lines = [
-        "| " + " | ".join(header) + " |",
-        "|" + "|".join(["---"] + ["---:"] * len(cols)) + "|",
+        "| figure of merit | " + " | ".join(labels) + " |",
+        "|---|" + "---:|" * len(rows),
     ]
-    for row in rows:
-        cells = [runs[row["method"]].method.label]
-        for name, _, _, fmt in cols:
-            value = row[name]
-            cells.append("n/a" if value is None else fmt.format(value))
-        lines.append("| " + " | ".join(cells) + " |")
+    for name, header, _, fmt in _columns():
+        cells = ["n/a" if row[name] is None else fmt.format(row[name]) for row in rows]
+        lines.append(f"| {header} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 

@@ -149,9 +149,9 @@ def test_table_converts_units_and_marks_missing_values():
     assert parsed[1]["activation_time_s"] == ""
     assert parsed[1]["peak_early_filter_jerk_rad_s3"] == ""
     md = format_markdown(rows, runs).splitlines()
-    assert len(md) == 2 + len(runs)
-    assert md[2].startswith(f"| {PTSF.label} |")
-    assert "| n/a |" in md[3]
+    assert md[0] == f"| figure of merit | {PTSF.label} | {ESF_HIGH.label} |"
+    assert len(md) == 2 + len(rows[0]) - 1  # one line per figure of merit
+    assert "| activation (s) | 1.500 | n/a |" in md
 
 
 def test_every_method_has_its_own_colour():
