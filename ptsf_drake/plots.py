@@ -3,7 +3,9 @@
 Every function takes a list of :class:`Series` (one run each, with its label
 and colour, so a method has the same colour in every figure) and returns a
 ``matplotlib.figure.Figure``; :func:`save_figure` writes it as PNG and a
-vector format. Uses the non-interactive Agg backend: no display needed.
+vector format. Figures are made without pyplot and rendered by Agg when
+saved: no display is needed, and importing this module does not change the
+backend of an interactive session (a notebook shows the returned figures).
 
 Figure numbers refer to the paper (Section V):
 
@@ -21,13 +23,10 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-import matplotlib
-
-matplotlib.use("Agg")
-
-import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.figure import Figure
+from matplotlib.patches import Circle
+from matplotlib.ticker import MaxNLocator
 
 from ptsf_drake.diagram import SimulationLog
 from ptsf_drake.metrics import (
@@ -60,6 +59,10 @@ class Series:
     jerk: np.ndarray | None = None
 
 
+def _figure(width_in: float, height_in: float) -> Figure:
+    return Figure(figsize=(width_in, height_in))
+
+
 def _z(i: int, n: int) -> float:
     """Drawing order: the first series (the PTSf) on top of the others."""
     return 2.0 + 0.1 * (n - i)
@@ -80,13 +83,13 @@ def save_figure(
         path = directory / f"{name}.{fmt}"
         fig.savefig(path, dpi=dpi, bbox_inches="tight")
         paths.append(path)
-    plt.close(fig)
     return paths
 
 
 def _joint_grid(title: str, ylabel: str, n: int = 7):
     """A 4 x 2 grid: one panel per joint, the last cell for the legend."""
-    fig, axes = plt.subplots(4, 2, figsize=(9.0, 9.0), sharex=True)
+    fig = _figure(9.0, 9.0)
+    axes = fig.subplots(4, 2, sharex=True)
     axes = axes.ravel()
     for j in range(n):
         axes[j].set_title(f"joint {j + 1}", fontsize=9, pad=2)
@@ -142,6 +145,19 @@ def _draw_obstacles_3d(ax, log: SimulationLog, extent):
         ax.plot_surface(X, Y, Z, color="tan", alpha=0.35, linewidth=0)
 
 
+def _style_3d(ax, lo, hi):
+    """Equal scale on the three axes, 4 ticks each, labels in metres."""
+    for axis, a, b, name in zip(
+        (ax.xaxis, ax.yaxis, ax.zaxis), lo, hi, "xyz", strict=True
+    ):
+        getattr(ax, f"set_{name}lim")(a, b)
+        getattr(ax, f"set_{name}label")(f"{name} (m)")
+        axis.set_major_locator(MaxNLocator(4))
+    ax.tick_params(labelsize=8)
+    ax.set_box_aspect(hi - lo)
+    ax.view_init(elev=18, azim=-60)
+
+
 def plot_tool_path(series: Sequence[Series], *, title: str | None = None) -> Figure:
     """Fig. 3: the tool path of each run, the reference, the sphere and table.
 
@@ -149,7 +165,7 @@ def plot_tool_path(series: Sequence[Series], *, title: str | None = None) -> Fig
     the sphere's outline is a circle and the table a line.
     """
     log0 = series[0].log
-    fig = plt.figure(figsize=(11.0, 5.0))
+    fig = _figure(11.0, 5.0)
     ax = fig.add_subplot(1, 2, 1, projection="3d")
     side = fig.add_subplot(1, 2, 2)
     pts = np.concatenate([s.log.p_tool for s in series] + [log0.p_tool_desired])
@@ -179,19 +195,12 @@ def plot_tool_path(series: Sequence[Series], *, title: str | None = None) -> Fig
     ):
         ax.scatter(*a, color="black", marker=m, s=25, label=name)
         side.scatter(b[1], b[2], color="black", marker=m, s=25)
-    ax.set_xlim(lo[0], hi[0])
-    ax.set_ylim(lo[1], hi[1])
-    ax.set_zlim(lo[2], hi[2])
-    ax.set_box_aspect(hi - lo)
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("y (m)")
-    ax.set_zlabel("z (m)")
-    ax.view_init(elev=18, azim=-60)
+    _style_3d(ax, lo, hi)
     handles, labels = ax.get_legend_handles_labels()
     fig.legend(handles, labels, loc="lower center", ncol=4, fontsize=8, frameon=False)
     for s in log0.scenario.spheres:
         side.add_patch(
-            plt.Circle(
+            Circle(
                 (s.center_m[1], s.center_m[2]),
                 s.radius_m,
                 facecolor="0.85",
@@ -209,7 +218,7 @@ def plot_tool_path(series: Sequence[Series], *, title: str | None = None) -> Fig
     side.set_title("side view (y-z); grey: the sphere's outline", fontsize=9)
     side.grid(alpha=0.3)
     fig.suptitle(title or "Tool path (Fig. 3)", fontsize=11)
-    fig.tight_layout(rect=(0, 0.12, 1, 1))
+    fig.tight_layout(rect=(0, 0.15, 1, 1))
     return fig
 
 
@@ -221,7 +230,8 @@ def plot_distance(series: Sequence[Series]) -> Figure:
 
     Right: the last half of the task, zoomed on the first 30 mm.
     """
-    fig, (ax, zoom) = plt.subplots(1, 2, figsize=(11.0, 4.0))
+    fig = _figure(11.0, 4.0)
+    ax, zoom = fig.subplots(1, 2)
     for i, s in enumerate(series):
         d = obstacle_distance(s.log) * 1e3
         ax.plot(s.log.t, d, color=s.colour, zorder=_z(i, len(series)), label=s.label)
@@ -244,7 +254,8 @@ def plot_distance(series: Sequence[Series]) -> Figure:
 
 def plot_filter_torque(series: Sequence[Series]) -> Figure:
     """Fig. 5: ``||tau_safe - tau_nom||`` (N m); dots mark activation."""
-    fig, ax = plt.subplots(figsize=(8.0, 4.0))
+    fig = _figure(8.0, 4.0)
+    ax = fig.subplots()
     for i, s in enumerate(series):
         ax.plot(
             s.log.t,
@@ -420,7 +431,7 @@ def plot_height_paths(cases: Sequence[tuple[str, Series]]) -> Figure:
         cases: (panel title, series) pairs; each series' own scenario gives
             its sphere.
     """
-    fig = plt.figure(figsize=(5.5 * len(cases), 5.0))
+    fig = _figure(5.5 * len(cases), 5.0)
     for i, (title, s) in enumerate(cases):
         ax = fig.add_subplot(1, len(cases), i + 1, projection="3d")
         log = s.log
@@ -435,14 +446,7 @@ def plot_height_paths(cases: Sequence[tuple[str, Series]]) -> Figure:
         ax.scatter(
             *log.p_tool_desired[-1], color="black", marker="s", s=25, label="goal C"
         )
-        ax.set_xlim(lo[0], hi[0])
-        ax.set_ylim(lo[1], hi[1])
-        ax.set_zlim(lo[2], hi[2])
-        ax.set_box_aspect(hi - lo)
-        ax.set_xlabel("x (m)")
-        ax.set_ylabel("y (m)")
-        ax.set_zlabel("z (m)")
-        ax.view_init(elev=18, azim=-60)
+        _style_3d(ax, lo, hi)
         ax.set_title(title, fontsize=9)
         ax.legend(loc="upper left", fontsize=8)
     fig.suptitle("PTSf with the sphere lowered (Fig. 10)", fontsize=11)
@@ -470,7 +474,8 @@ def plot_height_outcomes(
         rows: dicts with ``sphere_dz_m``, ``outcome``, ``crossing_dz_m``,
             ``final_tool_error_m`` (see ``ptsf_drake.height_study``).
     """
-    fig, (top, bottom) = plt.subplots(2, 1, figsize=(8.0, 6.0), sharex=True)
+    fig = _figure(8.0, 6.0)
+    top, bottom = fig.subplots(2, 1, sharex=True)
     dz = np.array([r["sphere_dz_m"] for r in rows]) * 1e3
     for outcome, colour in OUTCOME_COLOURS.items():
         sel = [i for i, r in enumerate(rows) if r["outcome"] == outcome]
