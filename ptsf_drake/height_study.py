@@ -164,7 +164,7 @@ def format_csv(rows: Sequence[dict]) -> str:
 
 def write_figures(rows, logs, directory: Path, formats=("png", "svg")) -> list[Path]:
     from ptsf_drake import plots
-    from ptsf_drake.compare import PTSF
+    from ptsf_drake.compare import ESF_HIGH, PTSF
 
     paths = plots.save_figure(
         plots.plot_height_outcomes(rows, featured_dz_m=FEATURED_DZ_M),
@@ -181,7 +181,13 @@ def write_figures(rows, logs, directory: Path, formats=("png", "svg")) -> list[P
                 f"sphere lowered {-dz * 1e3:.0f} mm: passes {outcome}"
                 if outcome != "stuck"
                 else f"sphere lowered {-dz * 1e3:.0f} mm: stuck",
-                plots.Series(label=PTSF.label, colour=PTSF.colour, log=log),
+                plots.Series(
+                    label=_label(log.scenario),
+                    colour=PTSF.colour
+                    if log.scenario.filter == "ptsf"
+                    else ESF_HIGH.colour,
+                    log=log,
+                ),
             )
         )
     if cases:
@@ -189,6 +195,12 @@ def write_figures(rows, logs, directory: Path, formats=("png", "svg")) -> list[P
             plots.plot_height_paths(cases), directory, "fig10_paths", formats
         )
     return paths
+
+
+def _label(scenario: Scenario) -> str:
+    if scenario.filter == "esf":
+        return f"ESf (rho = {scenario.rho:g})"
+    return {"ptsf": "PTSf", "none": "nominal, no filter"}[scenario.filter]
 
 
 def main_height_study(parser, args) -> int:

@@ -449,7 +449,7 @@ def plot_height_paths(cases: Sequence[tuple[str, Series]]) -> Figure:
         _style_3d(ax, lo, hi)
         ax.set_title(title, fontsize=9)
         ax.legend(loc="upper left", fontsize=8)
-    fig.suptitle("PTSf with the sphere lowered (Fig. 10)", fontsize=11)
+    fig.suptitle("The sphere lowered (Fig. 10)", fontsize=11)
     fig.tight_layout()
     return fig
 
@@ -529,6 +529,6 @@ def plot_height_outcomes(
     bottom.set_xlabel("sphere centre shift dz (mm)")
     for a in (top, bottom):
         a.grid(alpha=0.3)
-    top.set_title("Obstacle-height study, PTSf (Fig. 10)", fontsize=11)
+    top.set_title("Obstacle-height study (Fig. 10)", fontsize=11)
     fig.tight_layout()
     return fig
