@@ -242,3 +242,34 @@ def test_runs_guarding_several_points_report_every_points_distance():
     assert row["min_sphere_distance_m"] > 0.15  # the tool, as summarize has it
     assert row["min_point_sphere_distance_m"] < -0.01  # the forearm goes in
     assert row["outcome"] == "collided"
+
+
+def test_cli_on_a_two_process_dask_cluster_on_loopback(serial_rows, tmp_path):
+    pytest.importorskip("distributed")
+    out = tmp_path / "dask"
+    r = _cli(
+        "--grid",
+        "filter=none",
+        "--grid",
+        "duration_s=0.3",
+        "--grid",
+        "sim_duration_s=0.3",
+        "--grid",
+        "spheres.0.radius_m=0.1,0.13,0.16",
+        "--dask",
+        "local",
+        "--workers",
+        "2",
+        "--quiet",
+        "--output-dir",
+        str(out),
+        cwd=tmp_path,
+    )
+    assert r.returncode == 0, r.stderr
+    assert "3 runs on dask local (2 workers)" in r.stdout
+    rows = read_csv(out / "results.csv")
+    _, serial = serial_rows
+    for a, b in zip(serial[:3], rows, strict=True):
+        assert b["min_sphere_distance_m"] == pytest.approx(
+            a["min_sphere_distance_m"], rel=1e-15
+        )
