@@ -31,6 +31,7 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+from pydrake.math import RollPitchYaw
 from pydrake.multibody.plant import MultibodyPlant
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import Diagram, DiagramBuilder
@@ -41,7 +42,14 @@ from ptsf_drake.baxter import (
     AddBaxterPlantSceneGraph,
     MakeBaxterPlant,
 )
-from ptsf_drake.barriers import PlaneBarrier, SphereBarrier
+from ptsf_drake.barriers import (
+    Barrier,
+    BoxBarrier,
+    CapsuleBarrier,
+    CylinderBarrier,
+    PlaneBarrier,
+    SphereBarrier,
+)
 from ptsf_drake.errors import ConfigurationError
 from ptsf_drake.joint_limits import joint_limit_barriers
 from ptsf_drake.nominal import PrescribedTimeController
@@ -78,10 +86,8 @@ def make_nominal_schedule(scenario: Scenario) -> GainSchedule:
     )
 
 
-def make_barriers(scenario: Scenario) -> list[PointBarrier]:
-    """Every obstacle on every control point (spheres first, then planes)."""
-    if scenario.filter == "none":
-        return []
+def make_obstacles(scenario: Scenario) -> list[Barrier]:
+    """The scenario's obstacles: spheres, planes, then boxes, capsules, cylinders."""
     shapes = [
         SphereBarrier(center_m=s.center_m, radius_m=s.radius_m, name=f"sphere{i}")
         for i, s in enumerate(scenario.spheres)
@@ -89,6 +95,14 @@ def make_barriers(scenario: Scenario) -> list[PointBarrier]:
         PlaneBarrier(normal=p.normal, offset_m=p.offset_m, name=f"plane{i}")
         for i, p in enumerate(scenario.planes)
     ]
+    return shapes + make_smooth_obstacles(scenario)
+
+
+def make_barriers(scenario: Scenario) -> list[PointBarrier]:
+    """Every obstacle on every control point (in :func:`make_obstacles` order)."""
+    if scenario.filter == "none":
+        return []
+    shapes = make_obstacles(scenario)
     points = [
         ControlPoint(frame=cp.frame, p_BQ=tuple(cp.p_BQ_m))
         for cp in scenario.control_points
@@ -103,6 +117,44 @@ def make_barriers(scenario: Scenario) -> list[PointBarrier]:
         for shape in shapes
         for j, point in enumerate(points)
     ]
+
+
+def make_smooth_obstacles(scenario: Scenario) -> list[Barrier]:
+    """Boxes, capsules and cylinders of the scenario (issue 7)."""
+    return (
+        [
+            BoxBarrier(
+                center_m=b.center_m,
+                half_extents_m=b.half_extents_m,
+                R_WB=RollPitchYaw(b.rpy_rad).ToRotationMatrix(),
+                clearance_m=b.clearance_m,
+                smoothing_m=b.smoothing_m,
+                name=f"box{i}",
+            )
+            for i, b in enumerate(scenario.boxes)
+        ]
+        + [
+            CapsuleBarrier(
+                start_m=c.start_m,
+                end_m=c.end_m,
+                radius_m=c.radius_m,
+                smoothing_m=c.smoothing_m,
+                name=f"capsule{i}",
+            )
+            for i, c in enumerate(scenario.capsules)
+        ]
+        + [
+            CylinderBarrier(
+                start_m=c.start_m,
+                end_m=c.end_m,
+                radius_m=c.radius_m,
+                clearance_m=c.clearance_m,
+                smoothing_m=c.smoothing_m,
+                name=f"cylinder{i}",
+            )
+            for i, c in enumerate(scenario.cylinders)
+        ]
+    )
 
 
 def make_joint_limit_barriers(scenario: Scenario, plant: MultibodyPlant) -> list:

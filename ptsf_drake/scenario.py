@@ -55,6 +55,41 @@ class Point:
     p_BQ_m: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
 
 
+# -- reuse (issue 7): the smooth obstacle shapes of barriers.py --
+
+
+@dataclass
+class Box:
+    """A box obstacle (``BoxBarrier``): centre, half-extents, roll-pitch-yaw."""
+
+    center_m: list[float] = field(default_factory=lambda: [0.7, -0.4, 0.2])
+    half_extents_m: list[float] = field(default_factory=lambda: [0.1, 0.1, 0.1])
+    rpy_rad: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    clearance_m: float = 0.0
+    smoothing_m: float = 0.01
+
+
+@dataclass
+class Capsule:
+    """A capsule obstacle (``CapsuleBarrier``): a segment and a radius."""
+
+    start_m: list[float] = field(default_factory=lambda: [0.7, -0.4, 0.0])
+    end_m: list[float] = field(default_factory=lambda: [0.7, -0.4, 0.4])
+    radius_m: float = 0.05
+    smoothing_m: float = 0.01
+
+
+@dataclass
+class Cylinder:
+    """A flat-ended cylinder obstacle (``CylinderBarrier``)."""
+
+    start_m: list[float] = field(default_factory=lambda: [0.7, -0.4, 0.0])
+    end_m: list[float] = field(default_factory=lambda: [0.7, -0.4, 0.4])
+    radius_m: float = 0.05
+    clearance_m: float = 0.0
+    smoothing_m: float = 0.01
+
+
 @dataclass
 class Scenario:
     """One closed-loop run: task, obstacles, filter, gains and simulation."""
@@ -96,6 +131,10 @@ class Scenario:
     """Add a lower and an upper joint-limit barrier for every joint."""
     joint_limit_margin_rad: float = 0.05
     """How far inside the model's joint limits those barriers sit."""
+    boxes: list[Box] = field(default_factory=list)
+    capsules: list[Capsule] = field(default_factory=list)
+    cylinders: list[Cylinder] = field(default_factory=list)
+    """More obstacles, guarded on every control point like the spheres."""
 
     def validate(self) -> "Scenario":
         """Raises ConfigurationError naming the first value out of range."""

@@ -187,12 +187,14 @@ def random_draws(
 
 
 def classify(summary: Mapping) -> str:
-    """The outcome of a run: ``reached``, ``not reached`` or ``collided``."""
-    distances = [
-        x
-        for x in (summary["min_sphere_distance_m"], summary["min_table_gap_m"])
-        if x is not None
-    ]
+    """The outcome of a run: ``reached``, ``not reached`` or ``collided``.
+
+    Collided: some guarded point came closer than -0.5 mm to an obstacle
+    (the tool to spheres and planes, and with several control points or
+    boxes, capsules, cylinders, every point to every obstacle).
+    """
+    keys = ("min_sphere_distance_m", "min_table_gap_m", "min_point_obstacle_distance_m")
+    distances = [summary[k] for k in keys if summary.get(k) is not None]
     if min(distances, default=math.inf) < -SAFETY_TOLERANCE_M:
         return "collided"
     if summary["final_tool_error_m"] <= REACHED_TOLERANCE_M:
@@ -215,16 +217,20 @@ def run_variant(base: Scenario, variant: Mapping, index: int) -> dict:
         log = simulate(scenario)
         summary = summarize(log)
         row.update({k: summary[k] for k in SUMMARY_COLUMNS if k in summary})
-        if len(scenario.control_points) > 1 and scenario.spheres:
+        smooth = scenario.boxes or scenario.capsules or scenario.cylinders
+        if len(scenario.control_points) > 1 or smooth:
+            from ptsf_drake.diagram import make_obstacles
             from ptsf_drake.whole_arm import point_distances
 
-            # Every guarded point, from the logged q (summarize: the tool only).
-            closest = float(point_distances(log, scenario.control_points).min())
-            row["min_point_sphere_distance_m"] = closest
-            summary = {
-                **summary,
-                "min_sphere_distance_m": min(closest, summary["min_sphere_distance_m"]),
-            }
+            # Every control point to every obstacle, from the logged q by
+            # forward kinematics (summarize covers the tool, spheres, planes).
+            closest = float(
+                point_distances(
+                    log, scenario.control_points, obstacles=make_obstacles(scenario)
+                ).min()
+            )
+            row["min_point_obstacle_distance_m"] = closest
+            summary = {**summary, "min_point_obstacle_distance_m": closest}
         row["max_final_joint_error_deg"] = float(
             np.max(np.abs(summary["final_joint_error_deg"]))
         )

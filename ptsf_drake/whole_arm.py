@@ -42,32 +42,48 @@ FOREARM_SPHERE = Sphere(center_m=[0.70, -0.45, 0.50], radius_m=0.12)
 it is on the forearm's path, far above the tool's."""
 
 
-def point_distances(
-    log: SimulationLog, points=ARM_POINTS, *, stride: int = 1
-) -> np.ndarray:
-    """Distance of each point to the nearest sphere surface, per tick.
+def point_positions(log: SimulationLog, points=ARM_POINTS, *, stride: int = 1):
+    """World positions of the points at each logged q; shape (ticks, points, 3).
 
-    Computed from ``log.q`` with the controller's model; shape (ticks, points).
+    Forward kinematics of the controller's model (``MakeBaxterPlant``).
     """
     plant = MakeBaxterPlant()
     context = plant.CreateDefaultContext()
     frames = [resolve_frame(plant, p.frame) for p in points]
     offsets = [np.asarray(p.p_BQ_m, dtype=float).reshape(3, 1) for p in points]
     world = plant.world_frame()
-    centres = np.array([s.center_m for s in log.scenario.spheres])
-    radii = np.array([s.radius_m for s in log.scenario.spheres])
     out = []
     for q in log.q[::stride]:
         plant.SetPositions(context, q)
-        pos = np.array(
+        out.append(
             [
                 plant.CalcPointsPositions(context, f, p_BQ, world)[:, 0]
                 for f, p_BQ in zip(frames, offsets, strict=True)
             ]
         )
-        d = np.linalg.norm(pos[:, None, :] - centres[None], axis=2) - radii
-        out.append(d.min(axis=1))
-    return np.array(out)
+    return np.array(out).reshape(-1, len(points), 3)
+
+
+def point_distances(
+    log: SimulationLog, points=ARM_POINTS, *, obstacles=None, stride: int = 1
+) -> np.ndarray:
+    """Distance of each point to the nearest obstacle surface, per tick.
+
+    Args:
+        obstacles: ``Barrier`` s whose exact ``distance`` is used (default:
+            the scenario's spheres).
+
+    Computed from ``log.q`` by forward kinematics; shape (ticks, points).
+    """
+    pos = point_positions(log, points, stride=stride)
+    if obstacles is None:
+        centres = np.array([s.center_m for s in log.scenario.spheres])
+        radii = np.array([s.radius_m for s in log.scenario.spheres])
+        d = np.linalg.norm(pos[:, :, None, :] - centres, axis=3) - radii
+        return d.min(axis=2)
+    flat = pos.reshape(-1, 3)
+    d = np.array([[ob.distance(p) for ob in obstacles] for p in flat])
+    return d.min(axis=1).reshape(pos.shape[:2])
 
 
 @dataclass

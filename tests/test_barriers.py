@@ -296,3 +296,87 @@ def test_tilted_box_is_the_rotated_axis_aligned_box():
 def test_bad_parameters_are_named(make, match):
     with pytest.raises(ConfigurationError, match=match):
         make()
+
+
+# ---- the shapes in the Baxter study (Scenario.boxes, .capsules) -------------
+
+BOX_AND_POLE = {
+    "boxes": [
+        {
+            "center_m": [0.66, -0.48, 0.12],
+            "half_extents_m": [0.06, 0.06, 0.06],
+            "rpy_rad": [0.0, 0.0, 0.5],
+            "clearance_m": 0.01,
+        },
+    ],
+    "capsules": [
+        {
+            "start_m": [0.74, -0.30, -0.05],
+            "end_m": [0.74, -0.30, 0.10],
+            "radius_m": 0.04,
+        },
+    ],
+}
+
+
+@pytest.fixture(scope="module")
+def shape_runs(tmp_path_factory):
+    """The study with a tilted box and a short pole on the tool's path, from YAML."""
+    from ptsf_drake.diagram import make_obstacles, simulate
+    from ptsf_drake.metrics import summarize
+    from ptsf_drake.scenario import (
+        Box,
+        Capsule,
+        Scenario,
+        load_scenario,
+        save_scenario,
+    )
+    from ptsf_drake.whole_arm import point_distances
+
+    out = {}
+    for name in ("none", "ptsf", "esf"):
+        path = tmp_path_factory.mktemp("s") / "scenario.yaml"
+        written = Scenario(
+            filter=name,
+            spheres=[],
+            boxes=[Box(**b) for b in BOX_AND_POLE["boxes"]],
+            capsules=[Capsule(**c) for c in BOX_AND_POLE["capsules"]],
+        )
+        save_scenario(written, path)
+        assert "capsules:" in path.read_text()
+        scenario = load_scenario(path)
+        log = simulate(scenario)
+        obstacles = make_obstacles(scenario)
+        d = {
+            ob.name: float(
+                point_distances(log, scenario.control_points, obstacles=[ob]).min()
+            )
+            for ob in obstacles
+        }
+        out[name] = (scenario, summarize(log), d)
+    return out
+
+
+@pytest.mark.slow
+def test_yaml_shapes_become_the_documented_barriers(shape_runs):
+    scenario, _, d = shape_runs["ptsf"]
+    assert list(d) == ["plane0", "box0", "capsule0"]
+    assert scenario.boxes[0].rpy_rad == [0.0, 0.0, 0.5]
+
+
+@pytest.mark.slow
+def test_nominal_goes_into_the_box_and_the_pole(shape_runs):
+    _, _, d = shape_runs["none"]
+    assert d["box0"] < -0.005 and d["capsule0"] < -0.005
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["ptsf", "esf"])
+def test_filters_keep_the_tool_out_and_finish_the_task(shape_runs, name):
+    scenario, summary, d = shape_runs[name]
+    # The box's guarded set keeps its clearance: distance >= r (documented).
+    assert d["box0"] >= scenario.boxes[0].clearance_m - 5e-4
+    assert d["capsule0"] >= -5e-4
+    assert summary["qp_failures"] == 0
+    assert summary["final_table_gap_m"] <= 3e-3
+    assert summary["final_tool_error_m"] <= 3e-3

@@ -240,7 +240,7 @@ def test_runs_guarding_several_points_report_every_points_distance():
     )
     (row,) = rows
     assert row["min_sphere_distance_m"] > 0.15  # the tool, as summarize has it
-    assert row["min_point_sphere_distance_m"] < -0.01  # the forearm goes in
+    assert row["min_point_obstacle_distance_m"] < -0.01  # the forearm goes in
     assert row["outcome"] == "collided"
 
 
