@@ -8,13 +8,18 @@ eq. 1 and the kinematics of a set of control points:
   ``G = -tau_g`` and ``F = D v`` the viscous joint damping);
 - for each control point Q on a frame B: ``p`` (position in the world),
   ``J = dp/dq`` (eq. 19) and ``Jdot_v = Jdot v`` (eq. 20), all in the world.
+
+Speed (see docs/performance.md): one call sets the state; the bias comes from
+one inverse-dynamics call when gravity is the plant's only force element (it
+equals ``C v - tau_g + D v`` to round-off); points on one frame share one call
+each for positions, Jacobians and bias accelerations.
 """
 
 from dataclasses import dataclass, field
 
 import numpy as np
 from pydrake.multibody.plant import MultibodyPlant
-from pydrake.multibody.tree import Frame, JacobianWrtVariable
+from pydrake.multibody.tree import Frame, JacobianWrtVariable, MultibodyForces
 
 from ptsf_drake.errors import ConfigurationError
 
@@ -88,6 +93,25 @@ class RobotTerms:
             np.asarray(cp.p_BQ, dtype=float).reshape(3, 1) for cp in points
         ]
         self.points = [PointKinematics() for _ in points]
+        # Points on one frame: one call each for p, J and Jdot v (k points).
+        groups: dict[int, list[int]] = {}
+        for i, frame in enumerate(self._frames):
+            groups.setdefault(int(frame.index()), []).append(i)
+        self._groups = [
+            (
+                self._frames[members[0]],
+                np.hstack([self._offsets[i] for i in members]),
+                members,
+            )
+            for members in groups.values()
+        ]
+        # Gravity alone among the force elements: then the bias is one inverse
+        # dynamics call at zero acceleration, with gravity and the joint
+        # damping in the applied forces. Otherwise the explicit sum.
+        self._forces = MultibodyForces(plant)
+        self._zero_vdot = np.zeros(self.nv)
+        self._bias_by_inverse_dynamics = plant.num_force_elements() == 1
+        self._x = np.zeros(self.nq + self.nv)
         self.M = np.zeros((self.nv, self.nv))
         self.bias = np.zeros(self.nv)
 
@@ -96,32 +120,52 @@ class RobotTerms:
         return RobotTerms(self.plant, self._control_points)
 
     def SetState(self, q: np.ndarray, v: np.ndarray) -> None:
-        self.plant.SetPositions(self.context, q)
-        self.plant.SetVelocities(self.context, v)
+        x = self._x
+        x[: self.nq] = q
+        x[self.nq :] = v
+        self.plant.SetPositionsAndVelocities(self.context, x)
 
     def Update(self, q, v, *, dynamics: bool = True, kinematics: bool = True):
         """Sets (q, v) and recomputes the requested terms in place."""
         self.SetState(q, v)
+        return self._Calc(v, dynamics, kinematics)
+
+    def UpdateFromState(
+        self, x: np.ndarray, *, dynamics: bool = True, kinematics: bool = True
+    ):
+        """Like :meth:`Update` with the state ``x = (q, v)`` in one vector."""
+        self.plant.SetPositionsAndVelocities(self.context, x)
+        return self._Calc(x[self.nq :], dynamics, kinematics)
+
+    def _Calc(self, v, dynamics: bool, kinematics: bool):
         plant, ctx = self.plant, self.context
         if dynamics:
             self.M = plant.CalcMassMatrix(ctx)
-            self.bias = (
-                plant.CalcBiasTerm(ctx)
-                - plant.CalcGravityGeneralizedForces(ctx)
-                + self.damping * v
-            )
+            if self._bias_by_inverse_dynamics:
+                forces = self._forces
+                plant.CalcForceElementsContribution(ctx, forces)
+                self.bias = plant.CalcInverseDynamics(ctx, self._zero_vdot, forces)
+            else:
+                self.bias = (
+                    plant.CalcBiasTerm(ctx)
+                    - plant.CalcGravityGeneralizedForces(ctx)
+                    + self.damping * v
+                )
         if kinematics:
             kV, world = JacobianWrtVariable.kV, self._world
-            for frame, p_BQ, out in zip(
-                self._frames, self._offsets, self.points, strict=True
-            ):
-                out.p = plant.CalcPointsPositions(ctx, frame, p_BQ, world)[:, 0]
-                out.J = plant.CalcJacobianTranslationalVelocity(
+            for frame, p_BQ, members in self._groups:
+                p = plant.CalcPointsPositions(ctx, frame, p_BQ, world)
+                J = plant.CalcJacobianTranslationalVelocity(
                     ctx, kV, frame, p_BQ, world, world
                 )
-                out.Jdot_v = plant.CalcBiasTranslationalAcceleration(
+                Jdot_v = plant.CalcBiasTranslationalAcceleration(
                     ctx, kV, frame, p_BQ, world, world
-                )[:, 0]
+                )
+                for k, i in enumerate(members):
+                    out = self.points[i]
+                    out.p = p[:, k]
+                    out.J = J[3 * k : 3 * k + 3]
+                    out.Jdot_v = Jdot_v[:, k]
         return self
 
 

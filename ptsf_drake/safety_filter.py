@@ -51,8 +51,9 @@ from pydrake.systems.framework import (
     LeafSystem,
     ValueProducer,
 )
+from scipy.linalg import lapack
 
-from ptsf_drake.barriers import Barrier
+from ptsf_drake.barriers import Barrier, PlaneBarrier
 from ptsf_drake.errors import ConfigurationError, UnsafeInitialStateError
 from ptsf_drake.robot_terms import ControlPoint, PointKinematics, RobotTerms
 from ptsf_drake.schedules import GainSchedule
@@ -93,7 +94,12 @@ def barrier_row(
 
 
 class _Workspace:
-    """Per-context scratch: the controller-side model and the QP built once."""
+    """Per-context scratch: the controller-side model and the QP built once.
+
+    The cost of eq. 25, ``1/2 w'w - nu_nom' w``, is a fixed quadratic cost
+    plus a linear cost: a tick only updates the linear cost's vector (0.3 us
+    against 1.6 us for the quadratic cost's ``UpdateCoefficients``).
+    """
 
     def __init__(self, plant, points, n_rows, solver):
         self.terms = RobotTerms(plant, points)
@@ -101,12 +107,12 @@ class _Workspace:
         self.A = np.zeros((n_rows, n), order="F")
         self.lb = np.zeros(n_rows)
         self.ub = np.full(n_rows, np.inf)
+        self.h = np.zeros(n_rows)
+        self.hdot = np.zeros(n_rows)
         self.prog = MathematicalProgram()
         self.w = self.prog.NewContinuousVariables(n, "nu")
-        self.eye = np.eye(n)
-        self.cost = self.prog.AddQuadraticCost(
-            self.eye, np.zeros(n), self.w, is_convex=True
-        ).evaluator()  # eq. 25: 1/2 w'w - nu_nom' w
+        self.prog.AddQuadraticCost(np.eye(n), np.zeros(n), self.w, is_convex=True)
+        self.cost = self.prog.AddLinearCost(np.zeros(n), 0.0, self.w).evaluator()
         self.constraint = (
             self.prog.AddLinearConstraint(self.A, self.lb, self.ub, self.w).evaluator()
             if n_rows
@@ -115,6 +121,9 @@ class _Workspace:
         self.solver = solver
         self.result = MathematicalProgramResult()
         self.tick_seconds: list[float] = []  # wall time of each tick
+        # Per tick: seconds spent in (robot terms, barrier rows, QP update,
+        # QP solve, outputs and diagnostics); they sum to tick_seconds.
+        self.tick_phases: list[tuple[float, float, float, float, float]] = []
         self._args = (plant, points, n_rows, solver)
 
     def __deepcopy__(self, memo):
@@ -204,6 +213,15 @@ class SafetyFilter(LeafSystem):
         n, m = model.terms.nv, len(self._barriers)
         self._n, self._m = n, m
         self._plant = plant
+        self._actuation_is_identity = bool(
+            np.array_equal(model.terms.actuation, np.eye(n))
+        )
+        # Per barrier: (barrier, index of its point, whether its Hessian is 0).
+        self._row_plan = [
+            (item.barrier, j, isinstance(item.barrier, PlaneBarrier))
+            for item, j in zip(self._barriers, self._point_of_barrier, strict=True)
+        ]
+        self._failures_index = self._slices_start("qp_failures", n, m)
 
         self._state_port = self.DeclareVectorInputPort("state", 2 * n)
         self._tau_nom_port = self.DeclareVectorInputPort("nominal_torque", n)
@@ -268,9 +286,26 @@ class SafetyFilter(LeafSystem):
         slices["_size"] = start
         return slices
 
+    @classmethod
+    def _slices_start(cls, name, n, m) -> int:
+        return cls._make_slices(n, m)[name].start
+
     def tick_durations_s(self, context) -> np.ndarray:
         """Wall-clock duration of every tick computed so far in ``context``."""
         return np.array(self._workspace.Eval(context).tick_seconds)
+
+    def tick_phases_s(self, context) -> dict[str, np.ndarray]:
+        """Per tick, the seconds spent in each part of the tick.
+
+        Keys: ``robot_terms`` (M, bias, p, J, Jdot v), ``barrier_rows``,
+        ``qp_update`` (nu_nom of eq. 27 and the coefficient updates),
+        ``qp_solve`` (the solver call and reading its result) and ``output``
+        (eq. 28 and the diagnostics). Per tick they sum to
+        :meth:`tick_durations_s`.
+        """
+        phases = np.array(self._workspace.Eval(context).tick_phases).reshape(-1, 5)
+        names = ("robot_terms", "barrier_rows", "qp_update", "qp_solve", "output")
+        return {name: phases[:, i] for i, name in enumerate(names)}
 
     def CalcRows(self, t: float, q: np.ndarray, v: np.ndarray):
         """The QP rows at (t, q, v): returns (A, a, h, hdot) for all barriers.
@@ -328,15 +363,40 @@ class SafetyFilter(LeafSystem):
                 )
         return self._Update(context, discrete_state)
 
+    def _fill_rows(self, ws, terms, v, k1, k0):
+        """Eqs. 22-24 (or 58) for every barrier, into ws.A, ws.lb, ws.h, ws.hdot.
+
+        The same arithmetic as :func:`barrier_row`, with ``J v`` computed once
+        per control point and the Hessian term skipped for planes (H = 0).
+        """
+        points = terms.points
+        Jv = [p.J @ v for p in points]
+        A, lb, h_out, hdot_out = ws.A, ws.lb, ws.h, ws.hdot
+        for i, (barrier, j, flat) in enumerate(self._row_plan):
+            kin = points[j]
+            p, jv = kin.p, Jv[j]
+            grad = barrier.gradient(p)
+            h = barrier.value(p)
+            hdot = float(grad @ jv)  # eq. 45
+            A[i] = grad @ kin.J  # eq. 24
+            a = -float(grad @ kin.Jdot_v)
+            if not flat:
+                a -= float(jv @ barrier.hessian(p) @ jv)
+            lb[i] = a - (k1 * hdot + k0 * h)  # eq. 23 (PTSf) or eq. 58 (ESf)
+            h_out[i] = h
+            hdot_out[i] = hdot
+
     def _Update(self, context, discrete_state: DiscreteValues):
         q, v, tau_nom = self._read_inputs(context)
         ws = self._workspace.Eval(context)
-        start = time.perf_counter()
+        clock = time.perf_counter
+        start = clock()
         terms = ws.terms.Update(q, v)
+        t_terms = clock()
         diag = discrete_state.get_mutable_vector(self._diag_index).get_mutable_value()
-        failures = context.get_discrete_state(self._diag_index).value()[
-            self._slices["qp_failures"]
-        ][0]
+        failures = context.get_discrete_state(self._diag_index).GetAtIndex(
+            self._failures_index
+        )
         s = self._slices
         diag[:] = 0.0
         diag[s["nominal_torque"]] = tau_nom
@@ -346,20 +406,22 @@ class SafetyFilter(LeafSystem):
             return EventStatus.Succeeded()
 
         k1, k0 = self._schedule.gains(context.get_time())
-        A, a, h, hdot = self._rows(terms, v, k1, k0)
-        tau_gen = terms.actuation @ tau_nom
-        nu_nom = np.linalg.solve(terms.M, tau_gen - terms.bias)  # eq. 27
-        ws.A[:] = A
-        ws.lb[:] = a
-        ws.cost.UpdateCoefficients(ws.eye, -nu_nom)
-        ws.constraint.UpdateCoefficients(ws.A, ws.lb, ws.ub)
+        self._fill_rows(ws, terms, v, k1, k0)
+        A, a = ws.A, ws.lb
+        t_rows = clock()
+        tau_gen = tau_nom if self._actuation_is_identity else terms.actuation @ tau_nom
+        nu_nom = _solve_spd(terms.M, tau_gen - terms.bias)  # eq. 27
+        ws.cost.UpdateCoefficients(-nu_nom)
+        ws.constraint.UpdateCoefficients(A, a, ws.ub)
+        t_update = clock()
         ws.solver.Solve(ws.prog, None, None, ws.result)
         nu = None
         status = QP_SOLVED
         if ws.result.get_solution_result() == SolutionResult.kSolutionFound:
-            nu = ws.result.GetSolution(ws.w)
-            if not np.all(np.isfinite(nu)):
+            nu = ws.result.get_x_val()  # the program's only variables are w
+            if not math.isfinite(nu.sum()) and not np.all(np.isfinite(nu)):
                 nu = None
+        t_solve = clock()
         if nu is None:
             nu, certified = self._feasible_point(terms, v, k1, A, a)
             status = (
@@ -368,18 +430,30 @@ class SafetyFilter(LeafSystem):
                 else QP_FAILED_UNCERTIFIED_FALLBACK
             )
             failures += 1
-        delta_gen = terms.M @ (nu - nu_nom)
-        tau_safe = tau_nom + terms.actuation_inverse @ delta_gen  # eq. 28
+        delta = terms.M @ (nu - nu_nom)
+        if not self._actuation_is_identity:
+            delta = terms.actuation_inverse @ delta
+        tau_safe = tau_nom + delta  # eq. 28
         discrete_state.get_mutable_vector(self._tau_index).SetFromVector(tau_safe)
         slack = A @ nu - a
-        diag[s["h"]] = h
-        diag[s["hdot"]] = hdot
+        diag[s["h"]] = ws.h
+        diag[s["hdot"]] = ws.hdot
         diag[s["active"]] = slack <= self._tol * (1.0 + np.abs(a))
         diag[s["qp_status"]] = status
         diag[s["qp_failures"]] = failures
-        diag[s["delta_tau_norm"]] = np.linalg.norm(tau_safe - tau_nom)
+        diag[s["delta_tau_norm"]] = math.sqrt(delta @ delta)
         diag[s["sigma_min_J"]] = _sigma_min(terms)
-        ws.tick_seconds.append(time.perf_counter() - start)
+        end = clock()
+        ws.tick_seconds.append(end - start)
+        ws.tick_phases.append(
+            (
+                t_terms - start,
+                t_rows - t_terms,
+                t_update - t_rows,
+                t_solve - t_update,
+                end - t_solve,
+            )
+        )
         return EventStatus.Succeeded()
 
     def _feasible_point(self, terms, v, k1, A, a):
@@ -391,6 +465,17 @@ class SafetyFilter(LeafSystem):
         return nu, ok
 
 
+def _solve_spd(M: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """M^-1 b for the (symmetric positive definite) mass matrix M.
+
+    LAPACK's Cholesky solve (1 us) instead of ``np.linalg.solve`` (4 us);
+    falls back to the LU solve if M is not numerically positive definite.
+    """
+    _, x, info = lapack.dposv(M, b)
+    return x if info == 0 else np.linalg.solve(M, b)
+
+
 def _sigma_min(terms: RobotTerms) -> float:
-    J = np.vstack([p.J for p in terms.points])
+    points = terms.points
+    J = points[0].J if len(points) == 1 else np.vstack([p.J for p in points])
     return float(math.sqrt(max(np.linalg.eigvalsh(J @ J.T)[0], 0.0)))
