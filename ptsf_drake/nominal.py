@@ -12,6 +12,8 @@ after the saturation of m). The same saturation as the filter's is used, so
 neither introduces a gain jump the other does not have.
 """
 
+import time
+
 import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.multibody.plant import MultibodyPlant
@@ -50,25 +52,22 @@ class PrescribedTimeController(LeafSystem):
         model = RobotTerms(plant)
         n = model.nv
         self._n = n
+        self._actuation_is_identity = bool(np.array_equal(model.actuation, np.eye(n)))
         self._state_port = self.DeclareVectorInputPort("state", 2 * n)
         self._q_d_port = self.DeclareVectorInputPort("q_desired", n)
         self._v_d_port = self.DeclareVectorInputPort("v_desired", n)
         self._vdot_d_port = self.DeclareVectorInputPort("vdot_desired", n)
-        self._terms = self.DeclareCacheEntry(
-            "robot_terms",
+        # Scratch (a controller-side plant context), not a function of the
+        # inputs: the torque port is evaluated once per sample.
+        self._workspace = self.DeclareCacheEntry(
+            "workspace",
             ValueProducer(
-                allocate=lambda: AbstractValue.Make(RobotTerms(plant)),
-                calc=self._CalcTerms,
+                allocate=lambda: AbstractValue.Make(_Workspace(plant)),
+                calc=lambda context, value: None,
             ),
-            {self._state_port.ticket()},
+            {self.nothing_ticket()},
         )
-        self._torque_port = self.DeclareVectorOutputPort(
-            "torque", n, self._CalcTorque
-        )
-
-    def _CalcTerms(self, context, value: AbstractValue):
-        x = self._state_port.Eval(context)
-        value.get_mutable_value().Update(x[: self._n], x[self._n :], kinematics=False)
+        self._torque_port = self.DeclareVectorOutputPort("torque", n, self._CalcTorque)
 
     def CalcAcceleration(self, t, q, v, q_d, v_d, vdot_d) -> np.ndarray:
         """The commanded acceleration nu of the error dynamics."""
@@ -77,20 +76,49 @@ class PrescribedTimeController(LeafSystem):
 
     def _CalcTorque(self, context, output: BasicVector):
         x = self._state_port.Eval(context)
+        q_d = self._q_d_port.Eval(context)
+        v_d = self._v_d_port.Eval(context)
+        vdot_d = self._vdot_d_port.Eval(context)
+        ws = self._workspace.Eval(context)
+        clock = time.perf_counter
+        start = clock()
         n = self._n
-        nu = self.CalcAcceleration(
-            context.get_time(),
-            x[:n],
-            x[n:],
-            self._q_d_port.Eval(context),
-            self._v_d_port.Eval(context),
-            self._vdot_d_port.Eval(context),
-        )
-        terms = self._terms.Eval(context)
-        output.SetFromVector(terms.actuation_inverse @ (terms.M @ nu + terms.bias))
+        nu = self.CalcAcceleration(context.get_time(), x[:n], x[n:], q_d, v_d, vdot_d)
+        t_nu = clock()
+        tau = ws.terms.InverseDynamicsFromState(x, nu)  # M nu + C v + G + F
+        t_terms = clock()
+        if not self._actuation_is_identity:
+            tau = ws.terms.actuation_inverse @ tau
+        output.SetFromVector(tau)
+        end = clock()
+        ws.tick_seconds.append(end - start)
+        ws.tick_phases.append((t_terms - t_nu, (t_nu - start) + (end - t_terms)))
+
+    def tick_durations_s(self, context) -> np.ndarray:
+        """Wall-clock duration of every torque evaluation in ``context``."""
+        return np.array(self._workspace.Eval(context).tick_seconds)
+
+    def tick_phases_s(self, context) -> dict[str, np.ndarray]:
+        """Per evaluation: seconds in ``robot_terms`` (the inverse dynamics
+        M nu + C v + G + F) and in the ``rest`` (gains, nu, output)."""
+        phases = np.array(self._workspace.Eval(context).tick_phases).reshape(-1, 2)
+        return {"robot_terms": phases[:, 0], "rest": phases[:, 1]}
 
     def get_state_input_port(self):
         return self._state_port
 
     def get_torque_output_port(self):
         return self._torque_port
+
+
+class _Workspace:
+    """Per-context scratch of the controller: a plant context and tick timings."""
+
+    def __init__(self, plant: MultibodyPlant):
+        self.terms = RobotTerms(plant)
+        self.tick_seconds: list[float] = []
+        self.tick_phases: list[tuple[float, float]] = []
+        self._plant = plant
+
+    def __deepcopy__(self, memo):
+        return _Workspace(self._plant)

@@ -137,6 +137,22 @@ class RobotTerms:
         self.plant.SetPositionsAndVelocities(self.context, x)
         return self._Calc(x[self.nq :], dynamics, kinematics)
 
+    def InverseDynamicsFromState(self, x: np.ndarray, vdot: np.ndarray) -> np.ndarray:
+        """Sets ``x = (q, v)`` and returns ``M(q) vdot + bias(q, v)`` (eq. 1).
+
+        The generalized forces (before the actuation matrix) that produce the
+        acceleration ``vdot``; one inverse-dynamics call when gravity is the
+        plant's only force element. Does not update ``M``, ``bias`` or the
+        points.
+        """
+        plant, ctx = self.plant, self.context
+        plant.SetPositionsAndVelocities(ctx, x)
+        if self._bias_by_inverse_dynamics:
+            plant.CalcForceElementsContribution(ctx, self._forces)
+            return plant.CalcInverseDynamics(ctx, vdot, self._forces)
+        self._Calc(x[self.nq :], True, False)
+        return self.M @ vdot + self.bias
+
     def _Calc(self, v, dynamics: bool, kinematics: bool):
         plant, ctx = self.plant, self.context
         if dynamics:

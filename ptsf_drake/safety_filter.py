@@ -107,8 +107,14 @@ class _Workspace:
         self.A = np.zeros((n_rows, n), order="F")
         self.lb = np.zeros(n_rows)
         self.ub = np.full(n_rows, np.inf)
-        self.h = np.zeros(n_rows)
-        self.hdot = np.zeros(n_rows)
+        # The diagnostics vector of the tick, written in place (h, hdot, active
+        # and nominal_torque are views into it) and copied out once.
+        self.diag = np.zeros(SafetyFilter._make_slices(n, n_rows)["_size"])
+        sl = SafetyFilter._make_slices(n, n_rows)
+        self.h = self.diag[sl["h"]]
+        self.hdot = self.diag[sl["hdot"]]
+        self.active = self.diag[sl["active"]]
+        self.nominal_torque = self.diag[sl["nominal_torque"]]
         self.prog = MathematicalProgram()
         self.w = self.prog.NewContinuousVariables(n, "nu")
         self.prog.AddQuadraticCost(np.eye(n), np.zeros(n), self.w, is_convex=True)
@@ -221,7 +227,6 @@ class SafetyFilter(LeafSystem):
             (item.barrier, j, isinstance(item.barrier, PlaneBarrier))
             for item, j in zip(self._barriers, self._point_of_barrier, strict=True)
         ]
-        self._failures_index = self._slices_start("qp_failures", n, m)
 
         self._state_port = self.DeclareVectorInputPort("state", 2 * n)
         self._tau_nom_port = self.DeclareVectorInputPort("nominal_torque", n)
@@ -234,6 +239,11 @@ class SafetyFilter(LeafSystem):
             {self.nothing_ticket()},
         )
         self._slices = self._make_slices(n, m)
+        sl = self._slices
+        self._failures_index = sl["qp_failures"].start
+        self._status_index = sl["qp_status"].start
+        self._delta_index = sl["delta_tau_norm"].start
+        self._sigma_index = sl["sigma_min_J"].start
         self._tau_index = self.DeclareDiscreteState(n)
         self._diag_index = self.DeclareDiscreteState(self._slices["_size"])
         self.DeclareInitializationDiscreteUpdateEvent(self._Initialize)
@@ -285,10 +295,6 @@ class SafetyFilter(LeafSystem):
             start += size
         slices["_size"] = start
         return slices
-
-    @classmethod
-    def _slices_start(cls, name, n, m) -> int:
-        return cls._make_slices(n, m)[name].start
 
     def tick_durations_s(self, context) -> np.ndarray:
         """Wall-clock duration of every tick computed so far in ``context``."""
@@ -393,14 +399,15 @@ class SafetyFilter(LeafSystem):
         start = clock()
         terms = ws.terms.Update(q, v)
         t_terms = clock()
-        diag = discrete_state.get_mutable_vector(self._diag_index).get_mutable_value()
         failures = context.get_discrete_state(self._diag_index).GetAtIndex(
             self._failures_index
         )
-        s = self._slices
-        diag[:] = 0.0
-        diag[s["nominal_torque"]] = tau_nom
         if self._m == 0:
+            s = self._slices
+            diag = discrete_state.get_mutable_vector(self._diag_index)
+            diag = diag.get_mutable_value()
+            diag[:] = 0.0
+            diag[s["nominal_torque"]] = tau_nom
             discrete_state.get_mutable_vector(self._tau_index).SetFromVector(tau_nom)
             diag[s["qp_failures"]] = failures
             return EventStatus.Succeeded()
@@ -433,16 +440,17 @@ class SafetyFilter(LeafSystem):
         delta = terms.M @ (nu - nu_nom)
         if not self._actuation_is_identity:
             delta = terms.actuation_inverse @ delta
-        tau_safe = tau_nom + delta  # eq. 28
-        discrete_state.get_mutable_vector(self._tau_index).SetFromVector(tau_safe)
-        slack = A @ nu - a
-        diag[s["h"]] = ws.h
-        diag[s["hdot"]] = ws.hdot
-        diag[s["active"]] = slack <= self._tol * (1.0 + np.abs(a))
-        diag[s["qp_status"]] = status
-        diag[s["qp_failures"]] = failures
-        diag[s["delta_tau_norm"]] = math.sqrt(delta @ delta)
-        diag[s["sigma_min_J"]] = _sigma_min(terms)
+        discrete_state.get_mutable_vector(self._tau_index).SetFromVector(
+            tau_nom + delta  # eq. 28
+        )
+        diag = ws.diag  # h and hdot were written by _fill_rows
+        np.less_equal(A @ nu - a, self._tol * (1.0 + np.abs(a)), out=ws.active)
+        ws.nominal_torque[:] = tau_nom
+        diag[self._status_index] = status
+        diag[self._failures_index] = failures
+        diag[self._delta_index] = math.sqrt(delta @ delta)
+        diag[self._sigma_index] = _sigma_min(terms)
+        discrete_state.get_mutable_vector(self._diag_index).SetFromVector(diag)
         end = clock()
         ws.tick_seconds.append(end - start)
         ws.tick_phases.append(
@@ -476,6 +484,30 @@ def _solve_spd(M: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def _sigma_min(terms: RobotTerms) -> float:
+    """The smallest singular value of the stacked control-point Jacobian."""
     points = terms.points
-    J = points[0].J if len(points) == 1 else np.vstack([p.J for p in points])
+    if len(points) == 1:
+        J = points[0].J
+        return math.sqrt(max(_min_eig_sym3(J @ J.T), 0.0))
+    J = np.vstack([p.J for p in points])
     return float(math.sqrt(max(np.linalg.eigvalsh(J @ J.T)[0], 0.0)))
+
+
+def _min_eig_sym3(S: np.ndarray) -> float:
+    """Smallest eigenvalue of a symmetric 3x3 matrix, in closed form.
+
+    The trigonometric solution of the characteristic cubic (Smith 1961): 3 us
+    in Python floats against 5 us for ``np.linalg.eigvalsh``; the absolute
+    error is a few eps times the largest eigenvalue.
+    """
+    (a, d, e), (_, b, f), (_, _, c) = S.tolist()
+    p1 = d * d + e * e + f * f
+    m = (a + b + c) / 3.0
+    a, b, c = a - m, b - m, c - m
+    p2 = a * a + b * b + c * c + 2.0 * p1
+    if p2 <= 0.0:
+        return m  # S = m I
+    p = math.sqrt(p2 / 6.0)
+    det = a * (b * c - f * f) - d * (d * c - f * e) + e * (d * f - b * e)
+    r = max(-1.0, min(1.0, det / (2.0 * p * p * p)))
+    return m + 2.0 * p * math.cos(math.acos(r) / 3.0 + 2.0 * math.pi / 3.0)
