@@ -15,7 +15,8 @@ trajectory (its ref. [13]) is not published; this one has the same shape.
 """
 
 import numpy as np
-from pydrake.systems.framework import BasicVector, LeafSystem
+from pydrake.common.value import AbstractValue
+from pydrake.systems.framework import BasicVector, LeafSystem, ValueProducer
 
 from ptsf_drake.errors import ConfigurationError
 
@@ -69,7 +70,20 @@ class ParabolicReference(LeafSystem):
         self._c0 = qa
         self._c1 = -3.0 * qa + 4.0 * qb - qc
         self._c2 = 2.0 * qa - 4.0 * qb + 2.0 * qc
+        self._coefficients = np.vstack([self._c0, self._c1, self._c2])
         n = qa.size
+        # (q, v, vdot, jerk) at the context's time, computed once per time
+        # for the three output ports (docs/performance.md).
+        self._at_time = self.DeclareCacheEntry(
+            "reference_at_time",
+            ValueProducer(
+                allocate=lambda: AbstractValue.Make(np.zeros((4, n))),
+                calc=lambda context, value: value.set_value(
+                    self._Stacked(context.get_time())
+                ),
+            ),
+            {self.time_ticket()},
+        )
         self._q_port = self.DeclareVectorOutputPort(
             "q_desired", n, self._CalcQ, {self.time_ticket()}
         )
@@ -82,23 +96,31 @@ class ParabolicReference(LeafSystem):
 
     def Evaluate(self, t: float) -> tuple[np.ndarray, ...]:
         """Returns (q, v, vdot, jerk) of the reference at time t."""
-        s, ds, dds, ddds = phase(t, self.duration_s)
-        dq_ds = self._c1 + 2.0 * s * self._c2
-        d2q_ds2 = 2.0 * self._c2
-        q = self._c0 + s * (self._c1 + s * self._c2)
-        v = dq_ds * ds
-        vdot = d2q_ds2 * ds * ds + dq_ds * dds
-        jerk = 3.0 * d2q_ds2 * ds * dds + dq_ds * ddds
+        q, v, vdot, jerk = self._Stacked(t)
         return q, v, vdot, jerk
 
+    def _Stacked(self, t: float) -> np.ndarray:
+        # q = c0 + s c1 + s^2 c2 and its time derivatives by the chain rule,
+        # as one product with the coefficient rows (c0, c1, c2).
+        s, ds, dds, ddds = phase(t, self.duration_s)
+        weights = np.array(
+            [
+                [1.0, s, s * s],
+                [0.0, ds, 2.0 * s * ds],
+                [0.0, dds, 2.0 * (ds * ds + s * dds)],
+                [0.0, ddds, 6.0 * ds * dds + 2.0 * s * ddds],
+            ]
+        )
+        return weights @ self._coefficients
+
     def _CalcQ(self, context, output: BasicVector):
-        output.SetFromVector(self.Evaluate(context.get_time())[0])
+        output.SetFromVector(self._at_time.Eval(context)[0])
 
     def _CalcV(self, context, output: BasicVector):
-        output.SetFromVector(self.Evaluate(context.get_time())[1])
+        output.SetFromVector(self._at_time.Eval(context)[1])
 
     def _CalcVdot(self, context, output: BasicVector):
-        output.SetFromVector(self.Evaluate(context.get_time())[2])
+        output.SetFromVector(self._at_time.Eval(context)[2])
 
     def get_q_desired_output_port(self):
         return self._q_port
