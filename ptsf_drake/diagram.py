@@ -177,6 +177,11 @@ def MakeStudyDiagram(
     builder.Connect(
         nominal.get_torque_output_port(), safety_filter.get_nominal_torque_input_port()
     )
+    # Same model: the filter takes nu_nom as computed instead of solving eq. 27.
+    builder.Connect(
+        nominal.get_acceleration_output_port(),
+        safety_filter.get_nominal_acceleration_input_port(),
+    )
     builder.Connect(
         safety_filter.get_safe_torque_output_port(), plant.get_actuation_input_port()
     )
@@ -239,6 +244,10 @@ class SimulationLog:
     wall_time_s: float
     tick_durations_s: np.ndarray
     scenario: Scenario
+    filter_tick_phases_s: dict[str, np.ndarray] = field(default_factory=dict)
+    """Per tick, the parts of ``tick_durations_s`` (SafetyFilter.tick_phases_s)."""
+    nominal_tick_durations_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    nominal_tick_phases_s: dict[str, np.ndarray] = field(default_factory=dict)
 
     def arrays(self) -> dict[str, np.ndarray]:
         """The arrays written to ``log.npz``."""
@@ -316,6 +325,7 @@ def _collect(study: StudyDiagram, simulator: Simulator, n_ticks: int, wall: floa
     p_tool_d = np.array([tool.Update(qi, np.zeros(n), dynamics=False).points[0].p
                          for qi in q_d])
     filter_context = study.safety_filter.GetMyContextFromRoot(context)
+    nominal_context = study.nominal.GetMyContextFromRoot(context)
     return SimulationLog(
         t=t,
         q=q,
@@ -338,4 +348,7 @@ def _collect(study: StudyDiagram, simulator: Simulator, n_ticks: int, wall: floa
         wall_time_s=wall,
         tick_durations_s=study.safety_filter.tick_durations_s(filter_context),
         scenario=study.scenario,
+        filter_tick_phases_s=study.safety_filter.tick_phases_s(filter_context),
+        nominal_tick_durations_s=study.nominal.tick_durations_s(nominal_context),
+        nominal_tick_phases_s=study.nominal.tick_phases_s(nominal_context),
     )

@@ -36,8 +36,12 @@ class PrescribedTimeController(LeafSystem):
         - vdot_desired
         output_ports:
         - torque
+        - acceleration
 
-    The output has direct feedthrough; it is evaluated at the filter's (or a
+    ``acceleration`` is the commanded nu of the error dynamics and ``torque``
+    is ``B^-1 (M nu + C v + G + F)``; a ``SafetyFilter`` on the same model may
+    take ``acceleration`` as its ``nominal_acceleration`` and skip eq. 27. The
+    outputs have direct feedthrough; they are evaluated at the filter's (or a
     zero-order hold's) sample times only.
 
     Args:
@@ -68,31 +72,43 @@ class PrescribedTimeController(LeafSystem):
             {self.nothing_ticket()},
         )
         self._torque_port = self.DeclareVectorOutputPort("torque", n, self._CalcTorque)
+        self._acceleration_port = self.DeclareVectorOutputPort(
+            "acceleration", n, self._CalcAccelerationOutput
+        )
 
     def CalcAcceleration(self, t, q, v, q_d, v_d, vdot_d) -> np.ndarray:
         """The commanded acceleration nu of the error dynamics."""
         k1, k0 = self._schedule.gains(t)
         return vdot_d - k1 * (v - v_d) - k0 * (q - q_d)
 
-    def _CalcTorque(self, context, output: BasicVector):
+    def _CalcAccelerationOutput(self, context, output: BasicVector):
         x = self._state_port.Eval(context)
         q_d = self._q_d_port.Eval(context)
         v_d = self._v_d_port.Eval(context)
         vdot_d = self._vdot_d_port.Eval(context)
         ws = self._workspace.Eval(context)
-        clock = time.perf_counter
-        start = clock()
+        start = time.perf_counter()
         n = self._n
         nu = self.CalcAcceleration(context.get_time(), x[:n], x[n:], q_d, v_d, vdot_d)
-        t_nu = clock()
+        output.SetFromVector(nu)
+        ws.acceleration_seconds = time.perf_counter() - start
+
+    def _CalcTorque(self, context, output: BasicVector):
+        x = self._state_port.Eval(context)
+        nu = self._acceleration_port.Eval(context)  # cached: computed once
+        ws = self._workspace.Eval(context)
+        clock = time.perf_counter
+        start = clock()
         tau = ws.terms.InverseDynamicsFromState(x, nu)  # M nu + C v + G + F
         t_terms = clock()
         if not self._actuation_is_identity:
             tau = ws.terms.actuation_inverse @ tau
         output.SetFromVector(tau)
         end = clock()
-        ws.tick_seconds.append(end - start)
-        ws.tick_phases.append((t_terms - t_nu, (t_nu - start) + (end - t_terms)))
+        # The tick: nu (without evaluating the inputs) and the torque.
+        rest = ws.acceleration_seconds + (end - t_terms)
+        ws.tick_seconds.append((t_terms - start) + rest)
+        ws.tick_phases.append((t_terms - start, rest))
 
     def tick_durations_s(self, context) -> np.ndarray:
         """Wall-clock duration of every torque evaluation in ``context``."""
@@ -110,6 +126,9 @@ class PrescribedTimeController(LeafSystem):
     def get_torque_output_port(self):
         return self._torque_port
 
+    def get_acceleration_output_port(self):
+        return self._acceleration_port
+
 
 class _Workspace:
     """Per-context scratch of the controller: a plant context and tick timings."""
@@ -118,6 +137,7 @@ class _Workspace:
         self.terms = RobotTerms(plant)
         self.tick_seconds: list[float] = []
         self.tick_phases: list[tuple[float, float]] = []
+        self.acceleration_seconds = 0.0
         self._plant = plant
 
     def __deepcopy__(self, memo):

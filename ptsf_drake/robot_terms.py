@@ -114,6 +114,8 @@ class RobotTerms:
         self._x = np.zeros(self.nq + self.nv)
         self.M = np.zeros((self.nv, self.nv))
         self.bias = np.zeros(self.nv)
+        self.has_mass_matrix = False
+        """Whether ``M`` is that of the state last set."""
 
     def __deepcopy__(self, memo):
         # Scratch data: a copy is a fresh workspace on the same plant.
@@ -153,8 +155,14 @@ class RobotTerms:
         self._Calc(x[self.nq :], True, False)
         return self.M @ vdot + self.bias
 
+    def UpdateMassMatrix(self) -> None:
+        """Computes M at the state last set (after ``Update(dynamics=False)``)."""
+        self.M = self.plant.CalcMassMatrix(self.context)
+        self.has_mass_matrix = True
+
     def _Calc(self, v, dynamics: bool, kinematics: bool):
         plant, ctx = self.plant, self.context
+        self.has_mass_matrix = dynamics
         if dynamics:
             self.M = plant.CalcMassMatrix(ctx)
             if self._bias_by_inverse_dynamics:

@@ -17,7 +17,9 @@ and solves (eqs. 25-28)::
 
 The PTSf and the ESf differ only in the gain schedule (``schedules.py``).
 The program is built once; each tick only updates its coefficients and calls
-one solver instance (DAQP unless another is given).
+one solver instance (DAQP unless another is given). When nu_nom already
+satisfies every row it is the QP's solution, and the tick skips the solver
+(tau_safe = tau_nom). Where the time of a tick goes: docs/performance.md.
 
 When the QP fails (solver error, infeasible, non-finite solution), the filter
 uses the paper's feasible point (eq. 29) generalised to the schedule and to
@@ -115,6 +117,9 @@ class _Workspace:
         self.hdot = self.diag[sl["hdot"]]
         self.active = self.diag[sl["active"]]
         self.nominal_torque = self.diag[sl["nominal_torque"]]
+        self.active_threshold = np.zeros(n_rows)
+        # Per control point: [J, Jdot v, J v] (3 x (n + 2)), see _fill_rows.
+        self.K = [np.zeros((3, n + 2), order="F") for _ in points]
         self.prog = MathematicalProgram()
         self.w = self.prog.NewContinuousVariables(n, "nu")
         self.prog.AddQuadraticCost(np.eye(n), np.zeros(n), self.w, is_convex=True)
@@ -145,12 +150,19 @@ class SafetyFilter(LeafSystem):
         input_ports:
         - state
         - nominal_torque
+        - nominal_acceleration (optional)
         output_ports:
         - safe_torque
         - diagnostics
 
     Both outputs are held in discrete state, updated every ``period_s``
     (a zero-order hold: no direct feedthrough, one QP per tick).
+
+    ``nominal_acceleration`` (optional): the nu_nom that ``nominal_torque``
+    was computed from, ``tau_nom = B^-1 (M nu_nom + C v + G + F)`` on this
+    filter's model (``PrescribedTimeController``'s ``acceleration`` output).
+    When connected, the filter uses it instead of solving eq. 27, and needs
+    neither the bias terms nor, when nu_nom satisfies every row, M.
 
     ``diagnostics`` holds, for m barriers: ``h`` (m), ``hdot`` (m), ``active``
     (m, 1 where the row is binding), ``qp_status`` (0 solved, 1 or 2: the
@@ -230,6 +242,7 @@ class SafetyFilter(LeafSystem):
 
         self._state_port = self.DeclareVectorInputPort("state", 2 * n)
         self._tau_nom_port = self.DeclareVectorInputPort("nominal_torque", n)
+        self._nu_nom_port = self.DeclareVectorInputPort("nominal_acceleration", n)
         self._workspace = self.DeclareCacheEntry(
             "workspace",
             ValueProducer(
@@ -266,6 +279,9 @@ class SafetyFilter(LeafSystem):
 
     def get_nominal_torque_input_port(self):
         return self._tau_nom_port
+
+    def get_nominal_acceleration_input_port(self):
+        return self._nu_nom_port
 
     def get_safe_torque_output_port(self):
         return self._safe_port
@@ -372,32 +388,54 @@ class SafetyFilter(LeafSystem):
     def _fill_rows(self, ws, terms, v, k1, k0):
         """Eqs. 22-24 (or 58) for every barrier, into ws.A, ws.lb, ws.h, ws.hdot.
 
-        The same arithmetic as :func:`barrier_row`, with ``J v`` computed once
-        per control point and the Hessian term skipped for planes (H = 0).
+        The same arithmetic as :func:`barrier_row`, with fewer numpy calls:
+        per control point ``K = [J, Jdot v, J v]`` is built once, and one
+        product ``dh/dp K`` gives a barrier's ``b``, ``dh/dp Jdot v`` and
+        ``hdot``; the Hessian term is skipped for planes (H = 0).
         """
-        points = terms.points
-        Jv = [p.J @ v for p in points]
+        n = self._n
+        for kin, K in zip(terms.points, ws.K, strict=True):
+            K[:, :n] = kin.J
+            K[:, n] = kin.Jdot_v
+            np.dot(kin.J, v, out=K[:, n + 1])
         A, lb, h_out, hdot_out = ws.A, ws.lb, ws.h, ws.hdot
+        threshold, tol, points, Ks = ws.active_threshold, self._tol, terms.points, ws.K
         for i, (barrier, j, flat) in enumerate(self._row_plan):
-            kin = points[j]
-            p, jv = kin.p, Jv[j]
+            p = points[j].p
             grad = barrier.gradient(p)
             h = barrier.value(p)
-            hdot = float(grad @ jv)  # eq. 45
-            A[i] = grad @ kin.J  # eq. 24
-            a = -float(grad @ kin.Jdot_v)
+            row = grad @ Ks[j]
+            A[i] = row[:n]  # eq. 24
+            hdot = float(row[n + 1])  # eq. 45
+            a = -float(row[n])
             if not flat:
+                jv = Ks[j][:, n + 1]
                 a -= float(jv @ barrier.hessian(p) @ jv)
-            lb[i] = a - (k1 * hdot + k0 * h)  # eq. 23 (PTSf) or eq. 58 (ESf)
+            a -= k1 * hdot + k0 * h  # eq. 23 (PTSf) or eq. 58 (ESf)
+            lb[i] = a
+            threshold[i] = tol * (1.0 + abs(a))  # of the "active" diagnostic
             h_out[i] = h
             hdot_out[i] = hdot
 
+    def _read_nominal_acceleration(self, context):
+        """The optional nu_nom input, or None when it is not connected."""
+        if not self._nu_nom_port.HasValue(context):
+            return None
+        nu_nom = self._nu_nom_port.Eval(context)
+        if not math.isfinite(nu_nom.sum()) and not np.all(np.isfinite(nu_nom)):
+            raise ValueError(
+                "SafetyFilter: input port 'nominal_acceleration' holds non-finite "
+                f"values {nu_nom.tolist()} at t={context.get_time():g} s"
+            )
+        return nu_nom
+
     def _Update(self, context, discrete_state: DiscreteValues):
         q, v, tau_nom = self._read_inputs(context)
+        nu_nom = self._read_nominal_acceleration(context)
         ws = self._workspace.Eval(context)
         clock = time.perf_counter
         start = clock()
-        terms = ws.terms.Update(q, v)
+        terms = ws.terms.Update(q, v, dynamics=nu_nom is None)
         t_terms = clock()
         failures = context.get_discrete_state(self._diag_index).GetAtIndex(
             self._failures_index
@@ -416,20 +454,39 @@ class SafetyFilter(LeafSystem):
         self._fill_rows(ws, terms, v, k1, k0)
         A, a = ws.A, ws.lb
         t_rows = clock()
-        tau_gen = tau_nom if self._actuation_is_identity else terms.actuation @ tau_nom
-        nu_nom = _solve_spd(terms.M, tau_gen - terms.bias)  # eq. 27
-        ws.cost.UpdateCoefficients(-nu_nom)
-        ws.constraint.UpdateCoefficients(A, a, ws.ub)
-        t_update = clock()
-        ws.solver.Solve(ws.prog, None, None, ws.result)
-        nu = None
+        mass_matrix_s = 0.0  # M computed after the robot-terms phase
+        if nu_nom is None:
+            tau_gen = (
+                tau_nom if self._actuation_is_identity else terms.actuation @ tau_nom
+            )
+            nu_nom = _solve_spd(terms.M, tau_gen - terms.bias)  # eq. 27
+        slack = A @ nu_nom - a
         status = QP_SOLVED
-        if ws.result.get_solution_result() == SolutionResult.kSolutionFound:
-            nu = ws.result.get_x_val()  # the program's only variables are w
-            if not math.isfinite(nu.sum()) and not np.all(np.isfinite(nu)):
-                nu = None
-        t_solve = clock()
+        if slack.min() >= 0.0:
+            # nu_nom satisfies every row: it is the QP's solution (the cost's
+            # unconstrained minimiser is feasible), tau_safe = tau_nom.
+            nu = nu_nom
+            t_update = t_solve = clock()
+        else:
+            if not terms.has_mass_matrix:
+                t_mass = clock()
+                terms.UpdateMassMatrix()
+                mass_matrix_s = clock() - t_mass
+            ws.cost.UpdateCoefficients(-nu_nom)
+            ws.constraint.UpdateCoefficients(A, a, ws.ub)
+            t_update = clock()
+            ws.solver.Solve(ws.prog, None, None, ws.result)
+            nu = None
+            if ws.result.get_solution_result() == SolutionResult.kSolutionFound:
+                nu = ws.result.get_x_val()  # the program's only variables are w
+                if not math.isfinite(nu.sum()) and not np.all(np.isfinite(nu)):
+                    nu = None
+            t_solve = clock()
+            if nu is not None:
+                slack = A @ nu - a
         if nu is None:
+            if not terms.has_mass_matrix:
+                terms.UpdateMassMatrix()
             nu, certified = self._feasible_point(terms, v, k1, A, a)
             status = (
                 QP_FAILED_FEASIBLE_FALLBACK
@@ -437,27 +494,32 @@ class SafetyFilter(LeafSystem):
                 else QP_FAILED_UNCERTIFIED_FALLBACK
             )
             failures += 1
-        delta = terms.M @ (nu - nu_nom)
-        if not self._actuation_is_identity:
-            delta = terms.actuation_inverse @ delta
-        discrete_state.get_mutable_vector(self._tau_index).SetFromVector(
-            tau_nom + delta  # eq. 28
-        )
+            slack = A @ nu - a
+        tau_out = discrete_state.get_mutable_vector(self._tau_index)
+        if nu is nu_nom:
+            tau_out.SetFromVector(tau_nom)
+            delta_norm = 0.0
+        else:
+            delta = terms.M @ (nu - nu_nom)
+            if not self._actuation_is_identity:
+                delta = terms.actuation_inverse @ delta
+            tau_out.SetFromVector(tau_nom + delta)  # eq. 28
+            delta_norm = math.sqrt(delta @ delta)
         diag = ws.diag  # h and hdot were written by _fill_rows
-        np.less_equal(A @ nu - a, self._tol * (1.0 + np.abs(a)), out=ws.active)
+        np.less_equal(slack, ws.active_threshold, out=ws.active)
         ws.nominal_torque[:] = tau_nom
         diag[self._status_index] = status
         diag[self._failures_index] = failures
-        diag[self._delta_index] = math.sqrt(delta @ delta)
+        diag[self._delta_index] = delta_norm
         diag[self._sigma_index] = _sigma_min(terms)
         discrete_state.get_mutable_vector(self._diag_index).SetFromVector(diag)
         end = clock()
         ws.tick_seconds.append(end - start)
         ws.tick_phases.append(
             (
-                t_terms - start,
+                t_terms - start + mass_matrix_s,
                 t_rows - t_terms,
-                t_update - t_rows,
+                t_update - t_rows - mass_matrix_s,
                 t_solve - t_update,
                 end - t_solve,
             )

@@ -1,0 +1,622 @@
+"""Benchmark of the safety filter and the 6-s closed loop on the paper scenario.
+
+Prints, all measured in one run so that the ratios hold on any machine:
+
+  - the filter tick (median, 99th percentile), split into robot terms (M, C v,
+    G, F, p, J, Jdot v), barrier rows, QP update and QP solve, as the filter
+    itself records it during the closed loop (the same instrumentation as
+    ``summary.json``'s ``filter_tick_median_us``);
+  - the nominal controller's tick, split the same way;
+  - the 6-s closed loop's wall time (``summary.json``'s ``wall_time_s``) and its
+    ratio to a plant-only simulation (same plant, same step, zero torque);
+  - the ratio of a naive filter tick (a new ``MathematicalProgram`` per tick,
+    solved with ``Solve()``) to the project's, on the same states,
+    interleaved;
+  - the cost of each binding call of a tick, in tick order;
+  - the peak resident memory of a process that runs the 6-s closed loop.
+
+The machine may be shared: every figure is repeated and reported with its
+spread (min-max over the repeats). Takes about 30 s.
+
+Examples:
+
+  python -m ptsf_drake.bench
+  python -m ptsf_drake.bench --repeats 5 --json bench.json
+"""
+
+import argparse
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from pydrake.multibody.plant import MultibodyPlant
+from pydrake.multibody.tree import JacobianWrtVariable, MultibodyForces
+from pydrake.solvers import (
+    DaqpSolver,
+    LinearConstraint,
+    MathematicalProgram,
+    Solve,
+    SolverInterface,
+)
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import DiagramBuilder
+from pydrake.systems.primitives import ConstantVectorSource
+
+from ptsf_drake.baxter import AddBaxterPlantSceneGraph
+from ptsf_drake.robot_terms import _joint_damping
+from ptsf_drake.safety_filter import PointBarrier, SafetyFilter, barrier_row
+from ptsf_drake.scenario import Scenario
+from ptsf_drake.schedules import GainSchedule
+
+TARGET_FILTER_TICK_US = 50.0
+TARGET_CLOSED_LOOP_RATIO = 2.0
+TARGET_NAIVE_RATIO = 5.0
+
+
+# ---- the straightforward filter tick (the naive one and the test's reference) --
+
+
+@dataclass
+class ReferenceTick:
+    """What one filter tick computes, done the straightforward way."""
+
+    tau_safe: np.ndarray
+    nu: np.ndarray
+    nu_nom: np.ndarray
+    A: np.ndarray
+    a: np.ndarray
+    h: np.ndarray
+    hdot: np.ndarray
+    active: np.ndarray
+    delta_tau_norm: float
+    sigma_min_J: float  # noqa: N815
+    solver: str
+    phases_s: tuple[float, float, float, float]
+    """(robot terms, barrier rows, QP build and solve, output) in seconds."""
+
+
+def reference_tick(
+    plant: MultibodyPlant,
+    context,
+    barriers: Sequence[PointBarrier],
+    schedule: GainSchedule,
+    t: float,
+    q: np.ndarray,
+    v: np.ndarray,
+    tau_nom: np.ndarray,
+    *,
+    solver: SolverInterface | None = None,
+    active_tolerance: float = 1e-6,
+) -> ReferenceTick:
+    """One filter tick (eqs. 22-28) computed the straightforward way.
+
+    Every term by its own plant call on ``context`` (a context of the
+    continuous ``plant``), each barrier's point kinematics separately, the
+    rows by :func:`barrier_row`, and a new ``MathematicalProgram`` solved with
+    ``Solve()`` (or ``solver.Solve`` when a solver is given). This is the
+    benchmark's naive tick and the tests' reference for the optimized one.
+    Raises RuntimeError if the QP is not solved.
+    """
+    clock = time.perf_counter
+    start = clock()
+    plant.SetPositions(context, q)
+    plant.SetVelocities(context, v)
+    M = plant.CalcMassMatrix(context)
+    damping = _joint_damping(plant)
+    bias = (
+        plant.CalcBiasTerm(context)
+        - plant.CalcGravityGeneralizedForces(context)
+        + damping * v
+    )
+    world = plant.world_frame()
+    kV = JacobianWrtVariable.kV
+    kinematics = []
+    for item in barriers:
+        frame = plant.GetFrameByName(item.point.frame)
+        p_BQ = np.asarray(item.point.p_BQ, dtype=float).reshape(3, 1)
+        kinematics.append(
+            _Kinematics(
+                p=plant.CalcPointsPositions(context, frame, p_BQ, world)[:, 0],
+                J=plant.CalcJacobianTranslationalVelocity(
+                    context, kV, frame, p_BQ, world, world
+                ),
+                Jdot_v=plant.CalcBiasTranslationalAcceleration(
+                    context, kV, frame, p_BQ, world, world
+                )[:, 0],
+            )
+        )
+    t_terms = clock()
+    k1, k0 = schedule.gains(t)
+    m, n = len(barriers), plant.num_velocities()
+    A, a, h, hdot = np.zeros((m, n)), np.zeros(m), np.zeros(m), np.zeros(m)
+    for i, (item, kin) in enumerate(zip(barriers, kinematics, strict=True)):
+        a[i], A[i], h[i], hdot[i] = barrier_row(item.barrier, kin, v, k1, k0)
+    t_rows = clock()
+    B = plant.MakeActuationMatrix()
+    nu_nom = np.linalg.solve(M, B @ tau_nom - bias)  # eq. 27
+    prog = MathematicalProgram()
+    w = prog.NewContinuousVariables(n, "nu")
+    prog.AddQuadraticCost(np.eye(n), -nu_nom, w, is_convex=True)  # eq. 25
+    prog.AddLinearConstraint(A, a, np.full(m, np.inf), w)  # eq. 26
+    result = Solve(prog) if solver is None else solver.Solve(prog)
+    if not result.is_success():
+        raise RuntimeError(
+            f"the reference QP was not solved at t={t}: {result.get_solution_result()}"
+        )
+    nu = result.GetSolution(w)
+    t_solve = clock()
+    tau_safe = tau_nom + np.linalg.solve(B, M @ (nu - nu_nom))  # eq. 28
+    slack = A @ nu - a
+    active = slack <= active_tolerance * (1.0 + np.abs(a))
+    points = []
+    for item in barriers:
+        if item.point not in points:
+            points.append(item.point)
+    J = np.vstack([kinematics[[b.point for b in barriers].index(p)].J for p in points])
+    sigma = float(np.sqrt(max(np.linalg.eigvalsh(J @ J.T)[0], 0.0)))
+    end = clock()
+    return ReferenceTick(
+        tau_safe=tau_safe,
+        nu=nu,
+        nu_nom=nu_nom,
+        A=A,
+        a=a,
+        h=h,
+        hdot=hdot,
+        active=active,
+        delta_tau_norm=float(np.linalg.norm(tau_safe - tau_nom)),
+        sigma_min_J=sigma,
+        solver=result.get_solver_id().name(),
+        phases_s=(t_terms - start, t_rows - t_terms, t_solve - t_rows, end - t_solve),
+    )
+
+
+@dataclass
+class _Kinematics:
+    p: np.ndarray
+    J: np.ndarray
+    Jdot_v: np.ndarray
+
+
+class FilterHarness:
+    """A standalone context of a ``SafetyFilter`` with fixed inputs.
+
+    ``Tick`` runs the filter's periodic update (through the framework, as in a
+    simulation) at one (t, state, nominal torque) and returns the new discrete
+    state; its duration is recorded by the filter itself.
+    """
+
+    def __init__(self, safety_filter: SafetyFilter):
+        self.system = safety_filter
+        self.context = safety_filter.CreateDefaultContext()
+
+    def Tick(self, t, q, v, tau_nom):
+        sf = self.system
+        self.context.SetTime(t)
+        sf.get_state_input_port().FixValue(self.context, np.concatenate([q, v]))
+        sf.get_nominal_torque_input_port().FixValue(self.context, tau_nom)
+        return sf.EvalUniquePeriodicDiscreteUpdate(self.context)
+
+    def tick_seconds(self) -> np.ndarray:
+        return self.system.tick_durations_s(self.context)
+
+    def tick_phases(self) -> dict[str, np.ndarray]:
+        return self.system.tick_phases_s(self.context)
+
+    def safe_torque(self, values) -> np.ndarray:
+        return values.get_vector(0).value().copy()
+
+    def diagnostics(self, values) -> dict[str, np.ndarray]:
+        diag = values.get_vector(1).value()
+        return {k: diag[s].copy() for k, s in self.system.diagnostics_slices().items()}
+
+
+# ---- the measurements ------------------------------------------------------
+
+
+def plant_only_seconds(scenario: Scenario) -> float:
+    """Wall time of simulating the plant alone, zero torque, the closed loop's
+    plant (step, geometry, start) and duration; Initialize + AdvanceTo only,
+    as :func:`ptsf_drake.diagram.simulate` measures."""
+    builder = DiagramBuilder()
+    plant, _ = AddBaxterPlantSceneGraph(builder, scenario.time_step_s)
+    if not scenario.torque_saturation:
+        for index in plant.GetJointActuatorIndices():
+            plant.get_joint_actuator(index).set_effort_limit(np.inf)
+    plant.Finalize()
+    plant.SetDefaultPositions(
+        np.asarray(scenario.q_start) + np.asarray(scenario.initial_offset_rad)
+    )
+    zero = builder.AddSystem(ConstantVectorSource(np.zeros(plant.num_actuators())))
+    builder.Connect(zero.get_output_port(), plant.get_actuation_input_port())
+    simulator = Simulator(builder.Build())
+    period = scenario.control_period_s
+    t_end = (round(scenario.sim_duration_s / period) + 1) * period
+    start = time.perf_counter()
+    simulator.Initialize()
+    simulator.AdvanceTo(t_end)
+    return time.perf_counter() - start
+
+
+def _stats_us(x) -> dict:
+    x = np.asarray(x) * 1e6
+    return {"median_us": float(np.median(x)), "p99_us": float(np.percentile(x, 99))}
+
+
+def _spread(values) -> dict:
+    v = np.asarray(values, dtype=float)
+    return {"median": float(np.median(v)), "min": float(v.min()), "max": float(v.max())}
+
+
+def measure_closed_loop(scenario: Scenario, repeats: int) -> tuple[dict, object]:
+    """Alternates plant-only and closed-loop runs; returns (figures, last log)."""
+    from ptsf_drake.diagram import simulate
+
+    plant_s, loop_s, ratios, per_run = [], [], [], []
+    ticks, phases, nominal, nominal_phases = [], [], [], []
+    log = None
+    for _ in range(repeats):
+        plant_s.append(plant_only_seconds(scenario))
+        log = simulate(scenario)
+        loop_s.append(log.wall_time_s)
+        ratios.append(loop_s[-1] / plant_s[-1])
+        ticks.append(log.tick_durations_s)
+        per_run.append(float(np.median(log.tick_durations_s) * 1e6))
+        phases.append(log.filter_tick_phases_s)
+        nominal.append(log.nominal_tick_durations_s)
+        nominal_phases.append(log.nominal_tick_phases_s)
+    figures = {
+        "plant_only_s": _spread(plant_s),
+        "closed_loop_s": _spread(loop_s),
+        "closed_loop_ratio": _spread(ratios),
+        "filter_tick": _stats_us(np.concatenate(ticks)),
+        "filter_tick_median_us_per_run": _spread(per_run),
+        "filter_phases": {
+            k: _stats_us(np.concatenate([p[k] for p in phases])) for k in phases[0]
+        },
+        "nominal_tick": _stats_us(np.concatenate(nominal)),
+        "nominal_phases": {
+            k: _stats_us(np.concatenate([p[k] for p in nominal_phases]))
+            for k in nominal_phases[0]
+        },
+    }
+    return figures, log
+
+
+def measure_naive(scenario: Scenario, log, n_states: int, repeats: int) -> dict:
+    """Naive and project ticks on the same logged states, interleaved."""
+    from ptsf_drake.diagram import MakeStudyDiagram
+
+    study = MakeStudyDiagram(scenario)
+    sf = study.safety_filter
+    plant = study.controller_plant
+    context = plant.CreateDefaultContext()
+    rows = np.linspace(0, log.t.size - 1, min(n_states, log.t.size)).astype(int)
+    harness = FilterHarness(sf)
+    naive_s, naive_phases, max_diff, solver = [], [], 0.0, ""
+    for _ in range(repeats):
+        for k in rows:
+            args = (log.t[k], log.q[k], log.v[k], log.tau_nominal[k])
+            values = harness.Tick(*args)
+            ref = reference_tick(plant, context, sf.barriers, sf.schedule, *args)
+            naive_s.append(sum(ref.phases_s))
+            naive_phases.append(ref.phases_s)
+            solver = ref.solver
+            diff = np.abs(harness.safe_torque(values) - ref.tau_safe).max()
+            max_diff = max(max_diff, float(diff))
+    project = harness.tick_seconds()
+    naive_phases = np.array(naive_phases)
+    names = ("robot_terms", "barrier_rows", "qp_build_and_solve", "output")
+    return {
+        "states": int(rows.size),
+        "repeats": repeats,
+        "naive_solver": solver,
+        "naive_tick": _stats_us(naive_s),
+        "naive_phases": {n: _stats_us(naive_phases[:, i]) for i, n in enumerate(names)},
+        "project_tick": _stats_us(project),
+        "ratio": float(np.median(naive_s) / np.median(project)),
+        "max_abs_tau_difference_nm": max_diff,
+    }
+
+
+def measure_calls(scenario: Scenario, log, n_states: int) -> dict:
+    """Median cost of each call of the project's tick, timed in tick order."""
+    from ptsf_drake.diagram import MakeStudyDiagram
+
+    study = MakeStudyDiagram(scenario)
+    sf = study.safety_filter
+    plant = study.controller_plant
+    ctx = plant.CreateDefaultContext()
+    frame = plant.GetFrameByName(sf.barriers[0].point.frame)
+    p_BQ = np.asarray(sf.barriers[0].point.p_BQ, dtype=float).reshape(3, 1)
+    world, kV = plant.world_frame(), JacobianWrtVariable.kV
+    forces = MultibodyForces(plant)
+    n, m = plant.num_velocities(), len(sf.barriers)
+    prog = MathematicalProgram()
+    w = prog.NewContinuousVariables(n)
+    prog.AddQuadraticCost(np.eye(n), np.zeros(n), w, is_convex=True)
+    cost = prog.AddLinearCost(np.zeros(n), 0.0, w).evaluator()
+    A = np.zeros((m, n), order="F")
+    lb, ub = np.zeros(m), np.full(m, np.inf)
+    constraint: LinearConstraint = prog.AddLinearConstraint(A, lb, ub, w).evaluator()
+    solver = DaqpSolver()
+    from pydrake.solvers import MathematicalProgramResult
+
+    result = MathematicalProgramResult()
+    barrier = sf.barriers[0].barrier
+    zero = np.zeros(n)
+    k1, k0 = 1.0, 1.0
+    names = [
+        "SetPositionsAndVelocities",
+        "CalcMassMatrix",
+        "CalcForceElementsContribution",
+        "CalcInverseDynamics (bias)",
+        "CalcPointsPositions",
+        "CalcJacobianTranslationalVelocity",
+        "CalcBiasTranslationalAcceleration",
+        "barrier.gradient (a Python call)",
+        "numpy 3x7 @ 7 (one small op)",
+        "LinearCost.UpdateCoefficients",
+        "LinearConstraint.UpdateCoefficients",
+        "DaqpSolver.Solve (reused result)",
+        "result.get_x_val",
+        "time.perf_counter",
+    ]
+    times = np.zeros((0, len(names)))
+    rows = np.linspace(0, log.t.size - 1, min(n_states, log.t.size)).astype(int)
+    clock = time.perf_counter
+    samples = []
+    for k in rows:
+        x = np.concatenate([log.q[k], log.v[k]])
+        t = [clock()]
+        plant.SetPositionsAndVelocities(ctx, x)
+        t.append(clock())
+        M = plant.CalcMassMatrix(ctx)
+        t.append(clock())
+        plant.CalcForceElementsContribution(ctx, forces)
+        t.append(clock())
+        bias = plant.CalcInverseDynamics(ctx, zero, forces)
+        t.append(clock())
+        p = plant.CalcPointsPositions(ctx, frame, p_BQ, world)[:, 0]
+        t.append(clock())
+        J = plant.CalcJacobianTranslationalVelocity(ctx, kV, frame, p_BQ, world, world)
+        t.append(clock())
+        plant.CalcBiasTranslationalAcceleration(ctx, kV, frame, p_BQ, world, world)
+        t.append(clock())
+        grad = barrier.gradient(p)
+        t.append(clock())
+        Jv = J @ log.v[k]
+        t.append(clock())
+        nu_nom = np.linalg.solve(M, log.tau_nominal[k] - bias)
+        A[0] = grad @ J
+        lb[0] = -float(grad @ Jv) * k1 - k0 * barrier.value(p)
+        t.append(clock())
+        cost.UpdateCoefficients(-nu_nom)
+        t.append(clock())
+        constraint.UpdateCoefficients(A, lb, ub)
+        t.append(clock())
+        solver.Solve(prog, None, None, result)
+        t.append(clock())
+        result.get_x_val()
+        t.append(clock())
+        t.append(clock())
+        d = np.diff(t)
+        # Drop the untimed arithmetic between the Jv and the cost update.
+        samples.append(np.delete(d, 9))
+    times = np.array(samples)
+    return {name: float(np.median(times[:, i]) * 1e6) for i, name in enumerate(names)}
+
+
+_RSS_CODE = """
+import resource, sys
+from ptsf_drake.diagram import MakeStudyDiagram, simulate
+from ptsf_drake.scenario import Scenario
+study = MakeStudyDiagram(Scenario())
+if sys.argv[1] == "run":
+    simulate(study=study)
+print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+"""
+
+
+def measure_peak_rss() -> dict:
+    """Peak RSS (MiB) of a fresh process that builds the diagram, with and
+    without running the 6-s closed loop."""
+    out = {}
+    for mode in ("build", "run"):
+        proc = subprocess.run(
+            [sys.executable, "-c", _RSS_CODE, mode],
+            capture_output=True,
+            text=True,
+            check=True,
+        )
+        out[f"{mode}_mib"] = int(proc.stdout.split()[-1]) / 1024.0  # kB on Linux
+    out["run_minus_build_mib"] = out["run_mib"] - out["build_mib"]
+    return out
+
+
+def machine() -> dict:
+    cpu = platform.processor() or "unknown"
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    import pydrake
+
+    drake_version = getattr(pydrake, "__version__", "")
+    if not drake_version:
+        from importlib.metadata import version
+
+        drake_version = version("drake")
+    return {
+        "cpu": cpu,
+        "cpus": os.cpu_count(),
+        "load_average_1min": os.getloadavg()[0],
+        "python": platform.python_version(),
+        "drake": drake_version,
+        "numpy": np.__version__,
+    }
+
+
+# ---- the report ------------------------------------------------------------
+
+
+def _verdict(ok: bool) -> str:
+    return "meets target" if ok else "MISSES target"
+
+
+def format_report(res: dict) -> str:
+    mc, cl, nv = res["machine"], res["closed_loop"], res["naive"]
+    lines = [
+        f"machine: {mc['cpu']}, {mc['cpus']} CPUs, load {mc['load_average_1min']:.2f}"
+        f" (at start), Python {mc['python']}, Drake {mc['drake']}",
+        f"closed loop: {res['repeats']} runs of the paper scenario "
+        f"({res['scenario']}); min..max over the runs in brackets",
+        "",
+        "filter tick (in the closed loop)   median     p99",
+    ]
+
+    def row(name, st):
+        return f"  {name:<32} {st['median_us']:7.1f} {st['p99_us']:7.1f} us"
+
+    lines.append(row("total", cl["filter_tick"]))
+    for k, st in cl["filter_phases"].items():
+        lines.append(row(k, st))
+    pr = cl["filter_tick_median_us_per_run"]
+    lines.append(f"  per-run medians: [{pr['min']:.1f} .. {pr['max']:.1f}] us")
+    lines += ["", "nominal controller tick            median     p99"]
+    lines.append(row("total", cl["nominal_tick"]))
+    for k, st in cl["nominal_phases"].items():
+        lines.append(row(k, st))
+    ps, cs, r = cl["plant_only_s"], cl["closed_loop_s"], cl["closed_loop_ratio"]
+    lines += [
+        "",
+        f"6-s closed loop wall time   {cs['median']:6.3f} s "
+        f"[{cs['min']:.3f} .. {cs['max']:.3f}]",
+        f"plant-only, zero torque     {ps['median']:6.3f} s "
+        f"[{ps['min']:.3f} .. {ps['max']:.3f}]",
+        f"closed loop / plant only    {r['median']:6.2f}   "
+        f"[{r['min']:.2f} .. {r['max']:.2f}]",
+        "",
+        f"naive tick ({nv['naive_solver']} via Solve(), new program per tick), "
+        f"{nv['states']} logged states x {nv['repeats']}, interleaved:",
+        row("naive", nv["naive_tick"]),
+    ]
+    for k, st in nv["naive_phases"].items():
+        lines.append(row("  " + k, st))
+    lines += [
+        row("project (same states)", nv["project_tick"]),
+        f"  naive / project            {nv['ratio']:6.1f} x",
+        f"  max |tau_safe difference|  {nv['max_abs_tau_difference_nm']:.1e} N m "
+        "(naive solver's tolerance)",
+        "",
+        "calls of one tick, in tick order (median us):",
+    ]
+    for k, val in res["calls"].items():
+        lines.append(f"  {k:<40} {val:6.2f}")
+    rss = res["peak_rss"]
+    lines += [
+        "",
+        f"peak RSS: {rss['run_mib']:.0f} MiB for a process running the 6-s loop "
+        f"({rss['build_mib']:.0f} MiB building the diagram only, "
+        f"+{rss['run_minus_build_mib']:.0f} MiB for the run)",
+        "",
+        "targets:",
+        f"  filter tick median {cl['filter_tick']['median_us']:.1f} us <= "
+        f"{TARGET_FILTER_TICK_US:g} us: "
+        + _verdict(cl["filter_tick"]["median_us"] <= TARGET_FILTER_TICK_US),
+        f"  closed loop / plant only {r['median']:.2f} <= "
+        f"{TARGET_CLOSED_LOOP_RATIO:g}: "
+        + _verdict(r["median"] <= TARGET_CLOSED_LOOP_RATIO),
+        f"  naive / project {nv['ratio']:.1f} >= {TARGET_NAIVE_RATIO:g}: "
+        + _verdict(nv["ratio"] >= TARGET_NAIVE_RATIO),
+        f"bench wall time {res['bench_seconds']:.1f} s",
+    ]
+    return "\n".join(lines)
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text!r} must be >= 1")
+    return value
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m ptsf_drake.bench",
+        description=__doc__.split("\n\n")[0],
+        epilog="\n\n".join(__doc__.split("\n\n")[1:]),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument(
+        "--repeats",
+        type=_positive_int,
+        default=5,
+        help="closed-loop and plant-only runs, alternated (default 5)",
+    )
+    parser.add_argument(
+        "--states",
+        type=_positive_int,
+        default=400,
+        help="logged states for the naive-vs-project comparison (default 400)",
+    )
+    parser.add_argument(
+        "--json", metavar="FILE", default=None, help="also write the figures here"
+    )
+    parser.add_argument(
+        "--no-rss", action="store_true", help="skip the two memory subprocesses"
+    )
+    return parser
+
+
+def run_benchmark(
+    scenario: Scenario | None = None,
+    *,
+    repeats: int = 5,
+    states: int = 400,
+    rss: bool = True,
+) -> dict:
+    """Runs every measurement; returns the figures as a dict."""
+    start = time.perf_counter()
+    scenario = scenario or Scenario()
+    res = {"machine": machine(), "repeats": repeats, "scenario": scenario.filter}
+    res["closed_loop"], log = measure_closed_loop(scenario, repeats)
+    res["naive"] = measure_naive(scenario, log, states, 3)
+    res["calls"] = measure_calls(scenario, log, 2000)
+    res["peak_rss"] = (
+        measure_peak_rss()
+        if rss
+        else {"build_mib": 0.0, "run_mib": 0.0, "run_minus_build_mib": 0.0}
+    )
+    res["self_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    res["bench_seconds"] = time.perf_counter() - start
+    return res
+
+
+def main(argv=None) -> int:
+    args = _parser().parse_args(argv)
+    res = run_benchmark(repeats=args.repeats, states=args.states, rss=not args.no_rss)
+    print(format_report(res))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(res, f, indent=2)
+            f.write("\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
