@@ -197,11 +197,14 @@ class FilterHarness:
         self.system = safety_filter
         self.context = safety_filter.CreateDefaultContext()
 
-    def Tick(self, t, q, v, tau_nom):
+    def Tick(self, t, q, v, tau_nom, nu_nom=None):
+        """One tick; ``nu_nom`` (optional) feeds ``nominal_acceleration``."""
         sf = self.system
         self.context.SetTime(t)
         sf.get_state_input_port().FixValue(self.context, np.concatenate([q, v]))
         sf.get_nominal_torque_input_port().FixValue(self.context, tau_nom)
+        if nu_nom is not None:
+            sf.get_nominal_acceleration_input_port().FixValue(self.context, nu_nom)
         return sf.EvalUniquePeriodicDiscreteUpdate(self.context)
 
     def tick_seconds(self) -> np.ndarray:
@@ -272,11 +275,16 @@ def measure_closed_loop(scenario: Scenario, repeats: int) -> tuple[dict, object]
         phases.append(log.filter_tick_phases_s)
         nominal.append(log.nominal_tick_durations_s)
         nominal_phases.append(log.nominal_tick_phases_s)
+    all_ticks = np.concatenate(ticks)
+    solved = np.concatenate([p["qp_solve"] for p in phases]) > 0
     figures = {
         "plant_only_s": _spread(plant_s),
         "closed_loop_s": _spread(loop_s),
         "closed_loop_ratio": _spread(ratios),
-        "filter_tick": _stats_us(np.concatenate(ticks)),
+        "filter_tick": _stats_us(all_ticks),
+        "filter_tick_qp_solved": _stats_us(all_ticks[solved]),
+        "filter_tick_qp_skipped": _stats_us(all_ticks[~solved]),
+        "fraction_qp_solved": float(solved.mean()),
         "filter_tick_median_us_per_run": _spread(per_run),
         "filter_phases": {
             k: _stats_us(np.concatenate([p[k] for p in phases])) for k in phases[0]
@@ -299,19 +307,26 @@ def measure_naive(scenario: Scenario, log, n_states: int, repeats: int) -> dict:
     plant = study.controller_plant
     context = plant.CreateDefaultContext()
     rows = np.linspace(0, log.t.size - 1, min(n_states, log.t.size)).astype(int)
-    harness = FilterHarness(sf)
+    # The project's tick as in the study diagram (nu_nom from the controller's
+    # acceleration output) and with nominal_torque alone (eq. 27 in the tick).
+    with_nu, torque_only = FilterHarness(sf), FilterHarness(sf)
     naive_s, naive_phases, max_diff, solver = [], [], 0.0, ""
     for _ in range(repeats):
         for k in rows:
             args = (log.t[k], log.q[k], log.v[k], log.tau_nominal[k])
-            values = harness.Tick(*args)
             ref = reference_tick(plant, context, sf.barriers, sf.schedule, *args)
+            values = with_nu.Tick(*args, nu_nom=ref.nu_nom)
+            tau_a = with_nu.safe_torque(values)
+            tau_b = torque_only.safe_torque(torque_only.Tick(*args))
             naive_s.append(sum(ref.phases_s))
             naive_phases.append(ref.phases_s)
             solver = ref.solver
-            diff = np.abs(harness.safe_torque(values) - ref.tau_safe).max()
+            diff = max(
+                np.abs(tau_a - ref.tau_safe).max(), np.abs(tau_b - ref.tau_safe).max()
+            )
             max_diff = max(max_diff, float(diff))
-    project = harness.tick_seconds()
+    project = with_nu.tick_seconds()
+    eq27 = torque_only.tick_seconds()
     naive_phases = np.array(naive_phases)
     names = ("robot_terms", "barrier_rows", "qp_build_and_solve", "output")
     return {
@@ -321,7 +336,9 @@ def measure_naive(scenario: Scenario, log, n_states: int, repeats: int) -> dict:
         "naive_tick": _stats_us(naive_s),
         "naive_phases": {n: _stats_us(naive_phases[:, i]) for i, n in enumerate(names)},
         "project_tick": _stats_us(project),
+        "project_tick_eq27": _stats_us(eq27),
         "ratio": float(np.median(naive_s) / np.median(project)),
+        "ratio_eq27": float(np.median(naive_s) / np.median(eq27)),
         "max_abs_tau_difference_nm": max_diff,
     }
 
@@ -356,8 +373,8 @@ def measure_calls(scenario: Scenario, log, n_states: int) -> dict:
     names = [
         "SetPositionsAndVelocities",
         "CalcMassMatrix",
-        "CalcForceElementsContribution",
-        "CalcInverseDynamics (bias)",
+        "CalcForceElementsContribution (nominal)",
+        "CalcInverseDynamics (nominal)",
         "CalcPointsPositions",
         "CalcJacobianTranslationalVelocity",
         "CalcBiasTranslationalAcceleration",
@@ -492,6 +509,13 @@ def format_report(res: dict) -> str:
     lines.append(row("total", cl["filter_tick"]))
     for k, st in cl["filter_phases"].items():
         lines.append(row(k, st))
+    lines.append(
+        row(
+            f"ticks with the QP ({100 * cl['fraction_qp_solved']:.0f} %)",
+            cl["filter_tick_qp_solved"],
+        )
+    )
+    lines.append(row("ticks where nu_nom is feasible", cl["filter_tick_qp_skipped"]))
     pr = cl["filter_tick_median_us_per_run"]
     lines.append(f"  per-run medians: [{pr['min']:.1f} .. {pr['max']:.1f}] us")
     lines += ["", "nominal controller tick            median     p99"]
@@ -515,8 +539,10 @@ def format_report(res: dict) -> str:
     for k, st in nv["naive_phases"].items():
         lines.append(row("  " + k, st))
     lines += [
-        row("project (same states)", nv["project_tick"]),
-        f"  naive / project            {nv['ratio']:6.1f} x",
+        row("project (as in the diagram)", nv["project_tick"]),
+        row("project, nominal_torque only", nv["project_tick_eq27"]),
+        f"  naive / project            {nv['ratio']:6.1f} x "
+        f"({nv['ratio_eq27']:.1f} x with nominal_torque only)",
         f"  max |tau_safe difference|  {nv['max_abs_tau_difference_nm']:.1e} N m "
         "(naive solver's tolerance)",
         "",
