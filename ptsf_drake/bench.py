@@ -46,7 +46,7 @@ from pydrake.solvers import (
     SolverInterface,
 )
 from pydrake.systems.analysis import Simulator
-from pydrake.systems.framework import DiagramBuilder
+from pydrake.systems.framework import DiagramBuilder, LeafSystem
 from pydrake.systems.primitives import ConstantVectorSource
 
 from ptsf_drake.baxter import AddBaxterPlantSceneGraph
@@ -224,10 +224,27 @@ class FilterHarness:
 # ---- the measurements ------------------------------------------------------
 
 
-def plant_only_seconds(scenario: Scenario) -> float:
-    """Wall time of simulating the plant alone, zero torque, the closed loop's
+class _EmptyController(LeafSystem):
+    """A Python system with the filter's event structure and no work: reads
+    the state every period and holds a zero torque."""
+
+    def __init__(self, n: int, period_s: float):
+        super().__init__()
+        self._state = self.DeclareVectorInputPort("state", 2 * n)
+        index = self.DeclareDiscreteState(n)
+        self.DeclarePeriodicDiscreteUpdateEvent(period_s, 0.0, self._Update)
+        self.DeclareStateOutputPort("torque", index)
+
+    def _Update(self, context, discrete_state):
+        self._state.Eval(context)
+
+
+def plant_only_seconds(scenario: Scenario, *, python_controller: bool = False):
+    """Wall time of simulating the plant with zero torque: the closed loop's
     plant (step, geometry, start) and duration; Initialize + AdvanceTo only,
-    as :func:`ptsf_drake.diagram.simulate` measures."""
+    as :func:`ptsf_drake.diagram.simulate` measures. ``python_controller``:
+    the zero torque comes from an empty Python LeafSystem sampled like the
+    filter (the cost of the Python framework alone)."""
     builder = DiagramBuilder()
     plant, _ = AddBaxterPlantSceneGraph(builder, scenario.time_step_s)
     if not scenario.torque_saturation:
@@ -237,7 +254,13 @@ def plant_only_seconds(scenario: Scenario) -> float:
     plant.SetDefaultPositions(
         np.asarray(scenario.q_start) + np.asarray(scenario.initial_offset_rad)
     )
-    zero = builder.AddSystem(ConstantVectorSource(np.zeros(plant.num_actuators())))
+    if python_controller:
+        zero = builder.AddSystem(
+            _EmptyController(plant.num_actuators(), scenario.control_period_s)
+        )
+        builder.Connect(plant.get_state_output_port(), zero.get_input_port())
+    else:
+        zero = builder.AddSystem(ConstantVectorSource(np.zeros(plant.num_actuators())))
     builder.Connect(zero.get_output_port(), plant.get_actuation_input_port())
     simulator = Simulator(builder.Build())
     period = scenario.control_period_s
@@ -262,11 +285,12 @@ def measure_closed_loop(scenario: Scenario, repeats: int) -> tuple[dict, object]
     """Alternates plant-only and closed-loop runs; returns (figures, last log)."""
     from ptsf_drake.diagram import simulate
 
-    plant_s, loop_s, ratios, per_run = [], [], [], []
+    plant_s, loop_s, ratios, per_run, empty_s = [], [], [], [], []
     ticks, phases, nominal, nominal_phases = [], [], [], []
     log = None
     for _ in range(repeats):
         plant_s.append(plant_only_seconds(scenario))
+        empty_s.append(plant_only_seconds(scenario, python_controller=True))
         log = simulate(scenario)
         loop_s.append(log.wall_time_s)
         ratios.append(loop_s[-1] / plant_s[-1])
@@ -280,6 +304,8 @@ def measure_closed_loop(scenario: Scenario, repeats: int) -> tuple[dict, object]
     figures = {
         "plant_only_s": _spread(plant_s),
         "closed_loop_s": _spread(loop_s),
+        "plant_empty_python_controller_s": _spread(empty_s),
+        "empty_python_controller_ratio": _spread(np.array(empty_s) / np.array(plant_s)),
         "closed_loop_ratio": _spread(ratios),
         "filter_tick": _stats_us(all_ticks),
         "filter_tick_qp_solved": _stats_us(all_ticks[solved]),
@@ -311,19 +337,31 @@ def measure_naive(scenario: Scenario, log, n_states: int, repeats: int) -> dict:
     # acceleration output) and with nominal_torque alone (eq. 27 in the tick).
     with_nu, torque_only = FilterHarness(sf), FilterHarness(sf)
     naive_s, naive_phases, max_diff, solver = [], [], 0.0, ""
+    # Alternate blocks (all states naive, then all project) so that the
+    # naive tick's allocations do not slow the project's tick it precedes.
     for _ in range(repeats):
+        refs = []
         for k in rows:
             args = (log.t[k], log.q[k], log.v[k], log.tau_nominal[k])
             ref = reference_tick(plant, context, sf.barriers, sf.schedule, *args)
-            values = with_nu.Tick(*args, nu_nom=ref.nu_nom)
-            tau_a = with_nu.safe_torque(values)
-            tau_b = torque_only.safe_torque(torque_only.Tick(*args))
+            refs.append(ref)
             naive_s.append(sum(ref.phases_s))
             naive_phases.append(ref.phases_s)
             solver = ref.solver
-            diff = max(
-                np.abs(tau_a - ref.tau_safe).max(), np.abs(tau_b - ref.tau_safe).max()
+        taus_a = [
+            with_nu.safe_torque(
+                with_nu.Tick(log.t[k], log.q[k], log.v[k], log.tau_nominal[k], r.nu_nom)
             )
+            for k, r in zip(rows, refs, strict=True)
+        ]
+        taus_b = [
+            torque_only.safe_torque(
+                torque_only.Tick(log.t[k], log.q[k], log.v[k], log.tau_nominal[k])
+            )
+            for k in rows
+        ]
+        for r, ta, tb in zip(refs, taus_a, taus_b, strict=True):
+            diff = max(np.abs(ta - r.tau_safe).max(), np.abs(tb - r.tau_safe).max())
             max_diff = max(max_diff, float(diff))
     project = with_nu.tick_seconds()
     eq27 = torque_only.tick_seconds()
@@ -531,6 +569,9 @@ def format_report(res: dict) -> str:
         f"[{ps['min']:.3f} .. {ps['max']:.3f}]",
         f"closed loop / plant only    {r['median']:6.2f}   "
         f"[{r['min']:.2f} .. {r['max']:.2f}]",
+        f"plant + empty Python controller sampled at 1 kHz: "
+        f"{cl['plant_empty_python_controller_s']['median']:.3f} s, "
+        f"{cl['empty_python_controller_ratio']['median']:.2f} x plant only",
         "",
         f"naive tick ({nv['naive_solver']} via Solve(), new program per tick), "
         f"{nv['states']} logged states x {nv['repeats']}, interleaved:",

@@ -55,7 +55,7 @@ from pydrake.systems.framework import (
 )
 from scipy.linalg import lapack
 
-from ptsf_drake.barriers import Barrier, PlaneBarrier
+from ptsf_drake.barriers import Barrier, PlaneBarrier, SphereBarrier
 from ptsf_drake.errors import ConfigurationError, UnsafeInitialStateError
 from ptsf_drake.robot_terms import ControlPoint, PointKinematics, RobotTerms
 from ptsf_drake.schedules import GainSchedule
@@ -64,6 +64,10 @@ from ptsf_drake.schedules import GainSchedule
 QP_SOLVED = 0
 QP_FAILED_FEASIBLE_FALLBACK = 1  # eq. 29 used, and it satisfies every row
 QP_FAILED_UNCERTIFIED_FALLBACK = 2  # eq. 29 used, but J lost rank: no guarantee
+
+# Barrier classes whose rows _fill_rows evaluates inline (exact types only).
+_SPHERE, _PLANE = "sphere", "plane"
+_BARRIER_KINDS = {SphereBarrier: _SPHERE, PlaneBarrier: _PLANE}
 
 
 @dataclass(frozen=True)
@@ -234,9 +238,9 @@ class SafetyFilter(LeafSystem):
         self._actuation_is_identity = bool(
             np.array_equal(model.terms.actuation, np.eye(n))
         )
-        # Per barrier: (barrier, index of its point, whether its Hessian is 0).
+        # Per barrier: (barrier, index of its point, kind for _fill_rows).
         self._row_plan = [
-            (item.barrier, j, isinstance(item.barrier, PlaneBarrier))
+            (item.barrier, j, _BARRIER_KINDS.get(type(item.barrier)))
             for item, j in zip(self._barriers, self._point_of_barrier, strict=True)
         ]
 
@@ -391,7 +395,9 @@ class SafetyFilter(LeafSystem):
         The same arithmetic as :func:`barrier_row`, with fewer numpy calls:
         per control point ``K = [J, Jdot v, J v]`` is built once, and one
         product ``dh/dp K`` gives a barrier's ``b``, ``dh/dp Jdot v`` and
-        ``hdot``; the Hessian term is skipped for planes (H = 0).
+        ``hdot``. Spheres and planes (exactly those classes) are evaluated
+        inline (eqs. 56, 57: H = 2 I and H = 0); other barriers through their
+        methods.
         """
         n = self._n
         for kin, K in zip(terms.points, ws.K, strict=True):
@@ -400,17 +406,31 @@ class SafetyFilter(LeafSystem):
             np.dot(kin.J, v, out=K[:, n + 1])
         A, lb, h_out, hdot_out = ws.A, ws.lb, ws.h, ws.hdot
         threshold, tol, points, Ks = ws.active_threshold, self._tol, terms.points, ws.K
-        for i, (barrier, j, flat) in enumerate(self._row_plan):
-            p = points[j].p
-            grad = barrier.gradient(p)
-            h = barrier.value(p)
-            row = grad @ Ks[j]
-            A[i] = row[:n]  # eq. 24
-            hdot = float(row[n + 1])  # eq. 45
-            a = -float(row[n])
-            if not flat:
-                jv = Ks[j][:, n + 1]
-                a -= float(jv @ barrier.hessian(p) @ jv)
+        for i, (barrier, j, kind) in enumerate(self._row_plan):
+            p, K = points[j].p, Ks[j]
+            if kind is _SPHERE:  # h = |p - c|^2 - R^2, dh/dp = 2 (p - c)
+                d = p - barrier.center_m
+                h = float(d @ d) - barrier.radius_m**2
+                row = d @ K
+                np.multiply(row[:n], 2.0, out=A[i])  # eq. 24
+                hdot = 2.0 * float(row[n + 1])  # eq. 45
+                jv = K[:, n + 1]
+                a = -2.0 * float(row[n]) - 2.0 * float(jv @ jv)
+            elif kind is _PLANE:  # h = n'p - d, dh/dp = n'
+                normal = barrier.normal
+                h = float(normal @ p) - barrier.offset_m
+                row = normal @ K
+                A[i] = row[:n]
+                hdot = float(row[n + 1])
+                a = -float(row[n])
+            else:
+                grad = barrier.gradient(p)
+                h = barrier.value(p)
+                row = grad @ K
+                A[i] = row[:n]
+                hdot = float(row[n + 1])
+                jv = K[:, n + 1]
+                a = -float(row[n]) - float(jv @ barrier.hessian(p) @ jv)
             a -= k1 * hdot + k0 * h  # eq. 23 (PTSf) or eq. 58 (ESf)
             lb[i] = a
             threshold[i] = tol * (1.0 + abs(a))  # of the "active" diagnostic

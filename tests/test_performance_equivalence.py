@@ -73,9 +73,14 @@ def test_paper_filter_tick_matches_fresh_program(states, with_nu_nom):
     assert 0 < changed < len(states)
 
 
+class _GenericSphere(SphereBarrier):
+    pass
+
+
 def test_many_points_and_esf_tick_matches_fresh_program(states):
     """Two points on one frame (one call for both), one on another frame
-    (stacked J for sigma_min), spheres and planes, the ESf's gains."""
+    (stacked J for sigma_min), spheres, planes and a barrier evaluated through
+    its methods, the ESf's gains."""
     plant = MakeBaxterPlant()
     tool = ControlPoint(frame="right_tool")
     tool_side = ControlPoint(frame="right_tool", p_BQ=(0.0, 0.04, -0.02))
@@ -83,12 +88,15 @@ def test_many_points_and_esf_tick_matches_fresh_program(states):
     sphere = SphereBarrier(center_m=(0.70, -0.42, 0.23), radius_m=0.15)
     table = PlaneBarrier(normal=(0.0, 0.0, 1.0), offset_m=-0.05)
     wall = PlaneBarrier(normal=(0.0, 1.0, 0.2), offset_m=-1.2)
+    # A subclass takes the generic path (the barrier's own methods).
+    generic = _GenericSphere(center_m=(0.55, -0.60, 0.12), radius_m=0.08)
     barriers = [
         PointBarrier(barrier=sphere, point=tool, name="s_tool"),
         PointBarrier(barrier=table, point=tool_side, name="t_side"),
         PointBarrier(barrier=sphere, point=forearm, name="s_forearm"),
         PointBarrier(barrier=wall, point=tool, name="w_tool"),
         PointBarrier(barrier=table, point=tool, name="t_tool"),
+        PointBarrier(barrier=generic, point=forearm, name="g_forearm"),
     ]
     sf = SafetyFilter(
         plant=plant, barriers=barriers, schedule=ExponentialSchedule(rho=4.0)
