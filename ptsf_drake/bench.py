@@ -299,6 +299,11 @@ def measure_closed_loop(scenario: Scenario, repeats: int) -> tuple[dict, object]
         phases.append(log.filter_tick_phases_s)
         nominal.append(log.nominal_tick_durations_s)
         nominal_phases.append(log.nominal_tick_phases_s)
+    # Where the closed loop's extra time goes, per tick (means over the runs).
+    n_ticks = np.array([t.size for t in ticks])
+    extra_us = (np.array(loop_s) - np.array(plant_s)) / n_ticks * 1e6
+    filter_mean_us = np.array([t.mean() for t in ticks]) * 1e6
+    nominal_mean_us = np.array([t.mean() for t in nominal]) * 1e6
     all_ticks = np.concatenate(ticks)
     solved = np.concatenate([p["qp_solve"] for p in phases]) > 0
     figures = {
@@ -307,6 +312,12 @@ def measure_closed_loop(scenario: Scenario, repeats: int) -> tuple[dict, object]
         "plant_empty_python_controller_s": _spread(empty_s),
         "empty_python_controller_ratio": _spread(np.array(empty_s) / np.array(plant_s)),
         "closed_loop_ratio": _spread(ratios),
+        "extra_per_tick_us": {
+            "closed_loop_minus_plant": _spread(extra_us),
+            "filter_tick_mean": _spread(filter_mean_us),
+            "nominal_tick_mean": _spread(nominal_mean_us),
+            "rest": _spread(extra_us - filter_mean_us - nominal_mean_us),
+        },
         "filter_tick": _stats_us(all_ticks),
         "filter_tick_qp_solved": _stats_us(all_ticks[solved]),
         "filter_tick_qp_skipped": _stats_us(all_ticks[~solved]),
@@ -569,6 +580,12 @@ def format_report(res: dict) -> str:
         f"[{ps['min']:.3f} .. {ps['max']:.3f}]",
         f"closed loop / plant only    {r['median']:6.2f}   "
         f"[{r['min']:.2f} .. {r['max']:.2f}]",
+        "per tick, closed loop minus plant only (means; median over runs):",
+        *(
+            f"  {k:<32} {v['median']:7.1f} us [{v['min']:.1f} .. {v['max']:.1f}]"
+            for k, v in cl["extra_per_tick_us"].items()
+        ),
+        "  (rest: input ports, the reference, event dispatch, loggers)",
         f"plant + empty Python controller sampled at 1 kHz: "
         f"{cl['plant_empty_python_controller_s']['median']:.3f} s, "
         f"{cl['empty_python_controller_ratio']['median']:.2f} x plant only",

@@ -13,6 +13,7 @@ neither introduces a gain jump the other does not have.
 """
 
 import time
+from array import array
 
 import numpy as np
 from pydrake.common.value import AbstractValue
@@ -108,7 +109,7 @@ class PrescribedTimeController(LeafSystem):
         # The tick: nu (without evaluating the inputs) and the torque.
         rest = ws.acceleration_seconds + (end - t_terms)
         ws.tick_seconds.append((t_terms - start) + rest)
-        ws.tick_phases.append((t_terms - start, rest))
+        ws.tick_phases.extend((t_terms - start, rest))
 
     def tick_durations_s(self, context) -> np.ndarray:
         """Wall-clock duration of every torque evaluation in ``context``."""
@@ -135,8 +136,8 @@ class _Workspace:
 
     def __init__(self, plant: MultibodyPlant):
         self.terms = RobotTerms(plant)
-        self.tick_seconds: list[float] = []
-        self.tick_phases: list[tuple[float, float]] = []
+        self.tick_seconds = array("d")
+        self.tick_phases = array("d")  # 2 per tick: robot terms, rest
         self.acceleration_seconds = 0.0
         self._plant = plant
 

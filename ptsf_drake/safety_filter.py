@@ -33,6 +33,7 @@ falls back to the nominal torque.
 import copy
 import math
 import time
+from array import array
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -135,10 +136,10 @@ class _Workspace:
         )  # eq. 26
         self.solver = solver
         self.result = MathematicalProgramResult()
-        self.tick_seconds: list[float] = []  # wall time of each tick
-        # Per tick: seconds spent in (robot terms, barrier rows, QP update,
-        # QP solve, outputs and diagnostics); they sum to tick_seconds.
-        self.tick_phases: list[tuple[float, float, float, float, float]] = []
+        self.tick_seconds = array("d")  # wall time of each tick (8 bytes each)
+        # Per tick, 5 entries: seconds spent in robot terms, barrier rows, QP
+        # update, QP solve, outputs and diagnostics; they sum to tick_seconds.
+        self.tick_phases = array("d")
         self._args = (plant, points, n_rows, solver)
 
     def __deepcopy__(self, memo):
@@ -356,7 +357,8 @@ class SafetyFilter(LeafSystem):
         x = self._state_port.Eval(context)
         tau_nom = self._tau_nom_port.Eval(context)
         for name, value in (("state", x), ("nominal_torque", tau_nom)):
-            if not np.all(np.isfinite(value)):
+            # A finite sum is the fast proof (0.5 us) that every entry is finite.
+            if not math.isfinite(value.sum()) and not np.all(np.isfinite(value)):
                 raise ValueError(
                     f"SafetyFilter: input port '{name}' holds non-finite values "
                     f"{np.asarray(value).tolist()} at t={context.get_time():g} s"
@@ -535,7 +537,7 @@ class SafetyFilter(LeafSystem):
         discrete_state.get_mutable_vector(self._diag_index).SetFromVector(diag)
         end = clock()
         ws.tick_seconds.append(end - start)
-        ws.tick_phases.append(
+        ws.tick_phases.extend(
             (
                 t_terms - start + mass_matrix_s,
                 t_rows - t_terms,
