@@ -264,7 +264,7 @@ def plant_only_seconds(scenario: Scenario, *, python_controller: bool = False):
     builder.Connect(zero.get_output_port(), plant.get_actuation_input_port())
     simulator = Simulator(builder.Build())
     period = scenario.control_period_s
-    t_end = (round(scenario.sim_duration_s / period) + 1) * period
+    t_end = round(scenario.sim_duration_s / period) * period
     start = time.perf_counter()
     simulator.Initialize()
     simulator.AdvanceTo(t_end)
