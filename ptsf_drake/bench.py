@@ -10,8 +10,8 @@ Prints, all measured in one run so that the ratios hold on any machine:
   - the 6-s closed loop's wall time (``summary.json``'s ``wall_time_s``) and its
     ratio to a plant-only simulation (same plant, same step, zero torque);
   - the ratio of a naive filter tick (a new ``MathematicalProgram`` per tick,
-    solved with ``Solve()``) to the project's, on the same states,
-    interleaved;
+    solved with ``Solve()``) to the project's, on the same logged states,
+    in alternating blocks;
   - the cost of each binding call of a tick, in tick order;
   - the peak resident memory of a process that runs the 6-s closed loop.
 
@@ -42,6 +42,7 @@ from pydrake.solvers import (
     DaqpSolver,
     LinearConstraint,
     MathematicalProgram,
+    MathematicalProgramResult,
     Solve,
     SolverInterface,
 )
@@ -336,7 +337,8 @@ def measure_closed_loop(scenario: Scenario, repeats: int) -> tuple[dict, object]
 
 
 def measure_naive(scenario: Scenario, log, n_states: int, repeats: int) -> dict:
-    """Naive and project ticks on the same logged states, interleaved."""
+    """Naive and project ticks on the same logged states, in alternating
+    blocks of all states."""
     from ptsf_drake.diagram import MakeStudyDiagram
 
     study = MakeStudyDiagram(scenario)
@@ -413,8 +415,6 @@ def measure_calls(scenario: Scenario, log, n_states: int) -> dict:
     lb, ub = np.zeros(m), np.full(m, np.inf)
     constraint: LinearConstraint = prog.AddLinearConstraint(A, lb, ub, w).evaluator()
     solver = DaqpSolver()
-    from pydrake.solvers import MathematicalProgramResult
-
     result = MathematicalProgramResult()
     barrier = sf.barriers[0].barrier
     zero = np.zeros(n)
@@ -435,7 +435,6 @@ def measure_calls(scenario: Scenario, log, n_states: int) -> dict:
         "result.get_x_val",
         "time.perf_counter",
     ]
-    times = np.zeros((0, len(names)))
     rows = np.linspace(0, log.t.size - 1, min(n_states, log.t.size)).astype(int)
     clock = time.perf_counter
     samples = []
@@ -591,7 +590,7 @@ def format_report(res: dict) -> str:
         f"{cl['empty_python_controller_ratio']['median']:.2f} x plant only",
         "",
         f"naive tick ({nv['naive_solver']} via Solve(), new program per tick), "
-        f"{nv['states']} logged states x {nv['repeats']}, interleaved:",
+        f"{nv['states']} logged states x {nv['repeats']}, alternating blocks:",
         row("naive", nv["naive_tick"]),
     ]
     for k, st in nv["naive_phases"].items():
