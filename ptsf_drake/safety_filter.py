@@ -484,10 +484,19 @@ class SafetyFilter(LeafSystem):
             nu_nom = _solve_spd(terms.M, tau_gen - terms.bias)  # eq. 27
         slack = A @ nu_nom - a
         status = QP_SOLVED
-        if slack.min() >= 0.0:
+        # Rows and nu_nom finite (a finite sum proves it); non-finite rows are
+        # not given to the solver (the eq. 29 fallback below handles them).
+        finite = math.isfinite(slack.sum()) or (
+            bool(np.isfinite(A).all() and np.isfinite(a).all())
+            and bool(np.isfinite(nu_nom).all())
+        )
+        if finite and slack.min() >= 0.0:
             # nu_nom satisfies every row: it is the QP's solution (the cost's
             # unconstrained minimiser is feasible), tau_safe = tau_nom.
             nu = nu_nom
+            t_update = t_solve = clock()
+        elif not finite:
+            nu = None
             t_update = t_solve = clock()
         else:
             if not terms.has_mass_matrix:

@@ -216,3 +216,30 @@ def test_reference_ports_are_the_chain_rule_of_q():
         np.testing.assert_array_equal(
             ref.get_vdot_desired_output_port().Eval(context), vdot
         )
+
+
+class _BrokenSphere(SphereBarrier):
+    """h is NaN: the rows are not finite."""
+
+    def value(self, p):
+        return float("nan")
+
+
+def test_non_finite_rows_never_take_the_shortcut(states):
+    """A NaN row must not pass as 'nu_nom is feasible' (NaN >= 0 is false, and
+    the rows never reach the solver): the tick reports the eq. 29 fallback."""
+    from ptsf_drake.safety_filter import QP_FAILED_UNCERTIFIED_FALLBACK
+
+    broken = _BrokenSphere(center_m=(0.7, -0.42, 0.23), radius_m=0.15)
+    sf = SafetyFilter(
+        plant=MakeBaxterPlant(),
+        barriers=[PointBarrier(barrier=broken, point=ControlPoint())],
+        schedule=ExponentialSchedule(rho=4.0),
+    )
+    harness = FilterHarness(sf)
+    t, q, v, tau = states[0]
+    values = harness.Tick(t, q, v, tau)
+    diag = harness.diagnostics(values)
+    assert diag["qp_status"][0] == QP_FAILED_UNCERTIFIED_FALLBACK
+    assert diag["qp_failures"][0] == 1
+    assert np.all(np.isfinite(harness.safe_torque(values)))
