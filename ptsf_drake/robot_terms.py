@@ -102,6 +102,7 @@ class RobotTerms:
                 self._frames[members[0]],
                 np.hstack([self._offsets[i] for i in members]),
                 members,
+                len(members) == 1 and not self._offsets[members[0]].any(),
             )
             for members in groups.values()
         ]
@@ -177,14 +178,20 @@ class RobotTerms:
                 )
         if kinematics:
             kV, world = JacobianWrtVariable.kV, self._world
-            for frame, p_BQ, members in self._groups:
-                p = plant.CalcPointsPositions(ctx, frame, p_BQ, world)
+            for frame, p_BQ, members, origin in self._groups:
                 J = plant.CalcJacobianTranslationalVelocity(
                     ctx, kV, frame, p_BQ, world, world
                 )
                 Jdot_v = plant.CalcBiasTranslationalAcceleration(
                     ctx, kV, frame, p_BQ, world, world
                 )
+                if origin:  # one point, the frame's origin: its pose's translation
+                    out = self.points[members[0]]
+                    out.p = frame.CalcPoseInWorld(ctx).translation()
+                    out.J = J
+                    out.Jdot_v = Jdot_v[:, 0]
+                    continue
+                p = plant.CalcPointsPositions(ctx, frame, p_BQ, world)
                 for k, i in enumerate(members):
                     out = self.points[i]
                     out.p = p[:, k]
