@@ -274,6 +274,8 @@ def plant_only_seconds(scenario: Scenario, *, python_controller: bool = False):
 
 def _stats_us(x) -> dict:
     x = np.asarray(x) * 1e6
+    if x.size == 0:
+        return {"median_us": float("nan"), "p99_us": float("nan")}
     return {"median_us": float(np.median(x)), "p99_us": float(np.percentile(x, 99))}
 
 
