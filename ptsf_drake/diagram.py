@@ -2,7 +2,14 @@
 
     reference --> nominal controller --tau_nom--> safety filter --tau_safe--> plant
                        ^                             ^                         |
-                       +------------- state ---------+-------------------------+
+                       +---- measured state ---------+--- [velocity noise] ----+
+
+Robustness studies (``Scenario`` fields): ``velocity_noise_std_rad_s`` inserts
+a seeded :class:`~ptsf_drake.faults.VelocityNoise` between the plant's state
+and the controller and filter; ``payload_kg`` adds a mass at the tool of
+the simulated arm only and ``controller_damping_scale`` scales the joint
+damping of the controller's model only (model mismatch);
+``torque_saturation`` clamps the plant's actuation at 50/15 N m.
 
 Simulation choice: the arm is a *discrete* ``MultibodyPlant`` (time step
 ``Scenario.time_step_s``, 1 ms by default; joint damping is integrated
@@ -22,21 +29,25 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+from pydrake.math import RigidTransform
 from pydrake.multibody.plant import MultibodyPlant
+from pydrake.multibody.tree import SpatialInertia
+from pydrake.solvers import SolverInterface
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import Diagram, DiagramBuilder
 from pydrake.systems.primitives import LogVectorOutput
 
+from ptsf_drake.barriers import PlaneBarrier, SphereBarrier
 from ptsf_drake.baxter import (
     TOOL_FRAME,
     AddBaxterPlantSceneGraph,
-    MakeBaxterPlant,
+    AddBaxterRightArm,
 )
-from ptsf_drake.barriers import PlaneBarrier, SphereBarrier
 from ptsf_drake.errors import ConfigurationError
+from ptsf_drake.faults import VelocityNoise
 from ptsf_drake.nominal import PrescribedTimeController
 from ptsf_drake.reference import ParabolicReference
-from ptsf_drake.robot_terms import ControlPoint, RobotTerms
+from ptsf_drake.robot_terms import ControlPoint, RobotTerms, resolve_frame
 from ptsf_drake.safety_filter import PointBarrier, SafetyFilter
 from ptsf_drake.scenario import Scenario
 from ptsf_drake.schedules import (
@@ -95,6 +106,39 @@ def make_barriers(scenario: Scenario) -> list[PointBarrier]:
     ]
 
 
+def MakeControllerPlant(damping_scale: float = 1.0) -> MultibodyPlant:
+    """The controller's model of the arm (continuous), with its joint damping
+    scaled by ``damping_scale`` (1: the simulated plant's; model mismatch)."""
+    if not (np.isfinite(damping_scale) and damping_scale >= 0):
+        raise ConfigurationError(
+            f"damping_scale={damping_scale!r} must be finite and >= 0"
+        )
+    plant = MultibodyPlant(time_step=0.0)
+    AddBaxterRightArm(plant)
+    if damping_scale != 1.0:
+        for index in plant.GetJointIndices():
+            joint = plant.get_joint(index)
+            if joint.num_velocities() > 0:
+                joint.set_default_damping_vector(
+                    damping_scale * joint.default_damping_vector()
+                )
+    plant.Finalize()
+    return plant
+
+
+def AddPayload(plant: MultibodyPlant, mass_kg: float) -> None:
+    """Welds a payload (a solid 2-cm-radius ball of ``mass_kg``, centred at the
+    tool point) to an unfinalized ``plant``."""
+    body = plant.AddRigidBody(
+        "payload",
+        plant.AddModelInstance("payload"),
+        SpatialInertia.SolidSphereWithMass(mass_kg, 0.02),
+    )
+    plant.WeldFrames(
+        plant.GetFrameByName(TOOL_FRAME), body.body_frame(), RigidTransform()
+    )
+
+
 @dataclass
 class StudyDiagram:
     """The built diagram and handles to its parts."""
@@ -107,6 +151,14 @@ class StudyDiagram:
     safety_filter: SafetyFilter
     scenario: Scenario
     loggers: dict = field(default_factory=dict)
+    velocity_noise: VelocityNoise | None = None
+
+    def SetInitialState(self, root_context) -> None:
+        """Sets the plant's v(0) from the scenario (q(0) is the default)."""
+        plant_context = self.plant.GetMyMutableContextFromRoot(root_context)
+        self.plant.SetVelocities(
+            plant_context, np.asarray(self.scenario.initial_velocity_rad_s)
+        )
 
 
 def MakeStudyDiagram(
@@ -114,14 +166,17 @@ def MakeStudyDiagram(
     *,
     controller_plant: MultibodyPlant | None = None,
     meshcat=None,
+    solver: SolverInterface | None = None,
 ) -> StudyDiagram:
     """Builds the closed loop of ``scenario`` (default: the paper's).
 
     Args:
         scenario: the run; validated here.
         controller_plant: the model the controller and the filter use
-            (default: the same arm as the simulated plant, continuous).
+            (default: the same arm as the simulated plant, continuous, with
+            the scenario's ``controller_damping_scale``).
         meshcat: if given, a ``MeshcatVisualizer`` is added for it.
+        solver: the filter's QP solver (default DAQP).
     """
     scenario = (scenario or Scenario()).validate()
     builder = DiagramBuilder()
@@ -129,12 +184,25 @@ def MakeStudyDiagram(
     if not scenario.torque_saturation:
         for index in plant.GetJointActuatorIndices():
             plant.get_joint_actuator(index).set_effort_limit(np.inf)
+    if scenario.payload_kg > 0:
+        AddPayload(plant, scenario.payload_kg)
     plant.Finalize()
     plant.SetDefaultPositions(
         np.asarray(scenario.q_start) + np.asarray(scenario.initial_offset_rad)
     )
     if controller_plant is None:
-        controller_plant = MakeBaxterPlant()
+        controller_plant = MakeControllerPlant(scenario.controller_damping_scale)
+    elif scenario.controller_damping_scale != 1.0:
+        raise ConfigurationError(
+            "controller_damping_scale="
+            f"{scenario.controller_damping_scale!r} applies to the default "
+            "controller model; with an explicit controller_plant it must be 1"
+        )
+    for i, cp in enumerate(scenario.control_points):
+        try:
+            resolve_frame(controller_plant, cp.frame)
+        except ConfigurationError as e:
+            raise ConfigurationError(f"control_points[{i}]: {e}") from None
     n = plant.num_velocities()
     if controller_plant.num_velocities() != n:
         raise ConfigurationError(
@@ -164,16 +232,36 @@ def MakeStudyDiagram(
             barriers=make_barriers(scenario),
             schedule=make_filter_schedule(scenario),
             period_s=scenario.control_period_s,
+            solver=solver,
         ),
     )
     state = plant.get_state_output_port()
-    builder.Connect(state, nominal.get_state_input_port())
-    builder.Connect(reference.get_q_desired_output_port(), nominal.GetInputPort("q_desired"))
-    builder.Connect(reference.get_v_desired_output_port(), nominal.GetInputPort("v_desired"))
+    measured = state
+    noise = None
+    if scenario.velocity_noise_std_rad_s > 0:
+        noise = builder.AddNamedSystem(
+            "velocity_noise",
+            VelocityNoise(
+                num_positions=plant.num_positions(),
+                num_velocities=n,
+                std_rad_s=scenario.velocity_noise_std_rad_s,
+                period_s=scenario.control_period_s,
+                seed=scenario.noise_seed,
+            ),
+        )
+        builder.Connect(state, noise.get_state_input_port())
+        measured = noise.get_measured_state_output_port()
+    builder.Connect(measured, nominal.get_state_input_port())
+    builder.Connect(
+        reference.get_q_desired_output_port(), nominal.GetInputPort("q_desired")
+    )
+    builder.Connect(
+        reference.get_v_desired_output_port(), nominal.GetInputPort("v_desired")
+    )
     builder.Connect(
         reference.get_vdot_desired_output_port(), nominal.GetInputPort("vdot_desired")
     )
-    builder.Connect(state, safety_filter.get_state_input_port())
+    builder.Connect(measured, safety_filter.get_state_input_port())
     builder.Connect(
         nominal.get_torque_output_port(), safety_filter.get_nominal_torque_input_port()
     )
@@ -207,6 +295,7 @@ def MakeStudyDiagram(
         safety_filter=safety_filter,
         scenario=scenario,
         loggers=loggers,
+        velocity_noise=noise,
     )
 
 
@@ -231,7 +320,7 @@ class SimulationLog:
     active: np.ndarray
     qp_status: np.ndarray
     delta_tau_norm: np.ndarray
-    sigma_min_J: np.ndarray
+    sigma_min_J: np.ndarray  # noqa: N815 (the paper's symbol J)
     p_tool: np.ndarray
     p_tool_desired: np.ndarray
     barrier_names: list[str]
@@ -242,10 +331,24 @@ class SimulationLog:
 
     def arrays(self) -> dict[str, np.ndarray]:
         """The arrays written to ``log.npz``."""
-        names = (
-            "t q v q_desired v_desired vdot_desired tau_nominal tau_safe h hdot "
-            "active qp_status delta_tau_norm sigma_min_J p_tool p_tool_desired"
-        ).split()
+        names = [
+            "t",
+            "q",
+            "v",
+            "q_desired",
+            "v_desired",
+            "vdot_desired",
+            "tau_nominal",
+            "tau_safe",
+            "h",
+            "hdot",
+            "active",
+            "qp_status",
+            "delta_tau_norm",
+            "sigma_min_J",
+            "p_tool",
+            "p_tool_desired",
+        ]
         return {name: getattr(self, name) for name in names}
 
 
@@ -256,25 +359,36 @@ def simulate(
     meshcat=None,
     progress=None,
     study: StudyDiagram | None = None,
+    solver: SolverInterface | None = None,
 ) -> SimulationLog:
     """Builds and runs the closed loop; returns the per-tick logs.
 
     Args:
         progress: optional callable ``progress(t)`` called about 100 times.
         study: a diagram already built by :func:`MakeStudyDiagram` (then
-            ``scenario`` and ``controller_plant`` are ignored).
+            ``scenario``, ``controller_plant`` and ``solver`` are ignored).
+        solver: the filter's QP solver (default DAQP).
+
+    Raises:
+        UnsafeInitialStateError: some h_i(0) <= 0 (from ``Initialize``).
+        ConfigurationError: the scenario is invalid, or the filter's rate
+            violates condition (13) at the initial state.
     """
     if study is None:
         study = MakeStudyDiagram(
-            scenario, controller_plant=controller_plant, meshcat=meshcat
+            scenario,
+            controller_plant=controller_plant,
+            meshcat=meshcat,
+            solver=solver,
         )
     scenario = study.scenario
     simulator = Simulator(study.diagram)
     context = simulator.get_mutable_context()
     period = scenario.control_period_s
-    n_ticks = int(round(scenario.sim_duration_s / period))
+    n_ticks = round(scenario.sim_duration_s / period)
     # One more tick so the filter's output for the last state is logged.
     t_end = (n_ticks + 1) * period
+    study.SetInitialState(context)
     wall_start = time.perf_counter()
     simulator.Initialize()
     if progress is None:
@@ -308,13 +422,13 @@ def _collect(study: StudyDiagram, simulator: Simulator, n_ticks: int, wall: floa
     refs = [ref.Evaluate(ti) for ti in t]
     q_d = np.array([r[0] for r in refs])
     q = x[:, :n]
-    tool = RobotTerms(
-        study.controller_plant, [ControlPoint(frame=TOOL_FRAME)]
+    tool = RobotTerms(study.controller_plant, [ControlPoint(frame=TOOL_FRAME)])
+    p_tool = np.array(
+        [tool.Update(qi, np.zeros(n), dynamics=False).points[0].p for qi in q]
     )
-    p_tool = np.array([tool.Update(qi, np.zeros(n), dynamics=False).points[0].p
-                       for qi in q])
-    p_tool_d = np.array([tool.Update(qi, np.zeros(n), dynamics=False).points[0].p
-                         for qi in q_d])
+    p_tool_d = np.array(
+        [tool.Update(qi, np.zeros(n), dynamics=False).points[0].p for qi in q_d]
+    )
     filter_context = study.safety_filter.GetMyContextFromRoot(context)
     return SimulationLog(
         t=t,

@@ -11,3 +11,7 @@ class ConfigurationError(PtsfError, ValueError):
 
 class UnsafeInitialStateError(ConfigurationError):
     """Some barrier is not positive at the initial state (h_i(0) <= 0)."""
+
+
+class NonFiniteSignalError(PtsfError, ValueError):
+    """A system's input port holds NaN or infinite values."""

@@ -64,6 +64,7 @@ def summarize(log: SimulationLog) -> dict:
     k_T = index_at(log, sc.duration_s)
     gaps = plane_gaps(log)
     ticks = log.tick_durations_s
+    margin = obstacle_distance(log)  # all obstacles, the whole run (inf: none)
     return {
         "filter": sc.filter,
         "min_sphere_distance_m": _min_or_none(sphere_distances(log)),
@@ -75,7 +76,9 @@ def summarize(log: SimulationLog) -> dict:
         "final_joint_error_deg": np.degrees(log.q[k_T] - log.q_desired[k_T]).tolist(),
         "activation_time_s": activation_time(log),
         "max_abs_torque_nm": np.abs(log.tau_safe).max(axis=0).tolist(),
+        "safety_margin_m": float(margin.min()) if np.isfinite(margin).all() else None,
         "qp_failures": int(log.qp_failures),
+        "qp_uncertified_fallbacks": int(np.sum(log.qp_status == 2)),
         "min_sigma_min_J": _min_or_none(log.sigma_min_J),
         "wall_time_s": float(log.wall_time_s),
         "filter_tick_median_us": float(np.median(ticks) * 1e6) if ticks.size else None,

@@ -14,6 +14,13 @@ Examples:
   python -m ptsf_drake.run --filter esf --rho 1.5
   python -m ptsf_drake.run --filter ptsf --sphere-dz -0.12
   python -m ptsf_drake.run --scenario my_scenario.yaml --output-dir out/mine
+  python -m ptsf_drake.run --sim-duration 7        # continue 1 s past T
+  python -m ptsf_drake.run --velocity-noise 0.02 --noise-seed 3
+  python -m ptsf_drake.run --payload-kg 1.0 --controller-damping-scale 0
+  python -m ptsf_drake.run --torque-saturation --payload-kg 3
+
+Bad input (an invalid value, scenario file or output directory) ends the
+program with exit status 2 and a one-line message.
 """
 
 import argparse
@@ -44,8 +51,15 @@ def _finite_float(text: str) -> float:
     return value
 
 
+class _Parser(argparse.ArgumentParser):
+    """Reports a bad command line in one line (exit status 2), no usage dump."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+
+
 def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="python -m ptsf_drake.run",
         description=__doc__.split("\n\n")[0],
         epilog="\n\n".join(__doc__.split("\n\n")[1:]),
@@ -70,6 +84,39 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--sphere-dz", type=_finite_float, default=0.0, metavar="METRES",
         help="shift every sphere's centre vertically (Fig. 10: -0.12, -0.067)",
+    )
+    parser.add_argument(
+        "--duration", type=_finite_float, default=None, metavar="SECONDS",
+        help=f"task duration T (default {_DEFAULTS.duration_s}); also the "
+        "simulated time unless --sim-duration is given",
+    )
+    parser.add_argument(
+        "--sim-duration", type=_finite_float, default=None, metavar="SECONDS",
+        help=f"simulated time, may exceed T (default {_DEFAULTS.sim_duration_s})",
+    )
+    parser.add_argument(
+        "--velocity-noise", type=_finite_float, default=None, metavar="RAD_S",
+        help="std of Gaussian noise on the measured joint velocities "
+        f"(default {_DEFAULTS.velocity_noise_std_rad_s})",
+    )
+    parser.add_argument(
+        "--noise-seed", type=int, default=None, metavar="N",
+        help=f"seed of the velocity noise (default {_DEFAULTS.noise_seed})",
+    )
+    parser.add_argument(
+        "--controller-damping-scale", type=_finite_float, default=None,
+        metavar="X",
+        help="model mismatch: the controller's joint damping is X times the "
+        f"plant's (default {_DEFAULTS.controller_damping_scale})",
+    )
+    parser.add_argument(
+        "--payload-kg", type=_finite_float, default=None, metavar="KG",
+        help="model mismatch: a mass at the tool of the simulated arm that the "
+        f"controller does not know (default {_DEFAULTS.payload_kg})",
+    )
+    parser.add_argument(
+        "--torque-saturation", action="store_true", default=None,
+        help="clamp the plant's torques at the 50/15 N m limits",
     )
     parser.add_argument(
         "--scenario", type=Path, default=None, metavar="FILE.yaml",
@@ -102,6 +149,19 @@ def scenario_from_args(args: argparse.Namespace) -> Scenario:
         changes["c"] = args.c
     if args.mu2_max is not None:
         changes["mu2_max"] = args.mu2_max
+    if args.duration is not None:
+        changes["duration_s"] = changes["sim_duration_s"] = args.duration
+    options = {
+        "sim_duration": "sim_duration_s",
+        "velocity_noise": "velocity_noise_std_rad_s",
+        "noise_seed": "noise_seed",
+        "controller_damping_scale": "controller_damping_scale",
+        "payload_kg": "payload_kg",
+        "torque_saturation": "torque_saturation",
+    }
+    for option, name in options.items():
+        if getattr(args, option) is not None:
+            changes[name] = getattr(args, option)
     scenario = scenario.replace(**changes)
     for sphere in scenario.spheres:
         sphere.center_m[2] += args.sphere_dz
@@ -163,13 +223,19 @@ def format_summary(summary: dict) -> str:
             f"{max(abs(e) for e in summary['final_joint_error_deg']):8.3f} deg",
         ),
         ("activation time", "never" if act is None else f"{act:8.3f} s"),
+        ("safety margin", mm(summary["safety_margin_m"])),
         ("QP failures", f"{summary['qp_failures']:8d}"),
+        ("min sigma_min(J)", _optional(summary["min_sigma_min_J"], "8.4f")),
         ("wall time", f"{summary['wall_time_s']:8.2f} s"),
     ]
     if summary["filter_tick_median_us"] is not None:
         rows.append(("filter tick (median)", f"{summary['filter_tick_median_us']:8.1f} us"))
     width = max(len(k) for k, _ in rows)
     return "\n".join(f"  {k:<{width}}  {v}" for k, v in rows)
+
+
+def _optional(x, spec: str) -> str:
+    return "n/a" if x is None else format(x, spec)
 
 
 def run_one(scenario: Scenario, *, quiet: bool = False):
@@ -202,6 +268,10 @@ def save_run(path: Path, log, summary: dict, overwrite: bool) -> None:
     )
 
 
+def _one_line(error: Exception) -> str:
+    return " ".join(str(error).split())
+
+
 def main(argv=None) -> int:
     parser = _parser()
     args = parser.parse_args(argv)
@@ -212,7 +282,9 @@ def main(argv=None) -> int:
         log, summary = run_one(scenario, quiet=args.quiet)
         save_run(out, log, summary, args.overwrite)
     except PtsfError as e:
-        parser.exit(2, f"{parser.prog}: error: {e}\n")
+        parser.exit(2, f"{parser.prog}: error: {_one_line(e)}\n")
+    except OSError as e:  # an output directory that cannot be written
+        parser.exit(2, f"{parser.prog}: error: cannot write the output: {e}\n")
     print(format_summary(summary))
     print(f"  wrote {out}/summary.json and log.npz")
     return 0

@@ -53,14 +53,19 @@ from pydrake.systems.framework import (
 )
 
 from ptsf_drake.barriers import Barrier
-from ptsf_drake.errors import ConfigurationError, UnsafeInitialStateError
+from ptsf_drake.errors import (
+    ConfigurationError,
+    NonFiniteSignalError,
+    UnsafeInitialStateError,
+)
 from ptsf_drake.robot_terms import ControlPoint, PointKinematics, RobotTerms
 from ptsf_drake.schedules import GainSchedule
 
 # Status codes reported in the diagnostics' ``qp_status`` entry.
 QP_SOLVED = 0
 QP_FAILED_FEASIBLE_FALLBACK = 1  # eq. 29 used, and it satisfies every row
-QP_FAILED_UNCERTIFIED_FALLBACK = 2  # eq. 29 used, but J lost rank: no guarantee
+QP_FAILED_UNCERTIFIED_FALLBACK = 2  # eq. 29 used, but some row is not met (J
+# lost rank, or the rows are non-finite): no guarantee for this tick
 
 
 @dataclass(frozen=True)
@@ -296,7 +301,7 @@ class SafetyFilter(LeafSystem):
         tau_nom = self._tau_nom_port.Eval(context)
         for name, value in (("state", x), ("nominal_torque", tau_nom)):
             if not np.all(np.isfinite(value)):
-                raise ValueError(
+                raise NonFiniteSignalError(
                     f"SafetyFilter: input port '{name}' holds non-finite values "
                     f"{np.asarray(value).tolist()} at t={context.get_time():g} s"
                 )
@@ -349,14 +354,18 @@ class SafetyFilter(LeafSystem):
         A, a, h, hdot = self._rows(terms, v, k1, k0)
         tau_gen = terms.actuation @ tau_nom
         nu_nom = np.linalg.solve(terms.M, tau_gen - terms.bias)  # eq. 27
-        ws.A[:] = A
-        ws.lb[:] = a
-        ws.cost.UpdateCoefficients(ws.eye, -nu_nom)
-        ws.constraint.UpdateCoefficients(ws.A, ws.lb, ws.ub)
-        ws.solver.Solve(ws.prog, None, None, ws.result)
+        # Non-finite rows (a broken barrier) are not given to the solver: DAQP
+        # reports "solved" for a NaN bound, and a NaN A throws. Use eq. 29.
+        finite = bool(np.isfinite(A).all() and np.isfinite(a).all())
+        if finite:
+            ws.A[:] = A
+            ws.lb[:] = a
+            ws.cost.UpdateCoefficients(ws.eye, -nu_nom)
+            ws.constraint.UpdateCoefficients(ws.A, ws.lb, ws.ub)
+            ws.solver.Solve(ws.prog, None, None, ws.result)
         nu = None
         status = QP_SOLVED
-        if ws.result.get_solution_result() == SolutionResult.kSolutionFound:
+        if finite and ws.result.get_solution_result() == SolutionResult.kSolutionFound:
             nu = ws.result.GetSolution(ws.w)
             if not np.all(np.isfinite(nu)):
                 nu = None

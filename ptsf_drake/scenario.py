@@ -11,9 +11,11 @@ fields are errors that name the key. Positions are in Baxter's ``base`` frame
 
 import dataclasses
 import math
+import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import yaml
 from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
 
 from ptsf_drake.errors import ConfigurationError
@@ -52,7 +54,7 @@ class Point:
     """A control point: ``p_BQ_m`` fixed in the plant frame ``frame``."""
 
     frame: str = "right_tool"
-    p_BQ_m: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    p_BQ_m: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])  # noqa: N815
 
 
 @dataclass
@@ -88,8 +90,22 @@ class Scenario:
     q_goal: list[float] = field(default_factory=lambda: list(Q_GOAL))
     initial_offset_rad: list[float] = field(default_factory=lambda: [0.0] * 7)
     """Initial joint error q(0) - q_d(0); the initial velocity is zero."""
+    initial_velocity_rad_s: list[float] = field(default_factory=lambda: [0.0] * 7)
+    """Initial joint velocity v(0); non-zero values make condition (13) bind."""
     torque_saturation: bool = False
     """Clamp the plant's actuation at the model's effort limits (50/15 N m)."""
+    velocity_noise_std_rad_s: float = 0.0
+    """Standard deviation of white Gaussian noise added to the measured joint
+    velocities (each joint, each control tick) that the controller and the
+    filter see; the simulated plant and the logs keep the true state."""
+    noise_seed: int = 0
+    """Seed of the velocity noise: equal seeds give equal runs."""
+    controller_damping_scale: float = 1.0
+    """Model mismatch: the controller's model has this times the simulated
+    plant's joint damping (0.7 N m s/rad); 0 ignores friction."""
+    payload_kg: float = 0.0
+    """Model mismatch: a point mass the simulated arm carries at the tool point,
+    unknown to the controller's model."""
 
     def validate(self) -> "Scenario":
         """Raises ConfigurationError naming the first value out of range."""
@@ -97,19 +113,25 @@ class Scenario:
             raise ConfigurationError(
                 f"filter={self.filter!r} is unknown; allowed: {', '.join(FILTERS)}"
             )
-        for name in ("duration_s", "sim_duration_s", "time_step_s",
-                     "control_period_s", "c", "rho", "nominal_k", "mu2_max"):
-            value = getattr(self, name)
-            if not isinstance(value, int | float) or not math.isfinite(value):
-                raise ConfigurationError(f"{name}={value!r} must be a finite number")
-            if value <= 0:
-                raise ConfigurationError(f"{name}={value!r} must be > 0")
-        if self.mu2_max < 1:
-            raise ConfigurationError(f"mu2_max={self.mu2_max!r} must be >= 1")
-        if not (0 <= self.mu2_blend <= 2 * (self.mu2_max - 1)):
-            raise ConfigurationError(
-                f"mu2_blend={self.mu2_blend!r} must be in [0, 2 (mu2_max - 1)]"
-            )
+        for name in (
+            "duration_s",
+            "sim_duration_s",
+            "time_step_s",
+            "control_period_s",
+            "c",
+            "rho",
+            "nominal_k",
+            "mu2_max",
+        ):
+            _check_number(getattr(self, name), name, "> 0", lambda x: x > 0)
+        _check_number(self.mu2_max, "mu2_max", ">= 1", lambda x: x >= 1)
+        blend_max = 2 * (self.mu2_max - 1)
+        _check_number(
+            self.mu2_blend,
+            "mu2_blend",
+            f"in [0, 2 (mu2_max - 1)] = [0, {blend_max:g}]",
+            lambda x: 0 <= x <= blend_max,
+        )
         if self.control_period_s >= self.duration_s:
             raise ConfigurationError(
                 f"control_period_s={self.control_period_s!r} must be shorter "
@@ -120,24 +142,62 @@ class Scenario:
                 f"time_step_s={self.time_step_s!r} must not exceed "
                 f"control_period_s={self.control_period_s!r}"
             )
-        for name in ("q_start", "q_apex", "q_goal", "initial_offset_rad"):
+        if self.sim_duration_s < self.control_period_s:
+            raise ConfigurationError(
+                f"sim_duration_s={self.sim_duration_s!r} must be at least one "
+                f"control period ({self.control_period_s!r} s)"
+            )
+        for name in (
+            "q_start",
+            "q_apex",
+            "q_goal",
+            "initial_offset_rad",
+            "initial_velocity_rad_s",
+        ):
             _check_vector(getattr(self, name), name, 7)
         for i, s in enumerate(self.spheres):
             _check_vector(s.center_m, f"spheres[{i}].center_m", 3)
-            if not (math.isfinite(s.radius_m) and s.radius_m > 0):
-                raise ConfigurationError(
-                    f"spheres[{i}].radius_m={s.radius_m!r} must be > 0"
-                )
+            _check_number(s.radius_m, f"spheres[{i}].radius_m", "> 0", lambda x: x > 0)
         for i, p in enumerate(self.planes):
             _check_vector(p.normal, f"planes[{i}].normal", 3)
-            if not math.isfinite(p.offset_m):
+            if math.hypot(*p.normal) < 1e-12:
                 raise ConfigurationError(
-                    f"planes[{i}].offset_m={p.offset_m!r} must be finite"
+                    f"planes[{i}].normal={p.normal!r} must be non-zero"
                 )
+            _check_number(p.offset_m, f"planes[{i}].offset_m", "", None)
         if not self.control_points and (self.spheres or self.planes):
             raise ConfigurationError("control_points must not be empty")
         for i, cp in enumerate(self.control_points):
+            if not isinstance(cp.frame, str) or not cp.frame:
+                raise ConfigurationError(
+                    f"control_points[{i}].frame={cp.frame!r} must be a frame name"
+                )
             _check_vector(cp.p_BQ_m, f"control_points[{i}].p_BQ_m", 3)
+        if not isinstance(self.torque_saturation, bool):
+            raise ConfigurationError(
+                f"torque_saturation={self.torque_saturation!r} must be true or false"
+            )
+        _check_number(
+            self.velocity_noise_std_rad_s,
+            "velocity_noise_std_rad_s",
+            ">= 0",
+            lambda x: x >= 0,
+        )
+        if (
+            not isinstance(self.noise_seed, int)
+            or isinstance(self.noise_seed, bool)
+            or not 0 <= self.noise_seed < 2**63
+        ):
+            raise ConfigurationError(
+                f"noise_seed={self.noise_seed!r} must be an integer in [0, 2^63)"
+            )
+        _check_number(
+            self.controller_damping_scale,
+            "controller_damping_scale",
+            ">= 0",
+            lambda x: x >= 0,
+        )
+        _check_number(self.payload_kg, "payload_kg", ">= 0", lambda x: x >= 0)
         return self
 
     def replace(self, **changes) -> "Scenario":
@@ -145,9 +205,22 @@ class Scenario:
         return dataclasses.replace(copy_scenario(self), **changes)
 
 
+def _is_number(x) -> bool:
+    return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def _check_number(value, name: str, allowed: str, ok) -> None:
+    """Raises unless ``value`` is a finite number with ``ok(value)``."""
+    if not _is_number(value) or (ok is not None and not ok(value)):
+        allowed = f" {allowed}" if allowed else ""
+        raise ConfigurationError(f"{name}={value!r} must be a finite number{allowed}")
+
+
 def _check_vector(value, name: str, size: int) -> None:
-    if len(value) != size or not all(
-        isinstance(x, int | float) and math.isfinite(x) for x in value
+    if (
+        not isinstance(value, list | tuple)
+        or len(value) != size
+        or not all(_is_number(x) for x in value)
     ):
         raise ConfigurationError(f"{name}={value!r} must be {size} finite numbers")
 
@@ -160,22 +233,93 @@ def copy_scenario(scenario: Scenario) -> Scenario:
 
 
 def load_scenario(path: str | Path) -> Scenario:
-    """Loads a YAML scenario; omitted fields keep the paper's defaults.
+    """Loads a YAML scenario; omitted top-level fields keep the paper's defaults.
+
+    Every entry of ``spheres``, ``planes`` and ``control_points`` must give all
+    of its fields: an obstacle has no meaningful default size or place.
 
     Raises:
-        ConfigurationError: the file is missing, malformed, has unknown keys or
-            wrong types, or a value is out of range.
+        ConfigurationError: the file is missing, unreadable or malformed, has
+            duplicate or unknown keys, wrong types or incomplete list entries,
+            or a value is out of range.
     """
     path = Path(path)
+    where = f"scenario file {str(path)!r}"
     if not path.is_file():
-        raise ConfigurationError(f"scenario file {str(path)!r} does not exist")
+        raise ConfigurationError(f"{where} does not exist")
     try:
-        scenario = yaml_load_typed(
-            schema=Scenario, filename=str(path), defaults=Scenario()
+        text = path.read_text(encoding="utf-8")
+        raw = yaml.load(text, Loader=_StrictLoader)
+    except (OSError, UnicodeDecodeError, yaml.YAMLError) as e:
+        detail = " ".join(str(e).split())
+        raise ConfigurationError(f"{where} cannot be read as YAML: {detail}") from None
+    if not isinstance(raw, dict):
+        raise ConfigurationError(
+            f"{where} must hold a mapping of scenario fields; "
+            f"it holds {type(raw).__name__}"
         )
-    except RuntimeError as e:
-        raise ConfigurationError(f"scenario file {str(path)!r}: {e}") from None
-    return scenario.validate()
+    _check_entries(raw, where)
+    try:
+        scenario = yaml_load_typed(schema=Scenario, data=text, defaults=Scenario())
+    except (RuntimeError, ValueError, TypeError, yaml.YAMLError) as e:
+        detail = " ".join(str(e).split())
+        raise ConfigurationError(f"{where}: {detail}") from None
+    try:
+        return scenario.validate()
+    except ConfigurationError as e:
+        raise ConfigurationError(f"{where}: {e}") from None
+
+
+class _StrictLoader(yaml.SafeLoader):
+    """A SafeLoader that refuses duplicate keys (PyYAML keeps the last one)."""
+
+    def construct_mapping(self, node, deep=False):
+        seen = set()
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=deep)
+            if key in seen:
+                raise yaml.constructor.ConstructorError(
+                    None, None, f"duplicate key {key!r}", key_node.start_mark
+                )
+            seen.add(key)
+        return super().construct_mapping(node, deep=deep)
+
+
+_ENTRY_SCHEMAS = {"spheres": Sphere, "planes": Plane, "control_points": Point}
+
+
+def _check_entries(raw: dict, where: str) -> None:
+    """Scalar types by name, and every list entry naming all of its fields."""
+    _check_scalars(raw, Scenario, where, "")
+    for key, schema in _ENTRY_SCHEMAS.items():
+        entries = raw.get(key)
+        if not isinstance(entries, list):
+            continue  # absent (default) or a type error reported by the schema
+        needed = [f.name for f in dataclasses.fields(schema)]
+        for i, entry in enumerate(entries):
+            if not isinstance(entry, dict):
+                continue
+            missing = [name for name in needed if name not in entry]
+            if missing:
+                raise ConfigurationError(
+                    f"{where}: {key}[{i}] is missing {', '.join(missing)} "
+                    f"(each entry needs {', '.join(needed)})"
+                )
+            _check_scalars(entry, schema, where, f"{key}[{i}].")
+
+
+def _check_scalars(raw: dict, schema, where: str, prefix: str) -> None:
+    """Names the key of a scalar of the wrong type (float, int, bool, str)."""
+    kinds = {float: (int, float), int: (int,), bool: (bool,), str: (str,)}
+    for name, hint in typing.get_type_hints(schema).items():
+        if name not in raw or hint not in kinds:
+            continue
+        value = raw[name]
+        wrong_bool = isinstance(value, bool) and hint is not bool
+        if wrong_bool or not isinstance(value, kinds[hint]):
+            raise ConfigurationError(
+                f"{where}: {prefix}{name}={value!r} must be of type {hint.__name__}"
+            )
 
 
 def scenario_to_dict(scenario: Scenario) -> dict:
