@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from pydrake.multibody.plant import MultibodyPlant
-from pydrake.multibody.tree import Frame, JacobianWrtVariable
+from pydrake.multibody.tree import Frame, FrameIndex, JacobianWrtVariable
 
 from ptsf_drake.errors import ConfigurationError
 
@@ -33,7 +33,7 @@ def resolve_frame(plant: MultibodyPlant, frame: str | Frame) -> Frame:
         return frame
     if not plant.HasFrameNamed(frame):
         names = sorted(
-            {plant.get_frame(i).name() for i in range(plant.num_frames())}
+            {plant.get_frame(FrameIndex(i)).name() for i in range(plant.num_frames())}
         )
         raise ConfigurationError(
             f"frame={frame!r} is not a frame of the plant; frames are: "

@@ -299,6 +299,12 @@ def _check_entries(raw: dict, where: str) -> None:
         for i, entry in enumerate(entries):
             if not isinstance(entry, dict):
                 continue
+            unknown = [str(name) for name in entry if name not in needed]
+            if unknown:
+                raise ConfigurationError(
+                    f"{where}: {key}[{i}] has unknown keys {', '.join(unknown)} "
+                    f"(allowed: {', '.join(needed)})"
+                )
             missing = [name for name in needed if name not in entry]
             if missing:
                 raise ConfigurationError(
