@@ -1,0 +1,206 @@
+"""A defined answer when the QP fails: the feasible point of eq. 29.
+
+Faults injected: a solver that reports infeasible / solver error / iteration
+limit, one that reports success with a NaN solution, a barrier that turns NaN
+(non-finite QP data), and a genuinely infeasible QP where the control point's
+Jacobian has lost rank (Assumption 1 violated). Each test checks what the
+filter then commands, what its diagnostics say, and, in closed loop, what
+summary.json reports.
+"""
+
+import json
+
+import numpy as np
+import pytest
+from pydrake.solvers import SolutionResult
+from pydrake.systems.analysis import Simulator
+
+from ptsf_drake.barriers import PlaneBarrier, SphereBarrier
+from ptsf_drake.baxter import MakeBaxterPlant
+from ptsf_drake.diagram import simulate
+from ptsf_drake.faults import CorruptedBarrier, FailingSolver
+from ptsf_drake.metrics import obstacle_distance, summarize
+from ptsf_drake.robot_terms import ControlPoint, RobotTerms
+from ptsf_drake.run import save_run
+from ptsf_drake.safety_filter import (
+    QP_FAILED_FEASIBLE_FALLBACK,
+    QP_FAILED_UNCERTIFIED_FALLBACK,
+    QP_SOLVED,
+    PointBarrier,
+    SafetyFilter,
+)
+from ptsf_drake.scenario import Scenario
+from ptsf_drake.schedules import PrescribedTimeSchedule
+
+SCHEDULE = PrescribedTimeSchedule(T=6.0, c=1.2, mu2_max=6.25, blend=2.5)
+
+
+@pytest.fixture(scope="module")
+def plant():
+    return MakeBaxterPlant()
+
+
+def _paper_barriers():
+    return [
+        PointBarrier(
+            barrier=SphereBarrier(center_m=[0.70, -0.42, 0.23], radius_m=0.15),
+            name="sphere",
+        ),
+        PointBarrier(barrier=PlaneBarrier(offset_m=-0.05), name="table"),
+    ]
+
+
+def _start_moving_down(plant):
+    """q = A, the tool moving down at 0.05 m/s (h = 0.05 m: condition 13 holds)."""
+    q = np.asarray(Scenario().q_start)
+    terms = RobotTerms(plant, [ControlPoint()]).Update(q, np.zeros(7), dynamics=False)
+    J_z = terms.points[0].J[2]
+    return q, -0.05 * J_z / (J_z @ J_z)
+
+
+def _tick(plant, barriers, q, v, tau_nom, solver=None):
+    """Initializes the filter (one tick at t = 0); returns (dut, tau, diag)."""
+    dut = SafetyFilter(plant=plant, barriers=barriers, schedule=SCHEDULE, solver=solver)
+    context = dut.CreateDefaultContext()
+    dut.get_state_input_port().FixValue(context, np.concatenate([q, v]))
+    dut.get_nominal_torque_input_port().FixValue(context, tau_nom)
+    simulator = Simulator(dut, context)
+    simulator.Initialize()
+    ctx = simulator.get_context()
+    tau = dut.get_safe_torque_output_port().Eval(ctx).copy()
+    diag = dut.get_diagnostics_output_port().Eval(ctx).copy()
+    return dut, tau, diag
+
+
+def _acceleration(plant, q, v, tau):
+    """nu = M^-1 (B tau - C v - G - F): what the torque asks for (eq. 28)."""
+    terms = RobotTerms(plant).Update(q, v, kinematics=False)
+    return np.linalg.solve(terms.M, terms.actuation @ tau - terms.bias)
+
+
+def _eq29(plant, q, v):
+    """The paper's feasible point, nu = -k1 v - J+ Jdot v (eq. 29)."""
+    terms = RobotTerms(plant, [ControlPoint()]).Update(q, v, dynamics=False)
+    k1, _ = SCHEDULE.gains(0.0)
+    point = terms.points[0]
+    return -k1 * v - np.linalg.pinv(point.J) @ point.Jdot_v
+
+
+FAULTS = {
+    "infeasible": dict(result_code=SolutionResult.kInfeasibleConstraints),
+    "solver error": dict(result_code=SolutionResult.kSolverSpecificError),
+    "iteration limit": dict(result_code=SolutionResult.kIterationLimit),
+    "nan solution": dict(nan_solution=True),
+}
+
+
+@pytest.mark.parametrize("fault", FAULTS)
+def test_failed_qp_uses_eq29_and_it_holds_every_row(plant, fault):
+    q, v = _start_moving_down(plant)
+    tau_nom = np.zeros(7)  # the arm would fall onto the table
+    barriers = _paper_barriers()
+    _, tau_qp, diag_qp = _tick(plant, barriers, q, v, tau_nom)
+    dut, tau, diag = _tick(
+        plant, barriers, q, v, tau_nom, solver=FailingSolver(**FAULTS[fault])
+    )
+    s = dut.diagnostics_slices()
+    assert diag_qp[s["qp_status"]][0] == QP_SOLVED
+    assert diag[s["qp_status"]][0] == QP_FAILED_FEASIBLE_FALLBACK
+    assert diag[s["qp_failures"]][0] == 1
+    A, a, _, _ = dut.CalcRows(0.0, q, v)
+    nu_nom = _acceleration(plant, q, v, tau_nom)
+    assert np.min(A @ nu_nom - a) < -1.0  # the nominal torque is unsafe here
+    nu = _acceleration(plant, q, v, tau)
+    np.testing.assert_allclose(nu, _eq29(plant, q, v), rtol=1e-9, atol=1e-9)
+    assert np.all(A @ nu - a >= -1e-9)  # the fallback holds the constraint rows
+    # Not a pass-through of the nominal torque, and reported as such.
+    assert np.linalg.norm(tau - tau_nom) == pytest.approx(diag[s["delta_tau_norm"]][0])
+    assert diag[s["delta_tau_norm"]][0] > 1.0
+    # Eq. 55: the QP's optimum is no farther from nu_nom than this feasible point.
+    nu_qp = _acceleration(plant, q, v, tau_qp)
+    assert np.all(A @ nu_qp - a >= -1e-7)
+    assert np.linalg.norm(nu_qp - nu_nom) < np.linalg.norm(nu - nu_nom)
+
+
+def test_non_finite_barrier_data_gives_a_finite_uncertified_fallback(plant):
+    q, v = _start_moving_down(plant)
+    broken = CorruptedBarrier(PlaneBarrier(offset_m=-0.05), after_calls=1)
+    barriers = [PointBarrier(barrier=broken, name="table")]
+    solver = FailingSolver(fail=lambda k: False)  # counts the solves only
+    dut, tau, diag = _tick(plant, barriers, q, v, np.zeros(7), solver=solver)
+    s = dut.diagnostics_slices()
+    assert broken.corrupted and np.isnan(diag[s["h"]][0])
+    assert solver.calls == 0  # NaN rows never reach the solver
+    assert diag[s["qp_status"]][0] == QP_FAILED_UNCERTIFIED_FALLBACK
+    assert diag[s["qp_failures"]][0] == 1
+    assert np.all(np.isfinite(tau))
+    np.testing.assert_allclose(
+        _acceleration(plant, q, v, tau), _eq29(plant, q, v), atol=1e-9
+    )
+
+
+def test_rank_loss_makes_the_qp_infeasible_and_is_reported(plant):
+    """A point 0.1 m out on the first link (only joint s0 moves it): J has rank
+    1, sigma_min(J) = 0. Turning s0 at 1 rad/s, its centripetal acceleration
+    (0.1 m/s^2) points at a plane 1 cm behind it, and no torque can push the
+    point radially: the QP is infeasible (b = 0, a > 0), and eq. 29 cannot
+    hold the row. The filter reports status 2 and sigma_min(J) = 0."""
+    point = ControlPoint(frame="right_upper_shoulder", p_BQ=(0.1, 0.0, 0.0))
+    q = np.zeros(7)
+    v = np.zeros(7)
+    v[0] = 1.0
+    kin = RobotTerms(plant, [point]).Update(q, v, dynamics=False).points[0]
+    outward = -kin.Jdot_v / np.linalg.norm(kin.Jdot_v)  # away from the s0 axis
+    plane = PlaneBarrier(normal=outward, offset_m=float(outward @ kin.p) - 0.01)
+    barriers = [PointBarrier(barrier=plane, point=point, name="wall")]
+    dut, tau, diag = _tick(plant, barriers, q, v, np.zeros(7))
+    s = dut.diagnostics_slices()
+    A, a, h, _ = dut.CalcRows(0.0, q, v)
+    assert h[0] == pytest.approx(0.01)
+    assert np.linalg.norm(A) < 1e-12 and a[0] > 0.05  # 0 nu >= a > 0: infeasible
+    assert diag[s["sigma_min_J"]][0] < 1e-9
+    assert diag[s["qp_status"]][0] == QP_FAILED_UNCERTIFIED_FALLBACK
+    assert diag[s["qp_failures"]][0] == 1
+    assert np.all(np.isfinite(tau))
+
+
+# ---- closed loop ----------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def periodic_failures():
+    """The paper's PTSf run with every 50th QP failing (from the 8th on)."""
+    solver = FailingSolver(fail=lambda k: k % 50 == 7)
+    log = simulate(Scenario(), solver=solver)
+    return log, solver
+
+
+def test_closed_loop_failures_are_counted_and_stay_safe(periodic_failures):
+    log, solver = periodic_failures
+    assert solver.failures == 120
+    assert log.qp_failures == solver.failures
+    failed = np.flatnonzero(log.qp_status != QP_SOLVED)
+    assert failed.size == solver.failures
+    assert np.all(log.qp_status[failed] == QP_FAILED_FEASIBLE_FALLBACK)
+    assert np.all(np.isfinite(log.tau_safe))
+    assert obstacle_distance(log).min() >= -5e-4
+
+
+def test_summary_json_reports_qp_failures(periodic_failures, tmp_path):
+    log, solver = periodic_failures
+    summary = summarize(log)
+    save_run(tmp_path / "run", log, summary, overwrite=False)
+    written = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert written["qp_failures"] == solver.failures == 120
+    assert written["qp_uncertified_fallbacks"] == 0
+    assert written["min_sigma_min_J"] == pytest.approx(log.sigma_min_J.min())
+    assert written["min_sigma_min_J"] > 0.3  # Assumption 1 holds on this task
+
+
+def test_filter_on_fallback_alone_keeps_the_arm_safe():
+    """Every QP fails for 2 s: eq. 29 alone (it brakes the tool) is safe."""
+    log = simulate(Scenario(sim_duration_s=2.0), solver=FailingSolver())
+    assert log.qp_failures == log.t.size + 1  # every tick, and the initial one
+    assert np.all(log.qp_status == QP_FAILED_FEASIBLE_FALLBACK)
+    assert np.all(np.isfinite(log.tau_safe))
+    assert obstacle_distance(log).min() > 0.0
