@@ -7,8 +7,9 @@
 Robustness studies (``Scenario`` fields): ``velocity_noise_std_rad_s`` inserts
 a seeded :class:`~ptsf_drake.faults.VelocityNoise` between the plant's state
 and the controller and filter; ``payload_kg`` adds a mass at the tool of
-the simulated arm only and ``controller_damping_scale`` scales the joint
-damping of the controller's model only (model mismatch);
+the simulated arm, ``controller_payload_kg`` one to the controller's model, and
+``controller_damping_scale`` scales the joint damping of the controller's
+model (model mismatch when they differ);
 ``torque_saturation`` clamps the plant's actuation at 50/15 N m.
 
 Simulation choice: the arm is a *discrete* ``MultibodyPlant`` (time step
@@ -106,13 +107,15 @@ def make_barriers(scenario: Scenario) -> list[PointBarrier]:
     ]
 
 
-def MakeControllerPlant(damping_scale: float = 1.0) -> MultibodyPlant:
-    """The controller's model of the arm (continuous), with its joint damping
-    scaled by ``damping_scale`` (1: the simulated plant's; model mismatch)."""
-    if not (np.isfinite(damping_scale) and damping_scale >= 0):
-        raise ConfigurationError(
-            f"damping_scale={damping_scale!r} must be finite and >= 0"
-        )
+def MakeControllerPlant(
+    damping_scale: float = 1.0, payload_kg: float = 0.0
+) -> MultibodyPlant:
+    """The controller's model of the arm (continuous): its joint damping scaled
+    by ``damping_scale`` (1: the simulated plant's), carrying ``payload_kg`` at
+    the tool. Other values than the simulated plant's are model mismatch."""
+    for name, value in (("damping_scale", damping_scale), ("payload_kg", payload_kg)):
+        if not (np.isfinite(value) and value >= 0):
+            raise ConfigurationError(f"{name}={value!r} must be finite and >= 0")
     plant = MultibodyPlant(time_step=0.0)
     AddBaxterRightArm(plant)
     if damping_scale != 1.0:
@@ -122,6 +125,8 @@ def MakeControllerPlant(damping_scale: float = 1.0) -> MultibodyPlant:
                 joint.set_default_damping_vector(
                     damping_scale * joint.default_damping_vector()
                 )
+    if payload_kg > 0:
+        AddPayload(plant, payload_kg)
     plant.Finalize()
     return plant
 
@@ -191,12 +196,17 @@ def MakeStudyDiagram(
         np.asarray(scenario.q_start) + np.asarray(scenario.initial_offset_rad)
     )
     if controller_plant is None:
-        controller_plant = MakeControllerPlant(scenario.controller_damping_scale)
-    elif scenario.controller_damping_scale != 1.0:
+        controller_plant = MakeControllerPlant(
+            scenario.controller_damping_scale, scenario.controller_payload_kg
+        )
+    elif (scenario.controller_damping_scale, scenario.controller_payload_kg) != (
+        1.0,
+        0.0,
+    ):
         raise ConfigurationError(
-            "controller_damping_scale="
-            f"{scenario.controller_damping_scale!r} applies to the default "
-            "controller model; with an explicit controller_plant it must be 1"
+            "controller_damping_scale and controller_payload_kg describe the "
+            "default controller model; with an explicit controller_plant they "
+            "must be 1 and 0"
         )
     for i, cp in enumerate(scenario.control_points):
         try:

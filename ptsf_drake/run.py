@@ -17,7 +17,7 @@ Examples:
   python -m ptsf_drake.run --sim-duration 7        # continue 1 s past T
   python -m ptsf_drake.run --velocity-noise 0.02 --noise-seed 3
   python -m ptsf_drake.run --payload-kg 1.0 --controller-damping-scale 0
-  python -m ptsf_drake.run --torque-saturation --payload-kg 3
+  python -m ptsf_drake.run --torque-saturation --payload-kg 2 --controller-payload-kg 2
 
 Bad input (an invalid value, scenario file or output directory) ends the
 program with exit status 2 and a one-line message.
@@ -111,8 +111,13 @@ def _parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--payload-kg", type=_finite_float, default=None, metavar="KG",
-        help="model mismatch: a mass at the tool of the simulated arm that the "
-        f"controller does not know (default {_DEFAULTS.payload_kg})",
+        help="a mass carried at the tool of the simulated arm "
+        f"(default {_DEFAULTS.payload_kg})",
+    )
+    parser.add_argument(
+        "--controller-payload-kg", type=_finite_float, default=None, metavar="KG",
+        help="the payload in the controller's model; model mismatch when it "
+        f"differs from --payload-kg (default {_DEFAULTS.controller_payload_kg})",
     )
     parser.add_argument(
         "--torque-saturation", action="store_true", default=None,
@@ -157,6 +162,7 @@ def scenario_from_args(args: argparse.Namespace) -> Scenario:
         "noise_seed": "noise_seed",
         "controller_damping_scale": "controller_damping_scale",
         "payload_kg": "payload_kg",
+        "controller_payload_kg": "controller_payload_kg",
         "torque_saturation": "torque_saturation",
     }
     for option, name in options.items():

@@ -104,8 +104,10 @@ class Scenario:
     """Model mismatch: the controller's model has this times the simulated
     plant's joint damping (0.7 N m s/rad); 0 ignores friction."""
     payload_kg: float = 0.0
-    """Model mismatch: a point mass the simulated arm carries at the tool point,
-    unknown to the controller's model."""
+    """A mass the simulated arm carries at the tool point."""
+    controller_payload_kg: float = 0.0
+    """The payload in the controller's model; model mismatch when it differs
+    from ``payload_kg``."""
 
     def validate(self) -> "Scenario":
         """Raises ConfigurationError naming the first value out of range."""
@@ -197,7 +199,8 @@ class Scenario:
             ">= 0",
             lambda x: x >= 0,
         )
-        _check_number(self.payload_kg, "payload_kg", ">= 0", lambda x: x >= 0)
+        for name in ("payload_kg", "controller_payload_kg"):
+            _check_number(getattr(self, name), name, ">= 0", lambda x: x >= 0)
         return self
 
     def replace(self, **changes) -> "Scenario":
