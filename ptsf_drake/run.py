@@ -16,8 +16,9 @@ Examples:
   python -m ptsf_drake.run --scenario my_scenario.yaml --output-dir out/mine
   python -m ptsf_drake.run --sim-duration 7        # continue 1 s past T
   python -m ptsf_drake.run --velocity-noise 0.02 --noise-seed 3
-  python -m ptsf_drake.run --payload-kg 1.0 --controller-damping-scale 0
-  python -m ptsf_drake.run --torque-saturation --payload-kg 2 --controller-payload-kg 2
+  python -m ptsf_drake.run --payload-kg 0.1      # a payload the model lacks
+  python -m ptsf_drake.run --controller-damping-scale 0.9
+  ptsf-drake --torque-saturation --payload-kg 1.5 --controller-payload-kg 1.5
 
 Bad input (an invalid value, scenario file or output directory) ends the
 program with exit status 2 and a one-line message.
