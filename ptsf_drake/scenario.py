@@ -214,9 +214,11 @@ def _is_number(x) -> bool:
 
 def _check_number(value, name: str, allowed: str, ok) -> None:
     """Raises unless ``value`` is a finite number with ``ok(value)``."""
-    if not _is_number(value) or (ok is not None and not ok(value)):
-        allowed = f" {allowed}" if allowed else ""
-        raise ConfigurationError(f"{name}={value!r} must be a finite number{allowed}")
+    if not _is_number(value):
+        also = f" {allowed}" if allowed else ""
+        raise ConfigurationError(f"{name}={value!r} must be a finite number{also}")
+    if ok is not None and not ok(value):
+        raise ConfigurationError(f"{name}={value!r} must be {allowed}")
 
 
 def _check_vector(value, name: str, size: int) -> None:

@@ -200,7 +200,7 @@ def test_summary_json_reports_qp_failures(periodic_failures, tmp_path):
 def test_filter_on_fallback_alone_keeps_the_arm_safe():
     """Every QP fails for 2 s: eq. 29 alone (it brakes the tool) is safe."""
     log = simulate(Scenario(sim_duration_s=2.0), solver=FailingSolver())
-    assert log.qp_failures == log.t.size + 1  # every tick, and the initial one
+    assert log.qp_failures == log.t.size  # one per logged tick
     assert np.all(log.qp_status == QP_FAILED_FEASIBLE_FALLBACK)
     assert np.all(np.isfinite(log.tau_safe))
     assert obstacle_distance(log).min() > 0.0

@@ -26,18 +26,18 @@ from ptsf_drake.schedules import ExponentialSchedule, PrescribedTimeSchedule
 # ---- the scenario ---------------------------------------------------------
 
 BAD_SCENARIOS = [
-    ({"duration_s": 0.0}, r"duration_s=0.0 must be a finite number > 0"),
+    ({"duration_s": 0.0}, r"duration_s=0.0 must be > 0"),
     ({"duration_s": -6.0}, r"duration_s=-6.0 must be"),
-    ({"c": 0.0}, r"c=0.0 must be a finite number > 0"),
+    ({"c": 0.0}, r"c=0.0 must be > 0"),
     ({"c": -1.2}, r"c=-1.2 must be"),
-    ({"mu2_max": 0.5}, r"mu2_max=0.5 must be a finite number >= 1"),
+    ({"mu2_max": 0.5}, r"mu2_max=0.5 must be >= 1"),
     ({"mu2_blend": 20.0}, r"mu2_blend=20.0 must be .*in \[0, 2 \(mu2_max - 1\)\]"),
-    ({"rho": 0.0}, r"rho=0.0 must be a finite number > 0"),
+    ({"rho": 0.0}, r"rho=0.0 must be > 0"),
     ({"rho": math.inf}, r"rho=inf must be a finite number"),
     ({"c": math.nan}, r"c=nan must be a finite number"),
     ({"nominal_k": True}, r"nominal_k=True must be a finite number"),
     ({"c": "1.2"}, r"c='1.2' must be a finite number"),
-    ({"control_period_s": 0.0}, r"control_period_s=0.0 must be a finite number > 0"),
+    ({"control_period_s": 0.0}, r"control_period_s=0.0 must be > 0"),
     ({"control_period_s": 7.0}, r"control_period_s=7.0 must be shorter than "),
     ({"time_step_s": 2e-3}, r"time_step_s=0.002 must not exceed control_period_s"),
     ({"sim_duration_s": -1.0}, r"sim_duration_s=-1.0 must be"),
@@ -222,7 +222,7 @@ BAD_FILES = [
     ("spheres:\n  - center_m: [0.7, -0.4, 0.2]\n", r"spheres\[0\] is missing radius_m"),
     ("planes:\n  - {normal: [0, 0, 1]}\n", r"planes\[0\] is missing offset_m"),
     ("spheres:\n  - {center_m: [1, 2], radius_m: 0.1}\n", r"center_m=\[1.0, 2.0\]"),
-    ("rho: -4\n", r"rho=-4.0 must be a finite number > 0"),
+    ("rho: -4\n", r"rho=-4.0 must be > 0"),
     ("", r"must hold a mapping of scenario fields; it holds NoneType"),
     ("- c: 1.2\n", r"it holds list"),
 ]
@@ -275,12 +275,12 @@ def _write(tmp_path, text: str):
 
 CLI_BAD = [
     (["--filter", "cbf"], r"invalid choice: 'cbf'"),
-    (["--rho", "0"], r"rho=0.0 must be a finite number > 0"),
+    (["--rho", "0"], r"rho=0.0 must be > 0"),
     (["--rho", "nan"], r"'nan' is not finite"),
     (["--c", "-1"], r"c=-1.0 must be"),
     (["--c", "abc"], r"'abc' is not a number"),
-    (["--mu2-max", "0.5"], r"mu2_max=0.5 must be a finite number >= 1"),
-    (["--duration", "0"], r"duration_s=0.0 must be a finite number > 0"),
+    (["--mu2-max", "0.5"], r"mu2_max=0.5 must be >= 1"),
+    (["--duration", "0"], r"duration_s=0.0 must be > 0"),
     (["--sim-duration", "-1"], r"sim_duration_s=-1.0"),
     (["--velocity-noise", "-0.1"], r"velocity_noise_std_rad_s=-0.1"),
     (["--noise-seed", "-3"], r"noise_seed=-3"),
