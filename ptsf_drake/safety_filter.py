@@ -57,14 +57,19 @@ from pydrake.systems.framework import (
 from scipy.linalg import lapack
 
 from ptsf_drake.barriers import Barrier, PlaneBarrier, SphereBarrier
-from ptsf_drake.errors import ConfigurationError, UnsafeInitialStateError
+from ptsf_drake.errors import (
+    ConfigurationError,
+    NonFiniteSignalError,
+    UnsafeInitialStateError,
+)
 from ptsf_drake.robot_terms import ControlPoint, PointKinematics, RobotTerms
 from ptsf_drake.schedules import GainSchedule
 
 # Status codes reported in the diagnostics' ``qp_status`` entry.
 QP_SOLVED = 0
 QP_FAILED_FEASIBLE_FALLBACK = 1  # eq. 29 used, and it satisfies every row
-QP_FAILED_UNCERTIFIED_FALLBACK = 2  # eq. 29 used, but J lost rank: no guarantee
+QP_FAILED_UNCERTIFIED_FALLBACK = 2  # eq. 29 used, but some row is not met (J
+# lost rank, or the rows are non-finite): no guarantee for this tick
 
 # Barrier classes whose rows _fill_rows evaluates inline (exact types only).
 _SPHERE, _PLANE = "sphere", "plane"
@@ -359,7 +364,7 @@ class SafetyFilter(LeafSystem):
         for name, value in (("state", x), ("nominal_torque", tau_nom)):
             # A finite sum is the fast proof (0.5 us) that every entry is finite.
             if not math.isfinite(value.sum()) and not np.all(np.isfinite(value)):
-                raise ValueError(
+                raise NonFiniteSignalError(
                     f"SafetyFilter: input port '{name}' holds non-finite values "
                     f"{np.asarray(value).tolist()} at t={context.get_time():g} s"
                 )
@@ -445,7 +450,7 @@ class SafetyFilter(LeafSystem):
             return None
         nu_nom = self._nu_nom_port.Eval(context)
         if not math.isfinite(nu_nom.sum()) and not np.all(np.isfinite(nu_nom)):
-            raise ValueError(
+            raise NonFiniteSignalError(
                 "SafetyFilter: input port 'nominal_acceleration' holds non-finite "
                 f"values {nu_nom.tolist()} at t={context.get_time():g} s"
             )
