@@ -177,7 +177,10 @@ def periodic_failures():
 
 def test_closed_loop_failures_are_counted_and_stay_safe(periodic_failures):
     log, solver = periodic_failures
-    assert solver.failures == 120
+    # The solver runs only on ticks where nu_nom violates a row (elsewhere
+    # nu_nom is the QP's solution); every 50th of those solves fails.
+    assert solver.failures == sum(1 for k in range(solver.calls) if k % 50 == 7)
+    assert solver.failures >= 20
     assert log.qp_failures == solver.failures
     failed = np.flatnonzero(log.qp_status != QP_SOLVED)
     assert failed.size == solver.failures
@@ -191,16 +194,21 @@ def test_summary_json_reports_qp_failures(periodic_failures, tmp_path):
     summary = summarize(log)
     save_run(tmp_path / "run", log, summary, overwrite=False)
     written = json.loads((tmp_path / "run" / "summary.json").read_text())
-    assert written["qp_failures"] == solver.failures == 120
+    assert written["qp_failures"] == solver.failures >= 20
     assert written["qp_uncertified_fallbacks"] == 0
     assert written["min_sigma_min_J"] == pytest.approx(log.sigma_min_J.min())
     assert written["min_sigma_min_J"] > 0.3  # Assumption 1 holds on this task
 
 
 def test_filter_on_fallback_alone_keeps_the_arm_safe():
-    """Every QP fails for 2 s: eq. 29 alone (it brakes the tool) is safe."""
-    log = simulate(Scenario(sim_duration_s=2.0), solver=FailingSolver())
-    assert log.qp_failures == log.t.size  # one per logged tick
-    assert np.all(log.qp_status == QP_FAILED_FEASIBLE_FALLBACK)
+    """Every QP fails for 2 s: eq. 29 alone (it brakes the tool) is safe.
+
+    The solver is called only where nu_nom violates a row; there, every call
+    fails and eq. 29 is applied; elsewhere nu_nom is applied unchanged."""
+    solver = FailingSolver()
+    log = simulate(Scenario(sim_duration_s=2.0), solver=solver)
+    assert log.qp_failures == solver.calls == solver.failures > 100
+    assert np.count_nonzero(log.qp_status == QP_FAILED_FEASIBLE_FALLBACK) == solver.calls
+    assert np.all(np.isin(log.qp_status, [QP_SOLVED, QP_FAILED_FEASIBLE_FALLBACK]))
     assert np.all(np.isfinite(log.tau_safe))
     assert obstacle_distance(log).min() > 0.0
