@@ -7,6 +7,11 @@ directory:
   summary.json  the figures of merit and the whole scenario as run
   log.npz       per-tick arrays (t, q, v, q_desired, v_desired, tau_nominal,
                 tau_safe, h, p_tool, ...), SI units
+  replay.html   the run in Meshcat, one standalone file: open it in a browser
+                (no server, no Python needed)
+
+With --meshcat, the run is also played live in a Meshcat served on this
+machine; the URL is printed and it keeps serving until Enter or Ctrl-C.
 
 Examples:
 
@@ -14,11 +19,13 @@ Examples:
   python -m ptsf_drake.run --filter esf --rho 1.5
   python -m ptsf_drake.run --filter ptsf --sphere-dz -0.12
   python -m ptsf_drake.run --scenario my_scenario.yaml --output-dir out/mine
+  python -m ptsf_drake.run --filter ptsf --meshcat
   python -m ptsf_drake.run --compare            # Figs. 3-9 and the table
   python -m ptsf_drake.run --height-study       # Fig. 10
 """
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -101,6 +108,11 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--dz-step", type=_finite_float, default=0.005, metavar="METRES",
         help="with --height-study: step of the sphere shift (default 0.005)",
+    )
+    parser.add_argument(
+        "--meshcat",
+        action="store_true",
+        help="play the run live in Meshcat (prints the URL; Enter or Ctrl-C quits)",
     )
     return parser
 
@@ -207,15 +219,60 @@ def run_one(scenario: Scenario, *, quiet: bool = False):
     return log, summarize(log)
 
 
-def save_run(path: Path, log, summary: dict, overwrite: bool) -> None:
+def save_run(
+    path: Path, log, summary: dict, overwrite: bool, replay_html: str | None = None
+) -> None:
+    """Writes summary.json, log.npz and replay.html (``replay_html`` if given,
+    else a fresh recording of ``log``)."""
+    from ptsf_drake.visualization import write_replay
+
+    def replay(p: Path) -> None:
+        if replay_html is None:
+            write_replay(log, p)
+        else:
+            p.write_text(replay_html, encoding="utf-8")
+
     write_outputs(
         path,
         {
             "summary.json": lambda p: p.write_text(json.dumps(summary, indent=2) + "\n"),
             "log.npz": lambda p: np.savez_compressed(p, **log.arrays()),
+            "replay.html": replay,
         },
         overwrite,
     )
+
+
+def _start_meshcat():
+    from ptsf_drake.visualization import MakeLocalMeshcat
+
+    try:
+        meshcat = MakeLocalMeshcat(port=None)
+    except RuntimeError as e:
+        raise PtsfError(f"--meshcat: could not start Meshcat: {e}") from None
+    print(
+        f"Meshcat is serving at {meshcat.web_url()} (open it in a browser)", flush=True
+    )
+    return meshcat
+
+
+def _play_live(meshcat, log) -> str:
+    """Plays the run in real time on ``meshcat``; returns the replay's HTML."""
+    from ptsf_drake.visualization import RecordReplay
+
+    print(f"  playing the run in Meshcat at {meshcat.web_url()}", flush=True)
+    RecordReplay(log, meshcat, realtime_rate=1.0)
+    return meshcat.StaticHtml()
+
+
+def _serve_until_enter(meshcat) -> None:
+    print(
+        f"  Meshcat keeps serving at {meshcat.web_url()} (the run replays from its "
+        "Animations controls); press Enter or Ctrl-C to quit",
+        flush=True,
+    )
+    with contextlib.suppress(EOFError, KeyboardInterrupt):
+        input()
 
 
 def main(argv=None) -> int:
@@ -233,12 +290,16 @@ def main(argv=None) -> int:
         scenario = scenario_from_args(args)
         out = args.output_dir or default_output_dir(scenario)
         check_output_dir(out, args.overwrite)
+        meshcat = _start_meshcat() if args.meshcat else None
         log, summary = run_one(scenario, quiet=args.quiet)
-        save_run(out, log, summary, args.overwrite)
+        replay_html = _play_live(meshcat, log) if meshcat else None
+        save_run(out, log, summary, args.overwrite, replay_html)
     except PtsfError as e:
         parser.exit(2, f"{parser.prog}: error: {e}\n")
     print(format_summary(summary))
-    print(f"  wrote {out}/summary.json and log.npz")
+    print(f"  wrote {out}/summary.json, log.npz and replay.html")
+    if meshcat is not None:
+        _serve_until_enter(meshcat)
     return 0
 
 

@@ -1,0 +1,599 @@
+"""The study in Meshcat: the arm, the obstacles, the tool paths and the filter.
+
+The scene, under ``/ptsf`` (the arm itself is the ``MeshcatVisualizer``'s, under
+``/drake/visualizer``):
+
+- every sphere obstacle, translucent blue while its barrier is inactive and
+  translucent orange while the filter's QP row of that barrier is binding;
+- every plane obstacle as a table top (a thin box whose top face is the plane),
+  wood-coloured, orange while its barrier is binding;
+- the reference tool path (green) and the actual one (magenta, drawn in pieces
+  that appear as the replay reaches them), and a small cyan ball on the tool
+  point.
+
+Meshcat's animations hold transforms and properties only, never new objects,
+so the activity is shown by toggling the ``visible`` property of two copies of
+each obstacle (an idle and an active one); the recording then carries it.
+
+Two ways to use it:
+
+- in a diagram: :func:`AddStudyVisualization` adds a ``MeshcatVisualizer`` and
+  a :class:`FilterActivityVisualizer` that colours the obstacles live (and into
+  the recording, when recording);
+- from a finished run: :func:`RecordReplay` plays a :class:`SimulationLog` into
+  a Meshcat recording (optionally at real time, for watching live) and
+  :func:`write_replay` saves it as a standalone ``replay.html``
+  (``Meshcat.StaticHtml()``: no server, no Python needed to view it).
+"""
+
+import itertools
+import logging
+import math
+import time
+from collections.abc import Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from pydrake.geometry import (
+    Box,
+    Meshcat,
+    MeshcatParams,
+    MeshcatVisualizer,
+    MeshcatVisualizerParams,
+    Rgba,
+    SceneGraph,
+    Sphere,
+)
+from pydrake.math import RigidTransform, RotationMatrix
+from pydrake.perception import PointCloud
+from pydrake.systems.framework import DiagramBuilder, EventStatus, LeafSystem
+
+from ptsf_drake.baxter import TOOL_FRAME, AddBaxterPlantSceneGraph, MakeBaxterPlant
+from ptsf_drake.errors import ConfigurationError
+from ptsf_drake.reference import ParabolicReference
+from ptsf_drake.robot_terms import ControlPoint, RobotTerms
+from ptsf_drake.scenario import Scenario
+
+SCENE_PREFIX = "/ptsf"
+FRAMES_PER_SECOND = 64.0
+"""Frame rate of the recordings (Drake's default: a 1/64 s publish period)."""
+
+SPHERE_IDLE_RGBA = Rgba(0.25, 0.45, 0.95, 0.35)
+SPHERE_ACTIVE_RGBA = Rgba(1.0, 0.6, 0.0, 0.6)
+TABLE_IDLE_RGBA = Rgba(0.62, 0.45, 0.28, 1.0)
+TABLE_ACTIVE_RGBA = Rgba(1.0, 0.6, 0.0, 1.0)
+REFERENCE_PATH_RGBA = Rgba(0.1, 0.7, 0.2, 1.0)
+ACTUAL_PATH_RGBA = Rgba(0.8, 0.0, 0.8, 1.0)
+TOOL_MARKER_RGBA = Rgba(0.0, 0.9, 0.9, 1.0)
+
+TABLE_THICKNESS_M = 0.02
+TABLE_MARGIN_M = 0.25
+"""How far the table top extends beyond the tool paths' footprint."""
+TOOL_MARKER_RADIUS_M = 0.012
+PATH_PIECE_S = 0.05
+"""Duration covered by each piece of the actual tool path in a replay."""
+PATH_DOT_M = 0.004
+"""Size of the dots the tool paths are drawn with."""
+PATH_DOT_SPACING_M = 0.001
+
+
+def _densify(points: np.ndarray, spacing_m: float = PATH_DOT_SPACING_M) -> np.ndarray:
+    """The polyline through ``points`` (N x 3) resampled every ``spacing_m``."""
+    points = np.atleast_2d(np.asarray(points, dtype=float))
+    if len(points) < 2:
+        return points
+    seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    if s[-1] <= spacing_m:
+        return points
+    keep = np.concatenate([[True], seg > 0])
+    samples = np.linspace(0.0, s[-1], math.ceil(s[-1] / spacing_m) + 1)
+    return np.stack(
+        [np.interp(samples, s[keep], points[keep, i]) for i in range(3)], axis=1
+    )
+
+
+def _point_cloud(points: np.ndarray) -> PointCloud:
+    dense = _densify(points)
+    cloud = PointCloud(len(dense))
+    cloud.mutable_xyzs()[:] = dense.T
+    return cloud
+
+
+def shape_of_barrier(label: str) -> str:
+    """The obstacle of a barrier label: ``sphere0@right_tool#1`` -> ``sphere0``."""
+    return label.split("@", 1)[0]
+
+
+def table_pose(normal, offset_m: float, footprint: np.ndarray):
+    """Pose and size of a table top whose top face is the plane ``n . p = d``.
+
+    Args:
+        normal: the plane's normal (need not be unit length).
+        offset_m: d.
+        footprint: points (N x 3) the table must extend under, projected onto
+            the plane; the table covers their extent plus ``TABLE_MARGIN_M``.
+
+    Returns:
+        (X_WT, size): the pose of the box's centre, with its z axis along the
+        normal, and the box's size (x, y, z) in metres.
+    """
+    n = np.asarray(normal, dtype=float)
+    norm = np.linalg.norm(n)
+    if not norm > 0:
+        raise ConfigurationError(f"normal={list(normal)!r} must be non-zero")
+    n = n / norm
+    d = offset_m / norm
+    R_WT = RotationMatrix.MakeFromOneVector(n, 2)
+    pts = np.atleast_2d(np.asarray(footprint, dtype=float))
+    local = pts @ R_WT.matrix()  # coordinates in the table's frame
+    lo = local[:, :2].min(axis=0) - TABLE_MARGIN_M
+    hi = local[:, :2].max(axis=0) + TABLE_MARGIN_M
+    centre_local = np.array([*(0.5 * (lo + hi)), d - 0.5 * TABLE_THICKNESS_M])
+    size = np.array([*(hi - lo), TABLE_THICKNESS_M])
+    return RigidTransform(R_WT, R_WT.matrix() @ centre_local), size
+
+
+def reference_tool_path(scenario: Scenario, num_points: int = 241) -> np.ndarray:
+    """The tool point along the scenario's reference, (num_points x 3), metres."""
+    reference = ParabolicReference(
+        q_start=scenario.q_start,
+        q_apex=scenario.q_apex,
+        q_goal=scenario.q_goal,
+        duration_s=scenario.duration_s,
+    )
+    terms = RobotTerms(MakeBaxterPlant(), [ControlPoint(frame=TOOL_FRAME)])
+    n = terms.nv
+    times = np.linspace(0.0, scenario.duration_s, num_points)
+    return np.array(
+        [
+            terms.Update(reference.Evaluate(t)[0], np.zeros(n), dynamics=False)
+            .points[0]
+            .p
+            for t in times
+        ]
+    )
+
+
+def frame_activity(
+    t: np.ndarray, active: np.ndarray, frames_per_second: float = FRAMES_PER_SECOND
+) -> np.ndarray:
+    """Per recording frame: was each column of ``active`` true during that frame?
+
+    Frame f shows the interval ``((f - 1) / fps, f / fps]`` (frame 0 shows t = 0),
+    so an activation shorter than a frame still shows for one frame.
+
+    Args:
+        t: tick times (K,), increasing, starting at 0.
+        active: (K, m) booleans.
+
+    Returns:
+        (F, m) booleans, F = floor(t[-1] * fps) + 1.
+    """
+    t = np.asarray(t, dtype=float)
+    active = np.asarray(active, dtype=bool).reshape(t.size, -1)
+    num_frames = math.floor(t[-1] * frames_per_second + 1e-9) + 1
+    # Frame of each tick: the first frame whose time is >= t_k.
+    frame_of_tick = np.ceil(t * frames_per_second - 1e-9).astype(int)
+    out = np.zeros((num_frames, active.shape[1]), dtype=bool)
+    for j in range(active.shape[1]):
+        np.logical_or.at(out[:, j], frame_of_tick[active[:, j]], True)
+    return out
+
+
+class StudyScene:
+    """The obstacles, tool paths and activity colours of one run on a Meshcat.
+
+    Args:
+        meshcat: where to draw.
+        scenario: the run (its spheres and planes are drawn).
+        barrier_labels: the filter's barrier labels, in diagnostics order
+            (``SafetyFilter.barriers[i].label`` or ``SimulationLog.barrier_names``);
+            each maps to the obstacle it guards with :func:`shape_of_barrier`.
+        footprint: points the table must extend under (default: the reference
+            tool path).
+        prefix: the Meshcat path of the scene.
+    """
+
+    def __init__(
+        self,
+        *,
+        meshcat: Meshcat,
+        scenario: Scenario,
+        barrier_labels: Sequence[str],
+        footprint: np.ndarray | None = None,
+        prefix: str = SCENE_PREFIX,
+    ):
+        self.meshcat = meshcat
+        self.scenario = scenario
+        self.prefix = prefix.rstrip("/")
+        self.shapes = [f"sphere{i}" for i in range(len(scenario.spheres))] + [
+            f"plane{i}" for i in range(len(scenario.planes))
+        ]
+        self.barrier_labels = list(barrier_labels)
+        self._shape_of_row = []
+        for label in self.barrier_labels:
+            shape = shape_of_barrier(label)
+            if shape not in self.shapes:
+                raise ConfigurationError(
+                    f"barrier label {label!r} names no obstacle of the scenario; "
+                    f"obstacles: {', '.join(self.shapes) or 'none'}"
+                )
+            self._shape_of_row.append(self.shapes.index(shape))
+        self._footprint = footprint
+        self._num_path_pieces = 0
+
+    def path(self, *parts: str) -> str:
+        return "/".join([self.prefix, *parts])
+
+    # ---- static objects ---------------------------------------------------
+
+    def Draw(self, reference_path: np.ndarray | None = None) -> None:
+        """Draws the obstacles (idle colour) and the reference tool path."""
+        mc = self.meshcat
+        if reference_path is None:
+            reference_path = reference_tool_path(self.scenario)
+        footprint = self._footprint if self._footprint is not None else reference_path
+        for i, s in enumerate(self.scenario.spheres):
+            name = f"sphere{i}"
+            mc.SetObject(self.path(name, "idle"), Sphere(s.radius_m), SPHERE_IDLE_RGBA)
+            mc.SetObject(
+                self.path(name, "active"), Sphere(s.radius_m), SPHERE_ACTIVE_RGBA
+            )
+            mc.SetTransform(self.path(name), RigidTransform(np.asarray(s.center_m)))
+        for i, p in enumerate(self.scenario.planes):
+            name = f"plane{i}"
+            X_WT, size = table_pose(p.normal, p.offset_m, footprint)
+            for state, rgba in (
+                ("idle", TABLE_IDLE_RGBA),
+                ("active", TABLE_ACTIVE_RGBA),
+            ):
+                mc.SetObject(self.path(name, state), Box(*size), rgba)
+            mc.SetTransform(self.path(name), X_WT)
+        self.SetActivity(np.zeros(len(self.shapes), dtype=bool))
+        self.SetPath("reference_path", reference_path, REFERENCE_PATH_RGBA, PATH_DOT_M)
+
+    def SetPath(self, name: str, points: np.ndarray, rgba: Rgba, size_m: float):
+        """A path through ``points`` (N x 3) at ``/ptsf/<name>``.
+
+        Drawn as a line and as a dense point cloud of ``size_m`` dots, since
+        WebGL draws lines one pixel wide whatever their width.
+        """
+        self.meshcat.SetLine(self.path(name, "line"), _densify(points).T, 2.0, rgba)
+        self.meshcat.SetObject(
+            self.path(name, "dots"), _point_cloud(points), size_m, rgba
+        )
+
+    # ---- activity ---------------------------------------------------------
+
+    def ShapeActivity(self, row_active: np.ndarray) -> np.ndarray:
+        """Per obstacle: is any of its barriers' rows active? (rows -> shapes)."""
+        row_active = np.asarray(row_active, dtype=bool).reshape(-1)
+        if row_active.size != len(self._shape_of_row):
+            raise ConfigurationError(
+                f"{row_active.size} activity values for "
+                f"{len(self._shape_of_row)} barriers"
+            )
+        out = np.zeros(len(self.shapes), dtype=bool)
+        for row, shape in enumerate(self._shape_of_row):
+            out[shape] |= row_active[row]
+        return out
+
+    def SetActivity(self, shape_active: np.ndarray, time_in_recording=None) -> None:
+        """Shows each obstacle idle or active (and records it when recording)."""
+        for name, on in zip(self.shapes, shape_active, strict=True):
+            on = bool(on)
+            self.meshcat.SetProperty(
+                self.path(name, "idle"), "visible", not on, time_in_recording
+            )
+            self.meshcat.SetProperty(
+                self.path(name, "active"), "visible", on, time_in_recording
+            )
+
+    # ---- a finished run -----------------------------------------------------
+
+    def SetActualPath(
+        self, t: np.ndarray, points: np.ndarray, *, recording: bool
+    ) -> None:
+        """Draws the actual tool path in pieces of ``PATH_PIECE_S`` seconds.
+
+        With ``recording``, each piece is hidden in the recording until the
+        replay reaches the end of the piece, so the path grows with the arm.
+        """
+        t = np.asarray(t, dtype=float)
+        points = np.asarray(points, dtype=float)
+        mc = self.meshcat
+        mc.Delete(self.path("actual_path"))
+        edges = np.arange(0.0, t[-1] + PATH_PIECE_S, PATH_PIECE_S)
+        anim = mc.get_mutable_recording() if recording else None
+        k = 0
+        for start, stop in itertools.pairwise(edges):
+            idx = np.flatnonzero((t >= start - 1e-9) & (t <= stop + 1e-9))
+            if idx.size < 2:
+                continue
+            piece = self.path("actual_path", f"{k:04d}")
+            mc.SetObject(
+                piece, _point_cloud(points[idx]), 1.5 * PATH_DOT_M, ACTUAL_PATH_RGBA
+            )
+            if anim is not None:
+                shown = anim.frame(min(float(t[idx[-1]]), float(t[-1])))
+                if shown > 0:
+                    anim.SetProperty(0, piece, "visible", False)
+                anim.SetProperty(shown, piece, "visible", True)
+            k += 1
+        self._num_path_pieces = k
+
+    def SetToolMarker(self, p_W: np.ndarray, time_in_recording=None) -> None:
+        """Moves the tool-point marker to ``p_W``."""
+        self.meshcat.SetTransform(
+            self.path("tool_point"), RigidTransform(np.asarray(p_W)), time_in_recording
+        )
+
+    def DrawToolMarker(self) -> None:
+        self.meshcat.SetObject(
+            self.path("tool_point"), Sphere(TOOL_MARKER_RADIUS_M), TOOL_MARKER_RGBA
+        )
+
+
+class FilterActivityVisualizer(LeafSystem):
+    """Shows, live in Meshcat, which obstacles the safety filter is guarding.
+
+    .. pydrake_system::
+
+        name: FilterActivityVisualizer
+        input_ports:
+        - diagnostics
+
+    Each publish reads the ``active`` entries of the ``SafetyFilter``'s
+    diagnostics and shows each obstacle in its active colour while any of its
+    barriers' QP rows is binding. While the Meshcat is recording (for example
+    after ``MeshcatVisualizer.StartRecording()``), the colours are recorded at
+    the context time.
+
+    Args:
+        scene: the :class:`StudyScene` to colour.
+        active_slice: where ``active`` sits in the diagnostics vector
+            (``SafetyFilter.diagnostics_slices()["active"]``).
+        diagnostics_size: the size of the diagnostics vector.
+        publish_period_s: how often to publish (default: one recording frame).
+    """
+
+    def __init__(
+        self,
+        *,
+        scene: StudyScene,
+        active_slice: slice,
+        diagnostics_size: int,
+        publish_period_s: float = 1.0 / FRAMES_PER_SECOND,
+    ):
+        super().__init__()
+        if not (math.isfinite(publish_period_s) and publish_period_s > 0):
+            raise ConfigurationError(
+                f"publish_period_s={publish_period_s!r} must be finite and > 0"
+            )
+        self._scene = scene
+        self._slice = active_slice
+        self._diag_port = self.DeclareVectorInputPort("diagnostics", diagnostics_size)
+        self.DeclarePeriodicPublishEvent(publish_period_s, 0.0, self._Publish)
+        self.DeclareForcedPublishEvent(self._Publish)
+
+    def get_diagnostics_input_port(self):
+        return self._diag_port
+
+    def _Publish(self, context):
+        diag = self._diag_port.Eval(context)
+        shapes = self._scene.ShapeActivity(diag[self._slice] > 0.5)
+        self._scene.SetActivity(shapes, context.get_time())
+        return EventStatus.Succeeded()
+
+
+@dataclass
+class StudyVisualization:
+    """What :func:`AddStudyVisualization` added: use it to record and replay."""
+
+    meshcat: Meshcat
+    visualizer: MeshcatVisualizer
+    scene: StudyScene
+    activity: FilterActivityVisualizer | None
+
+    def StartRecording(self) -> None:
+        """Records every following publish (arm and activity) into the animation."""
+        self.visualizer.StartRecording(set_transforms_while_recording=True)
+
+    def PublishRecording(self, log=None) -> None:
+        """Stops recording and publishes the animation (with ``log``: and the
+        actual tool path, growing with the replay)."""
+        self.visualizer.StopRecording()
+        if log is not None:
+            self.scene.SetActualPath(log.t, log.p_tool, recording=True)
+        self.visualizer.PublishRecording()
+
+    def WriteReplay(self, path: str | Path) -> Path:
+        """Saves the scene and the published recording as standalone HTML."""
+        path = Path(path)
+        path.write_text(self.meshcat.StaticHtml(), encoding="utf-8")
+        return path
+
+
+def AddStudyVisualization(
+    builder: DiagramBuilder,
+    scene_graph: SceneGraph,
+    meshcat: Meshcat,
+    scenario: Scenario,
+    *,
+    safety_filter=None,
+    params: MeshcatVisualizerParams | None = None,
+) -> StudyVisualization:
+    """Adds the arm's ``MeshcatVisualizer`` and the study's scene to a diagram.
+
+    Args:
+        builder: the diagram being built (holding the plant and ``scene_graph``).
+        scene_graph: the plant's SceneGraph.
+        meshcat: where to draw.
+        scenario: the run; its obstacles and reference path are drawn.
+        safety_filter: the ``SafetyFilter`` whose activity colours the
+            obstacles (default: the builder's system named ``safety_filter``,
+            if any; without one the obstacles stay in their idle colour).
+        params: for the ``MeshcatVisualizer`` (default: Drake's, illustration
+            geometry published every 1/64 s).
+    """
+    params = params or MeshcatVisualizerParams()
+    visualizer = MeshcatVisualizer.AddToBuilder(builder, scene_graph, meshcat, params)
+    visualizer.set_name("meshcat_visualizer")
+    if safety_filter is None and builder.HasSubsystemNamed("safety_filter"):
+        safety_filter = builder.GetSubsystemByName("safety_filter")
+    labels = [b.label for b in safety_filter.barriers] if safety_filter else []
+    scene = StudyScene(meshcat=meshcat, scenario=scenario, barrier_labels=labels)
+    scene.Draw()
+    set_default_view(meshcat, scenario)
+    activity = None
+    if safety_filter is not None and labels:
+        diag_port = safety_filter.get_diagnostics_output_port()
+        activity = builder.AddNamedSystem(
+            "filter_activity_visualizer",
+            FilterActivityVisualizer(
+                scene=scene,
+                active_slice=safety_filter.diagnostics_slices()["active"],
+                diagnostics_size=diag_port.size(),
+                publish_period_s=params.publish_period,
+            ),
+        )
+        builder.Connect(diag_port, activity.get_diagnostics_input_port())
+    return StudyVisualization(
+        meshcat=meshcat, visualizer=visualizer, scene=scene, activity=activity
+    )
+
+
+# ---- replaying a finished run ---------------------------------------------
+
+
+@contextmanager
+def _quiet_drake_info():
+    logger = logging.getLogger("drake")
+    level = logger.level
+    logger.setLevel(max(level, logging.WARNING))
+    try:
+        yield
+    finally:
+        logger.setLevel(level)
+
+
+def MakeLocalMeshcat(*, port: int | None = 0, quiet: bool = True) -> Meshcat:
+    """A Meshcat serving on localhost only (port 0: any free port)."""
+    params = MeshcatParams(host="localhost", port=port, show_stats_plot=False)
+    if not quiet:
+        return Meshcat(params)
+    with _quiet_drake_info():
+        return Meshcat(params)
+
+
+def set_default_view(meshcat: Meshcat, scenario: Scenario) -> None:
+    """Looks at the task from the front right, a little from above; plain
+    white background (Meshcat's gradient box shows its edges in software
+    renderers)."""
+    meshcat.SetProperty("/Background", "visible", False)
+    meshcat.SetProperty("/Axes", "visible", False)
+    target = np.mean(
+        [scenario.spheres[0].center_m] if scenario.spheres else [[0.6, -0.4, 0.0]],
+        axis=0,
+    ) + np.array([-0.1, 0.0, -0.1])
+    meshcat.SetCameraPose(target + np.array([1.05, -0.6, 0.45]), target)
+
+
+def RecordReplay(
+    log,
+    meshcat: Meshcat,
+    *,
+    realtime_rate: float | None = None,
+    frames_per_second: float = FRAMES_PER_SECOND,
+) -> StudyScene:
+    """Plays a finished Baxter run into ``meshcat``'s recording and publishes it.
+
+    Args:
+        log: a ``SimulationLog`` of the study (Baxter's arm).
+        meshcat: where to draw; its previous recording is replaced.
+        realtime_rate: if given, each frame is also shown live, paced at this
+            rate (1.0: real time); otherwise the frames are only recorded.
+        frames_per_second: the recording's frame rate.
+
+    Returns:
+        the scene drawn.
+    """
+    if realtime_rate is not None and not (
+        math.isfinite(realtime_rate) and realtime_rate > 0
+    ):
+        raise ConfigurationError(f"realtime_rate={realtime_rate!r} must be > 0")
+    scenario = log.scenario
+    builder = DiagramBuilder()
+    plant, scene_graph = AddBaxterPlantSceneGraph(builder, 0.0)
+    plant.Finalize()
+    visualizer = MeshcatVisualizer.AddToBuilder(
+        builder,
+        scene_graph,
+        meshcat,
+        MeshcatVisualizerParams(publish_period=1.0 / frames_per_second),
+    )
+    diagram = builder.Build()
+    context = diagram.CreateDefaultContext()
+    plant_context = plant.GetMyMutableContextFromRoot(context)
+
+    meshcat.Delete(SCENE_PREFIX)
+    meshcat.DeleteRecording()
+    scene = StudyScene(
+        meshcat=meshcat,
+        scenario=scenario,
+        barrier_labels=log.barrier_names,
+        footprint=np.vstack([log.p_tool_desired, log.p_tool]),
+    )
+    scene.Draw(reference_path=log.p_tool_desired)
+    scene.DrawToolMarker()
+    set_default_view(meshcat, scenario)
+    shapes = np.array(
+        [
+            scene.ShapeActivity(row)
+            for row in np.asarray(log.active).reshape(log.t.size, -1)
+        ]
+    ).reshape(log.t.size, len(scene.shapes))
+    per_frame = frame_activity(log.t, shapes, frames_per_second)
+
+    live = realtime_rate is not None
+    visualizer.StartRecording(set_transforms_while_recording=live)
+    wall_start = time.perf_counter()
+    period = scenario.control_period_s
+    for f in range(per_frame.shape[0]):
+        t = f / frames_per_second
+        k = int(min(round(t / period), log.t.size - 1))
+        context.SetTime(t)
+        plant.SetPositions(plant_context, log.q[k])
+        diagram.ForcedPublish(context)
+        scene.SetActivity(per_frame[f], t)
+        scene.SetToolMarker(log.p_tool[k], t)
+        if live:
+            delay = t / realtime_rate - (time.perf_counter() - wall_start)
+            if delay > 0:
+                time.sleep(delay)
+    visualizer.StopRecording()
+    scene.SetActualPath(log.t, log.p_tool, recording=True)
+    animation = visualizer.get_mutable_recording()
+    animation.set_autoplay(True)
+    animation.set_clamp_when_finished(True)
+    visualizer.PublishRecording()
+    return scene
+
+
+def write_replay(log, path: str | Path, *, meshcat: Meshcat | None = None) -> Path:
+    """Writes ``replay.html``: the run's recording as one standalone file.
+
+    Args:
+        log: a ``SimulationLog`` of the study.
+        path: the file to write.
+        meshcat: record into this one (default: a private, local Meshcat).
+    """
+    if meshcat is None:
+        meshcat = MakeLocalMeshcat()
+    RecordReplay(log, meshcat)
+    path = Path(path)
+    path.write_text(meshcat.StaticHtml(), encoding="utf-8")
+    return path
