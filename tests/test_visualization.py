@@ -1,0 +1,302 @@
+"""The Meshcat scene and the replay: what the recording shows is what was simulated.
+
+The replay is decoded from the HTML that ``Meshcat.StaticHtml()`` writes (its
+commands are msgpack messages), so these tests read the recorded animation
+itself: the arm's link poses, the tool marker and the obstacles' activity
+colours at every frame, and compare them with the simulation log.
+"""
+
+import base64
+import re
+import subprocess
+import sys
+
+import msgpack
+import numpy as np
+import pytest
+from pydrake.systems.analysis import Simulator
+
+from ptsf_drake.baxter import TOOL_FRAME, MakeBaxterPlant
+from ptsf_drake.diagram import MakeStudyDiagram, simulate
+from ptsf_drake.errors import ConfigurationError
+from ptsf_drake.scenario import Scenario
+from ptsf_drake.visualization import (
+    FRAMES_PER_SECOND,
+    TABLE_MARGIN_M,
+    TABLE_THICKNESS_M,
+    MakeLocalMeshcat,
+    StudyScene,
+    frame_activity,
+    reference_tool_path,
+    shape_of_barrier,
+    table_pose,
+    write_replay,
+)
+
+_BLOB = re.compile(r"data:application/octet-binary;base64,([A-Za-z0-9+/=]+)")
+
+
+def decode_commands(html: str) -> list[dict]:
+    """The Meshcat commands embedded in a StaticHtml page, in order."""
+    return [
+        msgpack.unpackb(base64.b64decode(b), raw=False) for b in _BLOB.findall(html)
+    ]
+
+
+def animation_tracks(commands) -> dict[tuple[str, str], dict[int, object]]:
+    """{(path, track name): {frame: value}} of the page's animation."""
+    (anim,) = [c for c in commands if c["type"] == "set_animation"]
+    tracks = {}
+    for a in anim["animations"]:
+        assert a["clip"]["fps"] == FRAMES_PER_SECOND
+        for track in a["clip"]["tracks"]:
+            tracks[(a["path"], track["name"])] = {
+                k["time"]: k["value"] for k in track["keys"]
+            }
+    return tracks
+
+
+def value_at(track: dict[int, object], frame: int):
+    """A discrete track's value at ``frame`` (the last key at or before it)."""
+    keys = [k for k in track if k <= frame]
+    return track[max(keys)]
+
+
+# ---- pure geometry ----------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "normal, offset",
+    [((0.0, 0.0, 1.0), -0.05), ((0.0, 0.0, 2.0), -0.1), ((0.3, -0.2, 1.0), 0.07)],
+)
+def test_table_top_face_lies_on_the_plane_and_covers_the_footprint(normal, offset, rng):
+    footprint = rng.uniform(-0.5, 0.5, size=(50, 3)) + np.array([0.6, -0.4, 0.0])
+    X_WT, size = table_pose(normal, offset, footprint)
+    n = np.asarray(normal) / np.linalg.norm(normal)
+    d = offset / np.linalg.norm(normal)
+    R = X_WT.rotation().matrix()
+    np.testing.assert_allclose(R[:, 2], n, atol=1e-12)  # box z along the normal
+    assert size[2] == TABLE_THICKNESS_M
+    # Every corner of the top face satisfies n . p = d; of the bottom, d - thickness.
+    for sx in (-1, 1):
+        for sy in (-1, 1):
+            for sz, level in ((1, d), (-1, d - TABLE_THICKNESS_M)):
+                corner = X_WT @ (0.5 * size * np.array([sx, sy, sz]))
+                assert n @ corner == pytest.approx(level, abs=1e-12)
+    # The footprint projects inside the top face, at least the margin from its edges.
+    local = (X_WT.inverse() @ footprint.T).T
+    assert np.all(np.abs(local[:, :2]) <= 0.5 * size[:2] - TABLE_MARGIN_M + 1e-12)
+
+
+def test_table_rejects_a_zero_normal():
+    with pytest.raises(ConfigurationError, match="normal"):
+        table_pose((0.0, 0.0, 0.0), 0.0, np.zeros((1, 3)))
+
+
+def test_frame_activity_shows_every_activation_in_the_frame_that_contains_it():
+    period, fps = 1e-3, FRAMES_PER_SECOND
+    t = np.arange(0, 1001) * period
+    active = np.zeros((t.size, 2), dtype=bool)
+    active[500, 0] = True  # one tick, shorter than a frame
+    active[200:300, 1] = True
+    frames = frame_activity(t, active, fps)
+    assert frames.shape == (65, 2)
+    # Brute force: frame f shows ((f - 1) / fps, f / fps].
+    for f in range(frames.shape[0]):
+        window = (t > (f - 1) / fps) & (t <= f / fps + 1e-12)
+        np.testing.assert_array_equal(frames[f], active[window].any(axis=0))
+    assert frames[:, 0].sum() == 1 and frames[32, 0]  # 0.5 s is in (31/64, 32/64]
+
+
+def test_barrier_labels_map_to_obstacles():
+    assert shape_of_barrier("sphere0") == "sphere0"
+    assert shape_of_barrier("plane1@right_tool#2") == "plane1"
+    meshcat = MakeLocalMeshcat()
+    scene = StudyScene(
+        meshcat=meshcat,
+        scenario=Scenario(),
+        barrier_labels=["sphere0@a#0", "sphere0@b#1", "plane0@a#0", "plane0@b#1"],
+    )
+    np.testing.assert_array_equal(
+        scene.ShapeActivity([False, True, False, False]), [True, False]
+    )
+    with pytest.raises(ConfigurationError, match="sphere3"):
+        StudyScene(meshcat=meshcat, scenario=Scenario(), barrier_labels=["sphere3"])
+
+
+def test_reference_path_runs_from_A_over_B_to_C():
+    path = reference_tool_path(Scenario(), num_points=241)
+    # The scenario's documented tool points (scenario.py) to 0.1 mm.
+    np.testing.assert_allclose(path[0], [0.60, -0.70, 0.00], atol=1e-4)
+    np.testing.assert_allclose(path[120], [0.68, -0.43, 0.20], atol=1e-4)
+    np.testing.assert_allclose(path[-1], [0.75, -0.15, -0.05], atol=1e-4)
+
+
+# ---- the replay of the paper's PTSf run -------------------------------------
+
+
+@pytest.fixture(scope="module")
+def ptsf_replay(tmp_path_factory):
+    log = simulate(Scenario())
+    path = write_replay(log, tmp_path_factory.mktemp("replay") / "replay.html")
+    html = path.read_text(encoding="utf-8")
+    return log, html, decode_commands(html)
+
+
+def _tick(log, frame):
+    return int(min(round(frame / FRAMES_PER_SECOND / 1e-3), log.t.size - 1))
+
+
+def test_replay_is_standalone(ptsf_replay):
+    _, html, commands = ptsf_replay
+    assert not re.search(r"<script[^>]+src=", html)  # everything inlined
+    assert not re.search(r"<link[^>]+href=", html)
+    assert not re.search(r"<img[^>]+src=[\"']https?:", html)
+    objects = {c["path"] for c in commands if c["type"] == "set_object"}
+    assert any(p.startswith("/drake/visualizer/baxter_right_arm/") for p in objects)
+    for name in ("sphere0/idle", "sphere0/active", "plane0/idle", "plane0/active"):
+        assert f"/ptsf/{name}" in objects
+    assert "/ptsf/reference_path/dots" in objects
+
+
+def test_replay_sphere_has_the_scenario_size_and_place(ptsf_replay):
+    log, _, commands = ptsf_replay
+    sphere = log.scenario.spheres[0]
+    (obj,) = [
+        c
+        for c in commands
+        if c["type"] == "set_object" and c["path"] == "/ptsf/sphere0/idle"
+    ]
+    assert obj["object"]["geometries"][0]["radius"] == pytest.approx(sphere.radius_m)
+    (tf,) = [
+        c
+        for c in commands
+        if c["type"] == "set_transform" and c["path"] == "/ptsf/sphere0"
+    ]
+    np.testing.assert_allclose(
+        np.reshape(tf["matrix"], (4, 4)).T[:3, 3], sphere.center_m
+    )
+
+
+def test_replay_arm_follows_the_simulated_joint_angles(ptsf_replay):
+    log, _, commands = ptsf_replay
+    tracks = animation_tracks(commands)
+    link = "/drake/visualizer/baxter_right_arm/right_tool"
+    positions = tracks[(link, ".position")]
+    quaternions = tracks[(link, ".quaternion")]
+    num_frames = int(log.t[-1] * FRAMES_PER_SECOND) + 1
+    assert sorted(positions) == list(range(num_frames))
+    plant = MakeBaxterPlant()
+    context = plant.CreateDefaultContext()
+    frame = plant.GetFrameByName(TOOL_FRAME)
+    body = frame.body()
+    for f in range(0, num_frames, 7):
+        plant.SetPositions(context, log.q[_tick(log, f)])
+        X_WB = plant.EvalBodyPoseInWorld(context, body)
+        np.testing.assert_allclose(positions[f], X_WB.translation(), atol=1e-9)
+        x, y, z, w = quaternions[f]  # three.js order
+        q = X_WB.rotation().ToQuaternion().wxyz()
+        assert abs(np.dot([w, x, y, z], q)) == pytest.approx(1.0, abs=1e-9)
+    # It moves: the tool travels the task's 0.6 m between start and end.
+    travel = np.linalg.norm(np.subtract(positions[num_frames - 1], positions[0]))
+    assert travel > 0.5
+
+
+def test_replay_tool_marker_is_on_the_logged_tool_point(ptsf_replay):
+    log, _, commands = ptsf_replay
+    marker = animation_tracks(commands)[("/ptsf/tool_point", ".position")]
+    for f in range(0, len(marker), 5):
+        np.testing.assert_allclose(marker[f], log.p_tool[_tick(log, f)], atol=1e-12)
+
+
+def test_replay_colours_each_obstacle_exactly_while_its_barrier_is_active(
+    ptsf_replay,
+):
+    log, _, commands = ptsf_replay
+    tracks = animation_tracks(commands)
+    expected = frame_activity(log.t, log.active)
+    for j, name in enumerate(("sphere0", "plane0")):
+        assert log.barrier_names[j] == name
+        active = tracks[(f"/ptsf/{name}/active", ".visible")]
+        idle = tracks[(f"/ptsf/{name}/idle", ".visible")]
+        shown = np.array([value_at(active, f) for f in range(expected.shape[0])])
+        hidden = np.array([value_at(idle, f) for f in range(expected.shape[0])])
+        np.testing.assert_array_equal(shown, expected[:, j])
+        np.testing.assert_array_equal(hidden, ~expected[:, j])
+    # The PTSf guards the sphere on the way up and the table at the end
+    # (tests/test_run_cli.py: activation near 1.5 s).
+    t_sphere = np.flatnonzero(expected[:, 0]) / FRAMES_PER_SECOND
+    t_table = np.flatnonzero(expected[:, 1]) / FRAMES_PER_SECOND
+    assert 1.0 < t_sphere.min() < 2.0 and t_sphere.max() < t_table.min()
+    assert t_table.max() > 5.0
+
+
+def test_replay_actual_path_grows_with_the_arm(ptsf_replay):
+    log, _, commands = ptsf_replay
+    tracks = animation_tracks(commands)
+    pieces = sorted({p for (p, name) in tracks if p.startswith("/ptsf/actual_path/")})
+    assert len(pieces) >= 100  # 6 s in pieces of 0.05 s
+    shown_at = [min(f for f, v in tracks[(p, ".visible")].items() if v) for p in pieces]
+    assert shown_at == sorted(shown_at) and shown_at[0] <= 4
+    assert shown_at[-1] == int(log.t[-1] * FRAMES_PER_SECOND)
+    for p, first in zip(pieces, shown_at, strict=True):
+        if first > 0:
+            assert tracks[(p, ".visible")][0] is False
+
+
+# ---- in a diagram: live activity, recorded ----------------------------------
+
+
+def test_study_diagram_with_meshcat_records_the_filter_activity():
+    scenario = Scenario(sim_duration_s=2.5)
+    meshcat = MakeLocalMeshcat()
+    study = MakeStudyDiagram(scenario, meshcat=meshcat)
+    visualizer = study.diagram.GetSubsystemByName("meshcat_visualizer")
+    simulator = Simulator(study.diagram)
+    visualizer.StartRecording()
+    simulator.AdvanceTo(scenario.sim_duration_s)
+    visualizer.PublishRecording()
+    tracks = animation_tracks(decode_commands(meshcat.StaticHtml()))
+    active = tracks[("/ptsf/sphere0/active", ".visible")]
+    idle = tracks[("/ptsf/sphere0/idle", ".visible")]
+    assert ("/drake/visualizer/baxter_right_arm/right_tool", ".position") in tracks
+    # Compare with the filter's own log of the same run, frame by frame.
+    log = study.loggers["diagnostics"].FindLog(simulator.get_context())
+    sl = study.safety_filter.diagnostics_slices()["active"]
+    times, rows = log.sample_times(), log.data().T[:, sl][:, 0] > 0.5
+    agree = 0
+    for f, shown in active.items():
+        k = int(np.argmin(np.abs(times - f / FRAMES_PER_SECOND)))
+        assert idle[f] is (not shown)
+        agree += shown == rows[k]
+    assert agree >= len(active) - 2  # at most the two switching frames differ
+    assert any(active.values()) and not all(active.values())
+
+
+def test_cli_meshcat_plays_and_returns_on_end_of_input(tmp_path):
+    scenario = tmp_path / "short.yaml"
+    scenario.write_text("sim_duration_s: 0.5\n")
+    out = tmp_path / "run"
+    result = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "ptsf_drake.run",
+            "--meshcat",
+            "--quiet",
+            "--scenario",
+            str(scenario),
+            "--output-dir",
+            str(out),
+        ],
+        cwd=tmp_path,
+        stdin=subprocess.DEVNULL,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert result.returncode == 0, result.stderr
+    assert re.search(r"Meshcat is serving at http://localhost:\d+", result.stdout)
+    commands = decode_commands((out / "replay.html").read_text(encoding="utf-8"))
+    frames = animation_tracks(commands)[("/ptsf/tool_point", ".position")]
+    assert max(frames) == int(0.5 * FRAMES_PER_SECOND)
