@@ -69,7 +69,7 @@ ACTUAL_PATH_RGBA = Rgba(0.8, 0.0, 0.8, 1.0)
 TOOL_MARKER_RGBA = Rgba(0.0, 0.9, 0.9, 1.0)
 
 TABLE_THICKNESS_M = 0.02
-TABLE_MARGIN_M = 0.25
+TABLE_MARGIN_M = 0.15
 """How far the table top extends beyond the tool paths' footprint."""
 TOOL_MARKER_RADIUS_M = 0.012
 PATH_PIECE_S = 0.05
@@ -498,8 +498,9 @@ def set_default_view(meshcat: Meshcat, scenario: Scenario) -> None:
     target = np.mean(
         [scenario.spheres[0].center_m] if scenario.spheres else [[0.6, -0.4, 0.0]],
         axis=0,
-    ) + np.array([-0.1, 0.0, -0.1])
-    meshcat.SetCameraPose(target + np.array([1.05, -0.6, 0.45]), target)
+    ) + np.array([-0.15, 0.0, 0.0])
+    meshcat.SetCamera(Meshcat.PerspectiveCamera(fov=45.0))
+    meshcat.SetCameraPose(target + np.array([1.7, -0.45, 0.75]), target)
 
 
 def RecordReplay(
