@@ -29,8 +29,9 @@ Two ways to use it:
 import itertools
 import logging
 import math
+import tempfile
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -93,6 +94,36 @@ def _densify(points: np.ndarray, spacing_m: float = PATH_DOT_SPACING_M) -> np.nd
     return np.stack(
         [np.interp(samples, s[keep], points[keep, i]) for i in range(3)], axis=1
     )
+
+
+LABEL_WIDTH_M = 0.6
+
+
+def _label_image(text: str):
+    """White sign, black bold text, 4:1 (the sign's aspect)."""
+    from PIL import Image, ImageDraw, ImageFont
+
+    image = Image.new("RGB", (1024, 256), "white")
+    draw = ImageDraw.Draw(image)
+    try:
+        font = ImageFont.truetype("DejaVuSans-Bold.ttf", 110)
+    except OSError:
+        font = ImageFont.load_default(size=110)
+    size = 110
+    while draw.textlength(text, font=font) > 980 and size > 30:
+        size -= 10
+        font = font.font_variant(size=size)
+    draw.text((512, 128), text, fill="black", font=font, anchor="mm")
+    return image
+
+
+def scenario_label(scenario: Scenario) -> str:
+    """A short name of a run's method: ``PTSf c=1.2``, ``ESf rho=4``, ``nominal``."""
+    if scenario.filter == "ptsf":
+        return f"PTSf  c={scenario.c:g}"
+    if scenario.filter == "esf":
+        return f"ESf  rho={scenario.rho:g}"
+    return "nominal only"
 
 
 def _point_cloud(points: np.ndarray) -> PointCloud:
@@ -295,12 +326,18 @@ class StudyScene:
     # ---- a finished run -----------------------------------------------------
 
     def SetActualPath(
-        self, t: np.ndarray, points: np.ndarray, *, recording: bool
+        self,
+        t: np.ndarray,
+        points: np.ndarray,
+        *,
+        recording: bool,
+        time_offset_s: float = 0.0,
     ) -> None:
         """Draws the actual tool path in pieces of ``PATH_PIECE_S`` seconds.
 
         With ``recording``, each piece is hidden in the recording until the
-        replay reaches the end of the piece, so the path grows with the arm.
+        replay reaches the end of the piece (at ``time_offset_s + t``), so the
+        path grows with the arm.
         """
         t = np.asarray(t, dtype=float)
         points = np.asarray(points, dtype=float)
@@ -318,7 +355,7 @@ class StudyScene:
                 piece, _point_cloud(points[idx]), 1.5 * PATH_DOT_M, ACTUAL_PATH_RGBA
             )
             if anim is not None:
-                shown = anim.frame(min(float(t[idx[-1]]), float(t[-1])))
+                shown = anim.frame(time_offset_s + float(t[idx[-1]]))
                 if shown > 0:
                     anim.SetProperty(0, piece, "visible", False)
                 anim.SetProperty(shown, piece, "visible", True)
@@ -329,6 +366,27 @@ class StudyScene:
         """Moves the tool-point marker to ``p_W``."""
         self.meshcat.SetTransform(
             self.path("tool_point"), RigidTransform(np.asarray(p_W)), time_in_recording
+        )
+
+    def DrawLabel(self, text: str) -> None:
+        """A sign reading ``text`` above the scene, facing the default camera."""
+        with tempfile.TemporaryDirectory() as tmp:
+            png = Path(tmp) / "label.png"
+            _label_image(text).save(png)
+            # Meshcat embeds the texture in the scene (and in StaticHtml).
+            self.meshcat.SetObject(
+                self.path("label"),
+                Box(LABEL_WIDTH_M, 0.002, LABEL_WIDTH_M / 4),
+                Rgba(1.0, 1.0, 1.0, 1.0),
+                diffuse_map=str(png),
+            )
+        target, eye = _default_camera(self.scenario)
+        yaw = math.atan2(eye[1] - target[1], eye[0] - target[0]) + math.pi / 2
+        self.meshcat.SetTransform(
+            self.path("label"),
+            RigidTransform(
+                RotationMatrix.MakeZRotation(yaw), target + np.array([0, 0, 0.62])
+            ),
         )
 
     def DrawToolMarker(self) -> None:
@@ -489,18 +547,128 @@ def MakeLocalMeshcat(*, port: int | None = 0, quiet: bool = True) -> Meshcat:
         return Meshcat(params)
 
 
+def _default_camera(scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
+    """(target, eye): the task seen from the front right, a little from above."""
+    centre = (
+        np.asarray(scenario.spheres[0].center_m)
+        if scenario.spheres
+        else np.array([0.6, -0.4, 0.0])
+    )
+    target = centre + np.array([-0.15, 0.0, 0.0])
+    return target, target + np.array([1.7, -0.45, 0.75])
+
+
 def set_default_view(meshcat: Meshcat, scenario: Scenario) -> None:
-    """Looks at the task from the front right, a little from above; plain
-    white background (Meshcat's gradient box shows its edges in software
-    renderers)."""
+    """The default camera, a plain white background and no axes triad
+    (Meshcat's gradient box shows its edges in software renderers)."""
     meshcat.SetProperty("/Background", "visible", False)
     meshcat.SetProperty("/Axes", "visible", False)
-    target = np.mean(
-        [scenario.spheres[0].center_m] if scenario.spheres else [[0.6, -0.4, 0.0]],
-        axis=0,
-    ) + np.array([-0.15, 0.0, 0.0])
+    target, eye = _default_camera(scenario)
     meshcat.SetCamera(Meshcat.PerspectiveCamera(fov=45.0))
-    meshcat.SetCameraPose(target + np.array([1.7, -0.45, 0.75]), target)
+    meshcat.SetCameraPose(eye, target)
+
+
+class _ReplayRecorder:
+    """Plays finished runs, one after another, into a Meshcat recording."""
+
+    def __init__(self, meshcat: Meshcat, *, frames_per_second: float, live: bool):
+        self.meshcat = meshcat
+        self.fps = float(frames_per_second)
+        builder = DiagramBuilder()
+        self.plant, scene_graph = AddBaxterPlantSceneGraph(builder, 0.0)
+        self.plant.Finalize()
+        self.visualizer = MeshcatVisualizer.AddToBuilder(
+            builder,
+            scene_graph,
+            meshcat,
+            MeshcatVisualizerParams(publish_period=1.0 / self.fps),
+        )
+        self.diagram = builder.Build()
+        self.context = self.diagram.CreateDefaultContext()
+        self.plant_context = self.plant.GetMyMutableContextFromRoot(self.context)
+        meshcat.Delete(SCENE_PREFIX)
+        meshcat.DeleteRecording()
+        self.live = live
+        self.visualizer.StartRecording(set_transforms_while_recording=live)
+        self.next_frame = 0
+        self.runs: list[tuple[str, int, int]] = []  # (prefix, first, last frame)
+
+    def AddRun(
+        self,
+        log,
+        *,
+        prefix: str,
+        label: str | None,
+        realtime_rate: float | None = None,
+        pause_s: float = 0.0,
+    ) -> StudyScene:
+        scenario = log.scenario
+        scene = StudyScene(
+            meshcat=self.meshcat,
+            scenario=scenario,
+            barrier_labels=log.barrier_names,
+            footprint=np.vstack([log.p_tool_desired, log.p_tool]),
+            prefix=prefix,
+        )
+        scene.Draw(reference_path=log.p_tool_desired)
+        scene.DrawToolMarker()
+        if label:
+            scene.DrawLabel(label)
+        if not self.runs:
+            set_default_view(self.meshcat, scenario)
+        shapes = np.array(
+            [
+                scene.ShapeActivity(row)
+                for row in np.asarray(log.active).reshape(log.t.size, -1)
+            ]
+        ).reshape(log.t.size, len(scene.shapes))
+        per_frame = frame_activity(log.t, shapes, self.fps)
+        first = self.next_frame
+        offset = first / self.fps
+        period = scenario.control_period_s
+        wall_start = time.perf_counter()
+        for f in range(per_frame.shape[0]):
+            t = f / self.fps
+            k = int(min(round(t / period), log.t.size - 1))
+            self.context.SetTime(offset + t)
+            self.plant.SetPositions(self.plant_context, log.q[k])
+            self.diagram.ForcedPublish(self.context)
+            scene.SetActivity(per_frame[f], offset + t)
+            scene.SetToolMarker(log.p_tool[k], offset + t)
+            if realtime_rate is not None:
+                delay = t / realtime_rate - (time.perf_counter() - wall_start)
+                if delay > 0:
+                    time.sleep(delay)
+        last = first + per_frame.shape[0] - 1 + round(pause_s * self.fps)
+        # Hold the last pose through the pause.
+        for f in range(first + per_frame.shape[0], last + 1):
+            self.context.SetTime(f / self.fps)
+            self.diagram.ForcedPublish(self.context)
+        scene.SetActualPath(log.t, log.p_tool, recording=True, time_offset_s=offset)
+        self.runs.append((prefix, first, last))
+        self.next_frame = last + 1
+        return scene
+
+    def Publish(self) -> None:
+        self.visualizer.StopRecording()
+        animation = self.visualizer.get_mutable_recording()
+        if len(self.runs) > 1:
+            # Each run's scene is shown only while its arm motion plays.
+            for prefix, first, last in self.runs:
+                animation.SetProperty(0, prefix, "visible", first == 0)
+                animation.SetProperty(first, prefix, "visible", True)
+                if last + 1 < self.next_frame:
+                    animation.SetProperty(last + 1, prefix, "visible", False)
+        animation.set_autoplay(True)
+        animation.set_clamp_when_finished(True)
+        self.visualizer.PublishRecording()
+
+
+def _check_rate(realtime_rate):
+    if realtime_rate is not None and not (
+        math.isfinite(realtime_rate) and realtime_rate > 0
+    ):
+        raise ConfigurationError(f"realtime_rate={realtime_rate!r} must be > 0")
 
 
 def RecordReplay(
@@ -509,6 +677,7 @@ def RecordReplay(
     *,
     realtime_rate: float | None = None,
     frames_per_second: float = FRAMES_PER_SECOND,
+    label: str | None = None,
 ) -> StudyScene:
     """Plays a finished Baxter run into ``meshcat``'s recording and publishes it.
 
@@ -518,70 +687,67 @@ def RecordReplay(
         realtime_rate: if given, each frame is also shown live, paced at this
             rate (1.0: real time); otherwise the frames are only recorded.
         frames_per_second: the recording's frame rate.
+        label: the sign above the scene (default: the method and its gain,
+            :func:`scenario_label`; "" for none).
 
     Returns:
         the scene drawn.
     """
-    if realtime_rate is not None and not (
-        math.isfinite(realtime_rate) and realtime_rate > 0
-    ):
-        raise ConfigurationError(f"realtime_rate={realtime_rate!r} must be > 0")
-    scenario = log.scenario
-    builder = DiagramBuilder()
-    plant, scene_graph = AddBaxterPlantSceneGraph(builder, 0.0)
-    plant.Finalize()
-    visualizer = MeshcatVisualizer.AddToBuilder(
-        builder,
-        scene_graph,
-        meshcat,
-        MeshcatVisualizerParams(publish_period=1.0 / frames_per_second),
+    _check_rate(realtime_rate)
+    recorder = _ReplayRecorder(
+        meshcat, frames_per_second=frames_per_second, live=realtime_rate is not None
     )
-    diagram = builder.Build()
-    context = diagram.CreateDefaultContext()
-    plant_context = plant.GetMyMutableContextFromRoot(context)
-
-    meshcat.Delete(SCENE_PREFIX)
-    meshcat.DeleteRecording()
-    scene = StudyScene(
-        meshcat=meshcat,
-        scenario=scenario,
-        barrier_labels=log.barrier_names,
-        footprint=np.vstack([log.p_tool_desired, log.p_tool]),
+    scene = recorder.AddRun(
+        log,
+        prefix=SCENE_PREFIX,
+        label=scenario_label(log.scenario) if label is None else label,
+        realtime_rate=realtime_rate,
     )
-    scene.Draw(reference_path=log.p_tool_desired)
-    scene.DrawToolMarker()
-    set_default_view(meshcat, scenario)
-    shapes = np.array(
-        [
-            scene.ShapeActivity(row)
-            for row in np.asarray(log.active).reshape(log.t.size, -1)
-        ]
-    ).reshape(log.t.size, len(scene.shapes))
-    per_frame = frame_activity(log.t, shapes, frames_per_second)
-
-    live = realtime_rate is not None
-    visualizer.StartRecording(set_transforms_while_recording=live)
-    wall_start = time.perf_counter()
-    period = scenario.control_period_s
-    for f in range(per_frame.shape[0]):
-        t = f / frames_per_second
-        k = int(min(round(t / period), log.t.size - 1))
-        context.SetTime(t)
-        plant.SetPositions(plant_context, log.q[k])
-        diagram.ForcedPublish(context)
-        scene.SetActivity(per_frame[f], t)
-        scene.SetToolMarker(log.p_tool[k], t)
-        if live:
-            delay = t / realtime_rate - (time.perf_counter() - wall_start)
-            if delay > 0:
-                time.sleep(delay)
-    visualizer.StopRecording()
-    scene.SetActualPath(log.t, log.p_tool, recording=True)
-    animation = visualizer.get_mutable_recording()
-    animation.set_autoplay(True)
-    animation.set_clamp_when_finished(True)
-    visualizer.PublishRecording()
+    recorder.Publish()
     return scene
+
+
+def RecordComparison(
+    logs: Mapping[str, object],
+    meshcat: Meshcat,
+    *,
+    realtime_rate: float | None = None,
+    pause_s: float = 1.0,
+    frames_per_second: float = FRAMES_PER_SECOND,
+) -> list[StudyScene]:
+    """Plays several runs one after another, each under a sign with its name.
+
+    Args:
+        logs: ``{label: SimulationLog}``, in playing order (e.g. ``{"PTSf":
+            ..., "ESf rho=4": ..., "ESf rho=1.5": ...}``).
+        meshcat: where to draw; its previous recording is replaced.
+        realtime_rate: as in :func:`RecordReplay`.
+        pause_s: how long each run's last pose is held before the next.
+
+    Returns:
+        the scenes, in order; run i is drawn under ``/ptsf/run<i>`` and is
+        visible only while it plays.
+    """
+    _check_rate(realtime_rate)
+    if not logs:
+        raise ConfigurationError("logs is empty; give at least one run")
+    if not (math.isfinite(pause_s) and pause_s >= 0):
+        raise ConfigurationError(f"pause_s={pause_s!r} must be >= 0")
+    recorder = _ReplayRecorder(
+        meshcat, frames_per_second=frames_per_second, live=realtime_rate is not None
+    )
+    scenes = [
+        recorder.AddRun(
+            log,
+            prefix=f"{SCENE_PREFIX}/run{i}",
+            label=label,
+            realtime_rate=realtime_rate,
+            pause_s=pause_s,
+        )
+        for i, (label, log) in enumerate(logs.items())
+    ]
+    recorder.Publish()
+    return scenes
 
 
 def write_replay(log, path: str | Path, *, meshcat: Meshcat | None = None) -> Path:
@@ -595,6 +761,25 @@ def write_replay(log, path: str | Path, *, meshcat: Meshcat | None = None) -> Pa
     if meshcat is None:
         meshcat = MakeLocalMeshcat()
     RecordReplay(log, meshcat)
+    path = Path(path)
+    path.write_text(meshcat.StaticHtml(), encoding="utf-8")
+    return path
+
+
+def write_comparison_replay(
+    logs: Mapping[str, object],
+    path: str | Path,
+    *,
+    meshcat: Meshcat | None = None,
+    pause_s: float = 1.0,
+) -> Path:
+    """Writes one standalone HTML replaying ``{label: log}`` one after another.
+
+    Each run plays under a sign with its label (:func:`RecordComparison`).
+    """
+    if meshcat is None:
+        meshcat = MakeLocalMeshcat()
+    RecordComparison(logs, meshcat, pause_s=pause_s)
     path = Path(path)
     path.write_text(meshcat.StaticHtml(), encoding="utf-8")
     return path

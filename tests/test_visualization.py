@@ -28,18 +28,21 @@ from ptsf_drake.visualization import (
     StudyScene,
     frame_activity,
     reference_tool_path,
+    scenario_label,
     shape_of_barrier,
     table_pose,
+    write_comparison_replay,
     write_replay,
 )
 
-_BLOB = re.compile(r"data:application/octet-binary;base64,([A-Za-z0-9+/=]+)")
+_BLOB = re.compile(r'fetch\("data:application/octet-binary;base64,([A-Za-z0-9+/=]+)"')
 
 
 def decode_commands(html: str) -> list[dict]:
     """The Meshcat commands embedded in a StaticHtml page, in order."""
     return [
-        msgpack.unpackb(base64.b64decode(b), raw=False) for b in _BLOB.findall(html)
+        msgpack.unpackb(base64.b64decode(b), raw=False, strict_map_key=False)
+        for b in _BLOB.findall(html)
     ]
 
 
@@ -300,3 +303,40 @@ def test_cli_meshcat_plays_and_returns_on_end_of_input(tmp_path):
     commands = decode_commands((out / "replay.html").read_text(encoding="utf-8"))
     frames = animation_tracks(commands)[("/ptsf/tool_point", ".position")]
     assert max(frames) == int(0.5 * FRAMES_PER_SECOND)
+
+
+# ---- several runs, one after another ------------------------------------------
+
+
+def test_comparison_replay_plays_each_run_in_turn_under_its_label(tmp_path):
+    logs = {
+        "nominal only": simulate(Scenario(filter="none", sim_duration_s=0.5)),
+        "PTSf": simulate(Scenario(sim_duration_s=0.75)),
+    }
+    html = write_comparison_replay(logs, tmp_path / "compare.html", pause_s=0.25)
+    commands = decode_commands(html.read_text(encoding="utf-8"))
+    tracks = animation_tracks(commands)
+    objects = {c["path"] for c in commands if c["type"] == "set_object"}
+    assert {"/ptsf/run0/label", "/ptsf/run1/label"} <= objects
+    fps = FRAMES_PER_SECOND
+    first = [0, round(0.5 * fps) + 1 + round(0.25 * fps)]
+    for i, log in enumerate(logs.values()):
+        visible = tracks[(f"/ptsf/run{i}", ".visible")]
+        frames = round(log.t[-1] * fps) + 1
+        window = range(first[i], first[i] + frames)
+        assert all(value_at(visible, f) for f in window)
+        assert not value_at(visible, first[1] - 1 if i else first[1])
+        # The arm replays run i's joint angles in its window.
+        marker = tracks[(f"/ptsf/run{i}/tool_point", ".position")]
+        for f in range(0, frames, 8):
+            np.testing.assert_allclose(
+                marker[first[i] + f], log.p_tool[_tick(log, f)], atol=1e-12
+            )
+    with pytest.raises(ConfigurationError, match="empty"):
+        write_comparison_replay({}, tmp_path / "none.html")
+
+
+def test_scenario_labels_name_the_method_and_gain():
+    assert scenario_label(Scenario()) == "PTSf  c=1.2"
+    assert scenario_label(Scenario(filter="esf", rho=1.5)) == "ESf  rho=1.5"
+    assert scenario_label(Scenario(filter="none")) == "nominal only"
