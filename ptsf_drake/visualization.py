@@ -101,14 +101,14 @@ LABEL_WIDTH_M = 0.6
 
 def _label_image(text: str):
     """White sign, black bold text, 4:1 (the sign's aspect)."""
+    from matplotlib import font_manager
     from PIL import Image, ImageDraw, ImageFont
 
     image = Image.new("RGB", (1024, 256), "white")
     draw = ImageDraw.Draw(image)
-    try:
-        font = ImageFont.truetype("DejaVuSans-Bold.ttf", 110)
-    except OSError:
-        font = ImageFont.load_default(size=110)
+    # The DejaVu Sans that matplotlib ships: the same sign on every machine.
+    bold = font_manager.FontProperties(family="DejaVu Sans", weight="bold")
+    font = ImageFont.truetype(font_manager.findfont(bold), 110)
     size = 110
     while draw.textlength(text, font=font) > 980 and size > 30:
         size -= 10
@@ -505,6 +505,7 @@ def AddStudyVisualization(
     labels = [b.label for b in safety_filter.barriers] if safety_filter else []
     scene = StudyScene(meshcat=meshcat, scenario=scenario, barrier_labels=labels)
     scene.Draw()
+    scene.DrawLabel(scenario_label(scenario))
     set_default_view(meshcat, scenario)
     activity = None
     if safety_filter is not None and labels:
