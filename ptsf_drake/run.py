@@ -227,10 +227,13 @@ def save_run(
     from ptsf_drake.visualization import write_replay
 
     def replay(p: Path) -> None:
-        if replay_html is None:
-            write_replay(log, p)
-        else:
+        if replay_html is not None:
             p.write_text(replay_html, encoding="utf-8")
+            return
+        try:
+            write_replay(log, p)
+        except RuntimeError as e:  # e.g. Meshcat cannot open a local socket
+            print(f"warning: replay.html not written: {e}", file=sys.stderr)
 
     write_outputs(
         path,
@@ -297,7 +300,8 @@ def main(argv=None) -> int:
     except PtsfError as e:
         parser.exit(2, f"{parser.prog}: error: {e}\n")
     print(format_summary(summary))
-    print(f"  wrote {out}/summary.json, log.npz and replay.html")
+    written = [n for n in ("summary.json", "log.npz", "replay.html") if (out / n).exists()]
+    print(f"  wrote {out}/{', '.join(written)}")
     if meshcat is not None:
         _serve_until_enter(meshcat)
     return 0
