@@ -57,3 +57,6 @@ def test_notebook_executes(path, tmp_path, monkeypatch):
         resources={"metadata": {"path": str(tmp_path)}},
     )
     client.execute(cwd=str(tmp_path), env=dict(os.environ))
+    if path.stem == "01_quickstart":
+        # It ran in the temporary directory: its replay landed there.
+        assert (tmp_path / "replay.html").stat().st_size > 100_000
