@@ -9,7 +9,9 @@ The scene, under ``/ptsf`` (the arm itself is the ``MeshcatVisualizer``'s, under
   wood-coloured, orange while its barrier is binding;
 - the reference tool path (green) and the actual one (magenta, drawn in pieces
   that appear as the replay reaches them), and a small cyan ball on the tool
-  point.
+  point; paths are lines plus dense point clouds, since WebGL lines are one
+  pixel wide;
+- a sign naming the method (``PTSf  c=1.2``), a box with a text texture.
 
 Meshcat's animations hold transforms and properties only, never new objects,
 so the activity is shown by toggling the ``visible`` property of two copies of
@@ -23,7 +25,9 @@ Two ways to use it:
 - from a finished run: :func:`RecordReplay` plays a :class:`SimulationLog` into
   a Meshcat recording (optionally at real time, for watching live) and
   :func:`write_replay` saves it as a standalone ``replay.html``
-  (``Meshcat.StaticHtml()``: no server, no Python needed to view it).
+  (``Meshcat.StaticHtml()``: no server, no Python needed to view it);
+  :func:`RecordComparison` and :func:`write_comparison_replay` do the same
+  for several runs, one after another, each under its own sign.
 """
 
 import itertools
@@ -78,6 +82,8 @@ PATH_PIECE_S = 0.05
 PATH_DOT_M = 0.004
 """Size of the dots the tool paths are drawn with."""
 PATH_DOT_SPACING_M = 0.001
+LABEL_WIDTH_M = 0.6
+"""Width of the sign above the scene (its height is a quarter of it)."""
 
 
 def _densify(points: np.ndarray, spacing_m: float = PATH_DOT_SPACING_M) -> np.ndarray:
@@ -94,9 +100,6 @@ def _densify(points: np.ndarray, spacing_m: float = PATH_DOT_SPACING_M) -> np.nd
     return np.stack(
         [np.interp(samples, s[keep], points[keep, i]) for i in range(3)], axis=1
     )
-
-
-LABEL_WIDTH_M = 0.6
 
 
 def _label_image(text: str):
@@ -254,7 +257,6 @@ class StudyScene:
                 )
             self._shape_of_row.append(self.shapes.index(shape))
         self._footprint = footprint
-        self._num_path_pieces = 0
 
     def path(self, *parts: str) -> str:
         return "/".join([self.prefix, *parts])
@@ -360,7 +362,6 @@ class StudyScene:
                     anim.SetProperty(0, piece, "visible", False)
                 anim.SetProperty(shown, piece, "visible", True)
             k += 1
-        self._num_path_pieces = k
 
     def SetToolMarker(self, p_W: np.ndarray, time_in_recording=None) -> None:
         """Moves the tool-point marker to ``p_W``."""

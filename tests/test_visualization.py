@@ -24,6 +24,7 @@ from ptsf_drake.visualization import (
     FRAMES_PER_SECOND,
     TABLE_MARGIN_M,
     TABLE_THICKNESS_M,
+    FilterActivityVisualizer,
     MakeLocalMeshcat,
     StudyScene,
     frame_activity,
@@ -133,6 +134,34 @@ def test_reference_path_runs_from_A_over_B_to_C():
     np.testing.assert_allclose(path[0], [0.60, -0.70, 0.00], atol=1e-4)
     np.testing.assert_allclose(path[120], [0.68, -0.43, 0.20], atol=1e-4)
     np.testing.assert_allclose(path[-1], [0.75, -0.15, -0.05], atol=1e-4)
+
+
+def test_activity_visualizer_shows_the_obstacle_of_each_binding_row():
+    meshcat = MakeLocalMeshcat()
+    scene = StudyScene(
+        meshcat=meshcat, scenario=Scenario(), barrier_labels=["sphere0", "plane0"]
+    )
+    scene.Draw()
+    # diagnostics: h (2), hdot (2), active (2), then anything.
+    dut = FilterActivityVisualizer(
+        scene=scene, active_slice=slice(4, 6), diagnostics_size=8
+    )
+    context = dut.CreateDefaultContext()
+    for active, expected in (
+        ([0, 1], {"sphere0": False, "plane0": True}),
+        ([1, 0], {"sphere0": True, "plane0": False}),
+    ):
+        diag = np.array([0.1, 0.2, 0.0, 0.0, *active, 0.0, 0.0])
+        dut.get_diagnostics_input_port().FixValue(context, diag)
+        dut.ForcedPublish(context)
+        state = {
+            c["path"]: c["value"]
+            for c in decode_commands(meshcat.StaticHtml())
+            if c["type"] == "set_property" and c["property"] == "visible"
+        }
+        for name, on in expected.items():
+            assert state[f"/ptsf/{name}/active"] is on
+            assert state[f"/ptsf/{name}/idle"] is (not on)
 
 
 # ---- the replay of the paper's PTSf run -------------------------------------
