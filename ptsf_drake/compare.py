@@ -15,6 +15,7 @@ writes into DIR::
     table.md, table.csv     one row per method
     figures/               fig3_tool_path ... fig9_jerk, .png and .svg
     runs/<method>/         summary.json and log.npz of each run
+    replay.html            the runs in Meshcat, one after another, labelled
 """
 
 import csv
@@ -317,10 +318,21 @@ def save_comparison(path: Path, runs: dict[str, MethodRun], overwrite: bool) -> 
             "table.csv": lambda p: p.write_text(format_csv(rows)),
             "runs": write_runs,
             "figures": lambda p: write_figures(runs, p),
+            "replay.html": lambda p: _write_replay(runs, p),
         },
         overwrite,
     )
     return table
+
+
+def _write_replay(runs: dict[str, MethodRun], path: Path) -> None:
+    """The runs in Meshcat, one after another, each under its label."""
+    from ptsf_drake.visualization import write_comparison_replay
+
+    try:
+        write_comparison_replay({r.method.label: r.log for r in runs.values()}, path)
+    except RuntimeError as e:  # e.g. Meshcat cannot open a local socket
+        print(f"warning: replay.html not written: {e}", file=sys.stderr)
 
 
 def main_compare(parser, args) -> int:
@@ -343,5 +355,5 @@ def main_compare(parser, args) -> int:
     except PtsfError as e:
         parser.exit(2, f"{parser.prog}: error: {e}\n")
     print(table, end="")
-    print(f"  wrote {out}/table.md, table.csv, figures/ and runs/")
+    print(f"  wrote {out}/table.md, table.csv, figures/, runs/ and replay.html")
     return 0
