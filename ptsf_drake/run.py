@@ -227,6 +227,9 @@ def write_outputs(path: Path, files: dict, overwrite: bool) -> None:
     """Writes every file into a temporary sibling, then moves it into place."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
+    umask = os.umask(0)
+    os.umask(umask)
+    tmp.chmod(0o777 & ~umask)  # mkdtemp's 0700 would outlive the rename
     try:
         for name, writer in files.items():
             writer(tmp / name)
