@@ -8,13 +8,23 @@ eq. 1 and the kinematics of a set of control points:
   ``G = -tau_g`` and ``F = D v`` the viscous joint damping);
 - for each control point Q on a frame B: ``p`` (position in the world),
   ``J = dp/dq`` (eq. 19) and ``Jdot_v = Jdot v`` (eq. 20), all in the world.
+
+Speed (see docs/performance.md): one call sets the state; the bias comes from
+one inverse-dynamics call when gravity is the plant's only force element (it
+equals ``C v - tau_g + D v`` to round-off); points on one frame share one call
+each for positions, Jacobians and bias accelerations.
 """
 
 from dataclasses import dataclass, field
 
 import numpy as np
 from pydrake.multibody.plant import MultibodyPlant
-from pydrake.multibody.tree import Frame, JacobianWrtVariable
+from pydrake.multibody.tree import (
+    Frame,
+    FrameIndex,
+    JacobianWrtVariable,
+    MultibodyForces,
+)
 
 from ptsf_drake.errors import ConfigurationError
 
@@ -33,7 +43,7 @@ def resolve_frame(plant: MultibodyPlant, frame: str | Frame) -> Frame:
         return frame
     if not plant.HasFrameNamed(frame):
         names = sorted(
-            {plant.get_frame(i).name() for i in range(plant.num_frames())}
+            {plant.get_frame(FrameIndex(i)).name() for i in range(plant.num_frames())}
         )
         raise ConfigurationError(
             f"frame={frame!r} is not a frame of the plant; frames are: "
@@ -88,40 +98,110 @@ class RobotTerms:
             np.asarray(cp.p_BQ, dtype=float).reshape(3, 1) for cp in points
         ]
         self.points = [PointKinematics() for _ in points]
+        # Points on one frame: one call each for p, J and Jdot v (k points).
+        groups: dict[int, list[int]] = {}
+        for i, frame in enumerate(self._frames):
+            groups.setdefault(int(frame.index()), []).append(i)
+        self._groups = [
+            (
+                self._frames[members[0]],
+                np.hstack([self._offsets[i] for i in members]),
+                members,
+                len(members) == 1 and not self._offsets[members[0]].any(),
+            )
+            for members in groups.values()
+        ]
+        # Gravity alone among the force elements: then the bias is one inverse
+        # dynamics call at zero acceleration, with gravity and the joint
+        # damping in the applied forces. Otherwise the explicit sum.
+        self._forces = MultibodyForces(plant)
+        self._zero_vdot = np.zeros(self.nv)
+        self._bias_by_inverse_dynamics = plant.num_force_elements() == 1
+        self._x = np.zeros(self.nq + self.nv)
         self.M = np.zeros((self.nv, self.nv))
         self.bias = np.zeros(self.nv)
+        self.has_mass_matrix = False
+        """Whether ``M`` is that of the state last set."""
 
     def __deepcopy__(self, memo):
         # Scratch data: a copy is a fresh workspace on the same plant.
         return RobotTerms(self.plant, self._control_points)
 
     def SetState(self, q: np.ndarray, v: np.ndarray) -> None:
-        self.plant.SetPositions(self.context, q)
-        self.plant.SetVelocities(self.context, v)
+        x = self._x
+        x[: self.nq] = q
+        x[self.nq :] = v
+        self.plant.SetPositionsAndVelocities(self.context, x)
 
     def Update(self, q, v, *, dynamics: bool = True, kinematics: bool = True):
         """Sets (q, v) and recomputes the requested terms in place."""
         self.SetState(q, v)
+        return self._Calc(v, dynamics, kinematics)
+
+    def UpdateFromState(
+        self, x: np.ndarray, *, dynamics: bool = True, kinematics: bool = True
+    ):
+        """Like :meth:`Update` with the state ``x = (q, v)`` in one vector."""
+        self.plant.SetPositionsAndVelocities(self.context, x)
+        return self._Calc(x[self.nq :], dynamics, kinematics)
+
+    def InverseDynamicsFromState(self, x: np.ndarray, vdot: np.ndarray) -> np.ndarray:
+        """Sets ``x = (q, v)`` and returns ``M(q) vdot + bias(q, v)`` (eq. 1).
+
+        The generalized forces (before the actuation matrix) that produce the
+        acceleration ``vdot``; one inverse-dynamics call when gravity is the
+        plant's only force element. Does not update ``M``, ``bias`` or the
+        points.
+        """
         plant, ctx = self.plant, self.context
+        plant.SetPositionsAndVelocities(ctx, x)
+        if self._bias_by_inverse_dynamics:
+            plant.CalcForceElementsContribution(ctx, self._forces)
+            return plant.CalcInverseDynamics(ctx, vdot, self._forces)
+        self._Calc(x[self.nq :], True, False)
+        return self.M @ vdot + self.bias
+
+    def UpdateMassMatrix(self) -> None:
+        """Computes M at the state last set (after ``Update(dynamics=False)``)."""
+        self.M = self.plant.CalcMassMatrix(self.context)
+        self.has_mass_matrix = True
+
+    def _Calc(self, v, dynamics: bool, kinematics: bool):
+        plant, ctx = self.plant, self.context
+        self.has_mass_matrix = dynamics
         if dynamics:
             self.M = plant.CalcMassMatrix(ctx)
-            self.bias = (
-                plant.CalcBiasTerm(ctx)
-                - plant.CalcGravityGeneralizedForces(ctx)
-                + self.damping * v
-            )
+            if self._bias_by_inverse_dynamics:
+                forces = self._forces
+                plant.CalcForceElementsContribution(ctx, forces)
+                self.bias = plant.CalcInverseDynamics(ctx, self._zero_vdot, forces)
+            else:
+                self.bias = (
+                    plant.CalcBiasTerm(ctx)
+                    - plant.CalcGravityGeneralizedForces(ctx)
+                    + self.damping * v
+                )
         if kinematics:
             kV, world = JacobianWrtVariable.kV, self._world
-            for frame, p_BQ, out in zip(
-                self._frames, self._offsets, self.points, strict=True
-            ):
-                out.p = plant.CalcPointsPositions(ctx, frame, p_BQ, world)[:, 0]
-                out.J = plant.CalcJacobianTranslationalVelocity(
+            for frame, p_BQ, members, origin in self._groups:
+                J = plant.CalcJacobianTranslationalVelocity(
                     ctx, kV, frame, p_BQ, world, world
                 )
-                out.Jdot_v = plant.CalcBiasTranslationalAcceleration(
+                Jdot_v = plant.CalcBiasTranslationalAcceleration(
                     ctx, kV, frame, p_BQ, world, world
-                )[:, 0]
+                )
+                if origin:  # one point, the frame's origin: its pose's translation
+                    out = self.points[members[0]]
+                    out.p = frame.CalcPoseInWorld(ctx).translation()
+                    out.J = J
+                    out.Jdot_v = Jdot_v[:, 0]
+                    continue
+                p = plant.CalcPointsPositions(ctx, frame, p_BQ, world)
+                for k, i in enumerate(members):
+                    out = self.points[i]
+                    out.p = p[:, k]
+                    out.J = J[3 * k : 3 * k + 3]
+                    out.Jdot_v = Jdot_v[:, k]
         return self
 
 

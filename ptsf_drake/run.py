@@ -7,6 +7,11 @@ directory:
   summary.json  the figures of merit and the whole scenario as run
   log.npz       per-tick arrays (t, q, v, q_desired, v_desired, tau_nominal,
                 tau_safe, h, p_tool, ...), SI units
+  replay.html   the run in Meshcat, one standalone file: open it in a browser
+                (no server, no Python needed)
+
+With --meshcat, the run is also played live in a Meshcat served on this
+machine; the URL is printed and it keeps serving until Enter or Ctrl-C.
 
 Examples:
 
@@ -14,11 +19,21 @@ Examples:
   python -m ptsf_drake.run --filter esf --rho 1.5
   python -m ptsf_drake.run --filter ptsf --sphere-dz -0.12
   python -m ptsf_drake.run --scenario my_scenario.yaml --output-dir out/mine
+  python -m ptsf_drake.run --filter ptsf --meshcat
   python -m ptsf_drake.run --compare            # Figs. 3-9 and the table
   python -m ptsf_drake.run --height-study       # Fig. 10
+  python -m ptsf_drake.run --sim-duration 7        # continue 1 s past T
+  python -m ptsf_drake.run --velocity-noise 0.02 --noise-seed 3
+  python -m ptsf_drake.run --payload-kg 0.1      # a payload the model lacks
+  python -m ptsf_drake.run --controller-damping-scale 0.9
+  ptsf-drake --torque-saturation --payload-kg 1.5 --controller-payload-kg 1.5
+
+Bad input (an invalid value, scenario file or output directory) ends the
+program with exit status 2 and a one-line message.
 """
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -46,8 +61,15 @@ def _finite_float(text: str) -> float:
     return value
 
 
+class _Parser(argparse.ArgumentParser):
+    """Reports a bad command line in one line (exit status 2), no usage dump."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+
+
 def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="python -m ptsf_drake.run",
         description=__doc__.split("\n\n")[0],
         epilog="\n\n".join(__doc__.split("\n\n")[1:]),
@@ -72,6 +94,44 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--sphere-dz", type=_finite_float, default=0.0, metavar="METRES",
         help="shift every sphere's centre vertically (Fig. 10: -0.12, -0.067)",
+    )
+    parser.add_argument(
+        "--duration", type=_finite_float, default=None, metavar="SECONDS",
+        help=f"task duration T (default {_DEFAULTS.duration_s}); also the "
+        "simulated time unless --sim-duration is given",
+    )
+    parser.add_argument(
+        "--sim-duration", type=_finite_float, default=None, metavar="SECONDS",
+        help=f"simulated time, may exceed T (default {_DEFAULTS.sim_duration_s})",
+    )
+    parser.add_argument(
+        "--velocity-noise", type=_finite_float, default=None, metavar="RAD_S",
+        help="std of Gaussian noise on the measured joint velocities "
+        f"(default {_DEFAULTS.velocity_noise_std_rad_s})",
+    )
+    parser.add_argument(
+        "--noise-seed", type=int, default=None, metavar="N",
+        help=f"seed of the velocity noise (default {_DEFAULTS.noise_seed})",
+    )
+    parser.add_argument(
+        "--controller-damping-scale", type=_finite_float, default=None,
+        metavar="X",
+        help="model mismatch: the controller's joint damping is X times the "
+        f"plant's (default {_DEFAULTS.controller_damping_scale})",
+    )
+    parser.add_argument(
+        "--payload-kg", type=_finite_float, default=None, metavar="KG",
+        help="a mass carried at the tool of the simulated arm "
+        f"(default {_DEFAULTS.payload_kg})",
+    )
+    parser.add_argument(
+        "--controller-payload-kg", type=_finite_float, default=None, metavar="KG",
+        help="the payload in the controller's model; model mismatch when it "
+        f"differs from --payload-kg (default {_DEFAULTS.controller_payload_kg})",
+    )
+    parser.add_argument(
+        "--torque-saturation", action="store_true", default=None,
+        help="clamp the plant's torques at the 50/15 N m limits",
     )
     parser.add_argument(
         "--scenario", type=Path, default=None, metavar="FILE.yaml",
@@ -102,6 +162,11 @@ def _parser() -> argparse.ArgumentParser:
         "--dz-step", type=_finite_float, default=0.005, metavar="METRES",
         help="with --height-study: step of the sphere shift (default 0.005)",
     )
+    parser.add_argument(
+        "--meshcat",
+        action="store_true",
+        help="play the run live in Meshcat (prints the URL; Enter or Ctrl-C quits)",
+    )
     return parser
 
 
@@ -118,6 +183,20 @@ def scenario_from_args(args: argparse.Namespace) -> Scenario:
         changes["c"] = args.c
     if args.mu2_max is not None:
         changes["mu2_max"] = args.mu2_max
+    if args.duration is not None:
+        changes["duration_s"] = changes["sim_duration_s"] = args.duration
+    options = {
+        "sim_duration": "sim_duration_s",
+        "velocity_noise": "velocity_noise_std_rad_s",
+        "noise_seed": "noise_seed",
+        "controller_damping_scale": "controller_damping_scale",
+        "payload_kg": "payload_kg",
+        "controller_payload_kg": "controller_payload_kg",
+        "torque_saturation": "torque_saturation",
+    }
+    for option, name in options.items():
+        if getattr(args, option) is not None:
+            changes[name] = getattr(args, option)
     scenario = scenario.replace(**changes)
     for sphere in scenario.spheres:
         sphere.center_m[2] += args.sphere_dz
@@ -148,6 +227,9 @@ def write_outputs(path: Path, files: dict, overwrite: bool) -> None:
     """Writes every file into a temporary sibling, then moves it into place."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
+    umask = os.umask(0)
+    os.umask(umask)
+    tmp.chmod(0o777 & ~umask)  # mkdtemp's 0700 would outlive the rename
     try:
         for name, writer in files.items():
             writer(tmp / name)
@@ -179,13 +261,19 @@ def format_summary(summary: dict) -> str:
             f"{max(abs(e) for e in summary['final_joint_error_deg']):8.3f} deg",
         ),
         ("activation time", "never" if act is None else f"{act:8.3f} s"),
+        ("safety margin", mm(summary["safety_margin_m"])),
         ("QP failures", f"{summary['qp_failures']:8d}"),
+        ("min sigma_min(J)", _optional(summary["min_sigma_min_J"], "8.4f")),
         ("wall time", f"{summary['wall_time_s']:8.2f} s"),
     ]
     if summary["filter_tick_median_us"] is not None:
         rows.append(("filter tick (median)", f"{summary['filter_tick_median_us']:8.1f} us"))
     width = max(len(k) for k, _ in rows)
     return "\n".join(f"  {k:<{width}}  {v}" for k, v in rows)
+
+
+def _optional(x, spec: str) -> str:
+    return "n/a" if x is None else format(x, spec)
 
 
 def run_one(scenario: Scenario, *, quiet: bool = False):
@@ -207,15 +295,67 @@ def run_one(scenario: Scenario, *, quiet: bool = False):
     return log, summarize(log)
 
 
-def save_run(path: Path, log, summary: dict, overwrite: bool) -> None:
+def save_run(
+    path: Path, log, summary: dict, overwrite: bool, replay_html: str | None = None
+) -> None:
+    """Writes summary.json, log.npz and replay.html (``replay_html`` if given,
+    else a fresh recording of ``log``)."""
+    from ptsf_drake.visualization import write_replay
+
+    def replay(p: Path) -> None:
+        if replay_html is not None:
+            p.write_text(replay_html, encoding="utf-8")
+            return
+        try:
+            write_replay(log, p)
+        except RuntimeError as e:  # e.g. Meshcat cannot open a local socket
+            print(f"warning: replay.html not written: {e}", file=sys.stderr)
+
     write_outputs(
         path,
         {
             "summary.json": lambda p: p.write_text(json.dumps(summary, indent=2) + "\n"),
             "log.npz": lambda p: np.savez_compressed(p, **log.arrays()),
+            "replay.html": replay,
         },
         overwrite,
     )
+
+
+def _one_line(error: Exception) -> str:
+    return " ".join(str(error).split())
+
+
+def _start_meshcat():
+    from ptsf_drake.visualization import MakeLocalMeshcat
+
+    try:
+        meshcat = MakeLocalMeshcat(port=None)
+    except RuntimeError as e:
+        raise PtsfError(f"--meshcat: could not start Meshcat: {e}") from None
+    print(
+        f"Meshcat is serving at {meshcat.web_url()} (open it in a browser)", flush=True
+    )
+    return meshcat
+
+
+def _play_live(meshcat, log) -> str:
+    """Plays the run in real time on ``meshcat``; returns the replay's HTML."""
+    from ptsf_drake.visualization import RecordReplay
+
+    print(f"  playing the run in Meshcat at {meshcat.web_url()}", flush=True)
+    RecordReplay(log, meshcat, realtime_rate=1.0)
+    return meshcat.StaticHtml()
+
+
+def _serve_until_enter(meshcat) -> None:
+    print(
+        f"  Meshcat keeps serving at {meshcat.web_url()} (the run replays from its "
+        "Animations controls); press Enter or Ctrl-C to quit",
+        flush=True,
+    )
+    with contextlib.suppress(EOFError, KeyboardInterrupt):
+        input()
 
 
 def main(argv=None) -> int:
@@ -233,12 +373,19 @@ def main(argv=None) -> int:
         scenario = scenario_from_args(args)
         out = args.output_dir or default_output_dir(scenario)
         check_output_dir(out, args.overwrite)
+        meshcat = _start_meshcat() if args.meshcat else None
         log, summary = run_one(scenario, quiet=args.quiet)
-        save_run(out, log, summary, args.overwrite)
+        replay_html = _play_live(meshcat, log) if meshcat else None
+        save_run(out, log, summary, args.overwrite, replay_html)
     except PtsfError as e:
-        parser.exit(2, f"{parser.prog}: error: {e}\n")
+        parser.exit(2, f"{parser.prog}: error: {_one_line(e)}\n")
+    except OSError as e:  # an output directory that cannot be written
+        parser.exit(2, f"{parser.prog}: error: cannot write the output: {e}\n")
     print(format_summary(summary))
-    print(f"  wrote {out}/summary.json and log.npz")
+    written = [n for n in ("summary.json", "log.npz", "replay.html") if (out / n).exists()]
+    print(f"  wrote {out}/{', '.join(written)}")
+    if meshcat is not None:
+        _serve_until_enter(meshcat)
     return 0
 
 

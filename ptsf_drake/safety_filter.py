@@ -17,7 +17,9 @@ and solves (eqs. 25-28)::
 
 The PTSf and the ESf differ only in the gain schedule (``schedules.py``).
 The program is built once; each tick only updates its coefficients and calls
-one solver instance (DAQP unless another is given).
+one solver instance (DAQP unless another is given). When nu_nom already
+satisfies every row it is the QP's solution, and the tick skips the solver
+(tau_safe = tau_nom). Where the time of a tick goes: docs/performance.md.
 
 When the QP fails (solver error, infeasible, non-finite solution), the filter
 uses the paper's feasible point (eq. 29) generalised to the schedule and to
@@ -31,6 +33,7 @@ falls back to the nominal torque.
 import copy
 import math
 import time
+from array import array
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -51,9 +54,14 @@ from pydrake.systems.framework import (
     LeafSystem,
     ValueProducer,
 )
+from scipy.linalg import lapack
 
-from ptsf_drake.barriers import Barrier
-from ptsf_drake.errors import ConfigurationError, UnsafeInitialStateError
+from ptsf_drake.barriers import Barrier, PlaneBarrier, SphereBarrier
+from ptsf_drake.errors import (
+    ConfigurationError,
+    NonFiniteSignalError,
+    UnsafeInitialStateError,
+)
 from ptsf_drake.joint_limits import JointLimitBarrier
 from ptsf_drake.robot_terms import ControlPoint, PointKinematics, RobotTerms
 from ptsf_drake.schedules import GainSchedule
@@ -61,7 +69,13 @@ from ptsf_drake.schedules import GainSchedule
 # Status codes reported in the diagnostics' ``qp_status`` entry.
 QP_SOLVED = 0
 QP_FAILED_FEASIBLE_FALLBACK = 1  # eq. 29 used, and it satisfies every row
-QP_FAILED_UNCERTIFIED_FALLBACK = 2  # eq. 29 used, but J lost rank: no guarantee
+QP_FAILED_UNCERTIFIED_FALLBACK = 2  # eq. 29 used, but some row is not met (J
+# lost rank, or the rows are non-finite): no guarantee for this tick
+
+# Barrier classes whose rows _fill_rows evaluates inline (exact types only).
+_SPHERE, _PLANE = "sphere", "plane"
+_JOINT = "joint"  # a JointLimitBarrier's row
+_BARRIER_KINDS = {SphereBarrier: _SPHERE, PlaneBarrier: _PLANE}
 
 
 @dataclass(frozen=True)
@@ -94,7 +108,12 @@ def barrier_row(
 
 
 class _Workspace:
-    """Per-context scratch: the controller-side model and the QP built once."""
+    """Per-context scratch: the controller-side model and the QP built once.
+
+    The cost of eq. 25, ``1/2 w'w - nu_nom' w``, is a fixed quadratic cost
+    plus a linear cost: a tick only updates the linear cost's vector (0.3 us
+    against 1.6 us for the quadratic cost's ``UpdateCoefficients``).
+    """
 
     def __init__(self, plant, points, n_rows, solver):
         self.terms = RobotTerms(plant, points)
@@ -102,12 +121,21 @@ class _Workspace:
         self.A = np.zeros((n_rows, n), order="F")
         self.lb = np.zeros(n_rows)
         self.ub = np.full(n_rows, np.inf)
+        # The diagnostics vector of the tick, written in place (h, hdot, active
+        # and nominal_torque are views into it) and copied out once.
+        self.diag = np.zeros(SafetyFilter._make_slices(n, n_rows)["_size"])
+        sl = SafetyFilter._make_slices(n, n_rows)
+        self.h = self.diag[sl["h"]]
+        self.hdot = self.diag[sl["hdot"]]
+        self.active = self.diag[sl["active"]]
+        self.nominal_torque = self.diag[sl["nominal_torque"]]
+        self.active_threshold = np.zeros(n_rows)
+        # Per control point: [J, Jdot v, J v] (3 x (n + 2)), see _fill_rows.
+        self.K = [np.zeros((3, n + 2), order="F") for _ in points]
         self.prog = MathematicalProgram()
         self.w = self.prog.NewContinuousVariables(n, "nu")
-        self.eye = np.eye(n)
-        self.cost = self.prog.AddQuadraticCost(
-            self.eye, np.zeros(n), self.w, is_convex=True
-        ).evaluator()  # eq. 25: 1/2 w'w - nu_nom' w
+        self.prog.AddQuadraticCost(np.eye(n), np.zeros(n), self.w, is_convex=True)
+        self.cost = self.prog.AddLinearCost(np.zeros(n), 0.0, self.w).evaluator()
         self.constraint = (
             self.prog.AddLinearConstraint(self.A, self.lb, self.ub, self.w).evaluator()
             if n_rows
@@ -115,7 +143,10 @@ class _Workspace:
         )  # eq. 26
         self.solver = solver
         self.result = MathematicalProgramResult()
-        self.tick_seconds: list[float] = []  # wall time of each tick
+        self.tick_seconds = array("d")  # wall time of each tick (8 bytes each)
+        # Per tick, 5 entries: seconds spent in robot terms, barrier rows, QP
+        # update, QP solve, outputs and diagnostics; they sum to tick_seconds.
+        self.tick_phases = array("d")
         self._args = (plant, points, n_rows, solver)
 
     def __deepcopy__(self, memo):
@@ -131,12 +162,19 @@ class SafetyFilter(LeafSystem):
         input_ports:
         - state
         - nominal_torque
+        - nominal_acceleration (optional)
         output_ports:
         - safe_torque
         - diagnostics
 
     Both outputs are held in discrete state, updated every ``period_s``
     (a zero-order hold: no direct feedthrough, one QP per tick).
+
+    ``nominal_acceleration`` (optional): the nu_nom that ``nominal_torque``
+    was computed from, ``tau_nom = B^-1 (M nu_nom + C v + G + F)`` on this
+    filter's model (``PrescribedTimeController``'s ``acceleration`` output).
+    When connected, the filter uses it instead of solving eq. 27, and needs
+    neither the bias terms nor, when nu_nom satisfies every row, M.
 
     ``diagnostics`` holds, for m barriers: ``h`` (m), ``hdot`` (m), ``active``
     (m, 1 where the row is binding), ``qp_status`` (0 solved, 1 or 2: the
@@ -213,9 +251,23 @@ class SafetyFilter(LeafSystem):
         n, m = model.terms.nv, len(self._barriers)
         self._n, self._m = n, m
         self._plant = plant
+        self._actuation_is_identity = bool(
+            np.array_equal(model.terms.actuation, np.eye(n))
+        )
+        # Per barrier: (barrier, index of its point, kind for _fill_rows); a
+        # joint-limit row: (the JointLimitBarrier, its joint's index, _JOINT).
+        self._row_plan = [
+            (item, self._joint_of_barrier[i], _JOINT)
+            if i in self._joint_of_barrier
+            else (item.barrier, j, _BARRIER_KINDS.get(type(item.barrier)))
+            for i, (item, j) in enumerate(
+                zip(self._barriers, self._point_of_barrier, strict=True)
+            )
+        ]
 
         self._state_port = self.DeclareVectorInputPort("state", 2 * n)
         self._tau_nom_port = self.DeclareVectorInputPort("nominal_torque", n)
+        self._nu_nom_port = self.DeclareVectorInputPort("nominal_acceleration", n)
         self._workspace = self.DeclareCacheEntry(
             "workspace",
             ValueProducer(
@@ -225,6 +277,11 @@ class SafetyFilter(LeafSystem):
             {self.nothing_ticket()},
         )
         self._slices = self._make_slices(n, m)
+        sl = self._slices
+        self._failures_index = sl["qp_failures"].start
+        self._status_index = sl["qp_status"].start
+        self._delta_index = sl["delta_tau_norm"].start
+        self._sigma_index = sl["sigma_min_J"].start
         self._tau_index = self.DeclareDiscreteState(n)
         self._diag_index = self.DeclareDiscreteState(self._slices["_size"])
         self.DeclareInitializationDiscreteUpdateEvent(self._Initialize)
@@ -247,6 +304,9 @@ class SafetyFilter(LeafSystem):
 
     def get_nominal_torque_input_port(self):
         return self._tau_nom_port
+
+    def get_nominal_acceleration_input_port(self):
+        return self._nu_nom_port
 
     def get_safe_torque_output_port(self):
         return self._safe_port
@@ -281,6 +341,19 @@ class SafetyFilter(LeafSystem):
         """Wall-clock duration of every tick computed so far in ``context``."""
         return np.array(self._workspace.Eval(context).tick_seconds)
 
+    def tick_phases_s(self, context) -> dict[str, np.ndarray]:
+        """Per tick, the seconds spent in each part of the tick.
+
+        Keys: ``robot_terms`` (M, bias, p, J, Jdot v), ``barrier_rows``,
+        ``qp_update`` (nu_nom of eq. 27 and the coefficient updates),
+        ``qp_solve`` (the solver call and reading its result) and ``output``
+        (eq. 28 and the diagnostics). Per tick they sum to
+        :meth:`tick_durations_s`.
+        """
+        phases = np.array(self._workspace.Eval(context).tick_phases).reshape(-1, 5)
+        names = ("robot_terms", "barrier_rows", "qp_update", "qp_solve", "output")
+        return {name: phases[:, i] for i, name in enumerate(names)}
+
     def CalcRows(self, t: float, q: np.ndarray, v: np.ndarray):
         """The QP rows at (t, q, v): returns (A, a, h, hdot) for all barriers.
 
@@ -309,8 +382,9 @@ class SafetyFilter(LeafSystem):
         x = self._state_port.Eval(context)
         tau_nom = self._tau_nom_port.Eval(context)
         for name, value in (("state", x), ("nominal_torque", tau_nom)):
-            if not np.all(np.isfinite(value)):
-                raise ValueError(
+            # A finite sum is the fast proof (0.5 us) that every entry is finite.
+            if not math.isfinite(value.sum()) and not np.all(np.isfinite(value)):
+                raise NonFiniteSignalError(
                     f"SafetyFilter: input port '{name}' holds non-finite values "
                     f"{np.asarray(value).tolist()} at t={context.get_time():g} s"
                 )
@@ -342,39 +416,142 @@ class SafetyFilter(LeafSystem):
                 )
         return self._Update(context, discrete_state)
 
+    def _fill_rows(self, ws, terms, v, k1, k0):
+        """Eqs. 22-24 (or 58) for every barrier, into ws.A, ws.lb, ws.h, ws.hdot.
+
+        The same arithmetic as :func:`barrier_row`, with fewer numpy calls:
+        per control point ``K = [J, Jdot v, J v]`` is built once, and one
+        product ``dh/dp K`` gives a barrier's ``b``, ``dh/dp Jdot v`` and
+        ``hdot``. Spheres and planes (exactly those classes) are evaluated
+        inline (eqs. 56, 57: H = 2 I and H = 0); other barriers through their
+        methods.
+        """
+        n = self._n
+        for kin, K in zip(terms.points, ws.K, strict=True):
+            K[:, :n] = kin.J
+            K[:, n] = kin.Jdot_v
+            np.dot(kin.J, v, out=K[:, n + 1])
+        A, lb, h_out, hdot_out = ws.A, ws.lb, ws.h, ws.hdot
+        threshold, tol, points, Ks = ws.active_threshold, self._tol, terms.points, ws.K
+        q = terms.plant.GetPositions(terms.context) if self._joint_of_barrier else None
+        for i, (barrier, j, kind) in enumerate(self._row_plan):
+            if kind is not _JOINT:
+                p, K = points[j].p, Ks[j]
+            if kind is _JOINT:  # joint_limits.py: b = sigma e_j, H = 0, Jdot v = 0
+                sigma = barrier.sign
+                h = sigma * (float(q[j]) - barrier.limit)
+                hdot = sigma * float(v[j])
+                A[i] = 0.0
+                A[i, j] = sigma
+                a = 0.0
+            elif kind is _SPHERE:  # h = |p - c|^2 - R^2, dh/dp = 2 (p - c)
+                d = p - barrier.center_m
+                h = float(d @ d) - barrier.radius_m**2
+                row = d @ K
+                np.multiply(row[:n], 2.0, out=A[i])  # eq. 24
+                hdot = 2.0 * float(row[n + 1])  # eq. 45
+                jv = K[:, n + 1]
+                a = -2.0 * float(row[n]) - 2.0 * float(jv @ jv)
+            elif kind is _PLANE:  # h = n'p - d, dh/dp = n'
+                normal = barrier.normal
+                h = float(normal @ p) - barrier.offset_m
+                row = normal @ K
+                A[i] = row[:n]
+                hdot = float(row[n + 1])
+                a = -float(row[n])
+            else:
+                grad = barrier.gradient(p)
+                h = barrier.value(p)
+                row = grad @ K
+                A[i] = row[:n]
+                hdot = float(row[n + 1])
+                jv = K[:, n + 1]
+                a = -float(row[n]) - float(jv @ barrier.hessian(p) @ jv)
+            a -= k1 * hdot + k0 * h  # eq. 23 (PTSf) or eq. 58 (ESf)
+            lb[i] = a
+            threshold[i] = tol * (1.0 + abs(a))  # of the "active" diagnostic
+            h_out[i] = h
+            hdot_out[i] = hdot
+
+    def _read_nominal_acceleration(self, context):
+        """The optional nu_nom input, or None when it is not connected."""
+        if not self._nu_nom_port.HasValue(context):
+            return None
+        nu_nom = self._nu_nom_port.Eval(context)
+        if not math.isfinite(nu_nom.sum()) and not np.all(np.isfinite(nu_nom)):
+            raise NonFiniteSignalError(
+                "SafetyFilter: input port 'nominal_acceleration' holds non-finite "
+                f"values {nu_nom.tolist()} at t={context.get_time():g} s"
+            )
+        return nu_nom
+
     def _Update(self, context, discrete_state: DiscreteValues):
         q, v, tau_nom = self._read_inputs(context)
+        nu_nom = self._read_nominal_acceleration(context)
         ws = self._workspace.Eval(context)
-        start = time.perf_counter()
-        terms = ws.terms.Update(q, v)
-        diag = discrete_state.get_mutable_vector(self._diag_index).get_mutable_value()
-        failures = context.get_discrete_state(self._diag_index).value()[
-            self._slices["qp_failures"]
-        ][0]
-        s = self._slices
-        diag[:] = 0.0
-        diag[s["nominal_torque"]] = tau_nom
+        clock = time.perf_counter
+        start = clock()
+        terms = ws.terms.Update(q, v, dynamics=nu_nom is None)
+        t_terms = clock()
+        failures = context.get_discrete_state(self._diag_index).GetAtIndex(
+            self._failures_index
+        )
         if self._m == 0:
+            s = self._slices
+            diag = discrete_state.get_mutable_vector(self._diag_index)
+            diag = diag.get_mutable_value()
+            diag[:] = 0.0
+            diag[s["nominal_torque"]] = tau_nom
             discrete_state.get_mutable_vector(self._tau_index).SetFromVector(tau_nom)
             diag[s["qp_failures"]] = failures
             return EventStatus.Succeeded()
 
         k1, k0 = self._schedule.gains(context.get_time())
-        A, a, h, hdot = self._rows(terms, v, k1, k0)
-        tau_gen = terms.actuation @ tau_nom
-        nu_nom = np.linalg.solve(terms.M, tau_gen - terms.bias)  # eq. 27
-        ws.A[:] = A
-        ws.lb[:] = a
-        ws.cost.UpdateCoefficients(ws.eye, -nu_nom)
-        ws.constraint.UpdateCoefficients(ws.A, ws.lb, ws.ub)
-        ws.solver.Solve(ws.prog, None, None, ws.result)
-        nu = None
+        self._fill_rows(ws, terms, v, k1, k0)
+        A, a = ws.A, ws.lb
+        t_rows = clock()
+        mass_matrix_s = 0.0  # M computed after the robot-terms phase
+        if nu_nom is None:
+            tau_gen = (
+                tau_nom if self._actuation_is_identity else terms.actuation @ tau_nom
+            )
+            nu_nom = _solve_spd(terms.M, tau_gen - terms.bias)  # eq. 27
+        slack = A @ nu_nom - a
         status = QP_SOLVED
-        if ws.result.get_solution_result() == SolutionResult.kSolutionFound:
-            nu = ws.result.GetSolution(ws.w)
-            if not np.all(np.isfinite(nu)):
-                nu = None
+        # Rows and nu_nom finite (a finite sum proves it); non-finite rows are
+        # not given to the solver (the eq. 29 fallback below handles them).
+        finite = math.isfinite(slack.sum()) or (
+            bool(np.isfinite(A).all() and np.isfinite(a).all())
+            and bool(np.isfinite(nu_nom).all())
+        )
+        if finite and slack.min() >= 0.0:
+            # nu_nom satisfies every row: it is the QP's solution (the cost's
+            # unconstrained minimiser is feasible), tau_safe = tau_nom.
+            nu = nu_nom
+            t_update = t_solve = clock()
+        elif not finite:
+            nu = None
+            t_update = t_solve = clock()
+        else:
+            if not terms.has_mass_matrix:
+                t_mass = clock()
+                terms.UpdateMassMatrix()
+                mass_matrix_s = clock() - t_mass
+            ws.cost.UpdateCoefficients(-nu_nom)
+            ws.constraint.UpdateCoefficients(A, a, ws.ub)
+            t_update = clock()
+            ws.solver.Solve(ws.prog, None, None, ws.result)
+            nu = None
+            if ws.result.get_solution_result() == SolutionResult.kSolutionFound:
+                nu = ws.result.get_x_val()  # the program's only variables are w
+                if not math.isfinite(nu.sum()) and not np.all(np.isfinite(nu)):
+                    nu = None
+            t_solve = clock()
+            if nu is not None:
+                slack = A @ nu - a
         if nu is None:
+            if not terms.has_mass_matrix:
+                terms.UpdateMassMatrix()
             nu, certified = self._feasible_point(terms, v, k1, A, a)
             status = (
                 QP_FAILED_FEASIBLE_FALLBACK
@@ -382,18 +559,36 @@ class SafetyFilter(LeafSystem):
                 else QP_FAILED_UNCERTIFIED_FALLBACK
             )
             failures += 1
-        delta_gen = terms.M @ (nu - nu_nom)
-        tau_safe = tau_nom + terms.actuation_inverse @ delta_gen  # eq. 28
-        discrete_state.get_mutable_vector(self._tau_index).SetFromVector(tau_safe)
-        slack = A @ nu - a
-        diag[s["h"]] = h
-        diag[s["hdot"]] = hdot
-        diag[s["active"]] = slack <= self._tol * (1.0 + np.abs(a))
-        diag[s["qp_status"]] = status
-        diag[s["qp_failures"]] = failures
-        diag[s["delta_tau_norm"]] = np.linalg.norm(tau_safe - tau_nom)
-        diag[s["sigma_min_J"]] = _sigma_min(terms)
-        ws.tick_seconds.append(time.perf_counter() - start)
+            slack = A @ nu - a
+        tau_out = discrete_state.get_mutable_vector(self._tau_index)
+        if nu is nu_nom:
+            tau_out.SetFromVector(tau_nom)
+            delta_norm = 0.0
+        else:
+            delta = terms.M @ (nu - nu_nom)
+            if not self._actuation_is_identity:
+                delta = terms.actuation_inverse @ delta
+            tau_out.SetFromVector(tau_nom + delta)  # eq. 28
+            delta_norm = math.sqrt(delta @ delta)
+        diag = ws.diag  # h and hdot were written by _fill_rows
+        np.less_equal(slack, ws.active_threshold, out=ws.active)
+        ws.nominal_torque[:] = tau_nom
+        diag[self._status_index] = status
+        diag[self._failures_index] = failures
+        diag[self._delta_index] = delta_norm
+        diag[self._sigma_index] = _sigma_min(terms)
+        discrete_state.get_mutable_vector(self._diag_index).SetFromVector(diag)
+        end = clock()
+        ws.tick_seconds.append(end - start)
+        ws.tick_phases.extend(
+            (
+                t_terms - start + mass_matrix_s,
+                t_rows - t_terms,
+                t_update - t_rows - mass_matrix_s,
+                t_solve - t_update,
+                end - t_solve,
+            )
+        )
         return EventStatus.Succeeded()
 
     def _feasible_point(self, terms, v, k1, A, a):
@@ -408,8 +603,43 @@ class SafetyFilter(LeafSystem):
         return nu, ok
 
 
+def _solve_spd(M: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """M^-1 b for the (symmetric positive definite) mass matrix M.
+
+    LAPACK's Cholesky solve (1 us) instead of ``np.linalg.solve`` (4 us);
+    falls back to the LU solve if M is not numerically positive definite.
+    """
+    _, x, info = lapack.dposv(M, b)
+    return x if info == 0 else np.linalg.solve(M, b)
+
+
 def _sigma_min(terms: RobotTerms) -> float:
-    if not terms.points:  # joint-limit rows only: no Jacobian
+    """The smallest singular value of the stacked control-point Jacobian."""
+    points = terms.points
+    if not points:  # joint-limit rows only: no Jacobian
         return math.nan
-    J = np.vstack([p.J for p in terms.points])
+    if len(points) == 1:
+        J = points[0].J
+        return math.sqrt(max(_min_eig_sym3(J @ J.T), 0.0))
+    J = np.vstack([p.J for p in points])
     return float(math.sqrt(max(np.linalg.eigvalsh(J @ J.T)[0], 0.0)))
+
+
+def _min_eig_sym3(S: np.ndarray) -> float:
+    """Smallest eigenvalue of a symmetric 3x3 matrix, in closed form.
+
+    The trigonometric solution of the characteristic cubic (Smith 1961): 3 us
+    in Python floats against 5 us for ``np.linalg.eigvalsh``; the absolute
+    error is a few eps times the largest eigenvalue.
+    """
+    (a, d, e), (_, b, f), (_, _, c) = S.tolist()
+    p1 = d * d + e * e + f * f
+    m = (a + b + c) / 3.0
+    a, b, c = a - m, b - m, c - m
+    p2 = a * a + b * b + c * c + 2.0 * p1
+    if p2 <= 0.0:
+        return m  # S = m I
+    p = math.sqrt(p2 / 6.0)
+    det = a * (b * c - f * f) - d * (d * c - f * e) + e * (d * f - b * e)
+    r = max(-1.0, min(1.0, det / (2.0 * p * p * p)))
+    return m + 2.0 * p * math.cos(math.acos(r) / 3.0 + 2.0 * math.pi / 3.0)
