@@ -184,3 +184,39 @@ def test_baxter_study_with_joint_limits_stops_w1_at_its_bound():
     # The other joints still track: only w1 is held back.
     others = [0, 1, 2, 3, 4, 6]
     np.testing.assert_allclose(held.q[-1, others], np.array(goal)[others], atol=2e-3)
+
+
+def test_tick_meets_every_row_with_point_and_joint_rows_mixed():
+    """The filter's tick (its fast row path) against CalcRows (barrier_row)."""
+    from ptsf_drake.bench import FilterHarness
+    from ptsf_drake.scenario import Q_START
+
+    plant = pd.MakeBaxterPlant()
+    rows = [
+        pd.PointBarrier(
+            barrier=pd.SphereBarrier(center_m=[0.7, -0.42, 0.23], radius_m=0.15),
+            point=pd.ControlPoint("right_tool"),
+        ),
+        *pd.joint_limit_barriers(
+            plant, joints=["right_e1", "right_w1"], margin_rad=0.1
+        ),
+    ]
+    schedule = pd.PrescribedTimeSchedule(T=6.0, c=1.2, mu2_max=6.25, blend=2.5)
+    dut = pd.SafetyFilter(plant=plant, barriers=rows, schedule=schedule)
+    harness = FilterHarness(dut)
+    q = np.array(Q_START)
+    q[3] = 0.1  # e1 0.15 rad above its guarded bound -0.05 + 0.1
+    v = np.zeros(7)
+    v[3] = -1.5  # ... and closing at 1.5 rad/s
+    tau_nom = np.zeros(7)  # gravity would pull the arm down freely
+    t = 1.0
+    values = harness.Tick(t, q, v, tau_nom)
+    diag = harness.diagnostics(values)
+    A, a, h, hdot = dut.CalcRows(t, q, v)
+    np.testing.assert_allclose(diag["h"], h, atol=1e-12)
+    np.testing.assert_allclose(diag["hdot"], hdot, atol=1e-12)
+    terms = pd.RobotTerms(plant).Update(q, v)
+    nu = np.linalg.solve(terms.M, harness.safe_torque(values) - terms.bias)
+    assert np.all(A @ nu - a >= -1e-6 * (1 + np.abs(a)))
+    assert diag["active"][1] > 0.5  # the e1 lower bound binds and brakes it
+    assert nu[3] > 0
