@@ -97,7 +97,6 @@ def AddBaxterPlantSceneGraph(builder: DiagramBuilder, time_step: float):
     return plant, scene_graph
 
 
-
 def dh_tool_position(q: np.ndarray) -> np.ndarray:
     """Tool point in Baxter's ``base`` frame from Table I's DH chain.
 

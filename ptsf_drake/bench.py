@@ -77,7 +77,7 @@ class ReferenceTick:
     hdot: np.ndarray
     active: np.ndarray
     delta_tau_norm: float
-    sigma_min_J: float  # noqa: N815
+    sigma_min_J: float
     solver: str
     phases_s: tuple[float, float, float, float]
     """(robot terms, barrier rows, QP build and solve, output) in seconds."""

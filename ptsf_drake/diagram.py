@@ -404,7 +404,7 @@ class SimulationLog:
     active: np.ndarray
     qp_status: np.ndarray
     delta_tau_norm: np.ndarray
-    sigma_min_J: np.ndarray  # noqa: N815 (the paper's symbol J)
+    sigma_min_J: np.ndarray
     p_tool: np.ndarray
     p_tool_desired: np.ndarray
     barrier_names: list[str]

@@ -76,90 +76,137 @@ def _parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument(
-        "--filter", choices=FILTERS, default=None,
+        "--filter",
+        choices=FILTERS,
+        default=None,
         help=f"safety filter (default: the scenario's, {_DEFAULTS.filter})",
     )
     parser.add_argument(
-        "--rho", type=_finite_float, default=None,
+        "--rho",
+        type=_finite_float,
+        default=None,
         help=f"ESf gain rho, eq. 58 (default {_DEFAULTS.rho})",
     )
     parser.add_argument(
-        "--c", type=_finite_float, default=None,
+        "--c",
+        type=_finite_float,
+        default=None,
         help=f"PTSf gain c, eq. 12 (default {_DEFAULTS.c})",
     )
     parser.add_argument(
-        "--mu2-max", type=_finite_float, default=None,
+        "--mu2-max",
+        type=_finite_float,
+        default=None,
         help=f"saturation of mu2 (default {_DEFAULTS.mu2_max})",
     )
     parser.add_argument(
-        "--sphere-dz", type=_finite_float, default=0.0, metavar="METRES",
+        "--sphere-dz",
+        type=_finite_float,
+        default=0.0,
+        metavar="METRES",
         help="shift every sphere's centre vertically (Fig. 10: -0.12, -0.067)",
     )
     parser.add_argument(
-        "--duration", type=_finite_float, default=None, metavar="SECONDS",
+        "--duration",
+        type=_finite_float,
+        default=None,
+        metavar="SECONDS",
         help=f"task duration T (default {_DEFAULTS.duration_s}); also the "
         "simulated time unless --sim-duration is given",
     )
     parser.add_argument(
-        "--sim-duration", type=_finite_float, default=None, metavar="SECONDS",
+        "--sim-duration",
+        type=_finite_float,
+        default=None,
+        metavar="SECONDS",
         help=f"simulated time, may exceed T (default {_DEFAULTS.sim_duration_s})",
     )
     parser.add_argument(
-        "--velocity-noise", type=_finite_float, default=None, metavar="RAD_S",
+        "--velocity-noise",
+        type=_finite_float,
+        default=None,
+        metavar="RAD_S",
         help="std of Gaussian noise on the measured joint velocities "
         f"(default {_DEFAULTS.velocity_noise_std_rad_s})",
     )
     parser.add_argument(
-        "--noise-seed", type=int, default=None, metavar="N",
+        "--noise-seed",
+        type=int,
+        default=None,
+        metavar="N",
         help=f"seed of the velocity noise (default {_DEFAULTS.noise_seed})",
     )
     parser.add_argument(
-        "--controller-damping-scale", type=_finite_float, default=None,
+        "--controller-damping-scale",
+        type=_finite_float,
+        default=None,
         metavar="X",
         help="model mismatch: the controller's joint damping is X times the "
         f"plant's (default {_DEFAULTS.controller_damping_scale})",
     )
     parser.add_argument(
-        "--payload-kg", type=_finite_float, default=None, metavar="KG",
+        "--payload-kg",
+        type=_finite_float,
+        default=None,
+        metavar="KG",
         help="a mass carried at the tool of the simulated arm "
         f"(default {_DEFAULTS.payload_kg})",
     )
     parser.add_argument(
-        "--controller-payload-kg", type=_finite_float, default=None, metavar="KG",
+        "--controller-payload-kg",
+        type=_finite_float,
+        default=None,
+        metavar="KG",
         help="the payload in the controller's model; model mismatch when it "
         f"differs from --payload-kg (default {_DEFAULTS.controller_payload_kg})",
     )
     parser.add_argument(
-        "--torque-saturation", action="store_true", default=None,
+        "--torque-saturation",
+        action="store_true",
+        default=None,
         help="clamp the plant's torques at the 50/15 N m limits",
     )
     parser.add_argument(
-        "--scenario", type=Path, default=None, metavar="FILE.yaml",
+        "--scenario",
+        type=Path,
+        default=None,
+        metavar="FILE.yaml",
         help="scenario file (default: the paper's scenario)",
     )
     parser.add_argument(
-        "--output-dir", type=Path, default=None, metavar="DIR",
+        "--output-dir",
+        type=Path,
+        default=None,
+        metavar="DIR",
         help="where to write (default: a new directory under out/)",
     )
     parser.add_argument(
-        "--overwrite", action="store_true",
+        "--overwrite",
+        action="store_true",
         help="replace the output directory if it exists",
     )
     parser.add_argument(
-        "--quiet", action="store_true", help="no progress bar",
+        "--quiet",
+        action="store_true",
+        help="no progress bar",
     )
     parser.add_argument(
-        "--compare", action="store_true",
+        "--compare",
+        action="store_true",
         help="run the PTSf, the ESf with rho = 4 and 1.5 and the nominal "
         "controller alone; write Figs. 3-9 and a comparison table",
     )
     parser.add_argument(
-        "--height-study", action="store_true",
+        "--height-study",
+        action="store_true",
         help="the PTSf with the sphere lowered from 0 to -0.15 m (Fig. 10; "
         "ptsf_drake/height_study.py)",
     )
     parser.add_argument(
-        "--dz-step", type=_finite_float, default=0.005, metavar="METRES",
+        "--dz-step",
+        type=_finite_float,
+        default=0.005,
+        metavar="METRES",
         help="with --height-study: step of the sphere shift (default 0.005)",
     )
     parser.add_argument(
@@ -168,7 +215,6 @@ def _parser() -> argparse.ArgumentParser:
         help="play the run live in Meshcat (prints the URL; Enter or Ctrl-C quits)",
     )
     return parser
-
 
 
 def scenario_from_args(args: argparse.Namespace) -> Scenario:
@@ -267,7 +313,9 @@ def format_summary(summary: dict) -> str:
         ("wall time", f"{summary['wall_time_s']:8.2f} s"),
     ]
     if summary["filter_tick_median_us"] is not None:
-        rows.append(("filter tick (median)", f"{summary['filter_tick_median_us']:8.1f} us"))
+        rows.append(
+            ("filter tick (median)", f"{summary['filter_tick_median_us']:8.1f} us")
+        )
     width = max(len(k) for k, _ in rows)
     return "\n".join(f"  {k:<{width}}  {v}" for k, v in rows)
 
@@ -287,9 +335,12 @@ def run_one(scenario: Scenario, *, quiet: bool = False):
         from tqdm import tqdm
 
         with tqdm(
-            total=scenario.sim_duration_s, unit="s", desc=f"{scenario.filter:>4}",
+            total=scenario.sim_duration_s,
+            unit="s",
+            desc=f"{scenario.filter:>4}",
             bar_format="{desc} {bar} {n:.2f}/{total:.2f} s sim [{elapsed}]",
-            file=sys.stderr, leave=False,
+            file=sys.stderr,
+            leave=False,
         ) as bar:
             log = simulate(scenario, progress=lambda t: bar.update(t - bar.n))
     return log, summarize(log)
@@ -314,7 +365,9 @@ def save_run(
     write_outputs(
         path,
         {
-            "summary.json": lambda p: p.write_text(json.dumps(summary, indent=2) + "\n"),
+            "summary.json": lambda p: p.write_text(
+                json.dumps(summary, indent=2) + "\n"
+            ),
             "log.npz": lambda p: np.savez_compressed(p, **log.arrays()),
             "replay.html": replay,
         },
@@ -382,7 +435,9 @@ def main(argv=None) -> int:
     except OSError as e:  # an output directory that cannot be written
         parser.exit(2, f"{parser.prog}: error: cannot write the output: {e}\n")
     print(format_summary(summary))
-    written = [n for n in ("summary.json", "log.npz", "replay.html") if (out / n).exists()]
+    written = [
+        n for n in ("summary.json", "log.npz", "replay.html") if (out / n).exists()
+    ]
     print(f"  wrote {out}/{', '.join(written)}")
     if meshcat is not None:
         _serve_until_enter(meshcat)

@@ -48,7 +48,6 @@ from pydrake.solvers import (
     SolverInterface,
 )
 from pydrake.systems.framework import (
-    BasicVector,
     DiscreteValues,
     EventStatus,
     LeafSystem,
@@ -233,8 +232,10 @@ class SafetyFilter(LeafSystem):
         self._tol = float(active_tolerance)
         solver = solver if solver is not None else DaqpSolver()
         if not solver.available() or not solver.enabled():
-            raise ConfigurationError(f"the QP solver {solver.solver_id().name()} "
-                                     "is not available in this Drake build")
+            raise ConfigurationError(
+                f"the QP solver {solver.solver_id().name()} "
+                "is not available in this Drake build"
+            )
         # Distinct control points; each barrier refers to one by index.
         self._points: list[ControlPoint] = []
         self._point_of_barrier = []

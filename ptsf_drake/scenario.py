@@ -54,7 +54,7 @@ class Point:
     """A control point: ``p_BQ_m`` fixed in the plant frame ``frame``."""
 
     frame: str = "right_tool"
-    p_BQ_m: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])  # noqa: N815
+    p_BQ_m: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
 
 
 # -- reuse (issue 7): the smooth obstacle shapes of barriers.py --

@@ -64,9 +64,7 @@ class PrescribedTimeSchedule(GainSchedule):
         self.c = _positive_finite(c, "c")
         self.mu2_max = _positive_finite(mu2_max, "mu2_max")
         if self.mu2_max < 1.0:
-            raise ConfigurationError(
-                f"mu2_max={mu2_max!r} must be >= 1 (mu2(0) = 1)"
-            )
+            raise ConfigurationError(f"mu2_max={mu2_max!r} must be >= 1 (mu2(0) = 1)")
         try:
             self.blend = float(blend)
         except (TypeError, ValueError):

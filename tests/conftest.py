@@ -37,10 +37,12 @@ PLANAR_ARM_URDF = """<?xml version="1.0"?>
     <parent link="link2"/><child link="tip"/><origin xyz="0 0 0.4"/>
   </joint>
   <transmission type="SimpleTransmission" name="t1">
-    <actuator name="m1"/><joint name="shoulder"/><mechanicalReduction>1</mechanicalReduction>
+    <actuator name="m1"/><joint name="shoulder"/>
+    <mechanicalReduction>1</mechanicalReduction>
   </transmission>
   <transmission type="SimpleTransmission" name="t2">
-    <actuator name="m2"/><joint name="elbow"/><mechanicalReduction>1</mechanicalReduction>
+    <actuator name="m2"/><joint name="elbow"/>
+    <mechanicalReduction>1</mechanicalReduction>
   </transmission>
 </robot>
 """

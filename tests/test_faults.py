@@ -208,7 +208,9 @@ def test_filter_on_fallback_alone_keeps_the_arm_safe():
     solver = FailingSolver()
     log = simulate(Scenario(sim_duration_s=2.0), solver=solver)
     assert log.qp_failures == solver.calls == solver.failures > 100
-    assert np.count_nonzero(log.qp_status == QP_FAILED_FEASIBLE_FALLBACK) == solver.calls
+    assert (
+        np.count_nonzero(log.qp_status == QP_FAILED_FEASIBLE_FALLBACK) == solver.calls
+    )
     assert np.all(np.isin(log.qp_status, [QP_SOLVED, QP_FAILED_FEASIBLE_FALLBACK]))
     assert np.all(np.isfinite(log.tau_safe))
     assert obstacle_distance(log).min() > 0.0

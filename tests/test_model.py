@@ -85,11 +85,16 @@ def test_mass_matrix_symmetric_positive_definite(plant, rng):
     # The arm's total mass is the published one (sum of the seven links + hand).
     masses = [
         plant.GetBodyByName(name).default_mass()
-        for name in (
-            "right_upper_shoulder right_lower_shoulder right_upper_elbow "
-            "right_lower_elbow right_upper_forearm right_lower_forearm "
-            "right_wrist right_hand"
-        ).split()
+        for name in [
+            "right_upper_shoulder",
+            "right_lower_shoulder",
+            "right_upper_elbow",
+            "right_lower_elbow",
+            "right_upper_forearm",
+            "right_lower_forearm",
+            "right_wrist",
+            "right_hand",
+        ]
     ]
     assert sum(masses) == pytest.approx(19.71082, abs=1e-5)
 
@@ -138,8 +143,13 @@ def test_wheel_ships_the_models_and_loads_them(tmp_path):
         "print(ptsf_drake.__file__); print(b.models_dir()); print(p.num_positions())"
     )
     run = subprocess.run(
-        [sys.executable, "-I", "-c", f"import sys; sys.path.insert(0, {str(site)!r}); "
-         f"sys.path.append({_drake_site()!r}); " + code],
+        [
+            sys.executable,
+            "-I",
+            "-c",
+            f"import sys; sys.path.insert(0, {str(site)!r}); "
+            f"sys.path.append({_drake_site()!r}); " + code,
+        ],
         cwd=tmp_path,
         capture_output=True,
         text=True,

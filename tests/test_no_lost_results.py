@@ -31,7 +31,11 @@ def _exit_2(capsys, argv) -> str:
 
 def _complete(out, sim_duration_s=0.2):
     """Both files are there and whole: the JSON parses, the arrays load."""
-    assert sorted(p.name for p in out.iterdir()) == ["log.npz", "replay.html", "summary.json"]
+    assert sorted(p.name for p in out.iterdir()) == [
+        "log.npz",
+        "replay.html",
+        "summary.json",
+    ]
     summary = json.loads((out / "summary.json").read_text())
     with np.load(out / "log.npz") as data:
         assert data["t"].size == round(sim_duration_s / 1e-3) + 1

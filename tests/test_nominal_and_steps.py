@@ -25,12 +25,18 @@ def test_nominal_controller_converges_by_T_from_an_initial_error():
 
 
 @pytest.mark.parametrize("filter_name, rho", [("ptsf", 4.0), ("esf", 1.5)])
-def test_halving_the_step_changes_the_figures_less_than_their_tolerance(filter_name, rho):
+def test_halving_the_step_changes_the_figures_less_than_their_tolerance(
+    filter_name, rho
+):
     """Evidence for the discrete 1 ms plant: at 0.5 ms the reported figures move
     by far less than their tolerances (0.5 mm for safety, 2-3 mm at T)."""
     base = summarize(simulate(Scenario(filter=filter_name, rho=rho)))
     fine = summarize(
-        simulate(Scenario(filter=filter_name, rho=rho, time_step_s=5e-4, control_period_s=5e-4))
+        simulate(
+            Scenario(
+                filter=filter_name, rho=rho, time_step_s=5e-4, control_period_s=5e-4
+            )
+        )
     )
     for key, tolerance in [
         ("min_sphere_distance_m", 0.5e-3),
@@ -40,5 +46,7 @@ def test_halving_the_step_changes_the_figures_less_than_their_tolerance(filter_n
     ]:
         assert abs(base[key] - fine[key]) < 0.1 * tolerance, key
     assert abs(base["activation_time_s"] - fine["activation_time_s"]) < 2e-3
-    joint = np.abs(np.subtract(base["final_joint_error_deg"], fine["final_joint_error_deg"]))
+    joint = np.abs(
+        np.subtract(base["final_joint_error_deg"], fine["final_joint_error_deg"])
+    )
     assert joint.max() < 0.05

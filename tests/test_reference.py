@@ -13,13 +13,15 @@ T = 6.0
 
 @pytest.fixture(scope="module")
 def dut():
-    return ParabolicReference(q_start=Q_START, q_apex=Q_APEX, q_goal=Q_GOAL, duration_s=T)
+    return ParabolicReference(
+        q_start=Q_START, q_apex=Q_APEX, q_goal=Q_GOAL, duration_s=T
+    )
 
 
 def test_derivatives_match_finite_differences(dut):
     eps = 1e-5
     for t in np.linspace(0.05, 5.95, 37):
-        q0, v0, a0, j0 = dut.Evaluate(t)
+        _q0, v0, a0, j0 = dut.Evaluate(t)
         qp, vp, ap, _ = dut.Evaluate(t + eps)
         qm, vm, am, _ = dut.Evaluate(t - eps)
         np.testing.assert_allclose((qp - qm) / (2 * eps), v0, atol=1e-8)
@@ -58,15 +60,21 @@ def test_tool_path_rises_turns_and_lands_on_the_table(dut):
         return terms.Update(q, np.zeros(7), dynamics=False).points[0].p
 
     np.testing.assert_allclose(tool(dut.Evaluate(0)[0]), [0.60, -0.70, 0.00], atol=1e-4)
-    np.testing.assert_allclose(tool(dut.Evaluate(T / 2)[0]), [0.68, -0.43, 0.20], atol=1e-4)
-    np.testing.assert_allclose(tool(dut.Evaluate(T)[0]), [0.75, -0.15, -0.05], atol=1e-4)
+    np.testing.assert_allclose(
+        tool(dut.Evaluate(T / 2)[0]), [0.68, -0.43, 0.20], atol=1e-4
+    )
+    np.testing.assert_allclose(
+        tool(dut.Evaluate(T)[0]), [0.75, -0.15, -0.05], atol=1e-4
+    )
     z = np.array([tool(dut.Evaluate(t)[0])[2] for t in np.linspace(0, T, 241)])
     table = scenario.planes[0].offset_m
     assert z.max() == pytest.approx(0.20, abs=0.005)
     assert np.all(z >= table - 1e-4)  # the reference never goes through the table
     # The reference passes through the sphere (it is in the way).
     c, R = np.array(scenario.spheres[0].center_m), scenario.spheres[0].radius_m
-    d = [np.linalg.norm(tool(dut.Evaluate(t)[0]) - c) - R for t in np.linspace(0, T, 241)]
+    d = [
+        np.linalg.norm(tool(dut.Evaluate(t)[0]) - c) - R for t in np.linspace(0, T, 241)
+    ]
     assert min(d) < -0.1
 
 

@@ -48,8 +48,14 @@ def test_log_arrays(ptsf_run):
     assert n == 6001
     np.testing.assert_allclose(np.diff(log["t"]), 1e-3)
     for name, width in [
-        ("q", 7), ("v", 7), ("q_desired", 7), ("v_desired", 7),
-        ("tau_nominal", 7), ("tau_safe", 7), ("h", 2), ("p_tool", 3),
+        ("q", 7),
+        ("v", 7),
+        ("q_desired", 7),
+        ("v_desired", 7),
+        ("tau_nominal", 7),
+        ("tau_safe", 7),
+        ("h", 2),
+        ("p_tool", 3),
     ]:
         assert log[name].shape == (n, width), name
         assert np.all(np.isfinite(log[name]))
@@ -61,8 +67,17 @@ def test_log_arrays(ptsf_run):
 def test_sphere_dz_and_esf_options(tmp_path):
     out = tmp_path / "esf"
     result = _run(
-        ["--filter", "esf", "--rho", "1.5", "--sphere-dz", "-0.01",
-         "--output-dir", str(out), "--quiet"],
+        [
+            "--filter",
+            "esf",
+            "--rho",
+            "1.5",
+            "--sphere-dz",
+            "-0.01",
+            "--output-dir",
+            str(out),
+            "--quiet",
+        ],
         tmp_path,
     )
     assert result.returncode == 0, result.stderr
@@ -83,7 +98,7 @@ def test_sphere_dz_and_esf_options(tmp_path):
     ],
 )
 def test_bad_arguments_exit_2_with_one_line(tmp_path, args, needle):
-    result = _run(args + ["--output-dir", str(tmp_path / "o"), "--quiet"], tmp_path)
+    result = _run([*args, "--output-dir", str(tmp_path / "o"), "--quiet"], tmp_path)
     assert result.returncode == 2
     lines = [line for line in result.stderr.splitlines() if line.strip()]
     assert needle in lines[-1]

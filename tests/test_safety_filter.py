@@ -2,13 +2,13 @@
 
 import numpy as np
 import pytest
+from conftest import add_planar_arm
 from pydrake.multibody.plant import MultibodyPlant
 from pydrake.solvers import ClarabelSolver, OsqpSolver
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder, LeafSystem
 from pydrake.systems.primitives import LogVectorOutput
 
-from conftest import add_planar_arm
 from ptsf_drake.barriers import PlaneBarrier, SphereBarrier
 from ptsf_drake.baxter import TOOL_FRAME, MakeBaxterPlant
 from ptsf_drake.diagram import make_barriers, make_filter_schedule, simulate
@@ -147,18 +147,29 @@ def test_modifies_the_torque_minimally_when_a_row_binds(planar_arm):
 @pytest.mark.parametrize("solver", [OsqpSolver(), ClarabelSolver()])
 def test_an_explicit_solver_instance_gives_the_same_torque(planar_arm, solver):
     barriers = [
-        PointBarrier(barrier=PlaneBarrier(normal=[0, 0, -1], offset_m=-0.95), point=TIP),
-        PointBarrier(barrier=SphereBarrier(center_m=[0.45, 0, 0.7], radius_m=0.1), point=TIP),
+        PointBarrier(
+            barrier=PlaneBarrier(normal=[0, 0, -1], offset_m=-0.95), point=TIP
+        ),
+        PointBarrier(
+            barrier=SphereBarrier(center_m=[0.45, 0, 0.7], radius_m=0.1), point=TIP
+        ),
     ]
     schedule = ExponentialSchedule(rho=2.0)
     q, v = np.array([0.2, 0.1]), np.array([-0.5, -0.3])
     tau_nom = np.array([-40.0, -20.0])
     ref, _, _ = _filter_output(
-        SafetyFilter(plant=planar_arm, barriers=barriers, schedule=schedule), q, v, tau_nom
+        SafetyFilter(plant=planar_arm, barriers=barriers, schedule=schedule),
+        q,
+        v,
+        tau_nom,
     )
     other, _, _ = _filter_output(
-        SafetyFilter(plant=planar_arm, barriers=barriers, schedule=schedule, solver=solver),
-        q, v, tau_nom,
+        SafetyFilter(
+            plant=planar_arm, barriers=barriers, schedule=schedule, solver=solver
+        ),
+        q,
+        v,
+        tau_nom,
     )
     assert np.linalg.norm(ref - tau_nom) > 1.0  # the filter acts here
     np.testing.assert_allclose(other, ref, atol=2e-3 * np.linalg.norm(ref))
@@ -184,7 +195,10 @@ class _PushController(LeafSystem):
 
 @pytest.mark.parametrize(
     "schedule",
-    [PrescribedTimeSchedule(T=3.0, c=1.2, mu2_max=6.25, blend=2.5), ExponentialSchedule(rho=3.0)],
+    [
+        PrescribedTimeSchedule(T=3.0, c=1.2, mu2_max=6.25, blend=2.5),
+        ExponentialSchedule(rho=3.0),
+    ],
     ids=["ptsf", "esf"],
 )
 def test_several_barriers_keep_the_planar_arm_safe(schedule):
@@ -237,7 +251,9 @@ def low_gain_esf_log():
     return simulate(Scenario(filter="esf", rho=1.5))
 
 
-def test_ptsf_reaches_the_table_at_T_where_low_gain_esf_cannot(ptsf_log, low_gain_esf_log):
+def test_ptsf_reaches_the_table_at_T_where_low_gain_esf_cannot(
+    ptsf_log, low_gain_esf_log
+):
     from ptsf_drake.metrics import summarize
 
     ptsf, esf = summarize(ptsf_log), summarize(low_gain_esf_log)
@@ -254,7 +270,9 @@ def test_row_values_agree_with_diagnostics(ptsf_log):
     """The logged h equals h recomputed from the logged q (log alignment)."""
     scenario = ptsf_log.scenario
     c = np.array(scenario.spheres[0].center_m)
-    h_sphere = np.sum((ptsf_log.p_tool - c) ** 2, axis=1) - scenario.spheres[0].radius_m ** 2
+    h_sphere = (
+        np.sum((ptsf_log.p_tool - c) ** 2, axis=1) - scenario.spheres[0].radius_m ** 2
+    )
     np.testing.assert_allclose(ptsf_log.h[:, 0], h_sphere, atol=1e-9)
     np.testing.assert_allclose(
         ptsf_log.h[:, 1], ptsf_log.p_tool[:, 2] - scenario.planes[0].offset_m, atol=1e-9

@@ -35,7 +35,10 @@ def test_clip_is_consistent(blend):
     for t in np.linspace(0, 8, 161):
         m, dm = dut.m(t)
         assert 1.0 <= m <= 6.25 + 1e-12
-        if abs(t - dut.t_saturation) > 1e-3 and abs(t - (T * (1 - 1 / np.sqrt(6.25 - blend / 2)))) > 1e-3:
+        if (
+            abs(t - dut.t_saturation) > 1e-3
+            and abs(t - (T * (1 - 1 / np.sqrt(6.25 - blend / 2)))) > 1e-3
+        ):
             fd = (dut.m(t + eps)[0] - dut.m(t - eps)[0]) / (2 * eps)
             assert dm == pytest.approx(fd, rel=1e-5, abs=1e-6)
         k1, k0 = dut.gains(t)
