@@ -18,10 +18,13 @@ implicitly), and the filter is a zero-order hold sampled every
 ``Scenario.control_period_s``. A continuous plant is stiff here (the wrist's
 inertia of 5e-4 kg m^2 against 0.7 N m s/rad damping gives a 0.7 ms time
 constant), which makes error-controlled integrators crawl. The same time
-constant limits the discrete model on the wrist joint w2: with a step h the
-implicit damping realizes about 1 / (1 + h D / M) of a commanded acceleration
-there (42 % at 1 ms), so w2 tracks less tightly than the other joints; its error
-at T halves with the step (0.05 deg at 1 ms, 0.025 deg at 0.5 ms). The figures
+constant limits any 1 kHz zero-order-hold controller on the wrist joint w2:
+over one period the damping brakes the joint while the held torque does not
+follow, so only (1 - exp(-hD/M)) / (hD/M) = 54 % of a commanded acceleration is
+realized there (42 %, 1 / (1 + hD/M), with the discrete plant's implicit
+damping). w2 therefore tracks less tightly than the other joints; its error at
+T halves with the step (0.05 deg at 1 ms, 0.025 deg at 0.5 ms). The tool point
+lies on the w2 axis, so this does not move it. The figures
 of the tool point do not move by more than 0.04 mm when the step is halved
 (tests/test_nominal_and_steps.py).
 

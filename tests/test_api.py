@@ -6,24 +6,24 @@ import subprocess
 import sys
 from pathlib import Path
 
-import ptsf_drake as pd
+import ptsf_drake as ptsf
 
 ROOT = Path(__file__).resolve().parent.parent
 
 
 def test_every_exported_name_resolves_and_has_a_docstring():
-    for name in pd.__all__:
-        value = getattr(pd, name)
+    for name in ptsf.__all__:
+        value = getattr(ptsf, name)
         if name != "__version__":
             assert (value.__doc__ or "").strip(), f"{name} has no docstring"
-    assert sorted(set(pd.__all__)) == sorted(pd.__all__)
+    assert sorted(set(ptsf.__all__)) == sorted(ptsf.__all__)
 
 
 def test_version_is_the_changelogs_newest():
     newest = re.search(
         r"^## (\d+\.\d+\.\d+)", (ROOT / "CHANGELOG.md").read_text(), re.M
     )
-    assert newest and newest.group(1) == pd.__version__
+    assert newest and newest.group(1) == ptsf.__version__
 
 
 def test_importing_the_package_does_not_load_drake():

@@ -15,13 +15,13 @@ from pydrake.systems.controllers import InverseDynamicsController
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import ConstantVectorSource, LogVectorOutput
 
-import ptsf_drake as pd
+import ptsf_drake as ptsf
 from ptsf_drake.baxter import JOINT_NAMES
 
 
 def _add_arm4(plant):
     parser = Parser(plant)
-    pd.ConfigureParser(parser)
+    ptsf.ConfigureParser(parser)
     parser.AddModels(url="package://ptsf_drake/arm4.urdf")
     plant.Finalize()
 
@@ -29,7 +29,7 @@ def _add_arm4(plant):
 @pytest.mark.parametrize("side, sigma", [("lower", 1.0), ("upper", -1.0)])
 def test_row_is_the_second_order_cbf_condition(side, sigma):
     """b' nu - a == hddot + k1 hdot + k0 h with h = sigma (q_j - limit)."""
-    dut = pd.JointLimitBarrier(joint="j3", side=side, limit=0.4)
+    dut = ptsf.JointLimitBarrier(joint="j3", side=side, limit=0.4)
     rng = np.random.default_rng(0)
     for _ in range(20):
         q, v, nu = rng.normal(size=(3, 4))
@@ -43,8 +43,8 @@ def test_row_is_the_second_order_cbf_condition(side, sigma):
 
 
 def test_barriers_follow_the_models_limits():
-    plant = pd.MakeBaxterPlant()
-    rows = pd.joint_limit_barriers(plant, margin_rad=0.05)
+    plant = ptsf.MakeBaxterPlant()
+    rows = ptsf.joint_limit_barriers(plant, margin_rad=0.05)
     assert [r.label for r in rows] == [
         f"{j}:{side}" for j in JOINT_NAMES for side in ("lower", "upper")
     ]
@@ -57,10 +57,10 @@ def test_barriers_follow_the_models_limits():
 
 
 def test_filter_rows_for_joint_limits_are_unit_rows():
-    plant = pd.MakeBaxterPlant()
-    rows = pd.joint_limit_barriers(plant, joints=["right_e1"])
-    dut = pd.SafetyFilter(
-        plant=plant, barriers=rows, schedule=pd.ExponentialSchedule(rho=2.0)
+    plant = ptsf.MakeBaxterPlant()
+    rows = ptsf.joint_limit_barriers(plant, joints=["right_e1"])
+    dut = ptsf.SafetyFilter(
+        plant=plant, barriers=rows, schedule=ptsf.ExponentialSchedule(rho=2.0)
     )
     q = np.full(7, 0.3)
     v = np.linspace(-0.5, 0.5, 7)
@@ -80,13 +80,13 @@ def test_filter_rows_for_joint_limits_are_unit_rows():
     ],
 )
 def test_bad_arguments_are_named(kwargs, match):
-    with pytest.raises(pd.ConfigurationError, match=match):
-        pd.joint_limit_barriers(pd.MakeBaxterPlant(), **kwargs)
+    with pytest.raises(ptsf.ConfigurationError, match=match):
+        ptsf.joint_limit_barriers(ptsf.MakeBaxterPlant(), **kwargs)
 
 
 def test_side_must_be_lower_or_upper():
-    with pytest.raises(pd.ConfigurationError, match="side='above'"):
-        pd.JointLimitBarrier(joint="j1", side="above", limit=0.0)
+    with pytest.raises(ptsf.ConfigurationError, match="side='above'"):
+        ptsf.JointLimitBarrier(joint="j1", side="above", limit=0.0)
 
 
 def _closed_loop(schedule, *, filtered=True, q0=(0.0, 0.3, 0.5, 0.0)):
@@ -112,11 +112,11 @@ def _closed_loop(schedule, *, filtered=True, q0=(0.0, 0.3, 0.5, 0.0)):
     builder.Connect(goal.get_output_port(), controller.get_input_port_desired_state())
     tau = controller.get_output_port_generalized_force()
     if filtered:
-        pd.AddSafetyFilter(
+        ptsf.AddSafetyFilter(
             builder=builder,
             plant=plant,
             nominal_torque=tau,
-            barriers=pd.joint_limit_barriers(plant, margin_rad=0.2),
+            barriers=ptsf.joint_limit_barriers(plant, margin_rad=0.2),
             schedule=schedule,
         )
     else:
@@ -128,8 +128,8 @@ def _closed_loop(schedule, *, filtered=True, q0=(0.0, 0.3, 0.5, 0.0)):
 
 
 SCHEDULES = {
-    "ptsf": pd.PrescribedTimeSchedule(T=2.0, c=2.0, mu2_max=6.25, blend=2.5),
-    "esf": pd.ExponentialSchedule(rho=4.0),
+    "ptsf": ptsf.PrescribedTimeSchedule(T=2.0, c=2.0, mu2_max=6.25, blend=2.5),
+    "esf": ptsf.ExponentialSchedule(rho=4.0),
 }
 
 
@@ -150,17 +150,17 @@ def test_the_filter_holds_the_bound_and_the_other_joints_converge(name):
 
 
 def test_an_initial_state_past_a_bound_is_refused():
-    with pytest.raises(pd.UnsafeInitialStateError, match="j3:upper"):
+    with pytest.raises(ptsf.UnsafeInitialStateError, match="j3:upper"):
         _closed_loop(SCHEDULES["esf"], q0=(0.0, 0.3, 2.4, 0.0))
 
 
 def test_joint_limit_rows_on_an_unknown_joint_are_refused():
     plant = MultibodyPlant(0.0)
     _add_arm4(plant)
-    with pytest.raises(pd.ConfigurationError, match="joint='right_e1'"):
-        pd.SafetyFilter(
+    with pytest.raises(ptsf.ConfigurationError, match="joint='right_e1'"):
+        ptsf.SafetyFilter(
             plant=plant,
-            barriers=[pd.JointLimitBarrier(joint="right_e1", side="lower", limit=0)],
+            barriers=[ptsf.JointLimitBarrier(joint="right_e1", side="lower", limit=0)],
             schedule=SCHEDULES["esf"],
         )
 
@@ -191,18 +191,18 @@ def test_tick_meets_every_row_with_point_and_joint_rows_mixed():
     from ptsf_drake.bench import FilterHarness
     from ptsf_drake.scenario import Q_START
 
-    plant = pd.MakeBaxterPlant()
+    plant = ptsf.MakeBaxterPlant()
     rows = [
-        pd.PointBarrier(
-            barrier=pd.SphereBarrier(center_m=[0.7, -0.42, 0.23], radius_m=0.15),
-            point=pd.ControlPoint("right_tool"),
+        ptsf.PointBarrier(
+            barrier=ptsf.SphereBarrier(center_m=[0.7, -0.42, 0.23], radius_m=0.15),
+            point=ptsf.ControlPoint("right_tool"),
         ),
-        *pd.joint_limit_barriers(
+        *ptsf.joint_limit_barriers(
             plant, joints=["right_e1", "right_w1"], margin_rad=0.1
         ),
     ]
-    schedule = pd.PrescribedTimeSchedule(T=6.0, c=1.2, mu2_max=6.25, blend=2.5)
-    dut = pd.SafetyFilter(plant=plant, barriers=rows, schedule=schedule)
+    schedule = ptsf.PrescribedTimeSchedule(T=6.0, c=1.2, mu2_max=6.25, blend=2.5)
+    dut = ptsf.SafetyFilter(plant=plant, barriers=rows, schedule=schedule)
     harness = FilterHarness(dut)
     q = np.array(Q_START)
     q[3] = 0.1  # e1 0.15 rad above its guarded bound -0.05 + 0.1
@@ -215,7 +215,7 @@ def test_tick_meets_every_row_with_point_and_joint_rows_mixed():
     A, a, h, hdot = dut.CalcRows(t, q, v)
     np.testing.assert_allclose(diag["h"], h, atol=1e-12)
     np.testing.assert_allclose(diag["hdot"], hdot, atol=1e-12)
-    terms = pd.RobotTerms(plant).Update(q, v)
+    terms = ptsf.RobotTerms(plant).Update(q, v)
     nu = np.linalg.solve(terms.M, harness.safe_torque(values) - terms.bias)
     assert np.all(A @ nu - a >= -1e-6 * (1 + np.abs(a)))
     assert diag["active"][1] > 0.5  # the e1 lower bound binds and brakes it

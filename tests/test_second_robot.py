@@ -15,7 +15,7 @@ import pytest
 from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import MultibodyPlant
 
-import ptsf_drake as pd
+import ptsf_drake as ptsf
 
 DOC = Path(__file__).resolve().parent.parent / "docs" / "api.md"
 
@@ -39,7 +39,7 @@ def filtered():
 @pytest.fixture(scope="module")
 def unfiltered():
     code = _example_code()
-    cut = code.index("safety_filter = pd.AddSafetyFilter(")
+    cut = code.index("safety_filter = ptsf.AddSafetyFilter(")
     end = code.index("log = LogVectorOutput(")
     wire = (
         "builder.Connect(controller.get_output_port_generalized_force(), "
@@ -51,7 +51,7 @@ def unfiltered():
 def _arm4() -> MultibodyPlant:
     plant = MultibodyPlant(0.0)
     parser = Parser(plant)
-    pd.ConfigureParser(parser)
+    ptsf.ConfigureParser(parser)
     parser.AddModels(url="package://ptsf_drake/arm4.urdf")
     plant.Finalize()
     return plant
@@ -61,7 +61,7 @@ def test_arm4_kinematics_match_its_drawing():
     """Tool straight up at q = 0: base 0.1, links 0.2, 0.4, 0.35 and 0.12 m."""
     plant = _arm4()
     assert plant.num_velocities() == 4
-    fk = pd.RobotTerms(plant, [pd.ControlPoint(frame="tool")])
+    fk = ptsf.RobotTerms(plant, [ptsf.ControlPoint(frame="tool")])
     p = fk.Update(np.zeros(4), np.zeros(4), dynamics=False).points[0].p
     np.testing.assert_allclose(p, [0, 0, 0.1 + 0.2 + 0.4 + 0.35 + 0.12])
     # j2 = pi/2 pitches everything above it onto +x (rotation about +y).
@@ -78,7 +78,7 @@ def test_with_the_filter_every_point_stays_out_and_the_goal_is_reached(filtered)
     q = filtered["q"]
     assert np.abs(q[-1] - filtered["q_goal"]).max() < 1e-3
     # Table and joint limits held at every logged state.
-    fk = pd.RobotTerms(filtered["plant"], filtered["points"])
+    fk = ptsf.RobotTerms(filtered["plant"], filtered["points"])
     z = [
         p.p[2]
         for qk in q[::10]

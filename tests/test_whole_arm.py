@@ -7,7 +7,7 @@ of every point are recomputed from the logged q with forward kinematics.
 import numpy as np
 import pytest
 
-import ptsf_drake as pd
+import ptsf_drake as ptsf
 from ptsf_drake.whole_arm import ARM_POINT_NAMES, ARM_POINTS, cases, point_distances
 
 TOL_M = 5e-4  # the project's safety tolerance (DESIGN.md, claim 1)
@@ -77,15 +77,15 @@ def test_forearm_sphere_whole_arm_keeps_every_point_out(runs):
 @pytest.mark.parametrize(
     "shape",
     [
-        pd.SphereBarrier(center_m=[0.7, -0.4, 0.2], radius_m=0.15),
-        pd.PlaneBarrier(normal=[0, 0.3, 1], offset_m=-0.05),
-        pd.CapsuleBarrier(start_m=[0.5, 0, 0], end_m=[0.8, 0.1, 0.3], radius_m=0.05),
+        ptsf.SphereBarrier(center_m=[0.7, -0.4, 0.2], radius_m=0.15),
+        ptsf.PlaneBarrier(normal=[0, 0.3, 1], offset_m=-0.05),
+        ptsf.CapsuleBarrier(start_m=[0.5, 0, 0], end_m=[0.8, 0.1, 0.3], radius_m=0.05),
     ],
 )
 def test_inflated_obstacle_keeps_a_ball_of_the_link_radius_out(shape):
     """For the exact shapes, h_inflated(p) >= 0 exactly when distance(p) >= r."""
     r = 0.06
-    grown = pd.inflated(shape, r)
+    grown = ptsf.inflated(shape, r)
     rng = np.random.default_rng(0)
     pts = np.array([0.65, -0.2, 0.1]) + rng.uniform(-0.4, 0.4, size=(3000, 3))
     d = np.array([shape.distance(p) for p in pts])
@@ -95,21 +95,23 @@ def test_inflated_obstacle_keeps_a_ball_of_the_link_radius_out(shape):
 
 
 def test_inflated_box_adds_to_its_clearance():
-    box = pd.BoxBarrier(center_m=[0, 0, 0], half_extents_m=[0.1] * 3, clearance_m=0.01)
-    assert pd.inflated(box, 0.05).clearance_m == pytest.approx(0.06)
-    with pytest.raises(pd.ConfigurationError, match=r"radius_m=-0\.1"):
-        pd.inflated(box, -0.1)
+    box = ptsf.BoxBarrier(
+        center_m=[0, 0, 0], half_extents_m=[0.1] * 3, clearance_m=0.01
+    )
+    assert ptsf.inflated(box, 0.05).clearance_m == pytest.approx(0.06)
+    with pytest.raises(ptsf.ConfigurationError, match=r"radius_m=-0\.1"):
+        ptsf.inflated(box, -0.1)
 
 
 def test_whole_arm_barriers_pairs_every_obstacle_with_every_point():
-    ball = pd.SphereBarrier(center_m=[0, 0, 0], radius_m=0.1)
-    table = pd.PlaneBarrier(offset_m=0.0, name="table")
+    ball = ptsf.SphereBarrier(center_m=[0, 0, 0], radius_m=0.1)
+    table = ptsf.PlaneBarrier(offset_m=0.0, name="table")
     points = [
-        pd.ControlPoint("right_tool"),
-        pd.ControlPoint("right_upper_forearm"),
-        pd.ControlPoint("right_upper_forearm", (0, 0, 0.135)),
+        ptsf.ControlPoint("right_tool"),
+        ptsf.ControlPoint("right_upper_forearm"),
+        ptsf.ControlPoint("right_upper_forearm", (0, 0, 0.135)),
     ]
-    rows = pd.whole_arm_barriers([ball, table], points, radii_m=[0, 0.06, 0.06])
+    rows = ptsf.whole_arm_barriers([ball, table], points, radii_m=[0, 0.06, 0.06])
     assert [r.label for r in rows] == [
         "sphere@right_tool",
         "sphere@right_upper_forearm#0",
@@ -121,5 +123,5 @@ def test_whole_arm_barriers_pairs_every_obstacle_with_every_point():
     assert rows[1].barrier.radius_m == pytest.approx(0.16)
     assert rows[0].barrier is ball
     assert rows[5].point == points[2]
-    with pytest.raises(pd.ConfigurationError, match="one per point"):
-        pd.whole_arm_barriers([ball], points, radii_m=[0.1])
+    with pytest.raises(ptsf.ConfigurationError, match="one per point"):
+        ptsf.whole_arm_barriers([ball], points, radii_m=[0.1])
