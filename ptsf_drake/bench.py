@@ -51,6 +51,7 @@ from pydrake.systems.framework import DiagramBuilder, LeafSystem
 from pydrake.systems.primitives import ConstantVectorSource
 
 from ptsf_drake.baxter import AddBaxterPlantSceneGraph
+from ptsf_drake.cli import make_parser, positive_int
 from ptsf_drake.robot_terms import _joint_damping
 from ptsf_drake.safety_filter import PointBarrier, SafetyFilter, barrier_row
 from ptsf_drake.scenario import Scenario
@@ -630,32 +631,17 @@ def format_report(res: dict) -> str:
     return "\n".join(lines)
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"{text!r} must be >= 1")
-    return value
-
-
 def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="python -m ptsf_drake.bench",
-        description=__doc__.split("\n\n")[0],
-        epilog="\n\n".join(__doc__.split("\n\n")[1:]),
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
+    parser = make_parser("python -m ptsf_drake.bench", __doc__)
     parser.add_argument(
         "--repeats",
-        type=_positive_int,
+        type=positive_int,
         default=5,
         help="closed-loop and plant-only runs, alternated (default 5)",
     )
     parser.add_argument(
         "--states",
-        type=_positive_int,
+        type=positive_int,
         default=400,
         help="logged states for the naive-vs-project comparison (default 400)",
     )

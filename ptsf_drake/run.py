@@ -35,7 +35,6 @@ program with exit status 2 and a one-line message.
 import argparse
 import contextlib
 import json
-import math
 import os
 import shutil
 import sys
@@ -45,36 +44,15 @@ from pathlib import Path
 
 import numpy as np
 
+from ptsf_drake.cli import finite_float, make_parser
 from ptsf_drake.errors import PtsfError
 from ptsf_drake.scenario import FILTERS, Scenario, load_scenario
 
 _DEFAULTS = Scenario()
 
 
-def _finite_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"{text!r} is not finite")
-    return value
-
-
-class _Parser(argparse.ArgumentParser):
-    """Reports a bad command line in one line (exit status 2), no usage dump."""
-
-    def error(self, message):
-        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
-
-
 def _parser() -> argparse.ArgumentParser:
-    parser = _Parser(
-        prog="python -m ptsf_drake.run",
-        description=__doc__.split("\n\n")[0],
-        epilog="\n\n".join(__doc__.split("\n\n")[1:]),
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
+    parser = make_parser("python -m ptsf_drake.run", __doc__)
     parser.add_argument(
         "--filter",
         choices=FILTERS,
@@ -83,32 +61,32 @@ def _parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--rho",
-        type=_finite_float,
+        type=finite_float,
         default=None,
         help=f"ESf gain rho, eq. 58 (default {_DEFAULTS.rho})",
     )
     parser.add_argument(
         "--c",
-        type=_finite_float,
+        type=finite_float,
         default=None,
         help=f"PTSf gain c, eq. 12 (default {_DEFAULTS.c})",
     )
     parser.add_argument(
         "--mu2-max",
-        type=_finite_float,
+        type=finite_float,
         default=None,
         help=f"saturation of mu2 (default {_DEFAULTS.mu2_max})",
     )
     parser.add_argument(
         "--sphere-dz",
-        type=_finite_float,
+        type=finite_float,
         default=0.0,
         metavar="METRES",
         help="shift every sphere's centre vertically (Fig. 10: -0.12, -0.067)",
     )
     parser.add_argument(
         "--duration",
-        type=_finite_float,
+        type=finite_float,
         default=None,
         metavar="SECONDS",
         help=f"task duration T (default {_DEFAULTS.duration_s}); also the "
@@ -116,14 +94,14 @@ def _parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--sim-duration",
-        type=_finite_float,
+        type=finite_float,
         default=None,
         metavar="SECONDS",
         help=f"simulated time, may exceed T (default {_DEFAULTS.sim_duration_s})",
     )
     parser.add_argument(
         "--velocity-noise",
-        type=_finite_float,
+        type=finite_float,
         default=None,
         metavar="RAD_S",
         help="std of Gaussian noise on the measured joint velocities "
@@ -138,7 +116,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--controller-damping-scale",
-        type=_finite_float,
+        type=finite_float,
         default=None,
         metavar="X",
         help="model mismatch: the controller's joint damping is X times the "
@@ -146,7 +124,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--payload-kg",
-        type=_finite_float,
+        type=finite_float,
         default=None,
         metavar="KG",
         help="a mass carried at the tool of the simulated arm "
@@ -154,7 +132,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--controller-payload-kg",
-        type=_finite_float,
+        type=finite_float,
         default=None,
         metavar="KG",
         help="the payload in the controller's model; model mismatch when it "
@@ -204,7 +182,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--dz-step",
-        type=_finite_float,
+        type=finite_float,
         default=0.005,
         metavar="METRES",
         help="with --height-study: step of the sphere shift (default 0.005)",

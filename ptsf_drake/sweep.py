@@ -45,6 +45,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ptsf_drake.cli import make_parser, positive_int
 from ptsf_drake.errors import ConfigurationError, PtsfError
 from ptsf_drake.scenario import Scenario, load_scenario
 
@@ -592,23 +593,8 @@ def _parse_range(text: str) -> tuple[str, tuple[float, float]]:
     return name, (lo, hi)
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"{text!r} must be >= 1")
-    return value
-
-
 def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="python -m ptsf_drake.sweep",
-        description=__doc__.split("\n\n")[0],
-        epilog="\n\n".join(__doc__.split("\n\n")[1:]),
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
+    parser = make_parser("python -m ptsf_drake.sweep", __doc__)
     parser.add_argument(
         "--scenario",
         type=Path,
@@ -625,7 +611,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--random",
-        type=_positive_int,
+        type=positive_int,
         metavar="N",
         help="draw N variants uniformly in the --uniform ranges "
         "(each combined with every --grid point)",
@@ -641,7 +627,7 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--seed", type=int, default=0, help="seed of --random")
     parser.add_argument(
         "--workers",
-        type=_positive_int,
+        type=positive_int,
         default=None,
         help="processes (or Dask LocalCluster workers); default: the CPU count",
     )

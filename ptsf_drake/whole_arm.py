@@ -14,13 +14,13 @@ kinematics, for every guarded point, whatever the filter guarded.
   python -m ptsf_drake.whole_arm            # both cases, a table in mm
 """
 
-import argparse
 import sys
 from dataclasses import dataclass
 
 import numpy as np
 
 from ptsf_drake.baxter import MakeBaxterPlant
+from ptsf_drake.cli import make_parser
 from ptsf_drake.diagram import SimulationLog, simulate
 from ptsf_drake.metrics import summarize
 from ptsf_drake.robot_terms import resolve_frame
@@ -107,10 +107,7 @@ def cases(filter_name: str = "ptsf") -> list[Case]:
 
 
 def _main(argv=None) -> int:
-    parser = argparse.ArgumentParser(
-        prog="python -m ptsf_drake.whole_arm",
-        description=__doc__.split("\n\n")[0],
-    )
+    parser = make_parser("python -m ptsf_drake.whole_arm", __doc__)
     parser.add_argument("--filter", choices=("ptsf", "esf"), default="ptsf")
     args = parser.parse_args(argv)
     header = "".join(f"{n:>15}" for n in ARM_POINT_NAMES)
