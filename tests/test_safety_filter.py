@@ -281,3 +281,29 @@ def test_row_values_agree_with_diagnostics(ptsf_log):
 
 def test_tool_frame_is_the_default_control_point():
     assert ControlPoint().frame == TOOL_FRAME
+
+
+def test_controller_clock_runs_one_period_behind_the_state(ptsf_log):
+    """The timing documented in diagram.py: tau_nominal[k] is the nominal
+    controller at the state of row k and the time t_k - period."""
+    from ptsf_drake.diagram import make_nominal_schedule
+    from ptsf_drake.reference import ParabolicReference
+
+    sc = ptsf_log.scenario
+    schedule = make_nominal_schedule(sc)
+    reference = ParabolicReference(
+        q_start=sc.q_start, q_apex=sc.q_apex, q_goal=sc.q_goal, duration_s=sc.duration_s
+    )
+    terms = RobotTerms(MakeBaxterPlant())
+    for k in (500, 1500, 2500, 3500, 4500):
+        q, v = ptsf_log.q[k], ptsf_log.v[k]
+        terms.Update(q, v, kinematics=False)
+        errors = []
+        for t in (ptsf_log.t[k], ptsf_log.t[k] - sc.control_period_s):
+            q_d, v_d, a_d, _ = reference.Evaluate(t)
+            k1, k0 = schedule.gains(t)
+            nu = a_d - k1 * (v - v_d) - k0 * (q - q_d)
+            errors.append(
+                np.abs(terms.M @ nu + terms.bias - ptsf_log.tau_nominal[k]).max()
+            )
+        assert errors[1] < 1e-9 < errors[0]
