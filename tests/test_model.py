@@ -1,5 +1,7 @@
 """The Baxter model in models/: kinematics against Table I, dynamics, packaging."""
 
+import os
+import shutil
 import subprocess
 import sys
 import zipfile
@@ -121,12 +123,13 @@ def test_loads_from_another_working_directory(tmp_path):
 
 def test_wheel_ships_the_models_and_loads_them(tmp_path):
     """Build the wheel, unpack it alone on sys.path, load the arm from it."""
-    uv = subprocess.run(["uv", "--version"], capture_output=True)
-    if uv.returncode != 0:
+    # `uv run` names its own executable in UV.
+    uv = os.environ.get("UV") or shutil.which("uv")
+    if uv is None:
         pytest.skip("uv is not available to build the wheel")
     dist = tmp_path / "dist"
     build = subprocess.run(
-        ["uv", "build", "--wheel", "--out-dir", str(dist), str(ROOT)],
+        [uv, "build", "--wheel", "--out-dir", str(dist), str(ROOT)],
         capture_output=True,
         text=True,
     )
