@@ -24,7 +24,6 @@ import json
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
-from datetime import datetime
 from pathlib import Path
 
 import numpy as np
@@ -285,17 +284,6 @@ def write_figures(
     return paths
 
 
-def stamped_dir(prefix: str, root: Path = Path("out")) -> Path:
-    """A new directory name ``root/prefix-YYYYmmdd-HHMMSS[-i]``."""
-    stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
-    base = root / f"{prefix}-{stamp}"
-    candidate, i = base, 1
-    while candidate.exists():
-        i += 1
-        candidate = Path(f"{base}-{i}")
-    return candidate
-
-
 def save_comparison(path: Path, runs: dict[str, MethodRun], overwrite: bool) -> str:
     """Writes the table, the figures and every run into ``path``; returns the
     Markdown table."""
@@ -337,7 +325,7 @@ def _write_replay(runs: dict[str, MethodRun], path: Path) -> None:
 
 def main_compare(parser, args) -> int:
     """``python -m ptsf_drake.run --compare``: see the module docstring."""
-    from ptsf_drake.run import check_output_dir, scenario_from_args
+    from ptsf_drake.run import check_output_dir, scenario_from_args, stamped_dir
 
     try:
         if args.filter is not None or args.rho is not None:

@@ -205,8 +205,12 @@ def _label(scenario: Scenario) -> str:
 
 def main_height_study(parser, args) -> int:
     """``python -m ptsf_drake.run --height-study``: see the module docstring."""
-    from ptsf_drake.compare import stamped_dir
-    from ptsf_drake.run import check_output_dir, scenario_from_args, write_outputs
+    from ptsf_drake.run import (
+        check_output_dir,
+        scenario_from_args,
+        stamped_dir,
+        write_outputs,
+    )
 
     try:
         if args.sphere_dz != 0.0:

@@ -301,6 +301,19 @@ def plot_filter_torque(series: Sequence[Series]) -> Figure:
 # ---- Figs. 6-9: one panel per joint ------------------------------------------
 
 
+def _plot_methods(ax, series: Sequence[Series], values) -> None:
+    """One line per method on ``ax``: ``values(log)`` against time."""
+    for i, s in enumerate(series):
+        ax.plot(
+            s.log.t,
+            values(s.log),
+            color=s.colour,
+            zorder=_z(i, len(series)),
+            label=s.label,
+            linewidth=1.2,
+        )
+
+
 def plot_joints(series: Sequence[Series]) -> Figure:
     """Fig. 6: joint angles (deg) against the reference."""
     fig, axes = _joint_grid("Joint trajectories (Fig. 6)", "angle (deg)")
@@ -312,15 +325,7 @@ def plot_joints(series: Sequence[Series]) -> Figure:
             label="reference",
             **REFERENCE_STYLE,
         )
-        for i, s in enumerate(series):
-            axes[j].plot(
-                s.log.t,
-                np.degrees(s.log.q[:, j]),
-                color=s.colour,
-                zorder=_z(i, len(series)),
-                label=s.label,
-                linewidth=1.2,
-            )
+        _plot_methods(axes[j], series, lambda log, j=j: np.degrees(log.q[:, j]))
         _mark_turn(axes[j], log0)
     _legend_in_spare_cell(fig, axes)
     return fig
@@ -330,16 +335,11 @@ def plot_errors(series: Sequence[Series]) -> Figure:
     """Fig. 7: tracking errors ``q - q_d`` (deg)."""
     fig, axes = _joint_grid("Tracking errors q - q_d (Fig. 7)", "error (deg)")
     for j in range(series[0].log.q.shape[1]):
-        for i, s in enumerate(series):
-            e = np.degrees(s.log.q[:, j] - s.log.q_desired[:, j])
-            axes[j].plot(
-                s.log.t,
-                e,
-                color=s.colour,
-                zorder=_z(i, len(series)),
-                label=s.label,
-                linewidth=1.2,
-            )
+        _plot_methods(
+            axes[j],
+            series,
+            lambda log, j=j: np.degrees(log.q[:, j] - log.q_desired[:, j]),
+        )
         axes[j].axhline(0.0, color="black", linewidth=0.6)
         _mark_turn(axes[j], series[0].log)
     _legend_in_spare_cell(fig, axes)
@@ -352,15 +352,7 @@ def plot_torques(series: Sequence[Series], limits_nm: Sequence[float]) -> Figure
         "Joint torques (Fig. 8); dotted: effort limits", "torque (N m)"
     )
     for j in range(series[0].log.q.shape[1]):
-        for i, s in enumerate(series):
-            axes[j].plot(
-                s.log.t,
-                s.log.tau_safe[:, j],
-                color=s.colour,
-                zorder=_z(i, len(series)),
-                label=s.label,
-                linewidth=1.2,
-            )
+        _plot_methods(axes[j], series, lambda log, j=j: log.tau_safe[:, j])
         for sign in (-1, 1):
             axes[j].axhline(sign * limits_nm[j], color="0.3", linestyle=":")
         _mark_turn(axes[j], series[0].log)
@@ -372,15 +364,7 @@ def plot_torque_detail(series: Sequence[Series]) -> Figure:
     """Fig. 8 zoomed: the same torques on each joint's own scale (no limits)."""
     fig, axes = _joint_grid("Joint torques, each on its own scale", "torque (N m)")
     for j in range(series[0].log.q.shape[1]):
-        for i, s in enumerate(series):
-            axes[j].plot(
-                s.log.t,
-                s.log.tau_safe[:, j],
-                color=s.colour,
-                zorder=_z(i, len(series)),
-                label=s.label,
-                linewidth=1.2,
-            )
+        _plot_methods(axes[j], series, lambda log, j=j: log.tau_safe[:, j])
         _mark_turn(axes[j], series[0].log)
     _legend_in_spare_cell(fig, axes)
     return fig

@@ -227,14 +227,19 @@ def scenario_from_args(args: argparse.Namespace) -> Scenario:
     return scenario.validate()
 
 
-def default_output_dir(scenario: Scenario, root: Path = Path("out")) -> Path:
+def stamped_dir(prefix: str, root: Path = Path("out")) -> Path:
+    """A new directory name ``root/prefix-YYYYmmdd-HHMMSS[-i]``."""
     stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
-    base = root / f"{scenario.filter}-{stamp}"
+    base = root / f"{prefix}-{stamp}"
     candidate, i = base, 1
     while candidate.exists():
         i += 1
         candidate = Path(f"{base}-{i}")
     return candidate
+
+
+def default_output_dir(scenario: Scenario, root: Path = Path("out")) -> Path:
+    return stamped_dir(scenario.filter, root)
 
 
 def check_output_dir(path: Path, overwrite: bool) -> None:
