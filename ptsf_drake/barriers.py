@@ -30,6 +30,13 @@ def _as_finite(value, name: str) -> float:
     return x
 
 
+def _distance_from_excess(s: np.ndarray) -> float:
+    """Signed distance of a point to an intersection of slabs/cylinders, from
+    how far it exceeds each (``s_k > 0``: outside along k)."""
+    outside = float(np.linalg.norm(np.maximum(s, 0.0)))
+    return outside if outside > 0 else float(s.max())
+
+
 class Barrier(ABC):
     """A C2 function h(p) whose zero super-level set is safe."""
 
@@ -251,8 +258,7 @@ class BoxBarrier(Barrier):
         """Exact signed distance to the box (not to the clearance surface)."""
         x = self.R_WB.T @ (np.asarray(p, dtype=float) - self.center_m)
         s = np.abs(x) - self.half_extents_m
-        outside = float(np.linalg.norm(np.maximum(s, 0.0)))
-        return outside if outside > 0 else float(s.max())
+        return _distance_from_excess(s)
 
     def __repr__(self):
         return (
@@ -437,8 +443,7 @@ class CylinderBarrier(_SegmentShape):
                 abs(t - 0.5 * self.length_m) - 0.5 * self.length_m,
             ]
         )
-        outside = float(np.linalg.norm(np.maximum(s, 0.0)))
-        return outside if outside > 0 else float(s.max())
+        return _distance_from_excess(s)
 
     def __repr__(self):
         return (
