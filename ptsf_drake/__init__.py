@@ -1,17 +1,22 @@
 """Prescribed-time safety filters for robot manipulators, as Drake systems.
 
-The public API (see docs/api.md): a :class:`SafetyFilter` LeafSystem for any
-fully actuated ``MultibodyPlant``, its rows (:class:`PointBarrier` on a
-:class:`ControlPoint` with a barrier shape, :class:`JointLimitBarrier`), the
-gain schedules of the PTSf and the ESf, :func:`AddSafetyFilter` to wire it
-between a controller and a plant, and the Baxter study (:class:`Scenario`,
-:func:`simulate`, :func:`summarize`, ``ptsf_drake.sweep``).
+The library (this package, robot-agnostic; see docs/api.md and
+docs/architecture.md): a :class:`SafetyFilter` LeafSystem for any fully
+actuated ``MultibodyPlant``, its barriers (:class:`PointBarrier` on a
+:class:`ControlPoint` with a shape, :class:`JointLimitBarrier`), the gain
+schedules of the PTSf and the ESf, the nominal controller and the reference,
+and :func:`AddSafetyFilter` to wire the filter between a controller and a plant.
+
+The paper's Baxter study lives in :mod:`ptsf_drake.baxter` (``ptsf.baxter``:
+``Scenario``, ``simulate``, ``summarize``, ...), the tools in
+:mod:`ptsf_drake.tools`, test doubles in :mod:`ptsf_drake.testing`.
 
 Names are imported on first use (PEP 562), so ``import ptsf_drake.errors``
 or a command line's ``--help`` does not load Drake.
 """
 
 import importlib
+import warnings
 
 __version__ = "0.2.0"
 
@@ -21,38 +26,55 @@ _MODULE_OF = {
     "BoxBarrier": "barriers",
     "CapsuleBarrier": "barriers",
     "ConfigurationError": "errors",
-    "ConfigureParser": "baxter",
+    "ConfigureParser": "parsing",
     "ControlPoint": "robot_terms",
     "CylinderBarrier": "barriers",
     "ExponentialSchedule": "schedules",
     "GainSchedule": "schedules",
-    "JointLimitBarrier": "joint_limits",
-    "MakeBaxterPlant": "baxter",
-    "MakeStudyDiagram": "diagram",
+    "JointLimitBarrier": "barriers",
+    "NonFiniteSignalError": "errors",
     "ParabolicReference": "reference",
     "PlaneBarrier": "barriers",
-    "PointBarrier": "safety_filter",
+    "PointBarrier": "barriers",
     "PrescribedTimeController": "nominal",
     "PrescribedTimeSchedule": "schedules",
     "PtsfError": "errors",
     "RobotTerms": "robot_terms",
     "SafetyFilter": "safety_filter",
-    "Scenario": "scenario",
-    "SimulationLog": "diagram",
     "SphereBarrier": "barriers",
     "UnsafeInitialStateError": "errors",
-    "inflated": "wiring",
-    "joint_limit_barriers": "joint_limits",
-    "load_scenario": "scenario",
-    "simulate": "diagram",
-    "summarize": "metrics",
-    "whole_arm_barriers": "wiring",
+    "VelocityNoise": "noise",
+    "inflated": "barriers",
+    "joint_limit_barriers": "barriers",
+    "whole_arm_barriers": "barriers",
 }
+
+# 0.2 exported the study's names here; they now live in ptsf_drake.baxter.
+_MOVED_TO_BAXTER = (
+    "MakeBaxterPlant",
+    "MakeStudyDiagram",
+    "Scenario",
+    "SimulationLog",
+    "load_scenario",
+    "simulate",
+    "summarize",
+)
+
+_SUBPACKAGES = ("barriers", "baxter", "testing", "tools")
 
 __all__ = ["__version__", *sorted(_MODULE_OF)]
 
 
 def __getattr__(name: str):
+    if name in _SUBPACKAGES:
+        return importlib.import_module(f"ptsf_drake.{name}")
+    if name in _MOVED_TO_BAXTER:
+        warnings.warn(
+            f"ptsf_drake.{name} is deprecated; use ptsf_drake.baxter.{name}",
+            DeprecationWarning,
+            stacklevel=2,
+        )
+        return getattr(importlib.import_module("ptsf_drake.baxter"), name)
     module = _MODULE_OF.get(name)
     if module is None:
         raise AttributeError(f"module 'ptsf_drake' has no attribute {name!r}")
@@ -62,4 +84,4 @@ def __getattr__(name: str):
 
 
 def __dir__():
-    return sorted([*globals(), *_MODULE_OF])
+    return sorted([*globals(), *_MODULE_OF, *_SUBPACKAGES])

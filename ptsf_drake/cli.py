@@ -1,7 +1,10 @@
-"""What the command-line programs share: argument types and the parser."""
+"""What the command-line programs share: argument types, the parser, the error exit."""
 
 import argparse
+import contextlib
 import math
+
+from ptsf_drake.errors import PtsfError
 
 
 def finite_float(text: str) -> float:
@@ -43,3 +46,21 @@ def make_parser(prog: str, doc: str) -> OneLineParser:
         epilog="\n\n".join(paragraphs[1:]),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
+
+
+def one_line(error: Exception) -> str:
+    """The error's message on one line."""
+    return " ".join(str(error).split())
+
+
+@contextlib.contextmanager
+def exit_on_error(parser: argparse.ArgumentParser):
+    """Ends the program with exit status 2 and a one-line message on a
+    ``PtsfError`` (bad input) or an ``OSError`` (an output that cannot be
+    written), never a traceback."""
+    try:
+        yield
+    except PtsfError as e:
+        parser.exit(2, f"{parser.prog}: error: {one_line(e)}\n")
+    except OSError as e:
+        parser.exit(2, f"{parser.prog}: error: cannot write the output: {e}\n")

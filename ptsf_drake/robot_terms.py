@@ -33,7 +33,7 @@ from ptsf_drake.errors import ConfigurationError
 class ControlPoint:
     """A point Q fixed on a frame B of the plant: ``p_BQ`` in metres, in B."""
 
-    frame: str = "right_tool"
+    frame: str
     p_BQ: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
@@ -91,7 +91,7 @@ class RobotTerms:
             )
         self.actuation = B
         self.actuation_inverse = np.linalg.inv(B)
-        self.damping = _joint_damping(plant)
+        self.damping = joint_damping(plant)
         self._world = plant.world_frame()
         self._frames = [resolve_frame(plant, cp.frame) for cp in points]
         self._offsets = [
@@ -205,7 +205,8 @@ class RobotTerms:
         return self
 
 
-def _joint_damping(plant: MultibodyPlant) -> np.ndarray:
+def joint_damping(plant: MultibodyPlant) -> np.ndarray:
+    """The viscous damping of every velocity of the plant's joints (N m s/rad)."""
     damping = np.zeros(plant.num_velocities())
     for index in plant.GetJointIndices():
         joint = plant.get_joint(index)

@@ -34,19 +34,22 @@ program with exit status 2 and a one-line message.
 
 import argparse
 import contextlib
-import json
-import os
-import shutil
 import sys
-import tempfile
-from datetime import datetime
 from pathlib import Path
 
-import numpy as np
-
-from ptsf_drake.cli import finite_float, make_parser
+from ptsf_drake.baxter import compare, height_study
+from ptsf_drake.baxter.outputs import (
+    check_output_dir,
+    default_output_dir,
+    format_summary,
+    run_one,
+    save_run,
+    stamped_dir,
+)
+from ptsf_drake.baxter.scenario import FILTERS, Scenario, load_scenario
+from ptsf_drake.baxter.visualization import MakeLocalMeshcat, RecordReplay
+from ptsf_drake.cli import exit_on_error, finite_float, make_parser
 from ptsf_drake.errors import PtsfError
-from ptsf_drake.scenario import FILTERS, Scenario, load_scenario
 
 _DEFAULTS = Scenario()
 
@@ -227,144 +230,7 @@ def scenario_from_args(args: argparse.Namespace) -> Scenario:
     return scenario.validate()
 
 
-def stamped_dir(prefix: str, root: Path = Path("out")) -> Path:
-    """A new directory name ``root/prefix-YYYYmmdd-HHMMSS[-i]``."""
-    stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
-    base = root / f"{prefix}-{stamp}"
-    candidate, i = base, 1
-    while candidate.exists():
-        i += 1
-        candidate = Path(f"{base}-{i}")
-    return candidate
-
-
-def default_output_dir(scenario: Scenario, root: Path = Path("out")) -> Path:
-    return stamped_dir(scenario.filter, root)
-
-
-def check_output_dir(path: Path, overwrite: bool) -> None:
-    if path.exists() and not path.is_dir():
-        raise PtsfError(f"--output-dir {str(path)!r} exists and is not a directory")
-    if path.is_dir() and any(path.iterdir()) and not overwrite:
-        raise PtsfError(
-            f"--output-dir {str(path)!r} already holds files; pass --overwrite "
-            "to replace them, or choose another directory"
-        )
-
-
-def write_outputs(path: Path, files: dict, overwrite: bool) -> None:
-    """Writes every file into a temporary sibling, then moves it into place."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
-    umask = os.umask(0)
-    os.umask(umask)
-    tmp.chmod(0o777 & ~umask)  # mkdtemp's 0700 would outlive the rename
-    try:
-        for name, writer in files.items():
-            writer(tmp / name)
-        if path.exists():
-            if not overwrite and any(path.iterdir()):
-                raise PtsfError(f"{str(path)!r} appeared while running; not replaced")
-            shutil.rmtree(path)
-        os.replace(tmp, path)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-
-
-def format_summary(summary: dict) -> str:
-    """A short human-readable table of one run."""
-
-    def mm(x):
-        return "n/a" if x is None else f"{x * 1e3:8.2f} mm"
-
-    act = summary["activation_time_s"]
-    rows = [
-        ("filter", summary["filter"]),
-        ("min distance to sphere", mm(summary["min_sphere_distance_m"])),
-        ("min table gap", mm(summary["min_table_gap_m"])),
-        ("table gap at T", mm(summary["final_table_gap_m"])),
-        ("tool error at T", mm(summary["final_tool_error_m"])),
-        (
-            "max joint error at T",
-            f"{max(abs(e) for e in summary['final_joint_error_deg']):8.3f} deg",
-        ),
-        ("activation time", "never" if act is None else f"{act:8.3f} s"),
-        ("safety margin", mm(summary["safety_margin_m"])),
-        ("QP failures", f"{summary['qp_failures']:8d}"),
-        ("min sigma_min(J)", _optional(summary["min_sigma_min_J"], "8.4f")),
-        ("wall time", f"{summary['wall_time_s']:8.2f} s"),
-    ]
-    if summary["filter_tick_median_us"] is not None:
-        rows.append(
-            ("filter tick (median)", f"{summary['filter_tick_median_us']:8.1f} us")
-        )
-    width = max(len(k) for k, _ in rows)
-    return "\n".join(f"  {k:<{width}}  {v}" for k, v in rows)
-
-
-def _optional(x, spec: str) -> str:
-    return "n/a" if x is None else format(x, spec)
-
-
-def run_one(scenario: Scenario, *, quiet: bool = False):
-    """Simulates one scenario with a progress bar; returns (log, summary)."""
-    from ptsf_drake.diagram import simulate
-    from ptsf_drake.metrics import summarize
-
-    if quiet:
-        log = simulate(scenario)
-    else:
-        from tqdm import tqdm
-
-        with tqdm(
-            total=scenario.sim_duration_s,
-            unit="s",
-            desc=f"{scenario.filter:>4}",
-            bar_format="{desc} {bar} {n:.2f}/{total:.2f} s sim [{elapsed}]",
-            file=sys.stderr,
-            leave=False,
-        ) as bar:
-            log = simulate(scenario, progress=lambda t: bar.update(t - bar.n))
-    return log, summarize(log)
-
-
-def save_run(
-    path: Path, log, summary: dict, overwrite: bool, replay_html: str | None = None
-) -> None:
-    """Writes summary.json, log.npz and replay.html (``replay_html`` if given,
-    else a fresh recording of ``log``)."""
-    from ptsf_drake.visualization import write_replay
-
-    def replay(p: Path) -> None:
-        if replay_html is not None:
-            p.write_text(replay_html, encoding="utf-8")
-            return
-        try:
-            write_replay(log, p)
-        except RuntimeError as e:  # e.g. Meshcat cannot open a local socket
-            print(f"warning: replay.html not written: {e}", file=sys.stderr)
-
-    write_outputs(
-        path,
-        {
-            "summary.json": lambda p: p.write_text(
-                json.dumps(summary, indent=2) + "\n"
-            ),
-            "log.npz": lambda p: np.savez_compressed(p, **log.arrays()),
-            "replay.html": replay,
-        },
-        overwrite,
-    )
-
-
-def _one_line(error: Exception) -> str:
-    return " ".join(str(error).split())
-
-
 def _start_meshcat():
-    from ptsf_drake.visualization import MakeLocalMeshcat
-
     try:
         meshcat = MakeLocalMeshcat(port=None)
     except RuntimeError as e:
@@ -377,8 +243,6 @@ def _start_meshcat():
 
 def _play_live(meshcat, log) -> str:
     """Plays the run in real time on ``meshcat``; returns the replay's HTML."""
-    from ptsf_drake.visualization import RecordReplay
-
     print(f"  playing the run in Meshcat at {meshcat.web_url()}", flush=True)
     RecordReplay(log, meshcat, realtime_rate=1.0)
     return meshcat.StaticHtml()
@@ -394,18 +258,53 @@ def _serve_until_enter(meshcat) -> None:
         input()
 
 
+def _main_compare(parser, args) -> int:
+    """``--compare``: the PTSf, both ESf and the nominal alone, Figs. 3-9."""
+    with exit_on_error(parser):
+        if args.filter is not None or args.rho is not None:
+            raise PtsfError(
+                "--compare runs the PTSf and the ESf with rho = 4 and 1.5; "
+                "do not combine it with --filter or --rho"
+            )
+        if args.height_study:
+            raise PtsfError("--compare and --height-study are separate runs")
+        base = scenario_from_args(args)
+        out = args.output_dir or stamped_dir("compare")
+        check_output_dir(out, args.overwrite)
+        runs = compare.run_methods(base, compare.ALL_METHODS, quiet=args.quiet)
+        table = compare.save_comparison(out, runs, args.overwrite)
+    print(table, end="")
+    print(f"  wrote {out}/table.md, table.csv, figures/, runs/ and replay.html")
+    return 0
+
+
+def _main_height_study(parser, args) -> int:
+    """``--height-study``: the PTSf with the sphere lowered step by step, Fig. 10."""
+    with exit_on_error(parser):
+        if args.sphere_dz != 0.0:
+            raise PtsfError(
+                f"--height-study sweeps the sphere's height itself; "
+                f"--sphere-dz={args.sphere_dz!r} is not allowed with it"
+            )
+        base = scenario_from_args(args)
+        values = height_study.sweep_values(args.dz_step)
+        out = args.output_dir or stamped_dir("height-study")
+        check_output_dir(out, args.overwrite)
+        rows, logs = height_study.run_height_study(base, values, quiet=args.quiet)
+        table = height_study.save_height_study(out, rows, logs, args.overwrite)
+    print(table, end="")
+    print(f"  wrote {out}/height_study.md, .csv, figures/ and runs/")
+    return 0
+
+
 def main(argv=None) -> int:
     parser = _parser()
     args = parser.parse_args(argv)
     if args.compare:
-        from ptsf_drake.compare import main_compare
-
-        return main_compare(parser, args)
+        return _main_compare(parser, args)
     if args.height_study:
-        from ptsf_drake.height_study import main_height_study
-
-        return main_height_study(parser, args)
-    try:
+        return _main_height_study(parser, args)
+    with exit_on_error(parser):
         scenario = scenario_from_args(args)
         out = args.output_dir or default_output_dir(scenario)
         check_output_dir(out, args.overwrite)
@@ -413,10 +312,6 @@ def main(argv=None) -> int:
         log, summary = run_one(scenario, quiet=args.quiet)
         replay_html = _play_live(meshcat, log) if meshcat else None
         save_run(out, log, summary, args.overwrite, replay_html)
-    except PtsfError as e:
-        parser.exit(2, f"{parser.prog}: error: {_one_line(e)}\n")
-    except OSError as e:  # an output directory that cannot be written
-        parser.exit(2, f"{parser.prog}: error: cannot write the output: {e}\n")
     print(format_summary(summary))
     written = [
         n for n in ("summary.json", "log.npz", "replay.html") if (out / n).exists()

@@ -35,7 +35,6 @@ import math
 import time
 from array import array
 from collections.abc import Sequence
-from dataclasses import dataclass, field
 
 import numpy as np
 from pydrake.common.value import AbstractValue
@@ -55,14 +54,19 @@ from pydrake.systems.framework import (
 )
 from scipy.linalg import lapack
 
-from ptsf_drake.barriers import Barrier, PlaneBarrier, SphereBarrier
+from ptsf_drake.barriers import (
+    JointLimitBarrier,
+    PlaneBarrier,
+    PointBarrier,
+    SphereBarrier,
+    barrier_row,
+)
 from ptsf_drake.errors import (
     ConfigurationError,
     NonFiniteSignalError,
     UnsafeInitialStateError,
 )
-from ptsf_drake.joint_limits import JointLimitBarrier
-from ptsf_drake.robot_terms import ControlPoint, PointKinematics, RobotTerms
+from ptsf_drake.robot_terms import ControlPoint, RobotTerms
 from ptsf_drake.schedules import GainSchedule
 
 # Status codes reported in the diagnostics' ``qp_status`` entry.
@@ -75,35 +79,6 @@ QP_FAILED_UNCERTIFIED_FALLBACK = 2  # eq. 29 used, but some row is not met (J
 _SPHERE, _PLANE = "sphere", "plane"
 _JOINT = "joint"  # a JointLimitBarrier's row
 _BARRIER_KINDS = {SphereBarrier: _SPHERE, PlaneBarrier: _PLANE}
-
-
-@dataclass(frozen=True)
-class PointBarrier:
-    """A barrier h(p) applied to one control point of the plant."""
-
-    barrier: Barrier
-    point: ControlPoint = field(default_factory=ControlPoint)
-    name: str = ""
-    """A label for logs and plots (default: the barrier's name)."""
-
-    @property
-    def label(self) -> str:
-        return self.name or self.barrier.name
-
-
-def barrier_row(
-    barrier: Barrier, kin: PointKinematics, v: np.ndarray, k1: float, k0: float
-) -> tuple[float, np.ndarray, float, float]:
-    """One QP row ``b' nu >= a`` of eqs. 22-24 (or 58); returns (a, b, h, hdot)."""
-    p = kin.p
-    grad = barrier.gradient(p)
-    Jv = kin.J @ v
-    h = barrier.value(p)
-    hdot = float(grad @ Jv)  # eq. 45
-    b = grad @ kin.J  # eq. 24
-    a = -float(Jv @ barrier.hessian(p) @ Jv) - float(grad @ kin.Jdot_v)
-    a -= k1 * hdot + k0 * h  # eq. 23 (PTSf) or eq. 58 (ESf)
-    return a, b, h, hdot
 
 
 class _Workspace:

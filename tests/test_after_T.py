@@ -7,11 +7,11 @@ import math
 import numpy as np
 import pytest
 
-from ptsf_drake.diagram import simulate
-from ptsf_drake.metrics import index_at, obstacle_distance, plane_gaps
+from ptsf_drake.baxter.metrics import index_at, obstacle_distance, plane_gaps
+from ptsf_drake.baxter.scenario import Scenario
+from ptsf_drake.baxter.simulation import simulate
 from ptsf_drake.reference import ParabolicReference
 from ptsf_drake.run import main
-from ptsf_drake.scenario import Scenario
 from ptsf_drake.schedules import PrescribedTimeSchedule
 
 T = 6.0

@@ -322,16 +322,17 @@ BOX_AND_POLE = {
 @pytest.fixture(scope="module")
 def shape_runs(tmp_path_factory):
     """The study with a tilted box and a short pole on the tool's path, from YAML."""
-    from ptsf_drake.diagram import make_obstacles, simulate
-    from ptsf_drake.metrics import summarize
-    from ptsf_drake.scenario import (
+    from ptsf_drake.baxter.diagram import make_obstacles
+    from ptsf_drake.baxter.metrics import summarize
+    from ptsf_drake.baxter.scenario import (
         Box,
         Capsule,
         Scenario,
         load_scenario,
         save_scenario,
     )
-    from ptsf_drake.whole_arm import point_distances
+    from ptsf_drake.baxter.simulation import simulate
+    from ptsf_drake.baxter.whole_arm import point_distances
 
     out = {}
     for name in ("none", "ptsf", "esf"):

@@ -12,28 +12,28 @@ import matplotlib.colors as mcolors
 import numpy as np
 import pytest
 
-from ptsf_drake import plots
-from ptsf_drake.baxter import MakeBaxterPlant
-from ptsf_drake.compare import (
+from ptsf_drake.baxter import plots
+from ptsf_drake.baxter.compare import (
     ESF_HIGH,
     PAPER_METHODS,
     PTSF,
     MethodRun,
     comparison_rows,
-    format_csv,
     format_markdown,
 )
-from ptsf_drake.errors import ConfigurationError
-from ptsf_drake.height_study import classify, sweep_values
-from ptsf_drake.metrics import (
+from ptsf_drake.baxter.height_study import classify, sweep_values
+from ptsf_drake.baxter.metrics import (
     commanded_acceleration,
     jerk_summary,
     joint_jerk,
     peak_jerk_in_window,
 )
+from ptsf_drake.baxter.model import MakeBaxterPlant
+from ptsf_drake.baxter.outputs import csv_text
+from ptsf_drake.baxter.scenario import Scenario
+from ptsf_drake.errors import ConfigurationError
 from ptsf_drake.robot_terms import RobotTerms
 from ptsf_drake.run import main
-from ptsf_drake.scenario import Scenario
 
 PERIOD_S = 1e-3
 
@@ -138,7 +138,7 @@ def test_table_converts_units_and_marks_missing_values():
         "esf_high": _fake_run(ESF_HIGH, activation_time_s=None),
     }
     rows = comparison_rows(runs)
-    parsed = list(csv.DictReader(io.StringIO(format_csv(rows))))
+    parsed = list(csv.DictReader(io.StringIO(csv_text(rows))))
     assert [r["method"] for r in parsed] == ["ptsf", "esf_high"]
     assert float(parsed[0]["min_sphere_distance_mm"]) == pytest.approx(0.1)
     assert float(parsed[0]["tool_error_at_T_mm"]) == pytest.approx(0.4)

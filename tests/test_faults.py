@@ -16,12 +16,12 @@ from pydrake.solvers import SolutionResult
 from pydrake.systems.analysis import Simulator
 
 from ptsf_drake.barriers import PlaneBarrier, SphereBarrier
-from ptsf_drake.baxter import MakeBaxterPlant
-from ptsf_drake.diagram import simulate
-from ptsf_drake.faults import CorruptedBarrier, FailingSolver
-from ptsf_drake.metrics import obstacle_distance, summarize
+from ptsf_drake.baxter.metrics import obstacle_distance, summarize
+from ptsf_drake.baxter.model import MakeBaxterPlant
+from ptsf_drake.baxter.outputs import save_run
+from ptsf_drake.baxter.scenario import Scenario
+from ptsf_drake.baxter.simulation import simulate
 from ptsf_drake.robot_terms import ControlPoint, RobotTerms
-from ptsf_drake.run import save_run
 from ptsf_drake.safety_filter import (
     QP_FAILED_FEASIBLE_FALLBACK,
     QP_FAILED_UNCERTIFIED_FALLBACK,
@@ -29,8 +29,8 @@ from ptsf_drake.safety_filter import (
     PointBarrier,
     SafetyFilter,
 )
-from ptsf_drake.scenario import Scenario
 from ptsf_drake.schedules import PrescribedTimeSchedule
+from ptsf_drake.testing import CorruptedBarrier, FailingSolver
 
 SCHEDULE = PrescribedTimeSchedule(T=6.0, c=1.2, mu2_max=6.25, blend=2.5)
 
@@ -44,16 +44,23 @@ def _paper_barriers():
     return [
         PointBarrier(
             barrier=SphereBarrier(center_m=[0.70, -0.42, 0.23], radius_m=0.15),
+            point=ControlPoint(frame="right_tool"),
             name="sphere",
         ),
-        PointBarrier(barrier=PlaneBarrier(offset_m=-0.05), name="table"),
+        PointBarrier(
+            barrier=PlaneBarrier(offset_m=-0.05),
+            point=ControlPoint(frame="right_tool"),
+            name="table",
+        ),
     ]
 
 
 def _start_moving_down(plant):
     """q = A, the tool moving down at 0.05 m/s (h = 0.05 m: condition 13 holds)."""
     q = np.asarray(Scenario().q_start)
-    terms = RobotTerms(plant, [ControlPoint()]).Update(q, np.zeros(7), dynamics=False)
+    terms = RobotTerms(plant, [ControlPoint(frame="right_tool")]).Update(
+        q, np.zeros(7), dynamics=False
+    )
     J_z = terms.points[0].J[2]
     return q, -0.05 * J_z / (J_z @ J_z)
 
@@ -80,7 +87,9 @@ def _acceleration(plant, q, v, tau):
 
 def _eq29(plant, q, v):
     """The paper's feasible point, nu = -k1 v - J+ Jdot v (eq. 29)."""
-    terms = RobotTerms(plant, [ControlPoint()]).Update(q, v, dynamics=False)
+    terms = RobotTerms(plant, [ControlPoint(frame="right_tool")]).Update(
+        q, v, dynamics=False
+    )
     k1, _ = SCHEDULE.gains(0.0)
     point = terms.points[0]
     return -k1 * v - np.linalg.pinv(point.J) @ point.Jdot_v
@@ -125,7 +134,11 @@ def test_failed_qp_uses_eq29_and_it_holds_every_row(plant, fault):
 def test_non_finite_barrier_data_gives_a_finite_uncertified_fallback(plant):
     q, v = _start_moving_down(plant)
     broken = CorruptedBarrier(PlaneBarrier(offset_m=-0.05), after_calls=1)
-    barriers = [PointBarrier(barrier=broken, name="table")]
+    barriers = [
+        PointBarrier(
+            barrier=broken, point=ControlPoint(frame="right_tool"), name="table"
+        )
+    ]
     solver = FailingSolver(fail=lambda k: False)  # counts the solves only
     dut, tau, diag = _tick(plant, barriers, q, v, np.zeros(7), solver=solver)
     s = dut.diagnostics_slices()

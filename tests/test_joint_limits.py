@@ -16,7 +16,7 @@ from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import ConstantVectorSource, LogVectorOutput
 
 import ptsf_drake as ptsf
-from ptsf_drake.baxter import JOINT_NAMES
+from ptsf_drake.baxter.model import JOINT_NAMES
 
 
 def _add_arm4(plant):
@@ -43,7 +43,7 @@ def test_row_is_the_second_order_cbf_condition(side, sigma):
 
 
 def test_barriers_follow_the_models_limits():
-    plant = ptsf.MakeBaxterPlant()
+    plant = ptsf.baxter.MakeBaxterPlant()
     rows = ptsf.joint_limit_barriers(plant, margin_rad=0.05)
     assert [r.label for r in rows] == [
         f"{j}:{side}" for j in JOINT_NAMES for side in ("lower", "upper")
@@ -57,7 +57,7 @@ def test_barriers_follow_the_models_limits():
 
 
 def test_filter_rows_for_joint_limits_are_unit_rows():
-    plant = ptsf.MakeBaxterPlant()
+    plant = ptsf.baxter.MakeBaxterPlant()
     rows = ptsf.joint_limit_barriers(plant, joints=["right_e1"])
     dut = ptsf.SafetyFilter(
         plant=plant, barriers=rows, schedule=ptsf.ExponentialSchedule(rho=2.0)
@@ -81,7 +81,7 @@ def test_filter_rows_for_joint_limits_are_unit_rows():
 )
 def test_bad_arguments_are_named(kwargs, match):
     with pytest.raises(ptsf.ConfigurationError, match=match):
-        ptsf.joint_limit_barriers(ptsf.MakeBaxterPlant(), **kwargs)
+        ptsf.joint_limit_barriers(ptsf.baxter.MakeBaxterPlant(), **kwargs)
 
 
 def test_side_must_be_lower_or_upper():
@@ -168,8 +168,8 @@ def test_joint_limit_rows_on_an_unknown_joint_are_refused():
 @pytest.mark.slow
 def test_baxter_study_with_joint_limits_stops_w1_at_its_bound():
     """The scenario option: the reference's goal puts w1 past its guarded bound."""
-    from ptsf_drake.diagram import simulate
-    from ptsf_drake.scenario import Q_GOAL, Scenario
+    from ptsf_drake.baxter.scenario import Q_GOAL, Scenario
+    from ptsf_drake.baxter.simulation import simulate
 
     goal = list(Q_GOAL)
     goal[5] = 2.05  # w1's limit is 2.094; the bound 2.094 - 0.1
@@ -188,10 +188,10 @@ def test_baxter_study_with_joint_limits_stops_w1_at_its_bound():
 
 def test_tick_meets_every_row_with_point_and_joint_rows_mixed():
     """The filter's tick (its fast row path) against CalcRows (barrier_row)."""
-    from ptsf_drake.bench import FilterHarness
-    from ptsf_drake.scenario import Q_START
+    from ptsf_drake.baxter.scenario import Q_START
+    from ptsf_drake.tools.bench import FilterHarness
 
-    plant = ptsf.MakeBaxterPlant()
+    plant = ptsf.baxter.MakeBaxterPlant()
     rows = [
         ptsf.PointBarrier(
             barrier=ptsf.SphereBarrier(center_m=[0.7, -0.42, 0.23], radius_m=0.15),

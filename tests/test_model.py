@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ptsf_drake.baxter import (
+from ptsf_drake.baxter.model import (
     EFFORT_LIMITS_NM,
     JOINT_NAMES,
     TOOL_FRAME,
@@ -111,7 +111,7 @@ def test_gravity_torque_on_shoulder_is_tens_of_newton_metres(plant):
 
 def test_loads_from_another_working_directory(tmp_path):
     code = (
-        "from ptsf_drake.baxter import MakeBaxterPlant;"
+        "from ptsf_drake.baxter.model import MakeBaxterPlant;"
         "p = MakeBaxterPlant(); print(p.num_positions())"
     )
     out = subprocess.run(
@@ -141,9 +141,9 @@ def test_wheel_ships_the_models_and_loads_them(tmp_path):
     site = tmp_path / "site"
     zipfile.ZipFile(wheel).extractall(site)
     code = (
-        "import ptsf_drake, ptsf_drake.baxter as b;"
+        "import ptsf_drake, ptsf_drake.baxter as b, ptsf_drake.parsing as m;"
         "p = b.MakeBaxterPlant();"
-        "print(ptsf_drake.__file__); print(b.models_dir()); print(p.num_positions())"
+        "print(ptsf_drake.__file__); print(m.models_dir()); print(p.num_positions())"
     )
     run = subprocess.run(
         [

@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 from ptsf_drake import run
+from ptsf_drake.baxter import outputs
+from ptsf_drake.baxter.scenario import Scenario
 from ptsf_drake.errors import PtsfError
-from ptsf_drake.scenario import Scenario
 
 
 @pytest.fixture
@@ -80,9 +81,9 @@ def test_an_output_path_that_is_a_file_is_refused(tmp_path, short, capsys):
 
 
 def test_default_directories_never_collide(tmp_path):
-    first = run.default_output_dir(Scenario(), root=tmp_path)
+    first = outputs.default_output_dir(Scenario(), root=tmp_path)
     first.mkdir(parents=True)
-    second = run.default_output_dir(Scenario(), root=tmp_path)
+    second = outputs.default_output_dir(Scenario(), root=tmp_path)
     assert second != first and not second.exists()
     assert second.name.startswith(first.name)
 
@@ -98,13 +99,13 @@ def test_a_failing_writer_leaves_no_partial_output(tmp_path):
     files = {"summary.json": lambda p: p.write_text("{}"), "log.npz": fail}
     new = tmp_path / "new"
     with pytest.raises(OSError, match="disk full"):
-        run.write_outputs(new, files, overwrite=False)
+        outputs.write_outputs(new, files, overwrite=False)
     assert not new.exists()
     old = tmp_path / "old"
     old.mkdir()
     (old / "summary.json").write_text("earlier")
     with pytest.raises(OSError, match="disk full"):
-        run.write_outputs(old, files, overwrite=True)
+        outputs.write_outputs(old, files, overwrite=True)
     assert (old / "summary.json").read_text() == "earlier"  # still the old run
     _no_temporaries(tmp_path)
 
@@ -114,7 +115,7 @@ def test_a_directory_that_appears_during_the_run_is_not_replaced(tmp_path):
     out.mkdir()
     (out / "theirs.txt").write_text("another run's output")
     with pytest.raises(PtsfError, match="appeared while running; not replaced"):
-        run.write_outputs(out, {"a.txt": lambda p: p.write_text("mine")}, False)
+        outputs.write_outputs(out, {"a.txt": lambda p: p.write_text("mine")}, False)
     assert [p.name for p in out.iterdir()] == ["theirs.txt"]
     _no_temporaries(tmp_path)
 

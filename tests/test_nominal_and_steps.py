@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from ptsf_drake.diagram import simulate
-from ptsf_drake.metrics import summarize
-from ptsf_drake.scenario import Scenario
+from ptsf_drake.baxter.metrics import summarize
+from ptsf_drake.baxter.scenario import Scenario
+from ptsf_drake.baxter.simulation import simulate
 
 
 def test_nominal_controller_converges_by_T_from_an_initial_error():

@@ -10,16 +10,16 @@ a module-scoped fixture; the height study adds two runs.
 import numpy as np
 import pytest
 
-from ptsf_drake.baxter import EFFORT_LIMITS_NM
-from ptsf_drake.compare import ALL_METHODS, run_methods
-from ptsf_drake.height_study import classify, lowered
-from ptsf_drake.metrics import (
+from ptsf_drake.baxter.compare import ALL_METHODS, run_methods
+from ptsf_drake.baxter.height_study import classify, lowered
+from ptsf_drake.baxter.metrics import (
     filter_active,
     joint_jerk,
     reference_jerk,
 )
-from ptsf_drake.run import run_one
-from ptsf_drake.scenario import Scenario
+from ptsf_drake.baxter.model import EFFORT_LIMITS_NM
+from ptsf_drake.baxter.outputs import run_one
+from ptsf_drake.baxter.scenario import Scenario
 
 pytestmark = pytest.mark.slow
 

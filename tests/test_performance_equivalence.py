@@ -1,6 +1,6 @@
 """The optimized ticks compute what the straightforward formulas compute.
 
-Reference: :func:`ptsf_drake.bench.reference_tick`, every term by its own plant
+Reference: :func:`ptsf_drake.testing.reference_tick`, every term by its own plant
 call, the rows by ``barrier_row`` and a new ``MathematicalProgram`` per tick,
 solved by a fresh DAQP call. Compared on states of the paper's closed loop,
 both where the QP changes the torque and where nu_nom is already safe.
@@ -11,15 +11,16 @@ import pytest
 from pydrake.solvers import DaqpSolver
 from pydrake.systems.framework import Context
 
-from ptsf_drake.barriers import PlaneBarrier, SphereBarrier
-from ptsf_drake.baxter import MakeBaxterPlant
-from ptsf_drake.bench import FilterHarness, reference_tick
-from ptsf_drake.diagram import MakeStudyDiagram, simulate
+from ptsf_drake.barriers import PlaneBarrier, PointBarrier, SphereBarrier
+from ptsf_drake.baxter.diagram import MakeStudyDiagram
+from ptsf_drake.baxter.model import MakeBaxterPlant
+from ptsf_drake.baxter.scenario import Scenario
+from ptsf_drake.baxter.simulation import simulate
 from ptsf_drake.reference import ParabolicReference
 from ptsf_drake.robot_terms import ControlPoint, RobotTerms
-from ptsf_drake.safety_filter import QP_SOLVED, PointBarrier, SafetyFilter
-from ptsf_drake.scenario import Scenario
+from ptsf_drake.safety_filter import QP_SOLVED, SafetyFilter
 from ptsf_drake.schedules import ExponentialSchedule
+from ptsf_drake.tools.bench import FilterHarness, reference_tick
 
 TOL = 1e-8
 
@@ -233,7 +234,7 @@ def test_non_finite_rows_never_take_the_shortcut(states):
     broken = _BrokenSphere(center_m=(0.7, -0.42, 0.23), radius_m=0.15)
     sf = SafetyFilter(
         plant=MakeBaxterPlant(),
-        barriers=[PointBarrier(barrier=broken, point=ControlPoint())],
+        barriers=[PointBarrier(barrier=broken, point=ControlPoint(frame="right_tool"))],
         schedule=ExponentialSchedule(rho=4.0),
     )
     harness = FilterHarness(sf)

@@ -23,12 +23,12 @@ the true tool point into either obstacle, finite torques and no QP failure.
 import numpy as np
 import pytest
 
-from ptsf_drake.baxter import dh_tool_position
-from ptsf_drake.diagram import simulate
+from ptsf_drake.baxter.metrics import plane_gaps, sphere_distances
+from ptsf_drake.baxter.model import dh_tool_position
+from ptsf_drake.baxter.scenario import Plane, Scenario, Sphere
+from ptsf_drake.baxter.simulation import simulate
 from ptsf_drake.errors import UnsafeInitialStateError
-from ptsf_drake.metrics import plane_gaps, sphere_distances
 from ptsf_drake.reference import ParabolicReference
-from ptsf_drake.scenario import Plane, Scenario, Sphere
 
 SEED = 20261213
 N_CASES = 50

@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from ptsf_drake.baxter import TOOL_FRAME, MakeBaxterPlant
+from ptsf_drake.baxter.model import TOOL_FRAME, MakeBaxterPlant
+from ptsf_drake.baxter.scenario import Q_APEX, Q_GOAL, Q_START, Scenario
 from ptsf_drake.reference import ParabolicReference, phase
 from ptsf_drake.robot_terms import ControlPoint, RobotTerms
-from ptsf_drake.scenario import Q_APEX, Q_GOAL, Q_START, Scenario
 
 T = 6.0
 

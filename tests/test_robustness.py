@@ -19,12 +19,13 @@ import numpy as np
 import pytest
 from pydrake.systems.analysis import Simulator
 
-from ptsf_drake.baxter import EFFORT_LIMITS_NM
-from ptsf_drake.diagram import MakeStudyDiagram, simulate
-from ptsf_drake.faults import VelocityNoise
-from ptsf_drake.metrics import obstacle_distance, plane_gaps, summarize
+from ptsf_drake.baxter.diagram import MakeStudyDiagram
+from ptsf_drake.baxter.metrics import obstacle_distance, plane_gaps, summarize
+from ptsf_drake.baxter.model import EFFORT_LIMITS_NM
+from ptsf_drake.baxter.scenario import Scenario
+from ptsf_drake.baxter.simulation import simulate
+from ptsf_drake.noise import VelocityNoise
 from ptsf_drake.run import _parser, main, scenario_from_args
-from ptsf_drake.scenario import Scenario
 
 TOLERANCE_M = 5e-4
 

@@ -9,12 +9,13 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder, LeafSystem
 from pydrake.systems.primitives import LogVectorOutput
 
-from ptsf_drake.barriers import PlaneBarrier, SphereBarrier
-from ptsf_drake.baxter import TOOL_FRAME, MakeBaxterPlant
-from ptsf_drake.diagram import make_barriers, make_filter_schedule, simulate
+from ptsf_drake.barriers import PlaneBarrier, PointBarrier, SphereBarrier, barrier_row
+from ptsf_drake.baxter.diagram import make_barriers, make_filter_schedule
+from ptsf_drake.baxter.model import TOOL_FRAME, MakeBaxterPlant
+from ptsf_drake.baxter.scenario import Scenario
+from ptsf_drake.baxter.simulation import simulate
 from ptsf_drake.robot_terms import ControlPoint, RobotTerms
-from ptsf_drake.safety_filter import PointBarrier, SafetyFilter, barrier_row
-from ptsf_drake.scenario import Scenario
+from ptsf_drake.safety_filter import SafetyFilter
 from ptsf_drake.schedules import ExponentialSchedule, PrescribedTimeSchedule
 
 TIP = ControlPoint(frame="tip")
@@ -254,7 +255,7 @@ def low_gain_esf_log():
 def test_ptsf_reaches_the_table_at_T_where_low_gain_esf_cannot(
     ptsf_log, low_gain_esf_log
 ):
-    from ptsf_drake.metrics import summarize
+    from ptsf_drake.baxter.metrics import summarize
 
     ptsf, esf = summarize(ptsf_log), summarize(low_gain_esf_log)
     for s in (ptsf, esf):
@@ -279,14 +280,17 @@ def test_row_values_agree_with_diagnostics(ptsf_log):
     )
 
 
-def test_tool_frame_is_the_default_control_point():
-    assert ControlPoint().frame == TOOL_FRAME
+def test_a_control_point_names_its_frame():
+    """The library has no default frame: a control point says where it is."""
+    with pytest.raises(TypeError, match="frame"):
+        ControlPoint()
+    assert ControlPoint(frame=TOOL_FRAME).p_BQ == (0.0, 0.0, 0.0)
 
 
 def test_controller_clock_runs_one_period_behind_the_state(ptsf_log):
     """The timing documented in diagram.py: tau_nominal[k] is the nominal
     controller at the state of row k and the time t_k - period."""
-    from ptsf_drake.diagram import make_nominal_schedule
+    from ptsf_drake.baxter.diagram import make_nominal_schedule
     from ptsf_drake.reference import ParabolicReference
 
     sc = ptsf_log.scenario

@@ -15,18 +15,17 @@ from concurrent.futures.process import BrokenProcessPool
 import numpy as np
 import pytest
 
-from ptsf_drake.diagram import simulate
+from ptsf_drake.baxter.metrics import summarize
+from ptsf_drake.baxter.outputs import csv_text, read_csv
+from ptsf_drake.baxter.scenario import Scenario
+from ptsf_drake.baxter.simulation import simulate
 from ptsf_drake.errors import ConfigurationError
-from ptsf_drake.metrics import summarize
-from ptsf_drake.scenario import Scenario
-from ptsf_drake.sweep import (
+from ptsf_drake.tools.sweep import (
     SerialExecutor,
     apply_variant,
     grid,
     random_draws,
-    read_csv,
     run_sweep,
-    write_csv,
 )
 
 SHORT = Scenario(duration_s=0.3, sim_duration_s=0.3)
@@ -100,7 +99,7 @@ def test_sweep_values_reach_the_simulation(serial_rows):
 
 def test_csv_round_trip(serial_rows, tmp_path):
     _, rows = serial_rows
-    write_csv(rows, tmp_path / "r.csv")
+    (tmp_path / "r.csv").write_text(csv_text(rows))
     back = read_csv(tmp_path / "r.csv")
     assert len(back) == len(rows)
     for a, b in zip(rows, back, strict=True):
@@ -141,7 +140,7 @@ def test_dask_local_cluster_gives_the_serial_results(serial_rows):
 
 def _cli(*args, cwd):
     return subprocess.run(
-        [sys.executable, "-m", "ptsf_drake.sweep", *args],
+        [sys.executable, "-m", "ptsf_drake.tools.sweep", *args],
         capture_output=True,
         text=True,
         cwd=cwd,
@@ -227,7 +226,7 @@ def test_a_lost_worker_is_a_recorded_failure():
 
 def test_runs_guarding_several_points_report_every_points_distance():
     """The forearm sphere: the tool stays clear, the unguarded forearm does not."""
-    from ptsf_drake.whole_arm import ARM_POINTS, FOREARM_SPHERE
+    from ptsf_drake.baxter.whole_arm import ARM_POINTS, FOREARM_SPHERE
 
     base = Scenario(spheres=[FOREARM_SPHERE])
     points = [ARM_POINTS[0], ARM_POINTS[3]]  # tool and lower forearm

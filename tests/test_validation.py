@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 from pydrake.systems.analysis import Simulator
 
-from ptsf_drake.barriers import PlaneBarrier, SphereBarrier
-from ptsf_drake.baxter import MakeBaxterPlant
-from ptsf_drake.diagram import MakeStudyDiagram
+from ptsf_drake.barriers import PlaneBarrier, PointBarrier, SphereBarrier
+from ptsf_drake.baxter.diagram import MakeStudyDiagram
+from ptsf_drake.baxter.model import MakeBaxterPlant
+from ptsf_drake.baxter.scenario import Plane, Point, Scenario, Sphere, load_scenario
 from ptsf_drake.errors import (
     ConfigurationError,
     NonFiniteSignalError,
@@ -19,8 +20,7 @@ from ptsf_drake.errors import (
 )
 from ptsf_drake.robot_terms import ControlPoint, RobotTerms
 from ptsf_drake.run import main
-from ptsf_drake.safety_filter import PointBarrier, SafetyFilter
-from ptsf_drake.scenario import Plane, Point, Scenario, Sphere, load_scenario
+from ptsf_drake.safety_filter import SafetyFilter
 from ptsf_drake.schedules import ExponentialSchedule, PrescribedTimeSchedule
 
 # ---- the scenario ---------------------------------------------------------
@@ -100,7 +100,10 @@ def plant():
 
 
 def _table_filter(plant, **kwargs):
-    barrier = PointBarrier(barrier=PlaneBarrier(offset_m=-0.05, name="table"))
+    barrier = PointBarrier(
+        barrier=PlaneBarrier(offset_m=-0.05, name="table"),
+        point=ControlPoint(frame="right_tool"),
+    )
     args = dict(
         plant=plant,
         barriers=[barrier],
@@ -166,7 +169,7 @@ def test_unsafe_initial_state_raises_through_initialize():
 
 def _velocity_toward_table(speed_m_s: float) -> list[float]:
     """A joint velocity that moves the start's tool point down at speed_m_s."""
-    terms = RobotTerms(MakeBaxterPlant(), [ControlPoint()])
+    terms = RobotTerms(MakeBaxterPlant(), [ControlPoint(frame="right_tool")])
     terms.Update(np.asarray(Scenario().q_start), np.zeros(7), dynamics=False)
     J_z = terms.points[0].J[2]
     return (-speed_m_s * J_z / (J_z @ J_z)).tolist()

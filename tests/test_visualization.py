@@ -16,11 +16,11 @@ import numpy as np
 import pytest
 from pydrake.systems.analysis import Simulator
 
-from ptsf_drake.baxter import TOOL_FRAME, MakeBaxterPlant
-from ptsf_drake.diagram import MakeStudyDiagram, simulate
-from ptsf_drake.errors import ConfigurationError
-from ptsf_drake.scenario import Scenario
-from ptsf_drake.visualization import (
+from ptsf_drake.baxter.diagram import MakeStudyDiagram
+from ptsf_drake.baxter.model import TOOL_FRAME, MakeBaxterPlant
+from ptsf_drake.baxter.scenario import Scenario
+from ptsf_drake.baxter.simulation import simulate
+from ptsf_drake.baxter.visualization import (
     FRAMES_PER_SECOND,
     TABLE_MARGIN_M,
     TABLE_THICKNESS_M,
@@ -35,6 +35,7 @@ from ptsf_drake.visualization import (
     write_comparison_replay,
     write_replay,
 )
+from ptsf_drake.errors import ConfigurationError
 
 _BLOB = re.compile(r'fetch\("data:application/octet-binary;base64,([A-Za-z0-9+/=]+)"')
 

@@ -8,7 +8,12 @@ import numpy as np
 import pytest
 
 import ptsf_drake as ptsf
-from ptsf_drake.whole_arm import ARM_POINT_NAMES, ARM_POINTS, cases, point_distances
+from ptsf_drake.baxter.whole_arm import (
+    ARM_POINT_NAMES,
+    ARM_POINTS,
+    cases,
+    point_distances,
+)
 
 TOL_M = 5e-4  # the project's safety tolerance (DESIGN.md, claim 1)
 

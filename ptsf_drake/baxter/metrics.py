@@ -3,10 +3,11 @@
 import numpy as np
 from pydrake.multibody.plant import MultibodyPlant
 
-from ptsf_drake.diagram import SimulationLog
+from ptsf_drake.baxter.model import MakeBaxterPlant
+from ptsf_drake.baxter.scenario import scenario_to_dict
+from ptsf_drake.baxter.simulation import SimulationLog
 from ptsf_drake.reference import ParabolicReference
 from ptsf_drake.robot_terms import RobotTerms
-from ptsf_drake.scenario import scenario_to_dict
 
 ACTIVATION_THRESHOLD_NM = 0.05
 """A filter counts as active once ``||tau_safe - tau_nom||`` exceeds this."""
@@ -112,8 +113,6 @@ def commanded_acceleration(
             uses for the controller).
     """
     if plant is None:
-        from ptsf_drake.baxter import MakeBaxterPlant
-
         plant = MakeBaxterPlant()
     terms = RobotTerms(plant)
     nu = np.empty_like(log.q)
@@ -236,8 +235,6 @@ def torque_beyond_gravity(
     compensation does not supply (the paper's Fig. 8 limits exclude gravity).
     """
     if plant is None:
-        from ptsf_drake.baxter import MakeBaxterPlant
-
         plant = MakeBaxterPlant()
     terms = RobotTerms(plant)
     out = np.empty_like(log.tau_safe)

@@ -4,15 +4,14 @@ The model is loaded through ``package://ptsf_drake/...`` URLs, so it is found
 from any working directory, from a source checkout and from an installed wheel.
 """
 
-from pathlib import Path
-
 import numpy as np
 from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import AddMultibodyPlantSceneGraph, MultibodyPlant
 from pydrake.multibody.tree import ModelInstanceIndex
 from pydrake.systems.framework import DiagramBuilder
 
-PACKAGE_NAME = "ptsf_drake"
+from ptsf_drake.parsing import ConfigureParser
+
 BAXTER_URL = "package://ptsf_drake/baxter_right_arm.urdf"
 
 JOINT_NAMES = (
@@ -46,25 +45,6 @@ DH_TABLE = (
 # Pose of the DH base (the S0 joint) in Baxter's base frame: position and yaw.
 DH_BASE_POSITION_M = np.array([0.06403, -0.25903, 0.12963])
 DH_BASE_YAW_RAD = -np.pi / 4
-
-
-def models_dir() -> Path:
-    """Returns the folder holding ``package.xml`` and the robot models."""
-    here = Path(__file__).resolve().parent
-    for candidate in (here / "models", here.parent / "models"):
-        if (candidate / "package.xml").is_file():
-            return candidate
-    raise FileNotFoundError(
-        f"ptsf_drake's models were not found next to {here}; the installation "
-        "is incomplete (expected models/package.xml)"
-    )
-
-
-def ConfigureParser(parser: Parser) -> None:
-    """Registers the ``ptsf_drake`` package so ``package://ptsf_drake/`` loads."""
-    package_map = parser.package_map()
-    if not package_map.Contains(PACKAGE_NAME):
-        package_map.AddPackageXml(str(models_dir() / "package.xml"))
 
 
 def AddBaxterRightArm(plant: MultibodyPlant) -> ModelInstanceIndex:

@@ -15,16 +15,20 @@ writes into DIR::
     runs/dz_<mm>/           summary.json and log.npz of the two featured shifts
 """
 
-import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
-from ptsf_drake.diagram import SimulationLog
-from ptsf_drake.errors import ConfigurationError, PtsfError
-from ptsf_drake.scenario import Scenario
+from ptsf_drake.baxter import plots
+from ptsf_drake.baxter.compare import ESF_HIGH, PTSF
+from ptsf_drake.baxter.metrics import index_at
+from ptsf_drake.baxter.outputs import csv_text, run_one, write_outputs, write_run
+from ptsf_drake.baxter.scenario import Scenario
+from ptsf_drake.baxter.simulation import SimulationLog
+from ptsf_drake.errors import ConfigurationError
 
 FEATURED_DZ_M = (-0.12, -0.067)
 """The paper's two cases, Fig. 10 (a) and (b); always part of the sweep."""
@@ -66,8 +70,6 @@ def classify(
     Returns ``outcome``, ``crossing_dz_m`` (that height) and
     ``crossing_time_s``.
     """
-    from ptsf_drake.metrics import index_at
-
     c = np.asarray(log.scenario.spheres[sphere].center_m)
     horizontal = np.linalg.norm(log.p_tool[:, :2] - c[:2], axis=1)
     k = int(np.argmin(horizontal))
@@ -98,16 +100,12 @@ def run_height_study(
     shift (the classification and the figures of merit) and the logs of the
     shifts in ``keep_logs`` (by shift).
     """
-    from ptsf_drake.run import run_one
-
     base = (base or Scenario()).validate()
     dz_values = sweep_values() if dz_values is None else list(dz_values)
     keep = {round(float(v), 6) for v in keep_logs}
     rows, logs = [], {}
     bar = None
     if not quiet:
-        from tqdm import tqdm
-
         bar = tqdm(
             total=len(dz_values), desc="height study", unit="run", file=sys.stderr
         )
@@ -155,16 +153,7 @@ def format_markdown(rows: Sequence[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def format_csv(rows: Sequence[dict]) -> str:
-    keys = list(rows[0])
-    out = [",".join(keys)]
-    out += [",".join(str(r[k]) for k in keys) for r in rows]
-    return "\n".join(out) + "\n"
-
-
 def write_figures(rows, logs, directory: Path, formats=("png", "svg")) -> list[Path]:
-    from ptsf_drake import plots
-    from ptsf_drake.compare import ESF_HIGH, PTSF
 
     paths = plots.save_figure(
         plots.plot_height_outcomes(rows, featured_dz_m=FEATURED_DZ_M),
@@ -203,47 +192,23 @@ def _label(scenario: Scenario) -> str:
     return {"ptsf": "PTSf", "none": "nominal, no filter"}[scenario.filter]
 
 
-def main_height_study(parser, args) -> int:
-    """``python -m ptsf_drake.run --height-study``: see the module docstring."""
-    from ptsf_drake.run import (
-        check_output_dir,
-        scenario_from_args,
-        stamped_dir,
-        write_outputs,
+def save_height_study(path: Path, rows, logs, overwrite: bool) -> str:
+    """Writes the table, the figures and every run into ``path``; returns the
+    Markdown table."""
+    table = format_markdown(rows)
+
+    def write_runs(directory: Path):
+        for dz, (log, summary) in logs.items():
+            write_run(directory / f"dz_{dz * 1e3:+.0f}mm", log, summary)
+
+    write_outputs(
+        path,
+        {
+            "height_study.md": lambda p: p.write_text(table),
+            "height_study.csv": lambda p: p.write_text(csv_text(rows)),
+            "runs": write_runs,
+            "figures": lambda p: write_figures(rows, logs, p),
+        },
+        overwrite,
     )
-
-    try:
-        if args.sphere_dz != 0.0:
-            raise PtsfError(
-                f"--height-study sweeps the sphere's height itself; "
-                f"--sphere-dz={args.sphere_dz!r} is not allowed with it"
-            )
-        base = scenario_from_args(args)
-        values = sweep_values(args.dz_step)
-        out = args.output_dir or stamped_dir("height-study")
-        check_output_dir(out, args.overwrite)
-        rows, logs = run_height_study(base, values, quiet=args.quiet)
-        table = format_markdown(rows)
-
-        def write_runs(directory: Path):
-            for dz, (log, summary) in logs.items():
-                d = directory / f"dz_{dz * 1e3:+.0f}mm"
-                d.mkdir(parents=True)
-                (d / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-                np.savez_compressed(d / "log.npz", **log.arrays())
-
-        write_outputs(
-            out,
-            {
-                "height_study.md": lambda p: p.write_text(table),
-                "height_study.csv": lambda p: p.write_text(format_csv(rows)),
-                "runs": write_runs,
-                "figures": lambda p: write_figures(rows, logs, p),
-            },
-            args.overwrite,
-        )
-    except PtsfError as e:
-        parser.exit(2, f"{parser.prog}: error: {e}\n")
-    print(table, end="")
-    print(f"  wrote {out}/height_study.md, .csv, figures/ and runs/")
-    return 0
+    return table

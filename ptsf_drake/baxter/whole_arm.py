@@ -11,7 +11,7 @@ one QP) keeps all of them out.
 Distances are measured from the logged joint angles with the model's forward
 kinematics, for every guarded point, whatever the filter guarded.
 
-  python -m ptsf_drake.whole_arm            # both cases, a table in mm
+  python -m ptsf_drake.baxter.whole_arm            # both cases, a table in mm
 """
 
 import sys
@@ -19,12 +19,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ptsf_drake.baxter import MakeBaxterPlant
+from ptsf_drake.baxter.metrics import summarize
+from ptsf_drake.baxter.model import MakeBaxterPlant
+from ptsf_drake.baxter.scenario import Point, Scenario, Sphere
+from ptsf_drake.baxter.simulation import SimulationLog, simulate
 from ptsf_drake.cli import make_parser
-from ptsf_drake.diagram import SimulationLog, simulate
-from ptsf_drake.metrics import summarize
 from ptsf_drake.robot_terms import resolve_frame
-from ptsf_drake.scenario import Point, Scenario, Sphere
 
 ARM_POINTS = (
     Point(frame="right_tool"),
@@ -107,7 +107,7 @@ def cases(filter_name: str = "ptsf") -> list[Case]:
 
 
 def _main(argv=None) -> int:
-    parser = make_parser("python -m ptsf_drake.whole_arm", __doc__)
+    parser = make_parser("python -m ptsf_drake.baxter.whole_arm", __doc__)
     parser.add_argument("--filter", choices=("ptsf", "esf"), default="ptsf")
     args = parser.parse_args(argv)
     header = "".join(f"{n:>15}" for n in ARM_POINT_NAMES)

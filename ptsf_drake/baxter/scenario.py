@@ -57,7 +57,7 @@ class Point:
     p_BQ_m: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
 
 
-# -- reuse (issue 7): the smooth obstacle shapes of barriers.py --
+# -- the smooth obstacle shapes of ptsf_drake.barriers.smooth --
 
 
 @dataclass
@@ -144,7 +144,7 @@ class Scenario:
     """The payload in the controller's model; model mismatch when it differs
     from ``payload_kg``."""
 
-    # -- reuse (issue 7): optional joint-limit rows in the filter's QP --
+    # -- optional joint-limit rows in the filter's QP --
     joint_limits: bool = False
     """Add a lower and an upper joint-limit barrier for every joint."""
     joint_limit_margin_rad: float = 0.05

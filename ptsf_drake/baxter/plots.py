@@ -28,12 +28,12 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Circle
 from matplotlib.ticker import MaxNLocator
 
-from ptsf_drake.diagram import SimulationLog
-from ptsf_drake.metrics import (
+from ptsf_drake.baxter.metrics import (
     ACTIVATION_THRESHOLD_NM,
     filter_active,
     obstacle_distance,
 )
+from ptsf_drake.baxter.simulation import SimulationLog
 
 REFERENCE_STYLE = {
     "color": "black",
@@ -48,7 +48,7 @@ REFERENCE_STYLE = {
 class Series:
     """One run to draw: its log, legend label and colour.
 
-    ``jerk_t`` and ``jerk`` (from :func:`ptsf_drake.metrics.joint_jerk`) are
+    ``jerk_t`` and ``jerk`` (from :func:`ptsf_drake.baxter.metrics.joint_jerk`) are
     needed by :func:`plot_jerk` only.
     """
 
@@ -456,7 +456,7 @@ def plot_height_outcomes(
 
     Args:
         rows: dicts with ``sphere_dz_m``, ``outcome``, ``crossing_dz_m``,
-            ``final_tool_error_m`` (see ``ptsf_drake.height_study``).
+            ``final_tool_error_m`` (see ``ptsf_drake.baxter.height_study``).
     """
     fig = _figure(8.0, 6.0)
     top, bottom = fig.subplots(2, 1, sharex=True)

@@ -1,33 +1,27 @@
-"""Convex barrier functions h(p) on a point p in R^3, with their derivatives.
+"""Box, capsule and cylinder barriers: C2 convex smoothings.
 
-The safe set is ``h(p) >= 0`` (paper eq. 5). The filter needs h, its gradient
-``dh/dp`` and its Hessian ``d2h/dp2``, which must be positive semidefinite
-(eq. 6 as corrected in the errata: the obstacle is convex).
+The squared Euclidean distance to a convex set is convex but only C1 (its
+Hessian jumps where the closest feature changes: face to edge, side to cap).
+The shapes below replace each ``max(s, 0)^2`` in it by the C2 convex spline
+``psi_delta`` (zero for s <= -delta, cubic on |s| < delta, s^2 + delta^2/3
+beyond), with ``max(s,0)^2 <= psi(s) <= max(s,0)^2 + delta^2/3``. Every
+``s`` is a convex function of p, so ``sum psi(s_k)`` is convex and C2.
+Subtracting ``n delta^2/3 + r^2`` (n terms) makes ``h >= 0`` imply a
+distance >= r whatever the mix of faces, edges and corners.
 """
 
 import math
-from abc import ABC, abstractmethod
 
 import numpy as np
 
+from ptsf_drake.barriers.base import Barrier
+from ptsf_drake.checks import (
+    as_finite,
+    as_nonnegative,
+    as_rotation,
+    as_vector3,
+)
 from ptsf_drake.errors import ConfigurationError
-
-
-def _as_vector3(value, name: str) -> np.ndarray:
-    p = np.asarray(value, dtype=float).reshape(-1)
-    if p.shape != (3,) or not np.all(np.isfinite(p)):
-        raise ConfigurationError(f"{name}={value!r} must be 3 finite numbers")
-    return p
-
-
-def _as_finite(value, name: str) -> float:
-    try:
-        x = float(value)
-    except (TypeError, ValueError):
-        raise ConfigurationError(f"{name}={value!r} must be a number") from None
-    if not math.isfinite(x):
-        raise ConfigurationError(f"{name}={value!r} must be finite")
-    return x
 
 
 def _distance_from_excess(s: np.ndarray) -> float:
@@ -35,109 +29,6 @@ def _distance_from_excess(s: np.ndarray) -> float:
     how far it exceeds each (``s_k > 0``: outside along k)."""
     outside = float(np.linalg.norm(np.maximum(s, 0.0)))
     return outside if outside > 0 else float(s.max())
-
-
-class Barrier(ABC):
-    """A C2 function h(p) whose zero super-level set is safe."""
-
-    name: str = "barrier"
-
-    @abstractmethod
-    def value(self, p: np.ndarray) -> float:
-        """h(p)."""
-
-    @abstractmethod
-    def gradient(self, p: np.ndarray) -> np.ndarray:
-        """dh/dp, shape (3,)."""
-
-    @abstractmethod
-    def hessian(self, p: np.ndarray) -> np.ndarray:
-        """d2h/dp2, shape (3, 3), positive semidefinite."""
-
-    @abstractmethod
-    def distance(self, p: np.ndarray) -> float:
-        """Signed Euclidean distance of p to the obstacle's surface, in metres."""
-
-
-class SphereBarrier(Barrier):
-    r"""Keeps a point outside a ball (paper eq. 56).
-
-    .. math:: h(p) = \|p - c\|^2 - R^2, \quad \nabla h = 2 (p - c)^T,
-              \quad \nabla^2 h = 2 I.
-    """
-
-    def __init__(self, *, center_m, radius_m: float, name: str = "sphere"):
-        self.center_m = _as_vector3(center_m, "center_m")
-        self.radius_m = _as_finite(radius_m, "radius_m")
-        if self.radius_m <= 0:
-            raise ConfigurationError(f"radius_m={radius_m!r} must be > 0")
-        self.name = name
-        self._hessian = 2.0 * np.eye(3)
-
-    def value(self, p):
-        d = p - self.center_m
-        return float(d @ d - self.radius_m**2)
-
-    def gradient(self, p):
-        return 2.0 * (p - self.center_m)
-
-    def hessian(self, p):
-        return self._hessian
-
-    def distance(self, p):
-        return float(np.linalg.norm(p - self.center_m) - self.radius_m)
-
-    def __repr__(self):
-        return (
-            f"SphereBarrier(center_m={self.center_m.tolist()}, "
-            f"radius_m={self.radius_m})"
-        )
-
-
-class PlaneBarrier(Barrier):
-    r"""Keeps a point on the positive side of a plane (paper eq. 57).
-
-    .. math:: h(p) = n^T p - d, \quad \|n\| = 1.
-
-    The paper's table is ``normal=(0, 0, 1)``, ``offset_m=z_table``.
-    """
-
-    def __init__(self, *, normal=(0.0, 0.0, 1.0), offset_m: float, name="plane"):
-        n = _as_vector3(normal, "normal")
-        norm = np.linalg.norm(n)
-        if norm < 1e-12:
-            raise ConfigurationError(f"normal={normal!r} must be non-zero")
-        self.normal = n / norm
-        self.offset_m = _as_finite(offset_m, "offset_m")
-        self.name = name
-        self._hessian = np.zeros((3, 3))
-
-    def value(self, p):
-        return float(self.normal @ p - self.offset_m)
-
-    def gradient(self, p):
-        return self.normal
-
-    def hessian(self, p):
-        return self._hessian
-
-    def distance(self, p):
-        return self.value(p)
-
-    def __repr__(self):
-        return f"PlaneBarrier(normal={self.normal.tolist()}, offset_m={self.offset_m})"
-
-
-# ---- smooth shapes: box, capsule, cylinder ---------------------------------
-#
-# The squared Euclidean distance to a convex set is convex but only C1 (its
-# Hessian jumps where the closest feature changes: face to edge, side to cap).
-# The shapes below replace each ``max(s, 0)^2`` in it by the C2 convex spline
-# ``psi_delta`` (zero for s <= -delta, cubic on |s| < delta, s^2 + delta^2/3
-# beyond), with ``max(s,0)^2 <= psi(s) <= max(s,0)^2 + delta^2/3``. Every
-# ``s`` is a convex function of p, so ``sum psi(s_k)`` is convex and C2.
-# Subtracting ``n delta^2/3 + r^2`` (n terms) makes ``h >= 0`` imply a
-# distance >= r whatever the mix of faces, edges and corners.
 
 
 def smooth_square(s: float, delta: float) -> tuple[float, float, float]:
@@ -155,28 +46,6 @@ def smooth_square(s: float, delta: float) -> tuple[float, float, float]:
         return s * s + delta * delta / 3.0, 2.0 * s, 2.0
     u = s + delta
     return u**3 / (6.0 * delta), u * u / (2.0 * delta), u / delta
-
-
-def _as_rotation(value, name: str) -> np.ndarray:
-    if hasattr(value, "matrix"):  # pydrake RotationMatrix
-        value = value.matrix()
-    R = np.asarray(value, dtype=float)
-    if R.shape != (3, 3) or not np.all(np.isfinite(R)):
-        raise ConfigurationError(f"{name}={value!r} must be a 3x3 rotation matrix")
-    err = float(np.abs(R.T @ R - np.eye(3)).max())
-    if err > 1e-9 or np.linalg.det(R) < 0:
-        raise ConfigurationError(
-            f"{name} must be a proper rotation (R'R = I within 1e-9, det +1); "
-            f"its R'R - I is {err:.3g} and det {np.linalg.det(R):.6g}"
-        )
-    return R
-
-
-def _as_nonnegative(value, name: str) -> float:
-    x = _as_finite(value, name)
-    if x < 0:
-        raise ConfigurationError(f"{name}={value!r} must be >= 0")
-    return x
 
 
 class BoxBarrier(Barrier):
@@ -214,11 +83,11 @@ class BoxBarrier(Barrier):
         smoothing_m: float = 0.01,
         name: str = "box",
     ):
-        self.center_m = _as_vector3(center_m, "center_m")
-        self.half_extents_m = _as_vector3(half_extents_m, "half_extents_m")
-        self.R_WB = np.eye(3) if R_WB is None else _as_rotation(R_WB, "R_WB")
-        self.clearance_m = _as_nonnegative(clearance_m, "clearance_m")
-        self.smoothing_m = _as_finite(smoothing_m, "smoothing_m")
+        self.center_m = as_vector3(center_m, "center_m")
+        self.half_extents_m = as_vector3(half_extents_m, "half_extents_m")
+        self.R_WB = np.eye(3) if R_WB is None else as_rotation(R_WB, "R_WB")
+        self.clearance_m = as_nonnegative(clearance_m, "clearance_m")
+        self.smoothing_m = as_finite(smoothing_m, "smoothing_m")
         a_min = float(self.half_extents_m.min())
         if a_min <= 0:
             raise ConfigurationError(
@@ -273,8 +142,8 @@ class _SegmentShape(Barrier):
     """Shared geometry of shapes around a segment from ``start_m`` to ``end_m``."""
 
     def __init__(self, start_m, end_m, radius_m, smoothing_m, name):
-        self.start_m = _as_vector3(start_m, "start_m")
-        self.end_m = _as_vector3(end_m, "end_m")
+        self.start_m = as_vector3(start_m, "start_m")
+        self.end_m = as_vector3(end_m, "end_m")
         axis = self.end_m - self.start_m
         self.length_m = float(np.linalg.norm(axis))
         if self.length_m < 1e-9:
@@ -283,10 +152,10 @@ class _SegmentShape(Barrier):
                 "must differ"
             )
         self.axis = axis / self.length_m
-        self.radius_m = _as_finite(radius_m, "radius_m")
+        self.radius_m = as_finite(radius_m, "radius_m")
         if self.radius_m <= 0:
             raise ConfigurationError(f"radius_m={radius_m!r} must be > 0")
-        self.smoothing_m = _as_finite(smoothing_m, "smoothing_m")
+        self.smoothing_m = as_finite(smoothing_m, "smoothing_m")
         self.name = name
         self._P = np.eye(3) - np.outer(self.axis, self.axis)  # onto the normal plane
 
@@ -401,7 +270,7 @@ class CylinderBarrier(_SegmentShape):
                 f"smoothing_m={smoothing_m!r} must be in (0, {limit:g}) (the "
                 "smaller of the radius and the half-length)"
             )
-        self.clearance_m = _as_nonnegative(clearance_m, "clearance_m")
+        self.clearance_m = as_nonnegative(clearance_m, "clearance_m")
         d = self.smoothing_m
         self._offset = 2.0 * d * d / 3.0 + self.clearance_m**2
 

@@ -5,7 +5,7 @@
                        +---- measured state ---------+--- [velocity noise] ----+
 
 Robustness studies (``Scenario`` fields): ``velocity_noise_std_rad_s`` inserts
-a seeded :class:`~ptsf_drake.faults.VelocityNoise` between the plant's state
+a seeded :class:`~ptsf_drake.noise.VelocityNoise` between the plant's state
 and the controller and filter; ``payload_kg`` adds a mass at the tool of
 the simulated arm, ``controller_payload_kg`` one to the controller's model, and
 ``controller_damping_scale`` scales the joint damping of the controller's
@@ -38,7 +38,6 @@ reference) runs one control period behind the state it sees. The logs of
 torque computed from it, which the plant applies from t_k to t_{k+1}.
 """
 
-import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -46,7 +45,6 @@ from pydrake.math import RigidTransform, RollPitchYaw
 from pydrake.multibody.plant import MultibodyPlant
 from pydrake.multibody.tree import SpatialInertia
 from pydrake.solvers import SolverInterface
-from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import Diagram, DiagramBuilder
 from pydrake.systems.primitives import LogVectorOutput
 
@@ -56,21 +54,23 @@ from ptsf_drake.barriers import (
     CapsuleBarrier,
     CylinderBarrier,
     PlaneBarrier,
+    PointBarrier,
     SphereBarrier,
+    joint_limit_barriers,
 )
-from ptsf_drake.baxter import (
+from ptsf_drake.baxter.model import (
     TOOL_FRAME,
     AddBaxterPlantSceneGraph,
     AddBaxterRightArm,
 )
+from ptsf_drake.baxter.scenario import Scenario
+from ptsf_drake.baxter.visualization import AddStudyVisualization
 from ptsf_drake.errors import ConfigurationError
-from ptsf_drake.faults import VelocityNoise
-from ptsf_drake.joint_limits import joint_limit_barriers
+from ptsf_drake.noise import VelocityNoise
 from ptsf_drake.nominal import PrescribedTimeController
 from ptsf_drake.reference import ParabolicReference
-from ptsf_drake.robot_terms import ControlPoint, RobotTerms, resolve_frame
-from ptsf_drake.safety_filter import PointBarrier, SafetyFilter
-from ptsf_drake.scenario import Scenario
+from ptsf_drake.robot_terms import ControlPoint, resolve_frame
+from ptsf_drake.safety_filter import SafetyFilter
 from ptsf_drake.schedules import (
     ExponentialSchedule,
     GainSchedule,
@@ -134,7 +134,7 @@ def make_barriers(scenario: Scenario) -> list[PointBarrier]:
 
 
 def make_smooth_obstacles(scenario: Scenario) -> list[Barrier]:
-    """Boxes, capsules and cylinders of the scenario (issue 7)."""
+    """Boxes, capsules and cylinders of the scenario."""
     return (
         [
             BoxBarrier(
@@ -172,7 +172,7 @@ def make_smooth_obstacles(scenario: Scenario) -> list[Barrier]:
 
 
 def make_joint_limit_barriers(scenario: Scenario, plant: MultibodyPlant) -> list:
-    """The joint-limit rows when ``scenario.joint_limits`` is set (issue 7)."""
+    """The joint-limit rows when ``scenario.joint_limits`` is set."""
     if scenario.filter == "none" or not scenario.joint_limits:
         return []
     return joint_limit_barriers(plant, margin_rad=scenario.joint_limit_margin_rad)
@@ -368,8 +368,6 @@ def MakeStudyDiagram(
     for name in ("state", "safe_torque", "diagnostics"):
         loggers[name].set_name(f"log_{name}")
     if meshcat is not None:
-        from ptsf_drake.visualization import AddStudyVisualization
-
         AddStudyVisualization(builder, scene_graph, meshcat, scenario)
     diagram = builder.Build()
     diagram.set_name("ptsf_baxter")
@@ -383,167 +381,4 @@ def MakeStudyDiagram(
         scenario=scenario,
         loggers=loggers,
         velocity_noise=noise,
-    )
-
-
-@dataclass
-class SimulationLog:
-    """One run, one row per control tick, SI units.
-
-    ``tau_nominal[k]``, ``tau_safe[k]`` and ``h[k]`` are what the filter computed
-    from the state ``q[k], v[k]`` at ``t[k]``.
-    """
-
-    t: np.ndarray
-    q: np.ndarray
-    v: np.ndarray
-    q_desired: np.ndarray
-    v_desired: np.ndarray
-    vdot_desired: np.ndarray
-    tau_nominal: np.ndarray
-    tau_safe: np.ndarray
-    h: np.ndarray
-    hdot: np.ndarray
-    active: np.ndarray
-    qp_status: np.ndarray
-    delta_tau_norm: np.ndarray
-    sigma_min_J: np.ndarray
-    p_tool: np.ndarray
-    p_tool_desired: np.ndarray
-    barrier_names: list[str]
-    qp_failures: int
-    wall_time_s: float
-    tick_durations_s: np.ndarray
-    scenario: Scenario
-    filter_tick_phases_s: dict[str, np.ndarray] = field(default_factory=dict)
-    """Per tick, the parts of ``tick_durations_s`` (SafetyFilter.tick_phases_s)."""
-    nominal_tick_durations_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    nominal_tick_phases_s: dict[str, np.ndarray] = field(default_factory=dict)
-
-    def arrays(self) -> dict[str, np.ndarray]:
-        """The arrays written to ``log.npz``."""
-        names = [
-            "t",
-            "q",
-            "v",
-            "q_desired",
-            "v_desired",
-            "vdot_desired",
-            "tau_nominal",
-            "tau_safe",
-            "h",
-            "hdot",
-            "active",
-            "qp_status",
-            "delta_tau_norm",
-            "sigma_min_J",
-            "p_tool",
-            "p_tool_desired",
-        ]
-        return {name: getattr(self, name) for name in names}
-
-
-def simulate(
-    scenario: Scenario | None = None,
-    *,
-    controller_plant: MultibodyPlant | None = None,
-    meshcat=None,
-    progress=None,
-    study: StudyDiagram | None = None,
-    solver: SolverInterface | None = None,
-) -> SimulationLog:
-    """Builds and runs the closed loop; returns the per-tick logs.
-
-    Args:
-        progress: optional callable ``progress(t)`` called about 100 times.
-        study: a diagram already built by :func:`MakeStudyDiagram` (then
-            ``scenario``, ``controller_plant`` and ``solver`` are ignored).
-        solver: the filter's QP solver (default DAQP).
-
-    Raises:
-        UnsafeInitialStateError: some h_i(0) <= 0 (from ``Initialize``).
-        ConfigurationError: the scenario is invalid, or the filter's rate
-            violates condition (13) at the initial state.
-    """
-    if study is None:
-        study = MakeStudyDiagram(
-            scenario,
-            controller_plant=controller_plant,
-            meshcat=meshcat,
-            solver=solver,
-        )
-    scenario = study.scenario
-    simulator = Simulator(study.diagram)
-    context = simulator.get_mutable_context()
-    period = scenario.control_period_s
-    n_ticks = round(scenario.sim_duration_s / period)
-    t_end = n_ticks * period
-    study.SetInitialState(context)
-    wall_start = time.perf_counter()
-    simulator.Initialize()
-    if progress is None:
-        simulator.AdvanceTo(t_end)
-    else:
-        for t in np.linspace(0.0, t_end, 101)[1:]:
-            simulator.AdvanceTo(t)
-            progress(min(t, scenario.sim_duration_s))
-    wall = time.perf_counter() - wall_start
-    return _collect(study, simulator, n_ticks, wall)
-
-
-def _collect(study: StudyDiagram, simulator: Simulator, n_ticks: int, wall: float):
-    context = simulator.get_context()
-    logs = {k: v.FindLog(context) for k, v in study.loggers.items()}
-    t_raw = logs["state"].sample_times()
-    period = study.scenario.control_period_s
-    expected = np.arange(n_ticks + 1) * period
-    if t_raw.shape != expected.shape or not np.allclose(t_raw, expected, atol=1e-9):
-        raise RuntimeError(
-            f"unexpected log times: {t_raw.size} samples, expected {expected.size}"
-        )
-    n = study.plant.num_velocities()
-    # Row k of every log: the state at t_k and what the filter computed from it.
-    x = logs["state"].data().T
-    tau = logs["safe_torque"].data().T
-    diag = logs["diagnostics"].data().T
-    sl = study.safety_filter.diagnostics_slices()
-    t = expected[: n_ticks + 1]
-    ref = study.reference
-    refs = [ref.Evaluate(ti) for ti in t]
-    q_d = np.array([r[0] for r in refs])
-    q = x[:, :n]
-    tool = RobotTerms(study.controller_plant, [ControlPoint(frame=TOOL_FRAME)])
-    p_tool = np.array(
-        [tool.Update(qi, np.zeros(n), dynamics=False).points[0].p for qi in q]
-    )
-    p_tool_d = np.array(
-        [tool.Update(qi, np.zeros(n), dynamics=False).points[0].p for qi in q_d]
-    )
-    filter_context = study.safety_filter.GetMyContextFromRoot(context)
-    nominal_context = study.nominal.GetMyContextFromRoot(context)
-    return SimulationLog(
-        t=t,
-        q=q,
-        v=x[:, n:],
-        q_desired=q_d,
-        v_desired=np.array([r[1] for r in refs]),
-        vdot_desired=np.array([r[2] for r in refs]),
-        tau_nominal=diag[:, sl["nominal_torque"]],
-        tau_safe=tau,
-        h=diag[:, sl["h"]],
-        hdot=diag[:, sl["hdot"]],
-        active=diag[:, sl["active"]] > 0.5,
-        qp_status=diag[:, sl["qp_status"]][:, 0].astype(int),
-        delta_tau_norm=diag[:, sl["delta_tau_norm"]][:, 0],
-        sigma_min_J=diag[:, sl["sigma_min_J"]][:, 0],
-        p_tool=p_tool,
-        p_tool_desired=p_tool_d,
-        barrier_names=[b.label for b in study.safety_filter.barriers],
-        qp_failures=int(diag[-1, sl["qp_failures"]][0]),
-        wall_time_s=wall,
-        tick_durations_s=study.safety_filter.tick_durations_s(filter_context),
-        scenario=study.scenario,
-        filter_tick_phases_s=study.safety_filter.tick_phases_s(filter_context),
-        nominal_tick_durations_s=study.nominal.tick_durations_s(nominal_context),
-        nominal_tick_phases_s=study.nominal.tick_phases_s(nominal_context),
     )

@@ -18,9 +18,6 @@ writes into DIR::
     replay.html            the runs in Meshcat, one after another, labelled
 """
 
-import csv
-import io
-import json
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -28,16 +25,20 @@ from pathlib import Path
 
 import numpy as np
 
-from ptsf_drake.baxter import EFFORT_LIMITS_NM
-from ptsf_drake.diagram import SimulationLog
-from ptsf_drake.errors import PtsfError
-from ptsf_drake.metrics import (
+from ptsf_drake.baxter import plots
+from ptsf_drake.baxter.metrics import (
     commanded_acceleration,
     jerk_summary,
     joint_jerk,
     torque_beyond_gravity,
 )
-from ptsf_drake.scenario import Scenario
+from ptsf_drake.baxter.model import EFFORT_LIMITS_NM
+from ptsf_drake.baxter.outputs import csv_text, run_one, write_outputs, write_run
+from ptsf_drake.baxter.plots import Series
+from ptsf_drake.baxter.scenario import Scenario
+from ptsf_drake.baxter.simulation import SimulationLog
+from ptsf_drake.baxter.visualization import write_comparison_replay
+from ptsf_drake.errors import PtsfError
 
 
 @dataclass(frozen=True)
@@ -85,8 +86,6 @@ class MethodRun:
     torque_beyond_gravity: np.ndarray
 
     def series(self):
-        from ptsf_drake.plots import Series
-
         return Series(
             label=self.method.label,
             colour=self.method.colour,
@@ -109,8 +108,6 @@ def run_methods(
     filtered run's summary also gets ``peak_early_filter_jerk_rad_s3``, the
     jerk beyond that paired run's (``metrics.jerk_summary``).
     """
-    from ptsf_drake.run import run_one
-
     base = (base or Scenario()).validate()
     keys = [m.key for m in methods]
     if len(set(keys)) != len(keys):
@@ -247,16 +244,6 @@ def format_markdown(rows: Sequence[dict], runs: dict[str, MethodRun]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def format_csv(rows: Sequence[dict]) -> str:
-    """The comparison as CSV (empty cells where a quantity does not apply)."""
-    buffer = io.StringIO()
-    writer = csv.DictWriter(buffer, fieldnames=list(rows[0]), lineterminator="\n")
-    writer.writeheader()
-    for row in rows:
-        writer.writerow({k: "" if v is None else v for k, v in row.items()})
-    return buffer.getvalue()
-
-
 # ---- figures and files -------------------------------------------------------
 
 
@@ -264,8 +251,6 @@ def write_figures(
     runs: dict[str, MethodRun], directory: Path, formats: Sequence[str] = ("png", "svg")
 ) -> list[Path]:
     """Figs. 3-9 of the runs into ``directory``; returns the files written."""
-    from ptsf_drake import plots
-
     series = [r.series() for r in runs.values()]
     filtered = [r.series() for r in runs.values() if r.method.filter != "none"]
     figures = {
@@ -287,23 +272,18 @@ def write_figures(
 def save_comparison(path: Path, runs: dict[str, MethodRun], overwrite: bool) -> str:
     """Writes the table, the figures and every run into ``path``; returns the
     Markdown table."""
-    from ptsf_drake.run import write_outputs
-
     rows = comparison_rows(runs)
     table = format_markdown(rows, runs)
 
     def write_runs(directory: Path):
         for key, run in runs.items():
-            d = directory / key
-            d.mkdir(parents=True)
-            (d / "summary.json").write_text(json.dumps(run.summary, indent=2) + "\n")
-            np.savez_compressed(d / "log.npz", **run.log.arrays())
+            write_run(directory / key, run.log, run.summary)
 
     write_outputs(
         path,
         {
             "table.md": lambda p: p.write_text(table),
-            "table.csv": lambda p: p.write_text(format_csv(rows)),
+            "table.csv": lambda p: p.write_text(csv_text(rows)),
             "runs": write_runs,
             "figures": lambda p: write_figures(runs, p),
             "replay.html": lambda p: _write_replay(runs, p),
@@ -315,33 +295,7 @@ def save_comparison(path: Path, runs: dict[str, MethodRun], overwrite: bool) -> 
 
 def _write_replay(runs: dict[str, MethodRun], path: Path) -> None:
     """The runs in Meshcat, one after another, each under its label."""
-    from ptsf_drake.visualization import write_comparison_replay
-
     try:
         write_comparison_replay({r.method.label: r.log for r in runs.values()}, path)
     except RuntimeError as e:  # e.g. Meshcat cannot open a local socket
         print(f"warning: replay.html not written: {e}", file=sys.stderr)
-
-
-def main_compare(parser, args) -> int:
-    """``python -m ptsf_drake.run --compare``: see the module docstring."""
-    from ptsf_drake.run import check_output_dir, scenario_from_args, stamped_dir
-
-    try:
-        if args.filter is not None or args.rho is not None:
-            raise PtsfError(
-                "--compare runs the PTSf and the ESf with rho = 4 and 1.5; "
-                "do not combine it with --filter or --rho"
-            )
-        if getattr(args, "height_study", False):
-            raise PtsfError("--compare and --height-study are separate runs")
-        base = scenario_from_args(args)
-        out = args.output_dir or stamped_dir("compare")
-        check_output_dir(out, args.overwrite)
-        runs = run_methods(base, ALL_METHODS, quiet=args.quiet)
-        table = save_comparison(out, runs, args.overwrite)
-    except PtsfError as e:
-        parser.exit(2, f"{parser.prog}: error: {e}\n")
-    print(table, end="")
-    print(f"  wrote {out}/table.md, table.csv, figures/, runs/ and replay.html")
-    return 0

@@ -55,11 +55,15 @@ from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.perception import PointCloud
 from pydrake.systems.framework import DiagramBuilder, EventStatus, LeafSystem
 
-from ptsf_drake.baxter import TOOL_FRAME, AddBaxterPlantSceneGraph, MakeBaxterPlant
+from ptsf_drake.baxter.model import (
+    TOOL_FRAME,
+    AddBaxterPlantSceneGraph,
+    MakeBaxterPlant,
+)
+from ptsf_drake.baxter.scenario import Scenario
 from ptsf_drake.errors import ConfigurationError
 from ptsf_drake.reference import ParabolicReference
 from ptsf_drake.robot_terms import ControlPoint, RobotTerms
-from ptsf_drake.scenario import Scenario
 
 SCENE_PREFIX = "/ptsf"
 FRAMES_PER_SECOND = 64.0

@@ -15,7 +15,7 @@ obstacle rows of the same filter, and safety follows the same way: ``h_j(t) >
 (13).
 
 Pass them to :class:`~ptsf_drake.safety_filter.SafetyFilter` in the same list as
-the :class:`~ptsf_drake.safety_filter.PointBarrier` s::
+the :class:`~ptsf_drake.barriers.PointBarrier` s::
 
     barriers = point_barriers + joint_limit_barriers(plant, margin_rad=0.05)
 """

@@ -20,17 +20,16 @@ Parameters are dotted paths into ``Scenario`` (list items by index), e.g.
 
 Examples:
 
-  python -m ptsf_drake.sweep --grid spheres.0.center_m.2=0.05:0.23:10 \\
+  python -m ptsf_drake.tools.sweep --grid spheres.0.center_m.2=0.05:0.23:10 \\
       --grid filter=ptsf,esf --workers 2
-  python -m ptsf_drake.sweep --random 100 --seed 1 \\
+  python -m ptsf_drake.tools.sweep --random 100 --seed 1 \\
       --uniform spheres.0.center_m.2=0.05:0.25 --uniform spheres.0.radius_m=0.1:0.18
-  python -m ptsf_drake.sweep --grid c=0.8,1.2,1.6 --dask local    # LocalCluster
-  python -m ptsf_drake.sweep --grid c=0.8,1.2,1.6 --dask tcp://scheduler.example:8786
+  python -m ptsf_drake.tools.sweep --grid c=0.8,1.2,1.6 --dask local    # LocalCluster
+  python -m ptsf_drake.tools.sweep --grid c=0.8,1.2,1.6 --dask tcp://scheduler.example:8786
 """
 
 import argparse
 import concurrent.futures as cf
-import csv
 import dataclasses
 import itertools
 import json
@@ -44,10 +43,16 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
+from ptsf_drake.baxter.diagram import make_obstacles
+from ptsf_drake.baxter.metrics import summarize
+from ptsf_drake.baxter.outputs import csv_text
+from ptsf_drake.baxter.scenario import Scenario, load_scenario
+from ptsf_drake.baxter.simulation import simulate
+from ptsf_drake.baxter.whole_arm import point_distances
 from ptsf_drake.cli import make_parser, positive_int
 from ptsf_drake.errors import ConfigurationError, PtsfError
-from ptsf_drake.scenario import Scenario, load_scenario
 
 SEED_KEY = "initial_offset_seed"
 STD_KEY = "initial_offset_std_rad"
@@ -211,18 +216,12 @@ def run_variant(base: Scenario, variant: Mapping, index: int) -> dict:
     row = {"run": index, **dict(variant)}
     start = time.perf_counter()
     try:
-        from ptsf_drake.diagram import simulate
-        from ptsf_drake.metrics import summarize
-
         scenario = apply_variant(base, variant)
         log = simulate(scenario)
         summary = summarize(log)
         row.update({k: summary[k] for k in SUMMARY_COLUMNS if k in summary})
         smooth = scenario.boxes or scenario.capsules or scenario.cylinders
         if len(scenario.control_points) > 1 or smooth:
-            from ptsf_drake.diagram import make_obstacles
-            from ptsf_drake.whole_arm import point_distances
-
             # Every control point to every obstacle, from the logged q by
             # forward kinematics (summarize covers the tool, spheres, planes).
             closest = float(
@@ -316,8 +315,6 @@ def run_sweep(
         }
         bar = None
         if progress:
-            from tqdm import tqdm
-
             bar = tqdm(total=len(futures), unit="run", file=sys.stderr, desc="sweep")
         for future in cf.as_completed(futures):
             i = futures[future]
@@ -344,33 +341,6 @@ def run_sweep(
         if own:
             executor.shutdown(wait=True, cancel_futures=True)
     return rows  # type: ignore[return-value]
-
-
-def write_csv(rows: Sequence[Mapping], path: str | Path) -> None:
-    """One table: the columns of every row, in first-seen order."""
-    columns: list[str] = []
-    for row in rows:
-        columns += [k for k in row if k not in columns]
-    with open(path, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=columns, restval="")
-        writer.writeheader()
-        for row in rows:
-            writer.writerow({k: ("" if v is None else v) for k, v in row.items()})
-
-
-def read_csv(path: str | Path) -> list[dict]:
-    """The rows of :func:`write_csv`, numbers parsed back (empty -> None)."""
-
-    def parse(text: str):
-        if text == "":
-            return None
-        try:
-            return float(text)
-        except ValueError:
-            return text
-
-    with open(path, newline="") as f:
-        return [{k: parse(v) for k, v in row.items()} for row in csv.DictReader(f)]
 
 
 _COLOURS = {
@@ -594,7 +564,7 @@ def _parse_range(text: str) -> tuple[str, tuple[float, float]]:
 
 
 def _parser() -> argparse.ArgumentParser:
-    parser = make_parser("python -m ptsf_drake.sweep", __doc__)
+    parser = make_parser("python -m ptsf_drake.tools.sweep", __doc__)
     parser.add_argument(
         "--scenario",
         type=Path,
@@ -723,7 +693,7 @@ def main(argv=None) -> int:
     finally:
         for close in closers:
             close()
-    write_csv(rows, out / "results.csv")
+    (out / "results.csv").write_text(csv_text(rows))
     plot_outcomes(rows, names, out / "outcomes.png")
     counts = {o: sum(r["outcome"] == o for r in rows) for o in OUTCOMES}
     (out / "sweep.json").write_text(

@@ -20,8 +20,8 @@ spread (min-max over the repeats). Takes about 30 s.
 
 Examples:
 
-  python -m ptsf_drake.bench
-  python -m ptsf_drake.bench --repeats 5 --json bench.json
+  python -m ptsf_drake.tools.bench
+  python -m ptsf_drake.tools.bench --repeats 5 --json bench.json
 """
 
 import argparse
@@ -32,195 +32,29 @@ import resource
 import subprocess
 import sys
 import time
-from collections.abc import Sequence
-from dataclasses import dataclass
 
 import numpy as np
-from pydrake.multibody.plant import MultibodyPlant
 from pydrake.multibody.tree import JacobianWrtVariable, MultibodyForces
 from pydrake.solvers import (
     DaqpSolver,
     LinearConstraint,
     MathematicalProgram,
     MathematicalProgramResult,
-    Solve,
-    SolverInterface,
 )
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder, LeafSystem
 from pydrake.systems.primitives import ConstantVectorSource
 
-from ptsf_drake.baxter import AddBaxterPlantSceneGraph
+from ptsf_drake.baxter.diagram import MakeStudyDiagram
+from ptsf_drake.baxter.model import AddBaxterPlantSceneGraph
+from ptsf_drake.baxter.scenario import Scenario
+from ptsf_drake.baxter.simulation import simulate
 from ptsf_drake.cli import make_parser, positive_int
-from ptsf_drake.robot_terms import _joint_damping
-from ptsf_drake.safety_filter import PointBarrier, SafetyFilter, barrier_row
-from ptsf_drake.scenario import Scenario
-from ptsf_drake.schedules import GainSchedule
+from ptsf_drake.testing import FilterHarness, reference_tick
 
 TARGET_FILTER_TICK_US = 50.0
 TARGET_CLOSED_LOOP_RATIO = 2.0
 TARGET_NAIVE_RATIO = 5.0
-
-
-# ---- the straightforward filter tick (the naive one and the test's reference) --
-
-
-@dataclass
-class ReferenceTick:
-    """What one filter tick computes, done the straightforward way."""
-
-    tau_safe: np.ndarray
-    nu: np.ndarray
-    nu_nom: np.ndarray
-    A: np.ndarray
-    a: np.ndarray
-    h: np.ndarray
-    hdot: np.ndarray
-    active: np.ndarray
-    delta_tau_norm: float
-    sigma_min_J: float
-    solver: str
-    phases_s: tuple[float, float, float, float]
-    """(robot terms, barrier rows, QP build and solve, output) in seconds."""
-
-
-def reference_tick(
-    plant: MultibodyPlant,
-    context,
-    barriers: Sequence[PointBarrier],
-    schedule: GainSchedule,
-    t: float,
-    q: np.ndarray,
-    v: np.ndarray,
-    tau_nom: np.ndarray,
-    *,
-    solver: SolverInterface | None = None,
-    active_tolerance: float = 1e-6,
-) -> ReferenceTick:
-    """One filter tick (eqs. 22-28) computed the straightforward way.
-
-    Every term by its own plant call on ``context`` (a context of the
-    continuous ``plant``), each barrier's point kinematics separately, the
-    rows by :func:`barrier_row`, and a new ``MathematicalProgram`` solved with
-    ``Solve()`` (or ``solver.Solve`` when a solver is given). This is the
-    benchmark's naive tick and the tests' reference for the optimized one.
-    Raises RuntimeError if the QP is not solved.
-    """
-    clock = time.perf_counter
-    start = clock()
-    plant.SetPositions(context, q)
-    plant.SetVelocities(context, v)
-    M = plant.CalcMassMatrix(context)
-    damping = _joint_damping(plant)
-    bias = (
-        plant.CalcBiasTerm(context)
-        - plant.CalcGravityGeneralizedForces(context)
-        + damping * v
-    )
-    world = plant.world_frame()
-    kV = JacobianWrtVariable.kV
-    kinematics = []
-    for item in barriers:
-        frame = plant.GetFrameByName(item.point.frame)
-        p_BQ = np.asarray(item.point.p_BQ, dtype=float).reshape(3, 1)
-        kinematics.append(
-            _Kinematics(
-                p=plant.CalcPointsPositions(context, frame, p_BQ, world)[:, 0],
-                J=plant.CalcJacobianTranslationalVelocity(
-                    context, kV, frame, p_BQ, world, world
-                ),
-                Jdot_v=plant.CalcBiasTranslationalAcceleration(
-                    context, kV, frame, p_BQ, world, world
-                )[:, 0],
-            )
-        )
-    t_terms = clock()
-    k1, k0 = schedule.gains(t)
-    m, n = len(barriers), plant.num_velocities()
-    A, a, h, hdot = np.zeros((m, n)), np.zeros(m), np.zeros(m), np.zeros(m)
-    for i, (item, kin) in enumerate(zip(barriers, kinematics, strict=True)):
-        a[i], A[i], h[i], hdot[i] = barrier_row(item.barrier, kin, v, k1, k0)
-    t_rows = clock()
-    B = plant.MakeActuationMatrix()
-    nu_nom = np.linalg.solve(M, B @ tau_nom - bias)  # eq. 27
-    prog = MathematicalProgram()
-    w = prog.NewContinuousVariables(n, "nu")
-    prog.AddQuadraticCost(np.eye(n), -nu_nom, w, is_convex=True)  # eq. 25
-    prog.AddLinearConstraint(A, a, np.full(m, np.inf), w)  # eq. 26
-    result = Solve(prog) if solver is None else solver.Solve(prog)
-    if not result.is_success():
-        raise RuntimeError(
-            f"the reference QP was not solved at t={t}: {result.get_solution_result()}"
-        )
-    nu = result.GetSolution(w)
-    t_solve = clock()
-    tau_safe = tau_nom + np.linalg.solve(B, M @ (nu - nu_nom))  # eq. 28
-    slack = A @ nu - a
-    active = slack <= active_tolerance * (1.0 + np.abs(a))
-    points = []
-    for item in barriers:
-        if item.point not in points:
-            points.append(item.point)
-    J = np.vstack([kinematics[[b.point for b in barriers].index(p)].J for p in points])
-    sigma = float(np.sqrt(max(np.linalg.eigvalsh(J @ J.T)[0], 0.0)))
-    end = clock()
-    return ReferenceTick(
-        tau_safe=tau_safe,
-        nu=nu,
-        nu_nom=nu_nom,
-        A=A,
-        a=a,
-        h=h,
-        hdot=hdot,
-        active=active,
-        delta_tau_norm=float(np.linalg.norm(tau_safe - tau_nom)),
-        sigma_min_J=sigma,
-        solver=result.get_solver_id().name(),
-        phases_s=(t_terms - start, t_rows - t_terms, t_solve - t_rows, end - t_solve),
-    )
-
-
-@dataclass
-class _Kinematics:
-    p: np.ndarray
-    J: np.ndarray
-    Jdot_v: np.ndarray
-
-
-class FilterHarness:
-    """A standalone context of a ``SafetyFilter`` with fixed inputs.
-
-    ``Tick`` runs the filter's periodic update (through the framework, as in a
-    simulation) at one (t, state, nominal torque) and returns the new discrete
-    state; its duration is recorded by the filter itself.
-    """
-
-    def __init__(self, safety_filter: SafetyFilter):
-        self.system = safety_filter
-        self.context = safety_filter.CreateDefaultContext()
-
-    def Tick(self, t, q, v, tau_nom, nu_nom=None):
-        """One tick; ``nu_nom`` (optional) feeds ``nominal_acceleration``."""
-        sf = self.system
-        self.context.SetTime(t)
-        sf.get_state_input_port().FixValue(self.context, np.concatenate([q, v]))
-        sf.get_nominal_torque_input_port().FixValue(self.context, tau_nom)
-        if nu_nom is not None:
-            sf.get_nominal_acceleration_input_port().FixValue(self.context, nu_nom)
-        return sf.EvalUniquePeriodicDiscreteUpdate(self.context)
-
-    def tick_seconds(self) -> np.ndarray:
-        return self.system.tick_durations_s(self.context)
-
-    def tick_phases(self) -> dict[str, np.ndarray]:
-        return self.system.tick_phases_s(self.context)
-
-    def safe_torque(self, values) -> np.ndarray:
-        return values.get_vector(0).value().copy()
-
-    def diagnostics(self, values) -> dict[str, np.ndarray]:
-        diag = values.get_vector(1).value()
-        return {k: diag[s].copy() for k, s in self.system.diagnostics_slices().items()}
 
 
 # ---- the measurements ------------------------------------------------------
@@ -244,7 +78,7 @@ class _EmptyController(LeafSystem):
 def plant_only_seconds(scenario: Scenario, *, python_controller: bool = False):
     """Wall time of simulating the plant with zero torque: the closed loop's
     plant (step, geometry, start) and duration; Initialize + AdvanceTo only,
-    as :func:`ptsf_drake.diagram.simulate` measures. ``python_controller``:
+    as :func:`ptsf_drake.baxter.simulation.simulate` measures. ``python_controller``:
     the zero torque comes from an empty Python LeafSystem sampled like the
     filter (the cost of the Python framework alone)."""
     builder = DiagramBuilder()
@@ -287,8 +121,6 @@ def _spread(values) -> dict:
 
 def measure_closed_loop(scenario: Scenario, repeats: int) -> tuple[dict, object]:
     """Alternates plant-only and closed-loop runs; returns (figures, last log)."""
-    from ptsf_drake.diagram import simulate
-
     plant_s, loop_s, ratios, per_run, empty_s = [], [], [], [], []
     ticks, phases, nominal, nominal_phases = [], [], [], []
     log = None
@@ -342,8 +174,6 @@ def measure_closed_loop(scenario: Scenario, repeats: int) -> tuple[dict, object]
 def measure_naive(scenario: Scenario, log, n_states: int, repeats: int) -> dict:
     """Naive and project ticks on the same logged states, in alternating
     blocks of all states."""
-    from ptsf_drake.diagram import MakeStudyDiagram
-
     study = MakeStudyDiagram(scenario)
     sf = study.safety_filter
     plant = study.controller_plant
@@ -399,8 +229,6 @@ def measure_naive(scenario: Scenario, log, n_states: int, repeats: int) -> dict:
 
 def measure_calls(scenario: Scenario, log, n_states: int) -> dict:
     """Median cost of each call of the project's tick, timed in tick order."""
-    from ptsf_drake.diagram import MakeStudyDiagram
-
     study = MakeStudyDiagram(scenario)
     sf = study.safety_filter
     plant = study.controller_plant
@@ -484,8 +312,9 @@ def measure_calls(scenario: Scenario, log, n_states: int) -> dict:
 
 _RSS_CODE = """
 import resource, sys
-from ptsf_drake.diagram import MakeStudyDiagram, simulate
-from ptsf_drake.scenario import Scenario
+from ptsf_drake.baxter.diagram import MakeStudyDiagram
+from ptsf_drake.baxter.scenario import Scenario
+from ptsf_drake.baxter.simulation import simulate
 study = MakeStudyDiagram(Scenario())
 if sys.argv[1] == "run":
     simulate(study=study)
@@ -632,7 +461,7 @@ def format_report(res: dict) -> str:
 
 
 def _parser() -> argparse.ArgumentParser:
-    parser = make_parser("python -m ptsf_drake.bench", __doc__)
+    parser = make_parser("python -m ptsf_drake.tools.bench", __doc__)
     parser.add_argument(
         "--repeats",
         type=positive_int,

@@ -1,0 +1,37 @@
+"""Barriers: shapes h(p) on control points, and joint-limit rows.
+
+Every barrier gives the filter its own QP row ``b' nu >= a`` (eqs. 22-24).
+"""
+
+from ptsf_drake.barriers.base import Barrier
+from ptsf_drake.barriers.joint_limit import JointLimitBarrier, joint_limit_barriers
+from ptsf_drake.barriers.plane import PlaneBarrier
+from ptsf_drake.barriers.point import (
+    PointBarrier,
+    barrier_row,
+    inflated,
+    whole_arm_barriers,
+)
+from ptsf_drake.barriers.smooth import (
+    BoxBarrier,
+    CapsuleBarrier,
+    CylinderBarrier,
+    smooth_square,
+)
+from ptsf_drake.barriers.sphere import SphereBarrier
+
+__all__ = [
+    "Barrier",
+    "BoxBarrier",
+    "CapsuleBarrier",
+    "CylinderBarrier",
+    "JointLimitBarrier",
+    "PlaneBarrier",
+    "PointBarrier",
+    "SphereBarrier",
+    "barrier_row",
+    "inflated",
+    "joint_limit_barriers",
+    "smooth_square",
+    "whole_arm_barriers",
+]

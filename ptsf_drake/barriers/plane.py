@@ -1,0 +1,41 @@
+"""The plane barrier of paper eq. 57."""
+
+import numpy as np
+
+from ptsf_drake.barriers.base import Barrier
+from ptsf_drake.checks import as_finite, as_vector3
+from ptsf_drake.errors import ConfigurationError
+
+
+class PlaneBarrier(Barrier):
+    r"""Keeps a point on the positive side of a plane (paper eq. 57).
+
+    .. math:: h(p) = n^T p - d, \quad \|n\| = 1.
+
+    The paper's table is ``normal=(0, 0, 1)``, ``offset_m=z_table``.
+    """
+
+    def __init__(self, *, normal=(0.0, 0.0, 1.0), offset_m: float, name="plane"):
+        n = as_vector3(normal, "normal")
+        norm = np.linalg.norm(n)
+        if norm < 1e-12:
+            raise ConfigurationError(f"normal={normal!r} must be non-zero")
+        self.normal = n / norm
+        self.offset_m = as_finite(offset_m, "offset_m")
+        self.name = name
+        self._hessian = np.zeros((3, 3))
+
+    def value(self, p):
+        return float(self.normal @ p - self.offset_m)
+
+    def gradient(self, p):
+        return self.normal
+
+    def hessian(self, p):
+        return self._hessian
+
+    def distance(self, p):
+        return self.value(p)
+
+    def __repr__(self):
+        return f"PlaneBarrier(normal={self.normal.tolist()}, offset_m={self.offset_m})"

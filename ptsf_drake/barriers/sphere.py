@@ -1,0 +1,42 @@
+"""The sphere barrier of paper eq. 56."""
+
+import numpy as np
+
+from ptsf_drake.barriers.base import Barrier
+from ptsf_drake.checks import as_finite, as_vector3
+from ptsf_drake.errors import ConfigurationError
+
+
+class SphereBarrier(Barrier):
+    r"""Keeps a point outside a ball (paper eq. 56).
+
+    .. math:: h(p) = \|p - c\|^2 - R^2, \quad \nabla h = 2 (p - c)^T,
+              \quad \nabla^2 h = 2 I.
+    """
+
+    def __init__(self, *, center_m, radius_m: float, name: str = "sphere"):
+        self.center_m = as_vector3(center_m, "center_m")
+        self.radius_m = as_finite(radius_m, "radius_m")
+        if self.radius_m <= 0:
+            raise ConfigurationError(f"radius_m={radius_m!r} must be > 0")
+        self.name = name
+        self._hessian = 2.0 * np.eye(3)
+
+    def value(self, p):
+        d = p - self.center_m
+        return float(d @ d - self.radius_m**2)
+
+    def gradient(self, p):
+        return 2.0 * (p - self.center_m)
+
+    def hessian(self, p):
+        return self._hessian
+
+    def distance(self, p):
+        return float(np.linalg.norm(p - self.center_m) - self.radius_m)
+
+    def __repr__(self):
+        return (
+            f"SphereBarrier(center_m={self.center_m.tolist()}, "
+            f"radius_m={self.radius_m})"
+        )
