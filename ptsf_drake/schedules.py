@@ -43,7 +43,12 @@ class GainSchedule(ABC):
 
     @abstractmethod
     def rate(self, t: float) -> float:
-        """The first-order gain r(t) with ``y2 = hdot + r h`` (eq. 12)."""
+        """The first-order gain r(t) with ``y2 = hdot + r h`` (eq. 12).
+
+        The row must factor as ``d/dt y2 + s(t) y2 >= 0`` with ``s`` bounded
+        on [0, T), so that ``y2(0) > 0`` (condition (13), checked by the
+        filter at its first tick) keeps ``y2 > 0`` and then ``h > 0``.
+        """
 
 
 class PrescribedTimeSchedule(GainSchedule):
@@ -113,8 +118,12 @@ class PrescribedTimeSchedule(GainSchedule):
 class ExponentialSchedule(GainSchedule):
     """The ESf schedule (eq. 58): ``k1 = 3 rho``, ``k0 = 2 rho^2``.
 
-    The characteristic polynomial is ``(s + rho)(s + 2 rho)``; ``y2 = hdot +
-    rho h`` decays no faster than ``exp(-2 rho t)``.
+    The characteristic polynomial is ``(s + rho)(s + 2 rho)``. Of its two
+    factorisations the filter's start condition uses ``y2 = hdot + 2 rho h``
+    (``rate = 2 rho``), with ``d/dt y2 + rho y2 >= 0``: ``y2(0) > 0``, that
+    is ``hdot(0) + 2 rho h(0) > 0``, suffices for ``h > 0``, and it is
+    necessary for the row held as an equality. (The PTSf-style ``hdot + rho
+    h`` would refuse the safe starts with ``-2 rho < hdot/h <= -rho``.)
     """
 
     def __init__(self, *, rho: float):
@@ -124,7 +133,7 @@ class ExponentialSchedule(GainSchedule):
         return 3.0 * self.rho, 2.0 * self.rho**2
 
     def rate(self, t):
-        return self.rho
+        return 2.0 * self.rho
 
     def __repr__(self):
         return f"ExponentialSchedule(rho={self.rho})"

@@ -184,9 +184,10 @@ def test_condition_13_is_checked_at_the_initial_state():
     bound = float(str(e.value).split("max_i(-hdot_i(0)/h_i(0)) = ")[1].split()[0])
     assert bound == pytest.approx(0.2 / 0.05, rel=1e-3)  # the bound it reports
     _initialize(Scenario(initial_velocity_rad_s=v0, c=4.1))  # no error
-    # ESf: the rate is rho.
+    # ESf: the rate is 2 rho (hdot(0) + 2 rho h(0) > 0 suffices).
     with pytest.raises(ConfigurationError, match=r"condition \(13\)"):
-        _initialize(Scenario(initial_velocity_rad_s=v0, filter="esf", rho=3.9))
+        _initialize(Scenario(initial_velocity_rad_s=v0, filter="esf", rho=1.9))
+    _initialize(Scenario(initial_velocity_rad_s=v0, filter="esf", rho=2.1))
 
 
 @pytest.mark.parametrize(
