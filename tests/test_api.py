@@ -26,6 +26,11 @@ def test_version_is_the_changelogs_newest():
     assert newest and newest.group(1) == ptsf.__version__
 
 
+def test_package_xml_has_the_same_version():
+    text = (ROOT / "models" / "package.xml").read_text()
+    assert re.search(r"<version>(.*?)</version>", text).group(1) == ptsf.__version__
+
+
 def test_importing_the_package_does_not_load_drake():
     code = "import sys, ptsf_drake, ptsf_drake.errors; print('pydrake' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
