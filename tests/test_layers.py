@@ -14,8 +14,9 @@ import subprocess
 import sys
 from pathlib import Path
 
-import grimp
 import pytest
+
+grimp = pytest.importorskip("grimp", reason="grimp comes with import-linter (dev)")
 
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGE = "ptsf_drake"
