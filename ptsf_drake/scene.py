@@ -1,0 +1,501 @@
+"""Barriers read from a Drake scene: SceneGraph's collision geometry as obstacles
+and control points.
+
+:func:`scene_barriers` turns the proximity (collision) geometry of a
+``MultibodyPlant`` and its ``SceneGraph`` into the rows of a
+:class:`~ptsf_drake.safety_filter.SafetyFilter`:
+
+- every collision geometry **outside** the robot is an obstacle, at its pose
+  in the plant's default context (it must be on the world or on a body welded
+  to it);
+- every collision **sphere** on the robot is a control point (the sphere's
+  centre on its body), and each obstacle is grown by the sphere's radius
+  (:func:`~ptsf_drake.barriers.inflated`), so keeping the centre out keeps the
+  whole sphere out;
+- a robot **capsule** or **cylinder** is replaced by a chain of spheres on its
+  axis that contains it (:func:`sphere_cover`, with its reach beyond the
+  shape);
+- a pair the scene's collision filters exclude (``CollisionFiltered``) gets
+  no row.
+
+One row per (obstacle, robot sphere), labelled
+``"<obstacle geometry>@<robot geometry>"`` (``#k`` for the k-th sphere of a
+chain).
+"""
+
+import math
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from pydrake.geometry import (
+    Box,
+    Capsule,
+    Cylinder,
+    GeometryId,
+    HalfSpace,
+    Role,
+    SceneGraph,
+    SceneGraphInspector,
+    Shape,
+    Sphere,
+)
+from pydrake.math import RigidTransform
+from pydrake.multibody.plant import MultibodyPlant
+from pydrake.multibody.tree import FrameIndex, ModelInstanceIndex
+
+from ptsf_drake.barriers import (
+    Barrier,
+    BoxBarrier,
+    CapsuleBarrier,
+    CylinderBarrier,
+    PlaneBarrier,
+    PointBarrier,
+    SphereBarrier,
+    inflated,
+)
+from ptsf_drake.checks import as_nonnegative
+from ptsf_drake.errors import ConfigurationError
+from ptsf_drake.robot_terms import ControlPoint
+
+_FIX_ROBOT = (
+    "add collision spheres (or capsules, cylinders) to the robot's model, or "
+    "pass control_points=[(ControlPoint(frame=..., p_BQ=...), radius_m), ...]"
+)
+
+
+@dataclass(frozen=True)
+class SphereCover:
+    """Balls of one radius, centred on a shape's axis, whose union contains it.
+
+    Attributes:
+        centers_G: (n, 3) ball centres in the shape's frame G (on its z axis).
+        radius_m: the balls' common radius R'.
+        reach_m: how far the union reaches beyond the shape: every point of
+            the union is within ``reach_m`` of the shape, and some point is
+            exactly that far (the bound is tight).
+    """
+
+    centers_G: np.ndarray
+    radius_m: float
+    reach_m: float
+
+
+def sphere_cover(shape: Capsule | Cylinder, *, tolerance_m: float = 0.005):
+    r"""The chain of balls that stands for a capsule or cylinder of the robot.
+
+    **Capsule** (radius R, length L between the caps' centres): n >= 2 balls
+    of radius ``R' = sqrt(R^2 + s^2/4)`` at spacing ``s = L/(n-1)`` from one
+    cap centre to the other. A point of the capsule is within s/2 (axially)
+    and R (radially) of a centre, so the union contains the capsule; every
+    point of the union is within R' of the axis segment, so
+
+    .. math:: \text{reach} = R' - R \le \text{tolerance\_m},
+
+    with n the smallest for which this holds:
+    ``n = 1 + ceil(L / (2 sqrt(2 R tol + tol^2)))``.
+
+    **Cylinder** (radius R, length L, flat ends): n >= 1 balls of radius
+    ``R' = sqrt(R^2 + s^2/4)`` at the centres of n equal slices (``s =
+    L/n``). The union contains the cylinder; a point of a ball cannot stick
+    out both radially and past an end face (that would put it farther than
+    R' from the centre), so
+
+    .. math:: \text{reach} = R' - \min(R, s/2).
+
+    Balls on the axis cannot follow a flat end: this reach is smallest,
+    ``(sqrt 2 - 1) R = 0.41 R``, at ``s = 2R``, at most ``0.57 R`` for any
+    ``L >= 2R``, and tends to R for a flat disc. n is the integer next to
+    ``L / 2R`` with the smaller reach (``tolerance_m`` is not used).
+
+    Args:
+        shape: a ``pydrake.geometry.Capsule`` or ``Cylinder`` (axis: z of its
+            frame G, centred at G's origin).
+        tolerance_m: the largest reach allowed for a capsule (> 0).
+    """
+    R, L = float(shape.radius()), float(shape.length())
+    if isinstance(shape, Capsule):
+        tol = as_nonnegative(tolerance_m, "tolerance_m")
+        if tol <= 0:
+            raise ConfigurationError(f"tolerance_m={tolerance_m!r} must be > 0")
+        half_spacing = math.sqrt(2.0 * R * tol + tol * tol)
+        n = 1 + max(1, math.ceil(L / (2.0 * half_spacing) - 1e-12))
+        z = np.linspace(-0.5 * L, 0.5 * L, n)
+        radius = math.hypot(R, 0.5 * L / (n - 1))
+        reach = radius - R
+    elif isinstance(shape, Cylinder):
+
+        def reach_of(n):
+            half = 0.5 * L / n
+            return math.hypot(R, half) - min(R, half)
+
+        x = L / (2.0 * R)
+        n = min({max(1, math.floor(x)), max(1, math.ceil(x))}, key=reach_of)
+        s = L / n
+        z = -0.5 * L + s * (np.arange(n) + 0.5)
+        radius = math.hypot(R, 0.5 * s)
+        reach = reach_of(n)
+    else:
+        raise ConfigurationError(
+            f"shape={shape!r} must be a Capsule or a Cylinder to be covered by spheres"
+        )
+    centers = np.zeros((len(z), 3))
+    centers[:, 2] = z
+    return SphereCover(centers_G=centers, radius_m=radius, reach_m=reach)
+
+
+@dataclass(frozen=True)
+class _RobotSphere:
+    point: ControlPoint
+    radius_m: float
+    name: str  # the row label's right-hand side
+    geometries: tuple  # robot GeometryIds it stands for (for the filters)
+
+
+def _describe(inspector: SceneGraphInspector, gid: GeometryId) -> str:
+    kind = type(inspector.GetShape(gid)).__name__
+    frame = inspector.GetName(inspector.GetFrameId(gid))
+    return f"geometry {inspector.GetName(gid)!r} ({kind}) on frame {frame!r}"
+
+
+def _obstacle_barrier(
+    shape: Shape, X_WG: RigidTransform, name: str, smoothing_m: float
+) -> Barrier | None:
+    """The barrier of one obstacle in the world, or None if the shape has none."""
+    p_WG = X_WG.translation()
+    R_WG = X_WG.rotation().matrix()
+    if isinstance(shape, Sphere):
+        return SphereBarrier(center_m=p_WG, radius_m=shape.radius(), name=name)
+    if isinstance(shape, HalfSpace):
+        # The boundary is G's z = 0 plane; the outward normal is +z of G.
+        n = R_WG[:, 2]
+        return PlaneBarrier(normal=n, offset_m=float(n @ p_WG), name=name)
+    if isinstance(shape, Box):
+        a = 0.5 * np.array([shape.width(), shape.depth(), shape.height()])
+        return BoxBarrier(
+            center_m=p_WG,
+            half_extents_m=a,
+            R_WB=R_WG,
+            smoothing_m=min(smoothing_m, 0.5 * a.min()),
+            name=name,
+        )
+    if isinstance(shape, Capsule | Cylinder):
+        R, L = shape.radius(), shape.length()
+        ends = (X_WG @ np.array([0.0, 0.0, -0.5 * L]), X_WG @ np.array([0, 0, 0.5 * L]))
+        if isinstance(shape, Capsule):
+            return CapsuleBarrier(
+                start_m=ends[0],
+                end_m=ends[1],
+                radius_m=R,
+                smoothing_m=min(smoothing_m, 0.5 * L),
+                name=name,
+            )
+        return CylinderBarrier(
+            start_m=ends[0],
+            end_m=ends[1],
+            radius_m=R,
+            smoothing_m=min(smoothing_m, 0.5 * min(R, 0.5 * L)),
+            name=name,
+        )
+    return None
+
+
+def _bounding_box(
+    inspector: SceneGraphInspector, gid, X_WG: RigidTransform, name, smoothing_m
+) -> Barrier | None:
+    """The obstacle's oriented bounding box as a barrier (it contains the shape)."""
+    obb = inspector.GetObbInGeometryFrame(gid)
+    if obb is None:
+        return None
+    X_WO = X_WG @ obb.pose()
+    a = np.asarray(obb.half_width(), dtype=float)
+    if a.min() <= 0:
+        return None
+    return BoxBarrier(
+        center_m=X_WO.translation(),
+        half_extents_m=a,
+        R_WB=X_WO.rotation().matrix(),
+        smoothing_m=min(smoothing_m, 0.5 * a.min()),
+        name=name,
+    )
+
+
+def _instances(value, plant: MultibodyPlant, name: str) -> set:
+    items = [value] if isinstance(value, ModelInstanceIndex) else list(value)
+    out = set()
+    for m in items:
+        if not isinstance(m, ModelInstanceIndex) or not (
+            0 <= int(m) < plant.num_model_instances()
+        ):
+            raise ConfigurationError(
+                f"{name} holds {m!r}; it must hold ModelInstanceIndex values of "
+                f"the plant (0 to {plant.num_model_instances() - 1})"
+            )
+        out.add(m)
+    return out
+
+
+def _unique_frame_name(plant: MultibodyPlant, frame) -> str:
+    name = frame.name()
+    owners = [
+        plant.GetModelInstanceName(f.model_instance())
+        for f in (plant.get_frame(FrameIndex(i)) for i in range(plant.num_frames()))
+        if f.name() == name
+    ]
+    if len(owners) > 1:
+        raise ConfigurationError(
+            f"the robot frame {name!r} is named in several model instances "
+            f"({', '.join(owners)}); ControlPoint names frames by name alone, "
+            "so the names must be unique in the plant"
+        )
+    return name
+
+
+def scene_barriers(
+    plant: MultibodyPlant,
+    scene_graph: SceneGraph,
+    *,
+    robot_instances: ModelInstanceIndex | Sequence[ModelInstanceIndex],
+    control_points: Sequence[tuple[ControlPoint, float]] | None = None,
+    ignore_instances: Sequence[ModelInstanceIndex] = (),
+    margin_m: float = 0.0,
+    smoothing_m: float = 0.01,
+    cover_tolerance_m: float = 0.005,
+    bound_meshes: bool = False,
+    skip_unsupported: bool = False,
+) -> list[PointBarrier]:
+    """The filter's rows for every (obstacle, robot sphere) pair of a scene.
+
+    Reads the model of ``scene_graph`` (``model_inspector()``): shapes, poses,
+    names and collision filters as declared when the diagram was built.
+    Collision filters set later on a context are not seen.
+
+    **Obstacles**: every proximity geometry of a model instance neither in
+    ``robot_instances`` nor in ``ignore_instances``, at its pose in
+    ``plant.CreateDefaultContext()``. Sphere, Box (oriented), Capsule,
+    Cylinder and HalfSpace are supported (as ``SphereBarrier``,
+    ``BoxBarrier``, ``CapsuleBarrier``, ``CylinderBarrier`` and
+    ``PlaneBarrier``; the half space's boundary is the z = 0 plane of its
+    frame, its outside +z). With ``bound_meshes=True``, a Mesh, Convex or
+    Ellipsoid is guarded by its oriented bounding box
+    (``GetObbInGeometryFrame``), which contains it. The geometry must sit on
+    the world or on a body welded to it; geometry on a moving body (a free
+    body, another robot) is not supported: put its model instance in
+    ``robot_instances`` or ``ignore_instances``.
+
+    **Control points** (unless ``control_points`` is given): every sphere on
+    a robot body is one, with its radius; a capsule or cylinder becomes the
+    chain of :func:`sphere_cover` (``cover_tolerance_m``). Robot bodies welded
+    to the world are skipped (their points cannot move). Other robot shapes
+    (Mesh, Convex, Box, ...) raise :class:`ConfigurationError`: add spheres to
+    the model, or pass ``control_points``.
+
+    **Explicit** ``control_points=[(ControlPoint, radius_m), ...]`` replace the
+    robot's geometry as control points. Such a point is guarded against
+    every obstacle except those the collision filters exclude from all the
+    proximity geometry of its body.
+
+    Args:
+        plant: a finalized plant registered with ``scene_graph``.
+        scene_graph: the plant's SceneGraph.
+        robot_instances: the model instance(s) of the robot the filter acts on.
+        control_points: optional explicit (point, radius in metres) pairs.
+        ignore_instances: model instances that are neither robot nor obstacle.
+        margin_m: extra clearance added to every row's radius.
+        smoothing_m: the smoothing of box, capsule and cylinder barriers,
+            reduced where a shape is thinner (half its smallest half-extent,
+            half its length, ...).
+        cover_tolerance_m: the reach allowed for a robot capsule's chain.
+        bound_meshes: guard Mesh, Convex and Ellipsoid obstacles by their
+            oriented bounding boxes (otherwise they are unsupported).
+        skip_unsupported: skip unsupported geometry (with one
+            ``UserWarning`` naming each skipped geometry, its frame and why)
+            instead of raising :class:`ConfigurationError`.
+
+    Returns:
+        One :class:`PointBarrier` per guarded pair, obstacle-major, labelled
+        ``"<obstacle>@<robot geometry>"`` (``#k`` for the k-th sphere of a
+        chain; ``"<obstacle>@<frame>"`` for explicit points, with ``#k`` when
+        a frame holds several).
+
+    Raises:
+        ConfigurationError: an unsupported geometry (naming it and its
+            frame) while ``skip_unsupported`` is False, bad arguments, or a
+            scene with no obstacle or no control point.
+    """
+    if not plant.is_finalized():
+        raise ConfigurationError("the plant must be finalized")
+    inspector = scene_graph.model_inspector()
+    if not (
+        plant.geometry_source_is_registered()
+        and inspector.SourceIsRegistered(plant.get_source_id())
+    ):
+        raise ConfigurationError(
+            "the plant is not registered with this scene_graph (build them with "
+            "AddMultibodyPlantSceneGraph)"
+        )
+    robot = _instances(robot_instances, plant, "robot_instances")
+    if not robot:
+        raise ConfigurationError("robot_instances must name at least one instance")
+    ignored = _instances(ignore_instances, plant, "ignore_instances")
+    margin = as_nonnegative(margin_m, "margin_m")
+    smoothing = as_nonnegative(smoothing_m, "smoothing_m")
+    if smoothing <= 0:
+        raise ConfigurationError(f"smoothing_m={smoothing_m!r} must be > 0")
+
+    context = plant.CreateDefaultContext()
+    world_id = inspector.world_frame_id()
+    welded = {int(b.index()) for b in plant.GetBodiesWeldedTo(plant.world_body())}
+    skipped: list[str] = []
+
+    def unsupported(gid, why):
+        message = f"{_describe(inspector, gid)}: {why}"
+        if not skip_unsupported:
+            raise ConfigurationError(message)
+        skipped.append(message)
+
+    obstacles: list[tuple[GeometryId, Barrier]] = []
+    robot_geometry: list[tuple[GeometryId, object]] = []  # (id, body)
+    for gid in sorted(
+        inspector.GetAllGeometryIds(Role.kProximity), key=lambda g: g.get_value()
+    ):
+        frame_id = inspector.GetFrameId(gid)
+        body = plant.GetBodyFromFrameId(frame_id)
+        instance = body.model_instance() if body is not None else None
+        if instance in ignored:
+            continue
+        if instance in robot:
+            robot_geometry.append((gid, body))
+            continue
+        if inspector.IsDeformableGeometry(gid):
+            unsupported(gid, "deformable geometry is not supported")
+            continue
+        X_FG = inspector.GetPoseInFrame(gid)
+        if frame_id == world_id:
+            X_WG = X_FG
+        elif body is not None and int(body.index()) in welded:
+            X_WG = body.EvalPoseInWorld(context) @ X_FG
+        else:
+            unsupported(
+                gid,
+                "it is on a moving frame; obstacles must be on the world or on "
+                "a body welded to it (or pass its model instance in "
+                "robot_instances or ignore_instances)",
+            )
+            continue
+        name = inspector.GetName(gid)
+        shape = inspector.GetShape(gid)
+        barrier = _obstacle_barrier(shape, X_WG, name, smoothing)
+        if barrier is None and bound_meshes and not isinstance(shape, HalfSpace):
+            barrier = _bounding_box(inspector, gid, X_WG, name, smoothing)
+        if barrier is None:
+            allowed = "Sphere, Box, Capsule, Cylinder, HalfSpace"
+            unsupported(
+                gid,
+                f"an obstacle must be one of {allowed}"
+                + ("" if bound_meshes else " (or pass bound_meshes=True)"),
+            )
+            continue
+        obstacles.append((gid, barrier))
+
+    if control_points is None:
+        spheres = _robot_spheres(
+            plant, inspector, robot_geometry, welded, cover_tolerance_m, unsupported
+        )
+    else:
+        spheres = _explicit_points(plant, inspector, control_points, robot_geometry)
+    if skipped:
+        warnings.warn(
+            f"scene_barriers skipped {len(skipped)} geometries: " + "; ".join(skipped),
+            UserWarning,
+            stacklevel=2,
+        )
+    if not obstacles:
+        raise ConfigurationError(
+            "the scene has no supported obstacle (collision geometry outside "
+            "robot_instances and ignore_instances)"
+        )
+    if not spheres:
+        raise ConfigurationError(
+            f"the robot has no control point: no collision sphere, capsule or "
+            f"cylinder on a moving body of robot_instances; {_FIX_ROBOT}"
+        )
+    return [
+        PointBarrier(
+            barrier=inflated(barrier, s.radius_m + margin),
+            point=s.point,
+            name=f"{barrier.name}@{s.name}",
+        )
+        for gid, barrier in obstacles
+        for s in spheres
+        if not (
+            s.geometries
+            and all(inspector.CollisionFiltered(gid, g) for g in s.geometries)
+        )
+    ]
+
+
+def _robot_spheres(plant, inspector, robot_geometry, welded, tolerance_m, unsupported):
+    spheres = []
+    for gid, body in robot_geometry:
+        if int(body.index()) in welded:
+            continue  # a body welded to the world: its points cannot move
+        frame = _unique_frame_name(plant, body.body_frame())
+        X_BG = inspector.GetPoseInFrame(gid)
+        shape = inspector.GetShape(gid)
+        name = inspector.GetName(gid)
+        if isinstance(shape, Sphere):
+            p_BQ = tuple(float(x) for x in X_BG.translation())
+            spheres.append(
+                _RobotSphere(ControlPoint(frame, p_BQ), shape.radius(), name, (gid,))
+            )
+        elif isinstance(shape, Capsule | Cylinder):
+            cover = sphere_cover(shape, tolerance_m=tolerance_m)
+            for k, c_G in enumerate(cover.centers_G):
+                p_BQ = tuple(float(x) for x in X_BG @ c_G)
+                spheres.append(
+                    _RobotSphere(
+                        ControlPoint(frame, p_BQ), cover.radius_m, f"{name}#{k}", (gid,)
+                    )
+                )
+        else:
+            unsupported(
+                gid,
+                f"a robot {type(shape).__name__} cannot be a control point; "
+                + _FIX_ROBOT,
+            )
+    return spheres
+
+
+def _explicit_points(plant, inspector, control_points, robot_geometry):
+    points = []
+    for item in control_points:
+        if not (
+            isinstance(item, tuple)
+            and len(item) == 2
+            and isinstance(item[0], ControlPoint)
+        ):
+            raise ConfigurationError(
+                f"control_points holds {item!r}; each entry must be a "
+                "(ControlPoint, radius_m) pair"
+            )
+        cp, r = item
+        if not plant.HasFrameNamed(cp.frame):
+            raise ConfigurationError(
+                f"control point {cp!r}: frame {cp.frame!r} is not a frame of the plant"
+            )
+        points.append((cp, as_nonnegative(r, f"the radius of {cp!r}")))
+    by_body: dict[int, list] = {}
+    for gid, body in robot_geometry:
+        by_body.setdefault(int(body.index()), []).append(gid)
+    frames = [cp.frame for cp, _ in points]
+    spheres = []
+    for k, (cp, radius) in enumerate(points):
+        label = cp.frame
+        if frames.count(cp.frame) > 1:
+            label = f"{cp.frame}#{frames[:k].count(cp.frame)}"
+        body = plant.GetFrameByName(cp.frame).body()
+        geometries = tuple(by_body.get(int(body.index()), ()))
+        spheres.append(_RobotSphere(cp, radius, label, geometries))
+    return spheres
