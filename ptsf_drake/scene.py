@@ -82,7 +82,7 @@ class SphereCover:
     reach_m: float
 
 
-def sphere_cover(shape: Capsule | Cylinder, *, tolerance_m: float = 0.005):
+def sphere_cover(shape: Capsule | Cylinder, *, tolerance_m: float = 0.01):
     r"""The chain of balls that stands for a capsule or cylinder of the robot.
 
     **Capsule** (radius R, length L between the caps' centres): n >= 2 balls
@@ -157,6 +157,19 @@ def _describe(inspector: SceneGraphInspector, gid: GeometryId) -> str:
     kind = type(inspector.GetShape(gid)).__name__
     frame = inspector.GetName(inspector.GetFrameId(gid))
     return f"geometry {inspector.GetName(gid)!r} ({kind}) on frame {frame!r}"
+
+
+def _labels(inspector: SceneGraphInspector, ids) -> dict:
+    """A name per geometry: its own, or ``"<frame>/<name>"`` where several
+    geometries share a name (names are unique only within a frame)."""
+    names = [inspector.GetName(g) for g in ids]
+    out = {}
+    for gid, name in zip(ids, names, strict=True):
+        if names.count(name) > 1:
+            frame = inspector.GetName(inspector.GetFrameId(gid))
+            name = f"{frame}/{name.rsplit('::', 1)[-1]}"
+        out[gid] = name
+    return out
 
 
 def _obstacle_barrier(
@@ -236,8 +249,7 @@ def _instances(value, plant: MultibodyPlant, name: str) -> set:
     return out
 
 
-def _unique_frame_name(plant: MultibodyPlant, frame) -> str:
-    name = frame.name()
+def _unique_frame_name(plant: MultibodyPlant, name: str) -> str:
     owners = [
         plant.GetModelInstanceName(f.model_instance())
         for f in (plant.get_frame(FrameIndex(i)) for i in range(plant.num_frames()))
@@ -245,7 +257,7 @@ def _unique_frame_name(plant: MultibodyPlant, frame) -> str:
     ]
     if len(owners) > 1:
         raise ConfigurationError(
-            f"the robot frame {name!r} is named in several model instances "
+            f"the frame name {name!r} is used in several model instances "
             f"({', '.join(owners)}); ControlPoint names frames by name alone, "
             "so the names must be unique in the plant"
         )
@@ -261,7 +273,7 @@ def scene_barriers(
     ignore_instances: Sequence[ModelInstanceIndex] = (),
     margin_m: float = 0.0,
     smoothing_m: float = 0.01,
-    cover_tolerance_m: float = 0.005,
+    cover_tolerance_m: float = 0.01,
     bound_meshes: bool = False,
     skip_unsupported: bool = False,
 ) -> list[PointBarrier]:
@@ -287,7 +299,8 @@ def scene_barriers(
     **Control points** (unless ``control_points`` is given): every sphere on
     a robot body is one, with its radius; a capsule or cylinder becomes the
     chain of :func:`sphere_cover` (``cover_tolerance_m``). Robot bodies welded
-    to the world are skipped (their points cannot move). Other robot shapes
+    to the world are skipped (their points cannot move), and the robot's own
+    geometry is never an obstacle (no self-collision rows). Other robot shapes
     (Mesh, Convex, Box, ...) raise :class:`ConfigurationError`: add spheres to
     the model, or pass ``control_points``.
 
@@ -357,9 +370,11 @@ def scene_barriers(
 
     obstacles: list[tuple[GeometryId, Barrier]] = []
     robot_geometry: list[tuple[GeometryId, object]] = []  # (id, body)
-    for gid in sorted(
+    all_ids = sorted(
         inspector.GetAllGeometryIds(Role.kProximity), key=lambda g: g.get_value()
-    ):
+    )
+    label = _labels(inspector, all_ids)
+    for gid in all_ids:
         frame_id = inspector.GetFrameId(gid)
         body = plant.GetBodyFromFrameId(frame_id)
         instance = body.model_instance() if body is not None else None
@@ -384,7 +399,7 @@ def scene_barriers(
                 "robot_instances or ignore_instances)",
             )
             continue
-        name = inspector.GetName(gid)
+        name = label[gid]
         shape = inspector.GetShape(gid)
         barrier = _obstacle_barrier(shape, X_WG, name, smoothing)
         if barrier is None and bound_meshes and not isinstance(shape, HalfSpace):
@@ -401,13 +416,20 @@ def scene_barriers(
 
     if control_points is None:
         spheres = _robot_spheres(
-            plant, inspector, robot_geometry, welded, cover_tolerance_m, unsupported
+            plant,
+            inspector,
+            robot_geometry,
+            welded,
+            label,
+            cover_tolerance_m,
+            unsupported,
         )
     else:
-        spheres = _explicit_points(plant, inspector, control_points, robot_geometry)
+        spheres = _explicit_points(plant, control_points, robot_geometry)
     if skipped:
+        count = f"{len(skipped)} geometr{'y' if len(skipped) == 1 else 'ies'}"
         warnings.warn(
-            f"scene_barriers skipped {len(skipped)} geometries: " + "; ".join(skipped),
+            f"scene_barriers skipped {count}: " + "; ".join(skipped),
             UserWarning,
             stacklevel=2,
         )
@@ -436,15 +458,17 @@ def scene_barriers(
     ]
 
 
-def _robot_spheres(plant, inspector, robot_geometry, welded, tolerance_m, unsupported):
+def _robot_spheres(
+    plant, inspector, robot_geometry, welded, label, tolerance_m, unsupported
+):
     spheres = []
     for gid, body in robot_geometry:
         if int(body.index()) in welded:
             continue  # a body welded to the world: its points cannot move
-        frame = _unique_frame_name(plant, body.body_frame())
+        frame = _unique_frame_name(plant, body.body_frame().name())
         X_BG = inspector.GetPoseInFrame(gid)
         shape = inspector.GetShape(gid)
-        name = inspector.GetName(gid)
+        name = label[gid]
         if isinstance(shape, Sphere):
             p_BQ = tuple(float(x) for x in X_BG.translation())
             spheres.append(
@@ -468,7 +492,7 @@ def _robot_spheres(plant, inspector, robot_geometry, welded, tolerance_m, unsupp
     return spheres
 
 
-def _explicit_points(plant, inspector, control_points, robot_geometry):
+def _explicit_points(plant, control_points, robot_geometry):
     points = []
     for item in control_points:
         if not (
@@ -495,7 +519,7 @@ def _explicit_points(plant, inspector, control_points, robot_geometry):
         label = cp.frame
         if frames.count(cp.frame) > 1:
             label = f"{cp.frame}#{frames[:k].count(cp.frame)}"
-        body = plant.GetFrameByName(cp.frame).body()
+        body = plant.GetFrameByName(_unique_frame_name(plant, cp.frame)).body()
         geometries = tuple(by_body.get(int(body.index()), ()))
         spheres.append(_RobotSphere(cp, radius, label, geometries))
     return spheres
