@@ -428,6 +428,26 @@ def test_an_obstacle_on_a_moving_body_is_refused_unless_ignored():
         )
 
 
+def test_geometries_sharing_a_name_get_their_frame_in_the_label():
+    builder = DiagramBuilder()
+    plant, scene_graph = AddMultibodyPlantSceneGraph(builder, 0.0)
+    (arm,) = Parser(plant).AddModelsFromString(PLANAR_ARM_URDF, "urdf")
+    for body in ("link1", "link2"):  # Drake's names are unique per frame only
+        plant.RegisterCollisionGeometry(
+            plant.GetBodyByName(body), RigidTransform(), Sphere(0.02), "s", FRICTION
+        )
+    plant.RegisterCollisionGeometry(
+        plant.world_body(), RigidTransform([1, 0, 0]), Sphere(0.1), "ball", FRICTION
+    )
+    plant.Finalize()
+    rows = scene_barriers(plant, scene_graph, robot_instances=arm)
+    assert [b.label for b in rows] == [
+        "ball@planar_arm::link1/s",
+        "ball@planar_arm::link2/s",
+    ]
+    assert [b.point.frame for b in rows] == ["link1", "link2"]
+
+
 def _surface_points(shape, rng, count=3000):
     """Points on a capsule's or cylinder's surface (axis z, centred)."""
     R, L = shape.radius(), shape.length()
