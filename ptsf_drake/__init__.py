@@ -41,11 +41,14 @@ _MODULE_OF = {
     "PtsfError": "errors",
     "RobotTerms": "robot_terms",
     "SafetyFilter": "safety_filter",
+    "SphereCover": "scene",
     "SphereBarrier": "barriers",
     "UnsafeInitialStateError": "errors",
     "VelocityNoise": "noise",
     "inflated": "barriers",
     "joint_limit_barriers": "barriers",
+    "scene_barriers": "scene",
+    "sphere_cover": "scene",
     "whole_arm_barriers": "barriers",
 }
 
