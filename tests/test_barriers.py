@@ -325,8 +325,8 @@ def shape_runs(tmp_path_factory):
     from ptsf_drake.baxter.diagram import make_obstacles
     from ptsf_drake.baxter.metrics import summarize
     from ptsf_drake.baxter.scenario import (
-        Box,
-        Capsule,
+        BoxSpec,
+        CapsuleSpec,
         Scenario,
         load_scenario,
         save_scenario,
@@ -340,8 +340,8 @@ def shape_runs(tmp_path_factory):
         written = Scenario(
             filter=name,
             spheres=[],
-            boxes=[Box(**b) for b in BOX_AND_POLE["boxes"]],
-            capsules=[Capsule(**c) for c in BOX_AND_POLE["capsules"]],
+            boxes=[BoxSpec(**b) for b in BOX_AND_POLE["boxes"]],
+            capsules=[CapsuleSpec(**c) for c in BOX_AND_POLE["capsules"]],
         )
         save_scenario(written, path)
         assert "capsules:" in path.read_text()

@@ -25,7 +25,7 @@ import pytest
 
 from ptsf_drake.baxter.metrics import plane_gaps, sphere_distances
 from ptsf_drake.baxter.model import dh_tool_position
-from ptsf_drake.baxter.scenario import Plane, Scenario, Sphere
+from ptsf_drake.baxter.scenario import PlaneSpec, Scenario, SphereSpec
 from ptsf_drake.baxter.simulation import simulate
 from ptsf_drake.errors import UnsafeInitialStateError
 from ptsf_drake.reference import ParabolicReference
@@ -57,8 +57,8 @@ def draw_case(i: int) -> Scenario:
     else:
         filter_changes = {"filter": "esf", "rho": float(rng.uniform(1.5, 4.0))}
     return base.replace(
-        spheres=[Sphere(center_m=centre.tolist(), radius_m=float(radius))],
-        planes=[Plane(normal=[0.0, 0.0, 1.0], offset_m=float(table_z))],
+        spheres=[SphereSpec(center_m=centre.tolist(), radius_m=float(radius))],
+        planes=[PlaneSpec(normal=[0.0, 0.0, 1.0], offset_m=float(table_z))],
         initial_offset_rad=rng.uniform(-0.05, 0.05, size=7).tolist(),
         **filter_changes,
     )

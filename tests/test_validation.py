@@ -12,7 +12,18 @@ from pydrake.systems.analysis import Simulator
 from ptsf_drake.barriers import PlaneBarrier, PointBarrier, SphereBarrier
 from ptsf_drake.baxter.diagram import MakeStudyDiagram
 from ptsf_drake.baxter.model import MakeBaxterPlant
-from ptsf_drake.baxter.scenario import Plane, Point, Scenario, Sphere, load_scenario
+from ptsf_drake.baxter.scenario import (
+    OBSTACLE_KINDS,
+    BoxSpec,
+    CapsuleSpec,
+    ControlPointSpec,
+    CylinderSpec,
+    PlaneSpec,
+    Scenario,
+    SphereSpec,
+    load_scenario,
+    scenario_obstacles,
+)
 from ptsf_drake.errors import (
     ConfigurationError,
     NonFiniteSignalError,
@@ -42,14 +53,20 @@ BAD_SCENARIOS = [
     ({"time_step_s": 2e-3}, r"time_step_s=0.002 must not exceed control_period_s"),
     ({"sim_duration_s": -1.0}, r"sim_duration_s=-1.0 must be"),
     ({"filter": "cbf"}, r"filter='cbf' is unknown; allowed: ptsf, esf, none"),
-    ({"spheres": [Sphere(radius_m=0.0)]}, r"spheres\[0\].radius_m=0.0 must be .*> 0"),
-    ({"spheres": [Sphere(radius_m=-0.1)]}, r"spheres\[0\].radius_m=-0.1"),
     (
-        {"spheres": [Sphere(center_m=[0.7, math.nan, 0.2])]},
+        {"spheres": [SphereSpec(radius_m=0.0)]},
+        r"spheres\[0\].radius_m=0.0 must be .*> 0",
+    ),
+    ({"spheres": [SphereSpec(radius_m=-0.1)]}, r"spheres\[0\].radius_m=-0.1"),
+    (
+        {"spheres": [SphereSpec(center_m=[0.7, math.nan, 0.2])]},
         r"spheres\[0\].center_m=\[0.7, nan, 0.2\] must be 3 finite numbers",
     ),
-    ({"planes": [Plane(normal=[0.0, 0.0, 0.0])]}, r"planes\[0\].normal=.* non-zero"),
-    ({"planes": [Plane(offset_m=math.inf)]}, r"planes\[0\].offset_m=inf must be"),
+    (
+        {"planes": [PlaneSpec(normal=[0.0, 0.0, 0.0])]},
+        r"planes\[0\].normal=.* non-zero",
+    ),
+    ({"planes": [PlaneSpec(offset_m=math.inf)]}, r"planes\[0\].offset_m=inf must be"),
     ({"initial_offset_rad": [0.0] * 6}, r"initial_offset_rad=.* must be 7 finite"),
     ({"q_goal": [math.nan] * 7}, r"q_goal=.* must be 7 finite numbers"),
     ({"velocity_noise_std_rad_s": -0.01}, r"velocity_noise_std_rad_s=-0.01 .*>= 0"),
@@ -57,7 +74,21 @@ BAD_SCENARIOS = [
     ({"controller_damping_scale": -1.0}, r"controller_damping_scale=-1.0 .*>= 0"),
     ({"payload_kg": math.nan}, r"payload_kg=nan must be a finite number"),
     ({"torque_saturation": 1}, r"torque_saturation=1 must be true or false"),
-    ({"control_points": [Point(frame="")]}, r"control_points\[0\].frame=''"),
+    ({"control_points": [ControlPointSpec(frame="")]}, r"control_points\[0\].frame=''"),
+    ({"boxes": [BoxSpec(smoothing_m=0.5)]}, r"boxes\[0\]: smoothing_m=0.5 must be"),
+    (
+        {"boxes": [BoxSpec(half_extents_m=[0.1, 0.1])]},
+        r"boxes\[0\]: half_extents_m=\[0.1, 0.1\] must be 3 finite numbers",
+    ),
+    (
+        {"capsules": [CapsuleSpec(end_m=[0.7, -0.4, 0.0])]},
+        r"capsules\[0\]: start_m=.* and end_m=.* must differ",
+    ),
+    ({"cylinders": [CylinderSpec(radius_m=0.0)]}, r"cylinders\[0\]: radius_m=0.0"),
+    (
+        {"spheres": [], "planes": [], "boxes": [BoxSpec()], "control_points": []},
+        r"control_points must not be empty",
+    ),
 ]
 
 
@@ -140,7 +171,9 @@ def test_barrier_frame_not_in_the_plant(plant):
         _table_filter(plant, barriers=[bad])
     # In a scenario it is refused for every filter, also 'none'.
     for name in ("ptsf", "none"):
-        scenario = Scenario(filter=name, control_points=[Point(frame="gripper")])
+        scenario = Scenario(
+            filter=name, control_points=[ControlPointSpec(frame="gripper")]
+        )
         with pytest.raises(ConfigurationError, match=r"control_points\[0\]: frame="):
             MakeStudyDiagram(scenario)
 
@@ -158,11 +191,13 @@ def _initialize(scenario: Scenario):
 
 def test_unsafe_initial_state_raises_through_initialize():
     # The sphere around the start point A: h_sphere(0) < 0.
-    scenario = Scenario(spheres=[Sphere(center_m=[0.62, -0.70, 0.0], radius_m=0.05)])
+    scenario = Scenario(
+        spheres=[SphereSpec(center_m=[0.62, -0.70, 0.0], radius_m=0.05)]
+    )
     with pytest.raises(UnsafeInitialStateError, match=r"violated: sphere0 \(h=-0.002"):
         _initialize(scenario)
     # The start below the table (z = 0 < 0.01): the table barrier is named.
-    scenario = Scenario(planes=[Plane(offset_m=0.01)])
+    scenario = Scenario(planes=[PlaneSpec(offset_m=0.01)])
     with pytest.raises(UnsafeInitialStateError, match=r"plane0 \(h=-0.0099"):
         _initialize(scenario)
 
@@ -225,6 +260,10 @@ BAD_FILES = [
     ("spheres:\n  - center_m: [0.7, -0.4, 0.2]\n", r"spheres\[0\] is missing radius_m"),
     ("planes:\n  - {normal: [0, 0, 1]}\n", r"planes\[0\] is missing offset_m"),
     ("spheres:\n  - {center_m: [1, 2], radius_m: 0.1}\n", r"center_m=\[1.0, 2.0\]"),
+    (
+        "boxes:\n  - {center_m: [0.7, -0.4, 0.2], colour: red}\n",
+        r"boxes\[0\] has unknown keys colour \(allowed: center_m, half_extents_m",
+    ),
     ("rho: -4\n", r"rho=-4.0 must be > 0"),
     ("", r"must hold a mapping of scenario fields; it holds NoneType"),
     ("- c: 1.2\n", r"it holds list"),
@@ -254,7 +293,71 @@ def test_a_partial_scenario_file_keeps_the_defaults(tmp_path):
     )
     scenario = load_scenario(path)
     assert scenario.c == 2.0 and scenario.spheres[0].radius_m == 0.1
-    assert scenario.replace(c=1.2, spheres=[Sphere()]) == Scenario()
+    assert scenario.replace(c=1.2, spheres=[SphereSpec()]) == Scenario()
+
+
+def test_a_box_entry_may_omit_fields_as_before(tmp_path):
+    """Boxes, capsules and cylinders keep their defaults per field (0.2 files)."""
+    path = tmp_path / "box.yaml"
+    path.write_text("boxes:\n  - {center_m: [0.7, -0.4, 0.3]}\n")
+    (box,) = load_scenario(path).boxes
+    assert box == BoxSpec(center_m=[0.7, -0.4, 0.3])
+
+
+# ---- the obstacle kinds ---------------------------------------------------
+
+EVERY_KIND = Scenario(
+    spheres=[SphereSpec(center_m=[0.7, -0.4, 0.2], radius_m=0.1)],
+    planes=[PlaneSpec(normal=[0.0, 0.6, 0.8], offset_m=-0.05)],
+    boxes=[BoxSpec(rpy_rad=[0.3, -0.2, 0.5])],
+    capsules=[CapsuleSpec(start_m=[0.6, -0.5, 0.0], end_m=[0.8, -0.3, 0.3])],
+    cylinders=[CylinderSpec(start_m=[0.6, -0.5, 0.0], end_m=[0.8, -0.3, 0.3])],
+)
+
+
+def _surface_points(shape, X_WG, rng) -> np.ndarray:
+    """Points on the surface of a Drake shape at pose X_WG (planes: on it)."""
+    name = type(shape).__name__
+    u = rng.normal(size=(40, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    if name == "Sphere":
+        local = shape.radius() * u
+    elif name == "HalfSpace":
+        local = np.column_stack([rng.uniform(-1, 1, (40, 2)), np.zeros(40)])
+    elif name == "Box":
+        half = 0.5 * np.array([shape.width(), shape.depth(), shape.height()])
+        local = half * np.sign(u)  # the corners
+    else:  # Capsule and Cylinder: z along the axis, the middle at the origin
+        r, half = shape.radius(), 0.5 * shape.length()
+        ring = r * u[:, :2] / np.linalg.norm(u[:, :2], axis=1, keepdims=True)
+        z = rng.uniform(-half, half, 40)
+        if name == "Cylinder":
+            z = np.where(u[:, 2] > 0, half, -half)  # the rims
+        local = np.column_stack([ring, z])
+        if name == "Capsule":
+            local = np.vstack([local, [0, 0, half + r], [0, 0, -half - r]])
+    return (X_WG.GetAsMatrix4() @ np.column_stack([local, np.ones(len(local))]).T)[:3].T
+
+
+def test_each_obstacle_kind_draws_the_shape_its_barrier_guards(rng):
+    obstacles = scenario_obstacles(EVERY_KIND)
+    assert [o.name for o in obstacles] == [
+        "sphere0",
+        "plane0",
+        "box0",
+        "capsule0",
+        "cylinder0",
+    ]
+    assert [o.kind for o in obstacles] == list(OBSTACLE_KINDS)
+    for obstacle in obstacles:
+        barrier = obstacle.barrier()
+        assert barrier.name == obstacle.name
+        shape, X_WG = obstacle.geometry()
+        for p in _surface_points(shape, X_WG, rng):
+            assert barrier.distance(p) == pytest.approx(0.0, abs=1e-9), obstacle.name
+        # The shape's centre (a half-space: below its plane) is inside.
+        inside = X_WG.translation() - (0.01 * X_WG.rotation().col(2))
+        assert barrier.distance(inside) < 0, obstacle.name
 
 
 # ---- the command line -----------------------------------------------------

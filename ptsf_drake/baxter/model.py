@@ -4,6 +4,8 @@ The model is loaded through ``package://ptsf_drake/...`` URLs, so it is found
 from any working directory, from a source checkout and from an installed wheel.
 """
 
+import functools
+
 import numpy as np
 from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import AddMultibodyPlantSceneGraph, MultibodyPlant
@@ -65,6 +67,16 @@ def MakeBaxterPlant(time_step: float = 0.0) -> MultibodyPlant:
     AddBaxterRightArm(plant)
     plant.Finalize()
     return plant
+
+
+@functools.cache
+def baxter_plant() -> MultibodyPlant:
+    """One :func:`MakeBaxterPlant` (continuous), built on first use and shared
+    by the study's computations from logs (kinematics, gravity).
+
+    Make contexts from it; never change it.
+    """
+    return MakeBaxterPlant()
 
 
 def AddBaxterPlantSceneGraph(builder: DiagramBuilder, time_step: float):

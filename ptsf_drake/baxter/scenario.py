@@ -7,20 +7,59 @@ and the table at z = -0.05 m, PTSf with c = 1.2 and mu2 saturated at 6.25.
 Load a file with :func:`load_scenario`; unknown keys, wrong types and missing
 fields are errors that name the key. Positions are in Baxter's ``base`` frame
 (the world), in metres; angles in radians.
+
+The obstacle specs (``SphereSpec``, ``PlaneSpec``, ``BoxSpec``, ``CapsuleSpec``,
+``CylinderSpec``) are plain data; :data:`OBSTACLE_KINDS` is the one table of
+the kinds of obstacle: the ``Scenario`` field of each, its spec, the prefix of
+its names (``sphere0``), its barrier and its Drake geometry.
+:func:`scenario_obstacles` lists a scenario's obstacles in that order.
 """
 
 import dataclasses
 import math
 import typing
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 import yaml
 from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
+from pydrake.geometry import Box, Capsule, Cylinder, HalfSpace, Shape, Sphere
+from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
 
+from ptsf_drake.barriers import (
+    Barrier,
+    BoxBarrier,
+    CapsuleBarrier,
+    CylinderBarrier,
+    PlaneBarrier,
+    SphereBarrier,
+)
 from ptsf_drake.errors import ConfigurationError
 
 FILTERS = ("ptsf", "esf", "none")
+
+
+def method_label(
+    filter_name: str, *, rho: float | None = None, c: float | None = None
+) -> str:
+    """The name of a run's method in tables, figures and Meshcat signs.
+
+    ``PTSf`` (with ``c``: ``PTSf (c = 1.2)``), ``ESf (rho = 4)`` (without
+    ``rho``: ``ESf``) and ``nominal, no filter``; ``c`` names the PTSf's gain
+    and ``rho`` the ESf's, so a scenario's both may be passed.
+    """
+    if filter_name == "ptsf":
+        return "PTSf" if c is None else f"PTSf (c = {c:g})"
+    if filter_name == "esf":
+        return "ESf" if rho is None else f"ESf (rho = {rho:g})"
+    if filter_name == "none":
+        return "nominal, no filter"
+    raise ConfigurationError(
+        f"filter={filter_name!r} is unknown; allowed: {', '.join(FILTERS)}"
+    )
+
 
 # Configurations of the task (inverse kinematics of the tool point with the
 # gripper pointing down; the model's forward kinematics reproduce the points
@@ -34,24 +73,30 @@ Q_GOAL = [0.4657, -0.4430, 0.8595, 1.2639, -0.8620, 1.1232, 0.2696]
 
 
 @dataclass
-class Sphere:
-    """A spherical obstacle, guarded with eq. 56."""
+class SphereSpec:
+    """A spherical obstacle (``SphereBarrier``), guarded with eq. 56."""
 
     center_m: list[float] = field(default_factory=lambda: [0.70, -0.42, 0.23])
     radius_m: float = 0.15
 
 
 @dataclass
-class Plane:
-    """A half-space obstacle ``normal . p < offset_m``, guarded with eq. 57."""
+class PlaneSpec:
+    """A half-space obstacle (``PlaneBarrier``), guarded with eq. 57.
+
+    The obstacle is ``n . p < offset_m`` with ``n = normal / |normal|`` (the
+    normal need not be unit length; ``offset_m`` is the plane's distance from
+    the origin along ``n``).
+    """
 
     normal: list[float] = field(default_factory=lambda: [0.0, 0.0, 1.0])
     offset_m: float = -0.05
 
 
 @dataclass
-class Point:
-    """A control point: ``p_BQ_m`` fixed in the plant frame ``frame``."""
+class ControlPointSpec:
+    """A control point (``ControlPoint``): ``p_BQ_m`` fixed in the plant frame
+    ``frame``."""
 
     frame: str = "right_tool"
     p_BQ_m: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
@@ -61,7 +106,7 @@ class Point:
 
 
 @dataclass
-class Box:
+class BoxSpec:
     """A box obstacle (``BoxBarrier``): centre, half-extents, roll-pitch-yaw."""
 
     center_m: list[float] = field(default_factory=lambda: [0.7, -0.4, 0.2])
@@ -72,7 +117,7 @@ class Box:
 
 
 @dataclass
-class Capsule:
+class CapsuleSpec:
     """A capsule obstacle (``CapsuleBarrier``): a segment and a radius."""
 
     start_m: list[float] = field(default_factory=lambda: [0.7, -0.4, 0.0])
@@ -82,7 +127,7 @@ class Capsule:
 
 
 @dataclass
-class Cylinder:
+class CylinderSpec:
     """A flat-ended cylinder obstacle (``CylinderBarrier``)."""
 
     start_m: list[float] = field(default_factory=lambda: [0.7, -0.4, 0.0])
@@ -90,6 +135,167 @@ class Cylinder:
     radius_m: float = 0.05
     clearance_m: float = 0.0
     smoothing_m: float = 0.01
+
+
+# -- the kinds of obstacle: one row each --
+
+
+def _sphere_barrier(s: SphereSpec, name: str) -> Barrier:
+    return SphereBarrier(center_m=s.center_m, radius_m=s.radius_m, name=name)
+
+
+def _sphere_geometry(s: SphereSpec) -> tuple[Shape, RigidTransform]:
+    return Sphere(s.radius_m), RigidTransform(np.asarray(s.center_m, dtype=float))
+
+
+def _plane_barrier(s: PlaneSpec, name: str) -> Barrier:
+    return PlaneBarrier(normal=s.normal, offset_m=s.offset_m, name=name)
+
+
+def _plane_geometry(s: PlaneSpec) -> tuple[Shape, RigidTransform]:
+    """Drake's ``HalfSpace`` (the solid is z <= 0 of its frame) on the plane."""
+    n = np.asarray(s.normal, dtype=float)
+    n = n / np.linalg.norm(n)
+    return HalfSpace(), HalfSpace.MakePose(n, s.offset_m * n)
+
+
+def _box_barrier(b: BoxSpec, name: str) -> Barrier:
+    return BoxBarrier(
+        center_m=b.center_m,
+        half_extents_m=b.half_extents_m,
+        R_WB=RollPitchYaw(b.rpy_rad).ToRotationMatrix(),
+        clearance_m=b.clearance_m,
+        smoothing_m=b.smoothing_m,
+        name=name,
+    )
+
+
+def _box_geometry(b: BoxSpec) -> tuple[Shape, RigidTransform]:
+    X_WB = RigidTransform(RollPitchYaw(b.rpy_rad), np.asarray(b.center_m, float))
+    return Box(*(2.0 * np.asarray(b.half_extents_m, dtype=float))), X_WB
+
+
+def _capsule_barrier(c: CapsuleSpec, name: str) -> Barrier:
+    return CapsuleBarrier(
+        start_m=c.start_m,
+        end_m=c.end_m,
+        radius_m=c.radius_m,
+        smoothing_m=c.smoothing_m,
+        name=name,
+    )
+
+
+def _capsule_geometry(c: CapsuleSpec) -> tuple[Shape, RigidTransform]:
+    length_m, X_WG = _along(c.start_m, c.end_m)
+    return Capsule(c.radius_m, length_m), X_WG
+
+
+def _cylinder_barrier(c: CylinderSpec, name: str) -> Barrier:
+    return CylinderBarrier(
+        start_m=c.start_m,
+        end_m=c.end_m,
+        radius_m=c.radius_m,
+        clearance_m=c.clearance_m,
+        smoothing_m=c.smoothing_m,
+        name=name,
+    )
+
+
+def _cylinder_geometry(c: CylinderSpec) -> tuple[Shape, RigidTransform]:
+    length_m, X_WG = _along(c.start_m, c.end_m)
+    return Cylinder(c.radius_m, length_m), X_WG
+
+
+def _along(start_m, end_m) -> tuple[float, RigidTransform]:
+    """The segment's length and a pose with z along it, at its middle (the
+    frame of Drake's ``Capsule`` and ``Cylinder``)."""
+    start, end = np.asarray(start_m, dtype=float), np.asarray(end_m, dtype=float)
+    R_WG = RotationMatrix.MakeFromOneVector(end - start, 2)
+    return float(np.linalg.norm(end - start)), RigidTransform(R_WG, 0.5 * (start + end))
+
+
+@dataclass(frozen=True)
+class ObstacleKind:
+    """One kind of obstacle: where a scenario lists it and what it becomes."""
+
+    key: str
+    """The ``Scenario`` field (and YAML key) listing them: ``spheres``."""
+    spec: type
+    """The dataclass of one entry: ``SphereSpec``."""
+    prefix: str
+    """Names are the prefix and the index in the list: ``sphere0``; the
+    filter's barrier labels start with them."""
+    make_barrier: Callable[[typing.Any, str], Barrier]
+    """``make_barrier(spec, name)``: the barrier h(p) the filter guards."""
+    make_geometry: Callable[[typing.Any], tuple[Shape, RigidTransform]]
+    """``make_geometry(spec)``: the obstacle as a Drake shape and its pose
+    X_WG (planes: a ``HalfSpace``)."""
+    complete_entries: bool
+    """Must each YAML entry give every field (no meaningful defaults)?"""
+
+
+OBSTACLE_KINDS = (
+    ObstacleKind(
+        "spheres", SphereSpec, "sphere", _sphere_barrier, _sphere_geometry, True
+    ),
+    ObstacleKind("planes", PlaneSpec, "plane", _plane_barrier, _plane_geometry, True),
+    ObstacleKind("boxes", BoxSpec, "box", _box_barrier, _box_geometry, False),
+    ObstacleKind(
+        "capsules", CapsuleSpec, "capsule", _capsule_barrier, _capsule_geometry, False
+    ),
+    ObstacleKind(
+        "cylinders",
+        CylinderSpec,
+        "cylinder",
+        _cylinder_barrier,
+        _cylinder_geometry,
+        False,
+    ),
+)
+"""Every kind of obstacle, in the order the filter's rows list them."""
+
+
+@dataclass(frozen=True)
+class Obstacle:
+    """One obstacle of a scenario: its kind, its spec and its name."""
+
+    kind: ObstacleKind
+    index: int
+    """Its index in the scenario's list of that kind."""
+    spec: typing.Any
+
+    @property
+    def name(self) -> str:
+        """``sphere0``, ``plane0``, ``box1``, ...: the prefix of barrier labels."""
+        return f"{self.kind.prefix}{self.index}"
+
+    @property
+    def where(self) -> str:
+        """Its place in the scenario, for messages: ``spheres[0]``."""
+        return f"{self.kind.key}[{self.index}]"
+
+    def barrier(self) -> Barrier:
+        """The barrier the filter guards this obstacle with, named :attr:`name`."""
+        return self.kind.make_barrier(self.spec, self.name)
+
+    def geometry(self) -> tuple[Shape, RigidTransform]:
+        """The obstacle as a Drake shape and its pose in the world."""
+        return self.kind.make_geometry(self.spec)
+
+
+def scenario_obstacles(scenario: "Scenario") -> list[Obstacle]:
+    """Every obstacle of ``scenario``, kind by kind in :data:`OBSTACLE_KINDS`
+    order (spheres, planes, boxes, capsules, cylinders), each in list order."""
+    return [
+        Obstacle(kind=kind, index=i, spec=spec)
+        for kind in OBSTACLE_KINDS
+        for i, spec in enumerate(getattr(scenario, kind.key))
+    ]
+
+
+def make_obstacles(scenario: "Scenario") -> list[Barrier]:
+    """The barriers of :func:`scenario_obstacles`, named ``sphere0``, ..."""
+    return [obstacle.barrier() for obstacle in scenario_obstacles(scenario)]
 
 
 @dataclass
@@ -116,9 +322,11 @@ class Scenario:
     """ESf gain rho (eq. 58)."""
     nominal_k: float = 1.0
     """Gain k of the prescribed-time nominal controller."""
-    spheres: list[Sphere] = field(default_factory=lambda: [Sphere()])
-    planes: list[Plane] = field(default_factory=lambda: [Plane()])
-    control_points: list[Point] = field(default_factory=lambda: [Point()])
+    spheres: list[SphereSpec] = field(default_factory=lambda: [SphereSpec()])
+    planes: list[PlaneSpec] = field(default_factory=lambda: [PlaneSpec()])
+    control_points: list[ControlPointSpec] = field(
+        default_factory=lambda: [ControlPointSpec()]
+    )
     """The points each obstacle is guarded on (the paper: the tool only)."""
     q_start: list[float] = field(default_factory=lambda: list(Q_START))
     q_apex: list[float] = field(default_factory=lambda: list(Q_APEX))
@@ -149,9 +357,9 @@ class Scenario:
     """Add a lower and an upper joint-limit barrier for every joint."""
     joint_limit_margin_rad: float = 0.05
     """How far inside the model's joint limits those barriers sit."""
-    boxes: list[Box] = field(default_factory=list)
-    capsules: list[Capsule] = field(default_factory=list)
-    cylinders: list[Cylinder] = field(default_factory=list)
+    boxes: list[BoxSpec] = field(default_factory=list)
+    capsules: list[CapsuleSpec] = field(default_factory=list)
+    cylinders: list[CylinderSpec] = field(default_factory=list)
     """More obstacles, guarded on every control point like the spheres."""
 
     def validate(self) -> "Scenario":
@@ -160,40 +368,7 @@ class Scenario:
             raise ConfigurationError(
                 f"filter={self.filter!r} is unknown; allowed: {', '.join(FILTERS)}"
             )
-        for name in (
-            "duration_s",
-            "sim_duration_s",
-            "time_step_s",
-            "control_period_s",
-            "c",
-            "rho",
-            "nominal_k",
-            "mu2_max",
-        ):
-            _check_number(getattr(self, name), name, "> 0", lambda x: x > 0)
-        _check_number(self.mu2_max, "mu2_max", ">= 1", lambda x: x >= 1)
-        blend_max = 2 * (self.mu2_max - 1)
-        _check_number(
-            self.mu2_blend,
-            "mu2_blend",
-            f"in [0, 2 (mu2_max - 1)] = [0, {blend_max:g}]",
-            lambda x: 0 <= x <= blend_max,
-        )
-        if self.control_period_s >= self.duration_s:
-            raise ConfigurationError(
-                f"control_period_s={self.control_period_s!r} must be shorter "
-                f"than duration_s={self.duration_s!r}"
-            )
-        if self.time_step_s > self.control_period_s:
-            raise ConfigurationError(
-                f"time_step_s={self.time_step_s!r} must not exceed "
-                f"control_period_s={self.control_period_s!r}"
-            )
-        if self.sim_duration_s < self.control_period_s:
-            raise ConfigurationError(
-                f"sim_duration_s={self.sim_duration_s!r} must be at least one "
-                f"control period ({self.control_period_s!r} s)"
-            )
+        _check_timing_and_gains(self)
         for name in (
             "q_start",
             "q_apex",
@@ -202,55 +377,113 @@ class Scenario:
             "initial_velocity_rad_s",
         ):
             _check_vector(getattr(self, name), name, 7)
-        for i, s in enumerate(self.spheres):
-            _check_vector(s.center_m, f"spheres[{i}].center_m", 3)
-            _check_number(s.radius_m, f"spheres[{i}].radius_m", "> 0", lambda x: x > 0)
-        for i, p in enumerate(self.planes):
-            _check_vector(p.normal, f"planes[{i}].normal", 3)
-            if math.hypot(*p.normal) < 1e-12:
-                raise ConfigurationError(
-                    f"planes[{i}].normal={p.normal!r} must be non-zero"
-                )
-            _check_number(p.offset_m, f"planes[{i}].offset_m", "", None)
-        if not self.control_points and (self.spheres or self.planes):
-            raise ConfigurationError("control_points must not be empty")
-        for i, cp in enumerate(self.control_points):
-            if not isinstance(cp.frame, str) or not cp.frame:
-                raise ConfigurationError(
-                    f"control_points[{i}].frame={cp.frame!r} must be a frame name"
-                )
-            _check_vector(cp.p_BQ_m, f"control_points[{i}].p_BQ_m", 3)
-        if not isinstance(self.torque_saturation, bool):
-            raise ConfigurationError(
-                f"torque_saturation={self.torque_saturation!r} must be true or false"
-            )
-        _check_number(
-            self.velocity_noise_std_rad_s,
-            "velocity_noise_std_rad_s",
-            ">= 0",
-            lambda x: x >= 0,
-        )
-        if (
-            not isinstance(self.noise_seed, int)
-            or isinstance(self.noise_seed, bool)
-            or not 0 <= self.noise_seed < 2**63
-        ):
-            raise ConfigurationError(
-                f"noise_seed={self.noise_seed!r} must be an integer in [0, 2^63)"
-            )
-        _check_number(
-            self.controller_damping_scale,
-            "controller_damping_scale",
-            ">= 0",
-            lambda x: x >= 0,
-        )
-        for name in ("payload_kg", "controller_payload_kg"):
-            _check_number(getattr(self, name), name, ">= 0", lambda x: x >= 0)
+        _check_obstacles(self)
+        _check_control_points(self)
+        _check_robustness(self)
         return self
 
     def replace(self, **changes) -> "Scenario":
         """A copy with some fields changed (nested values are copied)."""
         return dataclasses.replace(copy_scenario(self), **changes)
+
+
+def _check_timing_and_gains(sc: Scenario) -> None:
+    for name in (
+        "duration_s",
+        "sim_duration_s",
+        "time_step_s",
+        "control_period_s",
+        "c",
+        "rho",
+        "nominal_k",
+        "mu2_max",
+    ):
+        _check_number(getattr(sc, name), name, "> 0", lambda x: x > 0)
+    _check_number(sc.mu2_max, "mu2_max", ">= 1", lambda x: x >= 1)
+    blend_max = 2 * (sc.mu2_max - 1)
+    _check_number(
+        sc.mu2_blend,
+        "mu2_blend",
+        f"in [0, 2 (mu2_max - 1)] = [0, {blend_max:g}]",
+        lambda x: 0 <= x <= blend_max,
+    )
+    if sc.control_period_s >= sc.duration_s:
+        raise ConfigurationError(
+            f"control_period_s={sc.control_period_s!r} must be shorter "
+            f"than duration_s={sc.duration_s!r}"
+        )
+    if sc.time_step_s > sc.control_period_s:
+        raise ConfigurationError(
+            f"time_step_s={sc.time_step_s!r} must not exceed "
+            f"control_period_s={sc.control_period_s!r}"
+        )
+    if sc.sim_duration_s < sc.control_period_s:
+        raise ConfigurationError(
+            f"sim_duration_s={sc.sim_duration_s!r} must be at least one "
+            f"control period ({sc.control_period_s!r} s)"
+        )
+
+
+def _check_obstacles(sc: Scenario) -> None:
+    """The spheres' and planes' numbers by name, then every obstacle by
+    building its barrier and geometry (their errors get the entry's place)."""
+    for i, s in enumerate(sc.spheres):
+        _check_vector(s.center_m, f"spheres[{i}].center_m", 3)
+        _check_number(s.radius_m, f"spheres[{i}].radius_m", "> 0", lambda x: x > 0)
+    for i, p in enumerate(sc.planes):
+        _check_vector(p.normal, f"planes[{i}].normal", 3)
+        if math.hypot(*p.normal) < 1e-12:
+            raise ConfigurationError(
+                f"planes[{i}].normal={p.normal!r} must be non-zero"
+            )
+        _check_number(p.offset_m, f"planes[{i}].offset_m", "", None)
+    for obstacle in scenario_obstacles(sc):
+        try:
+            obstacle.barrier()
+            obstacle.geometry()
+        except (ConfigurationError, TypeError, ValueError) as e:
+            raise ConfigurationError(f"{obstacle.where}: {e}") from None
+
+
+def _check_control_points(sc: Scenario) -> None:
+    if not sc.control_points and scenario_obstacles(sc):
+        raise ConfigurationError("control_points must not be empty")
+    for i, cp in enumerate(sc.control_points):
+        if not isinstance(cp.frame, str) or not cp.frame:
+            raise ConfigurationError(
+                f"control_points[{i}].frame={cp.frame!r} must be a frame name"
+            )
+        _check_vector(cp.p_BQ_m, f"control_points[{i}].p_BQ_m", 3)
+
+
+def _check_robustness(sc: Scenario) -> None:
+    """Torque saturation, measurement noise and model mismatch."""
+    if not isinstance(sc.torque_saturation, bool):
+        raise ConfigurationError(
+            f"torque_saturation={sc.torque_saturation!r} must be true or false"
+        )
+    _check_number(
+        sc.velocity_noise_std_rad_s,
+        "velocity_noise_std_rad_s",
+        ">= 0",
+        lambda x: x >= 0,
+    )
+    if (
+        not isinstance(sc.noise_seed, int)
+        or isinstance(sc.noise_seed, bool)
+        or not 0 <= sc.noise_seed < 2**63
+    ):
+        raise ConfigurationError(
+            f"noise_seed={sc.noise_seed!r} must be an integer in [0, 2^63)"
+        )
+    _check_number(
+        sc.controller_damping_scale,
+        "controller_damping_scale",
+        ">= 0",
+        lambda x: x >= 0,
+    )
+    for name in ("payload_kg", "controller_payload_kg"):
+        _check_number(getattr(sc, name), name, ">= 0", lambda x: x >= 0)
 
 
 def _is_number(x) -> bool:
@@ -335,31 +568,36 @@ class _StrictLoader(yaml.SafeLoader):
         return super().construct_mapping(node, deep=deep)
 
 
-_ENTRY_SCHEMAS = {"spheres": Sphere, "planes": Plane, "control_points": Point}
+def _entry_schemas() -> list[tuple[str, type, bool]]:
+    """(key, spec, complete) of every list of entries: the obstacle kinds and
+    the control points; ``complete``: each entry must give every field."""
+    kinds = [(k.key, k.spec, k.complete_entries) for k in OBSTACLE_KINDS]
+    return [*kinds, ("control_points", ControlPointSpec, True)]
 
 
 def _check_entries(raw: dict, where: str) -> None:
-    """Scalar types by name, and every list entry naming all of its fields."""
+    """Scalar types by name, and list entries without unknown keys (and
+    naming all of their fields, where every field is needed)."""
     _check_scalars(raw, Scenario, where, "")
-    for key, schema in _ENTRY_SCHEMAS.items():
+    for key, schema, complete in _entry_schemas():
         entries = raw.get(key)
         if not isinstance(entries, list):
             continue  # absent (default) or a type error reported by the schema
-        needed = [f.name for f in dataclasses.fields(schema)]
+        allowed = [f.name for f in dataclasses.fields(schema)]
         for i, entry in enumerate(entries):
             if not isinstance(entry, dict):
                 continue
-            unknown = [str(name) for name in entry if name not in needed]
+            unknown = [str(name) for name in entry if name not in allowed]
             if unknown:
                 raise ConfigurationError(
                     f"{where}: {key}[{i}] has unknown keys {', '.join(unknown)} "
-                    f"(allowed: {', '.join(needed)})"
+                    f"(allowed: {', '.join(allowed)})"
                 )
-            missing = [name for name in needed if name not in entry]
-            if missing:
+            missing = [name for name in allowed if name not in entry]
+            if complete and missing:
                 raise ConfigurationError(
                     f"{where}: {key}[{i}] is missing {', '.join(missing)} "
-                    f"(each entry needs {', '.join(needed)})"
+                    f"(each entry needs {', '.join(allowed)})"
                 )
             _check_scalars(entry, schema, where, f"{key}[{i}].")
 

@@ -20,24 +20,24 @@ from dataclasses import dataclass
 import numpy as np
 
 from ptsf_drake.baxter.metrics import summarize
-from ptsf_drake.baxter.model import MakeBaxterPlant
-from ptsf_drake.baxter.scenario import Point, Scenario, Sphere
+from ptsf_drake.baxter.model import baxter_plant
+from ptsf_drake.baxter.scenario import ControlPointSpec, Scenario, SphereSpec
 from ptsf_drake.baxter.simulation import SimulationLog, simulate
 from ptsf_drake.cli import make_parser
 from ptsf_drake.robot_terms import resolve_frame
 
 ARM_POINTS = (
-    Point(frame="right_tool"),
-    Point(frame="right_hand"),
-    Point(frame="right_wrist"),
-    Point(frame="right_lower_forearm"),
-    Point(frame="right_upper_forearm", p_BQ_m=[0.0, 0.0, 0.135]),
+    ControlPointSpec(frame="right_tool"),
+    ControlPointSpec(frame="right_hand"),
+    ControlPointSpec(frame="right_wrist"),
+    ControlPointSpec(frame="right_lower_forearm"),
+    ControlPointSpec(frame="right_upper_forearm", p_BQ_m=[0.0, 0.0, 0.135]),
 )
 """Tool, hand, wrist, forearm (its w1 joint and the middle of its upper link)."""
 
 ARM_POINT_NAMES = ("tool", "hand", "wrist", "lower forearm", "mid forearm")
 
-FOREARM_SPHERE = Sphere(center_m=[0.70, -0.45, 0.50], radius_m=0.12)
+FOREARM_SPHERE = SphereSpec(center_m=[0.70, -0.45, 0.50], radius_m=0.12)
 """The paper's sphere moved 0.27 m up and 0.03 m aside and shrunk to 0.12 m:
 it is on the forearm's path, far above the tool's."""
 
@@ -45,9 +45,9 @@ it is on the forearm's path, far above the tool's."""
 def point_positions(log: SimulationLog, points=ARM_POINTS, *, stride: int = 1):
     """World positions of the points at each logged q; shape (ticks, points, 3).
 
-    Forward kinematics of the controller's model (``MakeBaxterPlant``).
+    Forward kinematics of the arm's model (``model.baxter_plant()``).
     """
-    plant = MakeBaxterPlant()
+    plant = baxter_plant()
     context = plant.CreateDefaultContext()
     frames = [resolve_frame(plant, p.frame) for p in points]
     offsets = [np.asarray(p.p_BQ_m, dtype=float).reshape(3, 1) for p in points]
