@@ -36,34 +36,39 @@ transport delay, and the controller's clock (used for the gains and the
 reference) runs one control period behind the state it sees. The logs of
 :func:`simulate` are indexed by tick: row k holds the state at t_k and the
 torque computed from it, which the plant applies from t_k to t_{k+1}.
+
+:func:`MakeStudyDiagram` is a short sequence of pieces a notebook can call
+one by one on its own ``DiagramBuilder``:
+
+- :func:`AddStudyPlant`: the simulated arm and its SceneGraph;
+- :func:`MakeControllerPlant`: the controller's model of the arm;
+- :func:`AddReferenceAndController`: the reference and the nominal controller;
+- :func:`AddStudySafetyFilter`: the filter, its barriers and gain schedule;
+- :func:`AddMeasurementNoise`: the measured state (with or without noise);
+- :func:`ConnectClosedLoop`: the wires between them;
+- :func:`AddStudyLoggers`: the per-tick logs that
+  :func:`~ptsf_drake.baxter.simulation.simulate` reads;
+- :func:`~ptsf_drake.baxter.visualization.AddStudyVisualization`: Meshcat.
 """
 
 from dataclasses import dataclass, field
 
 import numpy as np
-from pydrake.math import RigidTransform, RollPitchYaw
+from pydrake.geometry import SceneGraph
+from pydrake.math import RigidTransform
 from pydrake.multibody.plant import MultibodyPlant
 from pydrake.multibody.tree import SpatialInertia
 from pydrake.solvers import SolverInterface
-from pydrake.systems.framework import Diagram, DiagramBuilder
-from pydrake.systems.primitives import LogVectorOutput
+from pydrake.systems.framework import Diagram, DiagramBuilder, OutputPort
+from pydrake.systems.primitives import LogVectorOutput, VectorLogSink
 
-from ptsf_drake.barriers import (
-    Barrier,
-    BoxBarrier,
-    CapsuleBarrier,
-    CylinderBarrier,
-    PlaneBarrier,
-    PointBarrier,
-    SphereBarrier,
-    joint_limit_barriers,
-)
+from ptsf_drake.barriers import PointBarrier, joint_limit_barriers
 from ptsf_drake.baxter.model import (
     TOOL_FRAME,
     AddBaxterPlantSceneGraph,
     AddBaxterRightArm,
 )
-from ptsf_drake.baxter.scenario import Scenario
+from ptsf_drake.baxter.scenario import Scenario, make_obstacles
 from ptsf_drake.baxter.visualization import AddStudyVisualization
 from ptsf_drake.errors import ConfigurationError
 from ptsf_drake.noise import VelocityNoise
@@ -76,6 +81,8 @@ from ptsf_drake.schedules import (
     GainSchedule,
     PrescribedTimeSchedule,
 )
+
+# ---- what the scenario asks for ---------------------------------------------
 
 
 def make_filter_schedule(scenario: Scenario) -> GainSchedule:
@@ -100,18 +107,6 @@ def make_nominal_schedule(scenario: Scenario) -> GainSchedule:
     )
 
 
-def make_obstacles(scenario: Scenario) -> list[Barrier]:
-    """The scenario's obstacles: spheres, planes, then boxes, capsules, cylinders."""
-    shapes = [
-        SphereBarrier(center_m=s.center_m, radius_m=s.radius_m, name=f"sphere{i}")
-        for i, s in enumerate(scenario.spheres)
-    ] + [
-        PlaneBarrier(normal=p.normal, offset_m=p.offset_m, name=f"plane{i}")
-        for i, p in enumerate(scenario.planes)
-    ]
-    return shapes + make_smooth_obstacles(scenario)
-
-
 def make_barriers(scenario: Scenario) -> list[PointBarrier]:
     """Every obstacle on every control point (in :func:`make_obstacles` order)."""
     if scenario.filter == "none":
@@ -133,49 +128,38 @@ def make_barriers(scenario: Scenario) -> list[PointBarrier]:
     ]
 
 
-def make_smooth_obstacles(scenario: Scenario) -> list[Barrier]:
-    """Boxes, capsules and cylinders of the scenario."""
-    return (
-        [
-            BoxBarrier(
-                center_m=b.center_m,
-                half_extents_m=b.half_extents_m,
-                R_WB=RollPitchYaw(b.rpy_rad).ToRotationMatrix(),
-                clearance_m=b.clearance_m,
-                smoothing_m=b.smoothing_m,
-                name=f"box{i}",
-            )
-            for i, b in enumerate(scenario.boxes)
-        ]
-        + [
-            CapsuleBarrier(
-                start_m=c.start_m,
-                end_m=c.end_m,
-                radius_m=c.radius_m,
-                smoothing_m=c.smoothing_m,
-                name=f"capsule{i}",
-            )
-            for i, c in enumerate(scenario.capsules)
-        ]
-        + [
-            CylinderBarrier(
-                start_m=c.start_m,
-                end_m=c.end_m,
-                radius_m=c.radius_m,
-                clearance_m=c.clearance_m,
-                smoothing_m=c.smoothing_m,
-                name=f"cylinder{i}",
-            )
-            for i, c in enumerate(scenario.cylinders)
-        ]
-    )
-
-
 def make_joint_limit_barriers(scenario: Scenario, plant: MultibodyPlant) -> list:
     """The joint-limit rows when ``scenario.joint_limits`` is set."""
     if scenario.filter == "none" or not scenario.joint_limits:
         return []
     return joint_limit_barriers(plant, margin_rad=scenario.joint_limit_margin_rad)
+
+
+# ---- the plants ---------------------------------------------------------------
+
+
+def AddStudyPlant(
+    builder: DiagramBuilder, scenario: Scenario
+) -> tuple[MultibodyPlant, SceneGraph]:
+    """Adds the simulated arm and its SceneGraph to ``builder``; finalized.
+
+    A discrete plant with step ``scenario.time_step_s``, carrying
+    ``scenario.payload_kg`` at the tool, its actuation clamped at the model's
+    effort limits only with ``scenario.torque_saturation``, and its default
+    positions ``q_start + initial_offset_rad`` (v(0) is set by
+    :meth:`StudyDiagram.SetInitialState`).
+    """
+    plant, scene_graph = AddBaxterPlantSceneGraph(builder, scenario.time_step_s)
+    if not scenario.torque_saturation:
+        for index in plant.GetJointActuatorIndices():
+            plant.get_joint_actuator(index).set_effort_limit(np.inf)
+    if scenario.payload_kg > 0:
+        AddPayload(plant, scenario.payload_kg)
+    plant.Finalize()
+    plant.SetDefaultPositions(
+        np.asarray(scenario.q_start) + np.asarray(scenario.initial_offset_rad)
+    )
+    return plant, scene_graph
 
 
 def MakeControllerPlant(
@@ -213,6 +197,180 @@ def AddPayload(plant: MultibodyPlant, mass_kg: float) -> None:
     plant.WeldFrames(
         plant.GetFrameByName(TOOL_FRAME), body.body_frame(), RigidTransform()
     )
+
+
+def _controller_plant(
+    scenario: Scenario, controller_plant: MultibodyPlant | None, plant: MultibodyPlant
+) -> MultibodyPlant:
+    """``controller_plant``, checked against the scenario and the simulated
+    ``plant``; by default the scenario's :func:`MakeControllerPlant`."""
+    if controller_plant is None:
+        controller_plant = MakeControllerPlant(
+            scenario.controller_damping_scale, scenario.controller_payload_kg
+        )
+    elif (scenario.controller_damping_scale, scenario.controller_payload_kg) != (
+        1.0,
+        0.0,
+    ):
+        raise ConfigurationError(
+            "controller_damping_scale and controller_payload_kg describe the "
+            "default controller model; with an explicit controller_plant they "
+            "must be 1 and 0"
+        )
+    for i, cp in enumerate(scenario.control_points):
+        try:
+            resolve_frame(controller_plant, cp.frame)
+        except ConfigurationError as e:
+            raise ConfigurationError(f"control_points[{i}]: {e}") from None
+    n = plant.num_velocities()
+    if controller_plant.num_velocities() != n:
+        raise ConfigurationError(
+            f"controller_plant has {controller_plant.num_velocities()} velocities; "
+            f"the simulated plant has {n}"
+        )
+    return controller_plant
+
+
+# ---- the controller and the filter --------------------------------------------
+
+
+def AddReferenceAndController(
+    builder: DiagramBuilder, scenario: Scenario, controller_plant: MultibodyPlant
+) -> tuple[ParabolicReference, PrescribedTimeController]:
+    """Adds the task's reference (A over B to C in T) and the prescribed-time
+    nominal controller on ``controller_plant``, the reference connected to the
+    controller's desired-trajectory inputs."""
+    reference = builder.AddNamedSystem(
+        "reference",
+        ParabolicReference(
+            q_start=scenario.q_start,
+            q_apex=scenario.q_apex,
+            q_goal=scenario.q_goal,
+            duration_s=scenario.duration_s,
+        ),
+    )
+    nominal = builder.AddNamedSystem(
+        "nominal_controller",
+        PrescribedTimeController(
+            plant=controller_plant, schedule=make_nominal_schedule(scenario)
+        ),
+    )
+    builder.Connect(
+        reference.get_q_desired_output_port(), nominal.GetInputPort("q_desired")
+    )
+    builder.Connect(
+        reference.get_v_desired_output_port(), nominal.GetInputPort("v_desired")
+    )
+    builder.Connect(
+        reference.get_vdot_desired_output_port(), nominal.GetInputPort("vdot_desired")
+    )
+    return reference, nominal
+
+
+def AddStudySafetyFilter(
+    builder: DiagramBuilder,
+    scenario: Scenario,
+    controller_plant: MultibodyPlant,
+    *,
+    solver: SolverInterface | None = None,
+) -> SafetyFilter:
+    """Adds the scenario's filter (``safety_filter``), unconnected.
+
+    Its barriers are :func:`make_barriers` (every obstacle on every control
+    point; none for ``filter: none``) and :func:`make_joint_limit_barriers`,
+    its gains :func:`make_filter_schedule`, sampled every
+    ``scenario.control_period_s``; ``solver`` is its QP solver (default DAQP).
+    """
+    return builder.AddNamedSystem(
+        "safety_filter",
+        SafetyFilter(
+            plant=controller_plant,
+            barriers=make_barriers(scenario)
+            + make_joint_limit_barriers(scenario, controller_plant),
+            schedule=make_filter_schedule(scenario),
+            period_s=scenario.control_period_s,
+            solver=solver,
+        ),
+    )
+
+
+def AddMeasurementNoise(
+    builder: DiagramBuilder, scenario: Scenario, plant: MultibodyPlant
+) -> tuple[OutputPort, VelocityNoise | None]:
+    """The measured state the controller and the filter see.
+
+    With ``scenario.velocity_noise_std_rad_s > 0``, adds a seeded
+    ``VelocityNoise`` on the ``plant``'s state and returns its output and the
+    system; otherwise the plant's state port itself and None.
+    """
+    state = plant.get_state_output_port()
+    if scenario.velocity_noise_std_rad_s <= 0:
+        return state, None
+    noise = builder.AddNamedSystem(
+        "velocity_noise",
+        VelocityNoise(
+            num_positions=plant.num_positions(),
+            num_velocities=plant.num_velocities(),
+            std_rad_s=scenario.velocity_noise_std_rad_s,
+            period_s=scenario.control_period_s,
+            seed=scenario.noise_seed,
+        ),
+    )
+    builder.Connect(state, noise.get_state_input_port())
+    return noise.get_measured_state_output_port(), noise
+
+
+def ConnectClosedLoop(
+    builder: DiagramBuilder,
+    *,
+    plant: MultibodyPlant,
+    measured_state: OutputPort,
+    nominal: PrescribedTimeController,
+    safety_filter: SafetyFilter,
+) -> None:
+    """Wires the loop: the measured state into the controller and the filter,
+    the controller's torque and acceleration into the filter, the filter's
+    safe torque into the plant's actuation."""
+    builder.Connect(measured_state, nominal.get_state_input_port())
+    builder.Connect(measured_state, safety_filter.get_state_input_port())
+    builder.Connect(
+        nominal.get_torque_output_port(), safety_filter.get_nominal_torque_input_port()
+    )
+    # Same model: the filter takes nu_nom as computed instead of solving eq. 27.
+    builder.Connect(
+        nominal.get_acceleration_output_port(),
+        safety_filter.get_nominal_acceleration_input_port(),
+    )
+    builder.Connect(
+        safety_filter.get_safe_torque_output_port(), plant.get_actuation_input_port()
+    )
+
+
+def AddStudyLoggers(
+    builder: DiagramBuilder,
+    *,
+    state: OutputPort,
+    safety_filter: SafetyFilter,
+    period_s: float,
+) -> dict[str, VectorLogSink]:
+    """Logs, every ``period_s``, the true ``state``, the filter's safe torque
+    and its diagnostics: ``{"state", "safe_torque", "diagnostics"}``, named
+    ``log_<key>``."""
+    loggers = {
+        "state": LogVectorOutput(state, builder, period_s),
+        "safe_torque": LogVectorOutput(
+            safety_filter.get_safe_torque_output_port(), builder, period_s
+        ),
+        "diagnostics": LogVectorOutput(
+            safety_filter.get_diagnostics_output_port(), builder, period_s
+        ),
+    }
+    for name, logger in loggers.items():
+        logger.set_name(f"log_{name}")
+    return loggers
+
+
+# ---- the whole study ------------------------------------------------------------
 
 
 @dataclass
@@ -256,117 +414,26 @@ def MakeStudyDiagram(
     """
     scenario = (scenario or Scenario()).validate()
     builder = DiagramBuilder()
-    plant, scene_graph = AddBaxterPlantSceneGraph(builder, scenario.time_step_s)
-    if not scenario.torque_saturation:
-        for index in plant.GetJointActuatorIndices():
-            plant.get_joint_actuator(index).set_effort_limit(np.inf)
-    if scenario.payload_kg > 0:
-        AddPayload(plant, scenario.payload_kg)
-    plant.Finalize()
-    plant.SetDefaultPositions(
-        np.asarray(scenario.q_start) + np.asarray(scenario.initial_offset_rad)
+    plant, scene_graph = AddStudyPlant(builder, scenario)
+    controller_plant = _controller_plant(scenario, controller_plant, plant)
+    reference, nominal = AddReferenceAndController(builder, scenario, controller_plant)
+    safety_filter = AddStudySafetyFilter(
+        builder, scenario, controller_plant, solver=solver
     )
-    if controller_plant is None:
-        controller_plant = MakeControllerPlant(
-            scenario.controller_damping_scale, scenario.controller_payload_kg
-        )
-    elif (scenario.controller_damping_scale, scenario.controller_payload_kg) != (
-        1.0,
-        0.0,
-    ):
-        raise ConfigurationError(
-            "controller_damping_scale and controller_payload_kg describe the "
-            "default controller model; with an explicit controller_plant they "
-            "must be 1 and 0"
-        )
-    for i, cp in enumerate(scenario.control_points):
-        try:
-            resolve_frame(controller_plant, cp.frame)
-        except ConfigurationError as e:
-            raise ConfigurationError(f"control_points[{i}]: {e}") from None
-    n = plant.num_velocities()
-    if controller_plant.num_velocities() != n:
-        raise ConfigurationError(
-            f"controller_plant has {controller_plant.num_velocities()} velocities; "
-            f"the simulated plant has {n}"
-        )
-
-    reference = builder.AddNamedSystem(
-        "reference",
-        ParabolicReference(
-            q_start=scenario.q_start,
-            q_apex=scenario.q_apex,
-            q_goal=scenario.q_goal,
-            duration_s=scenario.duration_s,
-        ),
+    measured_state, noise = AddMeasurementNoise(builder, scenario, plant)
+    ConnectClosedLoop(
+        builder,
+        plant=plant,
+        measured_state=measured_state,
+        nominal=nominal,
+        safety_filter=safety_filter,
     )
-    nominal = builder.AddNamedSystem(
-        "nominal_controller",
-        PrescribedTimeController(
-            plant=controller_plant, schedule=make_nominal_schedule(scenario)
-        ),
+    loggers = AddStudyLoggers(
+        builder,
+        state=plant.get_state_output_port(),
+        safety_filter=safety_filter,
+        period_s=scenario.control_period_s,
     )
-    safety_filter = builder.AddNamedSystem(
-        "safety_filter",
-        SafetyFilter(
-            plant=controller_plant,
-            barriers=make_barriers(scenario)
-            + make_joint_limit_barriers(scenario, controller_plant),
-            schedule=make_filter_schedule(scenario),
-            period_s=scenario.control_period_s,
-            solver=solver,
-        ),
-    )
-    state = plant.get_state_output_port()
-    measured = state
-    noise = None
-    if scenario.velocity_noise_std_rad_s > 0:
-        noise = builder.AddNamedSystem(
-            "velocity_noise",
-            VelocityNoise(
-                num_positions=plant.num_positions(),
-                num_velocities=n,
-                std_rad_s=scenario.velocity_noise_std_rad_s,
-                period_s=scenario.control_period_s,
-                seed=scenario.noise_seed,
-            ),
-        )
-        builder.Connect(state, noise.get_state_input_port())
-        measured = noise.get_measured_state_output_port()
-    builder.Connect(measured, nominal.get_state_input_port())
-    builder.Connect(
-        reference.get_q_desired_output_port(), nominal.GetInputPort("q_desired")
-    )
-    builder.Connect(
-        reference.get_v_desired_output_port(), nominal.GetInputPort("v_desired")
-    )
-    builder.Connect(
-        reference.get_vdot_desired_output_port(), nominal.GetInputPort("vdot_desired")
-    )
-    builder.Connect(measured, safety_filter.get_state_input_port())
-    builder.Connect(
-        nominal.get_torque_output_port(), safety_filter.get_nominal_torque_input_port()
-    )
-    # Same model: the filter takes nu_nom as computed instead of solving eq. 27.
-    builder.Connect(
-        nominal.get_acceleration_output_port(),
-        safety_filter.get_nominal_acceleration_input_port(),
-    )
-    builder.Connect(
-        safety_filter.get_safe_torque_output_port(), plant.get_actuation_input_port()
-    )
-    period = scenario.control_period_s
-    loggers = {
-        "state": LogVectorOutput(state, builder, period),
-        "safe_torque": LogVectorOutput(
-            safety_filter.get_safe_torque_output_port(), builder, period
-        ),
-        "diagnostics": LogVectorOutput(
-            safety_filter.get_diagnostics_output_port(), builder, period
-        ),
-    }
-    for name in ("state", "safe_torque", "diagnostics"):
-        loggers[name].set_name(f"log_{name}")
     if meshcat is not None:
         AddStudyVisualization(builder, scene_graph, meshcat, scenario)
     diagram = builder.Build()
