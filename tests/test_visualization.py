@@ -18,7 +18,14 @@ from pydrake.systems.analysis import Simulator
 
 from ptsf_drake.baxter.diagram import MakeStudyDiagram
 from ptsf_drake.baxter.model import TOOL_FRAME, MakeBaxterPlant
-from ptsf_drake.baxter.scenario import Scenario
+from ptsf_drake.baxter.scenario import (
+    BoxSpec,
+    CapsuleSpec,
+    CylinderSpec,
+    Scenario,
+    method_label,
+    scenario_obstacles,
+)
 from ptsf_drake.baxter.simulation import simulate
 from ptsf_drake.baxter.visualization import (
     FRAMES_PER_SECOND,
@@ -29,7 +36,6 @@ from ptsf_drake.baxter.visualization import (
     StudyScene,
     frame_activity,
     reference_tool_path,
-    scenario_label,
     shape_of_barrier,
     table_pose,
     write_comparison_replay,
@@ -78,7 +84,7 @@ def test_table_top_face_lies_on_the_plane_and_covers_the_footprint(normal, offse
     footprint = rng.uniform(-0.5, 0.5, size=(50, 3)) + np.array([0.6, -0.4, 0.0])
     X_WT, size = table_pose(normal, offset, footprint)
     n = np.asarray(normal) / np.linalg.norm(normal)
-    d = offset / np.linalg.norm(normal)
+    d = offset  # as PlaneBarrier: n . p = offset_m with n normalized
     R = X_WT.rotation().matrix()
     np.testing.assert_allclose(R[:, 2], n, atol=1e-12)  # box z along the normal
     assert size[2] == TABLE_THICKNESS_M
@@ -127,6 +133,51 @@ def test_barrier_labels_map_to_obstacles():
     )
     with pytest.raises(ConfigurationError, match="sphere3"):
         StudyScene(meshcat=meshcat, scenario=Scenario(), barrier_labels=["sphere3"])
+
+
+def _set_transforms(commands) -> dict[str, np.ndarray]:
+    return {
+        c["path"]: np.reshape(c["matrix"], (4, 4)).T
+        for c in commands
+        if c["type"] == "set_transform"
+    }
+
+
+def test_every_obstacle_kind_is_drawn_where_its_scenario_puts_it():
+    scenario = Scenario(
+        boxes=[BoxSpec(rpy_rad=[0.0, 0.2, 0.5])],
+        capsules=[CapsuleSpec(start_m=[0.6, -0.5, 0.0], end_m=[0.8, -0.3, 0.3])],
+        cylinders=[CylinderSpec()],
+    )
+    meshcat = MakeLocalMeshcat()
+    names = [o.name for o in scenario_obstacles(scenario)]
+    scene = StudyScene(meshcat=meshcat, scenario=scenario, barrier_labels=names)
+    assert scene.shapes == ["sphere0", "plane0", "box0", "capsule0", "cylinder0"]
+    scene.Draw()
+    commands = decode_commands(meshcat.StaticHtml())
+    objects = {c["path"] for c in commands if c["type"] == "set_object"}
+    poses = _set_transforms(commands)
+    for obstacle in scenario_obstacles(scenario):
+        assert {f"/ptsf/{obstacle.name}/idle", f"/ptsf/{obstacle.name}/active"} <= (
+            objects
+        )
+        if obstacle.kind.key != "planes":  # planes: the table top (tested above)
+            _, X_WG = obstacle.geometry()
+            np.testing.assert_allclose(
+                poses[f"/ptsf/{obstacle.name}"], X_WG.GetAsMatrix4(), atol=1e-12
+            )
+
+
+def test_a_run_with_a_box_replays_with_the_box(tmp_path):
+    scenario = Scenario(
+        sim_duration_s=0.2,
+        boxes=[BoxSpec(center_m=[0.66, -0.48, 0.12], half_extents_m=[0.06] * 3)],
+    )
+    log = simulate(scenario)
+    assert log.barrier_names == ["sphere0", "plane0", "box0"]
+    html = write_replay(log, tmp_path / "replay.html").read_text(encoding="utf-8")
+    objects = {c["path"] for c in decode_commands(html) if c["type"] == "set_object"}
+    assert "/ptsf/box0/idle" in objects
 
 
 def test_reference_path_runs_from_A_over_B_to_C():
@@ -366,7 +417,10 @@ def test_comparison_replay_plays_each_run_in_turn_under_its_label(tmp_path):
         write_comparison_replay({}, tmp_path / "none.html")
 
 
-def test_scenario_labels_name_the_method_and_gain():
-    assert scenario_label(Scenario()) == "PTSf  c=1.2"
-    assert scenario_label(Scenario(filter="esf", rho=1.5)) == "ESf  rho=1.5"
-    assert scenario_label(Scenario(filter="none")) == "nominal only"
+def test_method_labels_name_the_method_and_its_own_gain_only():
+    assert method_label("ptsf", rho=4.0, c=1.2) == "PTSf (c = 1.2)"
+    assert method_label("esf", rho=1.5, c=1.2) == "ESf (rho = 1.5)"
+    assert method_label("none", rho=1.5, c=1.2) == "nominal, no filter"
+    assert method_label("ptsf") == "PTSf" and method_label("esf") == "ESf"
+    with pytest.raises(ConfigurationError, match="filter='cbf'"):
+        method_label("cbf")

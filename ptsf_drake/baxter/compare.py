@@ -35,7 +35,7 @@ from ptsf_drake.baxter.metrics import (
 from ptsf_drake.baxter.model import EFFORT_LIMITS_NM
 from ptsf_drake.baxter.outputs import csv_text, run_one, write_outputs, write_run
 from ptsf_drake.baxter.plots import Series
-from ptsf_drake.baxter.scenario import Scenario
+from ptsf_drake.baxter.scenario import Scenario, method_label
 from ptsf_drake.baxter.simulation import SimulationLog
 from ptsf_drake.baxter.visualization import write_comparison_replay
 from ptsf_drake.errors import PtsfError
@@ -47,14 +47,22 @@ class Method:
 
     key: str
     """Short name: the run's directory and the table's first column."""
-    label: str
-    """Legend label."""
     filter: str
     """``ptsf``, ``esf`` or ``none``."""
     colour: str
     """Its colour in every figure."""
     rho: float | None = None
     """The ESf gain (None: the scenario's)."""
+    qualifier: str = ""
+    """Words before its name in the legend (``high-gain``)."""
+
+    @property
+    def label(self) -> str:
+        """Legend label: the qualifier and the
+        :func:`~ptsf_drake.baxter.scenario.method_label` (``PTSf``,
+        ``high-gain ESf (rho = 4)``)."""
+        name = method_label(self.filter, rho=self.rho)
+        return f"{self.qualifier} {name}" if self.qualifier else name
 
     def scenario(self, base: Scenario) -> Scenario:
         """``base`` run with this method (the base's obstacles, T, gains c...)."""
@@ -64,10 +72,10 @@ class Method:
         return base.replace(**changes).validate()
 
 
-PTSF = Method("ptsf", "PTSf", "ptsf", "#1f77b4")
-ESF_HIGH = Method("esf_high", "high-gain ESf (rho = 4)", "esf", "#d62728", 4.0)
-ESF_LOW = Method("esf_low", "low-gain ESf (rho = 1.5)", "esf", "#2ca02c", 1.5)
-NOMINAL = Method("nominal", "nominal, no filter", "none", "#7f7f7f")
+PTSF = Method("ptsf", "ptsf", "#1f77b4")
+ESF_HIGH = Method("esf_high", "esf", "#d62728", rho=4.0, qualifier="high-gain")
+ESF_LOW = Method("esf_low", "esf", "#2ca02c", rho=1.5, qualifier="low-gain")
+NOMINAL = Method("nominal", "none", "#7f7f7f")
 PAPER_METHODS = (PTSF, ESF_HIGH, ESF_LOW)
 """The three methods of the paper's Section V, with its gains."""
 ALL_METHODS = (*PAPER_METHODS, NOMINAL)

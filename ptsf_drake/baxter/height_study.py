@@ -26,7 +26,7 @@ from ptsf_drake.baxter import plots
 from ptsf_drake.baxter.compare import ESF_HIGH, PTSF
 from ptsf_drake.baxter.metrics import index_at
 from ptsf_drake.baxter.outputs import csv_text, run_one, write_outputs, write_run
-from ptsf_drake.baxter.scenario import Scenario
+from ptsf_drake.baxter.scenario import Scenario, method_label
 from ptsf_drake.baxter.simulation import SimulationLog
 from ptsf_drake.errors import ConfigurationError
 
@@ -171,7 +171,7 @@ def write_figures(rows, logs, directory: Path, formats=("png", "svg")) -> list[P
                 if outcome != "stuck"
                 else f"sphere lowered {-dz * 1e3:.0f} mm: stuck",
                 plots.Series(
-                    label=_label(log.scenario),
+                    label=method_label(log.scenario.filter, rho=log.scenario.rho),
                     colour=PTSF.colour
                     if log.scenario.filter == "ptsf"
                     else ESF_HIGH.colour,
@@ -184,12 +184,6 @@ def write_figures(rows, logs, directory: Path, formats=("png", "svg")) -> list[P
             plots.plot_height_paths(cases), directory, "fig10_paths", formats
         )
     return paths
-
-
-def _label(scenario: Scenario) -> str:
-    if scenario.filter == "esf":
-        return f"ESf (rho = {scenario.rho:g})"
-    return {"ptsf": "PTSf", "none": "nominal, no filter"}[scenario.filter]
 
 
 def save_height_study(path: Path, rows, logs, overwrite: bool) -> str:

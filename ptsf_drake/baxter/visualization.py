@@ -3,15 +3,19 @@
 The scene, under ``/ptsf`` (the arm itself is the ``MeshcatVisualizer``'s, under
 ``/drake/visualizer``):
 
-- every sphere obstacle, translucent blue while its barrier is inactive and
-  translucent orange while the filter's QP row of that barrier is binding;
-- every plane obstacle as a table top (a thin box whose top face is the plane),
-  wood-coloured, orange while its barrier is binding;
+- every obstacle of the scenario (``scenario.OBSTACLE_KINDS``: spheres, boxes,
+  capsules, cylinders) as its Drake shape, translucent blue while its barriers
+  are inactive and translucent orange while the filter's QP row of one of
+  them is binding;
+- every plane obstacle (a ``HalfSpace``, which Meshcat cannot draw) as a table
+  top, a thin box whose top face is the plane, wood-coloured, orange while its
+  barrier is binding;
 - the reference tool path (green) and the actual one (magenta, drawn in pieces
   that appear as the replay reaches them), and a small cyan ball on the tool
   point; paths are lines plus dense point clouds, since WebGL lines are one
   pixel wide;
-- a sign naming the method (``PTSf  c=1.2``), a box with a text texture.
+- a sign naming the method (``PTSf (c = 1.2)``, ``scenario.method_label``),
+  a box with a text texture.
 
 Meshcat's animations hold transforms and properties only, never new objects,
 so the activity is shown by toggling the ``visible`` property of two copies of
@@ -43,6 +47,7 @@ from pathlib import Path
 import numpy as np
 from pydrake.geometry import (
     Box,
+    HalfSpace,
     Meshcat,
     MeshcatParams,
     MeshcatVisualizer,
@@ -58,9 +63,9 @@ from pydrake.systems.framework import DiagramBuilder, EventStatus, LeafSystem
 from ptsf_drake.baxter.model import (
     TOOL_FRAME,
     AddBaxterPlantSceneGraph,
-    MakeBaxterPlant,
+    baxter_plant,
 )
-from ptsf_drake.baxter.scenario import Scenario
+from ptsf_drake.baxter.scenario import Scenario, method_label, scenario_obstacles
 from ptsf_drake.errors import ConfigurationError
 from ptsf_drake.reference import ParabolicReference
 from ptsf_drake.robot_terms import ControlPoint, RobotTerms
@@ -69,8 +74,8 @@ SCENE_PREFIX = "/ptsf"
 FRAMES_PER_SECOND = 64.0
 """Frame rate of the recordings (Drake's default: a 1/64 s publish period)."""
 
-SPHERE_IDLE_RGBA = Rgba(0.25, 0.45, 0.95, 0.35)
-SPHERE_ACTIVE_RGBA = Rgba(1.0, 0.6, 0.0, 0.6)
+OBSTACLE_IDLE_RGBA = Rgba(0.25, 0.45, 0.95, 0.35)
+OBSTACLE_ACTIVE_RGBA = Rgba(1.0, 0.6, 0.0, 0.6)
 TABLE_IDLE_RGBA = Rgba(0.62, 0.45, 0.28, 1.0)
 TABLE_ACTIVE_RGBA = Rgba(1.0, 0.6, 0.0, 1.0)
 REFERENCE_PATH_RGBA = Rgba(0.1, 0.7, 0.2, 1.0)
@@ -124,13 +129,9 @@ def _label_image(text: str):
     return image
 
 
-def scenario_label(scenario: Scenario) -> str:
-    """A short name of a run's method: ``PTSf c=1.2``, ``ESf rho=4``, ``nominal``."""
-    if scenario.filter == "ptsf":
-        return f"PTSf  c={scenario.c:g}"
-    if scenario.filter == "esf":
-        return f"ESf  rho={scenario.rho:g}"
-    return "nominal only"
+def _sign_text(scenario: Scenario) -> str:
+    """The method and its gain: ``PTSf (c = 1.2)``, ``ESf (rho = 4)``, ..."""
+    return method_label(scenario.filter, rho=scenario.rho, c=scenario.c)
 
 
 def _point_cloud(points: np.ndarray) -> PointCloud:
@@ -149,8 +150,9 @@ def table_pose(normal, offset_m: float, footprint: np.ndarray):
     """Pose and size of a table top whose top face is the plane ``n . p = d``.
 
     Args:
-        normal: the plane's normal (need not be unit length).
-        offset_m: d.
+        normal: the plane's normal (need not be unit length; ``n`` is it
+            normalized, as in ``PlaneBarrier``).
+        offset_m: d, the plane's distance from the origin along ``n``.
         footprint: points (N x 3) the table must extend under, projected onto
             the plane; the table covers their extent plus ``TABLE_MARGIN_M``.
 
@@ -163,7 +165,7 @@ def table_pose(normal, offset_m: float, footprint: np.ndarray):
     if not norm > 0:
         raise ConfigurationError(f"normal={list(normal)!r} must be non-zero")
     n = n / norm
-    d = offset_m / norm
+    d = float(offset_m)
     R_WT = RotationMatrix.MakeFromOneVector(n, 2)
     pts = np.atleast_2d(np.asarray(footprint, dtype=float))
     local = pts @ R_WT.matrix()  # coordinates in the table's frame
@@ -182,7 +184,7 @@ def reference_tool_path(scenario: Scenario, num_points: int = 241) -> np.ndarray
         q_goal=scenario.q_goal,
         duration_s=scenario.duration_s,
     )
-    terms = RobotTerms(MakeBaxterPlant(), [ControlPoint(frame=TOOL_FRAME)])
+    terms = RobotTerms(baxter_plant(), [ControlPoint(frame=TOOL_FRAME)])
     n = terms.nv
     times = np.linspace(0.0, scenario.duration_s, num_points)
     return np.array(
@@ -226,7 +228,7 @@ class StudyScene:
 
     Args:
         meshcat: where to draw.
-        scenario: the run (its spheres and planes are drawn).
+        scenario: the run (its obstacles are drawn).
         barrier_labels: the filter's barrier labels, in diagnostics order
             (``SafetyFilter.barriers[i].label`` or ``SimulationLog.barrier_names``);
             each maps to the obstacle it guards with :func:`shape_of_barrier`.
@@ -247,9 +249,8 @@ class StudyScene:
         self.meshcat = meshcat
         self.scenario = scenario
         self.prefix = prefix.rstrip("/")
-        self.shapes = [f"sphere{i}" for i in range(len(scenario.spheres))] + [
-            f"plane{i}" for i in range(len(scenario.planes))
-        ]
+        self.obstacles = scenario_obstacles(scenario)
+        self.shapes = [obstacle.name for obstacle in self.obstacles]
         self.barrier_labels = list(barrier_labels)
         self._shape_of_row = []
         for label in self.barrier_labels:
@@ -273,22 +274,16 @@ class StudyScene:
         if reference_path is None:
             reference_path = reference_tool_path(self.scenario)
         footprint = self._footprint if self._footprint is not None else reference_path
-        for i, s in enumerate(self.scenario.spheres):
-            name = f"sphere{i}"
-            mc.SetObject(self.path(name, "idle"), Sphere(s.radius_m), SPHERE_IDLE_RGBA)
-            mc.SetObject(
-                self.path(name, "active"), Sphere(s.radius_m), SPHERE_ACTIVE_RGBA
-            )
-            mc.SetTransform(self.path(name), RigidTransform(np.asarray(s.center_m)))
-        for i, p in enumerate(self.scenario.planes):
-            name = f"plane{i}"
-            X_WT, size = table_pose(p.normal, p.offset_m, footprint)
-            for state, rgba in (
-                ("idle", TABLE_IDLE_RGBA),
-                ("active", TABLE_ACTIVE_RGBA),
-            ):
-                mc.SetObject(self.path(name, state), Box(*size), rgba)
-            mc.SetTransform(self.path(name), X_WT)
+        for obstacle in self.obstacles:
+            shape, X_WG = obstacle.geometry()
+            idle, active = OBSTACLE_IDLE_RGBA, OBSTACLE_ACTIVE_RGBA
+            if isinstance(shape, HalfSpace):  # Meshcat draws none: a table top
+                n = X_WG.rotation().col(2)
+                X_WG, size = table_pose(n, n @ X_WG.translation(), footprint)
+                shape, idle, active = Box(*size), TABLE_IDLE_RGBA, TABLE_ACTIVE_RGBA
+            for state, rgba in (("idle", idle), ("active", active)):
+                mc.SetObject(self.path(obstacle.name, state), shape, rgba)
+            mc.SetTransform(self.path(obstacle.name), X_WG)
         self.SetActivity(np.zeros(len(self.shapes), dtype=bool))
         self.SetPath("reference_path", reference_path, REFERENCE_PATH_RGBA, PATH_DOT_M)
 
@@ -510,7 +505,7 @@ def AddStudyVisualization(
     labels = [b.label for b in safety_filter.barriers] if safety_filter else []
     scene = StudyScene(meshcat=meshcat, scenario=scenario, barrier_labels=labels)
     scene.Draw()
-    scene.DrawLabel(scenario_label(scenario))
+    scene.DrawLabel(_sign_text(scenario))
     set_default_view(meshcat, scenario)
     activity = None
     if safety_filter is not None and labels:
@@ -694,7 +689,7 @@ def RecordReplay(
             rate (1.0: real time); otherwise the frames are only recorded.
         frames_per_second: the recording's frame rate.
         label: the sign above the scene (default: the method and its gain,
-            :func:`scenario_label`; "" for none).
+            ``scenario.method_label`` with the gain; "" for none).
 
     Returns:
         the scene drawn.
@@ -706,7 +701,7 @@ def RecordReplay(
     scene = recorder.AddRun(
         log,
         prefix=SCENE_PREFIX,
-        label=scenario_label(log.scenario) if label is None else label,
+        label=_sign_text(log.scenario) if label is None else label,
         realtime_rate=realtime_rate,
     )
     recorder.Publish()
