@@ -21,6 +21,7 @@ from ptsf_drake.baxter.compare import (
     comparison_rows,
     format_markdown,
 )
+from ptsf_drake.baxter.diagram import MakeControllerPlant
 from ptsf_drake.baxter.height_study import classify, sweep_values
 from ptsf_drake.baxter.metrics import (
     commanded_acceleration,
@@ -86,6 +87,30 @@ def test_jerk_inverts_eq_28_and_differences_at_the_control_rate(plant):
     np.testing.assert_array_equal(t_j, t[1:])
     exact = 6 * c3 + np.outer(24 * (t_j - PERIOD_S / 2), c4)
     np.testing.assert_allclose(jerk, exact, atol=1e-4)
+
+
+def test_commanded_acceleration_defaults_to_the_runs_controller_model(plant):
+    """With model mismatch, eq. 28 is inverted on the controller's model (the
+    one the filter solved with), not on the bare arm."""
+    scenario = Scenario(controller_damping_scale=0.5, controller_payload_kg=0.4)
+    model = MakeControllerPlant(0.5, 0.4)
+    rng = np.random.default_rng(2)
+    t = np.arange(5) * PERIOD_S
+    q = np.array([-0.4, -0.5, 0.9, 1.3, -0.8, 1.2, -0.5]) + rng.uniform(-0.2, 0.2, 7)
+    q, v, acc = (
+        np.tile(q, (5, 1)),
+        rng.uniform(-1, 1, (5, 7)),
+        rng.uniform(-3, 3, (5, 7)),
+    )
+    terms = RobotTerms(model)
+    tau = np.empty_like(q)
+    for k in range(t.size):
+        terms.Update(q[k], v[k], kinematics=False)
+        tau[k] = terms.actuation_inverse @ (terms.M @ acc[k] + terms.bias)
+    log = _fake_log(t, q=q, v=v, tau_safe=tau, scenario=scenario)
+    np.testing.assert_allclose(commanded_acceleration(log), acc, atol=1e-8)
+    bare = commanded_acceleration(log, plant)
+    assert np.abs(bare - acc).max() > 0.1  # the payload is not negligible
 
 
 def test_peak_jerk_counts_only_ticks_where_the_filter_acts_before_the_turn():

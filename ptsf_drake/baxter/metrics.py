@@ -1,10 +1,19 @@
-"""Figures of merit of a run (the numbers of ``summary.json``)."""
+"""Figures of merit of a run (the numbers of ``summary.json``).
+
+The functions that need a model of the arm take a ``plant`` and default to
+the study's, built once per process and shared: :func:`default_controller_plant`
+(the model the run's controller and filter used) or ``model.baxter_plant`` (the
+arm alone).
+"""
+
+import functools
 
 import numpy as np
 from pydrake.multibody.plant import MultibodyPlant
 
-from ptsf_drake.baxter.model import MakeBaxterPlant
-from ptsf_drake.baxter.scenario import scenario_to_dict
+from ptsf_drake.baxter.diagram import MakeControllerPlant
+from ptsf_drake.baxter.model import baxter_plant
+from ptsf_drake.baxter.scenario import Scenario, make_obstacles, scenario_to_dict
 from ptsf_drake.baxter.simulation import SimulationLog
 from ptsf_drake.reference import ParabolicReference
 from ptsf_drake.robot_terms import RobotTerms
@@ -47,9 +56,15 @@ def plane_gaps(log: SimulationLog) -> np.ndarray:
 
 
 def obstacle_distance(log: SimulationLog) -> np.ndarray:
-    """Distance of the tool to the nearest obstacle surface, per tick (Fig. 4)."""
-    both = np.concatenate([sphere_distances(log), plane_gaps(log)], axis=1)
-    return both.min(axis=1) if both.size else np.full(log.t.size, np.inf)
+    """Distance of the tool to the nearest obstacle surface, per tick (Fig. 4).
+
+    Every obstacle of the scenario counts (``scenario.OBSTACLE_KINDS``), by
+    its barrier's exact ``distance``; inf without obstacles.
+    """
+    obstacles = make_obstacles(log.scenario)
+    if not obstacles:
+        return np.full(log.t.size, np.inf)
+    return np.array([min(ob.distance(p) for ob in obstacles) for p in log.p_tool])
 
 
 def activation_time(log: SimulationLog, threshold_nm=ACTIVATION_THRESHOLD_NM):
@@ -95,6 +110,27 @@ def summarize(log: SimulationLog) -> dict:
     }
 
 
+# ---- the models of the arm ---------------------------------------------------
+
+
+@functools.lru_cache(maxsize=8)
+def _controller_plant(damping_scale: float, payload_kg: float) -> MultibodyPlant:
+    return MakeControllerPlant(damping_scale, payload_kg)
+
+
+def default_controller_plant(scenario: Scenario) -> MultibodyPlant:
+    """The controller's model of ``scenario`` (``MakeControllerPlant`` with its
+    ``controller_damping_scale`` and ``controller_payload_kg``; the plain arm
+    for the paper's runs), built once per process for each pair of values.
+
+    Shared: make contexts from it, never change it.
+    """
+    return _controller_plant(
+        float(scenario.controller_damping_scale),
+        float(scenario.controller_payload_kg),
+    )
+
+
 # ---- jerk (paper Fig. 9) -----------------------------------------------------
 
 
@@ -109,11 +145,12 @@ def commanded_acceleration(
     ``tau_safe = tau_nom + M (nu_safe - nu_nom)`` from the same terms).
 
     Args:
-        plant: the controller's model (default: the Baxter arm the diagram
-            uses for the controller).
+        plant: the controller's model (default: the one the run used,
+            :func:`default_controller_plant` of ``log.scenario``; pass yours
+            if the run was given its own ``controller_plant``).
     """
     if plant is None:
-        plant = MakeBaxterPlant()
+        plant = default_controller_plant(log.scenario)
     terms = RobotTerms(plant)
     nu = np.empty_like(log.q)
     for k in range(log.t.size):
@@ -233,9 +270,13 @@ def torque_beyond_gravity(
 ) -> np.ndarray:
     """``tau_safe - tau_g(q)`` per tick (N m): the torque Baxter's own gravity
     compensation does not supply (the paper's Fig. 8 limits exclude gravity).
+
+    Args:
+        plant: whose gravity is compensated (default: ``model.baxter_plant()``,
+            the arm without a payload).
     """
     if plant is None:
-        plant = MakeBaxterPlant()
+        plant = baxter_plant()
     terms = RobotTerms(plant)
     out = np.empty_like(log.tau_safe)
     for k in range(log.t.size):

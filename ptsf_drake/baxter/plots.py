@@ -158,6 +158,39 @@ def _style_3d(ax, lo, hi):
     ax.view_init(elev=18, azim=-60)
 
 
+def _extent(points: np.ndarray, log: SimulationLog):
+    """(lo, hi): the box around ``points`` (N x 3) with a 5-cm margin, grown
+    to hold the scenario's spheres."""
+    lo, hi = points.min(axis=0) - 0.05, points.max(axis=0) + 0.05
+    for s in log.scenario.spheres:
+        c, r = np.asarray(s.center_m), s.radius_m
+        lo, hi = np.minimum(lo, c - r), np.maximum(hi, c + r)
+    return lo, hi
+
+
+def _draw_side_view(side, log: SimulationLog) -> None:
+    """The spheres' outlines and the horizontal tables on the y-z side view."""
+    for s in log.scenario.spheres:
+        side.add_patch(
+            Circle(
+                (s.center_m[1], s.center_m[2]),
+                s.radius_m,
+                facecolor="0.85",
+                edgecolor="0.5",
+                zorder=0,
+            )
+        )
+    for p in log.scenario.planes:
+        normal = np.asarray(p.normal, dtype=float) / np.linalg.norm(p.normal)
+        if abs(normal[2]) >= 0.9 and abs(normal[1]) < 1e-9:
+            side.axhline(p.offset_m / normal[2], color="tan", linewidth=3, zorder=0)
+    side.set_aspect("equal")
+    side.set_xlabel("y (m)")
+    side.set_ylabel("z (m)")
+    side.set_title("side view (y-z); grey: the sphere's outline", fontsize=9)
+    side.grid(alpha=0.3)
+
+
 def plot_tool_path(series: Sequence[Series], *, title: str | None = None) -> Figure:
     """Fig. 3: the tool path of each run, the reference, the sphere and table.
 
@@ -169,10 +202,7 @@ def plot_tool_path(series: Sequence[Series], *, title: str | None = None) -> Fig
     ax = fig.add_subplot(1, 2, 1, projection="3d")
     side = fig.add_subplot(1, 2, 2)
     pts = np.concatenate([s.log.p_tool for s in series] + [log0.p_tool_desired])
-    lo, hi = pts.min(axis=0) - 0.05, pts.max(axis=0) + 0.05
-    for s in log0.scenario.spheres:
-        c, r = np.asarray(s.center_m), s.radius_m
-        lo, hi = np.minimum(lo, c - r), np.maximum(hi, c + r)
+    lo, hi = _extent(pts, log0)
     _draw_obstacles_3d(ax, log0, ((lo[0], hi[0]), (lo[1], hi[1])))
     ax.plot(*log0.p_tool_desired.T, label="reference", **REFERENCE_STYLE)
     side.plot(log0.p_tool_desired[:, 1], log0.p_tool_desired[:, 2], **REFERENCE_STYLE)
@@ -198,25 +228,7 @@ def plot_tool_path(series: Sequence[Series], *, title: str | None = None) -> Fig
     _style_3d(ax, lo, hi)
     handles, labels = ax.get_legend_handles_labels()
     fig.legend(handles, labels, loc="lower center", ncol=4, fontsize=8, frameon=False)
-    for s in log0.scenario.spheres:
-        side.add_patch(
-            Circle(
-                (s.center_m[1], s.center_m[2]),
-                s.radius_m,
-                facecolor="0.85",
-                edgecolor="0.5",
-                zorder=0,
-            )
-        )
-    for p in log0.scenario.planes:
-        normal = np.asarray(p.normal, dtype=float) / np.linalg.norm(p.normal)
-        if abs(normal[2]) >= 0.9 and abs(normal[1]) < 1e-9:
-            side.axhline(p.offset_m / normal[2], color="tan", linewidth=3, zorder=0)
-    side.set_aspect("equal")
-    side.set_xlabel("y (m)")
-    side.set_ylabel("z (m)")
-    side.set_title("side view (y-z); grey: the sphere's outline", fontsize=9)
-    side.grid(alpha=0.3)
+    _draw_side_view(side, log0)
     fig.suptitle(title or "Tool path (Fig. 3)", fontsize=11)
     fig.tight_layout(rect=(0, 0.15, 1, 1))
     return fig
@@ -419,11 +431,7 @@ def plot_height_paths(cases: Sequence[tuple[str, Series]]) -> Figure:
     for i, (title, s) in enumerate(cases):
         ax = fig.add_subplot(1, len(cases), i + 1, projection="3d")
         log = s.log
-        pts = np.concatenate([log.p_tool, log.p_tool_desired])
-        lo, hi = pts.min(axis=0) - 0.05, pts.max(axis=0) + 0.05
-        for sp in log.scenario.spheres:
-            c, r = np.asarray(sp.center_m), sp.radius_m
-            lo, hi = np.minimum(lo, c - r), np.maximum(hi, c + r)
+        lo, hi = _extent(np.concatenate([log.p_tool, log.p_tool_desired]), log)
         _draw_obstacles_3d(ax, log, ((lo[0], hi[0]), (lo[1], hi[1])))
         ax.plot(*log.p_tool_desired.T, label="reference", **REFERENCE_STYLE)
         ax.plot(*log.p_tool.T, color=s.colour, linewidth=1.6, label=s.label)
@@ -461,23 +469,7 @@ def plot_height_outcomes(
     fig = _figure(8.0, 6.0)
     top, bottom = fig.subplots(2, 1, sharex=True)
     dz = np.array([r["sphere_dz_m"] for r in rows]) * 1e3
-    for outcome, colour in OUTCOME_COLOURS.items():
-        sel = [i for i, r in enumerate(rows) if r["outcome"] == outcome]
-        if not sel:
-            continue
-        top.scatter(
-            dz[sel],
-            [rows[i]["crossing_dz_m"] * 1e3 for i in sel],
-            color=colour,
-            label=f"passes {outcome}" if outcome != "stuck" else "stuck",
-            zorder=3,
-        )
-        bottom.scatter(
-            dz[sel],
-            [max(rows[i]["final_tool_error_m"], 1e-6) * 1e3 for i in sel],
-            color=colour,
-            zorder=3,
-        )
+    _scatter_outcomes(top, bottom, rows, dz)
     top.axhline(0.0, color="black", linewidth=0.8)
     top.set_ylabel("tool height above the sphere\ncentre where it passes (mm)")
     top.legend(fontsize=8)
@@ -497,6 +489,39 @@ def plot_height_outcomes(
     bottom.set_yscale("log")
     bottom.set_ylim(0.05, 500.0)
     bottom.set_ylabel("tool error at T (mm)")
+    _mark_featured(top, bottom, featured_dz_m)
+    bottom.set_xlabel("sphere centre shift dz (mm)")
+    for a in (top, bottom):
+        a.grid(alpha=0.3)
+    top.set_title("Obstacle-height study (Fig. 10)", fontsize=11)
+    fig.tight_layout()
+    return fig
+
+
+def _scatter_outcomes(top, bottom, rows: Sequence[dict], dz: np.ndarray) -> None:
+    """Each run's crossing height (top) and tool error at T (bottom) against
+    its shift ``dz`` (mm), coloured by its outcome."""
+    for outcome, colour in OUTCOME_COLOURS.items():
+        sel = [i for i, r in enumerate(rows) if r["outcome"] == outcome]
+        if not sel:
+            continue
+        top.scatter(
+            dz[sel],
+            [rows[i]["crossing_dz_m"] * 1e3 for i in sel],
+            color=colour,
+            label=f"passes {outcome}" if outcome != "stuck" else "stuck",
+            zorder=3,
+        )
+        bottom.scatter(
+            dz[sel],
+            [max(rows[i]["final_tool_error_m"], 1e-6) * 1e3 for i in sel],
+            color=colour,
+            zorder=3,
+        )
+
+
+def _mark_featured(top, bottom, featured_dz_m: Sequence[float]) -> None:
+    """A dotted line and a note at each of the paper's shifts."""
     for v in featured_dz_m:
         for a in (top, bottom):
             a.axvline(v * 1e3, color="0.6", linestyle=":", linewidth=1.0)
@@ -510,9 +535,3 @@ def plot_height_outcomes(
             rotation=90,
             color="0.4",
         )
-    bottom.set_xlabel("sphere centre shift dz (mm)")
-    for a in (top, bottom):
-        a.grid(alpha=0.3)
-    top.set_title("Obstacle-height study (Fig. 10)", fontsize=11)
-    fig.tight_layout()
-    return fig

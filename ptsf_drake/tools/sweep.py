@@ -45,10 +45,14 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from ptsf_drake.baxter.diagram import make_obstacles
 from ptsf_drake.baxter.metrics import summarize
 from ptsf_drake.baxter.outputs import csv_text
-from ptsf_drake.baxter.scenario import Scenario, load_scenario
+from ptsf_drake.baxter.scenario import (
+    Scenario,
+    load_scenario,
+    make_obstacles,
+    scenario_obstacles,
+)
 from ptsf_drake.baxter.simulation import simulate
 from ptsf_drake.baxter.whole_arm import point_distances
 from ptsf_drake.cli import make_parser, positive_int
@@ -63,6 +67,17 @@ SAFETY_TOLERANCE_M = 5e-4
 REACHED_TOLERANCE_M = 5e-3
 """A safe run "reached" the goal when its tool error at T is within 5 mm."""
 OUTCOMES = ("reached", "not reached", "collided", "error")
+
+DISTANCE_COLUMNS = (
+    "min_sphere_distance_m",
+    "min_table_gap_m",
+    "min_point_obstacle_distance_m",
+)
+"""The closest approaches a row may hold: the tool to the spheres and to the
+planes (``summarize``), every control point to every obstacle (see
+:func:`run_variant`)."""
+SUMMARIZED_KINDS = ("spheres", "planes")
+"""The obstacle kinds whose distance to the tool ``summarize`` reports by kind."""
 
 SUMMARY_COLUMNS = (
     "min_sphere_distance_m",
@@ -197,15 +212,21 @@ def classify(summary: Mapping) -> str:
 
     Collided: some guarded point came closer than -0.5 mm to an obstacle
     (the tool to spheres and planes, and with several control points or
-    boxes, capsules, cylinders, every point to every obstacle).
+    other kinds of obstacle, every point to every obstacle).
     """
-    keys = ("min_sphere_distance_m", "min_table_gap_m", "min_point_obstacle_distance_m")
-    distances = [summary[k] for k in keys if summary.get(k) is not None]
-    if min(distances, default=math.inf) < -SAFETY_TOLERANCE_M:
+    if closest_approach_m(summary) < -SAFETY_TOLERANCE_M:
         return "collided"
     if summary["final_tool_error_m"] <= REACHED_TOLERANCE_M:
         return "reached"
     return "not reached"
+
+
+def closest_approach_m(row: Mapping) -> float:
+    """The smallest of the row's :data:`DISTANCE_COLUMNS` (inf: none)."""
+    distances = [
+        row[k] for k in DISTANCE_COLUMNS if isinstance(row.get(k), int | float)
+    ]
+    return min(distances, default=math.inf)
 
 
 def run_variant(base: Scenario, variant: Mapping, index: int) -> dict:
@@ -220,8 +241,12 @@ def run_variant(base: Scenario, variant: Mapping, index: int) -> dict:
         log = simulate(scenario)
         summary = summarize(log)
         row.update({k: summary[k] for k in SUMMARY_COLUMNS if k in summary})
-        smooth = scenario.boxes or scenario.capsules or scenario.cylinders
-        if len(scenario.control_points) > 1 or smooth:
+        others = [
+            o
+            for o in scenario_obstacles(scenario)
+            if o.kind.key not in SUMMARIZED_KINDS
+        ]
+        if len(scenario.control_points) > 1 or others:
             # Every control point to every obstacle, from the logged q by
             # forward kinematics (summarize covers the tool, spheres, planes).
             closest = float(
@@ -364,7 +389,6 @@ def plot_outcomes(rows: Sequence[Mapping], parameters: Sequence[str], path) -> N
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from matplotlib.lines import Line2D
 
     numeric = [
         p for p in parameters if all(isinstance(r.get(p), int | float) for r in rows)
@@ -373,11 +397,26 @@ def plot_outcomes(rows: Sequence[Mapping], parameters: Sequence[str], path) -> N
     markers = "osD^v<>PX*"
     groups = sorted({tuple(str(r.get(p)) for p in labels) for r in rows})
     marker_of = {g: markers[i % len(markers)] for i, g in enumerate(groups)}
+    if len(numeric) >= 2:
+        return _plot_plane(rows, numeric, labels, groups, path)
+    if numeric:
+        fig, axes = _plot_line(rows, numeric[0], labels, marker_of)
+    else:
+        fig, ax = plt.subplots(figsize=(6.4, 4.8), constrained_layout=True)
+        counts = [sum(r["outcome"] == o for r in rows) for o in OUTCOMES]
+        ax.bar(OUTCOMES, counts, color=[_COLOURS[o] for o in OUTCOMES])
+        ax.set_ylabel("runs")
+        axes = [ax]
+    axes[0].legend(handles=_legend_handles(rows, labels, marker_of), fontsize=8)
+    axes[0].set_title(f"{len(rows)} runs", fontsize=10)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
 
-    def closest_mm(r):
-        d = [r.get("min_sphere_distance_m"), r.get("min_table_gap_m")]
-        d = [x for x in d if isinstance(x, int | float)]
-        return 1e3 * min(d) if d else math.nan
+
+def _plot_line(rows, px: str, labels, marker_of):
+    """One numeric parameter ``px``: the tool error at T (top) and the closest
+    approach (bottom) of each run against it; returns (figure, axes)."""
+    import matplotlib.pyplot as plt
 
     def scatter(ax, x, y):
         for r in rows:
@@ -391,35 +430,36 @@ def plot_outcomes(rows: Sequence[Mapping], parameters: Sequence[str], path) -> N
                 edgecolors="none",
             )
 
-    if len(numeric) >= 2:
-        return _plot_plane(rows, numeric, labels, groups, path)
-    if numeric:
-        (px,) = numeric
-        fig, axes = plt.subplots(
-            2, 1, figsize=(6.4, 6.0), sharex=True, constrained_layout=True
-        )
+    def err_mm(r):
+        ok = r["status"] == "ok"
+        return 1e3 * r["final_tool_error_m"] if ok else math.nan
 
-        def err_mm(r):
-            ok = r["status"] == "ok"
-            return 1e3 * r["final_tool_error_m"] if ok else math.nan
+    def closest_mm(r):
+        d = closest_approach_m(r)
+        return 1e3 * d if math.isfinite(d) else math.nan
 
-        scatter(axes[0], lambda r: r[px], err_mm)
-        axes[0].set_ylabel("tool error at T (mm)")
-        axes[0].axhline(1e3 * REACHED_TOLERANCE_M, color="grey", lw=0.8, ls="--")
-        scatter(axes[1], lambda r: r[px], closest_mm)
-        axes[1].set_ylabel("closest approach (mm)")
-        axes[1].axhline(-1e3 * SAFETY_TOLERANCE_M, color="grey", lw=0.8, ls="--")
-        axes[1].set_xlabel(px)
-        for r in rows:
-            if r["status"] != "ok":
-                for ax in axes:
-                    ax.axvline(r[px], color="black", lw=0.6)
-    else:
-        fig, ax = plt.subplots(figsize=(6.4, 4.8), constrained_layout=True)
-        counts = [sum(r["outcome"] == o for r in rows) for o in OUTCOMES]
-        ax.bar(OUTCOMES, counts, color=[_COLOURS[o] for o in OUTCOMES])
-        ax.set_ylabel("runs")
-        axes = [ax]
+    fig, axes = plt.subplots(
+        2, 1, figsize=(6.4, 6.0), sharex=True, constrained_layout=True
+    )
+    scatter(axes[0], lambda r: r[px], err_mm)
+    axes[0].set_ylabel("tool error at T (mm)")
+    axes[0].axhline(1e3 * REACHED_TOLERANCE_M, color="grey", lw=0.8, ls="--")
+    scatter(axes[1], lambda r: r[px], closest_mm)
+    axes[1].set_ylabel("closest approach (mm)")
+    axes[1].axhline(-1e3 * SAFETY_TOLERANCE_M, color="grey", lw=0.8, ls="--")
+    axes[1].set_xlabel(px)
+    for r in rows:
+        if r["status"] != "ok":
+            for ax in axes:
+                ax.axvline(r[px], color="black", lw=0.6)
+    return fig, axes
+
+
+def _legend_handles(rows, labels, marker_of) -> list:
+    """One handle per outcome that occurs (with its count), then one marker
+    per combination of the non-numeric swept values."""
+    from matplotlib.lines import Line2D
+
     handles = [
         Line2D(
             [],
@@ -438,16 +478,13 @@ def plot_outcomes(rows: Sequence[Mapping], parameters: Sequence[str], path) -> N
                 [],
                 [],
                 ls="",
-                marker=marker_of[g],
+                marker=marker,
                 color="grey",
                 label=", ".join(f"{p}={v}" for p, v in zip(labels, g, strict=True)),
             )
-            for g in groups
+            for g, marker in marker_of.items()
         ]
-    axes[0].legend(handles=handles, fontsize=8)
-    axes[0].set_title(f"{len(rows)} runs", fontsize=10)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    return handles
 
 
 _MARKERS = {"reached": "o", "not reached": "s", "collided": "X", "error": "x"}
