@@ -562,6 +562,12 @@ def _plot_plane(rows, numeric, labels, groups, path) -> None:
 # ---- command line -----------------------------------------------------------
 
 
+def write_csv(rows: Sequence[Mapping], path: str | Path) -> None:
+    """The sweep's rows as one CSV table (``ptsf_drake.baxter.outputs.read_csv``
+    reads it back)."""
+    Path(path).write_text(csv_text(rows))
+
+
 def _parse_values(text: str) -> tuple[str, list]:
     """``name=a,b,c`` or ``name=start:stop:count`` (inclusive linspace)."""
     name, sep, spec = text.partition("=")
@@ -730,7 +736,7 @@ def main(argv=None) -> int:
     finally:
         for close in closers:
             close()
-    (out / "results.csv").write_text(csv_text(rows))
+    write_csv(rows, out / "results.csv")
     plot_outcomes(rows, names, out / "outcomes.png")
     counts = {o: sum(r["outcome"] == o for r in rows) for o in OUTCOMES}
     (out / "sweep.json").write_text(
