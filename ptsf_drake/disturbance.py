@@ -1,0 +1,256 @@
+"""A joint-torque disturbance estimator: the generalized-momentum observer.
+
+The robot's real dynamics differ from the controller's model (eq. 1) by an
+unknown generalized force d (a payload, a damping or friction error, ...)::
+
+    M(q) vdot + C(q, v) v + G(q) + D v = B u + d.
+
+The generalized-momentum observer (De Luca and Mattone, ICRA 2003; Haddadin,
+De Luca, Albu-Schaeffer, IEEE T-RO 2017) estimates d from q, v, the applied
+torque u and the model (M, C, G, D) alone, with no acceleration. In continuous
+time, with the momentum ``p = M v`` and ``pdot = B u + d + C' v - G - D v``
+(``Mdot = C + C'``)::
+
+    r(t) = L (p(t) - p(0) - integral(B u + C' v - G - D v + r) dt),
+    rdot = L (d - r).                                  (first-order error)
+
+Sampled every h (this system), the momentum balance is integrated over each
+period ``[t_(k-1), t_k]``. The applied torque is held over the period, and
+``integral(D v) = D (q_k - q_(k-1))`` holds exactly. The rest (the momentum
+derivative ``Mdot v`` and C v, G) is taken at the period's start::
+
+    dbar_k = [M_(k-1) (v_k - v_(k-1)) + D (q_k - q_(k-1))] / h
+             + C_(k-1) v_(k-1) + G_(k-1) - B u_(k-1),           (residual)
+    r_k    = (1 - L h) r_(k-1) + L h dbar_k.
+
+Here ``M_(k-1) (v_k - v_(k-1)) = (p_k - p_(k-1)) - (M_k - M_(k-1)) v_k``, and
+``(M_k - M_(k-1)) v_k / h - C v`` is the discrete form of the observer's
+``C' v``; no C' v (or Mdot) is evaluated separately.
+
+What it assumes, and the error dynamics it then has:
+
+- the model's M, C, G and D, and that ``applied_torque`` is what the actuators
+  received: held constant between ticks (a zero-order hold updated at the
+  same ticks, such as a ``SafetyFilter``'s output), so that its value at
+  tick k is the torque applied since tick k-1;
+- Drake's discrete ``MultibodyPlant`` (stepped at the same period) integrates
+  exactly this balance: ``M(q_(k-1)) (v_k - v_(k-1)) = h (B u - C v - G)_(k-1)
+  - h D v_k + h d``, ``q_k = q_(k-1) + h v_k``. On it ``dbar_k`` is d held
+  over the step, to round-off. On a continuous plant it is d's mean over the
+  period plus an O(h) quadrature error, ``-(h/2) (d(C v + G)/dt + Mdot
+  vdot)`` to leading order;
+- with ``e_k = dbar_k - r_k`` (exact, for any d)::
+
+      e_k = (1 - L h) (e_(k-1) + dbar_k - dbar_(k-1)),
+
+  so a constant d is reached geometrically, ``e_k = (1 - L h)^k e_0``, at the
+  continuous rate ``-ln(1 - L h) / h`` (1/s); a varying d leaves
+  ``|e_k| <= (1 - L h)^k |e_0| + (1 - L h) / (L h) max |dbar_j - dbar_(j-1)|``
+  (about ``|ddot| / L``; 0 for ``L h = 1``, where ``r_k = dbar_k``). The
+  estimate of tick k acts on the next period: one more period of lag.
+
+Velocity noise w (on v only; q is assumed exact). A residual that differences
+v, taken alone, carries ``M (w_k - w_(k-1)) / h``. In r the differences
+telescope: r's noise is ``L M`` times a low-pass of w, with standard deviation
+``L sigma ||M_j|| sqrt(2 / (2 - L h))`` on joint j for white noise of std
+sigma (``M_j`` the j-th row of M): a factor ``L h`` below the raw residual's,
+the same as the continuous observer's ``L M w``, independent of h.
+"""
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.multibody.plant import MultibodyPlant
+from pydrake.systems.framework import (
+    DiscreteValues,
+    EventStatus,
+    LeafSystem,
+    ValueProducer,
+)
+
+from ptsf_drake.errors import ConfigurationError, NonFiniteSignalError
+from ptsf_drake.robot_terms import RobotTerms
+
+
+class DisturbanceObserver(LeafSystem):
+    """The generalized-momentum observer, sampled every ``period_s``.
+
+    .. pydrake_system::
+
+        name: DisturbanceObserver
+        input_ports:
+        - state
+        - applied_torque
+        output_ports:
+        - disturbance_torque
+
+    ``state`` is ``[q; v]`` of the robot; ``applied_torque`` the torque u the
+    actuators received (one per actuator, held between ticks);
+    ``disturbance_torque`` the estimate r of d in ``M vdot + C v + G + D v =
+    B u + d`` (one generalized force per velocity), held in discrete state
+    (no direct feedthrough), 0 until the first tick. To compensate d, apply
+    ``u = u_desired - B^-1 r`` and feed that same u back to ``applied_torque``.
+    The module docstring states the update, its assumptions and its error
+    dynamics.
+
+    Args:
+        plant: the controller's model: finalized, fully actuated, nq = nv
+            (``RobotTerms``), usually continuous.
+        gain_per_s: the observer gain L (1/s), one for all joints or one per
+            velocity; each must satisfy ``0 < L h <= 1`` (``L h = 1`` is
+            deadbeat: r is the last residual; above 1 the error alternates in
+            sign, above 2 it diverges).
+        period_s: the sampling period h.
+    """
+
+    def __init__(
+        self,
+        *,
+        plant: MultibodyPlant,
+        gain_per_s: float | Sequence[float],
+        period_s: float = 1e-3,
+    ):
+        super().__init__()
+        if not (
+            isinstance(period_s, int | float)
+            and math.isfinite(period_s)
+            and period_s > 0
+        ):
+            raise ConfigurationError(f"period_s={period_s!r} must be finite and > 0")
+        terms = RobotTerms(plant)
+        n = terms.nv
+        try:
+            L = np.asarray(gain_per_s, dtype=float)
+        except (TypeError, ValueError):
+            raise ConfigurationError(
+                f"gain_per_s={gain_per_s!r} must be a number or {n} numbers"
+            ) from None
+        if L.ndim == 0:
+            L = np.full(n, float(L))
+        if L.shape != (n,):
+            raise ConfigurationError(
+                f"gain_per_s={gain_per_s!r} must be one number or {n} (one per "
+                "velocity)"
+            )
+        Lh = L * period_s
+        if not (np.all(np.isfinite(L)) and np.all(Lh > 0) and np.all(Lh <= 1.0)):
+            raise ConfigurationError(
+                f"gain_per_s={gain_per_s!r} must be in (0, 1/period_s] = "
+                f"(0, {1.0 / period_s:g}] 1/s (0 < L h <= 1 with "
+                f"period_s={period_s!r})"
+            )
+        self.period_s = float(period_s)
+        self.gain_per_s = L
+        self._Lh = Lh
+        self._plant = plant
+        self._n = n
+        self._B = terms.actuation
+        self._B_is_identity = bool(np.array_equal(terms.actuation, np.eye(n)))
+        self._D = terms.damping
+        # Memory of the last tick k-1: x_(k-1) (2n); the part of h dbar_k known
+        # at k-1, c = h (C v + G) - D q - M v there (n); M there (n x n); and a
+        # flag, 1 while the memory holds the initialization's sample.
+        self._x_slice = slice(0, 2 * n)
+        self._c_slice = slice(2 * n, 3 * n)
+        self._M_slice = slice(3 * n, 3 * n + n * n)
+        self._fresh_index = 3 * n + n * n
+        # Scratch: a model context (not a function of the inputs).
+        self._workspace = self.DeclareCacheEntry(
+            "workspace",
+            ValueProducer(
+                allocate=lambda: AbstractValue.Make(RobotTerms(plant)),
+                calc=lambda context, value: None,
+            ),
+            {self.nothing_ticket()},
+        )
+        self._state_port = self.DeclareVectorInputPort("state", 2 * n)
+        self._torque_port = self.DeclareVectorInputPort(
+            "applied_torque", plant.num_actuated_dofs()
+        )
+        self._r_index = self.DeclareDiscreteState(n)
+        self._mem_index = self.DeclareDiscreteState(self._fresh_index + 1)
+        self.DeclareInitializationDiscreteUpdateEvent(self._Initialize)
+        self.DeclarePeriodicDiscreteUpdateEvent(self.period_s, 0.0, self._Update)
+        self._r_port = self.DeclareStateOutputPort("disturbance_torque", self._r_index)
+
+    def get_state_input_port(self):
+        return self._state_port
+
+    def get_applied_torque_input_port(self):
+        return self._torque_port
+
+    def get_disturbance_torque_output_port(self):
+        return self._r_port
+
+    def CalcResidual(
+        self, x_prev: np.ndarray, x: np.ndarray, u: np.ndarray
+    ) -> np.ndarray:
+        """The residual dbar_k (module docstring) from the states at two
+        consecutive ticks and the torque u held between them (a fresh model
+        context; for tests and analysis)."""
+        memory = np.zeros(self._fresh_index + 1)
+        self._Remember(RobotTerms(self._plant), np.asarray(x_prev, float), memory)
+        u = np.asarray(u, dtype=float)
+        return self._h_residual(memory, np.asarray(x, float), u) / self.period_s
+
+    def _h_residual(self, memory, x, u):
+        """h dbar_k = M_(k-1) v_k + D q_k + c_(k-1) - h B u."""
+        n = self._n
+        M_prev = memory[self._M_slice].reshape(n, n)
+        Bu = u if self._B_is_identity else self._B @ u
+        return (
+            M_prev @ x[n:]
+            + self._D * x[:n]
+            + memory[self._c_slice]
+            - (self.period_s * Bu)
+        )
+
+    def _Remember(self, terms: RobotTerms, x, memory: np.ndarray, fresh=False):
+        """Stores x, c = h (C v + G) - D q - M v and M at x into ``memory``."""
+        n, h = self._n, self.period_s
+        terms.UpdateFromState(x, kinematics=False)  # M and C v + G + D v
+        q, v = x[:n], x[n:]
+        memory[self._x_slice] = x
+        memory[self._c_slice] = h * terms.bias - self._D * (h * v + q) - terms.M @ v
+        memory[self._M_slice] = terms.M.reshape(-1)
+        memory[self._fresh_index] = 1.0 if fresh else 0.0
+
+    def _read_state(self, context):
+        x = self._state_port.Eval(context)
+        if not math.isfinite(x.sum()):
+            self._raise_non_finite(context, "state", x)
+        return x
+
+    def _raise_non_finite(self, context, name, value):
+        raise NonFiniteSignalError(
+            f"DisturbanceObserver: input port '{name}' holds non-finite "
+            f"values {np.asarray(value).tolist()} at t={context.get_time():g} s"
+        )
+
+    def _Initialize(self, context, discrete_state: DiscreteValues):
+        memory = discrete_state.get_mutable_vector(self._mem_index).get_mutable_value()
+        self._Remember(
+            self._workspace.Eval(context), self._read_state(context), memory, True
+        )
+        return EventStatus.Succeeded()
+
+    def _Update(self, context, discrete_state: DiscreteValues):
+        x = self._read_state(context)
+        memory = context.get_discrete_state(self._mem_index).value()
+        out = discrete_state.get_mutable_vector(self._mem_index).get_mutable_value()
+        terms = self._workspace.Eval(context)
+        if memory[self._fresh_index] and np.array_equal(x, memory[self._x_slice]):
+            # The first tick at the initialization's instant, on a plant that
+            # has not stepped yet: no period has elapsed, nothing to estimate.
+            self._Remember(terms, x, out)
+            return EventStatus.Succeeded()
+        u = self._torque_port.Eval(context)
+        h_dbar = self._h_residual(memory, x, u)
+        if not math.isfinite(h_dbar.sum()):
+            self._raise_non_finite(context, "applied_torque", u)
+        r = discrete_state.get_mutable_vector(self._r_index).get_mutable_value()
+        r += self._Lh * (h_dbar / self.period_s - r)  # r_k of the module docstring
+        self._Remember(terms, x, out)
+        return EventStatus.Succeeded()
