@@ -46,15 +46,27 @@ What it assumes, and the error dynamics it then has:
   so a constant d is reached geometrically, ``e_k = (1 - L h)^k e_0``, at the
   continuous rate ``-ln(1 - L h) / h`` (1/s); a varying d leaves
   ``|e_k| <= (1 - L h)^k |e_0| + (1 - L h) / (L h) max |dbar_j - dbar_(j-1)|``
-  (about ``|ddot| / L``; 0 for ``L h = 1``, where ``r_k = dbar_k``). The
-  estimate of tick k acts on the next period: one more period of lag.
+  (about ``|ddot| / L``; 0 for ``L h = 1``, where ``r_k = dbar_k``).
+  Subtracted after the hold (``u = u_desired - B^-1 r``, a feedthrough), r_k
+  acts over the next period; a system that reads r at its own tick gets
+  r_(k-1), one period older.
 
 Velocity noise w (on v only; q is assumed exact). A residual that differences
 v, taken alone, carries ``M (w_k - w_(k-1)) / h``. In r the differences
 telescope: r's noise is ``L M`` times a low-pass of w, with standard deviation
 ``L sigma ||M_j|| sqrt(2 / (2 - L h))`` on joint j for white noise of std
 sigma (``M_j`` the j-th row of M): a factor ``L h`` below the raw residual's,
-the same as the continuous observer's ``L M w``, independent of h.
+the same as the continuous observer's ``L M w``, independent of h. Once
+compensated it accelerates the joints by ``M^-1 r``, a low-pass of ``L w``
+for a common L.
+
+Choosing L per joint: a torque error e accelerates joint j by about ``e /
+m_j`` (``m_j = 1 / (M^-1)_jj``), so light joints need a large L; the noise
+torque grows as ``L ||M_j||``, so heavy joints want a small one. A joint whose
+model damping exceeds the real one by ``dD`` is fed ``dD v`` of negative
+damping by the computed torque; compensated, it stays stable only if L
+outruns ``dD / m_j``. ``L h = 1`` on such a joint makes ``r = dbar`` the
+damping error itself, for any dD, on a discrete plant.
 """
 
 import math
