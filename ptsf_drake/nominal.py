@@ -20,6 +20,7 @@ from pydrake.common.value import AbstractValue
 from pydrake.multibody.plant import MultibodyPlant
 from pydrake.systems.framework import BasicVector, LeafSystem, ValueProducer
 
+from ptsf_drake.errors import ConfigurationError
 from ptsf_drake.robot_terms import RobotTerms
 from ptsf_drake.schedules import GainSchedule
 
@@ -49,11 +50,21 @@ class PrescribedTimeController(LeafSystem):
         plant: the controller's model (finalized, fully actuated).
         schedule: the error-dynamics gains, usually
             ``PrescribedTimeSchedule(T=..., c=k, mu2_max=...)``.
+        record_timing: record the wall time of every torque evaluation and
+            of its phases (:meth:`tick_durations_s`, :meth:`tick_phases_s`;
+            24 bytes each). Off by default, so that memory stays bounded.
     """
 
-    def __init__(self, *, plant: MultibodyPlant, schedule: GainSchedule):
+    def __init__(
+        self,
+        *,
+        plant: MultibodyPlant,
+        schedule: GainSchedule,
+        record_timing: bool = False,
+    ):
         super().__init__()
         self._schedule = schedule
+        self._record_timing = bool(record_timing)
         model = RobotTerms(plant)
         n = model.nv
         self._n = n
@@ -67,7 +78,9 @@ class PrescribedTimeController(LeafSystem):
         self._workspace = self.DeclareCacheEntry(
             "workspace",
             ValueProducer(
-                allocate=lambda: AbstractValue.Make(_Workspace(plant)),
+                allocate=lambda: AbstractValue.Make(
+                    _Workspace(plant, self._record_timing)
+                ),
                 calc=lambda context, value: None,
             ),
             {self.nothing_ticket()},
@@ -105,21 +118,35 @@ class PrescribedTimeController(LeafSystem):
         if not self._actuation_is_identity:
             tau = ws.terms.actuation_inverse @ tau
         output.SetFromVector(tau)
-        end = clock()
-        # The tick: nu (without evaluating the inputs) and the torque.
-        rest = ws.acceleration_seconds + (end - t_terms)
-        ws.tick_seconds.append((t_terms - start) + rest)
-        ws.tick_phases.extend((t_terms - start, rest))
+        if ws.tick_seconds is not None:
+            # The tick: nu (without evaluating the inputs) and the torque.
+            rest = ws.acceleration_seconds + (clock() - t_terms)
+            ws.tick_seconds.append((t_terms - start) + rest)
+            ws.tick_phases.extend((t_terms - start, rest))
 
     def tick_durations_s(self, context) -> np.ndarray:
-        """Wall-clock duration of every torque evaluation in ``context``."""
-        return np.array(self._workspace.Eval(context).tick_seconds)
+        """Wall-clock duration of every torque evaluation in ``context``.
+
+        Needs ``record_timing=True``; raises ConfigurationError otherwise.
+        """
+        return np.array(self._recorded(context).tick_seconds)
 
     def tick_phases_s(self, context) -> dict[str, np.ndarray]:
         """Per evaluation: seconds in ``robot_terms`` (the inverse dynamics
-        M nu + C v + G + F) and in the ``rest`` (gains, nu, output)."""
-        phases = np.array(self._workspace.Eval(context).tick_phases).reshape(-1, 2)
+        M nu + C v + G + F) and in the ``rest`` (gains, nu, output).
+
+        Needs ``record_timing=True``; raises ConfigurationError otherwise.
+        """
+        phases = np.array(self._recorded(context).tick_phases).reshape(-1, 2)
         return {"robot_terms": phases[:, 0], "rest": phases[:, 1]}
+
+    def _recorded(self, context):
+        if not self._record_timing:
+            raise ConfigurationError(
+                "this PrescribedTimeController does not record its tick "
+                "timings; construct it with record_timing=True"
+            )
+        return self._workspace.Eval(context)
 
     def get_state_input_port(self):
         return self._state_port
@@ -134,12 +161,14 @@ class PrescribedTimeController(LeafSystem):
 class _Workspace:
     """Per-context scratch of the controller: a plant context and tick timings."""
 
-    def __init__(self, plant: MultibodyPlant):
+    def __init__(self, plant: MultibodyPlant, record_timing: bool):
         self.terms = RobotTerms(plant)
-        self.tick_seconds = array("d")
-        self.tick_phases = array("d")  # 2 per tick: robot terms, rest
+        # With record_timing only: per tick, its seconds and 2 phases (robot
+        # terms, rest).
+        self.tick_seconds = array("d") if record_timing else None
+        self.tick_phases = array("d") if record_timing else None
         self.acceleration_seconds = 0.0
-        self._plant = plant
+        self._args = (plant, record_timing)
 
     def __deepcopy__(self, memo):
-        return _Workspace(self._plant)
+        return _Workspace(*self._args)

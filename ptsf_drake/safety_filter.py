@@ -54,13 +54,7 @@ from pydrake.systems.framework import (
 )
 from scipy.linalg import lapack
 
-from ptsf_drake.barriers import (
-    JointLimitBarrier,
-    PlaneBarrier,
-    PointBarrier,
-    SphereBarrier,
-    barrier_row,
-)
+from ptsf_drake.barriers import JointLimitBarrier, PointBarrier, motion_matrix
 from ptsf_drake.errors import (
     ConfigurationError,
     NonFiniteSignalError,
@@ -75,10 +69,7 @@ QP_FAILED_FEASIBLE_FALLBACK = 1  # eq. 29 used, and it satisfies every row
 QP_FAILED_UNCERTIFIED_FALLBACK = 2  # eq. 29 used, but some row is not met (J
 # lost rank, or the rows are non-finite): no guarantee for this tick
 
-# Barrier classes whose rows _fill_rows evaluates inline (exact types only).
-_SPHERE, _PLANE = "sphere", "plane"
-_JOINT = "joint"  # a JointLimitBarrier's row
-_BARRIER_KINDS = {SphereBarrier: _SPHERE, PlaneBarrier: _PLANE}
+_PHASES = ("robot_terms", "barrier_rows", "qp_update", "qp_solve", "output")
 
 
 class _Workspace:
@@ -89,7 +80,7 @@ class _Workspace:
     against 1.6 us for the quadratic cost's ``UpdateCoefficients``).
     """
 
-    def __init__(self, plant, points, n_rows, solver):
+    def __init__(self, plant, points, n_rows, solver, record_timing):
         self.terms = RobotTerms(plant, points)
         n = self.terms.nv
         self.A = np.zeros((n_rows, n), order="F")
@@ -104,7 +95,9 @@ class _Workspace:
         self.active = self.diag[sl["active"]]
         self.nominal_torque = self.diag[sl["nominal_torque"]]
         self.active_threshold = np.zeros(n_rows)
-        # Per control point: [J, Jdot v, J v] (3 x (n + 2)), see _fill_rows.
+        # Per control point: its position P[k] and motion matrix K[k] = [J,
+        # Jdot v, J v] (3 x (n + 2)), the inputs of the rows (barriers/base.py).
+        self.P = [np.zeros(3) for _ in points]
         self.K = [np.zeros((3, n + 2), order="F") for _ in points]
         self.prog = MathematicalProgram()
         self.w = self.prog.NewContinuousVariables(n, "nu")
@@ -117,11 +110,11 @@ class _Workspace:
         )  # eq. 26
         self.solver = solver
         self.result = MathematicalProgramResult()
-        self.tick_seconds = array("d")  # wall time of each tick (8 bytes each)
-        # Per tick, 5 entries: seconds spent in robot terms, barrier rows, QP
-        # update, QP solve, outputs and diagnostics; they sum to tick_seconds.
-        self.tick_phases = array("d")
-        self._args = (plant, points, n_rows, solver)
+        # With record_timing only (48 bytes a tick): the wall time of each tick,
+        # and per tick its 5 phases (_PHASES), which sum to it.
+        self.tick_seconds = array("d") if record_timing else None
+        self.tick_phases = array("d") if record_timing else None
+        self._args = (plant, points, n_rows, solver, record_timing)
 
     def __deepcopy__(self, memo):
         return _Workspace(*self._args)
@@ -169,17 +162,21 @@ class SafetyFilter(LeafSystem):
         solver: a solver instance for the QP (default: DAQP).
         active_tolerance: a row counts as active when its slack
             ``b' nu - a`` is below this times ``1 + |a|``.
+        record_timing: record the wall time of every tick and of its phases
+            (:meth:`tick_durations_s`, :meth:`tick_phases_s`; 48 bytes a
+            tick). Off by default, so that a long run's memory stays bounded.
     """
 
     def __init__(
         self,
         *,
         plant: MultibodyPlant,
-        barriers: Sequence[PointBarrier],
+        barriers: Sequence[PointBarrier | JointLimitBarrier],
         schedule: GainSchedule,
         period_s: float = 1e-3,
         solver: SolverInterface | None = None,
         active_tolerance: float = 1e-6,
+        record_timing: bool = False,
     ):
         super().__init__()
         if not isinstance(schedule, GainSchedule):
@@ -198,48 +195,36 @@ class SafetyFilter(LeafSystem):
             )
         self._barriers = list(barriers)
         for item in self._barriers:
-            if not isinstance(item, PointBarrier | JointLimitBarrier):
+            if not callable(getattr(item, "bind_row", None)):
                 raise TypeError(
-                    f"{item!r} is not a PointBarrier or a JointLimitBarrier"
+                    f"{item!r} is not a PointBarrier or a JointLimitBarrier "
+                    "(it has no bind_row method)"
                 )
         self._schedule = schedule
         self.period_s = float(period_s)
         self._tol = float(active_tolerance)
+        self._record_timing = bool(record_timing)
         solver = solver if solver is not None else DaqpSolver()
         if not solver.available() or not solver.enabled():
             raise ConfigurationError(
                 f"the QP solver {solver.solver_id().name()} "
                 "is not available in this Drake build"
             )
-        # Distinct control points; each barrier refers to one by index.
+        # Each barrier's row, bound to the plant; the distinct control points
+        # they need, in order of first use (barriers/base.py).
         self._points: list[ControlPoint] = []
-        self._point_of_barrier = []
-        self._joint_of_barrier = {}  # barrier index -> joint index in q and v
-        for i, item in enumerate(self._barriers):
-            if isinstance(item, JointLimitBarrier):
-                self._joint_of_barrier[i] = item.resolve(plant)
-                self._point_of_barrier.append(None)
-                continue
-            if item.point not in self._points:
-                self._points.append(item.point)
-            self._point_of_barrier.append(self._points.index(item.point))
-        model = _Workspace(plant, self._points, len(self._barriers), solver)
+        self._row_functions = [
+            item.bind_row(plant, self._points) for item in self._barriers
+        ]
+        model = _Workspace(
+            plant, self._points, len(self._barriers), solver, self._record_timing
+        )
         n, m = model.terms.nv, len(self._barriers)
         self._n, self._m = n, m
         self._plant = plant
         self._actuation_is_identity = bool(
             np.array_equal(model.terms.actuation, np.eye(n))
         )
-        # Per barrier: (barrier, index of its point, kind for _fill_rows); a
-        # joint-limit row: (the JointLimitBarrier, its joint's index, _JOINT).
-        self._row_plan = [
-            (item, self._joint_of_barrier[i], _JOINT)
-            if i in self._joint_of_barrier
-            else (item.barrier, j, _BARRIER_KINDS.get(type(item.barrier)))
-            for i, (item, j) in enumerate(
-                zip(self._barriers, self._point_of_barrier, strict=True)
-            )
-        ]
 
         self._state_port = self.DeclareVectorInputPort("state", 2 * n)
         self._tau_nom_port = self.DeclareVectorInputPort("nominal_torque", n)
@@ -268,7 +253,7 @@ class SafetyFilter(LeafSystem):
     # ---- public helpers -------------------------------------------------
 
     @property
-    def barriers(self) -> list[PointBarrier]:
+    def barriers(self) -> list[PointBarrier | JointLimitBarrier]:
         return list(self._barriers)
 
     @property
@@ -314,21 +299,33 @@ class SafetyFilter(LeafSystem):
         return slices
 
     def tick_durations_s(self, context) -> np.ndarray:
-        """Wall-clock duration of every tick computed so far in ``context``."""
-        return np.array(self._workspace.Eval(context).tick_seconds)
+        """Wall-clock duration of every tick computed so far in ``context``.
+
+        Needs ``record_timing=True``; raises ConfigurationError otherwise.
+        Ticks of a filter without barriers are not timed.
+        """
+        return np.array(self._recorded(context).tick_seconds)
 
     def tick_phases_s(self, context) -> dict[str, np.ndarray]:
         """Per tick, the seconds spent in each part of the tick.
 
         Keys: ``robot_terms`` (M, bias, p, J, Jdot v), ``barrier_rows``,
-        ``qp_update`` (nu_nom of eq. 27 and the coefficient updates),
-        ``qp_solve`` (the solver call and reading its result) and ``output``
-        (eq. 28 and the diagnostics). Per tick they sum to
-        :meth:`tick_durations_s`.
+        ``qp_update`` (nu_nom of eq. 27, the coefficient updates and the rows'
+        slack), ``qp_solve`` (the solver call and reading its result; 0 when
+        nu_nom meets every row) and ``output`` (eq. 28, the fallback of eq.
+        29 and the diagnostics). Per tick they sum to :meth:`tick_durations_s`.
+        Needs ``record_timing=True``; raises ConfigurationError otherwise.
         """
-        phases = np.array(self._workspace.Eval(context).tick_phases).reshape(-1, 5)
-        names = ("robot_terms", "barrier_rows", "qp_update", "qp_solve", "output")
-        return {name: phases[:, i] for i, name in enumerate(names)}
+        phases = np.array(self._recorded(context).tick_phases).reshape(-1, 5)
+        return {name: phases[:, i] for i, name in enumerate(_PHASES)}
+
+    def _recorded(self, context):
+        if not self._record_timing:
+            raise ConfigurationError(
+                "this SafetyFilter does not record its tick timings; construct "
+                "it with record_timing=True"
+            )
+        return self._workspace.Eval(context)
 
     def CalcRows(self, t: float, q: np.ndarray, v: np.ndarray):
         """The QP rows at (t, q, v): returns (A, a, h, hdot) for all barriers.
@@ -336,23 +333,15 @@ class SafetyFilter(LeafSystem):
         Uses a fresh model context; meant for tests and analysis, not the tick.
         """
         terms = RobotTerms(self._plant, self._points).Update(q, v, dynamics=False)
-        return self._rows(terms, v, *self._schedule.gains(t))
+        m, n = self._m, self._n
+        A, a, h, hdot = np.zeros((m, n)), np.zeros(m), np.zeros(m), np.zeros(m)
+        P = [kin.p for kin in terms.points]
+        K = [motion_matrix(kin.J, kin.Jdot_v, v) for kin in terms.points]
+        k1, k0 = self._schedule.gains(t)
+        self._fill_rows(A, a, h, hdot, np.zeros(m), q, v, P, K, k1, k0)
+        return A, a, h, hdot
 
     # ---- the tick -------------------------------------------------------
-
-    def _rows(self, terms, v, k1, k0):
-        m, n = self._m, self._n
-        A, a = np.zeros((m, n)), np.zeros(m)
-        h, hdot = np.zeros(m), np.zeros(m)
-        q = terms.plant.GetPositions(terms.context) if self._joint_of_barrier else None
-        for i, item in enumerate(self._barriers):
-            if i in self._joint_of_barrier:
-                j = self._joint_of_barrier[i]
-                a[i], A[i], h[i], hdot[i] = item.row(j, q, v, k1, k0)
-                continue
-            kin = terms.points[self._point_of_barrier[i]]
-            a[i], A[i], h[i], hdot[i] = barrier_row(item.barrier, kin, v, k1, k0)
-        return A, a, h, hdot
 
     def _read_inputs(self, context):
         x = self._state_port.Eval(context)
@@ -365,6 +354,18 @@ class SafetyFilter(LeafSystem):
                     f"{np.asarray(value).tolist()} at t={context.get_time():g} s"
                 )
         return x[: self._n], x[self._n :], tau_nom
+
+    def _read_nominal_acceleration(self, context):
+        """The optional nu_nom input, or None when it is not connected."""
+        if not self._nu_nom_port.HasValue(context):
+            return None
+        nu_nom = self._nu_nom_port.Eval(context)
+        if not math.isfinite(nu_nom.sum()) and not np.all(np.isfinite(nu_nom)):
+            raise NonFiniteSignalError(
+                "SafetyFilter: input port 'nominal_acceleration' holds non-finite "
+                f"values {nu_nom.tolist()} at t={context.get_time():g} s"
+            )
+        return nu_nom
 
     def _Initialize(self, context, discrete_state: DiscreteValues):
         q, v, _ = self._read_inputs(context)
@@ -392,161 +393,153 @@ class SafetyFilter(LeafSystem):
                 )
         return self._Update(context, discrete_state)
 
-    def _fill_rows(self, ws, terms, v, k1, k0):
-        """Eqs. 22-24 (or 58) for every barrier, into ws.A, ws.lb, ws.h, ws.hdot.
+    def _Update(self, context, discrete_state: DiscreteValues):
+        """One tick: rows, nominal, solve or skip, fallback, output."""
+        q, v, tau_nom = self._read_inputs(context)
+        nu_nom = self._read_nominal_acceleration(context)
+        ws = self._workspace.Eval(context)
+        failures = context.get_discrete_state(self._diag_index).GetAtIndex(
+            self._failures_index
+        )
+        if self._m == 0:
+            self._HoldNominal(discrete_state, tau_nom, failures)
+            return EventStatus.Succeeded()
+        clock = time.perf_counter
+        start = clock()
+        terms = ws.terms.Update(q, v, dynamics=nu_nom is None)
+        t_terms = clock()
+        k1, k0 = self._schedule.gains(context.get_time())
+        self._point_motions(terms, v, ws.P, ws.K)
+        self._fill_rows(  # eqs. 22-24
+            ws.A, ws.lb, ws.h, ws.hdot, ws.active_threshold, q, v, ws.P, ws.K, k1, k0
+        )
+        t_rows = clock()
+        nu_nom = self._nominal_acceleration(terms, tau_nom, nu_nom)  # eq. 27
+        nu, slack, solve_s, mass_s = self._solve_or_skip(ws, terms, nu_nom)  # 25-26
+        t_qp = clock()
+        status = QP_SOLVED
+        if nu is None:
+            nu, slack, status = self._fallback(ws, terms, v, k1)  # eq. 29
+            failures += 1
+        delta_norm = self._output(discrete_state, terms, tau_nom, nu, nu_nom)  # 28
+        self._write_diagnostics(
+            discrete_state, ws, terms, tau_nom, slack, status, failures, delta_norm
+        )
+        if ws.tick_seconds is not None:
+            end = clock()
+            ws.tick_seconds.append(end - start)
+            ws.tick_phases.extend(
+                (
+                    t_terms - start + mass_s,
+                    t_rows - t_terms,
+                    t_qp - t_rows - solve_s - mass_s,
+                    solve_s,
+                    end - t_qp,
+                )
+            )
+        return EventStatus.Succeeded()
 
-        The same arithmetic as :func:`barrier_row`, with fewer numpy calls:
-        per control point ``K = [J, Jdot v, J v]`` is built once, and one
-        product ``dh/dp K`` gives a barrier's ``b``, ``dh/dp Jdot v`` and
-        ``hdot``. Spheres and planes (exactly those classes) are evaluated
-        inline (eqs. 56, 57: H = 2 I and H = 0); other barriers through their
-        methods.
+    @staticmethod
+    def _point_motions(terms, v, P, K):
+        """Per control point, its position P[k] and K[k] = [J, Jdot v, J v]."""
+        for k, kin in enumerate(terms.points):
+            P[k] = kin.p
+            motion_matrix(kin.J, kin.Jdot_v, v, out=K[k])
+
+    def _fill_rows(self, A, lb, h_out, hdot_out, threshold, q, v, P, K, k1, k0):
+        """Eqs. 22-24 (or 58): row i, ``A[i] nu >= lb[i]``, of every barrier.
+
+        Each barrier writes its ``b_i`` into ``A[i]`` and gives (h_i, hdot_i,
+        hddot_drift_i) (barriers/base.py); the gains are the same for all.
         """
-        n = self._n
-        for kin, K in zip(terms.points, ws.K, strict=True):
-            K[:, :n] = kin.J
-            K[:, n] = kin.Jdot_v
-            np.dot(kin.J, v, out=K[:, n + 1])
-        A, lb, h_out, hdot_out = ws.A, ws.lb, ws.h, ws.hdot
-        threshold, tol, points, Ks = ws.active_threshold, self._tol, terms.points, ws.K
-        q = terms.plant.GetPositions(terms.context) if self._joint_of_barrier else None
-        for i, (barrier, j, kind) in enumerate(self._row_plan):
-            if kind is not _JOINT:
-                p, K = points[j].p, Ks[j]
-            if kind is _JOINT:  # joint_limits.py: b = sigma e_j, H = 0, Jdot v = 0
-                sigma = barrier.sign
-                h = sigma * (float(q[j]) - barrier.limit)
-                hdot = sigma * float(v[j])
-                A[i] = 0.0
-                A[i, j] = sigma
-                a = 0.0
-            elif kind is _SPHERE:  # h = |p - c|^2 - R^2, dh/dp = 2 (p - c)
-                d = p - barrier.center_m
-                h = float(d @ d) - barrier.radius_m**2
-                row = d @ K
-                np.multiply(row[:n], 2.0, out=A[i])  # eq. 24
-                hdot = 2.0 * float(row[n + 1])  # eq. 45
-                jv = K[:, n + 1]
-                a = -2.0 * float(row[n]) - 2.0 * float(jv @ jv)
-            elif kind is _PLANE:  # h = n'p - d, dh/dp = n'
-                normal = barrier.normal
-                h = float(normal @ p) - barrier.offset_m
-                row = normal @ K
-                A[i] = row[:n]
-                hdot = float(row[n + 1])
-                a = -float(row[n])
-            else:
-                grad = barrier.gradient(p)
-                h = barrier.value(p)
-                row = grad @ K
-                A[i] = row[:n]
-                hdot = float(row[n + 1])
-                jv = K[:, n + 1]
-                a = -float(row[n]) - float(jv @ barrier.hessian(p) @ jv)
-            a -= k1 * hdot + k0 * h  # eq. 23 (PTSf) or eq. 58 (ESf)
+        tol = self._tol
+        for i, fill_row in enumerate(self._row_functions):
+            h, hdot, hddot_drift = fill_row(A[i], q, v, P, K)
+            a = -hddot_drift - (k1 * hdot + k0 * h)  # eq. 23 (PTSf) or eq. 58 (ESf)
             lb[i] = a
             threshold[i] = tol * (1.0 + abs(a))  # of the "active" diagnostic
             h_out[i] = h
             hdot_out[i] = hdot
 
-    def _read_nominal_acceleration(self, context):
-        """The optional nu_nom input, or None when it is not connected."""
-        if not self._nu_nom_port.HasValue(context):
-            return None
-        nu_nom = self._nu_nom_port.Eval(context)
-        if not math.isfinite(nu_nom.sum()) and not np.all(np.isfinite(nu_nom)):
-            raise NonFiniteSignalError(
-                "SafetyFilter: input port 'nominal_acceleration' holds non-finite "
-                f"values {nu_nom.tolist()} at t={context.get_time():g} s"
-            )
-        return nu_nom
+    def _nominal_acceleration(self, terms, tau_nom, nu_nom):
+        """Eq. 27, ``nu_nom = M^-1 (B tau_nom - C v - G - F)``, unless given."""
+        if nu_nom is not None:
+            return nu_nom
+        tau_gen = tau_nom if self._actuation_is_identity else terms.actuation @ tau_nom
+        return _solve_spd(terms.M, tau_gen - terms.bias)
 
-    def _Update(self, context, discrete_state: DiscreteValues):
-        q, v, tau_nom = self._read_inputs(context)
-        nu_nom = self._read_nominal_acceleration(context)
-        ws = self._workspace.Eval(context)
-        clock = time.perf_counter
-        start = clock()
-        terms = ws.terms.Update(q, v, dynamics=nu_nom is None)
-        t_terms = clock()
-        failures = context.get_discrete_state(self._diag_index).GetAtIndex(
-            self._failures_index
-        )
-        if self._m == 0:
-            s = self._slices
-            diag = discrete_state.get_mutable_vector(self._diag_index)
-            diag = diag.get_mutable_value()
-            diag[:] = 0.0
-            diag[s["nominal_torque"]] = tau_nom
-            discrete_state.get_mutable_vector(self._tau_index).SetFromVector(tau_nom)
-            diag[s["qp_failures"]] = failures
-            return EventStatus.Succeeded()
-
-        k1, k0 = self._schedule.gains(context.get_time())
-        self._fill_rows(ws, terms, v, k1, k0)
+    @staticmethod
+    def _solve_or_skip(ws, terms, nu_nom):
+        """Eqs. 25-26: nu_safe, nu_nom itself when it meets every row, or None
+        when the QP fails; returns (nu, slack A nu - a, solver seconds, seconds
+        computing M)."""
         A, a = ws.A, ws.lb
-        t_rows = clock()
-        mass_matrix_s = 0.0  # M computed after the robot-terms phase
-        if nu_nom is None:
-            tau_gen = (
-                tau_nom if self._actuation_is_identity else terms.actuation @ tau_nom
-            )
-            nu_nom = _solve_spd(terms.M, tau_gen - terms.bias)  # eq. 27
         slack = A @ nu_nom - a
-        status = QP_SOLVED
         # Rows and nu_nom finite (a finite sum proves it); non-finite rows are
-        # not given to the solver (the eq. 29 fallback below handles them).
+        # not given to the solver (the eq. 29 fallback handles them).
         finite = math.isfinite(slack.sum()) or (
             bool(np.isfinite(A).all() and np.isfinite(a).all())
             and bool(np.isfinite(nu_nom).all())
         )
-        if finite and slack.min() >= 0.0:
-            # nu_nom satisfies every row: it is the QP's solution (the cost's
+        if not finite:
+            return None, slack, 0.0, 0.0
+        if slack.min() >= 0.0:
+            # nu_nom meets every row: it is the QP's solution (the cost's
             # unconstrained minimiser is feasible), tau_safe = tau_nom.
-            nu = nu_nom
-            t_update = t_solve = clock()
-        elif not finite:
-            nu = None
-            t_update = t_solve = clock()
-        else:
-            if not terms.has_mass_matrix:
-                t_mass = clock()
-                terms.UpdateMassMatrix()
-                mass_matrix_s = clock() - t_mass
-            ws.cost.UpdateCoefficients(-nu_nom)
-            ws.constraint.UpdateCoefficients(A, a, ws.ub)
-            t_update = clock()
-            ws.solver.Solve(ws.prog, None, None, ws.result)
-            nu = None
-            if ws.result.get_solution_result() == SolutionResult.kSolutionFound:
-                nu = ws.result.get_x_val()  # the program's only variables are w
-                if not math.isfinite(nu.sum()) and not np.all(np.isfinite(nu)):
-                    nu = None
-            t_solve = clock()
-            if nu is not None:
-                slack = A @ nu - a
-        if nu is None:
-            if not terms.has_mass_matrix:
-                terms.UpdateMassMatrix()
-            nu, certified = self._feasible_point(terms, v, k1, A, a)
-            status = (
-                QP_FAILED_FEASIBLE_FALLBACK
-                if certified
-                else QP_FAILED_UNCERTIFIED_FALLBACK
-            )
-            failures += 1
-            slack = A @ nu - a
+            return nu_nom, slack, 0.0, 0.0
+        clock = time.perf_counter
+        mass_s = 0.0
+        if not terms.has_mass_matrix:  # eq. 28 needs M
+            t_mass = clock()
+            terms.UpdateMassMatrix()
+            mass_s = clock() - t_mass
+        ws.cost.UpdateCoefficients(-nu_nom)
+        ws.constraint.UpdateCoefficients(A, a, ws.ub)
+        t_solve = clock()
+        ws.solver.Solve(ws.prog, None, None, ws.result)
+        nu = None
+        if ws.result.get_solution_result() == SolutionResult.kSolutionFound:
+            nu = ws.result.get_x_val()  # the program's only variables are w
+            if not math.isfinite(nu.sum()) and not np.all(np.isfinite(nu)):
+                nu = None
+        solve_s = clock() - t_solve
+        return nu, (None if nu is None else A @ nu - a), solve_s, mass_s
+
+    @staticmethod
+    def _fallback(ws, terms, v, k1):
+        """Eq. 29 with the stacked Jacobian: returns (nu, slack, status)."""
+        if not terms.has_mass_matrix:  # eq. 28 needs M
+            terms.UpdateMassMatrix()
+        A, a = ws.A, ws.lb
+        if terms.points:
+            J = np.vstack([p.J for p in terms.points])
+            Jdot_v = np.concatenate([p.Jdot_v for p in terms.points])
+            nu = -k1 * v - np.linalg.pinv(J) @ Jdot_v
+        else:  # joint-limit rows only: b' nu - a = k0 h >= 0 exactly
+            nu = -k1 * v
+        certified = bool(np.all(A @ nu - a >= -1e-9 * (1.0 + np.abs(a))))
+        status = (
+            QP_FAILED_FEASIBLE_FALLBACK if certified else QP_FAILED_UNCERTIFIED_FALLBACK
+        )
+        return nu, A @ nu - a, status
+
+    def _output(self, discrete_state, terms, tau_nom, nu, nu_nom) -> float:
+        """Eq. 28, ``tau_safe = tau_nom + B^-1 M (nu - nu_nom)``, into the
+        state; returns ``||tau_safe - tau_nom||``."""
         tau_out = discrete_state.get_mutable_vector(self._tau_index)
         if nu is nu_nom:
             tau_out.SetFromVector(tau_nom)
-            delta_norm = 0.0
-        else:
-            delta = terms.M @ (nu - nu_nom)
-            if not self._actuation_is_identity:
-                delta = terms.actuation_inverse @ delta
-            tau_out.SetFromVector(tau_nom + delta)  # eq. 28
-            delta_norm = math.sqrt(delta @ delta)
-        diag = ws.diag  # h and hdot were written by _fill_rows
+            return 0.0
+        delta = terms.M @ (nu - nu_nom)
+        if not self._actuation_is_identity:
+            delta = terms.actuation_inverse @ delta
+        tau_out.SetFromVector(tau_nom + delta)
+        return math.sqrt(delta @ delta)
+
+    def _write_diagnostics(
+        self, discrete_state, ws, terms, tau_nom, slack, status, failures, delta_norm
+    ):
+        diag = ws.diag  # h and hdot were written with the rows
         np.less_equal(slack, ws.active_threshold, out=ws.active)
         ws.nominal_torque[:] = tau_nom
         diag[self._status_index] = status
@@ -554,29 +547,15 @@ class SafetyFilter(LeafSystem):
         diag[self._delta_index] = delta_norm
         diag[self._sigma_index] = _sigma_min(terms)
         discrete_state.get_mutable_vector(self._diag_index).SetFromVector(diag)
-        end = clock()
-        ws.tick_seconds.append(end - start)
-        ws.tick_phases.extend(
-            (
-                t_terms - start + mass_matrix_s,
-                t_rows - t_terms,
-                t_update - t_rows - mass_matrix_s,
-                t_solve - t_update,
-                end - t_solve,
-            )
-        )
-        return EventStatus.Succeeded()
 
-    def _feasible_point(self, terms, v, k1, A, a):
-        """Eq. 29 with the stacked Jacobian; returns (nu, satisfies_rows)."""
-        if terms.points:
-            J = np.vstack([p.J for p in terms.points])
-            Jdot_v = np.concatenate([p.Jdot_v for p in terms.points])
-            nu = -k1 * v - np.linalg.pinv(J) @ Jdot_v
-        else:  # joint-limit rows only: b' nu - a = k0 h >= 0 exactly
-            nu = -k1 * v
-        ok = bool(np.all(A @ nu - a >= -1e-9 * (1.0 + np.abs(a))))
-        return nu, ok
+    def _HoldNominal(self, discrete_state, tau_nom, failures):
+        """A filter without barriers: tau_safe = tau_nom."""
+        s = self._slices
+        diag = discrete_state.get_mutable_vector(self._diag_index).get_mutable_value()
+        diag[:] = 0.0
+        diag[s["nominal_torque"]] = tau_nom
+        discrete_state.get_mutable_vector(self._tau_index).SetFromVector(tau_nom)
+        diag[s["qp_failures"]] = failures
 
 
 def _solve_spd(M: np.ndarray, b: np.ndarray) -> np.ndarray:

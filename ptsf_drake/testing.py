@@ -29,7 +29,7 @@ from pydrake.solvers import (
     SolverInterface,
 )
 
-from ptsf_drake.barriers import Barrier, PointBarrier, barrier_row
+from ptsf_drake.barriers import Barrier, PointBarrier, motion_matrix
 from ptsf_drake.robot_terms import joint_damping
 from ptsf_drake.safety_filter import SafetyFilter
 from ptsf_drake.schedules import GainSchedule
@@ -162,8 +162,10 @@ def reference_tick(
 
     Every term by its own plant call on ``context`` (a context of the
     continuous ``plant``), each barrier's point kinematics separately, the
-    rows by :func:`barrier_row`, and a new ``MathematicalProgram`` solved with
-    ``Solve()`` (or ``solver.Solve`` when a solver is given). This is the
+    rows by the generic :meth:`Barrier.fill_row` (from the shape's value,
+    gradient and Hessian, whatever closed form the shape has), and a new
+    ``MathematicalProgram`` solved with ``Solve()`` (or ``solver.Solve`` when
+    a solver is given). This is the
     benchmark's naive tick and the tests' reference for the optimized one.
     Raises RuntimeError if the QP is not solved.
     """
@@ -200,7 +202,9 @@ def reference_tick(
     m, n = len(barriers), plant.num_velocities()
     A, a, h, hdot = np.zeros((m, n)), np.zeros(m), np.zeros(m), np.zeros(m)
     for i, (item, kin) in enumerate(zip(barriers, kinematics, strict=True)):
-        a[i], A[i], h[i], hdot[i] = barrier_row(item.barrier, kin, v, k1, k0)
+        K = motion_matrix(kin.J, kin.Jdot_v, v)
+        h[i], hdot[i], hddot_drift = Barrier.fill_row(item.barrier, A[i], kin.p, K)
+        a[i] = -hddot_drift - k1 * hdot[i] - k0 * h[i]  # eq. 23 (or 58)
     t_rows = clock()
     B = plant.MakeActuationMatrix()
     nu_nom = np.linalg.solve(M, B @ tau_nom - bias)  # eq. 27

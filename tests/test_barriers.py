@@ -1,16 +1,21 @@
-"""Barrier shapes: derivatives, convexity, smoothness and the documented bounds.
+"""Barrier shapes: derivatives, convexity, smoothness, the documented bounds,
+and the row each shape gives.
 
 Every shape is checked against central finite differences (gradient from h,
 Hessian from the gradient), for a PSD Hessian and midpoint convexity, for a C2
 junction where the smoothing spline changes piece, and for the bounds its
 docstring states between the zero set of h and the exact distance, with the
-exact distance itself checked against Drake's signed-distance query.
+exact distance itself checked against Drake's signed-distance query. Each
+shape's row (its closed form where it has one) equals the generic row built
+from value, gradient and Hessian, on random states of two robots; growing a
+shape moves its zero set out by the growth.
 """
 
 import math
 
 import numpy as np
 import pytest
+from conftest import make_planar_arm
 from pydrake.geometry import (
     Box,
     Capsule,
@@ -22,14 +27,19 @@ from pydrake.geometry import (
 from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
 
 from ptsf_drake.barriers import (
+    Barrier,
     BoxBarrier,
     CapsuleBarrier,
     CylinderBarrier,
     PlaneBarrier,
     SphereBarrier,
+    inflated,
+    motion_matrix,
     smooth_square,
 )
+from ptsf_drake.baxter.model import TOOL_FRAME, MakeBaxterPlant
 from ptsf_drake.errors import ConfigurationError
+from ptsf_drake.robot_terms import ControlPoint, RobotTerms
 
 R_TILT = RollPitchYaw(0.3, -0.5, 0.9).ToRotationMatrix()
 
@@ -296,6 +306,124 @@ def test_tilted_box_is_the_rotated_axis_aligned_box():
 def test_bad_parameters_are_named(make, match):
     with pytest.raises(ConfigurationError, match=match):
         make()
+
+
+# ---- the row of a shape on a control point (barriers/base.py) ---------------
+
+
+class _UserShape(Barrier):
+    """A user's shape, defining only h, its derivatives and the distance: an
+    ellipsoid ``(p - c)' D (p - c) - 1`` (not a sphere, so H != 2 I)."""
+
+    def __init__(self):
+        self.c, self.D = np.array([0.3, -0.1, 0.4]), np.diag([4.0, 9.0, 16.0])
+
+    def value(self, p):
+        return float((p - self.c) @ self.D @ (p - self.c) - 1.0)
+
+    def gradient(self, p):
+        return 2.0 * self.D @ (p - self.c)
+
+    def hessian(self, p):
+        return 2.0 * self.D
+
+    def distance(self, p):
+        return self.value(p)  # not a distance; unused here
+
+
+ROW_SHAPES = {**SHAPES, "user": _UserShape}
+
+
+def _robot_motions(robot, n_states=25, seed=8):
+    """(p, K) of a control point at random states of the planar arm (its tip)
+    or of Baxter (its tool), positions within the joint limits."""
+    if robot == "planar":
+        plant, point = make_planar_arm(), ControlPoint(frame="tip")
+    else:
+        plant, point = MakeBaxterPlant(), ControlPoint(frame=TOOL_FRAME)
+    terms = RobotTerms(plant, [point])
+    rng = np.random.default_rng(seed)
+    lo, hi = plant.GetPositionLowerLimits(), plant.GetPositionUpperLimits()
+    for _ in range(n_states):
+        q, v = rng.uniform(lo, hi), rng.normal(scale=1.5, size=lo.size)
+        kin = terms.Update(q, v, dynamics=False).points[0]
+        yield kin.p, motion_matrix(kin.J, kin.Jdot_v, v)
+
+
+@pytest.fixture(scope="module", params=["planar", "baxter"])
+def motions(request):
+    return list(_robot_motions(request.param))
+
+
+@pytest.mark.parametrize("name", sorted(ROW_SHAPES))
+def test_each_shapes_row_equals_the_generic_row(name, motions):
+    """``fill_row`` (a closed form for spheres and planes) equals the row from
+    value, gradient and Hessian (``Barrier.fill_row``) to 1e-12 relative."""
+    dut = ROW_SHAPES[name]()
+    for p, K in motions:
+        fast, generic = np.zeros(K.shape[1] - 2), np.zeros(K.shape[1] - 2)
+        fast_terms = dut.fill_row(fast, p, K)
+        generic_terms = Barrier.fill_row(dut, generic, p, K)
+        got = np.concatenate([fast, fast_terms])
+        want = np.concatenate([generic, generic_terms])
+        assert np.abs(got - want).max() <= 1e-12 * np.abs(want).max()
+
+
+@pytest.mark.parametrize("name", sorted(ROW_SHAPES))
+def test_generic_row_is_the_chain_rule(name, motions):
+    """The generic row against its definition: b = dh/dp J, hdot = dh/dp J v,
+    hddot_drift = v'J'HJv + dh/dp Jdot v, each product formed separately."""
+    dut = ROW_SHAPES[name]()
+    for p, K in motions:
+        J, Jdot_v, Jv = K[:, :-2], K[:, -2], K[:, -1]
+        g, H = dut.gradient(p), dut.hessian(p)
+        b = np.zeros(J.shape[1])
+        h, hdot, drift = Barrier.fill_row(dut, b, p, K)
+        np.testing.assert_allclose(b, g @ J, rtol=1e-12, atol=1e-14)
+        assert h == dut.value(p)
+        assert hdot == pytest.approx(g @ Jv, rel=1e-12, abs=1e-14)
+        assert drift == pytest.approx(Jv @ H @ Jv + g @ Jdot_v, rel=1e-12, abs=1e-13)
+
+
+def test_a_subclass_redefining_h_gets_the_generic_row():
+    """A parent's closed form never describes another h."""
+
+    class Shifted(SphereBarrier):
+        def value(self, p):
+            return super().value(p) + 0.25
+
+    class Named(SphereBarrier):
+        name = "named"
+
+    K = motion_matrix(np.arange(6.0).reshape(3, 2), np.ones(3), np.array([0.5, -1.0]))
+    p = np.array([0.4, 0.1, 0.2])
+    b = np.zeros(2)
+    args = dict(center_m=[0.1, 0.2, 0.3], radius_m=0.1)
+    assert Shifted(**args).fill_row(b, p, K)[0] == Shifted(**args).value(p)
+    assert Named.fill_row is SphereBarrier.fill_row
+
+
+@pytest.mark.parametrize("name", sorted(SHAPES))
+def test_inflated_moves_the_safe_set_out_by_the_growth(name):
+    dut = SHAPES[name]()
+    r = 0.03
+    grown = inflated(dut, r)
+    assert type(grown) is type(dut) and grown.name == dut.name
+    assert inflated(dut, 0.0) is dut
+    pts = _samples(dut, n=2000, seed=9)
+    safe = np.array([grown.value(p) >= 0 for p in pts])
+    d = np.array([dut.distance(p) for p in pts])
+    assert safe.any() and (~safe).any()
+    assert np.all(d[safe] >= r - 1e-12)  # h_grown >= 0: farther than r
+    with pytest.raises(ConfigurationError, match=r"radius_m=-0\.1 must be >= 0"):
+        dut.inflated(-0.1)
+
+
+def test_a_shape_without_inflated_says_so():
+    with pytest.raises(ConfigurationError, match="_UserShape does not define inflated"):
+        inflated(_UserShape(), 0.1)
+    user = _UserShape()
+    assert inflated(user, 0.0) is user
 
 
 # ---- the shapes in the Baxter study (Scenario.boxes, .capsules) -------------

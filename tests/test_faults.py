@@ -15,7 +15,7 @@ import pytest
 from pydrake.solvers import SolutionResult
 from pydrake.systems.analysis import Simulator
 
-from ptsf_drake.barriers import PlaneBarrier, SphereBarrier
+from ptsf_drake.barriers import PlaneBarrier, PointBarrier, SphereBarrier
 from ptsf_drake.baxter.metrics import obstacle_distance, summarize
 from ptsf_drake.baxter.model import MakeBaxterPlant
 from ptsf_drake.baxter.outputs import save_run
@@ -26,7 +26,6 @@ from ptsf_drake.safety_filter import (
     QP_FAILED_FEASIBLE_FALLBACK,
     QP_FAILED_UNCERTIFIED_FALLBACK,
     QP_SOLVED,
-    PointBarrier,
     SafetyFilter,
 )
 from ptsf_drake.schedules import PrescribedTimeSchedule

@@ -28,18 +28,26 @@ def _add_arm4(plant):
 
 @pytest.mark.parametrize("side, sigma", [("lower", 1.0), ("upper", -1.0)])
 def test_row_is_the_second_order_cbf_condition(side, sigma):
-    """b' nu - a == hddot + k1 hdot + k0 h with h = sigma (q_j - limit)."""
-    dut = ptsf.JointLimitBarrier(joint="j3", side=side, limit=0.4)
+    """b' nu - a == hddot + k1 hdot + k0 h with h = sigma (q_j - limit), in
+    the filter's rows of the 4-dof arm, for random gains."""
+    plant = MultibodyPlant(time_step=0.0)
+    _add_arm4(plant)
+    row = ptsf.JointLimitBarrier(joint="j3", side=side, limit=0.4)
+    points = []
+    row.bind_row(plant, points)
+    assert points == []  # a joint-limit row needs no control point
     rng = np.random.default_rng(0)
     for _ in range(20):
         q, v, nu = rng.normal(size=(3, 4))
-        k1, k0 = rng.uniform(0.1, 10.0, size=2)
-        a, b, h, hdot = dut.row(2, q, v, k1, k0)
+        schedule = ptsf.ExponentialSchedule(rho=rng.uniform(0.3, 5.0))
+        k1, k0 = schedule.gains(0.0)
+        dut = ptsf.SafetyFilter(plant=plant, barriers=[row], schedule=schedule)
+        (b,), (a,), (h,), (hdot,) = dut.CalcRows(0.0, q, v)
         assert h == pytest.approx(sigma * (q[2] - 0.4))
         assert hdot == pytest.approx(sigma * v[2])
         hddot = sigma * nu[2]
         assert b @ nu - a == pytest.approx(hddot + k1 * hdot + k0 * h)
-        assert np.count_nonzero(b) == 1
+        np.testing.assert_array_equal(b, sigma * np.eye(4)[2])
 
 
 def test_barriers_follow_the_models_limits():
@@ -187,7 +195,8 @@ def test_baxter_study_with_joint_limits_stops_w1_at_its_bound():
 
 
 def test_tick_meets_every_row_with_point_and_joint_rows_mixed():
-    """The filter's tick (its fast row path) against CalcRows (barrier_row)."""
+    """The filter's tick (its workspace) against CalcRows (a fresh context),
+    and the tick's torque meets every row."""
     from ptsf_drake.baxter.scenario import Q_START
     from ptsf_drake.tools.bench import FilterHarness
 

@@ -1,8 +1,9 @@
 """The optimized ticks compute what the straightforward formulas compute.
 
 Reference: :func:`ptsf_drake.testing.reference_tick`, every term by its own plant
-call, the rows by ``barrier_row`` and a new ``MathematicalProgram`` per tick,
-solved by a fresh DAQP call. Compared on states of the paper's closed loop,
+call, the rows by the generic ``Barrier.fill_row`` (value, gradient and Hessian
+of the shape) and a new ``MathematicalProgram`` per tick, solved by a fresh
+DAQP call. Compared on states of the paper's closed loop,
 both where the QP changes the torque and where nu_nom is already safe.
 """
 
@@ -11,11 +12,13 @@ import pytest
 from pydrake.solvers import DaqpSolver
 from pydrake.systems.framework import Context
 
-from ptsf_drake.barriers import PlaneBarrier, PointBarrier, SphereBarrier
-from ptsf_drake.baxter.diagram import MakeStudyDiagram
+from ptsf_drake.barriers import Barrier, PlaneBarrier, PointBarrier, SphereBarrier
+from ptsf_drake.baxter.diagram import MakeStudyDiagram, make_nominal_schedule
 from ptsf_drake.baxter.model import MakeBaxterPlant
 from ptsf_drake.baxter.scenario import Scenario
 from ptsf_drake.baxter.simulation import simulate
+from ptsf_drake.errors import ConfigurationError
+from ptsf_drake.nominal import PrescribedTimeController
 from ptsf_drake.reference import ParabolicReference
 from ptsf_drake.robot_terms import ControlPoint, RobotTerms
 from ptsf_drake.safety_filter import QP_SOLVED, SafetyFilter
@@ -74,8 +77,23 @@ def test_paper_filter_tick_matches_fresh_program(states, with_nu_nom):
     assert 0 < changed < len(states)
 
 
-class _GenericSphere(SphereBarrier):
-    pass
+class _UserSphere(Barrier):
+    """A user's shape: value, gradient, Hessian and distance only."""
+
+    def __init__(self, center_m, radius_m):
+        self.c, self.r, self.name = np.asarray(center_m), radius_m, "user"
+
+    def value(self, p):
+        return float((p - self.c) @ (p - self.c) - self.r**2)
+
+    def gradient(self, p):
+        return 2.0 * (p - self.c)
+
+    def hessian(self, p):
+        return 2.0 * np.eye(3)
+
+    def distance(self, p):
+        return float(np.linalg.norm(p - self.c) - self.r)
 
 
 def test_many_points_and_esf_tick_matches_fresh_program(states):
@@ -89,8 +107,8 @@ def test_many_points_and_esf_tick_matches_fresh_program(states):
     sphere = SphereBarrier(center_m=(0.70, -0.42, 0.23), radius_m=0.15)
     table = PlaneBarrier(normal=(0.0, 0.0, 1.0), offset_m=-0.05)
     wall = PlaneBarrier(normal=(0.0, 1.0, 0.2), offset_m=-1.2)
-    # A subclass takes the generic path (the barrier's own methods).
-    generic = _GenericSphere(center_m=(0.55, -0.60, 0.12), radius_m=0.08)
+    # A user's shape takes the generic row (its own value, gradient, Hessian).
+    generic = _UserSphere(center_m=(0.55, -0.60, 0.12), radius_m=0.08)
     barriers = [
         PointBarrier(barrier=sphere, point=tool, name="s_tool"),
         PointBarrier(barrier=table, point=tool_side, name="t_side"),
@@ -195,6 +213,24 @@ def test_nominal_torque_is_computed_torque_of_its_acceleration(paper_run):
         np.testing.assert_allclose(tau, terms.M @ nu + terms.bias, atol=1e-10)
 
 
+def test_nominal_timing_is_recorded_only_when_asked(paper_run):
+    """The study's controller records one entry per torque evaluation; a
+    controller built without ``record_timing`` stores none and says so."""
+    study = MakeStudyDiagram(Scenario())
+    log = paper_run
+    assert log.nominal_tick_durations_s.size >= log.t.size - 1
+    np.testing.assert_allclose(
+        sum(log.nominal_tick_phases_s.values()), log.nominal_tick_durations_s
+    )
+    quiet = PrescribedTimeController(
+        plant=study.controller_plant, schedule=make_nominal_schedule(Scenario())
+    )
+    context = quiet.CreateDefaultContext()
+    for read in (quiet.tick_durations_s, quiet.tick_phases_s):
+        with pytest.raises(ConfigurationError, match="record_timing=True"):
+            read(context)
+
+
 def test_reference_ports_are_the_chain_rule_of_q():
     """v and vdot of the cached reference are dq/dt and d2q/dt2 (central
     differences), and the three ports agree with Evaluate."""
@@ -220,7 +256,8 @@ def test_reference_ports_are_the_chain_rule_of_q():
 
 
 class _BrokenSphere(SphereBarrier):
-    """h is NaN: the rows are not finite."""
+    """h is NaN: the rows are not finite (a subclass redefining h gets the
+    generic row, not the sphere's closed form)."""
 
     def value(self, p):
         return float("nan")

@@ -3,20 +3,30 @@
 import numpy as np
 import pytest
 from conftest import add_planar_arm
+from pydrake.math import RollPitchYaw
 from pydrake.multibody.plant import MultibodyPlant
 from pydrake.solvers import ClarabelSolver, OsqpSolver
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder, LeafSystem
 from pydrake.systems.primitives import LogVectorOutput
 
-from ptsf_drake.barriers import PlaneBarrier, PointBarrier, SphereBarrier, barrier_row
+from ptsf_drake.barriers import (
+    BoxBarrier,
+    CapsuleBarrier,
+    CylinderBarrier,
+    PlaneBarrier,
+    PointBarrier,
+    SphereBarrier,
+)
 from ptsf_drake.baxter.diagram import make_barriers, make_filter_schedule
 from ptsf_drake.baxter.model import TOOL_FRAME, MakeBaxterPlant
 from ptsf_drake.baxter.scenario import Scenario
 from ptsf_drake.baxter.simulation import simulate
+from ptsf_drake.errors import ConfigurationError
 from ptsf_drake.robot_terms import ControlPoint, RobotTerms
 from ptsf_drake.safety_filter import SafetyFilter
 from ptsf_drake.schedules import ExponentialSchedule, PrescribedTimeSchedule
+from ptsf_drake.testing import FilterHarness
 
 TIP = ControlPoint(frame="tip")
 
@@ -28,13 +38,21 @@ def _h_along(terms, barrier, point_index, q, v, w, tau):
     return barrier.value(p)
 
 
-def _check_row_against_finite_differences(plant, point, barrier, states, rng, k1, k0):
-    terms = RobotTerms(plant, [point])
+def _check_row_against_finite_differences(
+    plant, point, barrier, states, rng, t, schedule
+):
+    """The filter's row of ``barrier`` on ``point`` (CalcRows) against central
+    differences of h along curves through each state."""
+    dut = SafetyFilter(
+        plant=plant,
+        barriers=[PointBarrier(barrier=barrier, point=point)],
+        schedule=schedule,
+    )
+    k1, k0 = schedule.gains(t)
     fd = RobotTerms(plant, [point])
     eps = 1e-4
     for q, v in states:
-        kin = terms.Update(q, v, dynamics=False).points[0]
-        a, b, h, hdot = barrier_row(barrier, kin, v, k1, k0)
+        A, a, h, hdot = (x[0] for x in dut.CalcRows(t, q, v))
         w = rng.normal(size=q.size)
         hp = _h_along(fd, barrier, 0, q, v, w, eps)
         hm = _h_along(fd, barrier, 0, q, v, w, -eps)
@@ -42,11 +60,11 @@ def _check_row_against_finite_differences(plant, point, barrier, states, rng, k1
         hdot_fd = (hp - hm) / (2 * eps)
         hddot_fd = (hp - 2 * h0 + hm) / eps**2
         assert h == pytest.approx(h0, abs=1e-12)
-        assert b @ v == pytest.approx(hdot_fd, rel=1e-6, abs=1e-8)
+        assert A @ v == pytest.approx(hdot_fd, rel=1e-6, abs=1e-8)
         assert hdot == pytest.approx(hdot_fd, rel=1e-6, abs=1e-8)
         # Eq. 16 in general form: hddot + k1 hdot + k0 h = b'w - a.
         lhs = hddot_fd + k1 * hdot_fd + k0 * h0
-        assert b @ w - a == pytest.approx(lhs, rel=1e-4, abs=1e-5)
+        assert A @ w - a == pytest.approx(lhs, rel=1e-4, abs=1e-5)
 
 
 @pytest.fixture(scope="module")
@@ -65,21 +83,43 @@ def test_baxter_rows_match_finite_differences_along_the_run(ptsf_log, rng):
     states = [(ptsf_log.q[k], ptsf_log.v[k]) for k in ticks]
     for pb in make_barriers(scenario):
         for k in ticks[:3]:
-            k1, k0 = schedule.gains(ptsf_log.t[k])
             _check_row_against_finite_differences(
-                plant, pb.point, pb.barrier, states, rng, k1, k0
+                plant, pb.point, pb.barrier, states, rng, ptsf_log.t[k], schedule
             )
 
 
-def test_planar_rows_match_finite_differences(planar_arm, rng):
-    barriers = [
+@pytest.mark.parametrize(
+    "barrier",
+    [
         SphereBarrier(center_m=[0.3, 0.0, 0.6], radius_m=0.1),
         PlaneBarrier(normal=[1.0, 0.0, 1.0], offset_m=0.2),
-    ]
+        BoxBarrier(
+            center_m=[0.4, 0.0, 0.4],
+            half_extents_m=[0.1, 0.2, 0.15],
+            R_WB=RollPitchYaw(0.2, 0.4, -0.3).ToRotationMatrix(),
+            clearance_m=0.02,
+            smoothing_m=0.05,
+        ),
+        CapsuleBarrier(start_m=[0.2, -0.1, 0.3], end_m=[0.6, 0.1, 0.5], radius_m=0.08),
+        CylinderBarrier(
+            start_m=[0.5, -0.2, 0.0],
+            end_m=[0.5, 0.2, 0.2],
+            radius_m=0.1,
+            smoothing_m=0.04,
+        ),
+    ],
+    ids=lambda b: type(b).__name__,
+)
+def test_planar_rows_match_finite_differences(planar_arm, barrier):
+    """Every shape's row on the planar arm's tip, for both schedules."""
+    rng = np.random.default_rng(11)
     states = [(rng.uniform(-2, 2, 2), rng.normal(size=2)) for _ in range(10)]
-    for barrier in barriers:
+    for t, schedule in (
+        (1.0, ExponentialSchedule(rho=1.5)),
+        (4.0, PrescribedTimeSchedule(T=6.0, c=1.2, mu2_max=6.25)),
+    ):
         _check_row_against_finite_differences(
-            planar_arm, TIP, barrier, states, rng, k1=3.0, k0=2.0
+            planar_arm, TIP, barrier, states, rng, t, schedule
         )
 
 
@@ -136,13 +176,48 @@ def test_modifies_the_torque_minimally_when_a_row_binds(planar_arm):
     tau, diag, sl = _filter_output(dut, q, v, tau_nom)
     nu_nom = np.linalg.solve(terms.M, tau_nom - terms.bias)
     nu = np.linalg.solve(terms.M, tau - terms.bias)
-    k1, k0 = dut.schedule.gains(0.0)
-    a, b, _, _ = barrier_row(plane, terms.points[0], v, k1, k0)
+    (b,), (a,), _, _ = dut.CalcRows(0.0, q, v)
     assert b @ nu_nom < a  # the nominal violates the row
     assert b @ nu == pytest.approx(a, abs=1e-6)  # the result sits on it
     expected = nu_nom + (a - b @ nu_nom) / (b @ b) * b
     np.testing.assert_allclose(nu, expected, atol=1e-6)
     assert diag[sl["active"]][0] == 1.0
+
+
+def test_tick_timing_is_recorded_only_when_asked(planar_arm):
+    """Timing changes no number; without ``record_timing`` the filter stores
+    nothing per tick and says so; with it, one duration per tick, split into
+    phases that sum to it, with a solver phase exactly when the QP ran."""
+    barriers = [
+        PointBarrier(barrier=PlaneBarrier(normal=[0, 0, -1], offset_m=-0.95), point=TIP)
+    ]
+    schedule = ExponentialSchedule(rho=2.0)
+    quiet, timed = (
+        FilterHarness(
+            SafetyFilter(
+                plant=planar_arm,
+                barriers=barriers,
+                schedule=schedule,
+                record_timing=record,
+            )
+        )
+        for record in (False, True)
+    )
+    q, v = np.array([0.2, 0.1]), np.array([-0.5, -0.3])
+    changed = []
+    for k, tau_nom in enumerate(([-40.0, -20.0], [40.0, 20.0]) * 3):
+        a = quiet.Tick(0.01 * k, q, v, np.array(tau_nom))
+        b = timed.Tick(0.01 * k, q, v, np.array(tau_nom))
+        np.testing.assert_array_equal(quiet.safe_torque(a), timed.safe_torque(b))
+        changed.append(timed.diagnostics(b)["delta_tau_norm"][0] > 0)
+    for read in (quiet.tick_seconds, quiet.tick_phases):
+        with pytest.raises(ConfigurationError, match="record_timing=True"):
+            read()
+    ticks, phases = timed.tick_seconds(), timed.tick_phases()
+    assert ticks.size == 6 and np.all(ticks > 0)
+    np.testing.assert_allclose(sum(phases.values()), ticks, rtol=1e-9)
+    assert any(changed) and not all(changed)
+    np.testing.assert_array_equal(phases["qp_solve"] > 0, changed)
 
 
 @pytest.mark.parametrize("solver", [OsqpSolver(), ClarabelSolver()])

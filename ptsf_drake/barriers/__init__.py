@@ -1,14 +1,14 @@
 """Barriers: shapes h(p) on control points, and joint-limit rows.
 
-Every barrier gives the filter its own QP row ``b' nu >= a`` (eqs. 22-24).
+Every barrier gives the filter its own QP row ``b' nu >= a`` (eqs. 22-24);
+the protocol is described in ``ptsf_drake/barriers/base.py``.
 """
 
-from ptsf_drake.barriers.base import Barrier
+from ptsf_drake.barriers.base import Barrier, motion_matrix
 from ptsf_drake.barriers.joint_limit import JointLimitBarrier, joint_limit_barriers
 from ptsf_drake.barriers.plane import PlaneBarrier
 from ptsf_drake.barriers.point import (
     PointBarrier,
-    barrier_row,
     inflated,
     whole_arm_barriers,
 )
@@ -29,9 +29,9 @@ __all__ = [
     "PlaneBarrier",
     "PointBarrier",
     "SphereBarrier",
-    "barrier_row",
     "inflated",
     "joint_limit_barriers",
+    "motion_matrix",
     "smooth_square",
     "whole_arm_barriers",
 ]

@@ -8,11 +8,11 @@ with ``hddot = +-nu_j``::
     upper:  h = (q_max - margin) - q_j,  hdot = -v_j,  row  -nu_j >=  k1 v_j - k0 h
 
 that is ``b = sigma e_j`` and ``a = -k1 hdot - k0 h`` (eqs. 23-24 with
-``J = sigma e_j'``, ``H = 0``, ``Jdot v = 0``). The rows use the filter's gain
-schedule, so they are prescribed-time (PTSf) or exponential (ESf) like the
-obstacle rows of the same filter, and safety follows the same way: ``h_j(t) >
-0`` for every t while the row is enforced, given ``h_j(0) > 0`` and condition
-(13).
+``J = sigma e_j'``, ``H = 0``, ``Jdot v = 0``; see
+:meth:`JointLimitBarrier.bind_row`). The rows use the filter's gain schedule,
+so they are prescribed-time (PTSf) or exponential (ESf) like the obstacle rows
+of the same filter, and safety follows the same way: ``h_j(t) > 0`` for every
+t while the row is enforced, given ``h_j(0) > 0`` and condition (13).
 
 Pass them to :class:`~ptsf_drake.safety_filter.SafetyFilter` in the same list as
 the :class:`~ptsf_drake.barriers.PointBarrier` s::
@@ -21,10 +21,9 @@ the :class:`~ptsf_drake.barriers.PointBarrier` s::
 """
 
 import math
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
-import numpy as np
 from pydrake.multibody.plant import MultibodyPlant
 
 from ptsf_drake.errors import ConfigurationError
@@ -95,17 +94,23 @@ class JointLimitBarrier:
             )
         return joint.velocity_start()
 
-    def row(
-        self, j: int, q: np.ndarray, v: np.ndarray, k1: float, k0: float
-    ) -> tuple[float, np.ndarray, float, float]:
-        """The QP row ``b' nu >= a`` for joint index j; returns (a, b, h, hdot)."""
-        sigma = self.sign
-        h = sigma * (q[j] - self.limit)
-        hdot = sigma * v[j]
-        b = np.zeros(v.size)
-        b[j] = sigma  # eq. 24 with J = sigma e_j'
-        a = -k1 * hdot - k0 * h  # eq. 23 (or 58): H = 0, Jdot v = 0
-        return float(a), b, float(h), float(hdot)
+    def bind_row(self, plant: MultibodyPlant, points: list) -> Callable:
+        """This bound's row in a filter on ``plant`` (see ``barriers/base.py``).
+
+        Needs no control point (``points`` is left as it is). Returns
+        ``fill_row(b, q, v, P, K) -> (h, hdot, hddot_drift)`` with ``b = sigma
+        e_j`` (eq. 24 with ``J = sigma e_j'``) and ``hddot_drift = 0`` (H = 0,
+        ``Jdot v = 0``).
+        """
+        j = self.resolve(plant)
+        sigma, limit = self.sign, self.limit
+
+        def fill_row(b, q, v, P, K):
+            b[:] = 0.0
+            b[j] = sigma
+            return sigma * (float(q[j]) - limit), sigma * float(v[j]), 0.0
+
+        return fill_row
 
 
 def joint_limit_barriers(

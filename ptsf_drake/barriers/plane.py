@@ -3,7 +3,7 @@
 import numpy as np
 
 from ptsf_drake.barriers.base import Barrier
-from ptsf_drake.checks import as_finite, as_vector3
+from ptsf_drake.checks import as_finite, as_nonnegative, as_vector3
 from ptsf_drake.errors import ConfigurationError
 
 
@@ -36,6 +36,20 @@ class PlaneBarrier(Barrier):
 
     def distance(self, p):
         return self.value(p)
+
+    def fill_row(self, b, p, K):
+        """The row in closed form (eq. 57): ``dh/dp = n'``, ``H = 0``."""
+        row = self.normal @ K  # n' [J, Jdot v, J v]
+        b[:] = row[:-2]  # eq. 24
+        h = float(self.normal @ p) - self.offset_m
+        return h, float(row[-1]), float(row[-2])
+
+    def inflated(self, radius_m):
+        """The plane moved ``radius_m`` along its normal."""
+        r = as_nonnegative(radius_m, "radius_m")
+        return PlaneBarrier(
+            normal=self.normal, offset_m=self.offset_m + r, name=self.name
+        )
 
     def __repr__(self):
         return f"PlaneBarrier(normal={self.normal.tolist()}, offset_m={self.offset_m})"

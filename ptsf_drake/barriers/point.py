@@ -1,17 +1,14 @@
-"""Barriers on control points: the CBF row of eqs. 22-24, and whole-arm rows."""
+"""Barriers on control points: a shape's row on a point, and whole-arm rows."""
 
-import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
-import numpy as np
+from pydrake.multibody.plant import MultibodyPlant
 
 from ptsf_drake.barriers.base import Barrier
-from ptsf_drake.barriers.plane import PlaneBarrier
-from ptsf_drake.barriers.smooth import BoxBarrier, CapsuleBarrier, CylinderBarrier
-from ptsf_drake.barriers.sphere import SphereBarrier
+from ptsf_drake.checks import as_nonnegative
 from ptsf_drake.errors import ConfigurationError
-from ptsf_drake.robot_terms import ControlPoint, PointKinematics
+from ptsf_drake.robot_terms import ControlPoint
 
 
 @dataclass(frozen=True)
@@ -27,65 +24,34 @@ class PointBarrier:
     def label(self) -> str:
         return self.name or self.barrier.name
 
+    def bind_row(self, plant: MultibodyPlant, points: list[ControlPoint]) -> Callable:
+        """This barrier's row in a filter on ``plant`` (see ``barriers/base.py``).
 
-def barrier_row(
-    barrier: Barrier, kin: PointKinematics, v: np.ndarray, k1: float, k0: float
-) -> tuple[float, np.ndarray, float, float]:
-    """One QP row ``b' nu >= a`` of eqs. 22-24 (or 58); returns (a, b, h, hdot)."""
-    p = kin.p
-    grad = barrier.gradient(p)
-    Jv = kin.J @ v
-    h = barrier.value(p)
-    hdot = float(grad @ Jv)  # eq. 45
-    b = grad @ kin.J  # eq. 24
-    a = -float(Jv @ barrier.hessian(p) @ Jv) - float(grad @ kin.Jdot_v)
-    a -= k1 * hdot + k0 * h  # eq. 23 (PTSf) or eq. 58 (ESf)
-    return a, b, h, hdot
+        Appends ``point`` to ``points`` unless it is there already and returns
+        ``fill_row(b, q, v, P, K) -> (h, hdot, hddot_drift)``: the shape's
+        :meth:`Barrier.fill_row` at the point's ``P[k]`` and ``K[k]``.
+        """
+        if self.point not in points:
+            points.append(self.point)
+        k = points.index(self.point)
+        shape_row = self.barrier.fill_row
+
+        def fill_row(b, q, v, P, K):
+            return shape_row(b, P[k], K[k])
+
+        return fill_row
 
 
 def inflated(barrier: Barrier, radius_m: float) -> Barrier:
     """The same obstacle grown by ``radius_m`` (for a point standing for a link).
 
     A control point on a link's axis stands for a ball of the link's radius:
-    keeping the point ``radius_m`` farther away keeps that ball out.
+    keeping the point ``radius_m`` farther away keeps that ball out. Returns
+    ``barrier`` itself for 0, else ``barrier.inflated(radius_m)``
+    (:meth:`Barrier.inflated`, which each shape defines).
     """
-    r = float(radius_m)
-    if not (math.isfinite(r) and r >= 0):
-        raise ConfigurationError(f"radius_m={radius_m!r} must be finite and >= 0")
-    if r == 0:
-        return barrier
-    b = barrier
-    if isinstance(b, SphereBarrier):
-        return SphereBarrier(center_m=b.center_m, radius_m=b.radius_m + r, name=b.name)
-    if isinstance(b, PlaneBarrier):
-        return PlaneBarrier(normal=b.normal, offset_m=b.offset_m + r, name=b.name)
-    if isinstance(b, CapsuleBarrier):
-        return CapsuleBarrier(
-            start_m=b.start_m,
-            end_m=b.end_m,
-            radius_m=b.radius_m + r,
-            smoothing_m=b.smoothing_m,
-            name=b.name,
-        )
-    if isinstance(b, BoxBarrier):
-        return BoxBarrier(
-            center_m=b.center_m,
-            half_extents_m=b.half_extents_m,
-            R_WB=b.R_WB,
-            clearance_m=b.clearance_m + r,
-            smoothing_m=b.smoothing_m,
-            name=b.name,
-        )
-    if isinstance(b, CylinderBarrier):
-        return CylinderBarrier(
-            start_m=b.start_m,
-            end_m=b.end_m,
-            radius_m=b.radius_m,
-            clearance_m=b.clearance_m + r,
-            smoothing_m=b.smoothing_m,
-            name=b.name,
-        )
-    raise ConfigurationError(f"cannot inflate {b!r}: unknown barrier type")
+    r = as_nonnegative(radius_m, "radius_m")
+    return barrier if r == 0 else barrier.inflated(r)
 
 
 def whole_arm_barriers(

@@ -129,6 +129,18 @@ class BoxBarrier(Barrier):
         s = np.abs(x) - self.half_extents_m
         return _distance_from_excess(s)
 
+    def inflated(self, radius_m):
+        """The same box with ``clearance_m + radius_m``."""
+        r = as_nonnegative(radius_m, "radius_m")
+        return BoxBarrier(
+            center_m=self.center_m,
+            half_extents_m=self.half_extents_m,
+            R_WB=self.R_WB,
+            clearance_m=self.clearance_m + r,
+            smoothing_m=self.smoothing_m,
+            name=self.name,
+        )
+
     def __repr__(self):
         return (
             f"BoxBarrier(center_m={self.center_m.tolist()}, "
@@ -230,6 +242,17 @@ class CapsuleBarrier(_SegmentShape):
         axial = max(t - self.length_m, -t, 0.0)
         return float(math.hypot(np.linalg.norm(w), axial) - self.radius_m)
 
+    def inflated(self, radius_m):
+        """The capsule of radius ``radius_m + r``."""
+        r = as_nonnegative(radius_m, "radius_m")
+        return CapsuleBarrier(
+            start_m=self.start_m,
+            end_m=self.end_m,
+            radius_m=self.radius_m + r,
+            smoothing_m=self.smoothing_m,
+            name=self.name,
+        )
+
     def __repr__(self):
         return (
             f"CapsuleBarrier(start_m={self.start_m.tolist()}, "
@@ -313,6 +336,18 @@ class CylinderBarrier(_SegmentShape):
             ]
         )
         return _distance_from_excess(s)
+
+    def inflated(self, radius_m):
+        """The same cylinder with ``clearance_m + radius_m``."""
+        r = as_nonnegative(radius_m, "radius_m")
+        return CylinderBarrier(
+            start_m=self.start_m,
+            end_m=self.end_m,
+            radius_m=self.radius_m,
+            clearance_m=self.clearance_m + r,
+            smoothing_m=self.smoothing_m,
+            name=self.name,
+        )
 
     def __repr__(self):
         return (

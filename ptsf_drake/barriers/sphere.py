@@ -3,7 +3,7 @@
 import numpy as np
 
 from ptsf_drake.barriers.base import Barrier
-from ptsf_drake.checks import as_finite, as_vector3
+from ptsf_drake.checks import as_finite, as_nonnegative, as_vector3
 from ptsf_drake.errors import ConfigurationError
 
 
@@ -34,6 +34,22 @@ class SphereBarrier(Barrier):
 
     def distance(self, p):
         return float(np.linalg.norm(p - self.center_m) - self.radius_m)
+
+    def fill_row(self, b, p, K):
+        """The row in closed form (eq. 56): ``dh/dp = 2 (p - c)'``, ``H = 2 I``."""
+        d = p - self.center_m
+        row = d @ K  # (p - c)' [J, Jdot v, J v]
+        np.multiply(row[:-2], 2.0, out=b)  # eq. 24
+        jv = K[:, -1]
+        h = float(d @ d) - self.radius_m**2
+        return h, 2.0 * float(row[-1]), 2.0 * float(row[-2]) + 2.0 * float(jv @ jv)
+
+    def inflated(self, radius_m):
+        """The ball of radius ``radius_m + r``."""
+        r = as_nonnegative(radius_m, "radius_m")
+        return SphereBarrier(
+            center_m=self.center_m, radius_m=self.radius_m + r, name=self.name
+        )
 
     def __repr__(self):
         return (

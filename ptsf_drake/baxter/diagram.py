@@ -252,7 +252,9 @@ def AddReferenceAndController(
     nominal = builder.AddNamedSystem(
         "nominal_controller",
         PrescribedTimeController(
-            plant=controller_plant, schedule=make_nominal_schedule(scenario)
+            plant=controller_plant,
+            schedule=make_nominal_schedule(scenario),
+            record_timing=True,  # summary.json's and the bench's tick figures
         ),
     )
     builder.Connect(
@@ -290,6 +292,7 @@ def AddStudySafetyFilter(
             schedule=make_filter_schedule(scenario),
             period_s=scenario.control_period_s,
             solver=solver,
+            record_timing=True,
         ),
     )
 
