@@ -123,6 +123,16 @@ class BoxBarrier(Barrier):
         _, vals = self._terms(p)
         return (self.R_WB * vals[:, 2]) @ self.R_WB.T
 
+    def fill_row(self, b, p, K):
+        """The row from one evaluation of the three terms: ``H = R
+        diag(psi'') R'``, so ``v'J'HJv = sum_k psi''_k u_k^2``, ``u = R' J v``."""
+        sign, vals = self._terms(p)
+        row = (self.R_WB @ (sign * vals[:, 1])) @ K  # dh/dp [J, Jdot v, J v]
+        b[:] = row[:-2]
+        u = K[:, -1] @ self.R_WB
+        h = float(vals[:, 0].sum() - self._offset)
+        return h, float(row[-1]), float(row[-2]) + float(u @ (vals[:, 2] * u))
+
     def distance(self, p):
         """Exact signed distance to the box (not to the clearance surface)."""
         x = self.R_WB.T @ (np.asarray(p, dtype=float) - self.center_m)
@@ -236,6 +246,20 @@ class CapsuleBarrier(_SegmentShape):
         hi, lo = self._caps(t)
         return 2.0 * self._P + (hi[2] + lo[2]) * np.outer(self.axis, self.axis)
 
+    def fill_row(self, b, p, K):
+        """The row from one evaluation of the caps: ``H = 2 (I - a a') +
+        (psi''_hi + psi''_lo) a a'`` with a the unit axis."""
+        t, w = self._split(p)
+        hi, lo = self._caps(t)
+        row = (2.0 * w + (hi[1] - lo[1]) * self.axis) @ K
+        b[:] = row[:-2]
+        u = K[:, -1]
+        s = float(self.axis @ u)
+        radial = u - s * self.axis
+        curvature = 2.0 * float(radial @ radial) + (hi[2] + lo[2]) * s * s
+        h = float(w @ w + hi[0] + lo[0] - self._offset)
+        return h, float(row[-1]), float(row[-2]) + curvature
+
     def distance(self, p):
         """Exact signed distance to the capsule."""
         t, w = self._split(p)
@@ -325,6 +349,27 @@ class CylinderBarrier(_SegmentShape):
             H = H + radial[2] * np.outer(n, n)
             H = H + (radial[1] / rho) * (self._P - np.outer(n, n))
         return H
+
+    def fill_row(self, b, p, K):
+        """The row from one evaluation of the terms: with n = w / rho, ``H =
+        psi''_ax a a' + psi''_rad n n' + (psi'_rad / rho) (I - a a' - n n')``."""
+        t, w, rho, radial, axial = self._terms(p)
+        u = K[:, -1]
+        s = float(self.axis @ u)
+        grad = math.copysign(axial[1], t) * self.axis
+        curvature = axial[2] * s * s
+        if radial[1] > 0.0:  # then rho > R - delta > 0
+            n = w / rho
+            grad = grad + radial[1] * n
+            c = float(n @ u)
+            tangential = u - s * self.axis
+            curvature += radial[2] * c * c + (radial[1] / rho) * (
+                float(tangential @ tangential) - c * c
+            )
+        row = grad @ K
+        b[:] = row[:-2]
+        h = float(radial[0] + axial[0] - self._offset)
+        return h, float(row[-1]), float(row[-2]) + curvature
 
     def distance(self, p):
         """Exact signed distance to the cylinder (not to the clearance surface)."""
