@@ -15,6 +15,9 @@ and solves (eqs. 25-28)::
     nu_nom   = M^-1 (tau_nom - C v - G - F)                         (eq. 27)
     tau_safe = M nu_safe + C v + G + F = tau_nom + M (nu_safe - nu_nom). (eq. 28)
 
+Each barrier gives its own ``b_i`` and ``(h_i, hdot_i, hddot_drift_i)``, with
+``hddot_drift_i = v' J_i' H_i J_i v + dh_i/dp Jdot_i v`` (the protocol of
+``barriers/base.py``); the filter only stacks the rows and adds the gains.
 The PTSf and the ESf differ only in the gain schedule (``schedules.py``).
 The program is built once; each tick only updates its coefficients and calls
 one solver instance (DAQP unless another is given). When nu_nom already
@@ -119,6 +122,23 @@ class _Workspace:
     def __deepcopy__(self, memo):
         return _Workspace(*self._args)
 
+    def RecordTick(self, start, t_terms, t_rows, t_qp, solve_s, mass_s):
+        """With record_timing, the tick's seconds and its phases (_PHASES),
+        from its clock readings and the seconds of the solver and of M."""
+        if self.tick_seconds is None:
+            return
+        end = time.perf_counter()
+        self.tick_seconds.append(end - start)
+        self.tick_phases.extend(
+            (
+                t_terms - start + mass_s,  # M counts as a robot term
+                t_rows - t_terms,
+                t_qp - t_rows - solve_s - mass_s,
+                solve_s,
+                end - t_qp,
+            )
+        )
+
 
 class SafetyFilter(LeafSystem):
     """The PTSf / ESf: minimally modifies a nominal torque to keep h_i >= 0.
@@ -155,7 +175,8 @@ class SafetyFilter(LeafSystem):
         plant: the controller's model: a finalized, fully actuated plant
             (usually continuous). It may differ from the simulated plant.
         barriers: the barriers, each on a control point of ``plant``
-            (``PointBarrier``) or on a joint (``JointLimitBarrier``).
+            (``PointBarrier``) or on a joint (``JointLimitBarrier``); each
+            gives its row through ``bind_row`` (``barriers/base.py``).
         schedule: ``PrescribedTimeSchedule`` (PTSf) or ``ExponentialSchedule``
             (ESf).
         period_s: the sampling period of the filter.
@@ -394,7 +415,7 @@ class SafetyFilter(LeafSystem):
         return self._Update(context, discrete_state)
 
     def _Update(self, context, discrete_state: DiscreteValues):
-        """One tick: rows, nominal, solve or skip, fallback, output."""
+        """One tick: robot terms, rows, nominal, solve or skip, fallback, output."""
         q, v, tau_nom = self._read_inputs(context)
         nu_nom = self._read_nominal_acceleration(context)
         ws = self._workspace.Eval(context)
@@ -408,35 +429,29 @@ class SafetyFilter(LeafSystem):
         start = clock()
         terms = ws.terms.Update(q, v, dynamics=nu_nom is None)
         t_terms = clock()
+        # The rows b_i' nu >= a_i (eqs. 22-24).
         k1, k0 = self._schedule.gains(context.get_time())
         self._point_motions(terms, v, ws.P, ws.K)
-        self._fill_rows(  # eqs. 22-24
+        self._fill_rows(
             ws.A, ws.lb, ws.h, ws.hdot, ws.active_threshold, q, v, ws.P, ws.K, k1, k0
         )
         t_rows = clock()
-        nu_nom = self._nominal_acceleration(terms, tau_nom, nu_nom)  # eq. 27
-        nu, slack, solve_s, mass_s = self._solve_or_skip(ws, terms, nu_nom)  # 25-26
+        # The nominal acceleration (eq. 27), then the QP (eqs. 25-26), or
+        # nu_nom itself when it meets every row.
+        nu_nom = self._nominal_acceleration(terms, tau_nom, nu_nom)
+        nu, slack, solve_s, mass_s = self._solve_or_skip(ws, terms, nu_nom)
         t_qp = clock()
+        # The feasible point (eq. 29) when the QP failed.
         status = QP_SOLVED
         if nu is None:
-            nu, slack, status = self._fallback(ws, terms, v, k1)  # eq. 29
+            nu, slack, status = self._fallback(ws, terms, v, k1)
             failures += 1
-        delta_norm = self._output(discrete_state, terms, tau_nom, nu, nu_nom)  # 28
+        # The safe torque (eq. 28) and the diagnostics.
+        delta_norm = self._output(discrete_state, terms, tau_nom, nu, nu_nom)
         self._write_diagnostics(
             discrete_state, ws, terms, tau_nom, slack, status, failures, delta_norm
         )
-        if ws.tick_seconds is not None:
-            end = clock()
-            ws.tick_seconds.append(end - start)
-            ws.tick_phases.extend(
-                (
-                    t_terms - start + mass_s,
-                    t_rows - t_terms,
-                    t_qp - t_rows - solve_s - mass_s,
-                    solve_s,
-                    end - t_qp,
-                )
-            )
+        ws.RecordTick(start, t_terms, t_rows, t_qp, solve_s, mass_s)
         return EventStatus.Succeeded()
 
     @staticmethod
