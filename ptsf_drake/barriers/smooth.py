@@ -140,7 +140,7 @@ class BoxBarrier(Barrier):
         return _distance_from_excess(s)
 
     def inflated(self, radius_m):
-        """The same box with ``clearance_m + radius_m``."""
+        """The same box with its clearance grown by ``radius_m``."""
         r = as_nonnegative(radius_m, "radius_m")
         return BoxBarrier(
             center_m=self.center_m,
@@ -267,7 +267,7 @@ class CapsuleBarrier(_SegmentShape):
         return float(math.hypot(np.linalg.norm(w), axial) - self.radius_m)
 
     def inflated(self, radius_m):
-        """The capsule of radius ``radius_m + r``."""
+        """The capsule with its radius grown by ``radius_m``."""
         r = as_nonnegative(radius_m, "radius_m")
         return CapsuleBarrier(
             start_m=self.start_m,
@@ -383,7 +383,7 @@ class CylinderBarrier(_SegmentShape):
         return _distance_from_excess(s)
 
     def inflated(self, radius_m):
-        """The same cylinder with ``clearance_m + radius_m``."""
+        """The same cylinder with its clearance grown by ``radius_m``."""
         r = as_nonnegative(radius_m, "radius_m")
         return CylinderBarrier(
             start_m=self.start_m,

@@ -45,7 +45,7 @@ class SphereBarrier(Barrier):
         return h, 2.0 * float(row[-1]), 2.0 * float(row[-2]) + 2.0 * float(jv @ jv)
 
     def inflated(self, radius_m):
-        """The ball of radius ``radius_m + r``."""
+        """The ball with its radius grown by ``radius_m``."""
         r = as_nonnegative(radius_m, "radius_m")
         return SphereBarrier(
             center_m=self.center_m, radius_m=self.radius_m + r, name=self.name
