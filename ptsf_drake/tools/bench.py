@@ -45,6 +45,7 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder, LeafSystem
 from pydrake.systems.primitives import ConstantVectorSource
 
+from ptsf_drake.barriers import motion_matrix
 from ptsf_drake.baxter.diagram import MakeStudyDiagram
 from ptsf_drake.baxter.model import AddBaxterPlantSceneGraph
 from ptsf_drake.baxter.scenario import Scenario
@@ -248,6 +249,7 @@ def measure_calls(scenario: Scenario, log, n_states: int) -> dict:
     solver = DaqpSolver()
     result = MathematicalProgramResult()
     barrier = sf.barriers[0].barrier
+    K = np.zeros((3, n + 2), order="F")
     zero = np.zeros(n)
     k1, k0 = 1.0, 1.0
     names = [
@@ -258,8 +260,9 @@ def measure_calls(scenario: Scenario, log, n_states: int) -> dict:
         "CalcPointsPositions",
         "CalcJacobianTranslationalVelocity",
         "CalcBiasTranslationalAcceleration",
-        "barrier.gradient (a Python call)",
         "numpy 3x7 @ 7 (one small op)",
+        "motion_matrix (K = [J, Jdot v, J v])",
+        "barrier.fill_row (one row, eqs. 22-24)",
         "LinearCost.UpdateCoefficients",
         "LinearConstraint.UpdateCoefficients",
         "DaqpSolver.Solve (reused result)",
@@ -284,15 +287,18 @@ def measure_calls(scenario: Scenario, log, n_states: int) -> dict:
         t.append(clock())
         J = plant.CalcJacobianTranslationalVelocity(ctx, kV, frame, p_BQ, world, world)
         t.append(clock())
-        plant.CalcBiasTranslationalAcceleration(ctx, kV, frame, p_BQ, world, world)
+        Jdot_v = plant.CalcBiasTranslationalAcceleration(
+            ctx, kV, frame, p_BQ, world, world
+        )[:, 0]
         t.append(clock())
-        grad = barrier.gradient(p)
+        J @ log.v[k]
         t.append(clock())
-        Jv = J @ log.v[k]
+        motion_matrix(J, Jdot_v, log.v[k], out=K)
+        t.append(clock())
+        h, hdot, hddot_drift = barrier.fill_row(A[0], p, K)
         t.append(clock())
         nu_nom = np.linalg.solve(M, log.tau_nominal[k] - bias)
-        A[0] = grad @ J
-        lb[0] = -float(grad @ Jv) * k1 - k0 * barrier.value(p)
+        lb[0] = -hddot_drift - k1 * hdot - k0 * h
         t.append(clock())
         cost.UpdateCoefficients(-nu_nom)
         t.append(clock())
@@ -304,14 +310,15 @@ def measure_calls(scenario: Scenario, log, n_states: int) -> dict:
         t.append(clock())
         t.append(clock())
         d = np.diff(t)
-        # Drop the untimed arithmetic between the Jv and the cost update.
-        samples.append(np.delete(d, 9))
+        # Drop the untimed arithmetic between the row and the cost update.
+        samples.append(np.delete(d, 10))
     times = np.array(samples)
     return {name: float(np.median(times[:, i]) * 1e6) for i, name in enumerate(names)}
 
 
 _RSS_CODE = """
 import resource, sys
+from ptsf_drake.barriers import motion_matrix
 from ptsf_drake.baxter.diagram import MakeStudyDiagram
 from ptsf_drake.baxter.scenario import Scenario
 from ptsf_drake.baxter.simulation import simulate
