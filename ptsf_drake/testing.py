@@ -257,7 +257,8 @@ class FilterHarness:
 
     ``Tick`` runs the filter's periodic update (through the framework, as in a
     simulation) at one (t, state, nominal torque) and returns the new discrete
-    state; its duration is recorded by the filter itself.
+    state; its duration is recorded by the filter itself when it was built
+    with ``record_timing=True`` (:meth:`tick_seconds`, :meth:`tick_phases`).
     """
 
     def __init__(self, safety_filter: SafetyFilter):
