@@ -4,7 +4,7 @@ Every barrier gives the filter its own QP row ``b' nu >= a`` (eqs. 22-24);
 the protocol is described in ``ptsf_drake/barriers/base.py``.
 """
 
-from ptsf_drake.barriers.base import Barrier, motion_matrix
+from ptsf_drake.barriers.base import Barrier, RowFunction, motion_matrix
 from ptsf_drake.barriers.joint_limit import JointLimitBarrier, joint_limit_barriers
 from ptsf_drake.barriers.plane import PlaneBarrier
 from ptsf_drake.barriers.point import (
@@ -28,6 +28,7 @@ __all__ = [
     "JointLimitBarrier",
     "PlaneBarrier",
     "PointBarrier",
+    "RowFunction",
     "SphereBarrier",
     "inflated",
     "joint_limit_barriers",

@@ -9,9 +9,9 @@ the errata: the obstacle is convex), and the signed distance to the obstacle.
 p(q) with Jacobian J (eq. 19) and ``Jdot v`` (eq. 20), h has the derivatives
 
 .. math:: \dot h = \frac{\partial h}{\partial p} J v, \qquad
-          \ddot h = b^T \nu + \ddot h_0, \quad
+          \ddot h = b^T \nu + \ddot h_{drift}, \quad
           b^T = \frac{\partial h}{\partial p} J, \quad
-          \ddot h_0 = v^T J^T H J v + \frac{\partial h}{\partial p} \dot J v
+          \ddot h_{drift} = v^T J^T H J v + \frac{\partial h}{\partial p} \dot J v
 
 (eqs. 22, 24, 45). :meth:`Barrier.fill_row` computes them from the point's
 motion matrix ``K = [J, Jdot v, J v]`` (3 x (n + 2), :func:`motion_matrix`):
@@ -44,10 +44,17 @@ and adds the gains of its schedule, the same for every row::
 """
 
 from abc import ABC, abstractmethod
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
 from ptsf_drake.errors import ConfigurationError
+
+RowFunction = Callable[
+    [np.ndarray, np.ndarray, np.ndarray, Sequence[np.ndarray], Sequence[np.ndarray]],
+    tuple[float, float, float],
+]
+"""``fill_row(b, q, v, P, K) -> (h, hdot, hddot_drift)``: a row bound to a plant."""
 
 
 class Barrier(ABC):

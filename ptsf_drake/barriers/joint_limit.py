@@ -21,12 +21,14 @@ the :class:`~ptsf_drake.barriers.PointBarrier` s::
 """
 
 import math
-from collections.abc import Callable, Iterable
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 from pydrake.multibody.plant import MultibodyPlant
 
+from ptsf_drake.barriers.base import RowFunction
 from ptsf_drake.errors import ConfigurationError
+from ptsf_drake.robot_terms import ControlPoint
 
 SIDES = ("lower", "upper")
 
@@ -94,7 +96,9 @@ class JointLimitBarrier:
             )
         return joint.velocity_start()
 
-    def bind_row(self, plant: MultibodyPlant, points: list) -> Callable:
+    def bind_row(
+        self, plant: MultibodyPlant, points: list[ControlPoint]
+    ) -> RowFunction:
         """This bound's row in a filter on ``plant`` (see ``barriers/base.py``).
 
         Needs no control point (``points`` is left as it is). Returns

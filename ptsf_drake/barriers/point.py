@@ -1,11 +1,11 @@
 """Barriers on control points: a shape's row on a point, and whole-arm rows."""
 
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 from pydrake.multibody.plant import MultibodyPlant
 
-from ptsf_drake.barriers.base import Barrier
+from ptsf_drake.barriers.base import Barrier, RowFunction
 from ptsf_drake.checks import as_nonnegative
 from ptsf_drake.errors import ConfigurationError
 from ptsf_drake.robot_terms import ControlPoint
@@ -24,7 +24,9 @@ class PointBarrier:
     def label(self) -> str:
         return self.name or self.barrier.name
 
-    def bind_row(self, plant: MultibodyPlant, points: list[ControlPoint]) -> Callable:
+    def bind_row(
+        self, plant: MultibodyPlant, points: list[ControlPoint]
+    ) -> RowFunction:
         """This barrier's row in a filter on ``plant`` (see ``barriers/base.py``).
 
         Appends ``point`` to ``points`` unless it is there already and returns
