@@ -38,6 +38,7 @@ import math
 import time
 from array import array
 from collections.abc import Sequence
+from types import SimpleNamespace
 
 import numpy as np
 from pydrake.common.value import AbstractValue
@@ -355,26 +356,34 @@ class SafetyFilter(LeafSystem):
         """
         terms = RobotTerms(self._plant, self._points).Update(q, v, dynamics=False)
         m, n = self._m, self._n
-        A, a, h, hdot = np.zeros((m, n)), np.zeros(m), np.zeros(m), np.zeros(m)
-        P = [kin.p for kin in terms.points]
-        K = [motion_matrix(kin.J, kin.Jdot_v, v) for kin in terms.points]
-        k1, k0 = self._schedule.gains(t)
-        self._fill_rows(A, a, h, hdot, np.zeros(m), q, v, P, K, k1, k0)
-        return A, a, h, hdot
+        out = SimpleNamespace(
+            A=np.zeros((m, n)),
+            lb=np.zeros(m),
+            h=np.zeros(m),
+            hdot=np.zeros(m),
+            active_threshold=np.zeros(m),
+            P=[None] * len(self._points),
+            K=[np.zeros((3, n + 2), order="F") for _ in self._points],
+        )
+        self._fill_rows(out, terms, q, v, *self._schedule.gains(t))
+        return out.A, out.lb, out.h, out.hdot
 
     # ---- the tick -------------------------------------------------------
 
     def _read_inputs(self, context):
+        """The state ``x = (q, v)`` and tau_nom; raises if either is not finite."""
         x = self._state_port.Eval(context)
         tau_nom = self._tau_nom_port.Eval(context)
-        for name, value in (("state", x), ("nominal_torque", tau_nom)):
-            # A finite sum is the fast proof (0.5 us) that every entry is finite.
-            if not math.isfinite(value.sum()) and not np.all(np.isfinite(value)):
-                raise NonFiniteSignalError(
-                    f"SafetyFilter: input port '{name}' holds non-finite values "
-                    f"{np.asarray(value).tolist()} at t={context.get_time():g} s"
-                )
-        return x[: self._n], x[self._n :], tau_nom
+        # A finite sum is the fast proof (0.5 us) that every entry is finite.
+        if not (math.isfinite(x.sum()) and math.isfinite(tau_nom.sum())):
+            for name, value in (("state", x), ("nominal_torque", tau_nom)):
+                if not np.all(np.isfinite(value)):
+                    raise NonFiniteSignalError(
+                        f"SafetyFilter: input port '{name}' holds non-finite "
+                        f"values {np.asarray(value).tolist()} at "
+                        f"t={context.get_time():g} s"
+                    )
+        return x, tau_nom
 
     def _read_nominal_acceleration(self, context):
         """The optional nu_nom input, or None when it is not connected."""
@@ -389,7 +398,8 @@ class SafetyFilter(LeafSystem):
         return nu_nom
 
     def _Initialize(self, context, discrete_state: DiscreteValues):
-        q, v, _ = self._read_inputs(context)
+        x, _ = self._read_inputs(context)
+        q, v = x[: self._n], x[self._n :]
         t = context.get_time()
         if self._m:
             _, _, h, hdot = self.CalcRows(t, q, v)
@@ -416,7 +426,7 @@ class SafetyFilter(LeafSystem):
 
     def _Update(self, context, discrete_state: DiscreteValues):
         """One tick: robot terms, rows, nominal, solve or skip, fallback, output."""
-        q, v, tau_nom = self._read_inputs(context)
+        x, tau_nom = self._read_inputs(context)
         nu_nom = self._read_nominal_acceleration(context)
         ws = self._workspace.Eval(context)
         failures = context.get_discrete_state(self._diag_index).GetAtIndex(
@@ -427,18 +437,17 @@ class SafetyFilter(LeafSystem):
             return EventStatus.Succeeded()
         clock = time.perf_counter
         start = clock()
-        terms = ws.terms.Update(q, v, dynamics=nu_nom is None)
+        terms = ws.terms.UpdateFromState(x, dynamics=nu_nom is None)
         t_terms = clock()
+        q, v = x[: self._n], x[self._n :]
         # The rows b_i' nu >= a_i (eqs. 22-24).
         k1, k0 = self._schedule.gains(context.get_time())
-        self._point_motions(terms, v, ws.P, ws.K)
-        self._fill_rows(
-            ws.A, ws.lb, ws.h, ws.hdot, ws.active_threshold, q, v, ws.P, ws.K, k1, k0
-        )
+        self._fill_rows(ws, terms, q, v, k1, k0)
         t_rows = clock()
-        # The nominal acceleration (eq. 27), then the QP (eqs. 25-26), or
-        # nu_nom itself when it meets every row.
-        nu_nom = self._nominal_acceleration(terms, tau_nom, nu_nom)
+        # The nominal acceleration (eq. 27) unless given, then the QP (eqs.
+        # 25-26), or nu_nom itself when it meets every row.
+        if nu_nom is None:
+            nu_nom = self._nominal_acceleration(terms, tau_nom)
         nu, slack, solve_s, mass_s = self._solve_or_skip(ws, terms, nu_nom)
         t_qp = clock()
         # The feasible point (eq. 29) when the QP failed.
@@ -447,26 +456,26 @@ class SafetyFilter(LeafSystem):
             nu, slack, status = self._fallback(ws, terms, v, k1)
             failures += 1
         # The safe torque (eq. 28) and the diagnostics.
-        delta_norm = self._output(discrete_state, terms, tau_nom, nu, nu_nom)
-        self._write_diagnostics(
-            discrete_state, ws, terms, tau_nom, slack, status, failures, delta_norm
+        self._Output(
+            discrete_state, ws, terms, tau_nom, nu, nu_nom, slack, status, failures
         )
         ws.RecordTick(start, t_terms, t_rows, t_qp, solve_s, mass_s)
         return EventStatus.Succeeded()
 
-    @staticmethod
-    def _point_motions(terms, v, P, K):
-        """Per control point, its position P[k] and K[k] = [J, Jdot v, J v]."""
+    def _fill_rows(self, out, terms, q, v, k1, k0):
+        """Eqs. 22-24 (or 58): row i, ``A[i] nu >= lb[i]``, of every barrier.
+
+        Into ``out`` (the workspace): per control point k its position
+        ``P[k]`` and ``K[k] = [J, Jdot v, J v]``; then each barrier writes its
+        ``b_i`` into ``A[i]`` and gives (h_i, hdot_i, hddot_drift_i)
+        (barriers/base.py); the gains are the same for all.
+        """
+        P, K = out.P, out.K
         for k, kin in enumerate(terms.points):
             P[k] = kin.p
             motion_matrix(kin.J, kin.Jdot_v, v, out=K[k])
-
-    def _fill_rows(self, A, lb, h_out, hdot_out, threshold, q, v, P, K, k1, k0):
-        """Eqs. 22-24 (or 58): row i, ``A[i] nu >= lb[i]``, of every barrier.
-
-        Each barrier writes its ``b_i`` into ``A[i]`` and gives (h_i, hdot_i,
-        hddot_drift_i) (barriers/base.py); the gains are the same for all.
-        """
+        A, lb, h_out, hdot_out = out.A, out.lb, out.h, out.hdot
+        threshold = out.active_threshold
         tol = self._tol
         for i, fill_row in enumerate(self._row_functions):
             h, hdot, hddot_drift = fill_row(A[i], q, v, P, K)
@@ -476,10 +485,8 @@ class SafetyFilter(LeafSystem):
             h_out[i] = h
             hdot_out[i] = hdot
 
-    def _nominal_acceleration(self, terms, tau_nom, nu_nom):
-        """Eq. 27, ``nu_nom = M^-1 (B tau_nom - C v - G - F)``, unless given."""
-        if nu_nom is not None:
-            return nu_nom
+    def _nominal_acceleration(self, terms, tau_nom):
+        """Eq. 27, ``nu_nom = M^-1 (B tau_nom - C v - G - F)``."""
         tau_gen = tau_nom if self._actuation_is_identity else terms.actuation @ tau_nom
         return _solve_spd(terms.M, tau_gen - terms.bias)
 
@@ -538,22 +545,21 @@ class SafetyFilter(LeafSystem):
         )
         return nu, A @ nu - a, status
 
-    def _output(self, discrete_state, terms, tau_nom, nu, nu_nom) -> float:
-        """Eq. 28, ``tau_safe = tau_nom + B^-1 M (nu - nu_nom)``, into the
-        state; returns ``||tau_safe - tau_nom||``."""
+    def _Output(
+        self, discrete_state, ws, terms, tau_nom, nu, nu_nom, slack, status, failures
+    ):
+        """Eq. 28, ``tau_safe = tau_nom + B^-1 M (nu - nu_nom)``, and the
+        diagnostics, into the discrete state."""
         tau_out = discrete_state.get_mutable_vector(self._tau_index)
         if nu is nu_nom:
             tau_out.SetFromVector(tau_nom)
-            return 0.0
-        delta = terms.M @ (nu - nu_nom)
-        if not self._actuation_is_identity:
-            delta = terms.actuation_inverse @ delta
-        tau_out.SetFromVector(tau_nom + delta)
-        return math.sqrt(delta @ delta)
-
-    def _write_diagnostics(
-        self, discrete_state, ws, terms, tau_nom, slack, status, failures, delta_norm
-    ):
+            delta_norm = 0.0
+        else:
+            delta = terms.M @ (nu - nu_nom)
+            if not self._actuation_is_identity:
+                delta = terms.actuation_inverse @ delta
+            tau_out.SetFromVector(tau_nom + delta)
+            delta_norm = math.sqrt(delta @ delta)
         diag = ws.diag  # h and hdot were written with the rows
         np.less_equal(slack, ws.active_threshold, out=ws.active)
         ws.nominal_torque[:] = tau_nom
