@@ -3,7 +3,10 @@
 With ``e = q - q_d`` and a gain schedule (k1, k0) (``schedules.py``)::
 
     nu  = qdd_d - k1(t) edot - k0(t) e,
-    tau = M(q) nu + C(q, v) v + G(q) + F(v)            (eq. 1 inverted)
+    tau = M(q) nu + C(q, v) v + G(q) + F(v) [- dhat]   (eq. 1 inverted)
+
+(``dhat``: an estimate of the torque the model lacks, on the optional
+``disturbance_torque`` input.)
 
 For the prescribed-time schedule with gain k, ``k1 = 2 k m`` and
 ``k0 = k dm/dt + k^2 m^2``: then ``edot + k m e`` decays like the filter's y2,
@@ -36,6 +39,7 @@ class PrescribedTimeController(LeafSystem):
         - q_desired
         - v_desired
         - vdot_desired
+        - disturbance_torque (optional)
         output_ports:
         - torque
         - acceleration
@@ -45,6 +49,12 @@ class PrescribedTimeController(LeafSystem):
     take ``acceleration`` as its ``nominal_acceleration`` and skip eq. 27. The
     outputs have direct feedthrough; they are evaluated at the filter's (or a
     zero-order hold's) sample times only.
+
+    ``disturbance_torque`` (optional): an estimate dhat of the generalized
+    force d the model lacks (``M vdot + C v + G + F = B tau + d``), e.g. a
+    ``DisturbanceObserver``'s output. When connected, ``torque`` is ``B^-1
+    (M nu + C v + G + F - dhat)``, so that the arm accelerates by nu up to
+    ``M^-1 (d - dhat)``; unconnected, it is the model's torque, bit for bit.
 
     Args:
         plant: the controller's model (finalized, fully actuated).
@@ -73,6 +83,7 @@ class PrescribedTimeController(LeafSystem):
         self._q_d_port = self.DeclareVectorInputPort("q_desired", n)
         self._v_d_port = self.DeclareVectorInputPort("v_desired", n)
         self._vdot_d_port = self.DeclareVectorInputPort("vdot_desired", n)
+        self._dhat_port = self.DeclareVectorInputPort("disturbance_torque", n)
         # Scratch (a controller-side plant context), not a function of the
         # inputs: the torque port is evaluated once per sample.
         self._workspace = self.DeclareCacheEntry(
@@ -115,6 +126,8 @@ class PrescribedTimeController(LeafSystem):
         start = clock()
         tau = ws.terms.InverseDynamicsFromState(x, nu)  # M nu + C v + G + F
         t_terms = clock()
+        if self._dhat_port.HasValue(context):
+            tau = tau - self._dhat_port.Eval(context)  # the estimated d compensated
         if not self._actuation_is_identity:
             tau = ws.terms.actuation_inverse @ tau
         output.SetFromVector(tau)
@@ -150,6 +163,9 @@ class PrescribedTimeController(LeafSystem):
 
     def get_state_input_port(self):
         return self._state_port
+
+    def get_disturbance_torque_input_port(self):
+        return self._dhat_port
 
     def get_torque_output_port(self):
         return self._torque_port

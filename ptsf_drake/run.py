@@ -27,6 +27,19 @@ Examples:
   python -m ptsf_drake.run --payload-kg 0.1      # a payload the model lacks
   python -m ptsf_drake.run --controller-damping-scale 0.9
   ptsf-drake --torque-saturation --payload-kg 1.5 --controller-payload-kg 1.5
+  python -m ptsf_drake.run --robust --payload-kg 0.3   # a real arm's configuration
+  python -m ptsf_drake.run --friction-nm 0.5        # unmodelled joint friction
+  python -m ptsf_drake.run --experiment --filter esf --rho 1.5
+
+--robust turns on what the project recommends for a real arm
+(docs/robustness.md): a disturbance observer (a generalized-momentum observer
+with the per-joint gains of the scenario's observer_gains_per_s) whose
+estimate the nominal controller and the filter compensate, the filter's
+margin robust_margin_rad_s2 for the estimate's error, and the actuators'
+50/15 N m torque limits as rows of the filter's QP (--torque-limits). Off by
+default: the paper's runs are unchanged. --experiment is the paper's
+experiment as simulated here: unmodelled friction of 0.5 N m on every joint
+and velocity noise of 0.02 rad/s (other options still apply).
 
 Bad input (an invalid value, scenario file or output directory) ends the
 program with exit status 2 and a one-line message.
@@ -45,6 +58,11 @@ from ptsf_drake.baxter.outputs import (
     run_one,
     save_run,
     stamped_dir,
+)
+from ptsf_drake.baxter.robustness import (
+    EXPERIMENT_FRICTION_NM,
+    EXPERIMENT_NOISE_RAD_S,
+    experiment_changes,
 )
 from ptsf_drake.baxter.scenario import FILTERS, Scenario, load_scenario
 from ptsf_drake.baxter.visualization import MakeLocalMeshcat, RecordReplay
@@ -148,6 +166,38 @@ def _parser() -> argparse.ArgumentParser:
         help="clamp the plant's torques at the 50/15 N m limits",
     )
     parser.add_argument(
+        "--robust",
+        action="store_true",
+        default=None,
+        help="the recommended configuration for a real arm: disturbance "
+        "observer compensated by the controller and the filter, the filter's "
+        "margin for its error, and the 50/15 N m torque limits in the QP "
+        "(docs/robustness.md)",
+    )
+    parser.add_argument(
+        "--torque-limits",
+        action="store_true",
+        default=None,
+        help="the filter knows the 50/15 N m torque limits and keeps its "
+        "torque within them (rows of its QP)",
+    )
+    parser.add_argument(
+        "--friction-nm",
+        type=finite_float,
+        default=None,
+        metavar="NM",
+        help="unmodelled Coulomb friction on every joint of the simulated arm, "
+        "smoothed below a velocity scale (docs/robustness.md; per joint in "
+        "YAML: friction_nm)",
+    )
+    parser.add_argument(
+        "--experiment",
+        action="store_true",
+        help="the paper's experiment as simulated here: friction of "
+        f"{EXPERIMENT_FRICTION_NM} N m on every joint and velocity noise of "
+        f"{EXPERIMENT_NOISE_RAD_S} rad/s unless given",
+    )
+    parser.add_argument(
         "--scenario",
         type=Path,
         default=None,
@@ -220,10 +270,16 @@ def scenario_from_args(args: argparse.Namespace) -> Scenario:
         "payload_kg": "payload_kg",
         "controller_payload_kg": "controller_payload_kg",
         "torque_saturation": "torque_saturation",
+        "robust": "robust",
+        "torque_limits": "torque_limits",
     }
+    if args.experiment:
+        changes.update(experiment_changes())
     for option, name in options.items():
         if getattr(args, option) is not None:
             changes[name] = getattr(args, option)
+    if args.friction_nm is not None:
+        changes["friction_nm"] = [args.friction_nm] * 7
     scenario = scenario.replace(**changes)
     for sphere in scenario.spheres:
         sphere.center_m[2] += args.sphere_dz

@@ -25,12 +25,51 @@ satisfies every row it is the QP's solution, and the tick skips the solver
 (tau_safe = tau_nom). Where the time of a tick goes: docs/performance.md.
 
 When the QP fails (solver error, infeasible, non-finite solution), the filter
-uses the paper's feasible point (eq. 29) generalised to the schedule and to
+tries the paper's feasible point (eq. 29) generalised to the schedule and to
 several control points: ``nu = -k1 v - J+ Jdot v`` with J the stacked
-Jacobians of the control points. It satisfies every row whenever the stacked J
-has full row rank (Assumption 1): then ``b_i' nu - a_i = v' J_i' H_i J_i v +
-k0 h_i >= 0``. Every failure is counted in the diagnostics; the filter never
+Jacobians of the control points (``nu = -k1 v`` with joint-limit rows only).
+On point rows alone whose stacked J has full row rank (Assumption 1; at most
+n/3 points), ``b_i' nu - a_i = v' J_i' H_i J_i v + k0 h_i >= 0``: it meets
+every row. On joint-limit rows alone, ``b' nu - a = k0 h >= 0``. Joint-limit
+rows mixed with point rows (the joint row gets ``-sigma (J+ Jdot v)_j``), more
+points than n/3 (``J J+ != I``), a J that lost rank, or torque limits it
+exceeds: no such guarantee. The filter checks eq. 29 on every row and limit
+and uses it when it holds (status 1). Otherwise it solves the least-violation
+relaxation below (status 3), and keeps eq. 29 only if that fails too
+(status 2). Every failure is counted in the diagnostics; the filter never
 falls back to the nominal torque.
+
+Robustness (docs/robustness.md). Three options, each off by default (then
+the filter is the paper's, bit for bit):
+
+- ``disturbance_torque`` input: an estimate dhat of the torque d the model
+  lacks (``M vdot + C v + G + F = B tau + d``, e.g. a ``DisturbanceObserver``).
+  Eq. 27 becomes ``nu_nom = M^-1 (B tau_nom - C v - G - F + dhat)``; eq. 28
+  is unchanged (dhat cancels), so the arm's acceleration is
+  ``nu + M^-1 (d - dhat)``: every row holds up to the estimation error.
+- ``margin_rad_s2`` (eps): row i becomes ``b_i' nu >= a_i + eps ||b_i||``.
+  It holds for the real arm whenever the joint-acceleration error
+  ``||M^-1 (d - dhat)||`` is at most eps (``b_i' delta >= -||b_i|| eps``);
+  the guarded set shrinks by ``h_i >= eps ||b_i|| / k0(t)``, which shrinks as
+  the PTSf's k0 grows towards T.
+- ``torque_limits=(lower, upper)``: ``lower <= tau_nom + B^-1 M (w - nu_nom)
+  <= upper`` (eq. 28), rows of the same QP, linear in w. They are hard: the
+  commanded torque is within them in every tick (clipped, if eq. 29 had to be
+  used and exceeds them).
+
+Least-violation relaxation (status 3), when the QP fails and eq. 29 does not
+meet every row and limit. Each row's violation is measured as the distance,
+in joint-acceleration space, from nu to its half-space, ``t_i = max(0, a_i -
+b_i' nu) / ||b_i||`` (rad/s^2; the same whatever the scale of h). Stage 1
+minimises ``sum_i t_i^2`` subject to the torque limits and, when eq. 29
+meets the limits, ``t_i <= t_i(eq. 29)``: never worse than eq. 29 on any row.
+Stage 2 takes, among the nu with exactly those violations, the one closest to
+nu_nom (eq. 25 with the rows relaxed by ``||b_i|| t_i``). Both are solved
+with DAQP (stage 1 with proximal iterations: its cost is only semidefinite).
+The result is checked against eq. 29 row by row; if it is worse on a row (a
+solver inaccuracy) or a solve fails, eq. 29 is used (status 2). A violated
+row with ``b_i = 0`` (no acceleration changes it: J lost rank along its
+gradient) is not relaxed: eq. 29, which brakes the joints, is kept (status 2).
 """
 
 import copy
@@ -49,6 +88,7 @@ from pydrake.solvers import (
     MathematicalProgramResult,
     SolutionResult,
     SolverInterface,
+    SolverOptions,
 )
 from pydrake.systems.framework import (
     DiscreteValues,
@@ -72,6 +112,9 @@ QP_SOLVED = 0
 QP_FAILED_FEASIBLE_FALLBACK = 1  # eq. 29 used, and it satisfies every row
 QP_FAILED_UNCERTIFIED_FALLBACK = 2  # eq. 29 used, but some row is not met (J
 # lost rank, or the rows are non-finite): no guarantee for this tick
+QP_RELAXED = 3  # the QP failed and eq. 29 does not hold: the least-violation
+# relaxation (module docstring); ``max_violation`` says by how much
+_UNREACHABLE_ROW = 1e-9  # ||b_i|| below this: no acceleration changes the row
 
 _PHASES = ("robot_terms", "barrier_rows", "qp_update", "qp_solve", "output")
 
@@ -84,7 +127,7 @@ class _Workspace:
     against 1.6 us for the quadratic cost's ``UpdateCoefficients``).
     """
 
-    def __init__(self, plant, points, n_rows, solver, record_timing):
+    def __init__(self, plant, points, n_rows, solver, record_timing, torque_limited):
         self.terms = RobotTerms(plant, points)
         n = self.terms.nv
         self.A = np.zeros((n_rows, n), order="F")
@@ -112,13 +155,22 @@ class _Workspace:
             if n_rows
             else None
         )  # eq. 26
+        # Torque limits: lower <= tau_nom + B^-1 M (w - nu_nom) <= upper (eq. 28).
+        self.torque_constraint = (
+            self.prog.AddLinearConstraint(
+                np.eye(n), np.full(n, -np.inf), np.full(n, np.inf), self.w
+            ).evaluator()
+            if torque_limited
+            else None
+        )
+        self.relaxation = None  # the stage-1 program, built on first use
         self.solver = solver
         self.result = MathematicalProgramResult()
         # With record_timing only (48 bytes a tick): the wall time of each tick,
         # and per tick its 5 phases (_PHASES), which sum to it.
         self.tick_seconds = array("d") if record_timing else None
         self.tick_phases = array("d") if record_timing else None
-        self._args = (plant, points, n_rows, solver, record_timing)
+        self._args = (plant, points, n_rows, solver, record_timing, torque_limited)
 
     def __deepcopy__(self, memo):
         return _Workspace(*self._args)
@@ -141,6 +193,44 @@ class _Workspace:
         )
 
 
+class _Relaxation:
+    """Stage 1 of the least-violation relaxation, built once per workspace.
+
+    Variables (w, t): ``min 1/2 ||t||^2`` s.t. ``b_i' w / ||b_i|| + t_i >=
+    a_i / ||b_i||``, ``0 <= t_i <= cap_i`` and the torque limits on w. The
+    cost is only semidefinite (w is free in it): DAQP with proximal
+    iterations. Stage 2 reuses the filter's own program (eq. 25).
+    """
+
+    def __init__(self, n, m, torque_limited):
+        self.prog = MathematicalProgram()
+        self.w = self.prog.NewContinuousVariables(n, "w")
+        self.t = self.prog.NewContinuousVariables(m, "t")
+        self.prog.AddQuadraticCost(np.eye(m), np.zeros(m), self.t, is_convex=True)
+        self.A = np.zeros((m, n + m), order="F")
+        self.A[:, n:] = np.eye(m)
+        wt = np.concatenate([self.w, self.t])
+        self.rows = self.prog.AddLinearConstraint(
+            self.A, np.zeros(m), np.full(m, np.inf), wt
+        ).evaluator()
+        self.caps = self.prog.AddBoundingBoxConstraint(
+            np.zeros(m), np.full(m, np.inf), self.t
+        ).evaluator()
+        self.torque = (
+            self.prog.AddLinearConstraint(
+                np.eye(n), np.full(n, -np.inf), np.full(n, np.inf), self.w
+            ).evaluator()
+            if torque_limited
+            else None
+        )
+        self.solver = DaqpSolver()
+        self.options = SolverOptions()
+        self.options.SetOption(DaqpSolver.id(), "eps_prox", 1e-5)
+        self.result = MathematicalProgramResult()
+        self.stage2_solver = DaqpSolver()
+        self.stage2_result = MathematicalProgramResult()
+
+
 class SafetyFilter(LeafSystem):
     """The PTSf / ESf: minimally modifies a nominal torque to keep h_i >= 0.
 
@@ -151,6 +241,7 @@ class SafetyFilter(LeafSystem):
         - state
         - nominal_torque
         - nominal_acceleration (optional)
+        - disturbance_torque (optional)
         output_ports:
         - safe_torque
         - diagnostics
@@ -164,12 +255,22 @@ class SafetyFilter(LeafSystem):
     When connected, the filter uses it instead of solving eq. 27, and needs
     neither the bias terms nor, when nu_nom satisfies every row, M.
 
+    ``disturbance_torque`` (optional): an estimate dhat of the generalized
+    force the model lacks (one per velocity), used in eq. 27 when
+    ``nominal_acceleration`` is not connected (the module docstring). Connect
+    the same dhat the nominal controller compensates.
+
     ``diagnostics`` holds, for m barriers: ``h`` (m), ``hdot`` (m), ``active``
-    (m, 1 where the row is binding), ``qp_status`` (0 solved, 1 or 2: the
-    fallback of eq. 29 was used), ``qp_failures`` (count so far),
+    (m, 1 where the row is binding), ``qp_status`` (0 solved; 1 or 2: the
+    fallback of eq. 29 was used, certified or not; 3: the least-violation
+    relaxation was used), ``qp_failures`` (count so far, statuses 1-3),
     ``delta_tau_norm`` (``||tau_safe - tau_nom||``), ``sigma_min_J`` (the
     smallest singular value of the stacked control-point Jacobian,
-    Assumption 1) and ``nominal_torque`` (n, the tau_nom of the tick). Use
+    Assumption 1), ``nominal_torque`` (n, the tau_nom of the tick),
+    ``max_violation`` (the largest ``max(0, a_i - b_i' nu) / ||b_i||`` of the
+    commanded nu over the rows with ``b_i != 0``, rad/s^2; 0 when the QP was
+    solved), ``unreachable_rows`` (violated rows with ``b_i = 0``) and
+    ``torque_limits_active`` (actuators at a torque limit). Use
     :meth:`diagnostics_slices` to index it.
 
     Args:
@@ -187,6 +288,12 @@ class SafetyFilter(LeafSystem):
         record_timing: record the wall time of every tick and of its phases
             (:meth:`tick_durations_s`, :meth:`tick_phases_s`; 48 bytes a
             tick). Off by default, so that a long run's memory stays bounded.
+        margin_rad_s2: eps >= 0, a bound on the error of the joint
+            acceleration (rad/s^2; m/s^2 for a prismatic joint) the rows must
+            withstand: ``b_i' nu >= a_i + eps ||b_i||`` (module docstring).
+        torque_limits: ``(lower, upper)``, one value per actuator each (N m;
+            N for a prismatic joint; +-inf: unlimited), lower < upper; rows
+            of the same QP (module docstring). None: no limits.
     """
 
     def __init__(
@@ -199,6 +306,8 @@ class SafetyFilter(LeafSystem):
         solver: SolverInterface | None = None,
         active_tolerance: float = 1e-6,
         record_timing: bool = False,
+        margin_rad_s2: float = 0.0,
+        torque_limits: tuple[Sequence[float], Sequence[float]] | None = None,
     ):
         super().__init__()
         if not isinstance(schedule, GainSchedule):
@@ -238,8 +347,18 @@ class SafetyFilter(LeafSystem):
         self._row_functions = [
             item.bind_row(plant, self._points) for item in self._barriers
         ]
+        # Robustness options (module docstring): the margin, the torque limits.
+        self._margin = _check_margin(margin_rad_s2)
+        self._tau_lo, self._tau_hi = _check_torque_limits(
+            torque_limits, plant.num_actuated_dofs()
+        )
         model = _Workspace(
-            plant, self._points, len(self._barriers), solver, self._record_timing
+            plant,
+            self._points,
+            len(self._barriers),
+            solver,
+            self._record_timing,
+            self._tau_lo is not None,
         )
         n, m = model.terms.nv, len(self._barriers)
         self._n, self._m = n, m
@@ -251,6 +370,8 @@ class SafetyFilter(LeafSystem):
         self._state_port = self.DeclareVectorInputPort("state", 2 * n)
         self._tau_nom_port = self.DeclareVectorInputPort("nominal_torque", n)
         self._nu_nom_port = self.DeclareVectorInputPort("nominal_acceleration", n)
+        # Robustness inputs (module docstring).
+        self._dhat_port = self.DeclareVectorInputPort("disturbance_torque", n)
         self._workspace = self.DeclareCacheEntry(
             "workspace",
             ValueProducer(
@@ -265,6 +386,9 @@ class SafetyFilter(LeafSystem):
         self._status_index = sl["qp_status"].start
         self._delta_index = sl["delta_tau_norm"].start
         self._sigma_index = sl["sigma_min_J"].start
+        self._violation_index = sl["max_violation"].start
+        self._unreachable_index = sl["unreachable_rows"].start
+        self._limits_active_index = sl["torque_limits_active"].start
         self._tau_index = self.DeclareDiscreteState(n)
         self._diag_index = self.DeclareDiscreteState(self._slices["_size"])
         self.DeclareInitializationDiscreteUpdateEvent(self._Initialize)
@@ -291,6 +415,20 @@ class SafetyFilter(LeafSystem):
     def get_nominal_acceleration_input_port(self):
         return self._nu_nom_port
 
+    def get_disturbance_torque_input_port(self):
+        return self._dhat_port
+
+    @property
+    def margin_rad_s2(self) -> float:
+        return self._margin
+
+    @property
+    def torque_limits(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """``(lower, upper)`` per actuator, or None."""
+        if self._tau_lo is None:
+            return None
+        return self._tau_lo.copy(), self._tau_hi.copy()
+
     def get_safe_torque_output_port(self):
         return self._safe_port
 
@@ -312,6 +450,9 @@ class SafetyFilter(LeafSystem):
             ("delta_tau_norm", 1),
             ("sigma_min_J", 1),
             ("nominal_torque", n),
+            ("max_violation", 1),
+            ("unreachable_rows", 1),
+            ("torque_limits_active", 1),
         ]
         slices, start = {}, 0
         for name, size in names:
@@ -353,6 +494,7 @@ class SafetyFilter(LeafSystem):
         """The QP rows at (t, q, v): returns (A, a, h, hdot) for all barriers.
 
         Uses a fresh model context; meant for tests and analysis, not the tick.
+        ``a`` includes the margin ``eps ||b_i||`` of ``margin_rad_s2``.
         """
         terms = RobotTerms(self._plant, self._points).Update(q, v, dynamics=False)
         m, n = self._m, self._n
@@ -366,6 +508,7 @@ class SafetyFilter(LeafSystem):
             K=[np.zeros((3, n + 2), order="F") for _ in self._points],
         )
         self._fill_rows(out, terms, q, v, *self._schedule.gains(t))
+        self._add_margin(out)
         return out.A, out.lb, out.h, out.hdot
 
     # ---- the tick -------------------------------------------------------
@@ -396,6 +539,18 @@ class SafetyFilter(LeafSystem):
                 f"values {nu_nom.tolist()} at t={context.get_time():g} s"
             )
         return nu_nom
+
+    def _read_disturbance(self, context):
+        """The optional dhat input, or None when it is not connected."""
+        if not self._dhat_port.HasValue(context):
+            return None
+        dhat = self._dhat_port.Eval(context)
+        if not math.isfinite(dhat.sum()):
+            raise NonFiniteSignalError(
+                "SafetyFilter: input port 'disturbance_torque' holds non-finite "
+                f"values {dhat.tolist()} at t={context.get_time():g} s"
+            )
+        return dhat
 
     def _Initialize(self, context, discrete_state: DiscreteValues):
         x, _ = self._read_inputs(context)
@@ -428,6 +583,7 @@ class SafetyFilter(LeafSystem):
         """One tick: robot terms, rows, nominal, solve or skip, fallback, output."""
         x, tau_nom = self._read_inputs(context)
         nu_nom = self._read_nominal_acceleration(context)
+        dhat = self._read_disturbance(context)
         ws = self._workspace.Eval(context)
         failures = context.get_discrete_state(self._diag_index).GetAtIndex(
             self._failures_index
@@ -443,17 +599,18 @@ class SafetyFilter(LeafSystem):
         # The rows b_i' nu >= a_i (eqs. 22-24).
         k1, k0 = self._schedule.gains(context.get_time())
         self._fill_rows(ws, terms, q, v, k1, k0)
+        self._add_margin(ws)
         t_rows = clock()
         # The nominal acceleration (eq. 27) unless given, then the QP (eqs.
-        # 25-26), or nu_nom itself when it meets every row.
+        # 25-26), or nu_nom itself when it meets every row (and limit).
         if nu_nom is None:
-            nu_nom = self._nominal_acceleration(terms, tau_nom)
-        nu, slack, solve_s, mass_s = self._solve_or_skip(ws, terms, nu_nom)
+            nu_nom = self._nominal_acceleration(terms, tau_nom, dhat)
+        nu, slack, solve_s, mass_s = self._solve_or_skip(ws, terms, nu_nom, tau_nom)
         t_qp = clock()
-        # The feasible point (eq. 29) when the QP failed.
+        # The feasible point (eq. 29) or the relaxation when the QP failed.
         status = QP_SOLVED
         if nu is None:
-            nu, slack, status = self._fallback(ws, terms, v, k1)
+            nu, slack, status = self._fallback(ws, terms, v, k1, tau_nom, nu_nom)
             failures += 1
         # The safe torque (eq. 28) and the diagnostics.
         self._Output(
@@ -485,16 +642,47 @@ class SafetyFilter(LeafSystem):
             h_out[i] = h
             hdot_out[i] = hdot
 
-    def _nominal_acceleration(self, terms, tau_nom):
-        """Eq. 27, ``nu_nom = M^-1 (B tau_nom - C v - G - F)``."""
-        tau_gen = tau_nom if self._actuation_is_identity else terms.actuation @ tau_nom
-        return _solve_spd(terms.M, tau_gen - terms.bias)
+    def _add_margin(self, out):
+        """The margin: ``a_i += eps ||b_i||`` (module docstring)."""
+        if self._margin:
+            A = out.A
+            out.lb += self._margin * np.sqrt(np.einsum("ij,ij->i", A, A))
 
-    @staticmethod
-    def _solve_or_skip(ws, terms, nu_nom):
-        """Eqs. 25-26: nu_safe, nu_nom itself when it meets every row, or None
-        when the QP fails; returns (nu, slack A nu - a, solver seconds, seconds
-        computing M)."""
+    def _nominal_acceleration(self, terms, tau_nom, dhat=None):
+        """Eq. 27, ``nu_nom = M^-1 (B tau_nom - C v - G - F [+ dhat])``."""
+        tau_gen = tau_nom if self._actuation_is_identity else terms.actuation @ tau_nom
+        if dhat is None:
+            return _solve_spd(terms.M, tau_gen - terms.bias)
+        return _solve_spd(terms.M, tau_gen - terms.bias + dhat)
+
+    def _torque_map(self, terms):
+        """``B^-1 M``: the torque of an acceleration change (eq. 28)."""
+        if self._actuation_is_identity:
+            return terms.M
+        return terms.actuation_inverse @ terms.M
+
+    def _within_limits(self, tau, tol=0.0):
+        """Is ``tau`` within the torque limits (each widened by ``tol (1 +
+        |limit|)``)? True without limits."""
+        lo, hi = self._tau_lo, self._tau_hi
+        if lo is None:
+            return True
+        if tol:
+            return bool(
+                np.all(tau >= lo - tol * (1.0 + np.abs(lo)))
+                and np.all(tau <= hi + tol * (1.0 + np.abs(hi)))
+            )
+        return bool(np.all(tau >= lo) and np.all(tau <= hi))
+
+    def _update_torque_rows(self, constraint, G, tau_nom, nu_nom):
+        """``lower - tau_nom + G nu_nom <= G w <= upper - tau_nom + G nu_nom``."""
+        c = G @ nu_nom - tau_nom
+        constraint.UpdateCoefficients(G, self._tau_lo + c, self._tau_hi + c)
+
+    def _solve_or_skip(self, ws, terms, nu_nom, tau_nom):
+        """Eqs. 25-26: nu_safe, nu_nom itself when it meets every row (and
+        tau_nom every torque limit), or None when the QP fails; returns (nu,
+        slack A nu - a, solver seconds, seconds computing M)."""
         A, a = ws.A, ws.lb
         slack = A @ nu_nom - a
         # Rows and nu_nom finite (a finite sum proves it); non-finite rows are
@@ -505,7 +693,9 @@ class SafetyFilter(LeafSystem):
         )
         if not finite:
             return None, slack, 0.0, 0.0
-        if slack.min() >= 0.0:
+        if slack.min() >= 0.0 and (
+            self._tau_lo is None or self._within_limits(tau_nom)
+        ):
             # nu_nom meets every row: it is the QP's solution (the cost's
             # unconstrained minimiser is feasible), tau_safe = tau_nom.
             return nu_nom, slack, 0.0, 0.0
@@ -517,6 +707,10 @@ class SafetyFilter(LeafSystem):
             mass_s = clock() - t_mass
         ws.cost.UpdateCoefficients(-nu_nom)
         ws.constraint.UpdateCoefficients(A, a, ws.ub)
+        if ws.torque_constraint is not None:
+            self._update_torque_rows(
+                ws.torque_constraint, self._torque_map(terms), tau_nom, nu_nom
+            )
         t_solve = clock()
         ws.solver.Solve(ws.prog, None, None, ws.result)
         nu = None
@@ -527,9 +721,9 @@ class SafetyFilter(LeafSystem):
         solve_s = clock() - t_solve
         return nu, (None if nu is None else A @ nu - a), solve_s, mass_s
 
-    @staticmethod
-    def _fallback(ws, terms, v, k1):
-        """Eq. 29 with the stacked Jacobian: returns (nu, slack, status)."""
+    def _fallback(self, ws, terms, v, k1, tau_nom, nu_nom):
+        """Eq. 29 with the stacked Jacobian where it meets every row and
+        limit, else the relaxation: returns (nu, slack, status)."""
         if not terms.has_mass_matrix:  # eq. 28 needs M
             terms.UpdateMassMatrix()
         A, a = ws.A, ws.lb
@@ -539,11 +733,71 @@ class SafetyFilter(LeafSystem):
             nu = -k1 * v - np.linalg.pinv(J) @ Jdot_v
         else:  # joint-limit rows only: b' nu - a = k0 h >= 0 exactly
             nu = -k1 * v
-        certified = bool(np.all(A @ nu - a >= -1e-9 * (1.0 + np.abs(a))))
-        status = (
-            QP_FAILED_FEASIBLE_FALLBACK if certified else QP_FAILED_UNCERTIFIED_FALLBACK
+        slack = A @ nu - a
+        within = self._tau_lo is None or self._within_limits(
+            tau_nom + self._torque_map(terms) @ (nu - nu_nom), 1e-9
         )
-        return nu, A @ nu - a, status
+        if within and bool(np.all(slack >= -1e-9 * (1.0 + np.abs(a)))):
+            return nu, slack, QP_FAILED_FEASIBLE_FALLBACK
+        if math.isfinite(slack.sum()) and math.isfinite(nu_nom.sum()):
+            relaxed = self._relax(ws, terms, tau_nom, nu_nom, slack, within)
+            if relaxed is not None:
+                return relaxed, A @ relaxed - a, QP_RELAXED
+        return nu, slack, QP_FAILED_UNCERTIFIED_FALLBACK
+
+    def _relax(self, ws, terms, tau_nom, nu_nom, slack29, eq29_within_limits):
+        """The least-violation relaxation (module docstring): its nu, or None
+        (a violated row with b = 0, a failed solve, or worse than eq. 29 on
+        a row)."""
+        A, a = ws.A, ws.lb
+        m, n = A.shape
+        norms = np.sqrt(np.einsum("ij,ij->i", A, A))
+        reachable = norms > _UNREACHABLE_ROW
+        tol = 1e-9 * (1.0 + np.abs(a))
+        if np.any(~reachable & (slack29 < -tol)):
+            return None  # no acceleration changes that row: keep eq. 29
+        scale = np.where(reachable, norms, 1.0)
+        # Eq. 29's violations: the caps of stage 1 when it meets the limits.
+        t29 = np.maximum(-slack29, 0.0) / scale
+        caps = t29 if eq29_within_limits else np.full(m, np.inf)
+        relax = ws.relaxation
+        if relax is None:
+            relax = ws.relaxation = _Relaxation(n, m, self._tau_lo is not None)
+        relax.A[:, :n] = np.where(reachable[:, None], A / scale[:, None], 0.0)
+        lb1 = np.where(reachable, a / scale, -np.inf)
+        relax.rows.UpdateCoefficients(relax.A, lb1, np.full(m, np.inf))
+        relax.caps.UpdateLowerBound(np.zeros(m))
+        relax.caps.UpdateUpperBound(np.where(reachable, caps, np.inf))
+        G = self._torque_map(terms) if self._tau_lo is not None else None
+        if G is not None:
+            self._update_torque_rows(relax.torque, G, tau_nom, nu_nom)
+        relax.solver.Solve(relax.prog, None, relax.options, relax.result)
+        if relax.result.get_solution_result() != SolutionResult.kSolutionFound:
+            return None
+        w1 = relax.result.GetSolution(relax.w)
+        if not math.isfinite(w1.sum()):
+            return None
+        # Stage 2: eq. 25 with each row relaxed by the violation stage 1 left.
+        t1 = np.maximum(a - A @ w1, 0.0) / scale
+        lb2 = np.where(reachable, a - scale * t1 - tol, -np.inf)
+        ws.cost.UpdateCoefficients(-nu_nom)
+        ws.constraint.UpdateCoefficients(A, lb2, ws.ub)
+        if G is not None:
+            self._update_torque_rows(ws.torque_constraint, G, tau_nom, nu_nom)
+        relax.stage2_solver.Solve(ws.prog, None, None, relax.stage2_result)
+        nu = w1
+        if relax.stage2_result.get_solution_result() == SolutionResult.kSolutionFound:
+            w2 = relax.stage2_result.get_x_val()
+            if math.isfinite(w2.sum()):
+                nu = w2
+        # Never worse than eq. 29 on a row (when eq. 29 meets the limits), and
+        # within the limits.
+        t = np.maximum(a - A @ nu, 0.0) / scale
+        if eq29_within_limits and np.any(t[reachable] > t29[reachable] + 1e-6):
+            return None
+        if G is not None and not self._within_limits(tau_nom + G @ (nu - nu_nom), 1e-6):
+            return None
+        return nu
 
     def _Output(
         self, discrete_state, ws, terms, tau_nom, nu, nu_nom, slack, status, failures
@@ -551,6 +805,7 @@ class SafetyFilter(LeafSystem):
         """Eq. 28, ``tau_safe = tau_nom + B^-1 M (nu - nu_nom)``, and the
         diagnostics, into the discrete state."""
         tau_out = discrete_state.get_mutable_vector(self._tau_index)
+        diag = ws.diag  # h and hdot were written with the rows
         if nu is nu_nom:
             tau_out.SetFromVector(tau_nom)
             delta_norm = 0.0
@@ -558,25 +813,116 @@ class SafetyFilter(LeafSystem):
             delta = terms.M @ (nu - nu_nom)
             if not self._actuation_is_identity:
                 delta = terms.actuation_inverse @ delta
-            tau_out.SetFromVector(tau_nom + delta)
+            tau = tau_nom + delta
+            if self._tau_lo is not None:
+                tau, slack = self._clip_to_limits(
+                    ws, terms, tau, tau_nom, nu_nom, slack
+                )
+                delta = tau - tau_nom
+            tau_out.SetFromVector(tau)
             delta_norm = math.sqrt(delta @ delta)
-        diag = ws.diag  # h and hdot were written with the rows
         np.less_equal(slack, ws.active_threshold, out=ws.active)
         ws.nominal_torque[:] = tau_nom
         diag[self._status_index] = status
         diag[self._failures_index] = failures
         diag[self._delta_index] = delta_norm
         diag[self._sigma_index] = _sigma_min(terms)
+        if status != QP_SOLVED:
+            diag[self._violation_index], diag[self._unreachable_index] = _violations(
+                ws.A, ws.lb, slack
+            )
+        else:
+            diag[self._violation_index] = diag[self._unreachable_index] = 0.0
+        if self._tau_lo is not None:
+            diag[self._limits_active_index] = self._count_at_limits(tau_out.value())
         discrete_state.get_mutable_vector(self._diag_index).SetFromVector(diag)
 
+    def _clip_to_limits(self, ws, terms, tau, tau_nom, nu_nom, slack):
+        """tau clipped to the torque limits (it moves only by the solver's
+        tolerance, unless eq. 29 exceeded them), and the rows' slack of the
+        acceleration it then commands."""
+        clipped = np.clip(tau, self._tau_lo, self._tau_hi)
+        if np.array_equal(clipped, tau):
+            return tau, slack
+        # The acceleration the clipped torque commands (eq. 28 inverted).
+        B_delta = clipped - tau_nom
+        if not self._actuation_is_identity:
+            B_delta = terms.actuation @ B_delta
+        nu = nu_nom + _solve_spd(terms.M, B_delta)
+        return clipped, ws.A @ nu - ws.lb
+
+    def _count_at_limits(self, tau):
+        """How many actuators are at a torque limit (within the active
+        tolerance times ``1 + |limit|``)."""
+        lo, hi, tol = self._tau_lo, self._tau_hi, self._tol
+        at = (tau <= lo + tol * (1.0 + np.abs(lo))) | (
+            tau >= hi - tol * (1.0 + np.abs(hi))
+        )
+        return float(np.count_nonzero(at))
+
     def _HoldNominal(self, discrete_state, tau_nom, failures):
-        """A filter without barriers: tau_safe = tau_nom."""
+        """A filter without barriers: tau_safe = tau_nom (clipped to the
+        torque limits, if any)."""
         s = self._slices
         diag = discrete_state.get_mutable_vector(self._diag_index).get_mutable_value()
         diag[:] = 0.0
         diag[s["nominal_torque"]] = tau_nom
-        discrete_state.get_mutable_vector(self._tau_index).SetFromVector(tau_nom)
+        tau = tau_nom
+        if self._tau_lo is not None:
+            tau = np.clip(tau_nom, self._tau_lo, self._tau_hi)
+            diag[s["torque_limits_active"]] = self._count_at_limits(tau)
+        discrete_state.get_mutable_vector(self._tau_index).SetFromVector(tau)
         diag[s["qp_failures"]] = failures
+
+
+def _violations(A: np.ndarray, a: np.ndarray, slack: np.ndarray):
+    """(max_i max(0, -slack_i) / ||b_i|| over the rows with b_i != 0, the
+    number of violated rows with b_i = 0) of a tick's commanded nu."""
+    if not slack.size or not math.isfinite(slack.sum()):
+        return (math.nan if slack.size else 0.0), 0.0
+    norms = np.sqrt(np.einsum("ij,ij->i", A, A))
+    reachable = norms > _UNREACHABLE_ROW
+    violation = np.maximum(-slack, 0.0)
+    worst = violation[reachable] / norms[reachable]
+    unreachable = ~reachable & (violation > 1e-9 * (1.0 + np.abs(a)))
+    return (float(worst.max()) if worst.size else 0.0), float(unreachable.sum())
+
+
+def _check_margin(margin) -> float:
+    if not (
+        isinstance(margin, int | float)
+        and not isinstance(margin, bool)
+        and math.isfinite(margin)
+        and margin >= 0
+    ):
+        raise ConfigurationError(
+            f"margin_rad_s2={margin!r} must be a finite number >= 0"
+        )
+    return float(margin)
+
+
+def _check_torque_limits(limits, n_actuators: int):
+    """``(lower, upper)`` as arrays, or (None, None) for no limits."""
+    if limits is None:
+        return None, None
+    try:
+        lower, upper = (np.array(x, dtype=float).reshape(-1) for x in limits)
+    except (TypeError, ValueError):
+        raise ConfigurationError(
+            f"torque_limits={limits!r} must be (lower, upper), each "
+            f"{n_actuators} numbers"
+        ) from None
+    if lower.shape != (n_actuators,) or upper.shape != (n_actuators,):
+        raise ConfigurationError(
+            f"torque_limits={limits!r} must be (lower, upper), each "
+            f"{n_actuators} numbers (one per actuator)"
+        )
+    if np.any(np.isnan(lower)) or np.any(np.isnan(upper)) or np.any(lower >= upper):
+        raise ConfigurationError(
+            f"torque_limits={limits!r}: each lower limit must be below its "
+            "upper limit (+-inf allowed, NaN not)"
+        )
+    return lower, upper
 
 
 def _solve_spd(M: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -11,7 +11,9 @@ Built on the library (:mod:`ptsf_drake`), never the other way round:
 - :mod:`~ptsf_drake.baxter.visualization`: the Meshcat scene and replays;
 - :mod:`~ptsf_drake.baxter.outputs`: what a run writes;
 - :mod:`~ptsf_drake.baxter.compare`, :mod:`~ptsf_drake.baxter.height_study`,
-  :mod:`~ptsf_drake.baxter.whole_arm`: the studies.
+  :mod:`~ptsf_drake.baxter.whole_arm`: the studies;
+- :mod:`~ptsf_drake.baxter.robustness`: the real-arm targets, the
+  experiment preset and the paper's claims about its experiment.
 
 Names are imported on first use (PEP 562).
 """

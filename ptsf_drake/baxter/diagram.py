@@ -1,8 +1,9 @@
 """The paper's closed loop as a Drake diagram, and its simulation.
 
     reference --> nominal controller --tau_nom--> safety filter --tau_safe--> plant
-                       ^                             ^                         |
-                       +---- measured state ---------+--- [velocity noise] ----+
+                    ^    ^ [dhat]                 ^   ^ [dhat]     |        |  ^
+                    |    +------ [observer] <-----|---+------------+        | [friction]
+                    +---- measured state ---------+-- [velocity noise] -----+--+
 
 Robustness studies (``Scenario`` fields): ``velocity_noise_std_rad_s`` inserts
 a seeded :class:`~ptsf_drake.noise.VelocityNoise` between the plant's state
@@ -10,7 +11,16 @@ and the controller and filter; ``payload_kg`` adds a mass at the tool of
 the simulated arm, ``controller_payload_kg`` one to the controller's model, and
 ``controller_damping_scale`` scales the joint damping of the controller's
 model (model mismatch when they differ);
-``torque_saturation`` clamps the plant's actuation at 50/15 N m.
+``torque_saturation`` clamps the plant's actuation at 50/15 N m;
+``friction_nm`` adds unmodelled joint friction (:func:`AddStudyFriction`).
+
+A real arm (docs/robustness.md): ``robust`` adds a
+:class:`~ptsf_drake.disturbance.DisturbanceObserver` on the measured state
+and the filter's torque, whose estimate enters the nominal controller and the
+filter (:func:`AddStudyDisturbanceObserver`), the filter's margin and its
+torque limits; ``torque_limits`` alone gives the filter the limits. The
+filter's torque then never exceeds them, so the observer's ``applied_torque``
+is the torque the plant applies, with or without ``torque_saturation``.
 
 Simulation choice: the arm is a *discrete* ``MultibodyPlant`` (time step
 ``Scenario.time_step_s``, 1 ms by default; joint damping is integrated
@@ -45,6 +55,8 @@ one by one on its own ``DiagramBuilder``:
 - :func:`AddReferenceAndController`: the reference and the nominal controller;
 - :func:`AddStudySafetyFilter`: the filter, its barriers and gain schedule;
 - :func:`AddMeasurementNoise`: the measured state (with or without noise);
+- :func:`AddStudyFriction`, :func:`AddStudyDisturbanceObserver`: unmodelled
+  friction on the plant, and the robust configuration's observer;
 - :func:`ConnectClosedLoop`: the wires between them;
 - :func:`AddStudyLoggers`: the per-tick logs that
   :func:`~ptsf_drake.baxter.simulation.simulate` reads;
@@ -70,7 +82,9 @@ from ptsf_drake.baxter.model import (
 )
 from ptsf_drake.baxter.scenario import Scenario, make_obstacles
 from ptsf_drake.baxter.visualization import AddStudyVisualization
+from ptsf_drake.disturbance import DisturbanceObserver
 from ptsf_drake.errors import ConfigurationError
+from ptsf_drake.friction import JointFriction, velocity_scale_floor
 from ptsf_drake.noise import VelocityNoise
 from ptsf_drake.nominal import PrescribedTimeController
 from ptsf_drake.reference import ParabolicReference
@@ -126,6 +140,40 @@ def make_barriers(scenario: Scenario) -> list[PointBarrier]:
         for shape in shapes
         for j, point in enumerate(points)
     ]
+
+
+def actuator_torque_limits(plant: MultibodyPlant) -> tuple[np.ndarray, np.ndarray]:
+    """``(-effort, effort)`` of the plant's actuators, in actuator order (N m;
+    Baxter's model: 50 N m on s0-e1, 15 N m on w0-w2)."""
+    effort = np.array(
+        [
+            plant.get_joint_actuator(index).effort_limit()
+            for index in plant.GetJointActuatorIndices()
+        ]
+    )
+    return -effort, effort
+
+
+def filter_torque_limits(scenario: Scenario, plant: MultibodyPlant):
+    """The filter's ``torque_limits`` (:func:`actuator_torque_limits` of the
+    controller's model) with ``scenario.torque_limits`` or ``robust``, else
+    None."""
+    if scenario.torque_limits or scenario.robust:
+        return actuator_torque_limits(plant)
+    return None
+
+
+def friction_velocity_scales(scenario: Scenario, plant: MultibodyPlant) -> np.ndarray:
+    """v_s per joint: ``friction_velocity_scale_rad_s``, raised to each joint's
+    :func:`~ptsf_drake.friction.velocity_scale_floor` on ``plant`` (the
+    simulated arm) at ``q_start``."""
+    floor = velocity_scale_floor(
+        plant=plant,
+        friction_nm=scenario.friction_nm,
+        time_step_s=scenario.time_step_s,
+        q=np.asarray(scenario.q_start),
+    )
+    return np.maximum(scenario.friction_velocity_scale_rad_s, floor)
 
 
 def make_joint_limit_barriers(scenario: Scenario, plant: MultibodyPlant) -> list:
@@ -293,6 +341,51 @@ def AddStudySafetyFilter(
             period_s=scenario.control_period_s,
             solver=solver,
             record_timing=True,
+            margin_rad_s2=scenario.robust_margin_rad_s2 if scenario.robust else 0.0,
+            torque_limits=filter_torque_limits(scenario, controller_plant),
+        ),
+    )
+
+
+def AddStudyFriction(
+    builder: DiagramBuilder, scenario: Scenario, plant: MultibodyPlant
+) -> JointFriction | None:
+    """With some ``scenario.friction_nm > 0``: a ``JointFriction`` on the
+    ``plant``'s true state, driving its ``applied_generalized_force`` input
+    (velocity scales: :func:`friction_velocity_scales`); else None."""
+    if not any(f > 0 for f in scenario.friction_nm):
+        return None
+    friction = builder.AddNamedSystem(
+        "friction",
+        JointFriction(
+            num_positions=plant.num_positions(),
+            num_velocities=plant.num_velocities(),
+            friction_nm=scenario.friction_nm,
+            velocity_scale_rad_s=friction_velocity_scales(scenario, plant),
+        ),
+    )
+    builder.Connect(plant.get_state_output_port(), friction.get_state_input_port())
+    builder.Connect(
+        friction.get_friction_torque_output_port(),
+        plant.get_applied_generalized_force_input_port(),
+    )
+    return friction
+
+
+def AddStudyDisturbanceObserver(
+    builder: DiagramBuilder, scenario: Scenario, controller_plant: MultibodyPlant
+) -> DisturbanceObserver | None:
+    """With ``scenario.robust``: the generalized-momentum observer on
+    ``controller_plant`` (gains ``observer_gains_per_s``, sampled every
+    ``control_period_s``), unconnected; else None."""
+    if not scenario.robust:
+        return None
+    return builder.AddNamedSystem(
+        "disturbance_observer",
+        DisturbanceObserver(
+            plant=controller_plant,
+            gain_per_s=scenario.observer_gains_per_s,
+            period_s=scenario.control_period_s,
         ),
     )
 
@@ -330,10 +423,13 @@ def ConnectClosedLoop(
     measured_state: OutputPort,
     nominal: PrescribedTimeController,
     safety_filter: SafetyFilter,
+    observer: DisturbanceObserver | None = None,
 ) -> None:
     """Wires the loop: the measured state into the controller and the filter,
     the controller's torque and acceleration into the filter, the filter's
-    safe torque into the plant's actuation."""
+    safe torque into the plant's actuation. With an ``observer``: the
+    measured state and the safe torque into it, its estimate into the
+    controller and the filter."""
     builder.Connect(measured_state, nominal.get_state_input_port())
     builder.Connect(measured_state, safety_filter.get_state_input_port())
     builder.Connect(
@@ -347,6 +443,15 @@ def ConnectClosedLoop(
     builder.Connect(
         safety_filter.get_safe_torque_output_port(), plant.get_actuation_input_port()
     )
+    if observer is not None:
+        builder.Connect(measured_state, observer.get_state_input_port())
+        builder.Connect(
+            safety_filter.get_safe_torque_output_port(),
+            observer.get_applied_torque_input_port(),
+        )
+        dhat = observer.get_disturbance_torque_output_port()
+        builder.Connect(dhat, nominal.get_disturbance_torque_input_port())
+        builder.Connect(dhat, safety_filter.get_disturbance_torque_input_port())
 
 
 def AddStudyLoggers(
@@ -355,10 +460,11 @@ def AddStudyLoggers(
     state: OutputPort,
     safety_filter: SafetyFilter,
     period_s: float,
+    observer: DisturbanceObserver | None = None,
 ) -> dict[str, VectorLogSink]:
     """Logs, every ``period_s``, the true ``state``, the filter's safe torque
-    and its diagnostics: ``{"state", "safe_torque", "diagnostics"}``, named
-    ``log_<key>``."""
+    and its diagnostics: ``{"state", "safe_torque", "diagnostics"}`` (and
+    ``"disturbance_torque"`` with an ``observer``), named ``log_<key>``."""
     loggers = {
         "state": LogVectorOutput(state, builder, period_s),
         "safe_torque": LogVectorOutput(
@@ -368,6 +474,10 @@ def AddStudyLoggers(
             safety_filter.get_diagnostics_output_port(), builder, period_s
         ),
     }
+    if observer is not None:
+        loggers["disturbance_torque"] = LogVectorOutput(
+            observer.get_disturbance_torque_output_port(), builder, period_s
+        )
     for name, logger in loggers.items():
         logger.set_name(f"log_{name}")
     return loggers
@@ -389,6 +499,8 @@ class StudyDiagram:
     scenario: Scenario
     loggers: dict = field(default_factory=dict)
     velocity_noise: VelocityNoise | None = None
+    observer: DisturbanceObserver | None = None
+    friction: JointFriction | None = None
 
     def SetInitialState(self, root_context) -> None:
         """Sets the plant's v(0) from the scenario (q(0) is the default)."""
@@ -424,18 +536,22 @@ def MakeStudyDiagram(
         builder, scenario, controller_plant, solver=solver
     )
     measured_state, noise = AddMeasurementNoise(builder, scenario, plant)
+    friction = AddStudyFriction(builder, scenario, plant)
+    observer = AddStudyDisturbanceObserver(builder, scenario, controller_plant)
     ConnectClosedLoop(
         builder,
         plant=plant,
         measured_state=measured_state,
         nominal=nominal,
         safety_filter=safety_filter,
+        observer=observer,
     )
     loggers = AddStudyLoggers(
         builder,
         state=plant.get_state_output_port(),
         safety_filter=safety_filter,
         period_s=scenario.control_period_s,
+        observer=observer,
     )
     if meshcat is not None:
         AddStudyVisualization(builder, scene_graph, meshcat, scenario)
@@ -451,4 +567,6 @@ def MakeStudyDiagram(
         scenario=scenario,
         loggers=loggers,
         velocity_noise=noise,
+        observer=observer,
+        friction=friction,
     )

@@ -12,7 +12,7 @@ import numpy as np
 from pydrake.multibody.plant import MultibodyPlant
 
 from ptsf_drake.baxter.diagram import MakeControllerPlant
-from ptsf_drake.baxter.model import baxter_plant
+from ptsf_drake.baxter.model import EFFORT_LIMITS_NM, baxter_plant
 from ptsf_drake.baxter.scenario import Scenario, make_obstacles, scenario_to_dict
 from ptsf_drake.baxter.simulation import SimulationLog
 from ptsf_drake.reference import ParabolicReference
@@ -106,7 +106,49 @@ def summarize(log: SimulationLog) -> dict:
         ),
         "time_at_T_s": float(log.t[k_T]),
         **jerk_summary(log),
+        **real_arm_summary(log),
         "scenario": scenario_to_dict(sc),
+    }
+
+
+def torque_fuzziness(log: SimulationLog) -> np.ndarray:
+    """How "fuzzy" each joint's commanded torque is (N m): a robust standard
+    deviation of its tick-to-tick change, ``1.4826 median_k |tau[k] -
+    tau[k-1]| / sqrt(2)``.
+
+    For a torque that is a smooth signal plus white noise of std sigma this
+    is sigma (the smooth part changes by far less per tick); the median
+    ignores the few large steps where a filter switches on. The first
+    difference is the high-pass: it passes the noise and removes the
+    trajectory (docs/robustness.md, the experiment's claims).
+    """
+    if log.tau_safe.shape[0] < 2:
+        return np.zeros(log.tau_safe.shape[1])
+    step = np.abs(np.diff(log.tau_safe, axis=0))
+    return 1.4826 * np.median(step, axis=0) / np.sqrt(2.0)
+
+
+def real_arm_summary(log: SimulationLog) -> dict:
+    """The figures of the robustness options (docs/robustness.md).
+
+    ``qp_relaxed_ticks``: ticks with ``qp_status`` 3 (the least-violation
+    relaxation); ``max_violation_rad_s2``: the largest ``max_violation`` of the
+    filter (0: every row held); ``unreachable_row_ticks``: ticks with a
+    violated row no acceleration could change; ``torque_limit_ticks``: ticks
+    at which the filter's torque limits bind on some actuator;
+    ``max_torque_over_limit_nm``: how far the commanded torque went beyond
+    the actuators' 50/15 N m (0: never); ``torque_fuzziness_nm``: per joint,
+    :func:`torque_fuzziness`.
+    """
+    over = np.maximum(np.abs(log.tau_safe) - EFFORT_LIMITS_NM, 0.0)
+    violation = log.max_violation
+    return {
+        "qp_relaxed_ticks": int(np.sum(log.qp_status == 3)),
+        "max_violation_rad_s2": float(np.nanmax(violation)) if violation.size else 0.0,
+        "unreachable_row_ticks": int(np.sum(log.unreachable_rows > 0)),
+        "torque_limit_ticks": int(np.sum(log.torque_limits_active > 0)),
+        "max_torque_over_limit_nm": float(over.max()) if over.size else 0.0,
+        "torque_fuzziness_nm": torque_fuzziness(log).tolist(),
     }
 
 

@@ -91,6 +91,7 @@ def format_summary(summary: dict) -> str:
         ("activation time", "never" if act is None else f"{act:8.3f} s"),
         ("safety margin", mm(summary["safety_margin_m"])),
         ("QP failures", f"{summary['qp_failures']:8d}"),
+        *_real_arm_rows(summary),
         ("min sigma_min(J)", _optional(summary["min_sigma_min_J"], "8.4f")),
         ("wall time", f"{summary['wall_time_s']:8.2f} s"),
     ]
@@ -100,6 +101,21 @@ def format_summary(summary: dict) -> str:
         )
     width = max(len(k) for k, _ in rows)
     return "\n".join(f"  {k:<{width}}  {v}" for k, v in rows)
+
+
+def _real_arm_rows(summary: dict) -> list[tuple[str, str]]:
+    """The relaxation's and the torque limits' figures, for runs that use
+    them (``robust``, ``torque_limits``) or relaxed a tick."""
+    sc = summary.get("scenario", {})
+    if not (
+        sc.get("robust") or sc.get("torque_limits") or summary.get("qp_relaxed_ticks")
+    ):
+        return []
+    return [
+        ("QP relaxed ticks", f"{summary['qp_relaxed_ticks']:8d}"),
+        ("max row violation", f"{summary['max_violation_rad_s2']:8.3f} rad/s^2"),
+        ("torque-limit ticks", f"{summary['torque_limit_ticks']:8d}"),
+    ]
 
 
 def _optional(x, spec: str) -> str:

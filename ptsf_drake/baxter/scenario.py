@@ -40,6 +40,11 @@ from ptsf_drake.errors import ConfigurationError
 
 FILTERS = ("ptsf", "esf", "none")
 
+OBSERVER_GAINS_PER_S = (20.0, 20.0, 50.0, 50.0, 300.0, 300.0, 1000.0)
+"""The robust configuration's observer gains (s0 ... w2), docs/robustness.md."""
+ROBUST_MARGIN_RAD_S2 = 0.02
+"""The robust configuration's margin eps, docs/robustness.md."""
+
 
 def method_label(
     filter_name: str, *, rho: float | None = None, c: float | None = None
@@ -362,6 +367,32 @@ class Scenario:
     cylinders: list[CylinderSpec] = field(default_factory=list)
     """More obstacles, guarded on every control point like the spheres."""
 
+    # -- a real arm (docs/robustness.md); all off by default: the paper's run --
+    robust: bool = False
+    """The recommended configuration for a real arm: a ``DisturbanceObserver``
+    (gains ``observer_gains_per_s``) whose estimate the nominal controller and
+    the filter compensate, the filter's margin ``robust_margin_rad_s2`` for
+    the estimation error, and the actuators' torque limits in the filter's QP
+    (as ``torque_limits``)."""
+    observer_gains_per_s: list[float] = field(
+        default_factory=lambda: list(OBSERVER_GAINS_PER_S)
+    )
+    """With ``robust``: the observer gain L per joint (1/s), each in (0,
+    1/control_period_s]; the default is deadbeat on w2 (docs/robustness.md)."""
+    robust_margin_rad_s2: float = ROBUST_MARGIN_RAD_S2
+    """With ``robust``: the filter's margin eps (rad/s^2), a bound on the
+    joint-acceleration error left by the estimate (``SafetyFilter``)."""
+    torque_limits: bool = False
+    """The filter knows the actuators' limits (50/15 N m) and keeps its
+    torque within them (``--torque-limits``; on with ``robust``)."""
+    friction_nm: list[float] = field(default_factory=lambda: [0.0] * 7)
+    """Unmodelled Coulomb friction on each joint of the simulated arm (N m),
+    ``-F_c tanh(v / v_s)`` (``JointFriction``); no controller model has it."""
+    friction_velocity_scale_rad_s: float = 0.01
+    """v_s of that friction; each joint uses at least its discrete-plant floor
+    ``friction.velocity_scale_floor`` (at ``q_start``; 0.9 rad/s on w2 at
+    0.5 N m), below which the 1-ms plant chatters."""
+
     def validate(self) -> "Scenario":
         """Raises ConfigurationError naming the first value out of range."""
         if self.filter not in FILTERS:
@@ -484,6 +515,37 @@ def _check_robustness(sc: Scenario) -> None:
     )
     for name in ("payload_kg", "controller_payload_kg"):
         _check_number(getattr(sc, name), name, ">= 0", lambda x: x >= 0)
+    _check_real_arm(sc)
+
+
+def _check_real_arm(sc: Scenario) -> None:
+    """The robust configuration, torque limits and friction."""
+    for name in ("robust", "torque_limits"):
+        if not isinstance(getattr(sc, name), bool):
+            raise ConfigurationError(
+                f"{name}={getattr(sc, name)!r} must be true or false"
+            )
+    _check_vector(sc.observer_gains_per_s, "observer_gains_per_s", 7)
+    fastest = 1.0 / sc.control_period_s
+    for i, gain in enumerate(sc.observer_gains_per_s):
+        if not 0 < gain <= fastest:
+            raise ConfigurationError(
+                f"observer_gains_per_s[{i}]={gain!r} must be in (0, "
+                f"1/control_period_s] = (0, {fastest:g}]"
+            )
+    _check_number(
+        sc.robust_margin_rad_s2, "robust_margin_rad_s2", ">= 0", lambda x: x >= 0
+    )
+    _check_vector(sc.friction_nm, "friction_nm", 7)
+    for i, f in enumerate(sc.friction_nm):
+        if f < 0:
+            raise ConfigurationError(f"friction_nm[{i}]={f!r} must be >= 0")
+    _check_number(
+        sc.friction_velocity_scale_rad_s,
+        "friction_velocity_scale_rad_s",
+        "> 0",
+        lambda x: x > 0,
+    )
 
 
 def _is_number(x) -> bool:

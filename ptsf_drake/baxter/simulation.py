@@ -47,9 +47,30 @@ class SimulationLog:
     """Per tick, the parts of ``tick_durations_s`` (SafetyFilter.tick_phases_s)."""
     nominal_tick_durations_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
     nominal_tick_phases_s: dict[str, np.ndarray] = field(default_factory=dict)
+    max_violation: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    """Per tick, the filter's ``max_violation`` (rad/s^2; 0 when solved)."""
+    unreachable_rows: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    """Per tick, violated rows no acceleration could change (b_i = 0)."""
+    torque_limits_active: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    """Per tick, how many actuators are at the filter's torque limits."""
+    disturbance_torque: np.ndarray | None = None
+    """Per tick, the observer's estimate dhat (with ``scenario.robust``)."""
 
     def arrays(self) -> dict[str, np.ndarray]:
-        """The arrays written to ``log.npz``."""
+        """The arrays written to ``log.npz``: the paper's, and with
+        ``scenario.robust`` or ``scenario.torque_limits`` also
+        ``max_violation``, ``unreachable_rows``, ``torque_limits_active``
+        (and ``disturbance_torque`` with the observer)."""
+        out = self._paper_arrays()
+        sc = self.scenario
+        if sc.robust or sc.torque_limits:
+            for name in ("max_violation", "unreachable_rows", "torque_limits_active"):
+                out[name] = getattr(self, name)
+        if self.disturbance_torque is not None:
+            out["disturbance_torque"] = self.disturbance_torque
+        return out
+
+    def _paper_arrays(self) -> dict[str, np.ndarray]:
         names = [
             "t",
             "q",
@@ -174,4 +195,12 @@ def _collect(study: StudyDiagram, simulator: Simulator, n_ticks: int, wall: floa
         filter_tick_phases_s=study.safety_filter.tick_phases_s(filter_context),
         nominal_tick_durations_s=study.nominal.tick_durations_s(nominal_context),
         nominal_tick_phases_s=study.nominal.tick_phases_s(nominal_context),
+        max_violation=diag[:, sl["max_violation"]][:, 0],
+        unreachable_rows=diag[:, sl["unreachable_rows"]][:, 0].astype(int),
+        torque_limits_active=diag[:, sl["torque_limits_active"]][:, 0].astype(int),
+        disturbance_torque=(
+            logs["disturbance_torque"].data().T
+            if "disturbance_torque" in logs
+            else None
+        ),
     )
