@@ -25,7 +25,13 @@ derivative ``Mdot v`` and C v, G) is taken at the period's start::
 
 Here ``M_(k-1) (v_k - v_(k-1)) = (p_k - p_(k-1)) - (M_k - M_(k-1)) v_k``, and
 ``(M_k - M_(k-1)) v_k / h - C v`` is the discrete form of the observer's
-``C' v``; no C' v (or Mdot) is evaluated separately.
+``C' v``; no C' v (or Mdot) is evaluated separately. The first line and C v +
+G are one inverse-dynamics call at the previous state, ``ID(x_(k-1), (v_k -
+v_(k-1)) / h) = M_(k-1) (v_k - v_(k-1)) / h + (C v + G + D v)_(k-1)``, so a
+tick costs one such call and keeps only ``x_(k-1)``::
+
+    dbar_k = ID(x_(k-1), (v_k - v_(k-1)) / h) + D ((q_k - q_(k-1)) / h - v_(k-1))
+             - B u_(k-1).
 
 What it assumes, and the error dynamics it then has:
 
@@ -161,13 +167,10 @@ class DisturbanceObserver(LeafSystem):
         self._B = terms.actuation
         self._B_is_identity = bool(np.array_equal(terms.actuation, np.eye(n)))
         self._D = terms.damping
-        # Memory of the last tick k-1: x_(k-1) (2n); the part of h dbar_k known
-        # at k-1, c = h (C v + G) - D q - M v there (n); M there (n x n); and a
-        # flag, 1 while the memory holds the initialization's sample.
+        # Memory of the last tick k-1: x_(k-1) (2n), and a flag, 1 while the
+        # memory holds the initialization's sample.
         self._x_slice = slice(0, 2 * n)
-        self._c_slice = slice(2 * n, 3 * n)
-        self._M_slice = slice(3 * n, 3 * n + n * n)
-        self._fresh_index = 3 * n + n * n
+        self._fresh_index = 2 * n
         # Scratch: a model context (not a function of the inputs).
         self._workspace = self.DeclareCacheEntry(
             "workspace",
@@ -202,32 +205,23 @@ class DisturbanceObserver(LeafSystem):
         """The residual dbar_k (module docstring) from the states at two
         consecutive ticks and the torque u held between them (a fresh model
         context; for tests and analysis)."""
-        memory = np.zeros(self._fresh_index + 1)
-        self._Remember(RobotTerms(self._plant), np.asarray(x_prev, float), memory)
-        u = np.asarray(u, dtype=float)
-        return self._h_residual(memory, np.asarray(x, float), u) / self.period_s
-
-    def _h_residual(self, memory, x, u):
-        """h dbar_k = M_(k-1) v_k + D q_k + c_(k-1) - h B u."""
-        n = self._n
-        M_prev = memory[self._M_slice].reshape(n, n)
-        Bu = u if self._B_is_identity else self._B @ u
-        return (
-            M_prev @ x[n:]
-            + self._D * x[:n]
-            + memory[self._c_slice]
-            - (self.period_s * Bu)
+        return self._residual(
+            RobotTerms(self._plant),
+            np.asarray(x_prev, dtype=float),
+            np.asarray(x, dtype=float),
+            np.asarray(u, dtype=float),
         )
 
-    def _Remember(self, terms: RobotTerms, x, memory: np.ndarray, fresh=False):
-        """Stores x, c = h (C v + G) - D q - M v and M at x into ``memory``."""
-        n, h = self._n, self.period_s
-        terms.UpdateFromState(x, kinematics=False)  # M and C v + G + D v
-        q, v = x[:n], x[n:]
-        memory[self._x_slice] = x
-        memory[self._c_slice] = h * terms.bias - self._D * (h * v + q) - terms.M @ v
-        memory[self._M_slice] = terms.M.reshape(-1)
-        memory[self._fresh_index] = 1.0 if fresh else 0.0
+    def _residual(self, terms: RobotTerms, x_prev, x, u):
+        """dbar_k (module docstring) by one inverse-dynamics call at x_prev."""
+        n = self._n
+        dx_h = (x - x_prev) / self.period_s  # ((q_k - q_(k-1)) / h, vdot)
+        # M_(k-1) (v_k - v_(k-1)) / h + (C v + G + D v)_(k-1)
+        dbar = terms.InverseDynamicsFromState(x_prev, dx_h[n:])
+        # + D ((q_k - q_(k-1)) / h - v_(k-1)) - B u
+        dbar += self._D * (dx_h[:n] - x_prev[n:])
+        dbar -= u if self._B_is_identity else self._B @ u
+        return dbar
 
     def _read_state(self, context):
         x = self._state_port.Eval(context)
@@ -243,26 +237,25 @@ class DisturbanceObserver(LeafSystem):
 
     def _Initialize(self, context, discrete_state: DiscreteValues):
         memory = discrete_state.get_mutable_vector(self._mem_index).get_mutable_value()
-        self._Remember(
-            self._workspace.Eval(context), self._read_state(context), memory, True
-        )
+        memory[self._x_slice] = self._read_state(context)
+        memory[self._fresh_index] = 1.0
         return EventStatus.Succeeded()
 
     def _Update(self, context, discrete_state: DiscreteValues):
         x = self._read_state(context)
-        memory = context.get_discrete_state(self._mem_index).value()
-        out = discrete_state.get_mutable_vector(self._mem_index).get_mutable_value()
-        terms = self._workspace.Eval(context)
-        if memory[self._fresh_index] and np.array_equal(x, memory[self._x_slice]):
-            # The first tick at the initialization's instant, on a plant that
-            # has not stepped yet: no period has elapsed, nothing to estimate.
-            self._Remember(terms, x, out)
-            return EventStatus.Succeeded()
+        memory = discrete_state.get_mutable_vector(self._mem_index).get_mutable_value()
+        x_prev = context.get_discrete_state(self._mem_index).value()[self._x_slice]
+        if memory[self._fresh_index]:
+            memory[self._fresh_index] = 0.0
+            if np.array_equal(x, x_prev):
+                # The first tick at the initialization's instant, on a plant
+                # that has not stepped yet: no period has elapsed.
+                return EventStatus.Succeeded()
         u = self._torque_port.Eval(context)
-        h_dbar = self._h_residual(memory, x, u)
-        if not math.isfinite(h_dbar.sum()):
+        dbar = self._residual(self._workspace.Eval(context), x_prev, x, u)
+        if not math.isfinite(dbar.sum()):
             self._raise_non_finite(context, "applied_torque", u)
         r = discrete_state.get_mutable_vector(self._r_index).get_mutable_value()
-        r += self._Lh * (h_dbar / self.period_s - r)  # r_k of the module docstring
-        self._Remember(terms, x, out)
+        r += self._Lh * (dbar - r)  # r_k of the module docstring
+        memory[self._x_slice] = x
         return EventStatus.Succeeded()

@@ -155,14 +155,9 @@ class _Workspace:
             if n_rows
             else None
         )  # eq. 26
-        # Torque limits: lower <= tau_nom + B^-1 M (w - nu_nom) <= upper (eq. 28).
-        self.torque_constraint = (
-            self.prog.AddLinearConstraint(
-                np.eye(n), np.full(n, -np.inf), np.full(n, np.inf), self.w
-            ).evaluator()
-            if torque_limited
-            else None
-        )
+        # With torque limits, the same program with their rows too, solved only
+        # when the solution without them exceeds them.
+        self.limited = _LimitedProgram(n, n_rows) if torque_limited else None
         self.relaxation = None  # the stage-1 program, built on first use
         self.solver = solver
         self.result = MathematicalProgramResult()
@@ -191,6 +186,28 @@ class _Workspace:
                 end - t_qp,
             )
         )
+
+
+class _LimitedProgram:
+    """Eqs. 25-26 with the torque rows ``lower <= tau_nom + B^-1 M (w -
+    nu_nom) <= upper`` (eq. 28)."""
+
+    def __init__(self, n, m):
+        self.prog = MathematicalProgram()
+        self.w = self.prog.NewContinuousVariables(n, "nu")
+        self.prog.AddQuadraticCost(np.eye(n), np.zeros(n), self.w, is_convex=True)
+        self.cost = self.prog.AddLinearCost(np.zeros(n), 0.0, self.w).evaluator()
+        self.constraint = (
+            self.prog.AddLinearConstraint(
+                np.zeros((m, n)), np.zeros(m), np.full(m, np.inf), self.w
+            ).evaluator()
+            if m
+            else None
+        )
+        self.torque = self.prog.AddLinearConstraint(
+            np.eye(n), np.full(n, -np.inf), np.full(n, np.inf), self.w
+        ).evaluator()
+        self.result = MathematicalProgramResult()
 
 
 class _Relaxation:
@@ -352,6 +369,12 @@ class SafetyFilter(LeafSystem):
         self._tau_lo, self._tau_hi = _check_torque_limits(
             torque_limits, plant.num_actuated_dofs()
         )
+        if self._tau_lo is not None:  # of the "torque_limits_active" diagnostic
+            lo, hi, tol = self._tau_lo, self._tau_hi, float(active_tolerance)
+            self._at_limit_thresholds = (
+                lo + tol * (1.0 + np.abs(lo)),
+                hi - tol * (1.0 + np.abs(hi)),
+            )
         model = _Workspace(
             plant,
             self._points,
@@ -583,7 +606,6 @@ class SafetyFilter(LeafSystem):
         """One tick: robot terms, rows, nominal, solve or skip, fallback, output."""
         x, tau_nom = self._read_inputs(context)
         nu_nom = self._read_nominal_acceleration(context)
-        dhat = self._read_disturbance(context)
         ws = self._workspace.Eval(context)
         failures = context.get_discrete_state(self._diag_index).GetAtIndex(
             self._failures_index
@@ -604,6 +626,7 @@ class SafetyFilter(LeafSystem):
         # The nominal acceleration (eq. 27) unless given, then the QP (eqs.
         # 25-26), or nu_nom itself when it meets every row (and limit).
         if nu_nom is None:
+            dhat = self._read_disturbance(context)
             nu_nom = self._nominal_acceleration(terms, tau_nom, dhat)
         nu, slack, solve_s, mass_s = self._solve_or_skip(ws, terms, nu_nom, tau_nom)
         t_qp = clock()
@@ -705,21 +728,28 @@ class SafetyFilter(LeafSystem):
             t_mass = clock()
             terms.UpdateMassMatrix()
             mass_s = clock() - t_mass
-        ws.cost.UpdateCoefficients(-nu_nom)
-        ws.constraint.UpdateCoefficients(A, a, ws.ub)
-        if ws.torque_constraint is not None:
-            self._update_torque_rows(
-                ws.torque_constraint, self._torque_map(terms), tau_nom, nu_nom
-            )
         t_solve = clock()
-        ws.solver.Solve(ws.prog, None, None, ws.result)
-        nu = None
-        if ws.result.get_solution_result() == SolutionResult.kSolutionFound:
-            nu = ws.result.get_x_val()  # the program's only variables are w
-            if not math.isfinite(nu.sum()) and not np.all(np.isfinite(nu)):
-                nu = None
+        nu = nu_nom
+        if slack.min() < 0.0:  # eqs. 25-26
+            ws.cost.UpdateCoefficients(-nu_nom)
+            ws.constraint.UpdateCoefficients(A, a, ws.ub)
+            nu = _solution(ws.solver, ws.prog, ws.result)
+        if nu is not None and self._tau_lo is not None:
+            # The limits' rows too, if that solution (or nu_nom) exceeds them.
+            G = self._torque_map(terms)
+            if not self._within_limits(tau_nom + G @ (nu - nu_nom)):
+                nu = self._solve_limited(ws, G, a, tau_nom, nu_nom)
         solve_s = clock() - t_solve
         return nu, (None if nu is None else A @ nu - a), solve_s, mass_s
+
+    def _solve_limited(self, ws, G, lb, tau_nom, nu_nom):
+        """Eqs. 25-26 with the rows ``A w >= lb`` and the torque limits."""
+        qp = ws.limited
+        qp.cost.UpdateCoefficients(-nu_nom)
+        if qp.constraint is not None:
+            qp.constraint.UpdateCoefficients(ws.A, lb, ws.ub)
+        self._update_torque_rows(qp.torque, G, tau_nom, nu_nom)
+        return _solution(ws.solver, qp.prog, qp.result)
 
     def _fallback(self, ws, terms, v, k1, tau_nom, nu_nom):
         """Eq. 29 with the stacked Jacobian where it meets every row and
@@ -780,16 +810,17 @@ class SafetyFilter(LeafSystem):
         # Stage 2: eq. 25 with each row relaxed by the violation stage 1 left.
         t1 = np.maximum(a - A @ w1, 0.0) / scale
         lb2 = np.where(reachable, a - scale * t1 - tol, -np.inf)
-        ws.cost.UpdateCoefficients(-nu_nom)
-        ws.constraint.UpdateCoefficients(A, lb2, ws.ub)
-        if G is not None:
-            self._update_torque_rows(ws.torque_constraint, G, tau_nom, nu_nom)
-        relax.stage2_solver.Solve(ws.prog, None, None, relax.stage2_result)
-        nu = w1
-        if relax.stage2_result.get_solution_result() == SolutionResult.kSolutionFound:
-            w2 = relax.stage2_result.get_x_val()
-            if math.isfinite(w2.sum()):
-                nu = w2
+        if G is None:
+            ws.cost.UpdateCoefficients(-nu_nom)
+            ws.constraint.UpdateCoefficients(A, lb2, ws.ub)
+            w2 = _solution(relax.stage2_solver, ws.prog, relax.stage2_result)
+        else:
+            qp = ws.limited
+            qp.cost.UpdateCoefficients(-nu_nom)
+            qp.constraint.UpdateCoefficients(A, lb2, ws.ub)
+            self._update_torque_rows(qp.torque, G, tau_nom, nu_nom)
+            w2 = _solution(relax.stage2_solver, qp.prog, relax.stage2_result)
+        nu = w1 if w2 is None else w2
         # Never worse than eq. 29 on a row (when eq. 29 meets the limits), and
         # within the limits.
         t = np.maximum(a - A @ nu, 0.0) / scale
@@ -814,7 +845,7 @@ class SafetyFilter(LeafSystem):
             if not self._actuation_is_identity:
                 delta = terms.actuation_inverse @ delta
             tau = tau_nom + delta
-            if self._tau_lo is not None:
+            if self._tau_lo is not None and not self._within_limits(tau):
                 tau, slack = self._clip_to_limits(
                     ws, terms, tau, tau_nom, nu_nom, slack
                 )
@@ -842,8 +873,6 @@ class SafetyFilter(LeafSystem):
         tolerance, unless eq. 29 exceeded them), and the rows' slack of the
         acceleration it then commands."""
         clipped = np.clip(tau, self._tau_lo, self._tau_hi)
-        if np.array_equal(clipped, tau):
-            return tau, slack
         # The acceleration the clipped torque commands (eq. 28 inverted).
         B_delta = clipped - tau_nom
         if not self._actuation_is_identity:
@@ -854,11 +883,8 @@ class SafetyFilter(LeafSystem):
     def _count_at_limits(self, tau):
         """How many actuators are at a torque limit (within the active
         tolerance times ``1 + |limit|``)."""
-        lo, hi, tol = self._tau_lo, self._tau_hi, self._tol
-        at = (tau <= lo + tol * (1.0 + np.abs(lo))) | (
-            tau >= hi - tol * (1.0 + np.abs(hi))
-        )
-        return float(np.count_nonzero(at))
+        lo, hi = self._at_limit_thresholds
+        return float(np.count_nonzero((tau <= lo) | (tau >= hi)))
 
     def _HoldNominal(self, discrete_state, tau_nom, failures):
         """A filter without barriers: tau_safe = tau_nom (clipped to the
@@ -873,6 +899,18 @@ class SafetyFilter(LeafSystem):
             diag[s["torque_limits_active"]] = self._count_at_limits(tau)
         discrete_state.get_mutable_vector(self._tau_index).SetFromVector(tau)
         diag[s["qp_failures"]] = failures
+
+
+def _solution(solver, prog, result) -> np.ndarray | None:
+    """Solves ``prog`` (whose only variables are w) into ``result``: its
+    solution, or None if not found or not finite."""
+    solver.Solve(prog, None, None, result)
+    if result.get_solution_result() != SolutionResult.kSolutionFound:
+        return None
+    nu = result.get_x_val()
+    if not math.isfinite(nu.sum()) and not np.all(np.isfinite(nu)):
+        return None
+    return nu
 
 
 def _violations(A: np.ndarray, a: np.ndarray, slack: np.ndarray):

@@ -113,19 +113,19 @@ def summarize(log: SimulationLog) -> dict:
 
 def torque_fuzziness(log: SimulationLog) -> np.ndarray:
     """How "fuzzy" each joint's commanded torque is (N m): a robust standard
-    deviation of its tick-to-tick change, ``1.4826 median_k |tau[k] -
-    tau[k-1]| / sqrt(2)``.
+    deviation of its second difference, ``1.4826 median_k |tau[k+1] - 2
+    tau[k] + tau[k-1]| / sqrt(6)``.
 
     For a torque that is a smooth signal plus white noise of std sigma this
-    is sigma (the smooth part changes by far less per tick); the median
-    ignores the few large steps where a filter switches on. The first
-    difference is the high-pass: it passes the noise and removes the
-    trajectory (docs/robustness.md, the experiment's claims).
+    is sigma: the second difference removes the smooth part (it changes it by
+    ``h^2 d2tau/dt2``, 1e-5 N m for 10 N m/s^2 at 1 ms) and multiplies the
+    noise's variance by 6; the median ignores the few ticks where a filter
+    switches on sharply (docs/robustness.md, the experiment's claims).
     """
-    if log.tau_safe.shape[0] < 2:
+    if log.tau_safe.shape[0] < 3:
         return np.zeros(log.tau_safe.shape[1])
-    step = np.abs(np.diff(log.tau_safe, axis=0))
-    return 1.4826 * np.median(step, axis=0) / np.sqrt(2.0)
+    second = np.abs(np.diff(log.tau_safe, n=2, axis=0))
+    return 1.4826 * np.median(second, axis=0) / np.sqrt(6.0)
 
 
 def real_arm_summary(log: SimulationLog) -> dict:

@@ -117,15 +117,20 @@ def target_checks(summary: Mapping, targets: Targets = TARGETS) -> dict[str, boo
 
 def robust_cost(paper: Mapping, robust: Mapping, targets: Targets = TARGETS) -> dict:
     """What ``--robust`` costs with an exact model: the differences of the gap
-    at T (m) and of the activation time (s), robust minus paper, and whether
-    each is within ``targets``."""
+    at T (m) and of the activation time (s; None if a filter never acts),
+    robust minus paper, and whether each is within ``targets``."""
     gap = robust["final_table_gap_m"] - paper["final_table_gap_m"]
-    act = robust["activation_time_s"] - paper["activation_time_s"]
+    times = (robust["activation_time_s"], paper["activation_time_s"])
+    act = None if None in times else times[0] - times[1]
     return {
         "gap_difference_m": gap,
         "activation_difference_s": act,
         "gap within target": abs(gap) <= targets.cost_gap_m,
-        "activation within target": abs(act) <= targets.cost_activation_s,
+        "activation within target": (
+            times == (None, None)  # neither acts
+            if act is None
+            else abs(act) <= targets.cost_activation_s
+        ),
     }
 
 

@@ -308,6 +308,7 @@ def run_sweep(
     max_workers: int | None = None,
     progress: bool = True,
     on_row: Callable[[dict], None] | None = None,
+    run: Callable[[Scenario, Mapping, int], dict] | None = None,
 ) -> list[dict]:
     """Runs every variant of ``base`` through ``executor``; returns the rows.
 
@@ -321,6 +322,9 @@ def run_sweep(
             you pass is left running).
         progress: show a progress bar (tqdm, on stderr).
         on_row: called with each row as it completes (in completion order).
+        run: what runs one variant, ``run(base, variant, index) -> row``
+            (default :func:`run_variant`); a module-level function, so that
+            process pools and Dask can pickle it, that never raises.
 
     Rows come back in variant order. Every variant's paths are checked before
     any run starts (a typo is an error at once); a value out of range, a run
@@ -330,14 +334,13 @@ def run_sweep(
     variants = [dict(v) for v in variants]
     for v in variants:
         apply_variant(base, v, validate=False)  # fail fast on a bad path
+    run = run_variant if run is None else run
     own = executor is None
     if own:
         executor = process_pool(max_workers)
     rows: list[dict | None] = [None] * len(variants)
     try:
-        futures = {
-            executor.submit(run_variant, base, v, i): i for i, v in enumerate(variants)
-        }
+        futures = {executor.submit(run, base, v, i): i for i, v in enumerate(variants)}
         bar = None
         if progress:
             bar = tqdm(total=len(futures), unit="run", file=sys.stderr, desc="sweep")
