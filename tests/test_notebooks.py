@@ -25,11 +25,12 @@ import matplotlib
 matplotlib.use("Agg")"""
 
 
-def test_the_three_notebooks_are_there():
+def test_the_four_notebooks_are_there():
     assert [p.stem for p in NOTEBOOKS] == [
         "01_quickstart",
         "02_reproduce_paper",
         "03_reuse_the_filter",
+        "04_real_robot_conditions",
     ]
 
 
