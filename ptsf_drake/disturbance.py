@@ -242,9 +242,10 @@ class DisturbanceObserver(LeafSystem):
         return EventStatus.Succeeded()
 
     def _Update(self, context, discrete_state: DiscreteValues):
-        x = self._read_state(context)
+        x = self._state_port.Eval(context)
+        # The new state arrives holding the current one: x_(k-1) and r_(k-1).
         memory = discrete_state.get_mutable_vector(self._mem_index).get_mutable_value()
-        x_prev = context.get_discrete_state(self._mem_index).value()[self._x_slice]
+        x_prev = memory[self._x_slice]
         if memory[self._fresh_index]:
             memory[self._fresh_index] = 0.0
             if np.array_equal(x, x_prev):
@@ -253,9 +254,11 @@ class DisturbanceObserver(LeafSystem):
                 return EventStatus.Succeeded()
         u = self._torque_port.Eval(context)
         dbar = self._residual(self._workspace.Eval(context), x_prev, x, u)
-        if not math.isfinite(dbar.sum()):
-            self._raise_non_finite(context, "applied_torque", u)
+        if not math.isfinite(dbar.sum()):  # also proves x and u finite
+            for name, value in (("state", x), ("applied_torque", u)):
+                if not np.all(np.isfinite(value)):
+                    self._raise_non_finite(context, name, value)
         r = discrete_state.get_mutable_vector(self._r_index).get_mutable_value()
         r += self._Lh * (dbar - r)  # r_k of the module docstring
-        memory[self._x_slice] = x
+        x_prev[:] = x
         return EventStatus.Succeeded()

@@ -110,8 +110,9 @@ from ptsf_drake.schedules import GainSchedule
 # Status codes reported in the diagnostics' ``qp_status`` entry.
 QP_SOLVED = 0
 QP_FAILED_FEASIBLE_FALLBACK = 1  # eq. 29 used, and it satisfies every row
-QP_FAILED_UNCERTIFIED_FALLBACK = 2  # eq. 29 used, but some row is not met (J
-# lost rank, or the rows are non-finite): no guarantee for this tick
+QP_FAILED_UNCERTIFIED_FALLBACK = 2  # eq. 29 used, but some row is not met (a
+# violated row with b = 0, non-finite rows, or the relaxation failed): no
+# guarantee for this tick
 QP_RELAXED = 3  # the QP failed and eq. 29 does not hold: the least-violation
 # relaxation (module docstring); ``max_violation`` says by how much
 _UNREACHABLE_ROW = 1e-9  # ||b_i|| below this: no acceleration changes the row
@@ -669,7 +670,7 @@ class SafetyFilter(LeafSystem):
         """The margin: ``a_i += eps ||b_i||`` (module docstring)."""
         if self._margin:
             A = out.A
-            out.lb += self._margin * np.sqrt(np.einsum("ij,ij->i", A, A))
+            out.lb += self._margin * np.sqrt((A * A).sum(axis=1))
 
     def _nominal_acceleration(self, terms, tau_nom, dhat=None):
         """Eq. 27, ``nu_nom = M^-1 (B tau_nom - C v - G - F [+ dhat])``."""
@@ -692,10 +693,10 @@ class SafetyFilter(LeafSystem):
             return True
         if tol:
             return bool(
-                np.all(tau >= lo - tol * (1.0 + np.abs(lo)))
-                and np.all(tau <= hi + tol * (1.0 + np.abs(hi)))
+                (tau >= lo - tol * (1.0 + np.abs(lo))).all()
+                and (tau <= hi + tol * (1.0 + np.abs(hi))).all()
             )
-        return bool(np.all(tau >= lo) and np.all(tau <= hi))
+        return bool((tau >= lo).all() and (tau <= hi).all())
 
     def _update_torque_rows(self, constraint, G, tau_nom, nu_nom):
         """``lower - tau_nom + G nu_nom <= G w <= upper - tau_nom + G nu_nom``."""
@@ -838,6 +839,7 @@ class SafetyFilter(LeafSystem):
         tau_out = discrete_state.get_mutable_vector(self._tau_index)
         diag = ws.diag  # h and hdot were written with the rows
         if nu is nu_nom:
+            tau = tau_nom
             tau_out.SetFromVector(tau_nom)
             delta_norm = 0.0
         else:
@@ -865,7 +867,7 @@ class SafetyFilter(LeafSystem):
         else:
             diag[self._violation_index] = diag[self._unreachable_index] = 0.0
         if self._tau_lo is not None:
-            diag[self._limits_active_index] = self._count_at_limits(tau_out.value())
+            diag[self._limits_active_index] = self._count_at_limits(tau)
         discrete_state.get_mutable_vector(self._diag_index).SetFromVector(diag)
 
     def _clip_to_limits(self, ws, terms, tau, tau_nom, nu_nom, slack):

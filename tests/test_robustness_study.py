@@ -43,7 +43,7 @@ def test_the_full_plan_runs_each_scenario_once_and_fills_every_place():
     robust_ptsf = _scenario({"robust": True})
     exact = [c for c in plan.cases if _scenario(c.changes) == robust_ptsf]
     assert len(exact) == 1 and len(exact[0].labels) >= 5
-    assert len(plan.cases) < 130  # about 10 minutes on 2 cores
+    assert len(plan.cases) < 150  # under 10 minutes on 2 cores
 
 
 def test_a_small_study_gives_the_rows_of_direct_runs(tmp_path):

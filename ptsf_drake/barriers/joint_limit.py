@@ -11,8 +11,17 @@ that is ``b = sigma e_j`` and ``a = -k1 hdot - k0 h`` (eqs. 23-24 with
 ``J = sigma e_j'``, ``H = 0``, ``Jdot v = 0``; see
 :meth:`JointLimitBarrier.bind_row`). The rows use the filter's gain schedule,
 so they are prescribed-time (PTSf) or exponential (ESf) like the obstacle rows
-of the same filter, and safety follows the same way: ``h_j(t) > 0`` for every
-t while the row is enforced, given ``h_j(0) > 0`` and condition (13).
+of the same filter: ``h_j(t) > 0`` for every t while the row is enforced,
+given ``h_j(0) > 0`` and condition (13).
+
+What is not guaranteed: that the rows can be enforced together. Joint-limit
+rows alone are always feasible (each bounds one nu_j), and so are point rows
+alone when their stacked Jacobian has full row rank (Assumption 1); mixed,
+they can conflict (a joint held at its bound while a control point must
+brake through that joint), and then no nu meets every row. Nor does the
+fallback of eq. 29 cover the mix: ``-k1 v - J+ Jdot v`` meets a joint row
+only up to ``-sigma (J+ Jdot v)_j``. The filter then uses its least-violation
+relaxation (``safety_filter.py``, ``qp_status`` 3) and reports the violation.
 
 Pass them to :class:`~ptsf_drake.safety_filter.SafetyFilter` in the same list as
 the :class:`~ptsf_drake.barriers.PointBarrier` s::

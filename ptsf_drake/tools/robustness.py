@@ -99,6 +99,9 @@ AXIS_LABELS = {
     "velocity_noise_std_rad_s": "velocity noise (rad/s)",
 }
 TORQUE_LIMIT_PAYLOADS_KG = (1.5, 1.6, 1.7, 1.8, 1.9, 2.0)
+NOISE_SEEDS = (0, 1, 2)
+"""The noisy target cases are also run with these noise seeds, with and
+without the margin (the targets themselves use the default seed, 0)."""
 QUICK_TORQUE_LIMIT_PAYLOADS_KG = (1.5,)
 
 ROW_COLUMNS = (
@@ -197,6 +200,7 @@ def plan_study(
     targets: bool = True,
     torque_limit_payloads_kg: Sequence[float] = TORQUE_LIMIT_PAYLOADS_KG,
     experiment: bool = True,
+    noise_seeds: Sequence[int] = NOISE_SEEDS,
 ) -> Plan:
     """Every run of the study (see the module docstring), each scenario once."""
     plan = Plan()
@@ -224,6 +228,22 @@ def plan_study(
             changes = {"filter": "ptsf", **changes, "robust": True}
             method = "esf4" if changes.get("filter") == "esf" else "ptsf"
             plan.add(changes, group="target", name=name, method=method, robust=True)
+            if "velocity_noise_std_rad_s" not in changes:
+                continue
+            # Other noise draws, with the margin and without it.
+            for seed in noise_seeds:
+                for margin in (0.0, None):
+                    extra = {"noise_seed": seed}
+                    if margin is not None:
+                        extra["robust_margin_rad_s2"] = margin
+                    plan.add(
+                        {**changes, **extra},
+                        group="noise seeds" if margin is None else "no margin",
+                        name=name,
+                        method=method,
+                        robust=True,
+                        value=seed,
+                    )
     for i, kg in enumerate(torque_limit_payloads_kg):
         case = {**TORQUE_LIMIT_CASE, "payload_kg": kg, "controller_payload_kg": kg}
         plan.add(case, group="torque limits", method="ptsf", value=kg)
@@ -436,6 +456,35 @@ def markdown(rows: Sequence[Mapping], wall_time_s: float | None = None) -> str:
                 f"{_mm(r.get('final_table_gap_m'))} | "
                 f"{_mm(r.get('final_tool_error_m'))} | {_outcome(r)} |"
             )
+        out.append("")
+    seeds = _select(rows, group="noise seeds") + _select(rows, group="no margin")
+    if seeds:
+        out += [
+            "## The noisy cases over noise seeds: the margin's effect",
+            "",
+            "--robust with its margin, and with the margin set to 0 (the "
+            "estimator alone): closest approach / gap at T / tool error at T, mm",
+            "",
+            "| case | seed | with the margin | without | verdict with / without |",
+            "|---|---|---|---|---|",
+        ]
+        for name in dict.fromkeys(r["case"] for r in seeds):
+            for seed in sorted({r["value"] for r in seeds if r["case"] == name}):
+                pair = [
+                    _one(seeds, group=g, case=name, value=seed)
+                    for g in ("noise seeds", "no margin")
+                ]
+                cells = [
+                    "n/a"
+                    if r is None
+                    else f"{_mm(r['closest_approach_m'])} / "
+                    f"{_mm(r['final_table_gap_m'])} / {_mm(r['final_tool_error_m'])}"
+                    for r in pair
+                ]
+                verdict = " / ".join("n/a" if r is None else _outcome(r) for r in pair)
+                out.append(
+                    f"| {name} | {seed:g} | {cells[0]} | {cells[1]} | {verdict} |"
+                )
         out.append("")
     if v["cost"]:
         out += [
