@@ -34,6 +34,8 @@ _MODULE_OF = {
     "GainSchedule": "schedules",
     "JointFriction": "friction",
     "JointLimitBarrier": "barriers",
+    "MovingBarrier": "barriers",
+    "MovingSphereBarrier": "barriers",
     "NonFiniteSignalError": "errors",
     "ParabolicReference": "reference",
     "PlaneBarrier": "barriers",

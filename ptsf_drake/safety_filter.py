@@ -31,6 +31,12 @@ Jacobians of the control points. It satisfies every row whenever the stacked J
 has full row rank (Assumption 1): then ``b_i' nu - a_i = v' J_i' H_i J_i v +
 k0 h_i >= 0``. Every failure is counted in the diagnostics; the filter never
 falls back to the nominal torque.
+
+Obstacles live in the filter's context: each row's obstacle geometry is a
+Drake numeric parameter (set with :meth:`SafetyFilter.SetObstacleParameters`),
+and a moving obstacle's centre, velocity and acceleration come from an input
+port ``"<name>_motion"`` (``barriers/moving.py``). One built filter then
+serves many runs, each with its own context.
 """
 
 import copy
@@ -51,8 +57,11 @@ from pydrake.solvers import (
     SolverInterface,
 )
 from pydrake.systems.framework import (
+    BasicVector,
+    Context,
     DiscreteValues,
     EventStatus,
+    InputPort,
     LeafSystem,
     ValueProducer,
 )
@@ -151,6 +160,7 @@ class SafetyFilter(LeafSystem):
         - state
         - nominal_torque
         - nominal_acceleration (optional)
+        - <obstacle>_motion (one per moving obstacle)
         output_ports:
         - safe_torque
         - diagnostics
@@ -163,6 +173,25 @@ class SafetyFilter(LeafSystem):
     filter's model (``PrescribedTimeController``'s ``acceleration`` output).
     When connected, the filter uses it instead of solving eq. 27, and needs
     neither the bias terms nor, when nu_nom satisfies every row, M.
+
+    ``<obstacle>_motion``: one port of 9 numbers ``(c, cdot, cddot)`` per
+    moving obstacle (a :class:`~ptsf_drake.barriers.MovingBarrier` such as
+    ``MovingSphereBarrier(radius_m=..., name="ball")``: port
+    ``"ball_motion"``), shared by all the rows of that obstacle; connect e.g.
+    ``TrajectorySource(trajectory, output_derivative_order=2)``.
+    Non-finite values raise ``NonFiniteSignalError`` naming the port.
+
+    **Obstacle parameters.** Every row whose shape has geometry parameters
+    (:meth:`Barrier.parameters <ptsf_drake.barriers.Barrier.parameters>`:
+    centres, radii, plane normals and offsets, box, capsule and cylinder
+    geometry, moving spheres' radii) keeps them in the context as a numeric
+    parameter, the obstacle as declared (before any growth by a link radius,
+    which stays the row's). :meth:`SetObstacleParameters` and
+    :meth:`GetObstacleParameters` set and read them by obstacle name; the
+    rows of a context follow its parameters (bound once per change), so one
+    diagram serves many runs. Values are validated when set and again when
+    the rows are bound (a ``ConfigurationError`` naming the obstacle), and the
+    initial-state check of the first tick applies to them.
 
     ``diagnostics`` holds, for m barriers: ``h`` (m), ``hdot`` (m), ``active``
     (m, 1 where the row is binding), ``qp_status`` (0 solved, 1 or 2: the
@@ -232,12 +261,12 @@ class SafetyFilter(LeafSystem):
                 f"the QP solver {solver.solver_id().name()} "
                 "is not available in this Drake build"
             )
-        # Each barrier's row, bound to the plant; the distinct control points
-        # they need, in order of first use (barriers/base.py).
-        self._points: list[ControlPoint] = []
-        self._row_functions = [
-            item.bind_row(plant, self._points) for item in self._barriers
-        ]
+        # Each barrier's row, bound to the plant (as built: the rows of a
+        # context are bound to its parameters, see _CalcObstacleRows); the
+        # distinct control points they need, in order of first use.
+        self._input_sizes = _input_sizes(self._barriers)
+        self._built_rows = _BoundRows(plant, self._barriers, self._input_sizes)
+        self._points: list[ControlPoint] = self._built_rows.points
         model = _Workspace(
             plant, self._points, len(self._barriers), solver, self._record_timing
         )
@@ -259,6 +288,37 @@ class SafetyFilter(LeafSystem):
             ),
             {self.nothing_ticket()},
         )
+        # ---- obstacles in the context: parameters and motion inputs --------
+        # Per row with a geometry vector, a numeric parameter (its value as
+        # built is the default); per moving obstacle, an input port; the rows
+        # bound to a context's parameters are a cache entry of that context.
+        self._parameter_index: dict[int, int] = {}
+        self._built_parameters: dict[int, np.ndarray] = {}
+        for i, item in enumerate(self._barriers):
+            vector = _parameters_of(item)
+            if vector.size:
+                self._built_parameters[i] = vector
+                self._parameter_index[i] = self.DeclareNumericParameter(
+                    BasicVector(vector)
+                )
+        taken = {"state", "nominal_torque", "nominal_acceleration"}
+        self._motion_ports: list[tuple[str, InputPort]] = []
+        for name, size in self._input_sizes.items():
+            if name in taken:
+                raise ConfigurationError(
+                    f"a barrier's input port {name!r} clashes with the filter's "
+                    "own port of that name; rename the obstacle"
+                )
+            self._motion_ports.append((name, self.DeclareVectorInputPort(name, size)))
+        self._rows = self.DeclareCacheEntry(
+            "obstacle_rows",
+            ValueProducer(
+                allocate=lambda: AbstractValue.Make(copy.deepcopy(self._built_rows)),
+                calc=self._CalcObstacleRows,
+            ),
+            {self.all_parameters_ticket()},
+        )
+
         self._slices = self._make_slices(n, m)
         sl = self._slices
         self._failures_index = sl["qp_failures"].start
@@ -296,6 +356,98 @@ class SafetyFilter(LeafSystem):
 
     def get_diagnostics_output_port(self):
         return self._diag_port
+
+    # ---- obstacles in the context ------------------------------------------
+
+    def get_motion_input_port(self, name: str) -> InputPort:
+        """The input port of moving obstacle ``name`` (``"<name>_motion"``; the
+        port's own name is accepted too)."""
+        for port_name, port in self._motion_ports:
+            if name in (port_name, port_name.removesuffix("_motion")):
+                return port
+        names = [p.removesuffix("_motion") for p, _ in self._motion_ports]
+        raise ConfigurationError(
+            f"{name!r} is not a moving obstacle of this filter; its moving "
+            f"obstacles: {', '.join(names) or 'none'}"
+        )
+
+    def obstacle_names(self) -> list[str]:
+        """The obstacles whose geometry is a context parameter, in row order."""
+        out = []
+        for i in self._parameter_index:
+            name = self._barriers[i].barrier.name
+            if name not in out:
+                out.append(name)
+        return out
+
+    def GetObstacleParameters(self, context: Context, name: str) -> dict:
+        """``{field: value}`` of obstacle ``name`` in ``context`` (the filter's
+        own context: ``GetMyContextFromRoot(root_context)``).
+
+        ``name`` is an obstacle's name (its rows must agree) or a row's label.
+        """
+        self.ValidateContext(context)
+        rows = self._rows_of_obstacle(name)
+        values = [self._parameter_vector(context, i) for i in rows]
+        if any(not np.array_equal(values[0], v) for v in values[1:]):
+            labels = ", ".join(self._barriers[i].label for i in rows)
+            raise ConfigurationError(
+                f"the rows of obstacle {name!r} ({labels}) hold different "
+                "geometry; name one row by its label"
+            )
+        return self._barriers[rows[0]].barrier.geometry(values[0])
+
+    def SetObstacleParameters(self, context: Context, name: str, **geometry) -> None:
+        """Sets fields of obstacle ``name``'s geometry in ``context``.
+
+        Args:
+            context: the filter's own context (from a diagram's:
+                ``safety_filter.GetMyMutableContextFromRoot(root_context)``).
+            name: an obstacle's name (every row of that obstacle is set) or a
+                row's label (that row only).
+            geometry: the fields to change, of the shape's
+                :meth:`~ptsf_drake.barriers.Barrier.parameter_layout` (e.g.
+                ``center_m=[0.7, -0.4, 0.2], radius_m=0.12`` for a sphere);
+                the others keep their values in ``context``.
+
+        Raises:
+            ConfigurationError: no such obstacle, an unknown field, or a value
+                out of range for the shape (naming the obstacle and the value);
+                then nothing is changed.
+        """
+        self.ValidateContext(context)
+        updates = []
+        for i in self._rows_of_obstacle(name):
+            shape = self._barriers[i].barrier
+            current = shape.geometry(self._parameter_vector(context, i))
+            unknown = [k for k in geometry if k not in current]
+            if unknown:
+                raise ConfigurationError(
+                    f"obstacle {name!r} ({type(shape).__name__}) has no parameter "
+                    f"{', '.join(unknown)}; its parameters: {', '.join(current)}"
+                )
+            vector = shape.parameter_vector({**current, **geometry})
+            shape.with_parameters(vector)  # validates; raises naming the value
+            updates.append((self._parameter_index[i], vector))
+        for index, vector in updates:
+            context.get_mutable_numeric_parameter(index).SetFromVector(vector)
+
+    def _rows_of_obstacle(self, name: str) -> list[int]:
+        rows = [
+            i
+            for i in self._parameter_index
+            if name in (self._barriers[i].barrier.name, self._barriers[i].label)
+        ]
+        if not rows:
+            raise ConfigurationError(
+                f"{name!r} is not an obstacle with parameters of this filter; "
+                f"its obstacles: {', '.join(self.obstacle_names()) or 'none'}"
+            )
+        return rows
+
+    def _parameter_vector(self, context, row: int) -> np.ndarray:
+        index = self._parameter_index[row]
+        return np.array(context.get_numeric_parameter(index).get_value())
 
     def diagnostics_slices(self) -> dict[str, slice]:
         """Where each named quantity sits in the ``diagnostics`` vector."""
@@ -349,11 +501,33 @@ class SafetyFilter(LeafSystem):
             )
         return self._workspace.Eval(context)
 
-    def CalcRows(self, t: float, q: np.ndarray, v: np.ndarray):
+    def CalcRows(
+        self, t: float, q: np.ndarray, v: np.ndarray, context: Context | None = None
+    ):
         """The QP rows at (t, q, v): returns (A, a, h, hdot) for all barriers.
 
-        Uses a fresh model context; meant for tests and analysis, not the tick.
+        With ``context`` (the filter's), its obstacle parameters and motion
+        inputs; without, the obstacles as built (a filter with moving
+        obstacles needs a context). Uses a fresh model context; meant for
+        tests and analysis, not the tick.
         """
+        if context is None:
+            if self._motion_ports:
+                raise ConfigurationError(
+                    "CalcRows needs the filter's context for its moving "
+                    "obstacles' motion inputs"
+                )
+            rows = self._built_rows
+        else:
+            self.ValidateContext(context)
+            for name, port in self._motion_ports:
+                if not port.HasValue(context):
+                    raise ConfigurationError(
+                        f"SafetyFilter: input port {name!r} is not connected; "
+                        "connect the obstacle's (c, cdot, cddot), e.g. "
+                        "TrajectorySource(trajectory, output_derivative_order=2)"
+                    )
+            rows = self._EvalRows(context)
         terms = RobotTerms(self._plant, self._points).Update(q, v, dynamics=False)
         m, n = self._m, self._n
         out = SimpleNamespace(
@@ -365,7 +539,7 @@ class SafetyFilter(LeafSystem):
             P=[None] * len(self._points),
             K=[np.zeros((3, n + 2), order="F") for _ in self._points],
         )
-        self._fill_rows(out, terms, q, v, *self._schedule.gains(t))
+        self._fill_rows(out, rows, terms, q, v, *self._schedule.gains(t))
         return out.A, out.lb, out.h, out.hdot
 
     # ---- the tick -------------------------------------------------------
@@ -402,7 +576,7 @@ class SafetyFilter(LeafSystem):
         q, v = x[: self._n], x[self._n :]
         t = context.get_time()
         if self._m:
-            _, _, h, hdot = self.CalcRows(t, q, v)
+            _, _, h, hdot = self.CalcRows(t, q, v, context)
             unsafe = [
                 f"{self._barriers[i].label} (h={h[i]:.6g})"
                 for i in range(self._m)
@@ -442,7 +616,7 @@ class SafetyFilter(LeafSystem):
         q, v = x[: self._n], x[self._n :]
         # The rows b_i' nu >= a_i (eqs. 22-24).
         k1, k0 = self._schedule.gains(context.get_time())
-        self._fill_rows(ws, terms, q, v, k1, k0)
+        self._fill_rows(ws, self._EvalRows(context), terms, q, v, k1, k0)
         t_rows = clock()
         # The nominal acceleration (eq. 27) unless given, then the QP (eqs.
         # 25-26), or nu_nom itself when it meets every row.
@@ -462,13 +636,47 @@ class SafetyFilter(LeafSystem):
         ws.RecordTick(start, t_terms, t_rows, t_qp, solve_s, mass_s)
         return EventStatus.Succeeded()
 
-    def _fill_rows(self, out, terms, q, v, k1, k0):
+    def _EvalRows(self, context) -> "_BoundRows":
+        """The rows of ``context`` (bound to its parameters), with the motion
+        inputs of its moving obstacles copied in; raises if one is not finite."""
+        rows = self._rows.Eval(context)
+        for name, port in self._motion_ports:
+            value = port.Eval(context)
+            if not math.isfinite(value.sum()):
+                raise NonFiniteSignalError(
+                    f"SafetyFilter: input port '{name}' holds non-finite values "
+                    f"{value.tolist()} at t={context.get_time():g} s"
+                )
+            rows.inputs[name][:] = value
+        return rows
+
+    def _CalcObstacleRows(self, context, value: AbstractValue) -> None:
+        """The cache entry ``obstacle_rows``: every barrier bound to the
+        context's parameters (a row with its parameters as built keeps the
+        built barrier)."""
+        items = list(self._barriers)
+        for i, index in self._parameter_index.items():
+            vector = context.get_numeric_parameter(index).get_value()
+            if not np.array_equal(vector, self._built_parameters[i]):
+                items[i] = self._barriers[i].with_parameters(vector)
+        current = value.get_value()
+        if all(a is b for a, b in zip(current.items, items, strict=True)):
+            return
+        rows = _BoundRows(self._plant, items, self._input_sizes)
+        if rows.points != self._points:
+            raise ConfigurationError(
+                "a barrier's with_parameters changed its control points"
+            )
+        value.set_value(rows)
+
+    def _fill_rows(self, out, rows, terms, q, v, k1, k0):
         """Eqs. 22-24 (or 58): row i, ``A[i] nu >= lb[i]``, of every barrier.
 
         Into ``out`` (the workspace): per control point k its position
-        ``P[k]`` and ``K[k] = [J, Jdot v, J v]``; then each barrier writes its
-        ``b_i`` into ``A[i]`` and gives (h_i, hdot_i, hddot_drift_i)
-        (barriers/base.py); the gains are the same for all.
+        ``P[k]`` and ``K[k] = [J, Jdot v, J v]``; then each barrier's row of
+        ``rows`` (a context's, :class:`_BoundRows`) writes its ``b_i`` into
+        ``A[i]`` and gives (h_i, hdot_i, hddot_drift_i) (barriers/base.py);
+        the gains are the same for all.
         """
         P, K = out.P, out.K
         for k, kin in enumerate(terms.points):
@@ -477,7 +685,7 @@ class SafetyFilter(LeafSystem):
         A, lb, h_out, hdot_out = out.A, out.lb, out.h, out.hdot
         threshold = out.active_threshold
         tol = self._tol
-        for i, fill_row in enumerate(self._row_functions):
+        for i, fill_row in enumerate(rows.functions):
             h, hdot, hddot_drift = fill_row(A[i], q, v, P, K)
             a = -hddot_drift - (k1 * hdot + k0 * h)  # eq. 23 (PTSf) or eq. 58 (ESf)
             lb[i] = a
@@ -577,6 +785,58 @@ class SafetyFilter(LeafSystem):
         diag[s["nominal_torque"]] = tau_nom
         discrete_state.get_mutable_vector(self._tau_index).SetFromVector(tau_nom)
         diag[s["qp_failures"]] = failures
+
+
+class _BoundRows:
+    """The rows of one context: each barrier bound to the plant, and the
+    arrays its rows read the moving obstacles' motion inputs from (filled
+    before every tick's rows). A copy (a cloned context) is bound anew."""
+
+    def __init__(self, plant, items, input_sizes):
+        self.items = list(items)
+        self.inputs = {name: np.zeros(size) for name, size in input_sizes.items()}
+        self.points: list[ControlPoint] = []
+        self.functions = [
+            item.bind_row(plant, self.points, self.inputs)
+            if _input_ports(item)
+            else item.bind_row(plant, self.points)
+            for item in self.items
+        ]
+        self._plant = plant
+        self._input_sizes = input_sizes
+
+    def __deepcopy__(self, memo):
+        out = _BoundRows(self._plant, self.items, self._input_sizes)
+        for name, value in self.inputs.items():
+            out.inputs[name][:] = value
+        return out
+
+
+def _input_ports(item) -> dict[str, int]:
+    """The input ports a barrier's row reads (``input_ports()``, or none)."""
+    ports = getattr(item, "input_ports", None)
+    return dict(ports()) if callable(ports) else {}
+
+
+def _input_sizes(items) -> dict[str, int]:
+    """Every input port the rows read, once, with its size."""
+    sizes: dict[str, int] = {}
+    for item in items:
+        for name, size in _input_ports(item).items():
+            if sizes.setdefault(name, size) != size:
+                raise ConfigurationError(
+                    f"the rows read input port {name!r} with sizes "
+                    f"{sizes[name]} and {size}"
+                )
+    return sizes
+
+
+def _parameters_of(item) -> np.ndarray:
+    """A row's obstacle geometry vector (empty: none, or not a shape's row)."""
+    parameters = getattr(item, "parameters", None)
+    if not callable(parameters):
+        return np.zeros(0)
+    return np.asarray(parameters(), dtype=float).reshape(-1)
 
 
 def _solve_spd(M: np.ndarray, b: np.ndarray) -> np.ndarray:

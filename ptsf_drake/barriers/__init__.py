@@ -6,6 +6,7 @@ the protocol is described in ``ptsf_drake/barriers/base.py``.
 
 from ptsf_drake.barriers.base import Barrier, RowFunction, motion_matrix
 from ptsf_drake.barriers.joint_limit import JointLimitBarrier, joint_limit_barriers
+from ptsf_drake.barriers.moving import MovingBarrier, MovingSphereBarrier
 from ptsf_drake.barriers.plane import PlaneBarrier
 from ptsf_drake.barriers.point import (
     PointBarrier,
@@ -26,6 +27,8 @@ __all__ = [
     "CapsuleBarrier",
     "CylinderBarrier",
     "JointLimitBarrier",
+    "MovingBarrier",
+    "MovingSphereBarrier",
     "PlaneBarrier",
     "PointBarrier",
     "RowFunction",

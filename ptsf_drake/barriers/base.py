@@ -41,6 +41,23 @@ its position ``P[k]`` and motion matrix ``K[k]``. The filter stacks the rows
 and adds the gains of its schedule, the same for every row::
 
     b' nu >= a,   a = -hddot_drift - k1 hdot - k0 h          (eq. 23, or 58)
+
+**Obstacle geometry as parameters.** A shape lists its obstacle's geometry in
+:attr:`Barrier.parameter_fields` (constructor keyword and array shape, e.g.
+the sphere's ``center_m`` (3) and ``radius_m`` (1)). :meth:`Barrier.parameters`
+gives it as one vector, the obstacle as declared (before any growth by
+:meth:`~Barrier.inflated`), and :meth:`Barrier.with_parameters` makes the
+same kind of obstacle with another vector, grown as this one was. The filter
+keeps each row's vector in its context as a Drake numeric parameter and binds
+the row, once per context and whenever the vector changes, to the shape of that
+vector: one built filter then serves obstacles of any size and place.
+
+**Inputs of a row.** A row may need a signal of the filter's diagram, such as
+the motion of an obstacle (:class:`~ptsf_drake.barriers.MovingBarrier`). Its
+barrier lists them in ``input_ports()`` (port name -> size); the filter
+declares those input ports and binds the row with a third argument,
+``bind_row(plant, points, inputs)``: ``inputs[name]`` is an array the filter
+fills with the port's value before every tick's rows.
 """
 
 from abc import ABC, abstractmethod
@@ -62,13 +79,28 @@ class Barrier(ABC):
 
     name: str = "barrier"
 
+    parameter_fields: tuple[tuple[str, tuple[int, ...]], ...] = ()
+    """The obstacle's geometry: (constructor keyword, array shape) pairs, in
+    the order of :meth:`parameters`. Empty: the geometry is fixed when the
+    filter is built (the default for a user's shape)."""
+
+    inflated_field: str | None = None
+    """The field of ``parameter_fields`` that :meth:`inflated` grows."""
+
+    inflation_m: float = 0.0
+    """How far this shape was grown (by :meth:`inflated`) from the obstacle
+    its :meth:`parameters` describe."""
+
     def __init_subclass__(cls, **kwargs):
         super().__init_subclass__(**kwargs)
         own = vars(cls)
-        if "fill_row" not in own and any(
-            m in own for m in ("value", "gradient", "hessian")
-        ):
+        redefines_h = any(m in own for m in ("value", "gradient", "hessian"))
+        if "fill_row" not in own and redefines_h:
             cls.fill_row = Barrier.fill_row  # a new h: the generic row
+        if "parameter_fields" not in own and (redefines_h or "__init__" in own):
+            # A new h or constructor: the parent's fields may not describe it.
+            cls.parameter_fields = ()
+            cls.inflated_field = None
 
     @abstractmethod
     def value(self, p: np.ndarray) -> float:
@@ -117,6 +149,111 @@ class Barrier(ABC):
             f"cannot inflate {self!r}: {type(self).__name__} does not define "
             "inflated(radius_m)"
         )
+
+    # ---- the obstacle's geometry as a parameter vector --------------------
+
+    def parameter_layout(self) -> dict[str, tuple[int, ...]]:
+        """``{field: shape}`` of :meth:`parameters`, in order (see
+        :attr:`parameter_fields`)."""
+        return dict(self.parameter_fields)
+
+    def parameters(self) -> np.ndarray:
+        """The obstacle's geometry as one vector (empty: none is a parameter).
+
+        The fields of :attr:`parameter_fields`, flattened in order, of the
+        obstacle as declared: :attr:`inflated_field` has :attr:`inflation_m`
+        taken off, so every row of one obstacle holds the same vector.
+        """
+        parts = []
+        for field, _ in self.parameter_fields:
+            value = np.asarray(getattr(self, field), dtype=float).reshape(-1)
+            if field == self.inflated_field:
+                value = value - self.inflation_m
+            parts.append(value)
+        return np.concatenate(parts) if parts else np.zeros(0)
+
+    def geometry(self, vector=None) -> dict[str, np.ndarray | float]:
+        """``{field: value}`` of a parameter vector (default: :meth:`parameters`)."""
+        vector = self.parameters() if vector is None else np.asarray(vector, float)
+        out, start = {}, 0
+        for field, shape in self.parameter_fields:
+            size = int(np.prod(shape, dtype=int))
+            part = vector[start : start + size]
+            out[field] = float(part[0]) if shape == (1,) else part.reshape(shape)
+            start += size
+        return out
+
+    def parameter_vector(self, geometry) -> np.ndarray:
+        """The parameter vector of ``{field: value}`` (the inverse of
+        :meth:`geometry`; every field of :attr:`parameter_fields` given).
+
+        Raises:
+            ConfigurationError: a field is missing, unknown or of the wrong
+                size (naming the obstacle and the field).
+        """
+        layout = self.parameter_layout()
+        unknown = [k for k in geometry if k not in layout]
+        missing = [k for k in layout if k not in geometry]
+        if unknown or missing:
+            raise ConfigurationError(
+                f"obstacle {self.name!r} ({type(self).__name__}): "
+                + (f"unknown fields {', '.join(unknown)}; " if unknown else "")
+                + (f"missing fields {', '.join(missing)}; " if missing else "")
+                + f"its parameters are {', '.join(layout) or 'none'}"
+            )
+        parts = []
+        for field, shape in layout.items():
+            try:
+                value = np.asarray(geometry[field], dtype=float)
+            except (TypeError, ValueError):
+                value = None
+            size = int(np.prod(shape, dtype=int))
+            if value is None or value.size != size:
+                raise ConfigurationError(
+                    f"obstacle {self.name!r}: {field}={geometry[field]!r} must be "
+                    f"{size} number{'s' if size > 1 else ''}"
+                )
+            parts.append(value.reshape(-1))
+        return np.concatenate(parts) if parts else np.zeros(0)
+
+    def with_parameters(self, vector) -> "Barrier":
+        """The same kind of obstacle with the geometry ``vector``, grown by
+        this shape's :attr:`inflation_m`, with its other settings and name.
+
+        Raises:
+            ConfigurationError: the vector has the wrong size, or a value is
+                out of range for the shape (naming the obstacle and the value).
+        """
+        size = self.parameters().size
+        vector = np.asarray(vector, dtype=float).reshape(-1)
+        if size == 0:
+            raise ConfigurationError(
+                f"obstacle {self.name!r}: {type(self).__name__} has no geometry "
+                "parameters"
+            )
+        if vector.size != size:
+            raise ConfigurationError(
+                f"obstacle {self.name!r}: {vector.size} parameters given; "
+                f"{type(self).__name__} has {size} ("
+                + ", ".join(f"{f} {s}" for f, s in self.parameter_fields)
+                + ")"
+            )
+        try:
+            shape = type(self)(**self.geometry(vector), **self._settings())
+            return shape if self.inflation_m == 0 else shape.inflated(self.inflation_m)
+        except ConfigurationError as e:
+            raise ConfigurationError(f"obstacle {self.name!r}: {e}") from None
+
+    def _settings(self) -> dict:
+        """The constructor's other keywords (not geometry): ``name`` and the
+        shape's own settings (e.g. ``smoothing_m``)."""
+        return {"name": self.name}
+
+    def _grown(self, shape: "Barrier", radius_m: float) -> "Barrier":
+        """``shape``, the result of growing this one by ``radius_m``, with
+        its :attr:`inflation_m` set."""
+        shape.inflation_m = self.inflation_m + radius_m
+        return shape
 
 
 def motion_matrix(

@@ -13,7 +13,12 @@ class PlaneBarrier(Barrier):
     .. math:: h(p) = n^T p - d, \quad \|n\| = 1.
 
     The paper's table is ``normal=(0, 0, 1)``, ``offset_m=z_table``.
+    Parameters (:meth:`~Barrier.parameters`): ``normal`` (3, unit),
+    ``offset_m``.
     """
+
+    parameter_fields = (("normal", (3,)), ("offset_m", (1,)))
+    inflated_field = "offset_m"
 
     def __init__(self, *, normal=(0.0, 0.0, 1.0), offset_m: float, name="plane"):
         n = as_vector3(normal, "normal")
@@ -47,8 +52,11 @@ class PlaneBarrier(Barrier):
     def inflated(self, radius_m):
         """The plane moved ``radius_m`` along its normal."""
         r = as_nonnegative(radius_m, "radius_m")
-        return PlaneBarrier(
-            normal=self.normal, offset_m=self.offset_m + r, name=self.name
+        return self._grown(
+            PlaneBarrier(
+                normal=self.normal, offset_m=self.offset_m + r, name=self.name
+            ),
+            r,
         )
 
     def __repr__(self):

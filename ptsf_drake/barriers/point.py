@@ -1,11 +1,14 @@
 """Barriers on control points: a shape's row on a point, and whole-arm rows."""
 
-from collections.abc import Sequence
+import dataclasses
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
+import numpy as np
 from pydrake.multibody.plant import MultibodyPlant
 
 from ptsf_drake.barriers.base import Barrier, RowFunction
+from ptsf_drake.barriers.moving import MOTION_SIZE, MovingBarrier
 from ptsf_drake.checks import as_nonnegative
 from ptsf_drake.errors import ConfigurationError
 from ptsf_drake.robot_terms import ControlPoint
@@ -24,19 +27,49 @@ class PointBarrier:
     def label(self) -> str:
         return self.name or self.barrier.name
 
+    def parameters(self) -> np.ndarray:
+        """The obstacle's geometry vector (:meth:`Barrier.parameters`); the
+        filter keeps it in its context as a numeric parameter."""
+        return self.barrier.parameters()
+
+    def with_parameters(self, vector) -> "PointBarrier":
+        """The same row on another geometry (:meth:`Barrier.with_parameters`)."""
+        return dataclasses.replace(self, barrier=self.barrier.with_parameters(vector))
+
+    def input_ports(self) -> dict[str, int]:
+        """``{"<obstacle>_motion": 9}`` for a moving obstacle, else ``{}``."""
+        if isinstance(self.barrier, MovingBarrier):
+            return {self.barrier.motion_port: MOTION_SIZE}
+        return {}
+
     def bind_row(
-        self, plant: MultibodyPlant, points: list[ControlPoint]
+        self,
+        plant: MultibodyPlant,
+        points: list[ControlPoint],
+        inputs: Mapping[str, np.ndarray] | None = None,
     ) -> RowFunction:
         """This barrier's row in a filter on ``plant`` (see ``barriers/base.py``).
 
         Appends ``point`` to ``points`` unless it is there already and returns
         ``fill_row(b, q, v, P, K) -> (h, hdot, hddot_drift)``: the shape's
-        :meth:`Barrier.fill_row` at the point's ``P[k]`` and ``K[k]``.
+        :meth:`Barrier.fill_row` at the point's ``P[k]`` and ``K[k]``. For a
+        moving obstacle, ``inputs[barrier.motion_port]`` is the array of ``(c,
+        cdot, cddot)`` the filter refills every tick, and the row is the
+        shape's relative to c (:meth:`MovingBarrier.moving_row`).
         """
         if self.point not in points:
             points.append(self.point)
         k = points.index(self.point)
-        shape_row = self.barrier.fill_row
+        if isinstance(self.barrier, MovingBarrier):
+            port = self.barrier.motion_port
+            if inputs is None or port not in inputs:
+                raise ConfigurationError(
+                    f"{self.label}: a moving obstacle's row needs the input "
+                    f"{port!r} (bind_row(plant, points, inputs))"
+                )
+            shape_row = self.barrier.moving_row(inputs[port], plant.num_velocities())
+        else:
+            shape_row = self.barrier.fill_row
 
         def fill_row(b, q, v, P, K):
             return shape_row(b, P[k], K[k])

@@ -71,7 +71,19 @@ class BoxBarrier(Barrier):
     ``sqrt(r^2 + 2 delta^2/3)``). With r = 0 the gradient on the zero set is only
     about delta in size; a clearance ``r`` of a few centimetres gives a
     barrier that behaves like the sphere's near its surface.
+
+    Parameters (:meth:`~Barrier.parameters`): ``center_m`` (3),
+    ``half_extents_m`` (3), ``R_WB`` (3 x 3, row-major), ``clearance_m``;
+    ``smoothing_m`` is fixed when the filter is built.
     """
+
+    parameter_fields = (
+        ("center_m", (3,)),
+        ("half_extents_m", (3,)),
+        ("R_WB", (3, 3)),
+        ("clearance_m", (1,)),
+    )
+    inflated_field = "clearance_m"
 
     def __init__(
         self,
@@ -142,14 +154,20 @@ class BoxBarrier(Barrier):
     def inflated(self, radius_m):
         """The same box with its clearance grown by ``radius_m``."""
         r = as_nonnegative(radius_m, "radius_m")
-        return BoxBarrier(
-            center_m=self.center_m,
-            half_extents_m=self.half_extents_m,
-            R_WB=self.R_WB,
-            clearance_m=self.clearance_m + r,
-            smoothing_m=self.smoothing_m,
-            name=self.name,
+        return self._grown(
+            BoxBarrier(
+                center_m=self.center_m,
+                half_extents_m=self.half_extents_m,
+                R_WB=self.R_WB,
+                clearance_m=self.clearance_m + r,
+                smoothing_m=self.smoothing_m,
+                name=self.name,
+            ),
+            r,
         )
+
+    def _settings(self):
+        return {"smoothing_m": self.smoothing_m, "name": self.name}
 
     def __repr__(self):
         return (
@@ -181,6 +199,9 @@ class _SegmentShape(Barrier):
         self.name = name
         self._P = np.eye(3) - np.outer(self.axis, self.axis)  # onto the normal plane
 
+    def _settings(self):
+        return {"smoothing_m": self.smoothing_m, "name": self.name}
+
     def _split(self, p):
         """Axial coordinate t (0 at start) and the radial vector w."""
         r = np.asarray(p, dtype=float) - self.start_m
@@ -205,7 +226,13 @@ class CapsuleBarrier(_SegmentShape):
     <= d_s^2 - R^2``: ``h >= 0`` implies ``distance(p) >= 0`` (the capsule
     is unsafe), and points with ``d_s >= sqrt(R^2 + delta^2/3)`` (a margin
     of about ``delta^2 / (6 R)``) are safe.
+
+    Parameters (:meth:`~Barrier.parameters`): ``start_m`` (3), ``end_m`` (3),
+    ``radius_m``; ``smoothing_m`` is fixed when the filter is built.
     """
+
+    parameter_fields = (("start_m", (3,)), ("end_m", (3,)), ("radius_m", (1,)))
+    inflated_field = "radius_m"
 
     def __init__(
         self,
@@ -269,12 +296,15 @@ class CapsuleBarrier(_SegmentShape):
     def inflated(self, radius_m):
         """The capsule with its radius grown by ``radius_m``."""
         r = as_nonnegative(radius_m, "radius_m")
-        return CapsuleBarrier(
-            start_m=self.start_m,
-            end_m=self.end_m,
-            radius_m=self.radius_m + r,
-            smoothing_m=self.smoothing_m,
-            name=self.name,
+        return self._grown(
+            CapsuleBarrier(
+                start_m=self.start_m,
+                end_m=self.end_m,
+                radius_m=self.radius_m + r,
+                smoothing_m=self.smoothing_m,
+                name=self.name,
+            ),
+            r,
         )
 
     def __repr__(self):
@@ -298,7 +328,19 @@ class CylinderBarrier(_SegmentShape):
     C2 and convex for ``delta < min(R, L/2)`` (then psi vanishes where
     ``rho`` or ``|t|`` is not smooth). ``h >= 0`` implies ``distance(p) >=
     r``, and points farther than ``sqrt(r^2 + 2 delta^2/3)`` are safe.
+
+    Parameters (:meth:`~Barrier.parameters`): ``start_m`` (3), ``end_m`` (3),
+    ``radius_m``, ``clearance_m``; ``smoothing_m`` is fixed when the filter
+    is built.
     """
+
+    parameter_fields = (
+        ("start_m", (3,)),
+        ("end_m", (3,)),
+        ("radius_m", (1,)),
+        ("clearance_m", (1,)),
+    )
+    inflated_field = "clearance_m"
 
     def __init__(
         self,
@@ -385,13 +427,16 @@ class CylinderBarrier(_SegmentShape):
     def inflated(self, radius_m):
         """The same cylinder with its clearance grown by ``radius_m``."""
         r = as_nonnegative(radius_m, "radius_m")
-        return CylinderBarrier(
-            start_m=self.start_m,
-            end_m=self.end_m,
-            radius_m=self.radius_m,
-            clearance_m=self.clearance_m + r,
-            smoothing_m=self.smoothing_m,
-            name=self.name,
+        return self._grown(
+            CylinderBarrier(
+                start_m=self.start_m,
+                end_m=self.end_m,
+                radius_m=self.radius_m,
+                clearance_m=self.clearance_m + r,
+                smoothing_m=self.smoothing_m,
+                name=self.name,
+            ),
+            r,
         )
 
     def __repr__(self):

@@ -12,7 +12,12 @@ class SphereBarrier(Barrier):
 
     .. math:: h(p) = \|p - c\|^2 - R^2, \quad \nabla h = 2 (p - c)^T,
               \quad \nabla^2 h = 2 I.
+
+    Parameters (:meth:`~Barrier.parameters`): ``center_m`` (3), ``radius_m``.
     """
+
+    parameter_fields = (("center_m", (3,)), ("radius_m", (1,)))
+    inflated_field = "radius_m"
 
     def __init__(self, *, center_m, radius_m: float, name: str = "sphere"):
         self.center_m = as_vector3(center_m, "center_m")
@@ -47,8 +52,11 @@ class SphereBarrier(Barrier):
     def inflated(self, radius_m):
         """The ball with its radius grown by ``radius_m``."""
         r = as_nonnegative(radius_m, "radius_m")
-        return SphereBarrier(
-            center_m=self.center_m, radius_m=self.radius_m + r, name=self.name
+        return self._grown(
+            SphereBarrier(
+                center_m=self.center_m, radius_m=self.radius_m + r, name=self.name
+            ),
+            r,
         )
 
     def __repr__(self):
