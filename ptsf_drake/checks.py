@@ -27,7 +27,9 @@ def as_finite(value, name: str) -> float:
 def as_rotation(value, name: str) -> np.ndarray:
     if hasattr(value, "matrix"):  # pydrake RotationMatrix
         value = value.matrix()
-    R = np.asarray(value, dtype=float)
+    # One memory order (C), so that products with R do not depend on how it
+    # was given (Drake's matrices are column-major): equal R, equal rows.
+    R = np.array(value, dtype=float, order="C")
     if R.shape != (3, 3) or not np.all(np.isfinite(R)):
         raise ConfigurationError(f"{name}={value!r} must be a 3x3 rotation matrix")
     err = float(np.abs(R.T @ R - np.eye(3)).max())

@@ -161,15 +161,16 @@ class Barrier(ABC):
         """The obstacle's geometry as one vector (empty: none is a parameter).
 
         The fields of :attr:`parameter_fields`, flattened in order, of the
-        obstacle as declared: :attr:`inflated_field` has :attr:`inflation_m`
-        taken off, so every row of one obstacle holds the same vector.
+        obstacle as declared (before :meth:`inflated`, whose growth
+        :attr:`inflation_m` stays this shape's), so every row of one obstacle
+        holds the same vector.
         """
-        parts = []
-        for field, _ in self.parameter_fields:
-            value = np.asarray(getattr(self, field), dtype=float).reshape(-1)
-            if field == self.inflated_field:
-                value = value - self.inflation_m
-            parts.append(value)
+        if self.inflation_m:
+            return self._declared_parameters.copy()  # set by _grown
+        parts = [
+            np.asarray(getattr(self, field), dtype=float).reshape(-1)
+            for field, _ in self.parameter_fields
+        ]
         return np.concatenate(parts) if parts else np.zeros(0)
 
     def geometry(self, vector=None) -> dict[str, np.ndarray | float]:
@@ -252,6 +253,7 @@ class Barrier(ABC):
     def _grown(self, shape: "Barrier", radius_m: float) -> "Barrier":
         """``shape``, the result of growing this one by ``radius_m``, with
         its :attr:`inflation_m` set."""
+        shape._declared_parameters = self.parameters()
         shape.inflation_m = self.inflation_m + radius_m
         return shape
 

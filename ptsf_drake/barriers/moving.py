@@ -148,9 +148,11 @@ class MovingSphereBarrier(MovingBarrier):
         return self.shape.radius_m
 
     parameter_layout = Barrier.parameter_layout
-    parameters = Barrier.parameters
     geometry = Barrier.geometry
     with_parameters = Barrier.with_parameters
+
+    def parameters(self):
+        return self.shape.parameters()[3:]  # the ball's radius as declared
 
     def _settings(self):
         return {"name": self.name}

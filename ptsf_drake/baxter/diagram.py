@@ -44,13 +44,20 @@ one by one on its own ``DiagramBuilder``:
 - :func:`MakeControllerPlant`: the controller's model of the arm;
 - :func:`AddReferenceAndController`: the reference and the nominal controller;
 - :func:`AddStudySafetyFilter`: the filter, its barriers and gain schedule;
+- :func:`AddMovingObstacles`: the paths of the moving spheres, into the filter;
 - :func:`AddMeasurementNoise`: the measured state (with or without noise);
 - :func:`ConnectClosedLoop`: the wires between them;
 - :func:`AddStudyLoggers`: the per-tick logs that
   :func:`~ptsf_drake.baxter.simulation.simulate` reads;
 - :func:`~ptsf_drake.baxter.visualization.AddStudyVisualization`: Meshcat.
+
+One built diagram serves every scenario of the same structure
+(:func:`~ptsf_drake.baxter.scenario.structure_of`: all but the obstacles'
+geometry and the initial state): :meth:`StudyDiagram.SetScenario` sets those
+in a context, and :class:`StudyDiagramCache` keeps the diagrams of a sweep.
 """
 
+from collections import OrderedDict
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -60,7 +67,11 @@ from pydrake.multibody.plant import MultibodyPlant
 from pydrake.multibody.tree import SpatialInertia
 from pydrake.solvers import SolverInterface
 from pydrake.systems.framework import Diagram, DiagramBuilder, OutputPort
-from pydrake.systems.primitives import LogVectorOutput, VectorLogSink
+from pydrake.systems.primitives import (
+    LogVectorOutput,
+    TrajectorySource,
+    VectorLogSink,
+)
 
 from ptsf_drake.barriers import PointBarrier, joint_limit_barriers
 from ptsf_drake.baxter.model import (
@@ -68,7 +79,15 @@ from ptsf_drake.baxter.model import (
     AddBaxterPlantSceneGraph,
     AddBaxterRightArm,
 )
-from ptsf_drake.baxter.scenario import Scenario, make_obstacles
+from ptsf_drake.baxter.scenario import (
+    Scenario,
+    make_obstacles,
+    moving_sphere_barriers,
+    moving_sphere_names,
+    moving_sphere_path,
+    scenario_obstacles,
+    structure_of,
+)
 from ptsf_drake.baxter.visualization import AddStudyVisualization
 from ptsf_drake.errors import ConfigurationError
 from ptsf_drake.noise import VelocityNoise
@@ -108,10 +127,11 @@ def make_nominal_schedule(scenario: Scenario) -> GainSchedule:
 
 
 def make_barriers(scenario: Scenario) -> list[PointBarrier]:
-    """Every obstacle on every control point (in :func:`make_obstacles` order)."""
+    """Every obstacle on every control point (in :func:`make_obstacles` order,
+    then the moving spheres)."""
     if scenario.filter == "none":
         return []
-    shapes = make_obstacles(scenario)
+    shapes = make_obstacles(scenario) + moving_sphere_barriers(scenario)
     points = [
         ControlPoint(frame=cp.frame, p_BQ=tuple(cp.p_BQ_m))
         for cp in scenario.control_points
@@ -297,6 +317,33 @@ def AddStudySafetyFilter(
     )
 
 
+def AddMovingObstacles(
+    builder: DiagramBuilder, scenario: Scenario, safety_filter: SafetyFilter
+) -> list[TrajectorySource]:
+    """Adds each moving sphere's path (``<name>_path``, a ``TrajectorySource``
+    of ``(c, cdot, cddot)``) and connects it to the filter's
+    ``<name>_motion`` port (the filter of ``filter: none`` has none)."""
+    sources = []
+    for spec, name in zip(
+        scenario.moving_spheres, moving_sphere_names(scenario), strict=True
+    ):
+        if scenario.filter == "none":
+            continue
+        source = builder.AddNamedSystem(
+            f"{name}_path",
+            TrajectorySource(
+                moving_sphere_path(spec, scenario.sim_duration_s),
+                output_derivative_order=2,
+                zero_derivatives_beyond_limits=True,
+            ),
+        )
+        builder.Connect(
+            source.get_output_port(), safety_filter.get_motion_input_port(name)
+        )
+        sources.append(source)
+    return sources
+
+
 def AddMeasurementNoise(
     builder: DiagramBuilder, scenario: Scenario, plant: MultibodyPlant
 ) -> tuple[OutputPort, VelocityNoise | None]:
@@ -390,12 +437,60 @@ class StudyDiagram:
     loggers: dict = field(default_factory=dict)
     velocity_noise: VelocityNoise | None = None
 
-    def SetInitialState(self, root_context) -> None:
-        """Sets the plant's v(0) from the scenario (q(0) is the default)."""
+    def SetInitialState(self, root_context, scenario: Scenario | None = None):
+        """Sets the plant's q(0) and v(0) from ``scenario`` (default: the
+        diagram's): ``q_start + initial_offset_rad`` and
+        ``initial_velocity_rad_s``."""
+        scenario = scenario or self.scenario
         plant_context = self.plant.GetMyMutableContextFromRoot(root_context)
-        self.plant.SetVelocities(
-            plant_context, np.asarray(self.scenario.initial_velocity_rad_s)
+        self.plant.SetPositions(
+            plant_context,
+            np.asarray(scenario.q_start) + np.asarray(scenario.initial_offset_rad),
         )
+        self.plant.SetVelocities(
+            plant_context, np.asarray(scenario.initial_velocity_rad_s)
+        )
+
+    def SetScenario(self, root_context, scenario: Scenario) -> None:
+        """Makes ``root_context`` run ``scenario`` on this diagram.
+
+        Sets every obstacle's geometry in the filter's parameters
+        (``SafetyFilter.SetObstacleParameters``) and the initial state
+        (:meth:`SetInitialState`).
+
+        Raises:
+            ConfigurationError: ``scenario`` differs from the diagram's in
+                something a context cannot change (``scenario.structure_of``;
+                build a diagram for it), or a value is out of range.
+        """
+        scenario.validate()
+        if structure_of(scenario) != self.structure:
+            raise ConfigurationError(
+                "the scenario differs from this diagram's in more than obstacle "
+                "geometry and initial state (scenario.structure_of); build a "
+                "diagram for it (MakeStudyDiagram)"
+            )
+        if scenario.filter != "none":
+            sf = self.safety_filter
+            filter_context = sf.GetMyMutableContextFromRoot(root_context)
+            barriers = make_barriers(scenario)
+            names = [o.name for o in scenario_obstacles(scenario)]
+            names += moving_sphere_names(scenario)
+            for name in names:
+                shape = next(b.barrier for b in barriers if b.barrier.name == name)
+                sf.SetObstacleParameters(filter_context, name, **shape.geometry())
+        self.SetInitialState(root_context, scenario)
+
+    @property
+    def structure(self) -> str:
+        """``structure_of(self.scenario)``: what this diagram fixes."""
+        if self._structure is None:
+            self._structure = structure_of(self.scenario)
+        return self._structure
+
+    _structure: str | None = field(default=None, init=False, repr=False)
+    reference_logs: dict = field(default_factory=dict, init=False, repr=False)
+    """The reference at the ticks of a run, by its ticks (``simulate`` fills it)."""
 
 
 def MakeStudyDiagram(
@@ -423,6 +518,7 @@ def MakeStudyDiagram(
     safety_filter = AddStudySafetyFilter(
         builder, scenario, controller_plant, solver=solver
     )
+    AddMovingObstacles(builder, scenario, safety_filter)
     measured_state, noise = AddMeasurementNoise(builder, scenario, plant)
     ConnectClosedLoop(
         builder,
@@ -452,3 +548,34 @@ def MakeStudyDiagram(
         loggers=loggers,
         velocity_noise=noise,
     )
+
+
+class StudyDiagramCache:
+    """Built study diagrams, one per structure (``scenario.structure_of``).
+
+    ``Get(scenario)`` returns a diagram that runs ``scenario`` once its
+    context is set with :meth:`StudyDiagram.SetScenario` (``simulate(scenario,
+    study=cache.Get(scenario))`` does it), building one only for a structure
+    not seen among the last ``max_size``. Diagrams are built without
+    Meshcat.
+    """
+
+    def __init__(self, max_size: int = 4):
+        if not (isinstance(max_size, int) and max_size >= 1):
+            raise ConfigurationError(f"max_size={max_size!r} must be an integer >= 1")
+        self.max_size = max_size
+        self._studies: OrderedDict[str, StudyDiagram] = OrderedDict()
+        self.builds = 0
+        """How many diagrams were built."""
+
+    def Get(self, scenario: Scenario) -> StudyDiagram:
+        key = structure_of(scenario.validate())
+        study = self._studies.get(key)
+        if study is None:
+            study = MakeStudyDiagram(scenario)
+            self.builds += 1
+            self._studies[key] = study
+            if len(self._studies) > self.max_size:
+                self._studies.popitem(last=False)
+        self._studies.move_to_end(key)
+        return study

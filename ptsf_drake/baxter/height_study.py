@@ -24,6 +24,7 @@ from tqdm import tqdm
 
 from ptsf_drake.baxter import plots
 from ptsf_drake.baxter.compare import ESF_HIGH, PTSF
+from ptsf_drake.baxter.diagram import MakeStudyDiagram
 from ptsf_drake.baxter.metrics import index_at
 from ptsf_drake.baxter.outputs import csv_text, run_one, write_outputs, write_run
 from ptsf_drake.baxter.scenario import Scenario, method_label
@@ -98,11 +99,14 @@ def run_height_study(
 
     Shows one progress bar for the sweep unless ``quiet``. Returns one row per
     shift (the classification and the figures of merit) and the logs of the
-    shifts in ``keep_logs`` (by shift).
+    shifts in ``keep_logs`` (by shift). The diagram is built once: each shift
+    only moves the sphere, a parameter of the filter's context; the jerk
+    figures are computed for the kept runs only.
     """
     base = (base or Scenario()).validate()
     dz_values = sweep_values() if dz_values is None else list(dz_values)
     keep = {round(float(v), 6) for v in keep_logs}
+    study = MakeStudyDiagram(base)
     rows, logs = [], {}
     bar = None
     if not quiet:
@@ -113,7 +117,10 @@ def run_height_study(
         for dz in dz_values:
             if bar is not None:
                 bar.set_postfix_str(f"dz = {dz * 1e3:+.1f} mm")
-            log, summary = run_one(lowered(base, dz), quiet=True)
+            kept = round(float(dz), 6) in keep
+            log, summary = run_one(
+                lowered(base, dz), quiet=True, study=study, jerk=kept
+            )
             rows.append(
                 {
                     "sphere_dz_m": float(dz),
@@ -125,7 +132,7 @@ def run_height_study(
                     "qp_failures": summary["qp_failures"],
                 }
             )
-            if round(float(dz), 6) in keep:
+            if kept:
                 logs[round(float(dz), 6)] = (log, summary)
             if bar is not None:
                 bar.update(1)

@@ -11,9 +11,15 @@ import functools
 import numpy as np
 from pydrake.multibody.plant import MultibodyPlant
 
+from ptsf_drake.barriers import PlaneBarrier, SphereBarrier
 from ptsf_drake.baxter.diagram import MakeControllerPlant
 from ptsf_drake.baxter.model import baxter_plant
-from ptsf_drake.baxter.scenario import Scenario, make_obstacles, scenario_to_dict
+from ptsf_drake.baxter.scenario import (
+    Scenario,
+    make_obstacles,
+    moving_sphere_path,
+    scenario_to_dict,
+)
 from ptsf_drake.baxter.simulation import SimulationLog
 from ptsf_drake.reference import ParabolicReference
 from ptsf_drake.robot_terms import RobotTerms
@@ -55,16 +61,45 @@ def plane_gaps(log: SimulationLog) -> np.ndarray:
     )
 
 
+def moving_sphere_centers(log: SimulationLog) -> np.ndarray:
+    """Each moving sphere's centre at each tick, shape (spheres, ticks, 3)."""
+    sc = log.scenario
+    out = np.empty((len(sc.moving_spheres), log.t.size, 3))
+    for i, spec in enumerate(sc.moving_spheres):
+        out[i] = moving_sphere_path(spec, sc.sim_duration_s).vector_values(log.t).T
+    return out
+
+
+def moving_sphere_distances(log: SimulationLog) -> np.ndarray:
+    """``||p_tool(t) - c(t)|| - R`` per tick and moving sphere, shape (ticks,
+    moving spheres): the centre where the filter saw it at the tick."""
+    radii = np.array([m.radius_m for m in log.scenario.moving_spheres])
+    centers = moving_sphere_centers(log)
+    return (np.linalg.norm(log.p_tool[None] - centers, axis=2) - radii[:, None]).T
+
+
 def obstacle_distance(log: SimulationLog) -> np.ndarray:
     """Distance of the tool to the nearest obstacle surface, per tick (Fig. 4).
 
-    Every obstacle of the scenario counts (``scenario.OBSTACLE_KINDS``), by
-    its barrier's exact ``distance``; inf without obstacles.
+    Every obstacle of the scenario counts (``scenario.OBSTACLE_KINDS``, by
+    its barrier's exact ``distance``, and the moving spheres); inf without
+    obstacles.
     """
-    obstacles = make_obstacles(log.scenario)
-    if not obstacles:
+    columns = [_distances(ob, log.p_tool) for ob in make_obstacles(log.scenario)]
+    columns += list(moving_sphere_distances(log).T)
+    if not columns:
         return np.full(log.t.size, np.inf)
-    return np.array([min(ob.distance(p) for ob in obstacles) for p in log.p_tool])
+    return np.min(columns, axis=0)
+
+
+def _distances(obstacle, points: np.ndarray) -> np.ndarray:
+    """``obstacle.distance`` at every point (the sphere and the plane in one
+    array operation each)."""
+    if type(obstacle) is SphereBarrier:
+        return np.linalg.norm(points - obstacle.center_m, axis=1) - obstacle.radius_m
+    if type(obstacle) is PlaneBarrier:
+        return points @ obstacle.normal - obstacle.offset_m
+    return np.array([obstacle.distance(p) for p in points])
 
 
 def activation_time(log: SimulationLog, threshold_nm=ACTIVATION_THRESHOLD_NM):
@@ -77,8 +112,12 @@ def _min_or_none(x: np.ndarray):
     return float(np.min(x)) if x.size else None
 
 
-def summarize(log: SimulationLog) -> dict:
-    """The run's figures of merit; errors and gaps are taken at t = T."""
+def summarize(log: SimulationLog, *, jerk: bool = True) -> dict:
+    """The run's figures of merit; errors and gaps are taken at t = T.
+
+    With ``jerk=False`` the jerk figures (:func:`jerk_summary`, which needs
+    the mass matrix at every tick) are None: sweeps do not record them.
+    """
     sc = log.scenario
     k_T = index_at(log, sc.duration_s)
     gaps = plane_gaps(log)
@@ -105,7 +144,8 @@ def summarize(log: SimulationLog) -> dict:
             float(np.percentile(ticks, 99) * 1e6) if ticks.size else None
         ),
         "time_at_T_s": float(log.t[k_T]),
-        **jerk_summary(log),
+        **(jerk_summary(log) if jerk else dict.fromkeys(JERK_KEYS)),
+        "min_moving_sphere_distance_m": _min_or_none(moving_sphere_distances(log)),
         "scenario": scenario_to_dict(sc),
     }
 
@@ -220,6 +260,10 @@ def peak_jerk_in_window(
     t = log.t[1:]
     mask = filter_active(log, threshold_nm)[1:] & (t >= start_s) & (t < end_s)
     return float(np.abs(jerk[mask]).max()) if mask.any() else None
+
+
+JERK_KEYS = ("peak_early_jerk_rad_s3", "peak_active_jerk_rad_s3")
+"""The keys :func:`jerk_summary` gives without a paired nominal run."""
 
 
 def jerk_summary(

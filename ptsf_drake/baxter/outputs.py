@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from ptsf_drake.baxter.diagram import StudyDiagram
 from ptsf_drake.baxter.metrics import summarize
 from ptsf_drake.baxter.scenario import Scenario
 from ptsf_drake.baxter.simulation import SimulationLog, simulate
@@ -106,10 +107,20 @@ def _optional(x, spec: str) -> str:
     return "n/a" if x is None else format(x, spec)
 
 
-def run_one(scenario: Scenario, *, quiet: bool = False):
-    """Simulates one scenario with a progress bar; returns (log, summary)."""
+def run_one(
+    scenario: Scenario,
+    *,
+    quiet: bool = False,
+    study: StudyDiagram | None = None,
+    jerk: bool = True,
+):
+    """Simulates one scenario with a progress bar; returns (log, summary).
+
+    ``study``: a diagram of the scenario's structure to run it on (see
+    ``simulate``); ``jerk``: as in ``summarize``.
+    """
     if quiet:
-        log = simulate(scenario)
+        log = simulate(scenario, study=study)
     else:
         with tqdm(
             total=scenario.sim_duration_s,
@@ -119,8 +130,10 @@ def run_one(scenario: Scenario, *, quiet: bool = False):
             file=sys.stderr,
             leave=False,
         ) as bar:
-            log = simulate(scenario, progress=lambda t: bar.update(t - bar.n))
-    return log, summarize(log)
+            log = simulate(
+                scenario, study=study, progress=lambda t: bar.update(t - bar.n)
+            )
+    return log, summarize(log, jerk=jerk)
 
 
 def save_run(

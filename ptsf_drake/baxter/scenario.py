@@ -13,9 +13,18 @@ The obstacle specs (``SphereSpec``, ``PlaneSpec``, ``BoxSpec``, ``CapsuleSpec``,
 the kinds of obstacle: the ``Scenario`` field of each, its spec, the prefix of
 its names (``sphere0``), its barrier and its Drake geometry.
 :func:`scenario_obstacles` lists a scenario's obstacles in that order.
+
+Moving obstacles (``moving_spheres``, :class:`MovingSphereSpec`) are balls
+whose centre follows a path: a constant-velocity line or a piecewise cubic
+through waypoints (:func:`moving_sphere_path`). The filter reads the path
+from a ``TrajectorySource`` on its ``moving_sphere<i>_motion`` port.
+
+What a context can change without a rebuild (:func:`structure_of`): the
+obstacles' geometry (the filter's parameters) and the initial state.
 """
 
 import dataclasses
+import itertools
 import math
 import typing
 from collections.abc import Callable
@@ -27,12 +36,14 @@ import yaml
 from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
 from pydrake.geometry import Box, Capsule, Cylinder, HalfSpace, Shape, Sphere
 from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
+from pydrake.trajectories import PiecewisePolynomial
 
 from ptsf_drake.barriers import (
     Barrier,
     BoxBarrier,
     CapsuleBarrier,
     CylinderBarrier,
+    MovingSphereBarrier,
     PlaneBarrier,
     SphereBarrier,
 )
@@ -137,6 +148,68 @@ class CylinderSpec:
     smoothing_m: float = 0.01
 
 
+@dataclass
+class MovingSphereSpec:
+    """A moving ball (``MovingSphereBarrier``): a radius and a path of its centre.
+
+    Without waypoints (``times_s`` empty) the path is the line ``c(t) =
+    start_m + velocity_m_s t`` over the run (held after ``sim_duration_s``).
+    With waypoints, it passes ``positions_m[i]`` at ``times_s[i]`` (strictly
+    increasing, at least two) on a shape-preserving piecewise cubic (Drake's
+    ``PiecewisePolynomial.CubicShapePreserving``: no overshoot between
+    waypoints, C1), at rest at the first and the last waypoint and held there
+    before and after; ``start_m`` and ``velocity_m_s`` are then not used.
+    """
+
+    radius_m: float = 0.05
+    start_m: list[float] = field(default_factory=lambda: [1.2, -0.34, 0.19])
+    velocity_m_s: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    times_s: list[float] = field(default_factory=list)
+    positions_m: list[list[float]] = field(default_factory=list)
+
+
+MOVING_SPHERE_PREFIX = "moving_sphere"
+"""Moving spheres are named ``moving_sphere0``, ``moving_sphere1``, ..."""
+
+
+def moving_sphere_names(scenario: "Scenario") -> list[str]:
+    """The names of the scenario's moving spheres, in list order."""
+    return [f"{MOVING_SPHERE_PREFIX}{i}" for i in range(len(scenario.moving_spheres))]
+
+
+def moving_sphere_path(spec: MovingSphereSpec, duration_s: float):
+    """The centre's path (a 3-d ``PiecewisePolynomial``) over ``[0, duration_s]``
+    for the line, over the waypoints' times otherwise.
+
+    Its value is held outside its time span (``value(t)`` clamps the time;
+    drive the filter with ``TrajectorySource(path, output_derivative_order=2,
+    zero_derivatives_beyond_limits=True)``, which also zeroes the derivatives
+    there).
+    """
+    if spec.times_s:
+        return PiecewisePolynomial.CubicShapePreserving(
+            np.asarray(spec.times_s, dtype=float),
+            np.asarray(spec.positions_m, dtype=float).T,
+            zero_end_point_derivatives=True,
+        )
+    start = np.asarray(spec.start_m, dtype=float)
+    end = start + duration_s * np.asarray(spec.velocity_m_s, dtype=float)
+    return PiecewisePolynomial.FirstOrderHold(
+        [0.0, float(duration_s)], np.column_stack([start, end])
+    )
+
+
+def moving_sphere_barriers(scenario: "Scenario") -> list[Barrier]:
+    """The scenario's moving spheres as ``MovingSphereBarrier`` s, named
+    :func:`moving_sphere_names`."""
+    return [
+        MovingSphereBarrier(radius_m=spec.radius_m, name=name)
+        for spec, name in zip(
+            scenario.moving_spheres, moving_sphere_names(scenario), strict=True
+        )
+    ]
+
+
 # -- the kinds of obstacle: one row each --
 
 
@@ -232,6 +305,9 @@ class ObstacleKind:
     X_WG (planes: a ``HalfSpace``)."""
     complete_entries: bool
     """Must each YAML entry give every field (no meaningful defaults)?"""
+    fixed_fields: tuple[str, ...] = ()
+    """Fields of the spec that are not filter parameters (changing them
+    needs a new diagram, :func:`structure_of`); the others are geometry."""
 
 
 OBSTACLE_KINDS = (
@@ -239,9 +315,17 @@ OBSTACLE_KINDS = (
         "spheres", SphereSpec, "sphere", _sphere_barrier, _sphere_geometry, True
     ),
     ObstacleKind("planes", PlaneSpec, "plane", _plane_barrier, _plane_geometry, True),
-    ObstacleKind("boxes", BoxSpec, "box", _box_barrier, _box_geometry, False),
     ObstacleKind(
-        "capsules", CapsuleSpec, "capsule", _capsule_barrier, _capsule_geometry, False
+        "boxes", BoxSpec, "box", _box_barrier, _box_geometry, False, ("smoothing_m",)
+    ),
+    ObstacleKind(
+        "capsules",
+        CapsuleSpec,
+        "capsule",
+        _capsule_barrier,
+        _capsule_geometry,
+        False,
+        ("smoothing_m",),
     ),
     ObstacleKind(
         "cylinders",
@@ -250,6 +334,7 @@ OBSTACLE_KINDS = (
         _cylinder_barrier,
         _cylinder_geometry,
         False,
+        ("smoothing_m",),
     ),
 )
 """Every kind of obstacle, in the order the filter's rows list them."""
@@ -315,9 +400,13 @@ class Scenario:
     c: float = 1.2
     """PTSf gain c (eq. 12)."""
     mu2_max: float = 6.25
-    """Saturation of mu2 (Section V), reached at 0.6 T."""
+    """Saturation of mu2 (Section V). The paper clips there, at 0.6 T = 3.6 s
+    (mu2 = (T / (T - t))^2); see ``mu2_blend``."""
     mu2_blend: float = 2.5
-    """Width (mu2 units) of the C1 blend into the saturation; 0: hard clip."""
+    """Width (mu2 units) of the C1 blend into the saturation, from ``mu2_max -
+    blend/2`` to ``mu2_max + blend/2``: with the defaults from mu2 = 5 to
+    7.5, that is from 3.32 s to 3.81 s (not 0.6 T). 0: the paper's hard clip
+    at 3.6 s, where k0 jumps (``--mu2-blend 0``, docs/reproduction.md)."""
     rho: float = 4.0
     """ESf gain rho (eq. 58)."""
     nominal_k: float = 1.0
@@ -361,6 +450,9 @@ class Scenario:
     capsules: list[CapsuleSpec] = field(default_factory=list)
     cylinders: list[CylinderSpec] = field(default_factory=list)
     """More obstacles, guarded on every control point like the spheres."""
+    moving_spheres: list[MovingSphereSpec] = field(default_factory=list)
+    """Balls that move along a path (:class:`MovingSphereSpec`), guarded on
+    every control point; named ``moving_sphere0``, ..."""
 
     def validate(self) -> "Scenario":
         """Raises ConfigurationError naming the first value out of range."""
@@ -378,6 +470,7 @@ class Scenario:
         ):
             _check_vector(getattr(self, name), name, 7)
         _check_obstacles(self)
+        _check_moving_spheres(self)
         _check_control_points(self)
         _check_robustness(self)
         return self
@@ -445,8 +538,33 @@ def _check_obstacles(sc: Scenario) -> None:
             raise ConfigurationError(f"{obstacle.where}: {e}") from None
 
 
+def _check_moving_spheres(sc: Scenario) -> None:
+    for i, m in enumerate(sc.moving_spheres):
+        where = f"moving_spheres[{i}]"
+        _check_number(m.radius_m, f"{where}.radius_m", "> 0", lambda x: x > 0)
+        _check_vector(m.start_m, f"{where}.start_m", 3)
+        _check_vector(m.velocity_m_s, f"{where}.velocity_m_s", 3)
+        if not isinstance(m.times_s, list) or not isinstance(m.positions_m, list):
+            raise ConfigurationError(f"{where}: times_s and positions_m must be lists")
+        if not m.times_s and not m.positions_m:
+            continue  # the line
+        if len(m.times_s) < 2 or len(m.positions_m) != len(m.times_s):
+            raise ConfigurationError(
+                f"{where}: times_s ({len(m.times_s)}) and positions_m "
+                f"({len(m.positions_m)}) must give the same number (>= 2) of "
+                "waypoints"
+            )
+        _check_vector(m.times_s, f"{where}.times_s", len(m.times_s))
+        if any(b <= a for a, b in itertools.pairwise(m.times_s)) or m.times_s[0] < 0:
+            raise ConfigurationError(
+                f"{where}.times_s={m.times_s!r} must be >= 0 and strictly increasing"
+            )
+        for k, p in enumerate(m.positions_m):
+            _check_vector(p, f"{where}.positions_m[{k}]", 3)
+
+
 def _check_control_points(sc: Scenario) -> None:
-    if not sc.control_points and scenario_obstacles(sc):
+    if not sc.control_points and (scenario_obstacles(sc) or sc.moving_spheres):
         raise ConfigurationError("control_points must not be empty")
     for i, cp in enumerate(sc.control_points):
         if not isinstance(cp.frame, str) or not cp.frame:
@@ -572,7 +690,11 @@ def _entry_schemas() -> list[tuple[str, type, bool]]:
     """(key, spec, complete) of every list of entries: the obstacle kinds and
     the control points; ``complete``: each entry must give every field."""
     kinds = [(k.key, k.spec, k.complete_entries) for k in OBSTACLE_KINDS]
-    return [*kinds, ("control_points", ControlPointSpec, True)]
+    return [
+        *kinds,
+        ("moving_spheres", MovingSphereSpec, False),
+        ("control_points", ControlPointSpec, True),
+    ]
 
 
 def _check_entries(raw: dict, where: str) -> None:
@@ -614,6 +736,27 @@ def _check_scalars(raw: dict, schema, where: str, prefix: str) -> None:
             raise ConfigurationError(
                 f"{where}: {prefix}{name}={value!r} must be of type {hint.__name__}"
             )
+
+
+def structure_of(scenario: Scenario) -> str:
+    """What a built study diagram fixes: the scenario without the values a
+    context sets (YAML text; equal texts, one diagram).
+
+    Left out: every obstacle's geometry (all fields but each kind's
+    ``fixed_fields``; moving spheres' radii), the filter's parameters, and
+    ``initial_offset_rad`` and ``initial_velocity_rad_s``, the initial state.
+    The number of obstacles of each kind is kept (it is the filter's rows).
+    """
+    data = dataclasses.asdict(scenario)
+    for kind in OBSTACLE_KINDS:
+        data[kind.key] = [
+            {k: v for k, v in entry.items() if k in kind.fixed_fields}
+            for entry in data[kind.key]
+        ]
+    for entry in data["moving_spheres"]:
+        del entry["radius_m"]
+    del data["initial_offset_rad"], data["initial_velocity_rad_s"]
+    return yaml.safe_dump(data, sort_keys=True)
 
 
 def scenario_to_dict(scenario: Scenario) -> dict:

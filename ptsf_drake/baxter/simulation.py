@@ -11,7 +11,6 @@ from pydrake.systems.analysis import Simulator
 from ptsf_drake.baxter.diagram import MakeStudyDiagram, StudyDiagram
 from ptsf_drake.baxter.model import TOOL_FRAME
 from ptsf_drake.baxter.scenario import Scenario
-from ptsf_drake.robot_terms import ControlPoint, RobotTerms
 
 
 @dataclass
@@ -83,9 +82,14 @@ def simulate(
     """Builds and runs the closed loop; returns the per-tick logs.
 
     Args:
+        scenario: the run (default: the paper's, or ``study``'s).
         progress: optional callable ``progress(t)`` called about 100 times.
         study: a diagram already built by :func:`MakeStudyDiagram` (then
-            ``scenario``, ``controller_plant`` and ``solver`` are ignored).
+            ``controller_plant``, ``meshcat`` and ``solver`` are ignored). With
+            ``scenario`` too, the run is ``scenario`` on that diagram: its
+            obstacles' geometry and initial state are set in the run's
+            context (:meth:`StudyDiagram.SetScenario`; anything else must
+            equal the diagram's scenario).
         solver: the filter's QP solver (default DAQP).
 
     Raises:
@@ -100,13 +104,16 @@ def simulate(
             meshcat=meshcat,
             solver=solver,
         )
-    scenario = study.scenario
     simulator = Simulator(study.diagram)
     context = simulator.get_mutable_context()
+    if scenario is None or scenario is study.scenario:
+        scenario = study.scenario
+        study.SetInitialState(context)
+    else:
+        study.SetScenario(context, scenario)
     period = scenario.control_period_s
     n_ticks = round(scenario.sim_duration_s / period)
     t_end = n_ticks * period
-    study.SetInitialState(context)
     wall_start = time.perf_counter()
     simulator.Initialize()
     if progress is None:
@@ -116,14 +123,49 @@ def simulate(
             simulator.AdvanceTo(t)
             progress(min(t, scenario.sim_duration_s))
     wall = time.perf_counter() - wall_start
-    return _collect(study, simulator, n_ticks, wall)
+    return _collect(study, scenario, simulator, n_ticks, wall)
 
 
-def _collect(study: StudyDiagram, simulator: Simulator, n_ticks: int, wall: float):
+def tool_positions(plant: MultibodyPlant, q: np.ndarray) -> np.ndarray:
+    """The tool point (``TOOL_FRAME``'s origin) at each row of ``q``, in the
+    world: forward kinematics on ``plant``, shape (len(q), 3)."""
+    context = plant.CreateDefaultContext()
+    frame = plant.GetFrameByName(TOOL_FRAME)
+    out = np.empty((len(q), 3))
+    for k, qk in enumerate(q):
+        plant.SetPositions(context, qk)
+        out[k] = frame.CalcPoseInWorld(context).translation()
+    return out
+
+
+def _reference_log(study: StudyDiagram, t: np.ndarray) -> tuple[np.ndarray, ...]:
+    """q_d, v_d, vdot_d and the desired tool path at the ticks ``t``: they
+    depend on the diagram alone (its reference), so they are kept with it."""
+    cache = study.reference_logs
+    key = (t.size, float(t[-1]))
+    if key not in cache:
+        refs = [study.reference.Evaluate(ti) for ti in t]
+        q_d = np.array([r[0] for r in refs])
+        cache[key] = (
+            q_d,
+            np.array([r[1] for r in refs]),
+            np.array([r[2] for r in refs]),
+            tool_positions(study.controller_plant, q_d),
+        )
+    return tuple(a.copy() for a in cache[key])
+
+
+def _collect(
+    study: StudyDiagram,
+    scenario: Scenario,
+    simulator: Simulator,
+    n_ticks: int,
+    wall: float,
+):
     context = simulator.get_context()
     logs = {k: v.FindLog(context) for k, v in study.loggers.items()}
     t_raw = logs["state"].sample_times()
-    period = study.scenario.control_period_s
+    period = scenario.control_period_s
     expected = np.arange(n_ticks + 1) * period
     if t_raw.shape != expected.shape or not np.allclose(t_raw, expected, atol=1e-9):
         raise RuntimeError(
@@ -136,17 +178,8 @@ def _collect(study: StudyDiagram, simulator: Simulator, n_ticks: int, wall: floa
     diag = logs["diagnostics"].data().T
     sl = study.safety_filter.diagnostics_slices()
     t = expected[: n_ticks + 1]
-    ref = study.reference
-    refs = [ref.Evaluate(ti) for ti in t]
-    q_d = np.array([r[0] for r in refs])
+    q_d, v_d, vdot_d, p_tool_d = _reference_log(study, t)
     q = x[:, :n]
-    tool = RobotTerms(study.controller_plant, [ControlPoint(frame=TOOL_FRAME)])
-    p_tool = np.array(
-        [tool.Update(qi, np.zeros(n), dynamics=False).points[0].p for qi in q]
-    )
-    p_tool_d = np.array(
-        [tool.Update(qi, np.zeros(n), dynamics=False).points[0].p for qi in q_d]
-    )
     filter_context = study.safety_filter.GetMyContextFromRoot(context)
     nominal_context = study.nominal.GetMyContextFromRoot(context)
     return SimulationLog(
@@ -154,8 +187,8 @@ def _collect(study: StudyDiagram, simulator: Simulator, n_ticks: int, wall: floa
         q=q,
         v=x[:, n:],
         q_desired=q_d,
-        v_desired=np.array([r[1] for r in refs]),
-        vdot_desired=np.array([r[2] for r in refs]),
+        v_desired=v_d,
+        vdot_desired=vdot_d,
         tau_nominal=diag[:, sl["nominal_torque"]],
         tau_safe=tau,
         h=diag[:, sl["h"]],
@@ -164,13 +197,13 @@ def _collect(study: StudyDiagram, simulator: Simulator, n_ticks: int, wall: floa
         qp_status=diag[:, sl["qp_status"]][:, 0].astype(int),
         delta_tau_norm=diag[:, sl["delta_tau_norm"]][:, 0],
         sigma_min_J=diag[:, sl["sigma_min_J"]][:, 0],
-        p_tool=p_tool,
+        p_tool=tool_positions(study.controller_plant, q),
         p_tool_desired=p_tool_d,
         barrier_names=[b.label for b in study.safety_filter.barriers],
         qp_failures=int(diag[-1, sl["qp_failures"]][0]),
         wall_time_s=wall,
         tick_durations_s=study.safety_filter.tick_durations_s(filter_context),
-        scenario=study.scenario,
+        scenario=scenario,
         filter_tick_phases_s=study.safety_filter.tick_phases_s(filter_context),
         nominal_tick_durations_s=study.nominal.tick_durations_s(nominal_context),
         nominal_tick_phases_s=study.nominal.tick_phases_s(nominal_context),

@@ -7,6 +7,8 @@ The scene, under ``/ptsf`` (the arm itself is the ``MeshcatVisualizer``'s, under
   capsules, cylinders) as its Drake shape, translucent blue while its barriers
   are inactive and translucent orange while the filter's QP row of one of
   them is binding;
+- every moving sphere (``Scenario.moving_spheres``) as a ball that follows
+  its path (:meth:`StudyScene.SetMovingSpheres`), coloured like the others;
 - every plane obstacle (a ``HalfSpace``, which Meshcat cannot draw) as a table
   top, a thin box whose top face is the plane, wood-coloured, orange while its
   barrier is binding;
@@ -65,7 +67,13 @@ from ptsf_drake.baxter.model import (
     AddBaxterPlantSceneGraph,
     baxter_plant,
 )
-from ptsf_drake.baxter.scenario import Scenario, method_label, scenario_obstacles
+from ptsf_drake.baxter.scenario import (
+    Scenario,
+    method_label,
+    moving_sphere_names,
+    moving_sphere_path,
+    scenario_obstacles,
+)
 from ptsf_drake.errors import ConfigurationError
 from ptsf_drake.reference import ParabolicReference
 from ptsf_drake.robot_terms import ControlPoint, RobotTerms
@@ -250,7 +258,14 @@ class StudyScene:
         self.scenario = scenario
         self.prefix = prefix.rstrip("/")
         self.obstacles = scenario_obstacles(scenario)
+        self.moving_paths = {
+            name: (moving_sphere_path(spec, scenario.sim_duration_s), spec.radius_m)
+            for spec, name in zip(
+                scenario.moving_spheres, moving_sphere_names(scenario), strict=True
+            )
+        }
         self.shapes = [obstacle.name for obstacle in self.obstacles]
+        self.shapes += list(self.moving_paths)
         self.barrier_labels = list(barrier_labels)
         self._shape_of_row = []
         for label in self.barrier_labels:
@@ -284,6 +299,13 @@ class StudyScene:
             for state, rgba in (("idle", idle), ("active", active)):
                 mc.SetObject(self.path(obstacle.name, state), shape, rgba)
             mc.SetTransform(self.path(obstacle.name), X_WG)
+        for name, (_, radius_m) in self.moving_paths.items():
+            for state, rgba in (
+                ("idle", OBSTACLE_IDLE_RGBA),
+                ("active", OBSTACLE_ACTIVE_RGBA),
+            ):
+                mc.SetObject(self.path(name, state), Sphere(radius_m), rgba)
+        self.SetMovingSpheres(0.0)
         self.SetActivity(np.zeros(len(self.shapes), dtype=bool))
         self.SetPath("reference_path", reference_path, REFERENCE_PATH_RGBA, PATH_DOT_M)
 
@@ -297,6 +319,14 @@ class StudyScene:
         self.meshcat.SetObject(
             self.path(name, "dots"), _point_cloud(points), size_m, rgba
         )
+
+    def SetMovingSpheres(self, t: float, time_in_recording=None) -> None:
+        """Puts each moving sphere where its path is at time ``t`` (and
+        records it when recording)."""
+        for name, (path, _) in self.moving_paths.items():
+            self.meshcat.SetTransform(
+                self.path(name), RigidTransform(path.value(t)[:, 0]), time_in_recording
+            )
 
     # ---- activity ---------------------------------------------------------
 
@@ -444,6 +474,7 @@ class FilterActivityVisualizer(LeafSystem):
         diag = self._diag_port.Eval(context)
         shapes = self._scene.ShapeActivity(diag[self._slice] > 0.5)
         self._scene.SetActivity(shapes, context.get_time())
+        self._scene.SetMovingSpheres(context.get_time(), context.get_time())
         return EventStatus.Succeeded()
 
 
@@ -636,6 +667,7 @@ class _ReplayRecorder:
             self.diagram.ForcedPublish(self.context)
             scene.SetActivity(per_frame[f], offset + t)
             scene.SetToolMarker(log.p_tool[k], offset + t)
+            scene.SetMovingSpheres(log.t[k], offset + t)
             if realtime_rate is not None:
                 delay = t / realtime_rate - (time.perf_counter() - wall_start)
                 if delay > 0:

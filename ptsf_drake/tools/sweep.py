@@ -13,6 +13,10 @@ into the output directory:
   sweep.json    the sweep itself: variants, executor, workers, wall time
 
 A run that raises is recorded (status ``error`` and the message), not fatal.
+Each worker builds the study's diagram once per structure and runs every
+variant that changes only obstacle geometry or the initial state on it
+(``StudyDiagramCache``: the geometry is the filter's context parameters);
+other variants (gains, filter, T, ...) get their own diagram.
 Parameters are dotted paths into ``Scenario`` (list items by index), e.g.
 ``c``, ``rho``, ``spheres.0.radius_m``, ``spheres.0.center_m.2``,
 ``planes.0.offset_m``; and ``initial_offset_seed`` (with
@@ -45,6 +49,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from ptsf_drake.baxter.diagram import StudyDiagramCache
 from ptsf_drake.baxter.metrics import summarize
 from ptsf_drake.baxter.outputs import csv_text
 from ptsf_drake.baxter.scenario import (
@@ -71,11 +76,12 @@ OUTCOMES = ("reached", "not reached", "collided", "error")
 DISTANCE_COLUMNS = (
     "min_sphere_distance_m",
     "min_table_gap_m",
+    "min_moving_sphere_distance_m",
     "min_point_obstacle_distance_m",
 )
-"""The closest approaches a row may hold: the tool to the spheres and to the
-planes (``summarize``), every control point to every obstacle (see
-:func:`run_variant`)."""
+"""The closest approaches a row may hold: the tool to the spheres, the
+planes and the moving spheres (``summarize``), every control point to every
+static obstacle (see :func:`run_variant`)."""
 SUMMARIZED_KINDS = ("spheres", "planes")
 """The obstacle kinds whose distance to the tool ``summarize`` reports by kind."""
 
@@ -229,18 +235,27 @@ def closest_approach_m(row: Mapping) -> float:
     return min(distances, default=math.inf)
 
 
+_STUDIES = StudyDiagramCache()
+"""This process's built diagrams (each worker has its own)."""
+
+
 def run_variant(base: Scenario, variant: Mapping, index: int) -> dict:
     """Simulates one variant; never raises: a failure is a row with its message.
 
-    Module-level so that process pools and Dask workers can pickle it.
+    Module-level so that process pools and Dask workers can pickle it. Runs
+    on this process's diagram of the variant's structure (``_STUDIES``).
     """
     row = {"run": index, **dict(variant)}
     start = time.perf_counter()
     try:
         scenario = apply_variant(base, variant)
-        log = simulate(scenario)
-        summary = summarize(log)
+        log = simulate(scenario, study=_STUDIES.Get(scenario))
+        summary = summarize(log, jerk=False)
         row.update({k: summary[k] for k in SUMMARY_COLUMNS if k in summary})
+        if scenario.moving_spheres:
+            row["min_moving_sphere_distance_m"] = summary[
+                "min_moving_sphere_distance_m"
+            ]
         others = [
             o
             for o in scenario_obstacles(scenario)
