@@ -21,6 +21,7 @@ Examples:
   python -m ptsf_drake.run --scenario my_scenario.yaml --output-dir out/mine
   python -m ptsf_drake.run --filter ptsf --meshcat
   python -m ptsf_drake.run --compare            # Figs. 3-9 and the table
+  python -m ptsf_drake.run --compare --mu2-blend 0   # with the paper's hard clip
   python -m ptsf_drake.run --height-study       # Fig. 10
   python -m ptsf_drake.run --sim-duration 7        # continue 1 s past T
   python -m ptsf_drake.run --velocity-noise 0.02 --noise-seed 3
@@ -79,6 +80,15 @@ def _parser() -> argparse.ArgumentParser:
         type=finite_float,
         default=None,
         help=f"saturation of mu2 (default {_DEFAULTS.mu2_max})",
+    )
+    parser.add_argument(
+        "--mu2-blend",
+        type=finite_float,
+        default=None,
+        metavar="WIDTH",
+        help="width of the C1 blend of mu2 into its saturation (default "
+        f"{_DEFAULTS.mu2_blend}: from mu2 = 5 at 3.32 s to 7.5 at 3.81 s); 0 is "
+        "the paper's hard clip at 3.6 s, where k0 jumps (also with --compare)",
     )
     parser.add_argument(
         "--sphere-dz",
@@ -210,6 +220,8 @@ def scenario_from_args(args: argparse.Namespace) -> Scenario:
         changes["c"] = args.c
     if args.mu2_max is not None:
         changes["mu2_max"] = args.mu2_max
+    if args.mu2_blend is not None:
+        changes["mu2_blend"] = args.mu2_blend
     if args.duration is not None:
         changes["duration_s"] = changes["sim_duration_s"] = args.duration
     options = {

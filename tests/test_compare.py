@@ -20,6 +20,7 @@ from ptsf_drake.baxter.compare import (
     MethodRun,
     comparison_rows,
     format_markdown,
+    peak_jerk_between,
 )
 from ptsf_drake.baxter.diagram import MakeControllerPlant
 from ptsf_drake.baxter.height_study import classify, sweep_values
@@ -177,6 +178,18 @@ def test_table_converts_units_and_marks_missing_values():
     assert md[0] == f"| figure of merit | {PTSF.label} | {ESF_HIGH.label} |"
     assert len(md) == 2 + len(rows[0]) - 1  # one line per figure of merit
     assert "| activation (s) | 1.500 | n/a |" in md
+
+
+def test_peak_jerk_between_takes_every_tick_of_the_window():
+    t = np.arange(1, 6001) * 1e-3
+    jerk = np.zeros((t.size, 7))
+    jerk[3399, 2] = -9.0  # t = 3.400: in
+    jerk[3999, 4] = 50.0  # t = 4.000: out
+    jerk[3700, 6] = 4.0
+    run = MethodRun(PTSF, None, {}, t, jerk, None)
+    assert peak_jerk_between(run, 3.4, 4.0) == 9.0
+    assert peak_jerk_between(run, 3.5, 4.0) == 4.0
+    assert peak_jerk_between(run, 7.0, 8.0) is None
 
 
 def test_every_method_has_its_own_colour():

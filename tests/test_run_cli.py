@@ -7,6 +7,9 @@ import sys
 import numpy as np
 import pytest
 
+from ptsf_drake.baxter.diagram import make_filter_schedule, make_nominal_schedule
+from ptsf_drake.run import _parser, scenario_from_args
+
 MAIN = [sys.executable, "-m", "ptsf_drake.run"]
 
 
@@ -94,6 +97,7 @@ def test_sphere_dz_and_esf_options(tmp_path):
         (["--rho", "-1", "--filter", "esf"], "rho=-1.0 must be > 0"),
         (["--c", "nan"], "not finite"),
         (["--mu2-max", "0.5"], "mu2_max=0.5"),
+        (["--mu2-blend", "20"], "mu2_blend=20.0 must be in [0, 2 (mu2_max - 1)]"),
         (["--scenario", "does/not/exist.yaml"], "does not exist"),
     ],
 )
@@ -120,3 +124,21 @@ def test_refuses_to_overwrite_an_earlier_run(ptsf_run):
     result = _run(["--output-dir", str(out), "--quiet"], out.parent)
     assert result.returncode == 2 and "--overwrite" in result.stderr
     assert (out / "summary.json").read_text() == before
+
+
+def test_mu2_blend_0_is_the_papers_hard_clip_at_0_6_T():
+    """``--mu2-blend 0``: k0 of the PTSf and of the nominal jumps at 3.6 s by
+    c (2/T) mu2 mu1 = c 6.25 (2/6) 2.5; with the default it is continuous and
+    mu2 saturates at 3.81 s."""
+    clip = scenario_from_args(_parser().parse_args(["--mu2-blend", "0"]))
+    default = scenario_from_args(_parser().parse_args([]))
+    assert (clip.mu2_blend, default.mu2_blend) == (0.0, 2.5)
+    for make, c in ((make_filter_schedule, clip.c), (make_nominal_schedule, 1.0)):
+        jump = make(clip).gains(3.6 - 1e-9)[1] - make(clip).gains(3.6 + 1e-9)[1]
+        assert jump == pytest.approx(c * (2 / 6) * 6.25 * 2.5, rel=1e-6)
+        smooth = make(default)
+        assert smooth.gains(3.6 - 1e-9)[1] == pytest.approx(
+            smooth.gains(3.6 + 1e-9)[1], abs=1e-6
+        )
+        assert smooth.t_saturation == pytest.approx(6 * (1 - 1 / 7.5**0.5))
+        assert smooth.t_saturation == pytest.approx(3.809, abs=1e-3)

@@ -145,6 +145,21 @@ def run_methods(
 
 # ---- the table ---------------------------------------------------------------
 
+CLIP_WINDOW_S = (3.4, 4.0)
+"""Where mu2 saturates (3.6 s with the paper's hard clip, 3.32-3.81 s with the
+default blend): the PTSf's and the nominal controller's k0 jump there with
+the hard clip."""
+
+
+def peak_jerk_between(run: MethodRun, start_s: float, end_s: float) -> float | None:
+    """``max_j max_k |jerk[k, j]|`` over the ticks ``start_s <= t_k < end_s``,
+    whether the filter acts or not (the nominal controller's gains saturate
+    too); None without a jerk or a tick in the window."""
+    if run.jerk is None:
+        return None
+    window = (run.jerk_t >= start_s) & (run.jerk_t < end_s)
+    return float(np.abs(run.jerk[window]).max()) if window.any() else None
+
 
 def _mm(x):
     return None if x is None else 1e3 * x
@@ -206,6 +221,12 @@ def _columns():
             "peak_early_filter_jerk_rad_s3",
             "peak early jerk added by the filter (rad/s^3)",
             lambda r: r.summary.get("peak_early_filter_jerk_rad_s3"),
+            "{:.2f}",
+        ),
+        (
+            "peak_clip_jerk_rad_s3",
+            "peak jerk 3.4-4.0 s, around the mu2 saturation (rad/s^3)",
+            lambda r: peak_jerk_between(r, *CLIP_WINDOW_S),
             "{:.2f}",
         ),
         (
