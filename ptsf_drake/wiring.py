@@ -33,7 +33,8 @@ def AddSafetyFilter(
     filter's ``state``, ``nominal_torque`` (your controller's torque output) to
     its ``nominal_torque`` and its ``safe_torque`` to ``actuation`` (default:
     ``plant.get_actuation_input_port()``). Do not also connect your
-    controller to the plant.
+    controller to the plant. A moving obstacle's port (``"<name>_motion"``,
+    ``get_motion_input_port(name)``) is left for you to connect.
 
     Args:
         builder: the builder holding ``plant`` and your controller.
