@@ -301,10 +301,9 @@ class SafetyFilter(LeafSystem):
                 self._parameter_index[i] = self.DeclareNumericParameter(
                     BasicVector(vector)
                 )
-        taken = {"state", "nominal_torque", "nominal_acceleration"}
         self._motion_ports: list[tuple[str, InputPort]] = []
         for name, size in self._input_sizes.items():
-            if name in taken:
+            if self.HasInputPort(name):
                 raise ConfigurationError(
                     f"a barrier's input port {name!r} clashes with the filter's "
                     "own port of that name; rename the obstacle"
