@@ -22,6 +22,7 @@ from ptsf_drake.baxter.visualization import (
     write_replay,
 )
 from ptsf_drake.errors import ConfigurationError, UnsafeInitialStateError
+from ptsf_drake.tools import sweep
 
 T_CROSS_S = 3.5
 SPEED_M_S = 0.4
@@ -214,3 +215,27 @@ def test_the_cache_builds_once_per_structure():
     assert b is not a and cache.builds == 2
     cache.Get(SHORT.replace(rho=3.0))  # evicts the least recently used (a)
     assert cache.Get(SHORT) is not a and cache.builds == 4
+
+
+def test_a_sweep_over_a_moving_ball_classifies_by_its_distance():
+    """The nominal alone, with a ball whose centre passes 2 cm from the tool
+    at A at t = 0.02 s (the tool has not moved yet): a 5-cm ball is a
+    collision, a 1-cm one is not; the row records the closest approach."""
+    p0 = reference_tool_path(SHORT, 2)[0] + [0.0, 0.0, 0.02]
+    ball = MovingSphereSpec(
+        radius_m=0.05,
+        start_m=[p0[0] + 0.01, p0[1], p0[2]],
+        velocity_m_s=[-0.5, 0.0, 0.0],
+    )
+    base = SHORT.replace(filter="none", spheres=[], moving_spheres=[ball])
+    rows = [
+        sweep.run_variant(base, {"moving_spheres.0.radius_m": r}, i)
+        for i, r in enumerate((0.05, 0.01))
+    ]
+    assert [r["status"] for r in rows] == ["ok", "ok"]
+    assert rows[0]["min_moving_sphere_distance_m"] < -0.02
+    assert rows[1]["min_moving_sphere_distance_m"] > 0.0
+    assert rows[0]["min_moving_sphere_distance_m"] == pytest.approx(
+        rows[1]["min_moving_sphere_distance_m"] - 0.04, abs=1e-12
+    )
+    assert [r["outcome"] for r in rows] == ["collided", "reached"]
