@@ -47,7 +47,9 @@ and adds the gains of its schedule, the same for every row::
 the sphere's ``center_m`` (3) and ``radius_m`` (1)). :meth:`Barrier.parameters`
 gives it as one vector, the obstacle as declared (before any growth by
 :meth:`~Barrier.inflated`), and :meth:`Barrier.with_parameters` makes the
-same kind of obstacle with another vector, grown as this one was. The filter
+same kind of obstacle with another vector, grown as this one was (a shape's
+``inflated`` returns ``self._grown(grown_shape, radius_m)``, which records
+the growth). The filter
 keeps each row's vector in its context as a Drake numeric parameter and binds
 the row, once per context and whenever the vector changes, to the shape of that
 vector: one built filter then serves obstacles of any size and place.
