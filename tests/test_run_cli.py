@@ -22,7 +22,7 @@ def ptsf_run(tmp_path_factory):
     return out, result
 
 
-def test_paper_run_meets_the_issue_figures(ptsf_run):
+def test_paper_run_meets_the_reproduction_figures(ptsf_run):
     out, result = ptsf_run
     summary = json.loads((out / "summary.json").read_text())
     assert summary["filter"] == "ptsf"
