@@ -10,8 +10,16 @@ directory:
   replay.html   the run in Meshcat, one standalone file: open it in a browser
                 (no server, no Python needed)
 
-With --meshcat, the run is also played live in a Meshcat served on this
-machine; the URL is printed and it keeps serving until Enter or Ctrl-C.
+With --meshcat, the run is simulated live, at real time, in a Meshcat served
+on this machine (the URL is printed) and recorded as it goes; the achieved
+real-time rate is printed, and Meshcat keeps serving until Enter or Ctrl-C.
+With --meshcat --fast it is simulated as fast as possible first and then
+replayed in Meshcat. --compare --meshcat replays the four runs side by side.
+
+With --interactive, Meshcat's controls restart the task, switch the filter
+(PTSf, ESf rho = 4, ESf rho = 1.5, none) and quit, and sliders set the
+sphere and the table (drawn only, for now); it serves until Quit, Ctrl-C,
+Enter or end of input, or --duration-limit seconds, then writes the last run.
 
 Examples:
 
@@ -20,6 +28,8 @@ Examples:
   python -m ptsf_drake.run --filter ptsf --sphere-dz -0.12
   python -m ptsf_drake.run --scenario my_scenario.yaml --output-dir out/mine
   python -m ptsf_drake.run --filter ptsf --meshcat
+  python -m ptsf_drake.run --compare --meshcat   # the four runs side by side
+  python -m ptsf_drake.run --interactive
   python -m ptsf_drake.run --compare            # Figs. 3-9 and the table
   python -m ptsf_drake.run --height-study       # Fig. 10
   python -m ptsf_drake.run --sim-duration 7        # continue 1 s past T
@@ -38,6 +48,9 @@ import sys
 from pathlib import Path
 
 from ptsf_drake.baxter import compare, height_study
+from ptsf_drake.baxter.interactive import run_interactive
+from ptsf_drake.baxter.live import simulate_live
+from ptsf_drake.baxter.metrics import summarize
 from ptsf_drake.baxter.outputs import (
     check_output_dir,
     default_output_dir,
@@ -47,7 +60,11 @@ from ptsf_drake.baxter.outputs import (
     stamped_dir,
 )
 from ptsf_drake.baxter.scenario import FILTERS, Scenario, load_scenario
-from ptsf_drake.baxter.visualization import MakeLocalMeshcat, RecordReplay
+from ptsf_drake.baxter.visualization import (
+    MakeLocalMeshcat,
+    RecordComparison,
+    RecordReplay,
+)
 from ptsf_drake.cli import exit_on_error, finite_float, make_parser
 from ptsf_drake.errors import PtsfError
 
@@ -193,7 +210,26 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--meshcat",
         action="store_true",
-        help="play the run live in Meshcat (prints the URL; Enter or Ctrl-C quits)",
+        help="simulate the run live, at real time, in Meshcat (prints the URL; "
+        "Enter or Ctrl-C quits); with --compare: the runs side by side",
+    )
+    parser.add_argument(
+        "--fast",
+        action="store_true",
+        help="with --meshcat: simulate as fast as possible, then replay it",
+    )
+    parser.add_argument(
+        "--interactive",
+        action="store_true",
+        help="simulate at real time in Meshcat with buttons (Restart, the "
+        "filter, Quit) and obstacle sliders, until Quit, Ctrl-C or Enter",
+    )
+    parser.add_argument(
+        "--duration-limit",
+        type=finite_float,
+        default=None,
+        metavar="SECONDS",
+        help="with --interactive: stop by itself after SECONDS of wall time",
     )
     return parser
 
@@ -248,6 +284,22 @@ def _play_live(meshcat, log) -> str:
     return meshcat.StaticHtml()
 
 
+def _simulate_live(meshcat, scenario):
+    """Simulates the run live on ``meshcat``; returns (log, replay HTML)."""
+    print(
+        f"  simulating {scenario.sim_duration_s:g} s live, at real time, in "
+        f"Meshcat at {meshcat.web_url()}",
+        flush=True,
+    )
+    run = simulate_live(scenario, meshcat)
+    print(
+        f"  achieved real-time rate {run.realtime_rate:.3f} "
+        f"({run.log.t[-1]:.2f} s simulated in {run.log.wall_time_s:.2f} s)",
+        flush=True,
+    )
+    return run.log, run.replay_html
+
+
 def _serve_until_enter(meshcat) -> None:
     print(
         f"  Meshcat keeps serving at {meshcat.web_url()} (the run replays from its "
@@ -271,10 +323,16 @@ def _main_compare(parser, args) -> int:
         base = scenario_from_args(args)
         out = args.output_dir or stamped_dir("compare")
         check_output_dir(out, args.overwrite)
+        meshcat = _start_meshcat() if args.meshcat else None
         runs = compare.run_methods(base, compare.ALL_METHODS, quiet=args.quiet)
         table = compare.save_comparison(out, runs, args.overwrite)
     print(table, end="")
     print(f"  wrote {out}/table.md, table.csv, figures/, runs/ and replay.html")
+    if meshcat is not None:
+        print(f"  playing the runs side by side in Meshcat at {meshcat.web_url()}")
+        logs = {r.method.label: r.log for r in runs.values()}
+        RecordComparison(logs, meshcat, realtime_rate=1.0)
+        _serve_until_enter(meshcat)
     return 0
 
 
@@ -297,9 +355,51 @@ def _main_height_study(parser, args) -> int:
     return 0
 
 
+def _main_interactive(parser, args) -> int:
+    """``--interactive``: real time in Meshcat, with buttons and sliders."""
+    with exit_on_error(parser):
+        if args.compare or args.height_study or args.fast:
+            raise PtsfError(
+                "--interactive is a session of its own; do not combine it with "
+                "--compare, --height-study or --fast"
+            )
+        if args.duration_limit is not None and args.duration_limit < 0:
+            raise PtsfError(f"--duration-limit={args.duration_limit!r} must be >= 0")
+        scenario = scenario_from_args(args)
+        out = args.output_dir or stamped_dir("interactive")
+        check_output_dir(out, args.overwrite)
+        meshcat = _start_meshcat()
+        print(
+            "  Open Controls: Restart, Filter: PTSf / ESf rho=4 / ESf rho=1.5 / "
+            "none, Quit, and the obstacle sliders; Enter or Ctrl-C here quits too",
+            flush=True,
+        )
+        result = run_interactive(
+            scenario,
+            meshcat=meshcat,
+            duration_limit_s=args.duration_limit,
+            output_dir=out,
+            overwrite=args.overwrite,
+            watch_stdin=True,
+        )
+    print(format_summary(result.summary))
+    print(
+        f"  last run: {result.choice}, {result.log.t[-1]:.2f} s simulated; "
+        f"achieved real-time rate {result.realtime_rate:.3f}; "
+        f"{result.restarts} restart(s)"
+    )
+    print(f"  wrote {out}/summary.json, log.npz, replay.html")
+    return 0
+
+
 def main(argv=None) -> int:
     parser = _parser()
     args = parser.parse_args(argv)
+    if args.interactive:
+        return _main_interactive(parser, args)
+    if args.duration_limit is not None:
+        with exit_on_error(parser):
+            raise PtsfError("--duration-limit is for --interactive")
     if args.compare:
         return _main_compare(parser, args)
     if args.height_study:
@@ -309,8 +409,12 @@ def main(argv=None) -> int:
         out = args.output_dir or default_output_dir(scenario)
         check_output_dir(out, args.overwrite)
         meshcat = _start_meshcat() if args.meshcat else None
-        log, summary = run_one(scenario, quiet=args.quiet)
-        replay_html = _play_live(meshcat, log) if meshcat else None
+        if meshcat is not None and not args.fast:
+            log, replay_html = _simulate_live(meshcat, scenario)
+            summary = summarize(log)
+        else:
+            log, summary = run_one(scenario, quiet=args.quiet)
+            replay_html = _play_live(meshcat, log) if meshcat else None
         save_run(out, log, summary, args.overwrite, replay_html)
     print(format_summary(summary))
     written = [

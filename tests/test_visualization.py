@@ -17,6 +17,7 @@ import pytest
 from pydrake.systems.analysis import Simulator
 
 from ptsf_drake.baxter.diagram import MakeStudyDiagram
+from ptsf_drake.baxter.meshcat_scene import BAR_MIN_SCALE
 from ptsf_drake.baxter.model import TOOL_FRAME, MakeBaxterPlant
 from ptsf_drake.baxter.scenario import (
     BoxSpec,
@@ -357,64 +358,126 @@ def test_study_diagram_with_meshcat_records_the_filter_activity():
     assert any(active.values()) and not all(active.values())
 
 
-def test_cli_meshcat_plays_and_returns_on_end_of_input(tmp_path):
+def _cli(tmp_path, *args, name):
+    out = tmp_path / name
+    result = subprocess.run(
+        [sys.executable, "-m", "ptsf_drake.run", "--quiet", *args,
+         "--output-dir", str(out)],
+        cwd=tmp_path, stdin=subprocess.DEVNULL, capture_output=True, text=True,
+        timeout=120,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    return out, result.stdout
+
+
+@pytest.mark.parametrize("fast", [False, True], ids=["live", "fast"])
+def test_cli_meshcat_records_the_run_and_returns_on_end_of_input(tmp_path, fast):
     scenario = tmp_path / "short.yaml"
     scenario.write_text("sim_duration_s: 0.5\n")
-    out = tmp_path / "run"
-    result = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "ptsf_drake.run",
-            "--meshcat",
-            "--quiet",
-            "--scenario",
-            str(scenario),
-            "--output-dir",
-            str(out),
-        ],
-        cwd=tmp_path,
-        stdin=subprocess.DEVNULL,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert result.returncode == 0, result.stderr
-    assert re.search(r"Meshcat is serving at http://localhost:\d+", result.stdout)
+    flags = ["--meshcat", "--scenario", str(scenario)] + (["--fast"] if fast else [])
+    out, stdout = _cli(tmp_path, *flags, name="meshcat")
+    assert re.search(r"Meshcat is serving at http://localhost:\d+", stdout)
+    plain, _ = _cli(tmp_path, "--scenario", str(scenario), name="plain")
+    # The visualizer only publishes: the run is the one made without it.
+    live, ref = np.load(out / "log.npz"), np.load(plain / "log.npz")
+    assert sorted(live.files) == sorted(ref.files)
+    for name in ref.files:
+        np.testing.assert_array_equal(live[name], ref[name], err_msg=name)
     commands = decode_commands((out / "replay.html").read_text(encoding="utf-8"))
-    frames = animation_tracks(commands)[("/ptsf/tool_point", ".position")]
+    tracks = animation_tracks(commands)
+    frames = tracks[("/drake/visualizer/baxter_right_arm/right_tool", ".position")]
     assert max(frames) == int(0.5 * FRAMES_PER_SECOND)
+    if not fast:  # simulated at real time: the rate is measured and printed
+        (rate,) = re.findall(r"achieved real-time rate (\d+\.\d+)", stdout)
+        assert 0.7 < float(rate) <= 1.05
 
 
-# ---- several runs, one after another ------------------------------------------
+# ---- several runs, side by side ------------------------------------------------
 
 
-def test_comparison_replay_plays_each_run_in_turn_under_its_label(tmp_path):
+def test_comparison_replay_shows_the_runs_side_by_side_under_their_labels(tmp_path):
     logs = {
         "nominal only": simulate(Scenario(filter="none", sim_duration_s=0.5)),
         "PTSf": simulate(Scenario(sim_duration_s=0.75)),
     }
-    html = write_comparison_replay(logs, tmp_path / "compare.html", pause_s=0.25)
+    spacing = 1.5
+    html = write_comparison_replay(logs, tmp_path / "compare.html", spacing_m=spacing)
     commands = decode_commands(html.read_text(encoding="utf-8"))
-    tracks = animation_tracks(commands)
+    tracks = animation_tracks(commands)  # one animation: one time slider
     objects = {c["path"] for c in commands if c["type"] == "set_object"}
     assert {"/ptsf/run0/label", "/ptsf/run1/label"} <= objects
-    fps = FRAMES_PER_SECOND
-    first = [0, round(0.5 * fps) + 1 + round(0.25 * fps)]
+    poses = _set_transforms(commands)
+    plant = MakeBaxterPlant()
+    context = plant.CreateDefaultContext()
+    tool = plant.GetFrameByName(TOOL_FRAME).body()
     for i, log in enumerate(logs.values()):
-        visible = tracks[(f"/ptsf/run{i}", ".visible")]
-        frames = round(log.t[-1] * fps) + 1
-        window = range(first[i], first[i] + frames)
-        assert all(value_at(visible, f) for f in window)
-        assert not value_at(visible, first[1] - 1 if i else first[1])
-        # The arm replays run i's joint angles in its window.
+        # Run i, its arm and its obstacles, offset along y by i * spacing.
+        offset = np.array([0.0, i * spacing, 0.0])
+        for node in (f"/ptsf/run{i}", f"/drake/visualizer/run{i}"):
+            np.testing.assert_allclose(poses[node][:3, 3], offset, atol=1e-12)
+        assert f"/ptsf/run{i}/sphere0/idle" in objects
         marker = tracks[(f"/ptsf/run{i}/tool_point", ".position")]
+        link = tracks[
+            (f"/drake/visualizer/run{i}/baxter_right_arm/right_tool", ".position")
+        ]
+        frames = round(log.t[-1] * FRAMES_PER_SECOND) + 1
+        assert sorted(marker) == sorted(link) == list(range(frames))  # from 0: at once
         for f in range(0, frames, 8):
-            np.testing.assert_allclose(
-                marker[first[i] + f], log.p_tool[_tick(log, f)], atol=1e-12
-            )
+            np.testing.assert_allclose(marker[f], log.p_tool[_tick(log, f)], atol=1e-12)
+            plant.SetPositions(context, log.q[_tick(log, f)])
+            X_WB = plant.EvalBodyPoseInWorld(context, tool)
+            np.testing.assert_allclose(link[f], X_WB.translation(), atol=1e-9)
     with pytest.raises(ConfigurationError, match="empty"):
         write_comparison_replay({}, tmp_path / "none.html")
+    with pytest.raises(ConfigurationError, match="spacing_m"):
+        write_comparison_replay(logs, tmp_path / "x.html", spacing_m=0.0)
+
+
+# ---- h bars and moved obstacles -----------------------------------------------
+
+
+def test_replay_bars_show_h_over_its_initial_value(ptsf_replay):
+    log, _, commands = ptsf_replay
+    tracks = animation_tracks(commands)
+    expected = frame_activity(log.t, log.active)
+    for j, name in enumerate(log.barrier_names):
+        scale = tracks[(f"/ptsf/h_bars/{name}/level/scaled", ".scale")]
+        active = tracks[(f"/ptsf/h_bars/{name}/level/scaled/active", ".visible")]
+        for f in range(0, len(scale), 3):
+            h = log.h[_tick(log, f), j]
+            want = np.clip(h / log.h[0, j], BAR_MIN_SCALE, 1.0)
+            np.testing.assert_allclose(scale[f], [want, 1.0, 1.0], atol=1e-12)
+            assert value_at(active, f) == expected[f, j]
+    # The sphere's bar empties as the PTSf holds the tool near it (h -> 0).
+    sphere = tracks[("/ptsf/h_bars/sphere0/level/scaled", ".scale")]
+    assert min(v[0] for v in sphere.values()) < 0.05
+
+
+def test_moved_obstacles_are_drawn_where_they_were_moved():
+    meshcat = MakeLocalMeshcat()
+    scenario = Scenario()
+    scene = StudyScene(
+        meshcat=meshcat, scenario=scenario, barrier_labels=["sphere0", "plane0"]
+    )
+    scene.Draw()
+    scene.MoveSphere("sphere0", [0.8, -0.3, 0.1], 0.075)
+    X = msgpack.unpackb(meshcat._GetPackedTransform("/ptsf/sphere0"))["matrix"]
+    np.testing.assert_allclose(np.reshape(X, (4, 4)).T[:3, 3], [0.8, -0.3, 0.1])
+    for state in ("idle", "active"):
+        scale = msgpack.unpackb(
+            meshcat._GetPackedProperty(f"/ptsf/sphere0/{state}", "scale")
+        )["value"]
+        np.testing.assert_allclose(scale, [0.5] * 3)  # 0.075 / 0.15
+    scene.MovePlane("plane0", 0.02)
+    X = np.reshape(
+        msgpack.unpackb(meshcat._GetPackedTransform("/ptsf/plane0"))["matrix"], (4, 4)
+    ).T
+    top = X[:3, 3] + X[:3, 2] * 0.5 * TABLE_THICKNESS_M
+    assert top[2] == pytest.approx(0.02, abs=1e-12)  # the top face on z = 0.02
+    with pytest.raises(ConfigurationError, match="plane0"):
+        scene.MoveSphere("plane0", [0, 0, 0], 0.1)
+    with pytest.raises(ConfigurationError, match="radius_m"):
+        scene.MoveSphere("sphere0", [0, 0, 0], 0.0)
 
 
 def test_method_labels_name_the_method_and_its_own_gain_only():

@@ -79,6 +79,7 @@ def simulate(
     progress=None,
     study: StudyDiagram | None = None,
     solver: SolverInterface | None = None,
+    realtime_rate: float = 0.0,
 ) -> SimulationLog:
     """Builds and runs the closed loop; returns the per-tick logs.
 
@@ -87,6 +88,9 @@ def simulate(
         study: a diagram already built by :func:`MakeStudyDiagram` (then
             ``scenario``, ``controller_plant`` and ``solver`` are ignored).
         solver: the filter's QP solver (default DAQP).
+        realtime_rate: the simulator's target real-time rate (0: as fast as
+            possible; 1: real time, for watching it in Meshcat). It paces the
+            run only: the log is the same.
 
     Raises:
         UnsafeInitialStateError: some h_i(0) <= 0 (from ``Initialize``).
@@ -107,6 +111,7 @@ def simulate(
     n_ticks = round(scenario.sim_duration_s / period)
     t_end = n_ticks * period
     study.SetInitialState(context)
+    simulator.set_target_realtime_rate(realtime_rate)
     wall_start = time.perf_counter()
     simulator.Initialize()
     if progress is None:
@@ -117,6 +122,17 @@ def simulate(
             progress(min(t, scenario.sim_duration_s))
     wall = time.perf_counter() - wall_start
     return _collect(study, simulator, n_ticks, wall)
+
+
+def collect_log(
+    study: StudyDiagram, simulator: Simulator, *, wall_time_s: float = 0.0
+) -> SimulationLog:
+    """The log of the run so far in ``simulator`` (of ``study``'s diagram):
+    ticks 0..k, with t_k = k * control period the last tick at or before its
+    time. ``wall_time_s`` is recorded as the run's wall time."""
+    period = study.scenario.control_period_s
+    n_ticks = int(simulator.get_context().get_time() / period + 1e-9)
+    return _collect(study, simulator, n_ticks, wall_time_s)
 
 
 def _collect(study: StudyDiagram, simulator: Simulator, n_ticks: int, wall: float):

@@ -1,0 +1,473 @@
+"""The study, interactive: simulated at real time in Meshcat, with buttons and sliders.
+
+From the command line (it prints the URL to open)::
+
+    python -m ptsf_drake.run --interactive [--duration-limit SECONDS]
+
+or from a notebook cell::
+
+    from ptsf_drake.baxter.interactive import run_interactive
+    session = run_interactive(Scenario(), meshcat=meshcat, duration_limit_s=30)
+
+The study's diagram, with a ``MeshcatVisualizer`` in it
+(:func:`~ptsf_drake.baxter.meshcat_scene.AddStudyVisualization`: obstacles
+orange while their rows bind, one h bar per obstacle), is advanced one
+control period at a time by a simulator at real-time rate 1. Between two
+periods the session reads Meshcat's controls (*Open Controls* in the page):
+
+- **Restart**: t = 0, a fresh default context of the same diagram (state,
+  time and logs), the sliders' obstacle values applied again;
+- **Filter: PTSf**, **Filter: ESf rho=4**, **Filter: ESf rho=1.5**,
+  **Filter: none**: the diagram is rebuilt with that filter and the task
+  starts again at t = 0 (see *Design* below);
+- **Quit**; the session also stops on Ctrl-C, at the end of standard input
+  (with ``watch_stdin``) and after ``duration_limit_s`` seconds of wall time;
+- sliders **sphere x / y / z / radius** and **table height** (metres),
+  applied through :func:`apply_obstacle_sliders` whenever one changes.
+
+After T (``scenario.sim_duration_s``) the arm rests where the run ended and
+the session waits for a button. When it stops, the current run (since the
+last Restart or filter switch) is the session's result: its
+:class:`~ptsf_drake.baxter.simulation.SimulationLog` (up to the last tick
+simulated), its summary and its recording as a standalone page, which
+:func:`run_interactive` writes as ``summary.json``, ``log.npz`` and
+``replay.html``, like any run.
+
+Design: a filter switch rebuilds the diagram rather than keeping the four
+filters in one diagram and selecting an output. Four filters would solve
+four QPs every period (the PTSf's tick is the most expensive part of the
+loop, and the real-time budget is shared with Meshcat), and a filter
+switched in mid-task would start from a state its gain schedule was not
+made for (the PTSf's is timed from t = 0 to T). Restarting at t = 0 makes
+every run of the session a whole run of one method: its log is the same as
+the one ``python -m ptsf_drake.run --filter ... --fast`` writes
+(tests/test_interactive.py).
+"""
+
+import math
+import sys
+import threading
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from pydrake.geometry import Meshcat
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import DiagramBuilder
+
+from ptsf_drake.baxter.diagram import (
+    AddMeasurementNoise,
+    AddReferenceAndController,
+    AddStudyLoggers,
+    AddStudyPlant,
+    AddStudySafetyFilter,
+    ConnectClosedLoop,
+    MakeControllerPlant,
+    StudyDiagram,
+)
+from ptsf_drake.baxter.meshcat_scene import AddStudyVisualization, StudyVisualization
+from ptsf_drake.baxter.metrics import summarize
+from ptsf_drake.baxter.outputs import save_run
+from ptsf_drake.baxter.scenario import Scenario, method_label
+from ptsf_drake.baxter.simulation import SimulationLog, collect_log
+from ptsf_drake.errors import ConfigurationError
+
+RESTART = "Restart"
+QUIT = "Quit"
+FILTER_CHOICES: dict[str, dict] = {
+    "PTSf": {"filter": "ptsf"},
+    "ESf rho=4": {"filter": "esf", "rho": 4.0},
+    "ESf rho=1.5": {"filter": "esf", "rho": 1.5},
+    "none": {"filter": "none"},
+}
+"""The filter buttons (``Filter: <key>``) and the scenario changes they make."""
+
+SPHERE_X, SPHERE_Y, SPHERE_Z = "sphere x (m)", "sphere y (m)", "sphere z (m)"
+SPHERE_RADIUS = "sphere radius (m)"
+TABLE_HEIGHT = "table height (m)"
+SLIDER_STEP_M = 0.005
+_SLIDER_RANGES = {
+    SPHERE_X: (0.3, 1.1),
+    SPHERE_Y: (-1.0, 0.2),
+    SPHERE_Z: (-0.2, 0.6),
+    SPHERE_RADIUS: (0.05, 0.3),
+    TABLE_HEIGHT: (-0.3, 0.1),
+}
+_IDLE_POLL_S = 0.02
+"""How often the controls are read while the task is over (wall seconds)."""
+
+
+def filter_button(choice: str) -> str:
+    """The name of the button that switches to ``choice`` (``Filter: PTSf``)."""
+    return f"Filter: {choice}"
+
+
+@dataclass
+class InteractiveStudy:
+    """The diagram of one filter choice and its Meshcat scene."""
+
+    study: StudyDiagram
+    visualization: StudyVisualization
+
+
+def MakeInteractiveStudy(
+    scenario: Scenario, meshcat: Meshcat, *, default_view: bool = True
+) -> InteractiveStudy:
+    """The study's diagram (as ``MakeStudyDiagram``) with its visualization kept.
+
+    ``default_view`` False keeps the viewer's camera (a filter switch).
+    """
+    scenario = scenario.validate()
+    builder = DiagramBuilder()
+    plant, scene_graph = AddStudyPlant(builder, scenario)
+    controller_plant = MakeControllerPlant(
+        scenario.controller_damping_scale, scenario.controller_payload_kg
+    )
+    reference, nominal = AddReferenceAndController(builder, scenario, controller_plant)
+    safety_filter = AddStudySafetyFilter(builder, scenario, controller_plant)
+    measured_state, noise = AddMeasurementNoise(builder, scenario, plant)
+    ConnectClosedLoop(
+        builder,
+        plant=plant,
+        measured_state=measured_state,
+        nominal=nominal,
+        safety_filter=safety_filter,
+    )
+    loggers = AddStudyLoggers(
+        builder,
+        state=plant.get_state_output_port(),
+        safety_filter=safety_filter,
+        period_s=scenario.control_period_s,
+    )
+    meshcat.Delete("/ptsf")
+    visualization = AddStudyVisualization(
+        builder,
+        scene_graph,
+        meshcat,
+        scenario,
+        safety_filter=safety_filter,
+        default_view=default_view,
+    )
+    diagram = builder.Build()
+    diagram.set_name("ptsf_baxter_interactive")
+    study = StudyDiagram(
+        diagram=diagram,
+        plant=plant,
+        controller_plant=controller_plant,
+        reference=reference,
+        nominal=nominal,
+        safety_filter=safety_filter,
+        scenario=scenario,
+        loggers=loggers,
+        velocity_noise=noise,
+    )
+    return InteractiveStudy(study=study, visualization=visualization)
+
+
+def obstacle_slider_defaults(scenario: Scenario) -> dict[str, float]:
+    """The sliders the scenario has obstacles for, at its values: the first
+    sphere's centre and radius, the first plane's offset (its height, for a
+    horizontal table)."""
+    values = {}
+    if scenario.spheres:
+        sphere = scenario.spheres[0]
+        values |= dict(
+            zip((SPHERE_X, SPHERE_Y, SPHERE_Z), sphere.center_m, strict=True)
+        )
+        values[SPHERE_RADIUS] = sphere.radius_m
+    if scenario.planes:
+        values[TABLE_HEIGHT] = scenario.planes[0].offset_m
+    return {k: float(v) for k, v in values.items()}
+
+
+def apply_obstacle_sliders(
+    study: InteractiveStudy, context, values: Mapping[str, float]
+) -> None:
+    """Applies the obstacle sliders' ``values`` to ``study`` at ``context``.
+
+    The one place the sliders act. Today it moves the *displayed* obstacles
+    only (``sphere0`` and ``plane0``, recorded at the context's time); the
+    filter still guards the scenario's obstacles. When the obstacles become
+    parameters of the filter's context, they are set here, from the same
+    ``values``, in ``study.study.safety_filter``'s context within ``context``.
+    """
+    scene = study.visualization.scene
+    t = context.get_time()
+    if SPHERE_X in values and "sphere0" in scene.shapes:
+        center = [values[SPHERE_X], values[SPHERE_Y], values[SPHERE_Z]]
+        scene.MoveSphere("sphere0", center, values[SPHERE_RADIUS], t)
+    if TABLE_HEIGHT in values and "plane0" in scene.shapes:
+        scene.MovePlane("plane0", values[TABLE_HEIGHT], t)
+
+
+@dataclass
+class InteractiveResult:
+    """The session's current run when it stopped."""
+
+    log: SimulationLog
+    summary: dict
+    replay_html: str
+    realtime_rate: float
+    """Achieved over the run: simulated time / wall time from its t = 0 to its
+    last tick (a run that was waiting at its end counts until its end only)."""
+    choice: str
+    """The filter of the run (a :data:`FILTER_CHOICES` key, or the scenario's
+    own method label)."""
+    restarts: int = 0
+    """How many runs the session started after its first."""
+    output_dir: Path | None = None
+    events: list[str] = field(default_factory=list)
+    """The controls acted on, in order (``Restart``, ``Filter: none``, ...)."""
+
+
+def _choice_of(scenario: Scenario) -> str:
+    for choice, changes in FILTER_CHOICES.items():
+        if all(getattr(scenario, k) == v for k, v in changes.items()):
+            return choice
+    return method_label(scenario.filter, rho=scenario.rho, c=scenario.c)
+
+
+class InteractiveSession:
+    """An interactive run of the study on ``meshcat``; see the module's text.
+
+    Args:
+        scenario: the first run (its filter is the first choice).
+        meshcat: where to show it and read the controls; the session adds its
+            buttons and sliders and removes them in :meth:`Close`.
+        realtime_rate: the simulator's target rate (1: real time).
+    """
+
+    def __init__(
+        self, scenario: Scenario, *, meshcat: Meshcat, realtime_rate: float = 1.0
+    ):
+        if not (math.isfinite(realtime_rate) and realtime_rate > 0):
+            raise ConfigurationError(
+                f"realtime_rate={realtime_rate!r} must be finite and > 0"
+            )
+        self.meshcat = meshcat
+        self.realtime_rate = realtime_rate
+        self.base = scenario.validate()
+        self.choice = _choice_of(self.base)
+        self.events: list[str] = []
+        self.restarts = 0
+        self._buttons = [RESTART, *map(filter_button, FILTER_CHOICES), QUIT]
+        for name in self._buttons:
+            meshcat.AddButton(name)
+        self._clicks = dict.fromkeys(self._buttons, 0)
+        self._sliders = obstacle_slider_defaults(self.base)
+        for name, value in self._sliders.items():
+            lo, hi = _SLIDER_RANGES[name]
+            self._sliders[name] = meshcat.AddSlider(
+                name, min(lo, value), max(hi, value), SLIDER_STEP_M, value
+            )
+        self.interactive = MakeInteractiveStudy(self.base, meshcat)
+        self.simulator = Simulator(self.interactive.study.diagram)
+        self._Start()
+
+    # ---- the current run ----------------------------------------------------
+
+    @property
+    def study(self) -> StudyDiagram:
+        return self.interactive.study
+
+    @property
+    def scenario(self) -> Scenario:
+        return self.study.scenario
+
+    @property
+    def context(self):
+        return self.simulator.get_context()
+
+    @property
+    def running(self) -> bool:
+        """False once the run reached ``scenario.sim_duration_s``."""
+        return self._tick < self._num_ticks
+
+    def _Start(self) -> None:
+        """t = 0 in a fresh default context; recording from there."""
+        study, simulator = self.study, self.simulator
+        simulator.reset_context(study.diagram.CreateDefaultContext())
+        context = simulator.get_mutable_context()
+        study.SetInitialState(context)
+        apply_obstacle_sliders(self.interactive, context, self._sliders)
+        self.meshcat.DeleteRecording()
+        self.interactive.visualization.StartRecording()
+        simulator.set_target_realtime_rate(self.realtime_rate)
+        self._tick = 0
+        self._num_ticks = round(
+            self.scenario.sim_duration_s / self.scenario.control_period_s
+        )
+        self._wall_start = time.perf_counter()
+        simulator.Initialize()
+        self._wall_simulating = time.perf_counter() - self._wall_start
+
+    def Restart(self) -> None:
+        """The same filter from t = 0."""
+        self.restarts += 1
+        self._Start()
+
+    def SwitchFilter(self, choice: str) -> None:
+        """Rebuilds the diagram with ``choice`` (a :data:`FILTER_CHOICES` key)
+        and starts it at t = 0."""
+        if choice not in FILTER_CHOICES:
+            raise ConfigurationError(
+                f"choice={choice!r} is not a filter; allowed: "
+                f"{', '.join(FILTER_CHOICES)}"
+            )
+        scenario = self.base.replace(**FILTER_CHOICES[choice]).validate()
+        self.interactive = MakeInteractiveStudy(
+            scenario, self.meshcat, default_view=False
+        )
+        self.simulator = Simulator(self.interactive.study.diagram)
+        self.choice = choice
+        self.restarts += 1
+        self._Start()
+
+    def Advance(self) -> None:
+        """Simulates one control period (paced at the real-time rate)."""
+        if not self.running:
+            return
+        self._tick += 1
+        self.simulator.AdvanceTo(self._tick * self.scenario.control_period_s)
+        # Wall time from t = 0 to this tick, the reading of the controls included.
+        self._wall_simulating = time.perf_counter() - self._wall_start
+
+    # ---- the controls -----------------------------------------------------
+
+    def PollControls(self) -> bool:
+        """Acts on every button clicked and slider moved since the last poll;
+        returns True when Quit was clicked."""
+        clicked = []
+        for name in self._buttons:
+            count = self.meshcat.GetButtonClicks(name)
+            if count > self._clicks[name]:
+                clicked.append(name)
+            self._clicks[name] = count
+        for name in clicked:
+            self.events.append(name)
+            if name == QUIT:
+                return True
+            if name == RESTART:
+                self.Restart()
+            else:
+                self.SwitchFilter(name.removeprefix("Filter: "))
+        values = {name: self.meshcat.GetSliderValue(name) for name in self._sliders}
+        if values != self._sliders:
+            self._sliders = values
+            apply_obstacle_sliders(self.interactive, self.context, values)
+        return False
+
+    def slider_values(self) -> dict[str, float]:
+        """The obstacle sliders' values as last applied."""
+        return dict(self._sliders)
+
+    # ---- serving ----------------------------------------------------------
+
+    def Run(
+        self, duration_limit_s: float | None = None, *, watch_stdin: bool = False
+    ) -> InteractiveResult:
+        """Serves until Quit, Ctrl-C, ``duration_limit_s`` wall seconds or (with
+        ``watch_stdin``) a line or the end of standard input; then
+        :meth:`Finish`."""
+        if duration_limit_s is not None and not (
+            math.isfinite(duration_limit_s) and duration_limit_s >= 0
+        ):
+            raise ConfigurationError(
+                f"duration_limit_s={duration_limit_s!r} must be finite and >= 0"
+            )
+        stdin_done = threading.Event()
+        if watch_stdin:
+            threading.Thread(
+                target=lambda: (sys.stdin.readline(), stdin_done.set()), daemon=True
+            ).start()
+        wall_start = time.monotonic()
+        try:
+            while not stdin_done.is_set():
+                if duration_limit_s is not None and (
+                    time.monotonic() - wall_start >= duration_limit_s
+                ):
+                    break
+                if self.PollControls():
+                    break
+                if self.running:
+                    self.Advance()
+                else:
+                    time.sleep(_IDLE_POLL_S)
+        except KeyboardInterrupt:
+            pass
+        return self.Finish()
+
+    def Finish(self) -> InteractiveResult:
+        """The current run's log, summary and replay (the recording is
+        published to the viewer too)."""
+        visualization = self.interactive.visualization
+        log = collect_log(self.study, self.simulator, wall_time_s=self._wall_simulating)
+        t_end = float(log.t[-1])
+        if t_end < self.scenario.sim_duration_s:
+            log.scenario = self.scenario.replace(sim_duration_s=max(t_end, 0.0))
+        visualization.visualizer.StopRecording()
+        visualization.scene.SetActualPath(log.t, log.p_tool, recording=True)
+        animation = visualization.visualizer.get_mutable_recording()
+        animation.set_autoplay(True)
+        animation.set_clamp_when_finished(True)
+        visualization.visualizer.PublishRecording()
+        rate = t_end / self._wall_simulating if self._wall_simulating > 0 else math.nan
+        return InteractiveResult(
+            log=log,
+            summary=summarize(log),
+            replay_html=self.meshcat.StaticHtml(),
+            realtime_rate=rate,
+            choice=self.choice,
+            restarts=self.restarts,
+            events=list(self.events),
+        )
+
+    def Close(self) -> None:
+        """Removes the session's buttons and sliders from the Meshcat."""
+        for name in self._buttons:
+            self.meshcat.DeleteButton(name, strict=False)
+        for name in self._sliders:
+            self.meshcat.DeleteSlider(name, strict=False)
+
+
+def run_interactive(
+    scenario: Scenario | None = None,
+    *,
+    meshcat: Meshcat,
+    duration_limit_s: float | None = None,
+    output_dir: str | Path | None = None,
+    overwrite: bool = False,
+    watch_stdin: bool = False,
+    realtime_rate: float = 1.0,
+) -> InteractiveResult:
+    """Runs an interactive session of ``scenario`` (default: the paper's) on
+    ``meshcat`` until Quit, Ctrl-C, ``duration_limit_s`` wall seconds or, with
+    ``watch_stdin``, the end of a line or of standard input.
+
+    Args:
+        scenario: the first run; the buttons switch its filter.
+        meshcat: where to show it (``StartMeshcat()`` in a notebook); the
+            session's controls are removed when it stops.
+        duration_limit_s: stop by itself after this long (None: never).
+        output_dir: if given, write the current run there as
+            ``summary.json``, ``log.npz`` and ``replay.html``.
+        overwrite: replace ``output_dir``'s files.
+        watch_stdin: stop at Enter or end of input (the command line).
+        realtime_rate: the simulator's target rate (1: real time).
+
+    Returns:
+        the run the session ended with (:class:`InteractiveResult`).
+    """
+    session = InteractiveSession(
+        scenario or Scenario(), meshcat=meshcat, realtime_rate=realtime_rate
+    )
+    try:
+        result = session.Run(duration_limit_s, watch_stdin=watch_stdin)
+    finally:
+        session.Close()
+    if output_dir is not None:
+        output_dir = Path(output_dir)
+        save_run(output_dir, result.log, result.summary, overwrite, result.replay_html)
+        result.output_dir = output_dir
+    return result

@@ -1,0 +1,244 @@
+"""The interactive session, scripted: the controls are clicked through Meshcat itself.
+
+No browser: each click or slider move is the message a browser sends over
+Meshcat's websocket, handed to Meshcat's own message handler
+(``Meshcat._InjectWebsocketMessage``, Drake's testing hook), so the session
+reads it with ``GetButtonClicks`` / ``GetSliderValue`` as it would a real one
+(tests/test_replay_browser.py clicks the real page).
+"""
+
+import json
+import re
+import subprocess
+import sys
+
+import msgpack
+import numpy as np
+import pytest
+
+from ptsf_drake.baxter.interactive import (
+    FILTER_CHOICES,
+    QUIT,
+    RESTART,
+    SPHERE_RADIUS,
+    SPHERE_X,
+    SPHERE_Y,
+    SPHERE_Z,
+    TABLE_HEIGHT,
+    InteractiveSession,
+    filter_button,
+    run_interactive,
+)
+from ptsf_drake.baxter.scenario import Scenario
+from ptsf_drake.baxter.simulation import simulate
+from ptsf_drake.baxter.visualization import MakeLocalMeshcat
+from ptsf_drake.errors import ConfigurationError
+from ptsf_drake.run import main
+
+FAST = 1e3
+"""A target real-time rate the simulator never reaches: unpaced."""
+FIELDS = ("t", "q", "v", "tau_nominal", "tau_safe", "h", "hdot", "active", "p_tool")
+
+
+def click(meshcat, name: str) -> None:
+    meshcat._InjectWebsocketMessage(msgpack.packb({"type": "button", "name": name}))
+
+
+def slide(meshcat, name: str, value: float) -> None:
+    meshcat._InjectWebsocketMessage(
+        msgpack.packb({"type": "slider", "name": name, "value": value})
+    )
+
+
+def translation(meshcat, path: str) -> np.ndarray:
+    matrix = msgpack.unpackb(meshcat._GetPackedTransform(path))["matrix"]
+    return np.reshape(matrix, (4, 4)).T[:3, 3]
+
+
+def assert_same_run(log, ref):
+    """``log`` is the first ticks of ``ref``, to the last bit."""
+    k = log.t.size
+    assert 0 < k <= ref.t.size
+    for name in FIELDS:
+        np.testing.assert_array_equal(
+            getattr(log, name), getattr(ref, name)[:k], err_msg=name
+        )
+
+
+@pytest.fixture(scope="module")
+def meshcat():
+    return MakeLocalMeshcat()
+
+
+@pytest.fixture(scope="module")
+def short_runs():
+    """The fast runs the sessions must reproduce, 0.4 s of each filter."""
+    base = Scenario(sim_duration_s=0.4)
+    return base, {
+        choice: simulate(base.replace(**changes))
+        for choice, changes in FILTER_CHOICES.items()
+    }
+
+
+def test_a_session_at_real_time_is_the_fast_run(meshcat, short_runs):
+    base, runs = short_runs
+    session = InteractiveSession(base, meshcat=meshcat, realtime_rate=1.0)
+    try:
+        result = session.Run(duration_limit_s=0.7)  # the run ends, then it waits
+    finally:
+        session.Close()
+    assert result.log.t.size == runs["PTSf"].t.size
+    assert_same_run(result.log, runs["PTSf"])
+    # Paced by the wall clock: 0.4 s simulated in about 0.4 s.
+    assert 0.8 < result.realtime_rate <= 1.05, result.realtime_rate
+
+
+def test_restart_goes_back_to_t0_and_runs_the_same_task(meshcat, short_runs):
+    base, runs = short_runs
+    session = InteractiveSession(base, meshcat=meshcat, realtime_rate=FAST)
+    try:
+        for _ in range(150):
+            assert not session.PollControls()
+            session.Advance()
+        assert session.context.get_time() == pytest.approx(0.150)
+        click(meshcat, RESTART)
+        assert not session.PollControls()
+        assert session.context.get_time() == 0.0
+        assert session.events == [RESTART] and session.restarts == 1
+        while session.running:
+            session.PollControls()
+            session.Advance()
+        result = session.Finish()
+    finally:
+        session.Close()
+    # The run after the restart is a whole run, not the rest of the first one.
+    assert result.log.t.size == runs["PTSf"].t.size
+    assert_same_run(result.log, runs["PTSf"])
+    assert result.log.tick_durations_s.size == result.log.t.size
+
+
+@pytest.mark.parametrize("choice", ["ESf rho=1.5", "none"])
+def test_filter_button_switches_the_method_from_t0(meshcat, short_runs, choice):
+    base, runs = short_runs
+    session = InteractiveSession(base, meshcat=meshcat, realtime_rate=FAST)
+    try:
+        for _ in range(100):
+            session.Advance()
+        click(meshcat, filter_button(choice))
+        session.PollControls()
+        assert session.context.get_time() == 0.0
+        assert session.choice == choice
+        for key, value in FILTER_CHOICES[choice].items():
+            assert getattr(session.scenario, key) == value
+        while session.running:
+            session.PollControls()
+            session.Advance()
+        result = session.Finish()
+    finally:
+        session.Close()
+    assert result.summary["filter"] == FILTER_CHOICES[choice]["filter"]
+    assert_same_run(result.log, runs[choice])
+    assert result.log.barrier_names == runs[choice].barrier_names
+    # The replay is of the run with that filter.
+    assert result.replay_html.count("set_animation") >= 1
+    with pytest.raises(ConfigurationError, match="choice='cbf'"):
+        session.SwitchFilter("cbf")
+
+
+def test_sliders_move_the_drawn_obstacles_within_one_control_period(meshcat):
+    session = InteractiveSession(
+        Scenario(sim_duration_s=0.2), meshcat=meshcat, realtime_rate=FAST
+    )
+    try:
+        np.testing.assert_allclose(
+            translation(meshcat, "/ptsf/sphere0"), [0.70, -0.42, 0.23]
+        )
+        for _ in range(50):
+            session.Advance()
+        values = {SPHERE_X: 0.8, SPHERE_Y: -0.3, SPHERE_Z: 0.1, SPHERE_RADIUS: 0.075}
+        for name, value in values.items():
+            slide(meshcat, name, value)
+        slide(meshcat, TABLE_HEIGHT, 0.02)
+        ticks = round(session.context.get_time() / 1e-3)
+        session.PollControls()  # the read of one control period
+        assert round(session.context.get_time() / 1e-3) == ticks
+        np.testing.assert_allclose(
+            translation(meshcat, "/ptsf/sphere0"), [0.8, -0.3, 0.1]
+        )
+        scale = msgpack.unpackb(
+            meshcat._GetPackedProperty("/ptsf/sphere0/idle", "scale")
+        )["value"]
+        np.testing.assert_allclose(scale, [0.5] * 3)  # 0.075 m / 0.15 m
+        table = translation(meshcat, "/ptsf/plane0")
+        assert table[2] == pytest.approx(0.02 - 0.01)  # top face at 0.02 m
+        assert session.slider_values()[TABLE_HEIGHT] == pytest.approx(0.02)
+        # A restart keeps the obstacles where the sliders put them.
+        click(meshcat, RESTART)
+        session.PollControls()
+        np.testing.assert_allclose(
+            translation(meshcat, "/ptsf/sphere0"), [0.8, -0.3, 0.1]
+        )
+    finally:
+        session.Close()
+
+
+def test_quit_and_the_duration_limit_end_the_session_and_write_it(
+    meshcat, tmp_path, short_runs
+):
+    _, runs = short_runs
+    click_at_start = InteractiveSession(
+        Scenario(sim_duration_s=0.4), meshcat=meshcat, realtime_rate=FAST
+    )
+    click(meshcat, QUIT)
+    result = click_at_start.Run(duration_limit_s=10.0)
+    click_at_start.Close()
+    assert result.events == [QUIT] and result.log.t.size == 1  # stopped at t = 0
+    # The limit is wall time: 0.25 s at real time is about 0.25 s of the task.
+    result = run_interactive(
+        Scenario(sim_duration_s=0.4),
+        meshcat=meshcat,
+        duration_limit_s=0.25,
+        output_dir=tmp_path / "session",
+    )
+    t_end = result.log.t[-1]
+    assert 0.1 < t_end < 0.3, t_end
+    assert_same_run(result.log, runs["PTSf"])
+    out = tmp_path / "session"
+    assert sorted(p.name for p in out.iterdir()) == [
+        "log.npz",
+        "replay.html",
+        "summary.json",
+    ]
+    np.testing.assert_array_equal(np.load(out / "log.npz")["q"], result.log.q)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["scenario"]["sim_duration_s"] == pytest.approx(t_end)
+    assert meshcat.GetButtonNames() == [] and meshcat.GetSliderNames() == []
+    with pytest.raises(ConfigurationError, match="duration_limit_s"):
+        run_interactive(Scenario(), meshcat=meshcat, duration_limit_s=-1.0)
+
+
+def _run_cli(tmp_path, *args):
+    return subprocess.run(
+        [sys.executable, "-m", "ptsf_drake.run", "--quiet", *args],
+        cwd=tmp_path, stdin=subprocess.DEVNULL, capture_output=True, text=True,
+        timeout=120,
+    )  # fmt: skip
+
+
+def test_cli_interactive_returns_at_end_of_input_and_writes_the_run(tmp_path):
+    out = tmp_path / "session"
+    result = _run_cli(tmp_path, "--interactive", "--output-dir", str(out))
+    assert result.returncode == 0, result.stderr
+    assert re.search(r"Meshcat is serving at http://localhost:\d+", result.stdout)
+    assert (out / "replay.html").stat().st_size > 100_000
+    assert "achieved real-time rate" in result.stdout
+
+
+@pytest.mark.parametrize(
+    "flags", [["--duration-limit", "2"], ["--interactive", "--compare"]]
+)
+def test_cli_rejects_the_interactive_flags_out_of_place(flags, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        main(["--quiet", *flags])
+    assert exit_.value.code == 2
+    assert "--interactive" in capsys.readouterr().err
