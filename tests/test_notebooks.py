@@ -30,6 +30,7 @@ def test_the_three_notebooks_are_there():
         "01_quickstart",
         "02_reproduce_paper",
         "03_reuse_the_filter",
+        "05_interactive",
     ]
 
 

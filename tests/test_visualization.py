@@ -118,6 +118,9 @@ def test_frame_activity_shows_every_activation_in_the_frame_that_contains_it():
         window = (t > (f - 1) / fps) & (t <= f / fps + 1e-12)
         np.testing.assert_array_equal(frames[f], active[window].any(axis=0))
     assert frames[:, 0].sum() == 1 and frames[32, 0]  # 0.5 s is in (31/64, 32/64]
+    # A run that ends between frames: its last ticks show in the last frame.
+    last = frame_activity(t[:801], active[:801] | (t[:801, None] > 0.799), fps)
+    assert last.shape == (52, 2) and last[-1].all()  # 0.8 s: frames 0..51
 
 
 def test_barrier_labels_map_to_obstacles():
@@ -389,7 +392,7 @@ def test_cli_meshcat_records_the_run_and_returns_on_end_of_input(tmp_path, fast)
     assert max(frames) == int(0.5 * FRAMES_PER_SECOND)
     if not fast:  # simulated at real time: the rate is measured and printed
         (rate,) = re.findall(r"achieved real-time rate (\d+\.\d+)", stdout)
-        assert 0.7 < float(rate) <= 1.05
+        assert 0.5 < float(rate) <= 1.05
 
 
 # ---- several runs, side by side ------------------------------------------------

@@ -209,8 +209,9 @@ def frame_activity(
 ) -> np.ndarray:
     """Per recording frame: was each column of ``active`` true during that frame?
 
-    Frame f shows the interval ``((f - 1) / fps, f / fps]`` (frame 0 shows t = 0),
-    so an activation shorter than a frame still shows for one frame.
+    Frame f shows the interval ``((f - 1) / fps, f / fps]`` (frame 0 shows t = 0,
+    the last frame also the ticks after it), so an activation shorter than a
+    frame still shows for one frame.
 
     Args:
         t: tick times (K,), increasing, starting at 0.
@@ -222,8 +223,11 @@ def frame_activity(
     t = np.asarray(t, dtype=float)
     active = np.asarray(active, dtype=bool).reshape(t.size, -1)
     num_frames = math.floor(t[-1] * frames_per_second + 1e-9) + 1
-    # Frame of each tick: the first frame whose time is >= t_k.
-    frame_of_tick = np.ceil(t * frames_per_second - 1e-9).astype(int)
+    # Frame of each tick: the first frame whose time is >= t_k (the last
+    # frame for the ticks after it, when t[-1] is not on a frame).
+    frame_of_tick = np.minimum(
+        np.ceil(t * frames_per_second - 1e-9).astype(int), num_frames - 1
+    )
     out = np.zeros((num_frames, active.shape[1]), dtype=bool)
     for j in range(active.shape[1]):
         np.logical_or.at(out[:, j], frame_of_tick[active[:, j]], True)
