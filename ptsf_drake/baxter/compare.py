@@ -15,7 +15,7 @@ writes into DIR::
     table.md, table.csv     one row per method
     figures/               fig3_tool_path ... fig9_jerk, .png and .svg
     runs/<method>/         summary.json and log.npz of each run
-    replay.html            the runs in Meshcat, one after another, labelled
+    replay.html            the runs in Meshcat, side by side, labelled
 """
 
 import sys
@@ -302,7 +302,7 @@ def save_comparison(path: Path, runs: dict[str, MethodRun], overwrite: bool) -> 
 
 
 def _write_replay(runs: dict[str, MethodRun], path: Path) -> None:
-    """The runs in Meshcat, one after another, each under its label."""
+    """The runs in Meshcat, side by side, each under its label."""
     try:
         write_comparison_replay({r.method.label: r.log for r in runs.values()}, path)
     except RuntimeError as e:  # e.g. Meshcat cannot open a local socket
