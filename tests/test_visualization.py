@@ -10,6 +10,7 @@ import base64
 import re
 import subprocess
 import sys
+import time
 
 import msgpack
 import numpy as np
@@ -34,6 +35,7 @@ from ptsf_drake.baxter.visualization import (
     TABLE_THICKNESS_M,
     FilterActivityVisualizer,
     MakeLocalMeshcat,
+    RecordComparison,
     StudyScene,
     frame_activity,
     reference_tool_path,
@@ -380,12 +382,12 @@ def test_cli_meshcat_records_the_run_and_returns_on_end_of_input(tmp_path, fast)
     flags = ["--meshcat", "--scenario", str(scenario)] + (["--fast"] if fast else [])
     out, stdout = _cli(tmp_path, *flags, name="meshcat")
     assert re.search(r"Meshcat is serving at http://localhost:\d+", stdout)
-    plain, _ = _cli(tmp_path, "--scenario", str(scenario), name="plain")
     # The visualizer only publishes: the run is the one made without it.
-    live, ref = np.load(out / "log.npz"), np.load(plain / "log.npz")
-    assert sorted(live.files) == sorted(ref.files)
-    for name in ref.files:
-        np.testing.assert_array_equal(live[name], ref[name], err_msg=name)
+    live = np.load(out / "log.npz")
+    ref = simulate(Scenario(sim_duration_s=0.5)).arrays()
+    assert sorted(live.files) == sorted(ref)
+    for name, value in ref.items():
+        np.testing.assert_array_equal(live[name], value, err_msg=name)
     commands = decode_commands((out / "replay.html").read_text(encoding="utf-8"))
     tracks = animation_tracks(commands)
     frames = tracks[("/drake/visualizer/baxter_right_arm/right_tool", ".position")]
@@ -434,6 +436,19 @@ def test_comparison_replay_shows_the_runs_side_by_side_under_their_labels(tmp_pa
         write_comparison_replay({}, tmp_path / "none.html")
     with pytest.raises(ConfigurationError, match="spacing_m"):
         write_comparison_replay(logs, tmp_path / "x.html", spacing_m=0.0)
+
+
+def test_comparison_played_live_is_paced_at_real_time():
+    logs = {
+        "PTSf": simulate(Scenario(sim_duration_s=0.3)),
+        "none": simulate(Scenario(filter="none", sim_duration_s=0.3)),
+    }
+    meshcat = MakeLocalMeshcat()
+    start = time.perf_counter()
+    scenes = RecordComparison(logs, meshcat, realtime_rate=1.0)
+    wall = time.perf_counter() - start
+    assert [s.prefix for s in scenes] == ["/ptsf/run0", "/ptsf/run1"]
+    assert 0.28 < wall < 3.0  # the frames are shown at their times, not faster
 
 
 # ---- h bars and moved obstacles -----------------------------------------------
