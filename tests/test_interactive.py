@@ -182,6 +182,19 @@ def test_sliders_move_the_drawn_obstacles_within_one_control_period(meshcat):
         session.Close()
 
 
+def test_sliders_leave_the_scenarios_obstacles_exact_until_moved(meshcat):
+    scenario = Scenario(sim_duration_s=0.1)
+    scenario.spheres[0].center_m[2] += -0.067  # Fig. 10's; not on a 5 mm step
+    session = InteractiveSession(scenario, meshcat=meshcat, realtime_rate=FAST)
+    try:
+        session.PollControls()
+        assert meshcat.GetSliderValue(SPHERE_Z) == pytest.approx(0.165)  # rounded
+        assert translation(meshcat, "/ptsf/sphere0")[2] == pytest.approx(0.163)
+        assert session.slider_values()[SPHERE_Z] == pytest.approx(0.163)
+    finally:
+        session.Close()
+
+
 def test_quit_and_the_duration_limit_end_the_session_and_write_it(
     meshcat, tmp_path, short_runs
 ):

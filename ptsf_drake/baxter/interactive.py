@@ -255,12 +255,19 @@ class InteractiveSession:
         for name in self._buttons:
             meshcat.AddButton(name)
         self._clicks = dict.fromkeys(self._buttons, 0)
+        # Applied: the scenario's own values until a slider moves (a slider
+        # rounds to its step); read: what the sliders showed at the last poll.
         self._sliders = obstacle_slider_defaults(self.base)
-        for name, value in self._sliders.items():
-            lo, hi = _SLIDER_RANGES[name]
-            self._sliders[name] = meshcat.AddSlider(
-                name, min(lo, value), max(hi, value), SLIDER_STEP_M, value
+        self._slider_read = {
+            name: meshcat.AddSlider(
+                name,
+                min(_SLIDER_RANGES[name][0], value),
+                max(_SLIDER_RANGES[name][1], value),
+                SLIDER_STEP_M,
+                value,
             )
+            for name, value in self._sliders.items()
+        }
         self.interactive = MakeInteractiveStudy(self.base, meshcat)
         self.simulator = Simulator(self.interactive.study.diagram)
         self._Start()
@@ -353,8 +360,9 @@ class InteractiveSession:
             else:
                 self.SwitchFilter(name.removeprefix("Filter: "))
         values = {name: self.meshcat.GetSliderValue(name) for name in self._sliders}
-        if values != self._sliders:
-            self._sliders = values
+        if values != self._slider_read:
+            self._slider_read = values
+            self._sliders = dict(values)
             apply_obstacle_sliders(self.interactive, self.context, values)
         return False
 
