@@ -123,11 +123,33 @@ class BoxBarrier(Barrier):
         _, vals = self._terms(p)
         return (self.R_WB * vals[:, 2]) @ self.R_WB.T
 
+    def fill_row(self, b, p, K):
+        """The row from one evaluation of the three terms: ``H = R
+        diag(psi'') R'``, so ``v'J'HJv = sum_k psi''_k u_k^2``, ``u = R' J v``."""
+        sign, vals = self._terms(p)
+        row = (self.R_WB @ (sign * vals[:, 1])) @ K  # dh/dp [J, Jdot v, J v]
+        b[:] = row[:-2]
+        u = K[:, -1] @ self.R_WB
+        h = float(vals[:, 0].sum() - self._offset)
+        return h, float(row[-1]), float(row[-2]) + float(u @ (vals[:, 2] * u))
+
     def distance(self, p):
         """Exact signed distance to the box (not to the clearance surface)."""
         x = self.R_WB.T @ (np.asarray(p, dtype=float) - self.center_m)
         s = np.abs(x) - self.half_extents_m
         return _distance_from_excess(s)
+
+    def inflated(self, radius_m):
+        """The same box with its clearance grown by ``radius_m``."""
+        r = as_nonnegative(radius_m, "radius_m")
+        return BoxBarrier(
+            center_m=self.center_m,
+            half_extents_m=self.half_extents_m,
+            R_WB=self.R_WB,
+            clearance_m=self.clearance_m + r,
+            smoothing_m=self.smoothing_m,
+            name=self.name,
+        )
 
     def __repr__(self):
         return (
@@ -224,11 +246,36 @@ class CapsuleBarrier(_SegmentShape):
         hi, lo = self._caps(t)
         return 2.0 * self._P + (hi[2] + lo[2]) * np.outer(self.axis, self.axis)
 
+    def fill_row(self, b, p, K):
+        """The row from one evaluation of the caps: ``H = 2 (I - a a') +
+        (psi''_hi + psi''_lo) a a'`` with a the unit axis."""
+        t, w = self._split(p)
+        hi, lo = self._caps(t)
+        row = (2.0 * w + (hi[1] - lo[1]) * self.axis) @ K
+        b[:] = row[:-2]
+        u = K[:, -1]
+        s = float(self.axis @ u)
+        radial = u - s * self.axis
+        curvature = 2.0 * float(radial @ radial) + (hi[2] + lo[2]) * s * s
+        h = float(w @ w + hi[0] + lo[0] - self._offset)
+        return h, float(row[-1]), float(row[-2]) + curvature
+
     def distance(self, p):
         """Exact signed distance to the capsule."""
         t, w = self._split(p)
         axial = max(t - self.length_m, -t, 0.0)
         return float(math.hypot(np.linalg.norm(w), axial) - self.radius_m)
+
+    def inflated(self, radius_m):
+        """The capsule with its radius grown by ``radius_m``."""
+        r = as_nonnegative(radius_m, "radius_m")
+        return CapsuleBarrier(
+            start_m=self.start_m,
+            end_m=self.end_m,
+            radius_m=self.radius_m + r,
+            smoothing_m=self.smoothing_m,
+            name=self.name,
+        )
 
     def __repr__(self):
         return (
@@ -303,6 +350,27 @@ class CylinderBarrier(_SegmentShape):
             H = H + (radial[1] / rho) * (self._P - np.outer(n, n))
         return H
 
+    def fill_row(self, b, p, K):
+        """The row from one evaluation of the terms: with n = w / rho, ``H =
+        psi''_ax a a' + psi''_rad n n' + (psi'_rad / rho) (I - a a' - n n')``."""
+        t, w, rho, radial, axial = self._terms(p)
+        u = K[:, -1]
+        s = float(self.axis @ u)
+        grad = math.copysign(axial[1], t) * self.axis
+        curvature = axial[2] * s * s
+        if radial[1] > 0.0:  # then rho > R - delta > 0
+            n = w / rho
+            grad = grad + radial[1] * n
+            c = float(n @ u)
+            tangential = u - s * self.axis
+            curvature += radial[2] * c * c + (radial[1] / rho) * (
+                float(tangential @ tangential) - c * c
+            )
+        row = grad @ K
+        b[:] = row[:-2]
+        h = float(radial[0] + axial[0] - self._offset)
+        return h, float(row[-1]), float(row[-2]) + curvature
+
     def distance(self, p):
         """Exact signed distance to the cylinder (not to the clearance surface)."""
         t, w = self._split(p)
@@ -313,6 +381,18 @@ class CylinderBarrier(_SegmentShape):
             ]
         )
         return _distance_from_excess(s)
+
+    def inflated(self, radius_m):
+        """The same cylinder with its clearance grown by ``radius_m``."""
+        r = as_nonnegative(radius_m, "radius_m")
+        return CylinderBarrier(
+            start_m=self.start_m,
+            end_m=self.end_m,
+            radius_m=self.radius_m,
+            clearance_m=self.clearance_m + r,
+            smoothing_m=self.smoothing_m,
+            name=self.name,
+        )
 
     def __repr__(self):
         return (
