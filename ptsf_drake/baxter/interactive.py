@@ -184,7 +184,8 @@ def obstacle_slider_defaults(scenario: Scenario) -> dict[str, float]:
 def apply_obstacle_sliders(
     study: InteractiveStudy, context, values: Mapping[str, float]
 ) -> None:
-    """Applies the obstacle sliders' ``values`` to ``study`` at ``context``.
+    """Applies the obstacle sliders' ``values`` to ``study`` at ``context``
+    (the simulator's mutable root context).
 
     The one place the sliders act. Today it moves the *displayed* obstacles
     only (``sphere0`` and ``plane0``, recorded at the context's time); the
@@ -363,7 +364,9 @@ class InteractiveSession:
         if values != self._slider_read:
             self._slider_read = values
             self._sliders = dict(values)
-            apply_obstacle_sliders(self.interactive, self.context, values)
+            apply_obstacle_sliders(
+                self.interactive, self.simulator.get_mutable_context(), values
+            )
         return False
 
     def slider_values(self) -> dict[str, float]:
