@@ -78,6 +78,7 @@ def simulate(
     progress=None,
     study: StudyDiagram | None = None,
     solver: SolverInterface | None = None,
+    realtime_rate: float = 0.0,
 ) -> SimulationLog:
     """Builds and runs the closed loop; returns the per-tick logs.
 
@@ -91,6 +92,9 @@ def simulate(
             context (:meth:`StudyDiagram.SetScenario`; anything else must
             equal the diagram's scenario).
         solver: the filter's QP solver (default DAQP).
+        realtime_rate: the simulator's target real-time rate (0: as fast as
+            possible; 1: real time, for watching it in Meshcat). It paces the
+            run only: the log is the same.
 
     Raises:
         UnsafeInitialStateError: some h_i(0) <= 0 (from ``Initialize``).
@@ -114,6 +118,7 @@ def simulate(
     period = scenario.control_period_s
     n_ticks = round(scenario.sim_duration_s / period)
     t_end = n_ticks * period
+    simulator.set_target_realtime_rate(realtime_rate)
     wall_start = time.perf_counter()
     simulator.Initialize()
     if progress is None:
@@ -124,6 +129,17 @@ def simulate(
             progress(min(t, scenario.sim_duration_s))
     wall = time.perf_counter() - wall_start
     return _collect(study, scenario, simulator, n_ticks, wall)
+
+
+def collect_log(
+    study: StudyDiagram, simulator: Simulator, *, wall_time_s: float = 0.0
+) -> SimulationLog:
+    """The log of the run so far in ``simulator`` (of ``study``'s diagram):
+    ticks 0..k, with t_k = k * control period the last tick at or before its
+    time. ``wall_time_s`` is recorded as the run's wall time."""
+    period = study.scenario.control_period_s
+    n_ticks = int(simulator.get_context().get_time() / period + 1e-9)
+    return _collect(study, study.scenario, simulator, n_ticks, wall_time_s)
 
 
 def tool_positions(plant: MultibodyPlant, q: np.ndarray) -> np.ndarray:
@@ -144,6 +160,8 @@ def _reference_log(study: StudyDiagram, t: np.ndarray) -> tuple[np.ndarray, ...]
     cache = study.reference_logs
     key = (t.size, float(t[-1]))
     if key not in cache:
+        if len(cache) >= 4:  # runs of other lengths: keep a few
+            cache.pop(next(iter(cache)))
         refs = [study.reference.Evaluate(ti) for ti in t]
         q_d = np.array([r[0] for r in refs])
         cache[key] = (
