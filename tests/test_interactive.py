@@ -30,7 +30,7 @@ from ptsf_drake.baxter.interactive import (
     run_interactive,
 )
 from ptsf_drake.baxter.scenario import Scenario
-from ptsf_drake.baxter.simulation import simulate
+from ptsf_drake.baxter.simulation import simulate, tool_positions
 from ptsf_drake.baxter.visualization import MakeLocalMeshcat
 from ptsf_drake.errors import ConfigurationError
 from ptsf_drake.run import main
@@ -158,7 +158,7 @@ def test_sliders_move_the_drawn_obstacles_within_one_control_period(meshcat):
         values = {SPHERE_X: 0.8, SPHERE_Y: -0.3, SPHERE_Z: 0.1, SPHERE_RADIUS: 0.075}
         for name, value in values.items():
             slide(meshcat, name, value)
-        slide(meshcat, TABLE_HEIGHT, 0.02)
+        slide(meshcat, TABLE_HEIGHT, -0.08)
         ticks = round(session.context.get_time() / 1e-3)
         session.PollControls()  # the read of one control period
         assert round(session.context.get_time() / 1e-3) == ticks
@@ -170,14 +170,109 @@ def test_sliders_move_the_drawn_obstacles_within_one_control_period(meshcat):
         )["value"]
         np.testing.assert_allclose(scale, [0.5] * 3)  # 0.075 m / 0.15 m
         table = translation(meshcat, "/ptsf/plane0")
-        assert table[2] == pytest.approx(0.02 - 0.01)  # top face at 0.02 m
-        assert session.slider_values()[TABLE_HEIGHT] == pytest.approx(0.02)
+        assert table[2] == pytest.approx(-0.08 - 0.01)  # top face at -0.08 m
+        assert session.slider_values()[TABLE_HEIGHT] == pytest.approx(-0.08)
         # A restart keeps the obstacles where the sliders put them.
         click(meshcat, RESTART)
         session.PollControls()
         np.testing.assert_allclose(
             translation(meshcat, "/ptsf/sphere0"), [0.8, -0.3, 0.1]
         )
+    finally:
+        session.Close()
+
+
+def _tool(session) -> np.ndarray:
+    """The tool point, from the plant's state now."""
+    study = session.study
+    q = study.plant.GetPositions(study.plant.GetMyContextFromRoot(session.context))
+    return tool_positions(study.controller_plant, q[None, :])[0]
+
+
+def _tool_h(session, center, radius):
+    """h of a sphere (center, radius) at the tool now."""
+    return float(np.sum((_tool(session) - center) ** 2) - radius**2)
+
+
+def test_sliders_change_the_filters_rows_within_one_control_period(meshcat):
+    session = InteractiveSession(
+        Scenario(sim_duration_s=0.3), meshcat=meshcat, realtime_rate=FAST
+    )
+    try:
+        sf = session.study.safety_filter
+        sl = sf.diagnostics_slices()["h"]
+        for _ in range(100):
+            session.Advance()
+        old = ([0.70, -0.42, 0.23], 0.15)
+        new = ([0.62, -0.62, 0.10], 0.06)  # near the tool (at A, t = 0.1 s)
+        for name, value in zip((SPHERE_X, SPHERE_Y, SPHERE_Z), new[0], strict=True):
+            slide(meshcat, name, value)
+        slide(meshcat, SPHERE_RADIUS, new[1])
+        slide(meshcat, TABLE_HEIGHT, -0.08)
+        session.PollControls()
+        ctx = sf.GetMyContextFromRoot(session.context)
+        got = sf.GetObstacleParameters(ctx, "sphere0")
+        np.testing.assert_allclose(got["center_m"], new[0])
+        assert got["radius_m"] == pytest.approx(new[1])
+        assert sf.GetObstacleParameters(ctx, "plane0")["offset_m"] == -0.08
+        session.Advance()  # one control period: the filter's next tick
+        h = sf.get_diagnostics_output_port().Eval(ctx)[sl]
+        h_new, h_old = _tool_h(session, *new), _tool_h(session, *old)
+        assert abs(h_new - h_old) > 0.01  # the two geometries are far apart
+        assert h[0] == pytest.approx(h_new, abs=1e-3)  # the tool moved < 1 mm
+        z = _tool(session)[2]
+        assert h[1] == pytest.approx(z + 0.08, abs=1e-3)  # z - offset, the new one
+    finally:
+        session.Close()
+
+
+def test_the_arm_stays_safe_when_the_sphere_is_pushed_into_its_path(meshcat):
+    """The sphere starts out of the way; at 0.8 s a slider pushes it onto the
+    reference path. The PTSf dodges it; the nominal alone goes through it."""
+    center, radius = np.array([0.70, -0.42, 0.23]), 0.15
+    mins = {}
+    for choice in ("PTSf", "none"):
+        scenario = Scenario().replace(**FILTER_CHOICES[choice])
+        scenario.spheres[0].center_m[0] = 1.05  # away from the path
+        session = InteractiveSession(scenario, meshcat=meshcat, realtime_rate=FAST)
+        try:
+            while session.running:
+                if session.context.get_time() == pytest.approx(0.8):
+                    slide(meshcat, SPHERE_X, center[0])
+                    session.PollControls()
+                session.Advance()
+            log = session.Finish().log
+        finally:
+            session.Close()
+        after = log.t >= 0.8
+        d = np.linalg.norm(log.p_tool[after] - center, axis=1) - radius
+        mins[choice] = float(d.min())
+        if choice == "PTSf":
+            assert log.qp_failures == 0
+            tool_error = np.linalg.norm(log.p_tool[-1] - log.p_tool_desired[-1])
+            assert tool_error < 3e-3  # it still reaches the goal
+    assert mins["none"] < -0.05  # the nominal goes through the pushed sphere
+    assert mins["PTSf"] > -0.5e-3
+
+
+def test_a_restart_onto_an_obstacle_is_refused_and_the_session_goes_on(meshcat):
+    session = InteractiveSession(
+        Scenario(sim_duration_s=0.1), meshcat=meshcat, realtime_rate=FAST
+    )
+    try:
+        slide(meshcat, TABLE_HEIGHT, 0.02)  # above the tool's start (z = 0)
+        session.PollControls()
+        click(meshcat, RESTART)
+        session.PollControls()  # t = 0 with the table on the tool: refused
+        assert session.events[-1].startswith("refused: the initial state is not")
+        assert session.slider_values()[TABLE_HEIGHT] == pytest.approx(-0.05)
+        assert meshcat.GetSliderValue(TABLE_HEIGHT) == pytest.approx(-0.05)
+        sf = session.study.safety_filter
+        ctx = sf.GetMyContextFromRoot(session.context)
+        assert sf.GetObstacleParameters(ctx, "plane0")["offset_m"] == -0.05
+        while session.running:
+            session.Advance()
+        assert session.Finish().log.h.min() > 0
     finally:
         session.Close()
 

@@ -185,20 +185,34 @@ def apply_obstacle_sliders(
     study: InteractiveStudy, context, values: Mapping[str, float]
 ) -> None:
     """Applies the obstacle sliders' ``values`` to ``study`` at ``context``
-    (the simulator's mutable root context).
+    (the simulator's mutable root context): the one place the sliders act.
 
-    The one place the sliders act. Today it moves the *displayed* obstacles
-    only (``sphere0`` and ``plane0``, recorded at the context's time); the
-    filter still guards the scenario's obstacles. When the obstacles become
-    parameters of the filter's context, they are set here, from the same
-    ``values``, in ``study.study.safety_filter``'s context within ``context``.
+    The first sphere (``sphere0``: centre and radius) and the first plane
+    (``plane0``: its offset, the table's height) are set as the filter's
+    obstacle parameters in its context
+    (:meth:`~ptsf_drake.safety_filter.SafetyFilter.SetObstacleParameters`),
+    so the rows of the next tick guard them where the sliders put them (no
+    rebuild, no restart), and they are drawn there (recorded at the
+    context's time). With no filter (``none``) only the drawing moves.
     """
     scene = study.visualization.scene
+    safety_filter = study.study.safety_filter
+    guarded = safety_filter.obstacle_names()
+    filter_context = safety_filter.GetMyMutableContextFromRoot(context)
     t = context.get_time()
     if SPHERE_X in values and "sphere0" in scene.shapes:
         center = [values[SPHERE_X], values[SPHERE_Y], values[SPHERE_Z]]
-        scene.MoveSphere("sphere0", center, values[SPHERE_RADIUS], t)
+        radius = values[SPHERE_RADIUS]
+        if "sphere0" in guarded:
+            safety_filter.SetObstacleParameters(
+                filter_context, "sphere0", center_m=center, radius_m=radius
+            )
+        scene.MoveSphere("sphere0", center, radius, t)
     if TABLE_HEIGHT in values and "plane0" in scene.shapes:
+        if "plane0" in guarded:
+            safety_filter.SetObstacleParameters(
+                filter_context, "plane0", offset_m=values[TABLE_HEIGHT]
+            )
         scene.MovePlane("plane0", values[TABLE_HEIGHT], t)
 
 
@@ -307,8 +321,30 @@ class InteractiveSession:
             self.scenario.sim_duration_s / self.scenario.control_period_s
         )
         self._wall_start = time.perf_counter()
-        simulator.Initialize()
+        try:
+            simulator.Initialize()
+        except ConfigurationError as e:  # the sliders put an obstacle on the arm
+            self._RefuseSliders(e)
+            apply_obstacle_sliders(self.interactive, context, self._sliders)
+            simulator.Initialize()
         self._wall_simulating = time.perf_counter() - self._wall_start
+
+    def _RefuseSliders(self, error: ConfigurationError) -> None:
+        """An unsafe start from the sliders' obstacles: they go back to the
+        scenario's values (in the page too), and the session goes on."""
+        message = " ".join(str(error).split())
+        self.events.append(f"refused: {message}")
+        print(
+            f"the obstacles as the sliders set them make the start unsafe "
+            f"({message}); they go back to the scenario's",
+            file=sys.stderr,
+        )
+        self._sliders = obstacle_slider_defaults(self.scenario)
+        for name, value in self._sliders.items():
+            self.meshcat.SetSliderValue(name, value)
+        self._slider_read = {
+            name: self.meshcat.GetSliderValue(name) for name in self._sliders
+        }
 
     def Restart(self) -> None:
         """The same filter from t = 0."""
