@@ -173,17 +173,22 @@ def _canonical(changes: Mapping) -> str:
     """The scenario that top-level ``changes`` make of the paper's, as text:
     equal for equal scenarios (0 and 0.0 alike)."""
 
-    def number(x):
+    def number(x, like):
         if isinstance(x, bool) or not isinstance(x, int | float):
             return x
-        return float(x)
+        return (
+            int(x) if isinstance(like, int) and not isinstance(like, bool) else float(x)
+        )
 
     fields = {**_paper_fields()}
     for key, value in changes.items():
         if key not in fields:
             raise ConfigurationError(f"{key!r} is not a top-level Scenario field")
+        like = fields[key]
         fields[key] = (
-            [number(x) for x in value] if isinstance(value, list) else number(value)
+            [number(x, 0.0) for x in value]
+            if isinstance(value, list)
+            else number(value, like)
         )
     return json.dumps(fields, sort_keys=True, default=str)
 
