@@ -51,7 +51,7 @@ from tqdm import tqdm
 
 from ptsf_drake.baxter.diagram import StudyDiagramCache
 from ptsf_drake.baxter.metrics import summarize
-from ptsf_drake.baxter.outputs import csv_text
+from ptsf_drake.baxter.outputs import csv_text, stamped_dir
 from ptsf_drake.baxter.scenario import (
     Scenario,
     load_scenario,
@@ -60,7 +60,7 @@ from ptsf_drake.baxter.scenario import (
 )
 from ptsf_drake.baxter.simulation import simulate
 from ptsf_drake.baxter.whole_arm import point_distances
-from ptsf_drake.cli import make_parser, positive_int
+from ptsf_drake.cli import exit_on_error, make_parser, positive_int
 from ptsf_drake.errors import ConfigurationError, PtsfError
 
 SEED_KEY = "initial_offset_seed"
@@ -727,33 +727,32 @@ def main(argv=None) -> int:
     parser = _parser()
     args = parser.parse_args(argv)
     closers = []
-    try:
-        base = load_scenario(args.scenario) if args.scenario else Scenario()
-        variants, names = variants_from_args(args)
-        out = args.output_dir or Path("out") / time.strftime("sweep-%Y%m%d-%H%M%S")
-        if out.exists() and any(out.iterdir()):
-            raise PtsfError(f"--output-dir {str(out)!r} already holds files")
-        out.mkdir(parents=True, exist_ok=True)
-        if args.dask:
-            client, closers = _dask_executor(args.dask, args.workers)
-            executor, kind = client.get_executor(), f"dask {args.dask}"
-            workers = len(client.scheduler_info()["workers"])
-        elif args.executor == "serial":
-            executor, kind, workers = SerialExecutor(), "serial", 1
-        else:
-            workers = args.workers or os.cpu_count() or 1
-            executor, kind = process_pool(workers), "process pool"
-            closers = [executor.shutdown]
-        start = time.perf_counter()
-        rows = run_sweep(
-            variants, base=base, executor=executor, progress=not args.quiet
-        )
-        wall = time.perf_counter() - start
-    except PtsfError as e:
-        parser.exit(2, f"{parser.prog}: error: {e}\n")
-    finally:
-        for close in closers:
-            close()
+    with exit_on_error(parser):
+        try:
+            base = load_scenario(args.scenario) if args.scenario else Scenario()
+            variants, names = variants_from_args(args)
+            out = args.output_dir or stamped_dir("sweep")
+            if out.exists() and any(out.iterdir()):
+                raise PtsfError(f"--output-dir {str(out)!r} already holds files")
+            out.mkdir(parents=True, exist_ok=True)
+            if args.dask:
+                client, closers = _dask_executor(args.dask, args.workers)
+                executor, kind = client.get_executor(), f"dask {args.dask}"
+                workers = len(client.scheduler_info()["workers"])
+            elif args.executor == "serial":
+                executor, kind, workers = SerialExecutor(), "serial", 1
+            else:
+                workers = args.workers or os.cpu_count() or 1
+                executor, kind = process_pool(workers), "process pool"
+                closers = [executor.shutdown]
+            start = time.perf_counter()
+            rows = run_sweep(
+                variants, base=base, executor=executor, progress=not args.quiet
+            )
+            wall = time.perf_counter() - start
+        finally:
+            for close in closers:
+                close()
     write_csv(rows, out / "results.csv")
     plot_outcomes(rows, names, out / "outcomes.png")
     counts = {o: sum(r["outcome"] == o for r in rows) for o in OUTCOMES}
