@@ -26,6 +26,7 @@ from ptsf_drake.tools.sweep import (
     grid,
     random_draws,
     run_sweep,
+    set_parameter,
 )
 
 SHORT = Scenario(duration_s=0.3, sim_duration_s=0.3)
@@ -272,3 +273,14 @@ def test_cli_on_a_two_process_dask_cluster_on_loopback(serial_rows, tmp_path):
         assert b["min_sphere_distance_m"] == pytest.approx(
             a["min_sphere_distance_m"], rel=1e-15
         )
+
+
+def test_integer_fields_stay_integers():
+    """A seed given as 3.0 (a grid of floats, a CSV) is the integer 3; 2.5 is
+    refused, naming the field."""
+    scenario = Scenario()
+    set_parameter(scenario, "noise_seed", 3.0)
+    assert scenario.noise_seed == 3 and isinstance(scenario.noise_seed, int)
+    scenario.validate()
+    with pytest.raises(ConfigurationError, match=r"noise_seed=2\.5 must be a whole"):
+        set_parameter(scenario, "noise_seed", 2.5)

@@ -131,9 +131,14 @@ def _coerce(old, value, path: str):
         return bool(value)
     if isinstance(old, int | float):
         try:
-            return float(value)
+            x = float(value)
         except (TypeError, ValueError):
             raise ConfigurationError(f"{path}={value!r} must be a number") from None
+        if isinstance(old, float):
+            return x
+        if not x.is_integer():  # an integer field (a seed, a count)
+            raise ConfigurationError(f"{path}={value!r} must be a whole number")
+        return int(x)
     if isinstance(old, str):
         return str(value)
     if isinstance(old, list) and all(isinstance(x, int | float) for x in old):
