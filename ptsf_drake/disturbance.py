@@ -160,6 +160,7 @@ class DisturbanceObserver(LeafSystem):
                 f"period_s={period_s!r})"
             )
         self.period_s = float(period_s)
+        self._inverse_period = 1.0 / self.period_s
         self.gain_per_s = L
         self._Lh = Lh
         self._plant = plant
@@ -215,7 +216,7 @@ class DisturbanceObserver(LeafSystem):
     def _residual(self, terms: RobotTerms, x_prev, x, u):
         """dbar_k (module docstring) by one inverse-dynamics call at x_prev."""
         n = self._n
-        dx_h = (x - x_prev) / self.period_s  # ((q_k - q_(k-1)) / h, vdot)
+        dx_h = (x - x_prev) * self._inverse_period  # ((q_k - q_(k-1)) / h, vdot)
         # M_(k-1) (v_k - v_(k-1)) / h + (C v + G + D v)_(k-1)
         dbar = terms.InverseDynamicsFromState(x_prev, dx_h[n:])
         # + D ((q_k - q_(k-1)) / h - v_(k-1)) - B u
@@ -253,7 +254,12 @@ class DisturbanceObserver(LeafSystem):
                 # that has not stepped yet: no period has elapsed.
                 return EventStatus.Succeeded()
         u = self._torque_port.Eval(context)
-        dbar = self._residual(self._workspace.Eval(context), x_prev, x, u)
+        # dbar_k (_residual, inline: this is every tick).
+        n = self._n
+        dx_h = (x - x_prev) * self._inverse_period
+        dbar = self._workspace.Eval(context).InverseDynamicsFromState(x_prev, dx_h[n:])
+        dbar += self._D * (dx_h[:n] - x_prev[n:])
+        dbar -= u if self._B_is_identity else self._B @ u
         if not math.isfinite(dbar.sum()):  # also proves x and u finite
             for name, value in (("state", x), ("applied_torque", u)):
                 if not np.all(np.isfinite(value)):

@@ -127,7 +127,7 @@ class PrescribedTimeController(LeafSystem):
         tau = ws.terms.InverseDynamicsFromState(x, nu)  # M nu + C v + G + F
         t_terms = clock()
         if self._dhat_port.HasValue(context):
-            tau = tau - self._dhat_port.Eval(context)  # the estimated d compensated
+            tau -= self._dhat_port.Eval(context)  # the estimated d compensated
         if not self._actuation_is_identity:
             tau = ws.terms.actuation_inverse @ tau
         output.SetFromVector(tau)

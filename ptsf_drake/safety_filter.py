@@ -168,6 +168,8 @@ class _Workspace:
         # With torque limits, the same program with their rows too, solved only
         # when the solution without them exceeds them.
         self.limited = _LimitedProgram(n, n_rows) if torque_limited else None
+        self.torque_of = None  # (nu, its eq. 28 torque) from the tick's solve
+        self.nominal_inside = False  # tau_nom inside the limits (the skip's check)
         self.relaxation = None  # the stage-1 program, built on first use
         self.solver = solver
         self.result = MathematicalProgramResult()
@@ -925,7 +927,9 @@ class SafetyFilter(LeafSystem):
         if not finite:
             return None, slack, 0.0, 0.0
         if slack.min() >= 0.0 and (
-            self._tau_lo is None or self._within_limits(tau_nom)
+            self._tau_lo is None
+            or self._inside_limits(ws, tau_nom)
+            or self._within_limits(tau_nom)
         ):
             # nu_nom meets every row: it is the QP's solution (the cost's
             # unconstrained minimiser is feasible), tau_safe = tau_nom.
@@ -945,7 +949,10 @@ class SafetyFilter(LeafSystem):
         if nu is not None and self._tau_lo is not None:
             # The limits' rows too, if that solution (or nu_nom) exceeds them.
             G = self._torque_map(terms)
-            if not self._within_limits(tau_nom + G @ (nu - nu_nom)):
+            tau = tau_nom + G @ (nu - nu_nom)  # eq. 28
+            if self._within_limits(tau):
+                ws.torque_of = (nu, tau)  # for the output step
+            else:
                 nu = self._solve_limited(ws, G, a, tau_nom, nu_nom)
         solve_s = clock() - t_solve
         return nu, (None if nu is None else A @ nu - a), solve_s, mass_s
@@ -1049,6 +1056,12 @@ class SafetyFilter(LeafSystem):
             tau = tau_nom
             tau_out.SetFromVector(tau_nom)
             delta_norm = 0.0
+        elif ws.torque_of is not None and ws.torque_of[0] is nu:
+            # Eq. 28 already evaluated (and within the limits) by the solve.
+            tau = ws.torque_of[1]
+            delta = tau - tau_nom
+            tau_out.SetFromVector(tau)
+            delta_norm = math.sqrt(delta @ delta)
         else:
             delta = terms.M @ (nu - nu_nom)
             if not self._actuation_is_identity:
@@ -1074,7 +1087,11 @@ class SafetyFilter(LeafSystem):
         else:
             diag[self._violation_index] = diag[self._unreachable_index] = 0.0
         if self._tau_lo is not None:
-            diag[self._limits_active_index] = self._count_at_limits(tau)
+            inside = tau is tau_nom and ws.nominal_inside  # known from the skip
+            diag[self._limits_active_index] = (
+                0.0 if inside else self._count_at_limits(tau)
+            )
+            ws.torque_of = None
         discrete_state.get_mutable_vector(self._diag_index).SetFromVector(diag)
 
     def _clip_to_limits(self, ws, terms, tau, tau_nom, nu_nom, slack):
@@ -1088,6 +1105,13 @@ class SafetyFilter(LeafSystem):
             B_delta = terms.actuation @ B_delta
         nu = nu_nom + _solve_spd(terms.M, B_delta)
         return clipped, ws.A @ nu - ws.lb
+
+    def _inside_limits(self, ws, tau) -> bool:
+        """Is ``tau`` within the limits with no actuator at one? The answer
+        is kept in ``ws.nominal_inside`` for the diagnostics."""
+        lo, hi = self._at_limit_thresholds
+        ws.nominal_inside = bool((tau > lo).all() and (tau < hi).all())
+        return ws.nominal_inside
 
     def _count_at_limits(self, tau):
         """How many actuators are at a torque limit (within the active
