@@ -15,8 +15,9 @@ from ptsf_drake.baxter.metrics import summarize
 from ptsf_drake.baxter.robustness import TARGET_CASES, closest_approach_m
 from ptsf_drake.baxter.scenario import Scenario
 from ptsf_drake.baxter.simulation import simulate
+from ptsf_drake.errors import ConfigurationError
 from ptsf_drake.tools import robustness
-from ptsf_drake.tools.sweep import SerialExecutor
+from ptsf_drake.tools.sweep import SerialExecutor, apply_variant
 
 
 def _scenario(changes):
@@ -87,6 +88,14 @@ def test_a_small_study_gives_the_rows_of_direct_runs(tmp_path):
     # Neither filter acts in the first 0.6 s.
     assert cost["activation_difference_s"] is None
     assert cost["activation within target"]
+
+
+def test_integer_fields_stay_integers_in_a_variant():
+    scenario = apply_variant(Scenario(), {"noise_seed": 2, "payload_kg": 1})
+    assert scenario.noise_seed == 2 and isinstance(scenario.noise_seed, int)
+    assert isinstance(scenario.payload_kg, float)
+    with pytest.raises(ConfigurationError, match=r"noise_seed=2\.5 must be an integer"):
+        apply_variant(Scenario(), {"noise_seed": 2.5})
 
 
 def test_the_study_refuses_an_output_directory_that_holds_files(tmp_path, capsys):

@@ -481,7 +481,7 @@ def markdown(rows: Sequence[Mapping], wall_time_s: float | None = None) -> str:
                 ]
                 cells = [
                     "n/a"
-                    if r is None
+                    if r is None or r["status"] != "ok"
                     else f"{_mm(r['closest_approach_m'])} / "
                     f"{_mm(r['final_table_gap_m'])} / {_mm(r['final_tool_error_m'])}"
                     for r in pair

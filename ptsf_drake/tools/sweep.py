@@ -131,9 +131,14 @@ def _coerce(old, value, path: str):
         return bool(value)
     if isinstance(old, int | float):
         try:
-            return float(value)
+            number = float(value)
         except (TypeError, ValueError):
             raise ConfigurationError(f"{path}={value!r} must be a number") from None
+        if isinstance(old, int):  # an integer field (a seed): keep it one
+            if not number.is_integer():
+                raise ConfigurationError(f"{path}={value!r} must be an integer")
+            return int(number)
+        return number
     if isinstance(old, str):
         return str(value)
     if isinstance(old, list) and all(isinstance(x, int | float) for x in old):
