@@ -1,9 +1,12 @@
 """The paper's closed loop as a Drake diagram, and its simulation.
 
     reference --> nominal controller --tau_nom--> safety filter --tau_safe--> plant
-                    ^    ^ [dhat]                 ^   ^ [dhat]     |        |  ^
-                    |    +------ [observer] <-----|---+------------+        | [friction]
-                    +---- measured state ---------+-- [velocity noise] -----+--+
+                       ^                             ^                         |
+                       +---- measured state ---------+--- [velocity noise] ----+
+
+    with ``robust``: measured state, tau_safe --> [observer] --dhat--> the
+    nominal controller and the filter; with ``friction_nm``: the plant's
+    state --> [friction] --> its applied generalized force.
 
 Robustness studies (``Scenario`` fields): ``velocity_noise_std_rad_s`` inserts
 a seeded :class:`~ptsf_drake.noise.VelocityNoise` between the plant's state

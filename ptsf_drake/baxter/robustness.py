@@ -175,7 +175,8 @@ def fuzziness_claim(
     Returns, per joint, the ratio of the largest to the smallest fuzziness
     over the methods, and ``holds``: every ratio at most
     :data:`FUZZINESS_RATIO`. With ``quiet`` (the same methods without noise),
-    also the noise's share: each method's fuzziness with noise over without.
+    also their fuzziness (``quiet_fuzziness_nm``) and each method's
+    fuzziness with noise over without (``noise_factor``).
     """
     values = {name: run["torque_fuzziness_nm"] for name, run in runs.items()}
     joints = range(len(next(iter(values.values()))))
@@ -189,6 +190,9 @@ def fuzziness_claim(
         "holds": bool(all(r <= FUZZINESS_RATIO for r in ratios)),
     }
     if quiet is not None:
+        out["quiet_fuzziness_nm"] = {
+            name: list(quiet[name]["torque_fuzziness_nm"]) for name in values
+        }
         out["noise_factor"] = {
             name: [
                 a / b if b > 0 else math.inf

@@ -589,24 +589,28 @@ def markdown(rows: Sequence[Mapping], wall_time_s: float | None = None) -> str:
             "",
             "Torque fuzziness (N m per joint: a robust std of the torque's "
             "second difference, metrics.torque_fuzziness) under the experiment "
-            "preset, "
-            "and (in brackets) how many times that of the same filter without "
-            "noise or friction.",
+            "preset; in the last rows, the same filters on the exact model, "
+            "without noise or friction.",
             "",
             "| filter | " + " | ".join(f"joint {j + 1}" for j in joints) + " |",
             "|---|" + "---|" * 7,
         ]
         for name, values in c["fuzziness_nm"].items():
-            factors = c["noise_factor"][name]
             out.append(
-                f"| {name} | "
-                + " | ".join(f"{values[j]:.3f} ({factors[j]:.0f}x)" for j in joints)
+                f"| {name} | " + " | ".join(f"{values[j]:.3f}" for j in joints) + " |"
+            )
+        out.append(
+            "| largest / smallest | "
+            + " | ".join(f"{x:.2f}" for x in c["ratio_per_joint"])
+            + " |"
+        )
+        for name, values in c["quiet_fuzziness_nm"].items():
+            out.append(
+                f"| {name}, no noise | "
+                + " | ".join(f"{values[j]:.0e}" for j in joints)
                 + " |"
             )
         out += [
-            "| largest / smallest | "
-            + " | ".join(f"{x:.2f}" for x in c["ratio_per_joint"])
-            + " |",
             "",
             f"Holds here (every ratio <= 1.5): {'yes' if c['holds'] else 'no'}.",
             "",
