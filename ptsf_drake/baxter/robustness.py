@@ -145,13 +145,17 @@ def conservatism_claim(simulation: Mapping, experiment: Mapping) -> dict:
     More conservative = it ends farther above the table at T and farther from
     the goal (the ESf with a low gain stops short of the boundary; friction
     resisting the motion makes it stop shorter). Returns both runs' gap and
-    tool error at T and ``holds``: both larger with friction.
+    tool error at T and ``holds``: both larger with friction; also both runs'
+    closest approach, which the verdict does not use (reported: on the way,
+    friction may bring the tool closer).
     """
     out = {
         "gap_at_T_simulation_m": simulation["final_table_gap_m"],
         "gap_at_T_experiment_m": experiment["final_table_gap_m"],
         "tool_error_at_T_simulation_m": simulation["final_tool_error_m"],
         "tool_error_at_T_experiment_m": experiment["final_tool_error_m"],
+        "closest_approach_simulation_m": closest_approach_m(simulation),
+        "closest_approach_experiment_m": closest_approach_m(experiment),
     }
     out["holds"] = bool(
         experiment["final_table_gap_m"] > simulation["final_table_gap_m"]

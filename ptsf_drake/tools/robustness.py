@@ -571,14 +571,17 @@ def markdown(rows: Sequence[Mapping], wall_time_s: float | None = None) -> str:
             "ESf (rho = 1.5): exact model against the experiment preset "
             "(friction and noise).",
             "",
-            "| | gap at T | tool error at T |",
-            "|---|---|---|",
+            "| | gap at T | tool error at T | closest approach |",
+            "|---|---|---|---|",
             f"| simulation | {_mm(c['gap_at_T_simulation_m'])} | "
-            f"{_mm(c['tool_error_at_T_simulation_m'])} |",
+            f"{_mm(c['tool_error_at_T_simulation_m'])} | "
+            f"{_mm(c['closest_approach_simulation_m'])} |",
             f"| experiment preset | {_mm(c['gap_at_T_experiment_m'])} | "
-            f"{_mm(c['tool_error_at_T_experiment_m'])} |",
+            f"{_mm(c['tool_error_at_T_experiment_m'])} | "
+            f"{_mm(c['closest_approach_experiment_m'])} |",
             "",
-            f"Holds here: {'yes' if c['holds'] else 'no'}.",
+            f"Holds here (gap and tool error at T both larger): "
+            f"{'yes' if c['holds'] else 'no'}.",
             "",
         ]
     if "fuzziness" in claims:
