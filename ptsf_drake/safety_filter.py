@@ -1092,6 +1092,7 @@ class SafetyFilter(LeafSystem):
                 0.0 if inside else self._count_at_limits(tau)
             )
             ws.torque_of = None
+            ws.nominal_inside = False  # each tick's skip check sets it afresh
         discrete_state.get_mutable_vector(self._diag_index).SetFromVector(diag)
 
     def _clip_to_limits(self, ws, terms, tau, tau_nom, nu_nom, slack):

@@ -282,5 +282,5 @@ def test_integer_fields_stay_integers():
     set_parameter(scenario, "noise_seed", 3.0)
     assert scenario.noise_seed == 3 and isinstance(scenario.noise_seed, int)
     scenario.validate()
-    with pytest.raises(ConfigurationError, match=r"noise_seed=2\.5 must be a whole"):
+    with pytest.raises(ConfigurationError, match=r"noise_seed=2\.5 must be an integer"):
         set_parameter(scenario, "noise_seed", 2.5)

@@ -9,6 +9,8 @@ Prints, all measured in one run so that the ratios hold on any machine:
   - the nominal controller's tick, split the same way;
   - the 6-s closed loop's wall time (``summary.json``'s ``wall_time_s``) and its
     ratio to a plant-only simulation (same plant, same step, zero torque);
+  - the same loop with ``--robust`` (observer, margin, torque limits) and its
+    ratio to the paper's loop, the two alternated run by run;
   - the ratio of a naive filter tick (a new ``MathematicalProgram`` per tick,
     solved with ``Solve()``) to the project's, on the same logged states,
     in alternating blocks;
@@ -32,6 +34,7 @@ import resource
 import subprocess
 import sys
 import time
+from dataclasses import replace
 
 import numpy as np
 from pydrake.multibody.tree import JacobianWrtVariable, MultibodyForces
@@ -56,6 +59,7 @@ from ptsf_drake.testing import FilterHarness, reference_tick
 TARGET_FILTER_TICK_US = 50.0
 TARGET_CLOSED_LOOP_RATIO = 2.0
 TARGET_NAIVE_RATIO = 5.0
+TARGET_ROBUST_RATIO = 1.3
 
 
 # ---- the measurements ------------------------------------------------------
@@ -123,11 +127,14 @@ def _spread(values) -> dict:
 def measure_closed_loop(scenario: Scenario, repeats: int) -> tuple[dict, object]:
     """Alternates plant-only and closed-loop runs; returns (figures, last log)."""
     plant_s, loop_s, ratios, per_run, empty_s = [], [], [], [], []
+    robust_s = []
+    robust_scenario = replace(scenario, robust=True)
     ticks, phases, nominal, nominal_phases = [], [], [], []
     log = None
     for _ in range(repeats):
         plant_s.append(plant_only_seconds(scenario))
         empty_s.append(plant_only_seconds(scenario, python_controller=True))
+        robust_s.append(simulate(robust_scenario).wall_time_s)
         log = simulate(scenario)
         loop_s.append(log.wall_time_s)
         ratios.append(loop_s[-1] / plant_s[-1])
@@ -149,6 +156,10 @@ def measure_closed_loop(scenario: Scenario, repeats: int) -> tuple[dict, object]
         "plant_empty_python_controller_s": _spread(empty_s),
         "empty_python_controller_ratio": _spread(np.array(empty_s) / np.array(plant_s)),
         "closed_loop_ratio": _spread(ratios),
+        "robust_s": _spread(robust_s),
+        # Run by run, and best against best (the least disturbed of each).
+        "robust_ratio": _spread(np.array(robust_s) / np.array(loop_s)),
+        "robust_ratio_best": float(min(robust_s) / min(loop_s)),
         "extra_per_tick_us": {
             "closed_loop_minus_plant": _spread(extra_us),
             "filter_tick_mean": _spread(filter_mean_us),
@@ -410,6 +421,7 @@ def format_report(res: dict) -> str:
     for k, st in cl["nominal_phases"].items():
         lines.append(row(k, st))
     ps, cs, r = cl["plant_only_s"], cl["closed_loop_s"], cl["closed_loop_ratio"]
+    rs, rr = cl["robust_s"], cl["robust_ratio"]
     lines += [
         "",
         f"6-s closed loop wall time   {cs['median']:6.3f} s "
@@ -424,6 +436,11 @@ def format_report(res: dict) -> str:
             for k, v in cl["extra_per_tick_us"].items()
         ),
         "  (rest: input ports, the reference, event dispatch, loggers)",
+        f"with --robust                {rs['median']:6.3f} s "
+        f"[{rs['min']:.3f} .. {rs['max']:.3f}]",
+        f"--robust / paper            {rr['median']:6.2f}   "
+        f"[{rr['min']:.2f} .. {rr['max']:.2f}], best / best "
+        f"{cl['robust_ratio_best']:.2f}",
         f"plant + empty Python controller sampled at 1 kHz: "
         f"{cl['plant_empty_python_controller_s']['median']:.3f} s, "
         f"{cl['empty_python_controller_ratio']['median']:.2f} x plant only",
@@ -462,6 +479,8 @@ def format_report(res: dict) -> str:
         + _verdict(r["median"] <= TARGET_CLOSED_LOOP_RATIO),
         f"  naive / project {nv['ratio']:.1f} >= {TARGET_NAIVE_RATIO:g}: "
         + _verdict(nv["ratio"] >= TARGET_NAIVE_RATIO),
+        f"  --robust / paper {rr['median']:.2f} <= {TARGET_ROBUST_RATIO:g}: "
+        + _verdict(rr["median"] <= TARGET_ROBUST_RATIO),
         f"bench wall time {res['bench_seconds']:.1f} s",
     ]
     return "\n".join(lines)

@@ -137,7 +137,7 @@ def _coerce(old, value, path: str):
         if isinstance(old, float):
             return x
         if not x.is_integer():  # an integer field (a seed, a count)
-            raise ConfigurationError(f"{path}={value!r} must be a whole number")
+            raise ConfigurationError(f"{path}={value!r} must be an integer")
         return int(x)
     if isinstance(old, str):
         return str(value)
