@@ -27,6 +27,7 @@ from ptsf_drake.safety_filter import (
     QP_FAILED_UNCERTIFIED_FALLBACK,
     QP_SOLVED,
     SafetyFilter,
+    _sigma_min,
 )
 from ptsf_drake.schedules import PrescribedTimeSchedule
 from ptsf_drake.testing import CorruptedBarrier, FailingSolver
@@ -226,3 +227,23 @@ def test_filter_on_fallback_alone_keeps_the_arm_safe():
     assert np.all(np.isin(log.qp_status, [QP_SOLVED, QP_FAILED_FEASIBLE_FALLBACK]))
     assert np.all(np.isfinite(log.tau_safe))
     assert obstacle_distance(log).min() > 0.0
+
+
+def test_sigma_min_is_the_stacked_jacobians_smallest_singular_value():
+    """Two tool-side points (6 rows <= 7 joints): the smallest singular value
+    of the stacked J; three (9 rows): 0, J J' being singular."""
+    plant = MakeBaxterPlant()
+    frames = ["right_tool", "right_lower_forearm", "right_upper_elbow"]
+    points = [ControlPoint(frame=f, p_BQ=(0.05, 0.04, 0.1)) for f in frames]
+    x = np.concatenate([np.full(7, 0.3), np.full(7, 0.1)])
+    for k, expected_zero in ((2, False), (3, True)):
+        terms = RobotTerms(plant, points[:k]).UpdateFromState(x)
+        J = np.vstack([p.J for p in terms.points])
+        singular = np.linalg.svd(J, compute_uv=False)
+        sigma = _sigma_min(terms)
+        if expected_zero:
+            assert sigma == 0.0
+            assert np.linalg.eigvalsh(J @ J.T)[0] < 1e-12  # singular indeed
+        else:
+            assert singular.min() > 1e-4  # full row rank
+            assert sigma == pytest.approx(singular.min(), rel=1e-9)
