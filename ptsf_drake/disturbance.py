@@ -237,7 +237,7 @@ class DisturbanceObserver(LeafSystem):
         )
 
     def _Initialize(self, context, discrete_state: DiscreteValues):
-        memory = discrete_state.get_mutable_vector(self._mem_index).get_mutable_value()
+        memory = discrete_state.get_mutable_value(self._mem_index)
         memory[self._x_slice] = self._read_state(context)
         memory[self._fresh_index] = 1.0
         return EventStatus.Succeeded()
@@ -245,7 +245,7 @@ class DisturbanceObserver(LeafSystem):
     def _Update(self, context, discrete_state: DiscreteValues):
         x = self._state_port.Eval(context)
         # The new state arrives holding the current one: x_(k-1) and r_(k-1).
-        memory = discrete_state.get_mutable_vector(self._mem_index).get_mutable_value()
+        memory = discrete_state.get_mutable_value(self._mem_index)
         x_prev = memory[self._x_slice]
         if memory[self._fresh_index]:
             memory[self._fresh_index] = 0.0
@@ -264,7 +264,7 @@ class DisturbanceObserver(LeafSystem):
             for name, value in (("state", x), ("applied_torque", u)):
                 if not np.all(np.isfinite(value)):
                     self._raise_non_finite(context, name, value)
-        r = discrete_state.get_mutable_vector(self._r_index).get_mutable_value()
+        r = discrete_state.get_mutable_value(self._r_index)
         r += self._Lh * (dbar - r)  # r_k of the module docstring
         x_prev[:] = x
         return EventStatus.Succeeded()

@@ -867,18 +867,23 @@ class SafetyFilter(LeafSystem):
         A, lb, h_out, hdot_out = out.A, out.lb, out.h, out.hdot
         threshold = out.active_threshold
         tol = self._tol
-        for i, fill_row in enumerate(rows.functions):
-            h, hdot, hddot_drift = fill_row(A[i], q, v, P, K)
+        functions = rows.functions
+        # The margin (``_add_margin``) row by row when the rows are few.
+        margin = self._margin if len(functions) <= _MARGIN_BY_ROW else 0.0
+        for i, fill_row in enumerate(functions):
+            b = A[i]
+            h, hdot, hddot_drift = fill_row(b, q, v, P, K)
             a = -hddot_drift - (k1 * hdot + k0 * h)  # eq. 23 (PTSf) or eq. 58 (ESf)
-            lb[i] = a
+            lb[i] = a + margin * math.sqrt(b @ b) if margin else a
             threshold[i] = tol * (1.0 + abs(a))  # of the "active" diagnostic
             h_out[i] = h
             hdot_out[i] = hdot
 
     def _add_margin(self, out):
-        """The margin: ``a_i += eps ||b_i||`` (module docstring)."""
-        if self._margin:
-            A = out.A
+        """The margin: ``a_i += eps ||b_i||`` (module docstring), for more
+        rows than ``_fill_rows`` adds it to."""
+        A = out.A
+        if self._margin and A.shape[0] > _MARGIN_BY_ROW:
             out.lb += self._margin * np.sqrt((A * A).sum(axis=1))
 
     def _nominal_acceleration(self, terms, tau_nom, dhat=None):
@@ -1257,6 +1262,11 @@ def _solve_spd(M: np.ndarray, b: np.ndarray) -> np.ndarray:
     """
     _, x, info = lapack.dposv(M, b)
     return x if info == 0 else np.linalg.solve(M, b)
+
+
+_MARGIN_BY_ROW = 4
+"""Up to this many rows the margin's norms are taken row by row (fewer numpy
+calls); beyond, in one vectorized pass."""
 
 
 def _sigma_min(terms: RobotTerms) -> float:

@@ -24,6 +24,7 @@ from ptsf_drake.tools.sweep import (
     SerialExecutor,
     apply_variant,
     grid,
+    open_executor,
     random_draws,
     run_sweep,
     set_parameter,
@@ -284,3 +285,18 @@ def test_integer_fields_stay_integers():
     scenario.validate()
     with pytest.raises(ConfigurationError, match=r"noise_seed=2\.5 must be an integer"):
         set_parameter(scenario, "noise_seed", 2.5)
+
+
+def test_open_executor_gives_what_the_tools_report():
+    executor, kind, workers, closers = open_executor(executor="serial")
+    assert (kind, workers, closers) == ("serial", 1, [])
+    assert executor.submit(pow, 2, 5).result() == 32
+    executor, kind, workers, closers = open_executor(executor="process", workers=2)
+    try:
+        assert (kind, workers) == ("process pool", 2)
+        assert executor.submit(pow, 3, 3).result() == 27
+    finally:
+        for close in closers:
+            close()
+    with pytest.raises(RuntimeError):  # shut down by its closer
+        executor.submit(pow, 2, 2)

@@ -37,7 +37,6 @@ import argparse
 import functools
 import json
 import math
-import os
 import sys
 import time
 import traceback
@@ -48,7 +47,7 @@ from pathlib import Path
 import numpy as np
 
 from ptsf_drake.baxter.metrics import summarize
-from ptsf_drake.baxter.outputs import csv_text
+from ptsf_drake.baxter.outputs import csv_text, stamped_dir
 from ptsf_drake.baxter.robustness import (
     TARGET_CASES,
     TARGETS,
@@ -62,15 +61,9 @@ from ptsf_drake.baxter.robustness import (
 )
 from ptsf_drake.baxter.scenario import Scenario, method_label, scenario_to_dict
 from ptsf_drake.baxter.simulation import simulate
-from ptsf_drake.cli import make_parser, positive_int
+from ptsf_drake.cli import exit_on_error, make_parser, positive_int
 from ptsf_drake.errors import ConfigurationError, PtsfError
-from ptsf_drake.tools.sweep import (
-    SerialExecutor,
-    _dask_executor,
-    apply_variant,
-    process_pool,
-    run_sweep,
-)
+from ptsf_drake.tools.sweep import apply_variant, open_executor, run_sweep
 
 METHODS = {
     "ptsf": {"filter": "ptsf"},
@@ -778,33 +771,25 @@ def main(argv=None) -> int:
     parser = _parser()
     args = parser.parse_args(argv)
     closers = []
-    try:
-        out = args.output_dir or Path("out") / time.strftime("robustness-%Y%m%d-%H%M%S")
-        if out.exists() and any(out.iterdir()):
-            raise PtsfError(f"--output-dir {str(out)!r} already holds files")
-        plan = (
-            plan_study(axes=QUICK_AXES, torque_limit_payloads_kg=(1.5,))
-            if args.quick
-            else plan_study()
-        )
-        if args.dask:
-            client, closers = _dask_executor(args.dask, args.workers)
-            executor, kind = client.get_executor(), f"dask {args.dask}"
-            workers = len(client.scheduler_info()["workers"])
-        elif args.executor == "serial":
-            executor, kind, workers = SerialExecutor(), "serial", 1
-        else:
-            workers = args.workers or os.cpu_count() or 1
-            executor, kind = process_pool(workers), "process pool"
-            closers = [executor.shutdown]
-        start = time.perf_counter()
-        rows = run_study(plan, executor=executor, progress=not args.quiet)
-        wall = time.perf_counter() - start
-    except PtsfError as e:
-        parser.exit(2, f"{parser.prog}: error: {e}\n")
-    finally:
-        for close in closers:
-            close()
+    with exit_on_error(parser):
+        try:
+            out = args.output_dir or stamped_dir("robustness")
+            if out.exists() and any(out.iterdir()):
+                raise PtsfError(f"--output-dir {str(out)!r} already holds files")
+            plan = (
+                plan_study(axes=QUICK_AXES, torque_limit_payloads_kg=(1.5,))
+                if args.quick
+                else plan_study()
+            )
+            executor, kind, workers, closers = open_executor(
+                dask=args.dask, executor=args.executor, workers=args.workers
+            )
+            start = time.perf_counter()
+            rows = run_study(plan, executor=executor, progress=not args.quiet)
+            wall = time.perf_counter() - start
+        finally:
+            for close in closers:
+                close()
     info = {
         "runs": len(plan.cases),
         "executor": kind,

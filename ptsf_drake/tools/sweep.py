@@ -707,6 +707,27 @@ def variants_from_args(args) -> tuple[list[dict], list[str]]:
     return points, names
 
 
+def open_executor(
+    *, dask: str | None = None, executor: str = "process", workers: int | None = None
+):
+    """The executor the command-line tools run on: Dask (``dask`` = 'local'
+    or a scheduler address), else ``executor`` = 'serial' or 'process' (a
+    local pool of ``workers``, default every core).
+
+    Returns ``(executor, kind, workers, closers)``: ``kind`` names it for the
+    report; call each of ``closers`` when done.
+    """
+    if dask:
+        client, closers = _dask_executor(dask, workers)
+        workers = len(client.scheduler_info()["workers"])
+        return client.get_executor(), f"dask {dask}", workers, closers
+    if executor == "serial":
+        return SerialExecutor(), "serial", 1, []
+    workers = workers or os.cpu_count() or 1
+    pool = process_pool(workers)
+    return pool, "process pool", workers, [pool.shutdown]
+
+
 def _dask_executor(address: str, workers: int | None):
     try:
         from distributed import Client, LocalCluster
@@ -724,7 +745,10 @@ def _dask_executor(address: str, workers: int | None):
         )
         client = Client(cluster)
         return client, [client.close, cluster.close]
-    client = Client(address)
+    try:
+        client = Client(address, timeout="10s")
+    except OSError as e:  # TimeoutError included
+        raise PtsfError(f"--dask {address!r}: no Dask scheduler there ({e})") from None
     return client, [client.close]
 
 
@@ -740,16 +764,9 @@ def main(argv=None) -> int:
             if out.exists() and any(out.iterdir()):
                 raise PtsfError(f"--output-dir {str(out)!r} already holds files")
             out.mkdir(parents=True, exist_ok=True)
-            if args.dask:
-                client, closers = _dask_executor(args.dask, args.workers)
-                executor, kind = client.get_executor(), f"dask {args.dask}"
-                workers = len(client.scheduler_info()["workers"])
-            elif args.executor == "serial":
-                executor, kind, workers = SerialExecutor(), "serial", 1
-            else:
-                workers = args.workers or os.cpu_count() or 1
-                executor, kind = process_pool(workers), "process pool"
-                closers = [executor.shutdown]
+            executor, kind, workers, closers = open_executor(
+                dask=args.dask, executor=args.executor, workers=args.workers
+            )
             start = time.perf_counter()
             rows = run_sweep(
                 variants, base=base, executor=executor, progress=not args.quiet
