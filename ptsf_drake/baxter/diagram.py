@@ -64,7 +64,7 @@ one by one on its own ``DiagramBuilder``:
 - :func:`ConnectClosedLoop`: the wires between them;
 - :func:`AddStudyLoggers`: the per-tick logs that
   :func:`~ptsf_drake.baxter.simulation.simulate` reads;
-- :func:`~ptsf_drake.baxter.visualization.AddStudyVisualization`: Meshcat.
+- :func:`~ptsf_drake.baxter.meshcat_scene.AddStudyVisualization`: Meshcat.
 
 One built diagram serves every scenario of the same structure
 (:func:`~ptsf_drake.baxter.scenario.structure_of`: all but the obstacles'
@@ -89,6 +89,7 @@ from pydrake.systems.primitives import (
 )
 
 from ptsf_drake.barriers import PointBarrier, joint_limit_barriers
+from ptsf_drake.baxter.meshcat_scene import AddStudyVisualization, StudyVisualization
 from ptsf_drake.baxter.model import (
     TOOL_FRAME,
     AddBaxterPlantSceneGraph,
@@ -103,7 +104,6 @@ from ptsf_drake.baxter.scenario import (
     scenario_obstacles,
     structure_of,
 )
-from ptsf_drake.baxter.visualization import AddStudyVisualization
 from ptsf_drake.disturbance import DisturbanceObserver
 from ptsf_drake.errors import ConfigurationError
 from ptsf_drake.friction import JointFriction, velocity_scale_floor
@@ -551,6 +551,7 @@ class StudyDiagram:
     velocity_noise: VelocityNoise | None = None
     observer: DisturbanceObserver | None = None
     friction: JointFriction | None = None
+    visualization: StudyVisualization | None = None
 
     def SetInitialState(self, root_context, scenario: Scenario | None = None):
         """Sets the plant's q(0) and v(0) from ``scenario`` (default: the
@@ -614,6 +615,7 @@ def MakeStudyDiagram(
     controller_plant: MultibodyPlant | None = None,
     meshcat=None,
     solver: SolverInterface | None = None,
+    default_view: bool = True,
 ) -> StudyDiagram:
     """Builds the closed loop of ``scenario`` (default: the paper's).
 
@@ -622,8 +624,11 @@ def MakeStudyDiagram(
         controller_plant: the model the controller and the filter use
             (default: the same arm as the simulated plant, continuous, with
             the scenario's ``controller_damping_scale``).
-        meshcat: if given, a ``MeshcatVisualizer`` is added for it.
+        meshcat: if given, a ``MeshcatVisualizer`` and the study's scene
+            are added for it (kept in ``visualization``).
         solver: the filter's QP solver (default DAQP).
+        default_view: with ``meshcat``, set its default camera (False: keep
+            the viewer's).
     """
     scenario = (scenario or Scenario()).validate()
     builder = DiagramBuilder()
@@ -652,8 +657,11 @@ def MakeStudyDiagram(
         period_s=scenario.control_period_s,
         observer=observer,
     )
+    visualization = None
     if meshcat is not None:
-        AddStudyVisualization(builder, scene_graph, meshcat, scenario)
+        visualization = AddStudyVisualization(
+            builder, scene_graph, meshcat, scenario, default_view=default_view
+        )
     diagram = builder.Build()
     diagram.set_name("ptsf_baxter")
     return StudyDiagram(
@@ -668,6 +676,7 @@ def MakeStudyDiagram(
         velocity_noise=noise,
         observer=observer,
         friction=friction,
+        visualization=visualization,
     )
 
 

@@ -54,19 +54,9 @@ from pathlib import Path
 
 from pydrake.geometry import Meshcat
 from pydrake.systems.analysis import Simulator
-from pydrake.systems.framework import DiagramBuilder
 
-from ptsf_drake.baxter.diagram import (
-    AddMeasurementNoise,
-    AddReferenceAndController,
-    AddStudyLoggers,
-    AddStudyPlant,
-    AddStudySafetyFilter,
-    ConnectClosedLoop,
-    MakeControllerPlant,
-    StudyDiagram,
-)
-from ptsf_drake.baxter.meshcat_scene import AddStudyVisualization, StudyVisualization
+from ptsf_drake.baxter.diagram import MakeStudyDiagram, StudyDiagram
+from ptsf_drake.baxter.meshcat_scene import StudyVisualization
 from ptsf_drake.baxter.metrics import summarize
 from ptsf_drake.baxter.outputs import save_run
 from ptsf_drake.baxter.scenario import Scenario, method_label
@@ -114,55 +104,13 @@ class InteractiveStudy:
 def MakeInteractiveStudy(
     scenario: Scenario, meshcat: Meshcat, *, default_view: bool = True
 ) -> InteractiveStudy:
-    """The study's diagram (as ``MakeStudyDiagram``) with its visualization kept.
+    """The study's diagram (``MakeStudyDiagram``, with Meshcat) and its scene.
 
     ``default_view`` False keeps the viewer's camera (a filter switch).
     """
-    scenario = scenario.validate()
-    builder = DiagramBuilder()
-    plant, scene_graph = AddStudyPlant(builder, scenario)
-    controller_plant = MakeControllerPlant(
-        scenario.controller_damping_scale, scenario.controller_payload_kg
-    )
-    reference, nominal = AddReferenceAndController(builder, scenario, controller_plant)
-    safety_filter = AddStudySafetyFilter(builder, scenario, controller_plant)
-    measured_state, noise = AddMeasurementNoise(builder, scenario, plant)
-    ConnectClosedLoop(
-        builder,
-        plant=plant,
-        measured_state=measured_state,
-        nominal=nominal,
-        safety_filter=safety_filter,
-    )
-    loggers = AddStudyLoggers(
-        builder,
-        state=plant.get_state_output_port(),
-        safety_filter=safety_filter,
-        period_s=scenario.control_period_s,
-    )
     meshcat.Delete("/ptsf")
-    visualization = AddStudyVisualization(
-        builder,
-        scene_graph,
-        meshcat,
-        scenario,
-        safety_filter=safety_filter,
-        default_view=default_view,
-    )
-    diagram = builder.Build()
-    diagram.set_name("ptsf_baxter_interactive")
-    study = StudyDiagram(
-        diagram=diagram,
-        plant=plant,
-        controller_plant=controller_plant,
-        reference=reference,
-        nominal=nominal,
-        safety_filter=safety_filter,
-        scenario=scenario,
-        loggers=loggers,
-        velocity_noise=noise,
-    )
-    return InteractiveStudy(study=study, visualization=visualization)
+    study = MakeStudyDiagram(scenario, meshcat=meshcat, default_view=default_view)
+    return InteractiveStudy(study=study, visualization=study.visualization)
 
 
 def obstacle_slider_defaults(scenario: Scenario) -> dict[str, float]:
