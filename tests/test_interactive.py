@@ -350,3 +350,16 @@ def test_cli_rejects_the_interactive_flags_out_of_place(flags, capsys):
         main(["--quiet", *flags])
     assert exit_.value.code == 2
     assert "--interactive" in capsys.readouterr().err
+
+
+def test_a_robust_session_is_the_robust_fast_run(meshcat):
+    """The session builds the study's own diagram: with ``robust`` the
+    observer, margin and limits are there, and the run is the fast one."""
+    base = Scenario(robust=True, sim_duration_s=0.4)
+    session = InteractiveSession(base, meshcat=meshcat, realtime_rate=1.0)
+    try:
+        assert session.interactive.study.observer is not None
+        result = session.Run(duration_limit_s=0.5)
+    finally:
+        session.Close()
+    assert_same_run(result.log, simulate(base))
