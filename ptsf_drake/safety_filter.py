@@ -407,6 +407,15 @@ class SafetyFilter(LeafSystem):
                 lo + tol * (1.0 + np.abs(lo)),
                 hi - tol * (1.0 + np.abs(hi)),
             )
+            # The same bounds as Python floats, per actuator: the tick's checks
+            # on a few actuators cost less as a loop than as numpy calls.
+            self._limit_pairs = list(zip(lo.tolist(), hi.tolist(), strict=True))
+            self._at_limit_pairs = list(
+                zip(
+                    *(bound.tolist() for bound in self._at_limit_thresholds),
+                    strict=True,
+                )
+            )
         model = _Workspace(
             plant,
             self._points,
@@ -910,7 +919,10 @@ class SafetyFilter(LeafSystem):
                 (tau >= lo - tol * (1.0 + np.abs(lo))).all()
                 and (tau <= hi + tol * (1.0 + np.abs(hi))).all()
             )
-        return bool((tau >= lo).all() and (tau <= hi).all())
+        for t, (lo_j, hi_j) in zip(tau.tolist(), self._limit_pairs, strict=True):
+            if not lo_j <= t <= hi_j:  # NaN included
+                return False
+        return True
 
     def _update_torque_rows(self, constraint, G, tau_nom, nu_nom):
         """``lower - tau_nom + G nu_nom <= G w <= upper - tau_nom + G nu_nom``."""
@@ -1115,15 +1127,25 @@ class SafetyFilter(LeafSystem):
     def _inside_limits(self, ws, tau) -> bool:
         """Is ``tau`` within the limits with no actuator at one? The answer
         is kept in ``ws.nominal_inside`` for the diagnostics."""
-        lo, hi = self._at_limit_thresholds
-        ws.nominal_inside = bool((tau > lo).all() and (tau < hi).all())
-        return ws.nominal_inside
+        inside = True
+        for t, (lo_j, hi_j) in zip(tau.tolist(), self._at_limit_pairs, strict=True):
+            if not lo_j < t < hi_j:
+                inside = False
+                break
+        ws.nominal_inside = inside
+        return inside
 
     def _count_at_limits(self, tau):
         """How many actuators are at a torque limit (within the active
         tolerance times ``1 + |limit|``)."""
-        lo, hi = self._at_limit_thresholds
-        return float(np.count_nonzero((tau <= lo) | (tau >= hi)))
+        return float(
+            sum(
+                t <= lo_j or t >= hi_j
+                for t, (lo_j, hi_j) in zip(
+                    tau.tolist(), self._at_limit_pairs, strict=True
+                )
+            )
+        )
 
     def _HoldNominal(self, discrete_state, tau_nom, failures):
         """A filter without barriers: tau_safe = tau_nom (clipped to the

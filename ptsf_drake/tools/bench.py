@@ -127,14 +127,11 @@ def _spread(values) -> dict:
 def measure_closed_loop(scenario: Scenario, repeats: int) -> tuple[dict, object]:
     """Alternates plant-only and closed-loop runs; returns (figures, last log)."""
     plant_s, loop_s, ratios, per_run, empty_s = [], [], [], [], []
-    robust_s = []
-    robust_scenario = replace(scenario, robust=True)
     ticks, phases, nominal, nominal_phases = [], [], [], []
     log = None
     for _ in range(repeats):
         plant_s.append(plant_only_seconds(scenario))
         empty_s.append(plant_only_seconds(scenario, python_controller=True))
-        robust_s.append(simulate(robust_scenario).wall_time_s)
         log = simulate(scenario)
         loop_s.append(log.wall_time_s)
         ratios.append(loop_s[-1] / plant_s[-1])
@@ -156,10 +153,6 @@ def measure_closed_loop(scenario: Scenario, repeats: int) -> tuple[dict, object]
         "plant_empty_python_controller_s": _spread(empty_s),
         "empty_python_controller_ratio": _spread(np.array(empty_s) / np.array(plant_s)),
         "closed_loop_ratio": _spread(ratios),
-        "robust_s": _spread(robust_s),
-        # Run by run, and best against best (the least disturbed of each).
-        "robust_ratio": _spread(np.array(robust_s) / np.array(loop_s)),
-        "robust_ratio_best": float(min(robust_s) / min(loop_s)),
         "extra_per_tick_us": {
             "closed_loop_minus_plant": _spread(extra_us),
             "filter_tick_mean": _spread(filter_mean_us),
@@ -181,6 +174,46 @@ def measure_closed_loop(scenario: Scenario, repeats: int) -> tuple[dict, object]
         },
     }
     return figures, log
+
+
+def measure_robust_cost(scenario: Scenario, repeats: int, slice_s: float = 0.1) -> dict:
+    """The 6-s loop with ``robust`` against the paper's, advanced side by side.
+
+    Both diagrams are simulated in alternating slices of ``slice_s`` (the
+    paper's slice, then the same slice with ``robust``), so that a burst of
+    load on a shared machine falls on both; per repeat the ratio is the sum
+    of the robust slices' wall time over the paper's, and the median ratio
+    of the slices is reported too (robust to a slice that was preempted).
+    """
+    sums, slice_ratios = [], []
+    robust = replace(scenario, robust=True)
+    for _ in range(repeats):
+        simulators = []
+        for sc in (scenario, robust):
+            study = MakeStudyDiagram(sc)
+            simulator = Simulator(study.diagram)
+            study.SetInitialState(simulator.get_mutable_context())
+            simulator.Initialize()
+            simulators.append(simulator)
+        n_slices = round(scenario.sim_duration_s / slice_s)
+        seconds = np.zeros((n_slices, 2))
+        for i in range(n_slices):
+            t = min((i + 1) * slice_s, scenario.sim_duration_s)
+            for j, simulator in enumerate(simulators):
+                start = time.perf_counter()
+                simulator.AdvanceTo(t)
+                seconds[i, j] = time.perf_counter() - start
+        paper_s, robust_s = seconds.sum(axis=0)
+        sums.append((paper_s, robust_s))
+        slice_ratios.append(float(np.median(seconds[:, 1] / seconds[:, 0])))
+    sums = np.array(sums)
+    return {
+        "slice_s": slice_s,
+        "paper_s": _spread(sums[:, 0]),
+        "robust_s": _spread(sums[:, 1]),
+        "ratio": _spread(sums[:, 1] / sums[:, 0]),
+        "median_slice_ratio": _spread(slice_ratios),
+    }
 
 
 def measure_naive(scenario: Scenario, log, n_states: int, repeats: int) -> dict:
@@ -421,7 +454,8 @@ def format_report(res: dict) -> str:
     for k, st in cl["nominal_phases"].items():
         lines.append(row(k, st))
     ps, cs, r = cl["plant_only_s"], cl["closed_loop_s"], cl["closed_loop_ratio"]
-    rs, rr = cl["robust_s"], cl["robust_ratio"]
+    rb = res["robust"]
+    rs, rr = rb["robust_s"], rb["ratio"]
     lines += [
         "",
         f"6-s closed loop wall time   {cs['median']:6.3f} s "
@@ -436,11 +470,12 @@ def format_report(res: dict) -> str:
             for k, v in cl["extra_per_tick_us"].items()
         ),
         "  (rest: input ports, the reference, event dispatch, loggers)",
-        f"with --robust                {rs['median']:6.3f} s "
-        f"[{rs['min']:.3f} .. {rs['max']:.3f}]",
+        f"with --robust, side by side in {rb['slice_s']:g}-s slices "
+        f"({res['repeats']} runs): paper {rb['paper_s']['median']:.3f} s, "
+        f"robust {rs['median']:.3f} s",
         f"--robust / paper            {rr['median']:6.2f}   "
-        f"[{rr['min']:.2f} .. {rr['max']:.2f}], best / best "
-        f"{cl['robust_ratio_best']:.2f}",
+        f"[{rr['min']:.2f} .. {rr['max']:.2f}], median slice ratio "
+        f"{rb['median_slice_ratio']['median']:.2f}",
         f"plant + empty Python controller sampled at 1 kHz: "
         f"{cl['plant_empty_python_controller_s']['median']:.3f} s, "
         f"{cl['empty_python_controller_ratio']['median']:.2f} x plant only",
@@ -521,6 +556,7 @@ def run_benchmark(
     scenario = scenario or Scenario()
     res = {"machine": machine(), "repeats": repeats, "scenario": scenario.filter}
     res["closed_loop"], log = measure_closed_loop(scenario, repeats)
+    res["robust"] = measure_robust_cost(scenario, repeats)
     res["naive"] = measure_naive(scenario, log, states, 3)
     res["calls"] = measure_calls(scenario, log, 2000)
     res["peak_rss"] = (
