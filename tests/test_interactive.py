@@ -241,12 +241,24 @@ def test_the_arm_stays_safe_when_the_sphere_is_pushed_into_its_path(meshcat):
                     slide(meshcat, SPHERE_X, center[0])
                     session.PollControls()
                 session.Advance()
-            log = session.Finish().log
+            result = session.Finish()
+            log = result.log
         finally:
             session.Close()
         after = log.t >= 0.8
         d = np.linalg.norm(log.p_tool[after] - center, axis=1) - radius
         mins[choice] = float(d.min())
+        # summary.json measures the sphere where the slider had it at each tick.
+        start = np.array([1.05, center[1], center[2]])
+        d_before = np.linalg.norm(log.p_tool[~after] - start, axis=1) - radius
+        summary = result.summary
+        assert summary["min_sphere_distance_m"] == pytest.approx(
+            min(d.min(), d_before.min()), abs=1e-12
+        )
+        assert summary["safety_margin_m"] <= summary["min_sphere_distance_m"]
+        history = summary["obstacle_history"]
+        assert [h["t_s"] for h in history] == pytest.approx([0.0, 0.8])
+        assert history[1][SPHERE_X] == pytest.approx(center[0])
         if choice == "PTSf":
             assert log.qp_failures == 0
             tool_error = np.linalg.norm(log.p_tool[-1] - log.p_tool_desired[-1])

@@ -44,20 +44,27 @@ the one ``python -m ptsf_drake.run --filter ... --fast`` writes
 (tests/test_interactive.py).
 """
 
+import copy
+import dataclasses
 import math
 import sys
 import threading
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 from pydrake.geometry import Meshcat
 from pydrake.systems.analysis import Simulator
 
 from ptsf_drake.baxter.diagram import MakeStudyDiagram, StudyDiagram
 from ptsf_drake.baxter.meshcat_scene import StudyVisualization
-from ptsf_drake.baxter.metrics import summarize
+from ptsf_drake.baxter.metrics import (
+    ObstacleDistances,
+    obstacle_distances,
+    summarize,
+)
 from ptsf_drake.baxter.outputs import save_run
 from ptsf_drake.baxter.scenario import Scenario, method_label
 from ptsf_drake.baxter.simulation import SimulationLog, collect_log
@@ -127,6 +134,46 @@ def obstacle_slider_defaults(scenario: Scenario) -> dict[str, float]:
     if scenario.planes:
         values[TABLE_HEIGHT] = scenario.planes[0].offset_m
     return {k: float(v) for k, v in values.items()}
+
+
+def scenario_with_sliders(scenario: Scenario, values: Mapping[str, float]) -> Scenario:
+    """``scenario`` with its first sphere and its first plane where the
+    sliders' ``values`` put them (the inverse of :func:`obstacle_slider_defaults`)."""
+    changes = {}
+    if SPHERE_X in values and scenario.spheres:
+        sphere = dataclasses.replace(
+            scenario.spheres[0],
+            center_m=[values[SPHERE_X], values[SPHERE_Y], values[SPHERE_Z]],
+            radius_m=values[SPHERE_RADIUS],
+        )
+        changes["spheres"] = [sphere, *scenario.spheres[1:]]
+    if TABLE_HEIGHT in values and scenario.planes:
+        plane = dataclasses.replace(scenario.planes[0], offset_m=values[TABLE_HEIGHT])
+        changes["planes"] = [plane, *scenario.planes[1:]]
+    return scenario.replace(**changes)
+
+
+def distances_over_history(
+    log: SimulationLog, history: Sequence[tuple[float, Mapping[str, float]]]
+) -> ObstacleDistances:
+    """The tool's obstacle distances at each tick of ``log`` against the
+    obstacles where the sliders had them then: ``history`` lists ``(t,
+    slider values)`` from t = 0 on, each in force from its time on."""
+    starts = np.array([t for t, _ in history])
+    segment = np.searchsorted(starts, log.t, side="right") - 1
+    out = None
+    for i, (_, values) in enumerate(history):
+        view = copy.copy(log)
+        view.scenario = scenario_with_sliders(log.scenario, values)
+        part = obstacle_distances(view)
+        if out is None:
+            out = part
+            continue
+        ticks = segment == i
+        out.spheres[ticks] = part.spheres[ticks]
+        out.planes[ticks] = part.planes[ticks]
+        out.nearest[ticks] = part.nearest[ticks]
+    return out
 
 
 def apply_obstacle_sliders(
@@ -276,6 +323,8 @@ class InteractiveSession:
             apply_obstacle_sliders(self.interactive, context, self._sliders)
             simulator.Initialize()
         self._wall_simulating = time.perf_counter() - self._wall_start
+        # Where the sliders had the obstacles, from t = 0 (for the summary).
+        self.obstacle_history = [(0.0, dict(self._sliders))]
 
     def _RefuseSliders(self, error: ConfigurationError) -> None:
         """An unsafe start from the sliders' obstacles: they go back to the
@@ -348,9 +397,9 @@ class InteractiveSession:
         if values != self._slider_read:
             self._slider_read = values
             self._sliders = dict(values)
-            apply_obstacle_sliders(
-                self.interactive, self.simulator.get_mutable_context(), values
-            )
+            context = self.simulator.get_mutable_context()
+            apply_obstacle_sliders(self.interactive, context, values)
+            self.obstacle_history.append((context.get_time(), dict(values)))
         return False
 
     def slider_values(self) -> dict[str, float]:
@@ -393,6 +442,16 @@ class InteractiveSession:
             pass
         return self.Finish()
 
+    def _Summary(self, log: SimulationLog) -> dict:
+        """``summarize(log)``, its distances against the obstacles where the
+        sliders had them at each tick, and that history."""
+        # A change at or after the last logged tick (the run over) moved nothing.
+        first, *changes = self.obstacle_history
+        history = [first, *((t, v) for t, v in changes if t < log.t[-1])]
+        summary = summarize(log, distances=distances_over_history(log, history))
+        summary["obstacle_history"] = [{"t_s": t, **v} for t, v in history]
+        return summary
+
     def Finish(self) -> InteractiveResult:
         """The current run's log, summary and replay (the recording is
         published to the viewer too)."""
@@ -410,7 +469,7 @@ class InteractiveSession:
         rate = t_end / self._wall_simulating if self._wall_simulating > 0 else math.nan
         return InteractiveResult(
             log=log,
-            summary=summarize(log),
+            summary=self._Summary(log),
             replay_html=self.meshcat.StaticHtml(),
             realtime_rate=rate,
             choice=self.choice,

@@ -7,6 +7,7 @@ arm alone).
 """
 
 import functools
+from dataclasses import dataclass
 
 import numpy as np
 from pydrake.multibody.plant import MultibodyPlant
@@ -112,20 +113,48 @@ def _min_or_none(x: np.ndarray):
     return float(np.min(x)) if x.size else None
 
 
-def summarize(log: SimulationLog, *, jerk: bool = True) -> dict:
+@dataclass
+class ObstacleDistances:
+    """The tool's distances per tick: to each sphere (ticks, spheres), to each
+    plane (ticks, planes) and to the nearest obstacle surface (ticks,)."""
+
+    spheres: np.ndarray
+    planes: np.ndarray
+    nearest: np.ndarray
+
+
+def obstacle_distances(log: SimulationLog) -> ObstacleDistances:
+    """:func:`sphere_distances`, :func:`plane_gaps` and
+    :func:`obstacle_distance` against ``log.scenario``'s obstacles."""
+    return ObstacleDistances(
+        spheres=sphere_distances(log),
+        planes=plane_gaps(log),
+        nearest=obstacle_distance(log),
+    )
+
+
+def summarize(
+    log: SimulationLog,
+    *,
+    jerk: bool = True,
+    distances: ObstacleDistances | None = None,
+) -> dict:
     """The run's figures of merit; errors and gaps are taken at t = T.
 
     With ``jerk=False`` the jerk figures (:func:`jerk_summary`, which needs
     the mass matrix at every tick) are None: sweeps do not record them.
+    ``distances`` replaces :func:`obstacle_distances` of ``log`` (obstacles
+    that moved during the run, e.g. by an interactive session's sliders).
     """
     sc = log.scenario
     k_T = index_at(log, sc.duration_s)
-    gaps = plane_gaps(log)
+    distances = distances or obstacle_distances(log)
+    gaps = distances.planes
     ticks = log.tick_durations_s
-    margin = obstacle_distance(log)  # all obstacles, the whole run (inf: none)
+    margin = distances.nearest  # all obstacles, the whole run (inf: none)
     return {
         "filter": sc.filter,
-        "min_sphere_distance_m": _min_or_none(sphere_distances(log)),
+        "min_sphere_distance_m": _min_or_none(distances.spheres),
         "min_table_gap_m": _min_or_none(gaps),
         "final_table_gap_m": _min_or_none(gaps[k_T]),
         "final_tool_error_m": float(
