@@ -21,6 +21,7 @@ from ptsf_drake.baxter.visualization import (
     reference_tool_path,
     write_replay,
 )
+from ptsf_drake.baxter.whole_arm import ARM_POINTS, point_positions
 from ptsf_drake.errors import ConfigurationError, UnsafeInitialStateError
 from ptsf_drake.tools import sweep
 
@@ -239,3 +240,21 @@ def test_a_sweep_over_a_moving_ball_classifies_by_its_distance():
         rows[1]["min_moving_sphere_distance_m"] - 0.04, abs=1e-12
     )
     assert [r["outcome"] for r in rows] == ["collided", "reached"]
+
+
+def test_a_sweep_measures_every_control_point_against_a_moving_ball():
+    """Two control points, the tool and the forearm's w1 joint; a 5-cm ball
+    sits on the forearm point and drifts 1 cm/s, far from the tool. The row's
+    closest approach is the forearm's (inside the ball), so the run collided,
+    though the tool alone stays clear of the ball."""
+    points = [ARM_POINTS[0], ARM_POINTS[3]]
+    start = SHORT.replace(filter="none", spheres=[], control_points=points)
+    forearm = point_positions(simulate(start), points)[0, 1]
+    ball = MovingSphereSpec(
+        radius_m=0.05, start_m=forearm.tolist(), velocity_m_s=[0.01, 0.0, 0.0]
+    )
+    row = sweep.run_variant(start.replace(moving_spheres=[ball]), {}, 0)
+    assert row["status"] == "ok", row["error"]
+    assert row["min_moving_sphere_distance_m"] > 0.05  # the tool
+    assert row["min_point_obstacle_distance_m"] < -0.04  # the forearm point
+    assert row["outcome"] == "collided"

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ptsf_drake.baxter.metrics import summarize
+from ptsf_drake.baxter.metrics import moving_sphere_centers, summarize
 from ptsf_drake.baxter.model import baxter_plant
 from ptsf_drake.baxter.scenario import ControlPointSpec, Scenario, SphereSpec
 from ptsf_drake.baxter.simulation import SimulationLog, simulate
@@ -84,6 +84,22 @@ def point_distances(
     flat = pos.reshape(-1, 3)
     d = np.array([[ob.distance(p) for ob in obstacles] for p in flat])
     return d.min(axis=1).reshape(pos.shape[:2])
+
+
+def point_moving_sphere_distances(
+    log: SimulationLog, points=ARM_POINTS, *, stride: int = 1
+) -> np.ndarray:
+    """Distance of each point to the nearest moving sphere, per tick, with
+    each sphere where the filter saw it at the tick; shape (ticks, points),
+    inf without moving spheres."""
+    pos = point_positions(log, points, stride=stride)
+    spheres = log.scenario.moving_spheres
+    if not spheres:
+        return np.full(pos.shape[:2], np.inf)
+    centers = moving_sphere_centers(log)[:, ::stride]  # (spheres, ticks, 3)
+    radii = np.array([m.radius_m for m in spheres])
+    d = np.linalg.norm(pos[None] - centers[:, :, None, :], axis=3)
+    return (d - radii[:, None, None]).min(axis=0)
 
 
 @dataclass

@@ -59,7 +59,7 @@ from ptsf_drake.baxter.scenario import (
     scenario_obstacles,
 )
 from ptsf_drake.baxter.simulation import simulate
-from ptsf_drake.baxter.whole_arm import point_distances
+from ptsf_drake.baxter.whole_arm import point_distances, point_moving_sphere_distances
 from ptsf_drake.cli import exit_on_error, make_parser, positive_int
 from ptsf_drake.errors import ConfigurationError, PtsfError
 
@@ -267,13 +267,14 @@ def run_variant(base: Scenario, variant: Mapping, index: int) -> dict:
             if o.kind.key not in SUMMARIZED_KINDS
         ]
         if len(scenario.control_points) > 1 or others:
-            # Every control point to every obstacle, from the logged q by
-            # forward kinematics (summarize covers the tool, spheres, planes).
-            closest = float(
-                point_distances(
-                    log, scenario.control_points, obstacles=make_obstacles(scenario)
-                ).min()
-            )
+            # Every control point to every obstacle, moving spheres included,
+            # from the logged q by forward kinematics (summarize covers the
+            # tool, spheres, planes and moving spheres).
+            points, obstacles = scenario.control_points, make_obstacles(scenario)
+            closest = float(point_moving_sphere_distances(log, points).min())
+            if obstacles:
+                static = point_distances(log, points, obstacles=obstacles)
+                closest = min(closest, float(static.min()))
             row["min_point_obstacle_distance_m"] = closest
             summary = {**summary, "min_point_obstacle_distance_m": closest}
         row["max_final_joint_error_deg"] = float(
