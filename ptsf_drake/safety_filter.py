@@ -1301,8 +1301,8 @@ def _sigma_min(terms: RobotTerms) -> float:
         return math.sqrt(max(_min_eig_sym3(J @ J.T), 0.0))
     if 3 * len(points) > terms.nv:
         # More rows than joints: J J' is singular, its smallest eigenvalue 0
-        # (an eigen-decomposition would give round-off, at 6 ms a tick for 24
-        # points).
+        # (an eigen-decomposition would give round-off, at 0.3 ms a tick for
+        # 24 points).
         return 0.0
     J = np.vstack([p.J for p in points])
     return float(math.sqrt(max(np.linalg.eigvalsh(J @ J.T)[0], 0.0)))
