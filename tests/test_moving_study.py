@@ -258,3 +258,27 @@ def test_a_sweep_measures_every_control_point_against_a_moving_ball():
     assert row["min_moving_sphere_distance_m"] > 0.05  # the tool
     assert row["min_point_obstacle_distance_m"] < -0.04  # the forearm point
     assert row["outcome"] == "collided"
+
+
+def test_a_sweep_with_points_and_only_a_moving_ball_measures_it():
+    """No static obstacle at all: the point distances need none."""
+    ball = MovingSphereSpec(
+        radius_m=0.05, start_m=[1.5, 0.0, 0.0], velocity_m_s=[0.0, 0.0, 0.0]
+    )
+    base = SHORT.replace(
+        filter="none",
+        spheres=[],
+        planes=[],
+        control_points=[ARM_POINTS[0], ARM_POINTS[3]],
+        moving_spheres=[ball],
+    )
+    row = sweep.run_variant(base, {}, 0)
+    assert row["status"] == "ok", row["error"]
+    log = simulate(base)
+    expected = (
+        np.linalg.norm(
+            point_positions(log, base.control_points) - ball.start_m, axis=2
+        ).min()
+        - ball.radius_m
+    )
+    assert row["min_point_obstacle_distance_m"] == pytest.approx(expected, abs=1e-12)
