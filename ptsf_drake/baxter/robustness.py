@@ -4,9 +4,9 @@ What the robustness study (``python -m ptsf_drake.tools.robustness``,
 docs/robustness.md) runs and how it judges a run, kept here so that the
 tests, the notebook and the study share one definition:
 
-- :data:`TARGET_CASES`: the cases of issue 11's targets, each a set of
-  scenario changes, run with ``robust: true``; :func:`target_checks` gives a
-  run's verdicts against :data:`TARGETS`;
+- :data:`TARGET_CASES`: the cases of the real-arm targets (docs/robustness.md),
+  each a set of scenario changes, run with ``robust: true``;
+  :func:`target_checks` gives a run's verdicts against :data:`TARGETS`;
 - :func:`robust_cost`: what ``--robust`` costs when nothing is wrong (gap at
   T and activation time against the paper's filter);
 - :func:`experiment_changes`: the experiment-like preset (``--experiment``):
@@ -91,7 +91,7 @@ TORQUE_LIMIT_CASE = {
     "torque_limits": True,
 }
 """A known 1.5-kg payload, the plant's torques clamped at 50/15 N m, and the
-filter knowing those limits (issue 11's torque-limit target)."""
+filter knowing those limits (the torque-limit target)."""
 
 
 def closest_approach_m(summary: Mapping) -> float:

@@ -10,7 +10,7 @@ mismatch at a time against the exact model:
   velocity_noise_std_rad_s   0 .. 0.05 rad/s on the measured joint velocities
 
 for the PTSf, the ESf (rho = 4) and the ESf (rho = 1.5), each as in the paper
-and with ``--robust``; then issue 11's target cases with ``--robust``
+and with ``--robust``; then the real-arm target cases with ``--robust``
 (``ptsf_drake.baxter.robustness``), a known payload from 1.5 to 2 kg with the
 torques clamped at 50/15 N m and the filter knowing the limits, and the
 experiment preset (``--experiment``: friction and noise) for the paper's
@@ -411,7 +411,7 @@ def _seconds(x, spec: str = ".3f") -> str:
 
 
 def _outcome(row: Mapping) -> str:
-    """A plain verdict of one run against issue 11's targets."""
+    """A plain verdict of one run against the real-arm targets."""
     if row.get("status") != "ok":
         return "error: " + row.get("error", "")
     if not math.isfinite(row["final_tool_error_m"]) or row["final_tool_error_m"] > 1:
