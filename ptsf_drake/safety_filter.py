@@ -168,8 +168,6 @@ class _Workspace:
         # With torque limits, the same program with their rows too, solved only
         # when the solution without them exceeds them.
         self.limited = _LimitedProgram(n, n_rows) if torque_limited else None
-        self.torque_of = None  # (nu, its eq. 28 torque) from the tick's solve
-        self.nominal_inside = False  # tau_nom inside the limits (the skip's check)
         self.relaxation = None  # the stage-1 program, built on first use
         self.solver = solver
         self.result = MathematicalProgramResult()
@@ -401,21 +399,16 @@ class SafetyFilter(LeafSystem):
         self._tau_lo, self._tau_hi = _check_torque_limits(
             torque_limits, plant.num_actuated_dofs()
         )
-        if self._tau_lo is not None:  # of the "torque_limits_active" diagnostic
-            lo, hi, tol = self._tau_lo, self._tau_hi, float(active_tolerance)
-            self._at_limit_thresholds = (
-                lo + tol * (1.0 + np.abs(lo)),
-                hi - tol * (1.0 + np.abs(hi)),
-            )
-            # The same bounds as Python floats, per actuator: the tick's checks
-            # on a few actuators cost less as a loop than as numpy calls.
-            self._limit_pairs = list(zip(lo.tolist(), hi.tolist(), strict=True))
-            self._at_limit_pairs = list(
-                zip(
-                    *(bound.tolist() for bound in self._at_limit_thresholds),
-                    strict=True,
-                )
-            )
+        if self._tau_lo is not None:
+            # Per actuator, as Python floats (the tick's checks on a few
+            # actuators cost less as a loop than as numpy calls): the limits,
+            # and where the "torque_limits_active" diagnostic counts one as hit.
+            lo, hi, tol = self._tau_lo.tolist(), self._tau_hi.tolist(), active_tolerance
+            self._limit_pairs = list(zip(lo, hi, strict=True))
+            self._at_limit_pairs = [
+                (lo_j + tol * (1.0 + abs(lo_j)), hi_j - tol * (1.0 + abs(hi_j)))
+                for lo_j, hi_j in self._limit_pairs
+            ]
         model = _Workspace(
             plant,
             self._points,
@@ -813,7 +806,9 @@ class SafetyFilter(LeafSystem):
         if nu_nom is None:
             dhat = self._read_disturbance(context)
             nu_nom = self._nominal_acceleration(terms, tau_nom, dhat)
-        nu, slack, solve_s, mass_s = self._solve_or_skip(ws, terms, nu_nom, tau_nom)
+        nu, tau, slack, solve_s, mass_s = self._solve_or_skip(
+            ws, terms, nu_nom, tau_nom
+        )
         t_qp = clock()
         # The feasible point (eq. 29) or the relaxation when the QP failed.
         status = QP_SOLVED
@@ -822,7 +817,16 @@ class SafetyFilter(LeafSystem):
             failures += 1
         # The safe torque (eq. 28) and the diagnostics.
         self._Output(
-            discrete_state, ws, terms, tau_nom, nu, nu_nom, slack, status, failures
+            discrete_state,
+            ws,
+            terms,
+            tau_nom,
+            nu,
+            nu_nom,
+            tau,
+            slack,
+            status,
+            failures,
         )
         ws.RecordTick(start, t_terms, t_rows, t_qp, solve_s, mass_s)
         return EventStatus.Succeeded()
@@ -932,6 +936,7 @@ class SafetyFilter(LeafSystem):
     def _solve_or_skip(self, ws, terms, nu_nom, tau_nom):
         """Eqs. 25-26: nu_safe, nu_nom itself when it meets every row (and
         tau_nom every torque limit), or None when the QP fails; returns (nu,
+        its eq. 28 torque when the limits' check computed it (else None),
         slack A nu - a, solver seconds, seconds computing M)."""
         A, a = ws.A, ws.lb
         slack = A @ nu_nom - a
@@ -942,15 +947,11 @@ class SafetyFilter(LeafSystem):
             and bool(np.isfinite(nu_nom).all())
         )
         if not finite:
-            return None, slack, 0.0, 0.0
-        if slack.min() >= 0.0 and (
-            self._tau_lo is None
-            or self._inside_limits(ws, tau_nom)
-            or self._within_limits(tau_nom)
-        ):
+            return None, None, slack, 0.0, 0.0
+        if slack.min() >= 0.0 and self._within_limits(tau_nom):
             # nu_nom meets every row: it is the QP's solution (the cost's
             # unconstrained minimiser is feasible), tau_safe = tau_nom.
-            return nu_nom, slack, 0.0, 0.0
+            return nu_nom, tau_nom, slack, 0.0, 0.0
         clock = time.perf_counter
         mass_s = 0.0
         if not terms.has_mass_matrix:  # eq. 28 needs M
@@ -958,7 +959,7 @@ class SafetyFilter(LeafSystem):
             terms.UpdateMassMatrix()
             mass_s = clock() - t_mass
         t_solve = clock()
-        nu = nu_nom
+        nu, tau = nu_nom, None
         if slack.min() < 0.0:  # eqs. 25-26
             ws.cost.UpdateCoefficients(-nu_nom)
             ws.constraint.UpdateCoefficients(A, a, ws.ub)
@@ -967,12 +968,10 @@ class SafetyFilter(LeafSystem):
             # The limits' rows too, if that solution (or nu_nom) exceeds them.
             G = self._torque_map(terms)
             tau = tau_nom + G @ (nu - nu_nom)  # eq. 28
-            if self._within_limits(tau):
-                ws.torque_of = (nu, tau)  # for the output step
-            else:
-                nu = self._solve_limited(ws, G, a, tau_nom, nu_nom)
+            if not self._within_limits(tau):
+                nu, tau = self._solve_limited(ws, G, a, tau_nom, nu_nom), None
         solve_s = clock() - t_solve
-        return nu, (None if nu is None else A @ nu - a), solve_s, mass_s
+        return nu, tau, (None if nu is None else A @ nu - a), solve_s, mass_s
 
     def _solve_limited(self, ws, G, lb, tau_nom, nu_nom):
         """Eqs. 25-26 with the rows ``A w >= lb`` and the torque limits."""
@@ -1063,9 +1062,20 @@ class SafetyFilter(LeafSystem):
         return nu
 
     def _Output(
-        self, discrete_state, ws, terms, tau_nom, nu, nu_nom, slack, status, failures
+        self,
+        discrete_state,
+        ws,
+        terms,
+        tau_nom,
+        nu,
+        nu_nom,
+        tau,
+        slack,
+        status,
+        failures,
     ):
-        """Eq. 28, ``tau_safe = tau_nom + B^-1 M (nu - nu_nom)``, and the
+        """Eq. 28, ``tau_safe = tau_nom + B^-1 M (nu - nu_nom)`` (``tau`` when
+        the solve already evaluated it within the limits), and the
         diagnostics, into the discrete state."""
         tau_out = discrete_state.get_mutable_vector(self._tau_index)
         diag = ws.diag  # h and hdot were written with the rows
@@ -1073,9 +1083,7 @@ class SafetyFilter(LeafSystem):
             tau = tau_nom
             tau_out.SetFromVector(tau_nom)
             delta_norm = 0.0
-        elif ws.torque_of is not None and ws.torque_of[0] is nu:
-            # Eq. 28 already evaluated (and within the limits) by the solve.
-            tau = ws.torque_of[1]
+        elif tau is not None:
             delta = tau - tau_nom
             tau_out.SetFromVector(tau)
             delta_norm = math.sqrt(delta @ delta)
@@ -1104,12 +1112,7 @@ class SafetyFilter(LeafSystem):
         else:
             diag[self._violation_index] = diag[self._unreachable_index] = 0.0
         if self._tau_lo is not None:
-            inside = tau is tau_nom and ws.nominal_inside  # known from the skip
-            diag[self._limits_active_index] = (
-                0.0 if inside else self._count_at_limits(tau)
-            )
-            ws.torque_of = None
-            ws.nominal_inside = False  # each tick's skip check sets it afresh
+            diag[self._limits_active_index] = self._count_at_limits(tau)
         discrete_state.get_mutable_vector(self._diag_index).SetFromVector(diag)
 
     def _clip_to_limits(self, ws, terms, tau, tau_nom, nu_nom, slack):
@@ -1123,17 +1126,6 @@ class SafetyFilter(LeafSystem):
             B_delta = terms.actuation @ B_delta
         nu = nu_nom + _solve_spd(terms.M, B_delta)
         return clipped, ws.A @ nu - ws.lb
-
-    def _inside_limits(self, ws, tau) -> bool:
-        """Is ``tau`` within the limits with no actuator at one? The answer
-        is kept in ``ws.nominal_inside`` for the diagnostics."""
-        inside = True
-        for t, (lo_j, hi_j) in zip(tau.tolist(), self._at_limit_pairs, strict=True):
-            if not lo_j < t < hi_j:
-                inside = False
-                break
-        ws.nominal_inside = inside
-        return inside
 
     def _count_at_limits(self, tau):
         """How many actuators are at a torque limit (within the active
