@@ -61,9 +61,14 @@ from ptsf_drake.baxter.robustness import (
 )
 from ptsf_drake.baxter.scenario import Scenario, method_label, scenario_to_dict
 from ptsf_drake.baxter.simulation import simulate
-from ptsf_drake.cli import exit_on_error, make_parser, positive_int
+from ptsf_drake.cli import exit_on_error, make_parser
 from ptsf_drake.errors import ConfigurationError, PtsfError
-from ptsf_drake.tools.sweep import apply_variant, open_executor, run_sweep
+from ptsf_drake.tools.sweep import (
+    add_executor_arguments,
+    apply_variant,
+    open_executor,
+    run_sweep,
+)
 
 METHODS = {
     "ptsf": {"filter": "ptsf"},
@@ -739,23 +744,7 @@ def _parser() -> argparse.ArgumentParser:
         action="store_true",
         help="one or two values per mismatch and a single torque-limit case",
     )
-    parser.add_argument(
-        "--workers",
-        type=positive_int,
-        default=None,
-        help="processes (or Dask LocalCluster workers); default: the CPU count",
-    )
-    parser.add_argument(
-        "--executor",
-        choices=("process", "serial"),
-        default="process",
-        help="local executor when --dask is not given",
-    )
-    parser.add_argument(
-        "--dask",
-        metavar="ADDRESS",
-        help="run on Dask: 'local' starts a LocalCluster, else a scheduler address",
-    )
+    add_executor_arguments(parser)
     parser.add_argument(
         "--output-dir",
         type=Path,

@@ -662,24 +662,7 @@ def _parser() -> argparse.ArgumentParser:
         help="a range for --random",
     )
     parser.add_argument("--seed", type=int, default=0, help="seed of --random")
-    parser.add_argument(
-        "--workers",
-        type=positive_int,
-        default=None,
-        help="processes (or Dask LocalCluster workers); default: the CPU count",
-    )
-    parser.add_argument(
-        "--executor",
-        choices=("process", "serial"),
-        default="process",
-        help="local executor when --dask is not given",
-    )
-    parser.add_argument(
-        "--dask",
-        metavar="ADDRESS",
-        help="run on Dask: 'local' starts a LocalCluster on "
-        "127.0.0.1, anything else is a scheduler address",
-    )
+    add_executor_arguments(parser)
     parser.add_argument(
         "--output-dir",
         type=Path,
@@ -706,6 +689,29 @@ def variants_from_args(args) -> tuple[list[dict], list[str]]:
         raise ConfigurationError("nothing to sweep: give --grid or --random")
     names = list(axes) + [name for name, _ in args.uniform]
     return points, names
+
+
+def add_executor_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--workers``, ``--executor`` and ``--dask``: what :func:`open_executor`
+    takes, for a command-line tool."""
+    parser.add_argument(
+        "--workers",
+        type=positive_int,
+        default=None,
+        help="processes (or Dask LocalCluster workers); default: the CPU count",
+    )
+    parser.add_argument(
+        "--executor",
+        choices=("process", "serial"),
+        default="process",
+        help="local executor when --dask is not given",
+    )
+    parser.add_argument(
+        "--dask",
+        metavar="ADDRESS",
+        help="run on Dask: 'local' starts a LocalCluster on "
+        "127.0.0.1, anything else is a scheduler address",
+    )
 
 
 def open_executor(
