@@ -21,9 +21,9 @@ from ptsf_drake.barriers import (
     JointLimitBarrier,
     PlaneBarrier,
     PointBarrier,
-    SphereBarrier,
     joint_limit_barriers,
 )
+from ptsf_drake.baxter.diagram import make_barriers, make_filter_schedule
 from ptsf_drake.baxter.model import MakeBaxterPlant
 from ptsf_drake.baxter.scenario import Q_START, Scenario
 from ptsf_drake.baxter.whole_arm import ARM_POINTS
@@ -37,10 +37,9 @@ from ptsf_drake.safety_filter import (
     QP_SOLVED,
     SafetyFilter,
 )
-from ptsf_drake.schedules import PrescribedTimeSchedule
 from ptsf_drake.testing import FailingSolver, FilterHarness
 
-SCHEDULE = PrescribedTimeSchedule(T=6.0, c=1.2, mu2_max=6.25, blend=2.5)
+SCHEDULE = make_filter_schedule(Scenario())
 TOOL = ControlPoint(frame="right_tool")
 TIP = ControlPoint(frame="tip")
 
@@ -51,14 +50,8 @@ def baxter():
 
 
 def _paper_rows():
-    return [
-        PointBarrier(
-            barrier=SphereBarrier(center_m=[0.70, -0.42, 0.23], radius_m=0.15),
-            point=TOOL,
-            name="sphere",
-        ),
-        PointBarrier(barrier=PlaneBarrier(offset_m=-0.05), point=TOOL, name="table"),
-    ]
+    """The paper's sphere and table on the tool."""
+    return make_barriers(Scenario())
 
 
 def _tool_moving_down(plant, speed_m_s=0.3):

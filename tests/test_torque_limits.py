@@ -11,8 +11,12 @@ import numpy as np
 import pytest
 from pydrake.solvers import ClarabelSolver, MathematicalProgram
 
-from ptsf_drake.barriers import PlaneBarrier, PointBarrier, SphereBarrier
-from ptsf_drake.baxter.diagram import MakeStudyDiagram, actuator_torque_limits
+from ptsf_drake.baxter.diagram import (
+    MakeStudyDiagram,
+    actuator_torque_limits,
+    make_barriers,
+    make_filter_schedule,
+)
 from ptsf_drake.baxter.metrics import summarize
 from ptsf_drake.baxter.model import EFFORT_LIMITS_NM, MakeBaxterPlant
 from ptsf_drake.baxter.outputs import write_run
@@ -21,10 +25,9 @@ from ptsf_drake.baxter.scenario import Q_START, Scenario
 from ptsf_drake.baxter.simulation import simulate
 from ptsf_drake.robot_terms import ControlPoint, RobotTerms
 from ptsf_drake.safety_filter import QP_SOLVED, SafetyFilter
-from ptsf_drake.schedules import PrescribedTimeSchedule
 from ptsf_drake.testing import FilterHarness
 
-SCHEDULE = PrescribedTimeSchedule(T=6.0, c=1.2, mu2_max=6.25, blend=2.5)
+SCHEDULE = make_filter_schedule(Scenario())
 TOOL = ControlPoint(frame="right_tool")
 LIMITS = (-EFFORT_LIMITS_NM, EFFORT_LIMITS_NM)
 
@@ -35,14 +38,8 @@ def plant():
 
 
 def _rows():
-    return [
-        PointBarrier(
-            barrier=SphereBarrier(center_m=[0.70, -0.42, 0.23], radius_m=0.15),
-            point=TOOL,
-            name="sphere",
-        ),
-        PointBarrier(barrier=PlaneBarrier(offset_m=-0.05), point=TOOL, name="table"),
-    ]
+    """The paper's sphere and table on the tool."""
+    return make_barriers(Scenario())
 
 
 def _check_is_the_qp(plant, rows_filter, t, q, v, tau_nom, tau, lo, hi):
