@@ -254,12 +254,7 @@ class DisturbanceObserver(LeafSystem):
                 # that has not stepped yet: no period has elapsed.
                 return EventStatus.Succeeded()
         u = self._torque_port.Eval(context)
-        # dbar_k (_residual, inline: this is every tick).
-        n = self._n
-        dx_h = (x - x_prev) * self._inverse_period
-        dbar = self._workspace.Eval(context).InverseDynamicsFromState(x_prev, dx_h[n:])
-        dbar += self._D * (dx_h[:n] - x_prev[n:])
-        dbar -= u if self._B_is_identity else self._B @ u
+        dbar = self._residual(self._workspace.Eval(context), x_prev, x, u)
         if not math.isfinite(dbar.sum()):  # also proves x and u finite
             for name, value in (("state", x), ("applied_torque", u)):
                 if not np.all(np.isfinite(value)):
