@@ -731,27 +731,11 @@ class SafetyFilter(LeafSystem):
 
     def _read_nominal_acceleration(self, context):
         """The optional nu_nom input, or None when it is not connected."""
-        if not self._nu_nom_port.HasValue(context):
-            return None
-        nu_nom = self._nu_nom_port.Eval(context)
-        if not math.isfinite(nu_nom.sum()) and not np.all(np.isfinite(nu_nom)):
-            raise NonFiniteSignalError(
-                "SafetyFilter: input port 'nominal_acceleration' holds non-finite "
-                f"values {nu_nom.tolist()} at t={context.get_time():g} s"
-            )
-        return nu_nom
+        return _read_optional(context, self._nu_nom_port)
 
     def _read_disturbance(self, context):
         """The optional dhat input, or None when it is not connected."""
-        if not self._dhat_port.HasValue(context):
-            return None
-        dhat = self._dhat_port.Eval(context)
-        if not math.isfinite(dhat.sum()):
-            raise NonFiniteSignalError(
-                "SafetyFilter: input port 'disturbance_torque' holds non-finite "
-                f"values {dhat.tolist()} at t={context.get_time():g} s"
-            )
-        return dhat
+        return _read_optional(context, self._dhat_port)
 
     def _Initialize(self, context, discrete_state: DiscreteValues):
         x, _ = self._read_inputs(context)
@@ -1276,6 +1260,20 @@ def _solve_spd(M: np.ndarray, b: np.ndarray) -> np.ndarray:
     """
     _, x, info = lapack.dposv(M, b)
     return x if info == 0 else np.linalg.solve(M, b)
+
+
+def _read_optional(context, port):
+    """An optional input port's value, or None when it is not connected;
+    raises if it is not finite."""
+    if not port.HasValue(context):
+        return None
+    value = port.Eval(context)
+    if not math.isfinite(value.sum()) and not np.all(np.isfinite(value)):
+        raise NonFiniteSignalError(
+            f"SafetyFilter: input port '{port.get_name()}' holds non-finite "
+            f"values {value.tolist()} at t={context.get_time():g} s"
+        )
+    return value
 
 
 _MARGIN_BY_ROW = 4
