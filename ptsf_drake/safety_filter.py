@@ -709,7 +709,6 @@ class SafetyFilter(LeafSystem):
             K=[np.zeros((3, n + 2), order="F") for _ in self._points],
         )
         self._fill_rows(out, rows, terms, q, v, *self._schedule.gains(t))
-        self._add_margin(out)
         return out.A, out.lb, out.h, out.hdot
 
     # ---- the tick -------------------------------------------------------
@@ -783,7 +782,6 @@ class SafetyFilter(LeafSystem):
         # The rows b_i' nu >= a_i (eqs. 22-24).
         k1, k0 = self._schedule.gains(context.get_time())
         self._fill_rows(ws, self._EvalRows(context), terms, q, v, k1, k0)
-        self._add_margin(ws)
         t_rows = clock()
         # The nominal acceleration (eq. 27) unless given, then the QP (eqs.
         # 25-26), or nu_nom itself when it meets every row (and limit).
@@ -865,8 +863,10 @@ class SafetyFilter(LeafSystem):
         threshold = out.active_threshold
         tol = self._tol
         functions = rows.functions
-        # The margin (``_add_margin``) row by row when the rows are few.
-        margin = self._margin if len(functions) <= _MARGIN_BY_ROW else 0.0
+        # The margin ``a_i += eps ||b_i||`` (module docstring): row by row when
+        # the rows are few, else in one vectorized pass after the loop.
+        by_row = len(functions) <= _MARGIN_BY_ROW
+        margin = self._margin if by_row else 0.0
         for i, fill_row in enumerate(functions):
             b = A[i]
             h, hdot, hddot_drift = fill_row(b, q, v, P, K)
@@ -875,13 +875,8 @@ class SafetyFilter(LeafSystem):
             threshold[i] = tol * (1.0 + abs(a))  # of the "active" diagnostic
             h_out[i] = h
             hdot_out[i] = hdot
-
-    def _add_margin(self, out):
-        """The margin: ``a_i += eps ||b_i||`` (module docstring), for more
-        rows than ``_fill_rows`` adds it to."""
-        A = out.A
-        if self._margin and A.shape[0] > _MARGIN_BY_ROW:
-            out.lb += self._margin * np.sqrt((A * A).sum(axis=1))
+        if self._margin and not by_row:
+            lb += self._margin * np.sqrt((A * A).sum(axis=1))
 
     def _nominal_acceleration(self, terms, tau_nom, dhat=None):
         """Eq. 27, ``nu_nom = M^-1 (B tau_nom - C v - G - F [+ dhat])``."""

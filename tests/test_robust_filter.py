@@ -187,6 +187,23 @@ def test_the_margin_is_eps_times_each_rows_norm(baxter, rng):
         assert a[2] - a0[2] == pytest.approx(eps)  # a joint row: ||b|| = 1
 
 
+def test_the_margin_on_many_rows_is_eps_times_each_rows_norm(baxter, rng):
+    """More rows than the row-by-row path takes: the vectorized margin."""
+    rows = [*_paper_rows(), *joint_limit_barriers(baxter)]
+    assert len(rows) > 4
+    plain = SafetyFilter(plant=baxter, barriers=rows, schedule=SCHEDULE)
+    eps = 0.07
+    dut = SafetyFilter(
+        plant=baxter, barriers=rows, schedule=SCHEDULE, margin_rad_s2=eps
+    )
+    q = np.asarray(Q_START) + 0.05 * rng.normal(size=7)
+    v = rng.normal(size=7)
+    A0, a0, _, _ = plain.CalcRows(2.0, q, v)
+    A, a, _, _ = dut.CalcRows(2.0, q, v)
+    np.testing.assert_array_equal(A, A0)
+    np.testing.assert_allclose(a - a0, eps * np.linalg.norm(A, axis=1), atol=1e-13)
+
+
 def test_the_margin_holds_every_row_against_a_bounded_acceleration_error(baxter, rng):
     """b_i' (nu + delta) >= a_i (the unmargined row) for every ||delta|| <= eps."""
     eps = 0.5
