@@ -1277,37 +1277,22 @@ calls); beyond, in one vectorized pass."""
 
 
 def _sigma_min(terms: RobotTerms) -> float:
-    """The smallest singular value of the stacked control-point Jacobian."""
+    """The smallest singular value of the stacked control-point Jacobian
+    (Assumption 1: J has full row rank), 0 when it has more rows than joints.
+
+    LAPACK's singular values of J itself (``dgesdd``, 4 us for 3 x 7), not
+    the eigenvalues of ``J J'``: their square root has an absolute error of
+    about ``sqrt(eps) sigma_max`` near a rank loss, where J's own singular
+    values are accurate to a few ``eps sigma_max``.
+    """
     points = terms.points
     if not points:  # joint-limit rows only: no Jacobian
         return math.nan
-    if len(points) == 1:
-        J = points[0].J
-        return math.sqrt(max(_min_eig_sym3(J @ J.T), 0.0))
     if 3 * len(points) > terms.nv:
-        # More rows than joints: J J' is singular, its smallest eigenvalue 0
-        # (an eigen-decomposition would give round-off, at 0.3 ms a tick for
-        # 24 points).
+        # More rows than joints: the stacked J cannot have full row rank.
         return 0.0
-    J = np.vstack([p.J for p in points])
-    return float(math.sqrt(max(np.linalg.eigvalsh(J @ J.T)[0], 0.0)))
-
-
-def _min_eig_sym3(S: np.ndarray) -> float:
-    """Smallest eigenvalue of a symmetric 3x3 matrix, in closed form.
-
-    The trigonometric solution of the characteristic cubic (Smith 1961): 3 us
-    in Python floats against 5 us for ``np.linalg.eigvalsh``; the absolute
-    error is a few eps times the largest eigenvalue.
-    """
-    (a, d, e), (_, b, f), (_, _, c) = S.tolist()
-    p1 = d * d + e * e + f * f
-    m = (a + b + c) / 3.0
-    a, b, c = a - m, b - m, c - m
-    p2 = a * a + b * b + c * c + 2.0 * p1
-    if p2 <= 0.0:
-        return m  # S = m I
-    p = math.sqrt(p2 / 6.0)
-    det = a * (b * c - f * f) - d * (d * c - f * e) + e * (d * f - b * e)
-    r = max(-1.0, min(1.0, det / (2.0 * p * p * p)))
-    return m + 2.0 * p * math.cos(math.acos(r) / 3.0 + 2.0 * math.pi / 3.0)
+    J = points[0].J if len(points) == 1 else np.vstack([p.J for p in points])
+    singular, info = lapack.dgesdd(J, compute_uv=0)[1::2]
+    if info != 0:
+        return float(np.linalg.svd(J, compute_uv=False)[-1])
+    return float(singular[-1])

@@ -227,7 +227,11 @@ def reference_tick(
         if item.point not in points:
             points.append(item.point)
     J = np.vstack([kinematics[[b.point for b in barriers].index(p)].J for p in points])
-    sigma = float(np.sqrt(max(np.linalg.eigvalsh(J @ J.T)[0], 0.0)))
+    # Assumption 1's sigma_min: the m-th singular value of the m x n stacked J,
+    # 0 when m > n (J cannot have full row rank).
+    sigma = (
+        0.0 if J.shape[0] > J.shape[1] else float(np.linalg.svd(J, compute_uv=False)[-1])
+    )
     end = clock()
     return ReferenceTick(
         tau_safe=tau_safe,

@@ -9,6 +9,7 @@ summary.json reports.
 """
 
 import json
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -171,7 +172,9 @@ def test_rank_loss_makes_the_qp_infeasible_and_is_reported(plant):
     A, a, h, _ = dut.CalcRows(0.0, q, v)
     assert h[0] == pytest.approx(0.01)
     assert np.linalg.norm(A) < 1e-12 and a[0] > 0.05  # 0 nu >= a > 0: infeasible
-    assert diag[s["sigma_min_J"]][0] < 1e-9
+    # Rank 1: sigma_min is 0 to the round-off of J's largest singular value.
+    eps_scale = np.finfo(float).eps * np.linalg.norm(kin.J, 2)
+    assert diag[s["sigma_min_J"]][0] <= 64 * eps_scale
     assert diag[s["qp_status"]][0] == QP_FAILED_UNCERTIFIED_FALLBACK
     assert diag[s["qp_failures"]][0] == 1
     assert np.all(np.isfinite(tau))
@@ -247,3 +250,21 @@ def test_sigma_min_is_the_stacked_jacobians_smallest_singular_value():
         else:
             assert singular.min() > 1e-4  # full row rank
             assert sigma == pytest.approx(singular.min(), rel=1e-9)
+
+
+def test_sigma_min_of_a_rank_one_jacobian_is_round_off_after_ulp_perturbations():
+    """A rank-1 J (two zero singular values) perturbed by 1-4 ulps per entry:
+    sigma_min stays at round-off of sigma_max. The square root of J J''s
+    smallest eigenvalue would be about sqrt(eps) sigma_max (1e-8 here)."""
+    rng = np.random.default_rng(3)
+    u, w = rng.normal(size=3), rng.normal(size=7)
+    base = np.outer(u, w)
+    for _ in range(200):
+        ulps = rng.integers(-4, 5, size=base.shape)
+        J = base + ulps * np.spacing(base)
+        terms = SimpleNamespace(points=[SimpleNamespace(J=J)], nv=7)
+        sigma = _sigma_min(terms)
+        bound = 64 * np.finfo(float).eps * np.linalg.norm(J, 2)
+        # The perturbation itself moves sigma_min by at most ||dJ||_2.
+        assert sigma <= bound + np.linalg.norm(J - base, 2)
+        assert sigma <= 1e-12 * np.linalg.norm(J, 2)

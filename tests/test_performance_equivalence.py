@@ -25,7 +25,17 @@ from ptsf_drake.safety_filter import QP_SOLVED, SafetyFilter
 from ptsf_drake.schedules import ExponentialSchedule
 from ptsf_drake.tools.bench import FilterHarness, reference_tick
 
-TOL = 1e-8
+RTOL = 1e-8
+"""Relative to the size of the compared quantity (two QP solves, two orders of
+the same sums): round-off and the solver's tolerance, on any BLAS."""
+
+
+def _assert_close(actual, desired):
+    """``actual == desired`` to RTOL times the largest magnitude of ``desired``
+    (or 1 when that is below 1)."""
+    desired = np.asarray(desired, dtype=float)
+    scale = max(1.0, float(np.max(np.abs(desired), initial=0.0)))
+    np.testing.assert_allclose(actual, desired, rtol=0, atol=RTOL * scale)
 
 
 @pytest.fixture(scope="module")
@@ -56,12 +66,12 @@ def _compare(sf: SafetyFilter, states, *, with_nu_nom: bool):
         )
         values = harness.Tick(t, q, v, tau, ref.nu_nom if with_nu_nom else None)
         diag = harness.diagnostics(values)
-        np.testing.assert_allclose(harness.safe_torque(values), ref.tau_safe, atol=TOL)
-        np.testing.assert_allclose(diag["h"], ref.h, atol=TOL)
-        np.testing.assert_allclose(diag["hdot"], ref.hdot, atol=TOL)
+        _assert_close(harness.safe_torque(values), ref.tau_safe)
+        _assert_close(diag["h"], ref.h)
+        _assert_close(diag["hdot"], ref.hdot)
         np.testing.assert_array_equal(diag["active"] > 0.5, ref.active)
-        np.testing.assert_allclose(diag["delta_tau_norm"], ref.delta_tau_norm, atol=TOL)
-        np.testing.assert_allclose(diag["sigma_min_J"], ref.sigma_min_J, atol=TOL)
+        _assert_close(diag["delta_tau_norm"], ref.delta_tau_norm)
+        _assert_close(diag["sigma_min_J"], ref.sigma_min_J)
         np.testing.assert_allclose(diag["nominal_torque"], tau, atol=0)
         assert diag["qp_status"][0] == QP_SOLVED
         changed += ref.delta_tau_norm > 1e-3
