@@ -230,7 +230,9 @@ def reference_tick(
     # Assumption 1's sigma_min: the m-th singular value of the m x n stacked J,
     # 0 when m > n (J cannot have full row rank).
     sigma = (
-        0.0 if J.shape[0] > J.shape[1] else float(np.linalg.svd(J, compute_uv=False)[-1])
+        0.0
+        if J.shape[0] > J.shape[1]
+        else float(np.linalg.svd(J, compute_uv=False)[-1])
     )
     end = clock()
     return ReferenceTick(
