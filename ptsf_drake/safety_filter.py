@@ -63,6 +63,17 @@ the filter is the paper's, bit for bit):
   commanded torque is within them in every tick (clipped, if eq. 29 had to be
   used and exceeds them).
 
+A discrete plant (``implicit_damping_step_s``, default the filter's plant's
+``time_step()``). Drake's discrete ``MultibodyPlant`` integrates the joint
+damping D implicitly: over a step h, ``(M + h D) v+ = M v + h (B tau - C v -
+G - D v)``, the damping evaluated at v+ (its ``D v+ = D v + h D (v+ - v)/h``).
+The acceleration the plant realises, ``(v+ - v) / h``, is then ``(M + h D)^-1
+(B tau - C v - G - F)``, and eqs. 27-28 use ``M + h D`` in place of M: ``nu_nom
+= (M + h D)^-1 (B tau_nom - C v - G - F)``, ``tau_safe = tau_nom + B^-1 (M +
+h D) (nu_safe - nu_nom)``. On Baxter's wrist w2, ``h D / m`` is 1.2 at h = 1
+ms: with M alone the plant realises less than half the acceleration the rows
+ask for. h = 0 (a continuous plant, the paper's) gives M.
+
 Least-violation relaxation (status 3), when the QP fails and eq. 29 does not
 meet every row and limit. Each row's violation is measured as the distance,
 in joint-acceleration space, from nu to its half-space, ``t_i = max(0, a_i -
@@ -341,6 +352,10 @@ class SafetyFilter(LeafSystem):
         torque_limits: ``(lower, upper)``, one value per actuator each (N m;
             N for a prismatic joint; +-inf: unlimited), lower < upper; rows
             of the same QP (module docstring). None: no limits.
+        implicit_damping_step_s: h >= 0, the time step of the discrete plant
+            the torque drives, which integrates ``plant``'s joint damping D
+            implicitly: eqs. 27-28 use ``M + h D`` (module docstring). None:
+            ``plant.time_step()`` (0 for a continuous model: M, the paper's).
     """
 
     def __init__(
@@ -355,6 +370,7 @@ class SafetyFilter(LeafSystem):
         record_timing: bool = False,
         margin_rad_s2: float = 0.0,
         torque_limits: tuple[Sequence[float], Sequence[float]] | None = None,
+        implicit_damping_step_s: float | None = None,
     ):
         super().__init__()
         if not isinstance(schedule, GainSchedule):
@@ -419,6 +435,11 @@ class SafetyFilter(LeafSystem):
         )
         n, m = model.terms.nv, len(self._barriers)
         self._n, self._m = n, m
+        # h D of a discrete plant's implicit damping (module docstring), or
+        # None: then eqs. 27-28 use M itself.
+        h = _check_damping_step(implicit_damping_step_s, plant)
+        hD = h * model.terms.damping
+        self._implicit_damping = np.diag(hD) if hD.any() else None
         self._plant = plant
         self._actuation_is_identity = bool(
             np.array_equal(model.terms.actuation, np.eye(n))
@@ -788,6 +809,8 @@ class SafetyFilter(LeafSystem):
         if nu_nom is None:
             dhat = self._read_disturbance(context)
             nu_nom = self._nominal_acceleration(terms, tau_nom, dhat)
+        elif self._implicit_damping is not None:
+            nu_nom = self._realized_nominal(terms, nu_nom)
         nu, tau, slack, solve_s, mass_s = self._solve_or_skip(
             ws, terms, nu_nom, tau_nom
         )
@@ -878,18 +901,35 @@ class SafetyFilter(LeafSystem):
         if self._margin and not by_row:
             lb += self._margin * np.sqrt((A * A).sum(axis=1))
 
+    def _mass(self, terms):
+        """M, or ``M + h D`` for a discrete plant's implicit damping (the
+        module docstring): the map from acceleration to force of eqs. 27-28."""
+        if self._implicit_damping is None:
+            return terms.M
+        return terms.M + self._implicit_damping
+
     def _nominal_acceleration(self, terms, tau_nom, dhat=None):
-        """Eq. 27, ``nu_nom = M^-1 (B tau_nom - C v - G - F [+ dhat])``."""
+        """Eq. 27, ``nu_nom = M^-1 (B tau_nom - C v - G - F [+ dhat])`` (M + h D
+        for a discrete plant)."""
         tau_gen = tau_nom if self._actuation_is_identity else terms.actuation @ tau_nom
         if dhat is None:
-            return _solve_spd(terms.M, tau_gen - terms.bias)
-        return _solve_spd(terms.M, tau_gen - terms.bias + dhat)
+            return _solve_spd(self._mass(terms), tau_gen - terms.bias)
+        return _solve_spd(self._mass(terms), tau_gen - terms.bias + dhat)
+
+    def _realized_nominal(self, terms, nu_nom):
+        """The acceleration a discrete plant realises from the tau_nom of a
+        given nu_nom, ``B tau_nom - C v - G - F = M nu_nom`` (the input's
+        contract): ``(M + h D)^-1 M nu_nom`` (eq. 27, module docstring)."""
+        if not terms.has_mass_matrix:
+            terms.UpdateMassMatrix()
+        return _solve_spd(self._mass(terms), terms.M @ nu_nom)
 
     def _torque_map(self, terms):
-        """``B^-1 M``: the torque of an acceleration change (eq. 28)."""
+        """``B^-1 M``: the torque of an acceleration change (eq. 28; M + h D
+        for a discrete plant)."""
         if self._actuation_is_identity:
-            return terms.M
-        return terms.actuation_inverse @ terms.M
+            return self._mass(terms)
+        return terms.actuation_inverse @ self._mass(terms)
 
     def _within_limits(self, tau, tol=0.0):
         """Is ``tau`` within the torque limits (each widened by ``tol (1 +
@@ -1067,7 +1107,7 @@ class SafetyFilter(LeafSystem):
             tau_out.SetFromVector(tau)
             delta_norm = math.sqrt(delta @ delta)
         else:
-            delta = terms.M @ (nu - nu_nom)
+            delta = self._mass(terms) @ (nu - nu_nom)  # eq. 28
             if not self._actuation_is_identity:
                 delta = terms.actuation_inverse @ delta
             tau = tau_nom + delta
@@ -1103,7 +1143,7 @@ class SafetyFilter(LeafSystem):
         B_delta = clipped - tau_nom
         if not self._actuation_is_identity:
             B_delta = terms.actuation @ B_delta
-        nu = nu_nom + _solve_spd(terms.M, B_delta)
+        nu = nu_nom + _solve_spd(self._mass(terms), B_delta)
         return clipped, ws.A @ nu - ws.lb
 
     def _count_at_limits(self, tau):
@@ -1169,6 +1209,20 @@ def _check_margin(margin) -> float:
             f"margin_rad_s2={margin!r} must be a finite number >= 0"
         )
     return float(margin)
+
+
+def _check_damping_step(step, plant) -> float:
+    """``implicit_damping_step_s`` checked (None: the plant's time step)."""
+    if step is None:
+        return float(plant.time_step())
+    if isinstance(step, bool) or not (
+        isinstance(step, int | float) and math.isfinite(step) and step >= 0
+    ):
+        raise ConfigurationError(
+            f"implicit_damping_step_s={step!r} must be a finite number >= 0 "
+            "(the discrete plant's time step in s; 0 for a continuous plant)"
+        )
+    return float(step)
 
 
 def _check_torque_limits(limits, n_actuators: int):

@@ -26,6 +26,7 @@ def AddSafetyFilter(
     state: OutputPort | None = None,
     actuation: InputPort | None = None,
     name: str = "safety_filter",
+    implicit_damping_step_s: float | None = None,
 ) -> SafetyFilter:
     """Adds a :class:`SafetyFilter` between a controller and the plant.
 
@@ -55,6 +56,10 @@ def AddSafetyFilter(
         actuation: where the safe torque goes (default: the plant's actuation
             input port).
         name: the filter's name in the diagram.
+        implicit_damping_step_s: the time step h of the plant, which
+            integrates the joint damping D implicitly when discrete: the
+            filter's eqs. 27-28 then use ``M + h D`` (``SafetyFilter``).
+            None: ``plant.time_step()`` (0 for a continuous plant).
 
     Returns:
         The filter, already added and connected.
@@ -66,6 +71,11 @@ def AddSafetyFilter(
             barriers=barriers,
             schedule=schedule,
             period_s=period_s,
+            implicit_damping_step_s=(
+                plant.time_step()
+                if implicit_damping_step_s is None
+                else implicit_damping_step_s
+            ),
         ),
     )
     builder.Connect(

@@ -14,7 +14,11 @@ Checked from the logged states with Drake's forward kinematics (not the
 filter's own numbers): the nominal alone goes into the ball and the table and
 past the limit; the PTSf and the ESf keep every distance >= -TOLERANCE_M and
 the joint inside its limit, with each row binding at some tick; the PTSf ends
-on the table at T.
+on the table at T. The plant is discrete (1 ms) and the filter's model
+continuous: ``AddSafetyFilter`` gives the filter the plant's step, for the
+implicit joint damping (``M + h D`` in eqs. 27-28), without which Baxter's
+wrist w2 (``h D / m`` = 1.2) overshoots its limit by 17 mrad (PTSf) and 24
+mrad (ESf).
 """
 
 from dataclasses import dataclass
@@ -100,7 +104,7 @@ ROBOTS = [
         frame=TOOL_FRAME,
         q_start=(-0.3975, -0.5221, 0.8921, 1.2749, -0.8152, 1.1863, -0.5399),
         q_goal=(0.4657, -0.4430, 0.8595, 1.2639, -0.8620, 1.1232, 0.2696),
-        joint="right_s0",
+        joint="right_w2",  # h D / m = 1.2 at 1 ms: M + h D in eqs. 27-28
         ball_radius_m=0.08,
         ball_offset=0.5,
     ),
