@@ -154,7 +154,25 @@ def test_the_filter_holds_the_bound_and_the_other_joints_converge(name):
     assert q[:, 2].max() <= bound + 5e-4
     assert q[-1, 2] == pytest.approx(bound, abs=2e-3)  # pressed against it
     others = [0, 1, 3]
-    np.testing.assert_allclose(q[-1, others], q_goal[others], atol=2e-3)
+    q_rest = q_goal[others] + _offsets_at_rest(q_goal, bound)
+    np.testing.assert_allclose(q[-1, others], q_rest, atol=1e-4)
+
+
+def _offsets_at_rest(q_goal, bound):
+    """Where the other joints rest: the filter keeps their part of the
+    acceleration the 1-ms plant realises from the nominal torque, ``(M + h
+    D)^-1 M a`` with a = kp (q_goal - q) at rest (implicit damping, eqs.
+    27-28), and j3's demand kp (q_goal_3 - bound), held off by its row,
+    couples into them: the others rest where theirs vanish (3 mrad on j4)."""
+    plant = MultibodyPlant(time_step=0.0)
+    _add_arm4(plant)
+    q = q_goal.copy()
+    q[2] = bound
+    terms = ptsf.RobotTerms(plant).Update(q, np.zeros(4))
+    S = np.linalg.solve(terms.M + 1e-3 * np.diag(terms.damping), terms.M)
+    others = [0, 1, 3]
+    a3 = 25.0 * (q_goal[2] - bound)
+    return np.linalg.solve(25.0 * S[np.ix_(others, others)], S[others, 2] * a3)
 
 
 def test_an_initial_state_past_a_bound_is_refused():
