@@ -3,6 +3,9 @@
 import argparse
 import contextlib
 import math
+import signal
+import sys
+import threading
 
 from ptsf_drake.errors import PtsfError
 
@@ -64,3 +67,30 @@ def exit_on_error(parser: argparse.ArgumentParser):
         parser.exit(2, f"{parser.prog}: error: {one_line(e)}\n")
     except OSError as e:
         parser.exit(2, f"{parser.prog}: error: cannot write the output: {e}\n")
+
+
+def stdin_is_terminal() -> bool:
+    """Whether standard input is an interactive terminal: not ``/dev/null``, a
+    pipe, a file, ``nohup``, a container without ``-i`` or a notebook's
+    subprocess, whose end of input is no one's answer."""
+    stream = sys.stdin
+    try:
+        return stream is not None and stream.isatty()
+    except (AttributeError, ValueError):  # no isatty, or closed
+        return False
+
+
+@contextlib.contextmanager
+def on_sigterm(callback):
+    """Within the block, SIGTERM calls ``callback()`` (in the main thread,
+    between two Python steps) instead of ending the process; the previous
+    handler is restored after. Off the main thread (where Python cannot set
+    a handler) the block runs unchanged."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGTERM, lambda signum, frame: callback())
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)

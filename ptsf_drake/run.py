@@ -12,14 +12,18 @@ directory:
 
 With --meshcat, the run is simulated live, at real time, in a Meshcat served
 on this machine (the URL is printed) and recorded as it goes; the achieved
-real-time rate is printed, and Meshcat keeps serving until Enter or Ctrl-C.
+real-time rate is printed, and Meshcat keeps serving until Ctrl-C, SIGTERM,
+Enter or end of input (read only when standard input is a terminal) or
+--duration-limit seconds.
 With --meshcat --fast it is simulated as fast as possible first and then
 replayed in Meshcat. --compare --meshcat replays the four runs side by side.
 
 With --interactive, Meshcat's controls restart the task, switch the filter
 (PTSf, ESf rho = 4, ESf rho = 1.5, none) and quit, and sliders set the
-sphere and the table (drawn only, for now); it serves until Quit, Ctrl-C,
-Enter or end of input, or --duration-limit seconds, then writes the last run.
+sphere and the table; it serves until Quit, Ctrl-C, SIGTERM,
+--duration-limit seconds, or Enter or end of input when standard input is a
+terminal (under nohup, < /dev/null or a notebook's subprocess it is not
+read), then writes the last run. Which of these apply is printed at start.
 
 Examples:
 
@@ -57,12 +61,13 @@ program with exit status 2 and a one-line message.
 """
 
 import argparse
-import contextlib
 import sys
+import threading
+import time
 from pathlib import Path
 
 from ptsf_drake.baxter import compare, height_study
-from ptsf_drake.baxter.interactive import run_interactive
+from ptsf_drake.baxter.interactive import run_interactive, stop_conditions
 from ptsf_drake.baxter.live import simulate_live
 from ptsf_drake.baxter.metrics import summarize
 from ptsf_drake.baxter.outputs import (
@@ -84,7 +89,13 @@ from ptsf_drake.baxter.visualization import (
     RecordComparison,
     RecordReplay,
 )
-from ptsf_drake.cli import exit_on_error, finite_float, make_parser
+from ptsf_drake.cli import (
+    exit_on_error,
+    finite_float,
+    make_parser,
+    on_sigterm,
+    stdin_is_terminal,
+)
 from ptsf_drake.errors import PtsfError
 
 _DEFAULTS = Scenario()
@@ -271,7 +282,8 @@ def _parser() -> argparse.ArgumentParser:
         "--meshcat",
         action="store_true",
         help="simulate the run live, at real time, in Meshcat (prints the URL; "
-        "Enter or Ctrl-C quits); with --compare: the runs side by side",
+        "then serves until Ctrl-C, SIGTERM, --duration-limit or, on a terminal, "
+        "Enter); with --compare: the runs side by side",
     )
     parser.add_argument(
         "--fast",
@@ -282,14 +294,16 @@ def _parser() -> argparse.ArgumentParser:
         "--interactive",
         action="store_true",
         help="simulate at real time in Meshcat with buttons (Restart, the "
-        "filter, Quit) and obstacle sliders, until Quit, Ctrl-C or Enter",
+        "filter, Quit) and obstacle sliders, until Quit, Ctrl-C, SIGTERM, "
+        "--duration-limit or, on a terminal, Enter",
     )
     parser.add_argument(
         "--duration-limit",
         type=finite_float,
         default=None,
         metavar="SECONDS",
-        help="with --interactive: stop by itself after SECONDS of wall time",
+        help="with --interactive: stop by itself after SECONDS of wall time; "
+        "with --meshcat: stop serving SECONDS after the run",
     )
     return parser
 
@@ -368,14 +382,49 @@ def _simulate_live(meshcat, scenario):
     return run.log, run.replay_html
 
 
-def _serve_until_enter(meshcat) -> None:
+class _TerminatedError(Exception):
+    """SIGTERM while serving."""
+
+
+def _raise_terminated():
+    raise _TerminatedError
+
+
+def _serve(meshcat, duration_limit_s: float | None = None) -> str:
+    """Keeps Meshcat serving until Ctrl-C, SIGTERM, ``duration_limit_s`` or,
+    when standard input is a terminal, Enter or end of input (never at the end
+    of a ``/dev/null``); returns what ended it."""
+    terminal = stdin_is_terminal()
+    ends = ["Ctrl-C", "SIGTERM"]
+    if duration_limit_s is not None:
+        ends.append(f"{duration_limit_s:g} s (--duration-limit)")
+    if terminal:
+        ends.append("Enter")
+    note = "" if terminal else " (standard input is not a terminal: not read)"
     print(
         f"  Meshcat keeps serving at {meshcat.web_url()} (the run replays from its "
-        "Animations controls); press Enter or Ctrl-C to quit",
+        f"Animations controls) until {', '.join(ends[:-1])} or {ends[-1]}{note}",
         flush=True,
     )
-    with contextlib.suppress(EOFError, KeyboardInterrupt):
-        input()
+    line = threading.Event()
+    if terminal:
+        threading.Thread(
+            target=lambda: (sys.stdin.readline(), line.set()), daemon=True
+        ).start()
+    deadline = None if duration_limit_s is None else time.monotonic() + duration_limit_s
+    ended = "duration limit"
+    with on_sigterm(_raise_terminated):
+        try:
+            while deadline is None or time.monotonic() < deadline:
+                if line.wait(0.05):  # short waits: the signal handlers run
+                    ended = "Enter or end of input"
+                    break
+        except KeyboardInterrupt:
+            ended = "Ctrl-C"
+        except _TerminatedError:
+            ended = "SIGTERM"
+    print(f"  stopped serving: {ended}", flush=True)
+    return ended
 
 
 def _main_compare(parser, args) -> int:
@@ -400,7 +449,7 @@ def _main_compare(parser, args) -> int:
         print(f"  playing the runs side by side in Meshcat at {meshcat.web_url()}")
         logs = {r.method.label: r.log for r in runs.values()}
         RecordComparison(logs, meshcat, realtime_rate=1.0)
-        _serve_until_enter(meshcat)
+        _serve(meshcat, args.duration_limit)
     return 0
 
 
@@ -439,7 +488,8 @@ def _main_interactive(parser, args) -> int:
         meshcat = _start_meshcat()
         print(
             "  Open Controls: Restart, Filter: PTSf / ESf rho=4 / ESf rho=1.5 / "
-            "none, Quit, and the obstacle sliders; Enter or Ctrl-C here quits too",
+            "none, Quit, and the obstacle sliders; "
+            + stop_conditions(args.duration_limit, watch_stdin=True),
             flush=True,
         )
         result = run_interactive(
@@ -454,7 +504,7 @@ def _main_interactive(parser, args) -> int:
     print(
         f"  last run: {result.choice}, {result.log.t[-1]:.2f} s simulated; "
         f"achieved real-time rate {result.realtime_rate:.3f}; "
-        f"{result.restarts} restart(s)"
+        f"{result.restarts} restart(s); ended by {result.ended_by}"
     )
     print(f"  wrote {out}/summary.json, log.npz, replay.html")
     return 0
@@ -467,7 +517,12 @@ def main(argv=None) -> int:
         return _main_interactive(parser, args)
     if args.duration_limit is not None:
         with exit_on_error(parser):
-            raise PtsfError("--duration-limit is for --interactive")
+            if not args.meshcat:
+                raise PtsfError("--duration-limit is for --interactive or --meshcat")
+            if args.duration_limit < 0:
+                raise PtsfError(
+                    f"--duration-limit={args.duration_limit!r} must be >= 0"
+                )
     if args.compare:
         return _main_compare(parser, args)
     if args.height_study:
@@ -490,7 +545,7 @@ def main(argv=None) -> int:
     ]
     print(f"  wrote {out}/{', '.join(written)}")
     if meshcat is not None:
-        _serve_until_enter(meshcat)
+        _serve(meshcat, args.duration_limit)
     return 0
 
 

@@ -7,16 +7,25 @@ reads it with ``GetButtonClicks`` / ``GetSliderValue`` as it would a real one
 (tests/test_replay_browser.py clicks the real page).
 """
 
+import io
 import json
+import os
+import pty
 import re
+import signal
 import subprocess
 import sys
+import threading
+import time
 
 import msgpack
 import numpy as np
 import pytest
 
 from ptsf_drake.baxter.interactive import (
+    ENDED_BY_DURATION_LIMIT,
+    ENDED_BY_SIGTERM,
+    ENDED_BY_STDIN,
     FILTER_CHOICES,
     QUIT,
     RESTART,
@@ -28,6 +37,7 @@ from ptsf_drake.baxter.interactive import (
     InteractiveSession,
     filter_button,
     run_interactive,
+    stop_conditions,
 )
 from ptsf_drake.baxter.scenario import Scenario
 from ptsf_drake.baxter.simulation import simulate, tool_positions
@@ -345,13 +355,181 @@ def _run_cli(tmp_path, *args):
     )  # fmt: skip
 
 
-def test_cli_interactive_returns_at_end_of_input_and_writes_the_run(tmp_path):
+def _popen_cli(tmp_path, *args, stdin=subprocess.DEVNULL):
+    return subprocess.Popen(
+        [sys.executable, "-m", "ptsf_drake.run", "--quiet", *args],
+        cwd=tmp_path, stdin=stdin, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        text=True,
+    )  # fmt: skip
+
+
+def _read_until(process, needle: str, timeout_s: float = 120.0) -> str:
+    """stdout's lines up to the first one holding ``needle``."""
+    lines = []
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        line = process.stdout.readline()
+        if not line:
+            break  # the process ended
+        lines.append(line)
+        if needle in line:
+            return "".join(lines)
+    process.kill()
+    raise AssertionError(f"no {needle!r} in stdout: {''.join(lines)}")
+
+
+def _simulated_s(out) -> float:
+    return float(np.load(out / "log.npz")["t"][-1])
+
+
+def test_cli_interactive_on_dev_null_runs_until_the_duration_limit(tmp_path):
+    """Standard input at its end (``< /dev/null``) is not a quit: the session
+    simulates until --duration-limit, says so at start, and writes the run."""
     out = tmp_path / "session"
-    result = _run_cli(tmp_path, "--interactive", "--output-dir", str(out))
+    result = _run_cli(
+        tmp_path, "--interactive", "--duration-limit", "2", "--output-dir", str(out)
+    )
     assert result.returncode == 0, result.stderr
     assert re.search(r"Meshcat is serving at http://localhost:\d+", result.stdout)
+    assert "standard input is not a terminal: not read" in result.stdout
+    assert "2 s of wall time (--duration-limit)" in result.stdout
+    assert "ended by duration limit" in result.stdout
     assert (out / "replay.html").stat().st_size > 100_000
-    assert "achieved real-time rate" in result.stdout
+    assert 0.5 < _simulated_s(out) <= 2.0 + 1e-9  # wall-time limit at real time
+
+
+def test_cli_interactive_ends_cleanly_at_sigterm_and_writes_the_run(tmp_path):
+    """No terminal and no limit: the session runs until SIGTERM, which ends it
+    like Quit (exit status 0, the run written)."""
+    out = tmp_path / "session"
+    process = _popen_cli(tmp_path, "--interactive", "--output-dir", str(out))
+    try:
+        start = _read_until(process, "the session ends at")
+        assert "SIGTERM" in start and "not a terminal" in start
+        time.sleep(1.5)
+        assert process.poll() is None  # still simulating
+        process.send_signal(signal.SIGTERM)
+        stdout, stderr = process.communicate(timeout=60)
+    finally:
+        process.kill()
+    assert process.returncode == 0, stderr
+    assert "ended by SIGTERM" in stdout
+    assert sorted(p.name for p in out.iterdir()) == [
+        "log.npz",
+        "replay.html",
+        "summary.json",
+    ]
+    assert _simulated_s(out) > 0.5
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["scenario"]["sim_duration_s"] == pytest.approx(_simulated_s(out))
+
+
+def test_cli_interactive_on_a_terminal_quits_at_enter(tmp_path):
+    """On a terminal (a pseudo-terminal here) Enter ends the session."""
+    controller, terminal = pty.openpty()
+    out = tmp_path / "session"
+    process = _popen_cli(
+        tmp_path,
+        "--interactive",
+        "--duration-limit",
+        "60",
+        "--output-dir",
+        str(out),
+        stdin=terminal,
+    )
+    os.close(terminal)
+    try:
+        start = _read_until(process, "the session ends at")
+        assert "Enter or end of input here" in start
+        time.sleep(0.5)
+        os.write(controller, b"\n")
+        stdout, stderr = process.communicate(timeout=60)
+    finally:
+        process.kill()
+        os.close(controller)
+    assert process.returncode == 0, stderr
+    assert "ended by Enter or end of input" in stdout
+    assert _simulated_s(out) < 30.0  # well before the limit
+
+
+class _Stdin(io.StringIO):
+    """A standard input at its end that is (or is not) a terminal."""
+
+    def __init__(self, terminal: bool):
+        super().__init__("")
+        self.terminal = terminal
+
+    def isatty(self) -> bool:
+        return self.terminal
+
+
+@pytest.mark.parametrize("terminal", [True, False], ids=["terminal", "no_terminal"])
+def test_a_session_reads_standard_input_only_on_a_terminal(
+    meshcat, monkeypatch, terminal
+):
+    """At the end of input: a terminal's (Ctrl-D) ends the session at once;
+    another's is not read, and the duration limit ends it."""
+    monkeypatch.setattr(sys, "stdin", _Stdin(terminal))
+    expected = stop_conditions(0.3, watch_stdin=True)
+    assert ("Enter or end of input here" in expected) == terminal
+    session = InteractiveSession(
+        Scenario(sim_duration_s=0.4), meshcat=meshcat, realtime_rate=1.0
+    )
+    try:
+        result = session.Run(duration_limit_s=0.3, watch_stdin=True)
+    finally:
+        session.Close()
+    if terminal:
+        assert result.ended_by == ENDED_BY_STDIN
+        assert result.log.t[-1] < 0.1
+    else:
+        assert result.ended_by == ENDED_BY_DURATION_LIMIT
+        assert result.log.t[-1] > 0.1
+
+
+def test_sigterm_ends_a_session_and_restores_the_handler(meshcat):
+    """SIGTERM in mid-run ends it like Quit (its log up to then); the previous
+    handler is back afterwards."""
+    previous = signal.getsignal(signal.SIGTERM)
+    session = InteractiveSession(
+        Scenario(sim_duration_s=60.0), meshcat=meshcat, realtime_rate=1.0
+    )
+    timer = threading.Timer(0.4, os.kill, (os.getpid(), signal.SIGTERM))
+    try:
+        timer.start()
+        result = session.Run(duration_limit_s=20.0)
+    finally:
+        timer.cancel()
+        session.Close()
+    assert result.ended_by == ENDED_BY_SIGTERM
+    assert 0.1 < result.log.t[-1] < 10.0
+    assert signal.getsignal(signal.SIGTERM) is previous
+
+
+def test_cli_meshcat_keeps_serving_without_a_terminal_until_sigterm(tmp_path):
+    """``--meshcat`` serves after the run: without a terminal not until the
+    end of /dev/null (at once) but until SIGTERM, or --duration-limit."""
+    args = ["--meshcat", "--fast", "--sim-duration", "0.2"]
+    process = _popen_cli(tmp_path, *args, "--output-dir", str(tmp_path / "a"))
+    try:
+        start = _read_until(process, "keeps serving")
+        assert "not a terminal" in start
+        time.sleep(1.0)
+        assert process.poll() is None  # still serving
+        process.send_signal(signal.SIGTERM)
+        stdout, stderr = process.communicate(timeout=30)
+    finally:
+        process.kill()
+    assert process.returncode == 0, stderr
+    assert "stopped serving: SIGTERM" in stdout
+    began = time.monotonic()
+    result = _run_cli(
+        tmp_path, *args, "--duration-limit", "1", "--output-dir", str(tmp_path / "b")
+    )
+    assert result.returncode == 0, result.stderr
+    assert "stopped serving: duration limit" in result.stdout
+    assert time.monotonic() - began > 1.0
+    assert (tmp_path / "b" / "replay.html").exists()
 
 
 @pytest.mark.parametrize(

@@ -20,8 +20,13 @@ periods the session reads Meshcat's controls (*Open Controls* in the page):
 - **Filter: PTSf**, **Filter: ESf rho=4**, **Filter: ESf rho=1.5**,
   **Filter: none**: the diagram is rebuilt with that filter and the task
   starts again at t = 0 (see *Design* below);
-- **Quit**; the session also stops on Ctrl-C, at the end of standard input
-  (with ``watch_stdin``) and after ``duration_limit_s`` seconds of wall time;
+- **Quit**; the session also stops on Ctrl-C, on SIGTERM, after
+  ``duration_limit_s`` seconds of wall time and, with ``watch_stdin`` when
+  standard input is a terminal, at Enter or the end of input (standard input
+  that is not a terminal, e.g. ``< /dev/null``, ``nohup`` or a notebook's
+  subprocess, is not read: its end is no one's answer);
+  :func:`stop_conditions` says which apply, ``InteractiveResult.ended_by``
+  which one ended it;
 - sliders **sphere x / y / z / radius** and **table height** (metres),
   applied through :func:`apply_obstacle_sliders` whenever one changes.
 
@@ -68,6 +73,7 @@ from ptsf_drake.baxter.metrics import (
 from ptsf_drake.baxter.outputs import save_run
 from ptsf_drake.baxter.scenario import Scenario, method_label
 from ptsf_drake.baxter.simulation import SimulationLog, collect_log
+from ptsf_drake.cli import on_sigterm, stdin_is_terminal
 from ptsf_drake.errors import ConfigurationError
 
 RESTART = "Restart"
@@ -93,6 +99,13 @@ _SLIDER_RANGES = {
 }
 _IDLE_POLL_S = 0.02
 """How often the controls are read while the task is over (wall seconds)."""
+
+# What ended a session (``InteractiveResult.ended_by``).
+ENDED_BY_QUIT = "Quit"
+ENDED_BY_CTRL_C = "Ctrl-C"
+ENDED_BY_SIGTERM = "SIGTERM"
+ENDED_BY_DURATION_LIMIT = "duration limit"
+ENDED_BY_STDIN = "Enter or end of input"
 
 
 def filter_button(choice: str) -> str:
@@ -229,6 +242,22 @@ class InteractiveResult:
     output_dir: Path | None = None
     events: list[str] = field(default_factory=list)
     """The controls acted on, in order (``Restart``, ``Filter: none``, ...)."""
+    ended_by: str = ""
+    """What ended the session: one of the ``ENDED_BY_*`` values."""
+
+
+def stop_conditions(duration_limit_s: float | None, *, watch_stdin: bool) -> str:
+    """What ends a session run with these options, as a sentence: standard
+    input counts only when ``watch_stdin`` and it is a terminal."""
+    ends = ["Quit in Meshcat's controls", "Ctrl-C", "SIGTERM"]
+    if duration_limit_s is not None:
+        ends.append(f"{duration_limit_s:g} s of wall time (--duration-limit)")
+    if watch_stdin and stdin_is_terminal():
+        ends.append("Enter or end of input here")
+    text = "the session ends at " + ", ".join(ends[:-1]) + " or " + ends[-1]
+    if watch_stdin and not stdin_is_terminal():
+        text += " (standard input is not a terminal: not read)"
+    return text
 
 
 def _choice_of(scenario: Scenario) -> str:
@@ -411,36 +440,46 @@ class InteractiveSession:
     def Run(
         self, duration_limit_s: float | None = None, *, watch_stdin: bool = False
     ) -> InteractiveResult:
-        """Serves until Quit, Ctrl-C, ``duration_limit_s`` wall seconds or (with
-        ``watch_stdin``) a line or the end of standard input; then
-        :meth:`Finish`."""
+        """Serves until Quit, Ctrl-C, SIGTERM, ``duration_limit_s`` wall
+        seconds or, with ``watch_stdin`` when standard input is a terminal, a
+        line or the end of input (:func:`stop_conditions`); then
+        :meth:`Finish`, whose ``ended_by`` says which. SIGTERM is handled
+        only when called from the main thread."""
         if duration_limit_s is not None and not (
             math.isfinite(duration_limit_s) and duration_limit_s >= 0
         ):
             raise ConfigurationError(
                 f"duration_limit_s={duration_limit_s!r} must be finite and >= 0"
             )
-        stdin_done = threading.Event()
-        if watch_stdin:
+        ended: list[str] = []  # the first is what ended it
+
+        def end(reason: str) -> None:
+            ended.append(reason)
+
+        if watch_stdin and stdin_is_terminal():
             threading.Thread(
-                target=lambda: (sys.stdin.readline(), stdin_done.set()), daemon=True
+                target=lambda: (sys.stdin.readline(), end(ENDED_BY_STDIN)),
+                daemon=True,
             ).start()
         wall_start = time.monotonic()
-        try:
-            while not stdin_done.is_set():
-                if duration_limit_s is not None and (
-                    time.monotonic() - wall_start >= duration_limit_s
-                ):
-                    break
-                if self.PollControls():
-                    break
-                if self.running:
-                    self.Advance()
-                else:
-                    time.sleep(_IDLE_POLL_S)
-        except KeyboardInterrupt:
-            pass
-        return self.Finish()
+        with on_sigterm(lambda: end(ENDED_BY_SIGTERM)):
+            try:
+                while not ended:
+                    if duration_limit_s is not None and (
+                        time.monotonic() - wall_start >= duration_limit_s
+                    ):
+                        end(ENDED_BY_DURATION_LIMIT)
+                    elif self.PollControls():
+                        end(ENDED_BY_QUIT)
+                    elif self.running:
+                        self.Advance()
+                    else:
+                        time.sleep(_IDLE_POLL_S)
+            except KeyboardInterrupt:
+                end(ENDED_BY_CTRL_C)
+            result = self.Finish()
+        result.ended_by = ended[0]
+        return result
 
     def _Summary(self, log: SimulationLog) -> dict:
         """``summarize(log)``, its distances against the obstacles where the
@@ -496,8 +535,9 @@ def run_interactive(
     realtime_rate: float = 1.0,
 ) -> InteractiveResult:
     """Runs an interactive session of ``scenario`` (default: the paper's) on
-    ``meshcat`` until Quit, Ctrl-C, ``duration_limit_s`` wall seconds or, with
-    ``watch_stdin``, the end of a line or of standard input.
+    ``meshcat`` until Quit, Ctrl-C, SIGTERM, ``duration_limit_s`` wall
+    seconds or, with ``watch_stdin`` when standard input is a terminal, the
+    end of a line or of input (:func:`stop_conditions`).
 
     Args:
         scenario: the first run; the buttons switch its filter.
@@ -507,7 +547,8 @@ def run_interactive(
         output_dir: if given, write the current run there as
             ``summary.json``, ``log.npz`` and ``replay.html``.
         overwrite: replace ``output_dir``'s files.
-        watch_stdin: stop at Enter or end of input (the command line).
+        watch_stdin: stop at Enter or end of input when standard input is a
+            terminal (the command line); otherwise it is not read.
         realtime_rate: the simulator's target rate (1: real time).
 
     Returns:
@@ -522,6 +563,9 @@ def run_interactive(
         session.Close()
     if output_dir is not None:
         output_dir = Path(output_dir)
-        save_run(output_dir, result.log, result.summary, overwrite, result.replay_html)
+        with on_sigterm(lambda: None):  # a second SIGTERM does not cut the files
+            save_run(
+                output_dir, result.log, result.summary, overwrite, result.replay_html
+            )
         result.output_dir = output_dir
     return result
