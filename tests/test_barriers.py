@@ -5,10 +5,12 @@ Every shape is checked against central finite differences (gradient from h,
 Hessian from the gradient), for a PSD Hessian and midpoint convexity, for a C2
 junction where the smoothing spline changes piece, and for the bounds its
 docstring states between the zero set of h and the exact distance, with the
-exact distance itself checked against Drake's signed-distance query. Each
-shape's row (its closed form where it has one) equals the generic row built
-from value, gradient and Hessian, on random states of two robots; growing a
-shape moves its zero set out by the growth.
+exact distance itself (to the guarded surface: the shape grown by its
+clearance and by ``inflated``) checked against Drake's signed-distance query
+for every shape, grown or not. Each shape's row (its closed form where it has
+one) equals the generic row built from value, gradient and Hessian, on random
+states of two robots; growing a shape moves its zero set and its distance out
+by the growth.
 """
 
 import math
@@ -21,8 +23,10 @@ from pydrake.geometry import (
     Capsule,
     Cylinder,
     GeometryInstance,
+    HalfSpace,
     ProximityProperties,
     SceneGraph,
+    Sphere,
 )
 from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
 
@@ -87,17 +91,21 @@ SHAPES = {
 }
 SMOOTH = ("box", "box_tilted", "capsule", "cylinder")
 # Documented safe-set bounds: h >= 0 implies distance >= lo; distance >= hi
-# implies h >= 0.
+# implies h >= 0 (distance to the guarded surface: the shape grown by its
+# clearance r, which the shape's own distance exceeds by r).
 BOUNDS = {
     "box": lambda b: (0.0, b.smoothing_m),
-    "box_tilted": lambda b: (b.clearance_m, math.hypot(b.clearance_m, b.smoothing_m)),
+    "box_tilted": lambda b: (
+        0.0,
+        math.hypot(b.clearance_m, b.smoothing_m) - b.clearance_m,
+    ),
     "capsule": lambda b: (
         0.0,
         math.sqrt(b.radius_m**2 + b.smoothing_m**2 / 3) - b.radius_m,
     ),
     "cylinder": lambda b: (
-        b.clearance_m,
-        math.sqrt(b.clearance_m**2 + 2 * b.smoothing_m**2 / 3),
+        0.0,
+        math.sqrt(b.clearance_m**2 + 2 * b.smoothing_m**2 / 3) - b.clearance_m,
     ),
 }
 
@@ -223,24 +231,49 @@ def _along(start, end):
     return RigidTransform(RotationMatrix.MakeFromOneVector(z, 2), 0.5 * (start + end))
 
 
-@pytest.mark.parametrize("name", SMOOTH)
-def test_distance_matches_drakes_signed_distance(name):
-    dut = SHAPES[name]()
-    if name.startswith("box"):
-        drake = _drake_distance(
-            Box(*(2 * dut.half_extents_m)),
-            RigidTransform(RotationMatrix(dut.R_WB), dut.center_m),
+def _scene_graph_distance(grown):
+    """SceneGraph's signed distance to the surface ``grown`` guards: to the
+    grown shape itself (a ball, a capsule, a half space: Drake shapes), or,
+    for a box or cylinder grown by its clearance r (no Drake shape), to the
+    box or cylinder minus r (exact: they are convex)."""
+    if isinstance(grown, SphereBarrier):
+        return _drake_distance(Sphere(grown.radius_m), RigidTransform(grown.center_m))
+    if isinstance(grown, PlaneBarrier):
+        X_WG = HalfSpace.MakePose(grown.normal, grown.offset_m * grown.normal)
+        return _drake_distance(HalfSpace(), RigidTransform(X_WG))
+    if isinstance(grown, CapsuleBarrier):
+        return _drake_distance(
+            Capsule(grown.radius_m, grown.length_m), _along(grown.start_m, grown.end_m)
         )
-    elif name == "capsule":
-        drake = _drake_distance(
-            Capsule(dut.radius_m, dut.length_m), _along(dut.start_m, dut.end_m)
+    if isinstance(grown, BoxBarrier):
+        shape = _drake_distance(
+            Box(*(2 * grown.half_extents_m)),
+            RigidTransform(RotationMatrix(grown.R_WB), grown.center_m),
         )
     else:
-        drake = _drake_distance(
-            Cylinder(dut.radius_m, dut.length_m), _along(dut.start_m, dut.end_m)
+        shape = _drake_distance(
+            Cylinder(grown.radius_m, grown.length_m), _along(grown.start_m, grown.end_m)
         )
-    for p in _samples(dut, n=200, seed=6):
-        assert dut.distance(p) == pytest.approx(drake(p), abs=1e-9)
+    return lambda p: shape(p) - grown.clearance_m
+
+
+@pytest.mark.parametrize("growth_m", [0.0, 0.03], ids=["as_built", "inflated"])
+@pytest.mark.parametrize("name", sorted(SHAPES))
+def test_distance_is_scene_graphs_to_the_guarded_surface(name, growth_m):
+    """``distance`` of every shape, as built (the box and cylinder with their
+    clearances) and inflated: SceneGraph's signed distance to the grown shape,
+    inside and out, near the surface and its features; and inflating by r
+    takes exactly r off it."""
+    dut = SHAPES[name]()
+    grown = inflated(dut, growth_m)
+    drake = _scene_graph_distance(grown)
+    pts = _samples(grown, n=200, seed=6)
+    d = np.array([grown.distance(p) for p in pts])
+    ref = np.array([drake(p) for p in pts])
+    assert (d < 0).any() and (d > 0).any()
+    np.testing.assert_allclose(d, ref, rtol=0, atol=1e-9)
+    shrunk = np.array([dut.distance(p) for p in pts]) - growth_m
+    np.testing.assert_allclose(d, shrunk, rtol=0, atol=1e-12)
 
 
 def test_tilted_box_is_the_rotated_axis_aligned_box():
@@ -415,6 +448,8 @@ def test_inflated_moves_the_safe_set_out_by_the_growth(name):
     d = np.array([dut.distance(p) for p in pts])
     assert safe.any() and (~safe).any()
     assert np.all(d[safe] >= r - 1e-12)  # h_grown >= 0: farther than r
+    d_grown = np.array([grown.distance(p) for p in pts])
+    assert np.all(d_grown[safe] >= -1e-12)  # outside the grown surface
     with pytest.raises(ConfigurationError, match=r"radius_m=-0\.1 must be >= 0"):
         dut.inflated(-0.1)
 
@@ -503,8 +538,10 @@ def test_nominal_goes_into_the_box_and_the_pole(shape_runs):
 @pytest.mark.parametrize("name", ["ptsf", "esf"])
 def test_filters_keep_the_tool_out_and_finish_the_task(shape_runs, name):
     scenario, summary, d = shape_runs[name]
-    # The box's guarded set keeps its clearance: distance >= r (documented).
-    assert d["box0"] >= scenario.boxes[0].clearance_m - 5e-4
+    # The box's guarded set keeps its clearance: distance (to the box grown by
+    # its clearance, the guarded surface) >= 0 (documented).
+    assert scenario.boxes[0].clearance_m > 0
+    assert d["box0"] >= -5e-4
     assert d["capsule0"] >= -5e-4
     assert summary["qp_failures"] == 0
     assert summary["final_table_gap_m"] <= 3e-3

@@ -139,14 +139,9 @@ def scene():
 
 
 def _gap_m(barrier, p):
-    """Signed distance of p to the guarded surface of an inflated barrier.
-
-    ``inflated`` grows a sphere, plane or capsule by the radius (its distance
-    is to the grown surface) and a box or cylinder by a clearance (its
-    distance is to the shape itself).
-    """
-    clearance = getattr(barrier, "clearance_m", 0.0)
-    return barrier.distance(p) - clearance
+    """Signed distance of p to the guarded surface of an inflated barrier
+    (every shape's ``distance``: to the obstacle grown by the radius)."""
+    return barrier.distance(p)
 
 
 def _split(label):
@@ -262,8 +257,7 @@ def test_chain_rows_bound_the_shapes_signed_distance(scene, rng):
 
     phi is exact for the capsule (the distance of its axis segment, minus
     its radius) and for the half space; otherwise it is SceneGraph's, whose
-    capsule/cylinder pairs are iterative (GJK): 3.3e-4 m off, here, for a
-    capsule's cap near a cylinder's rim.
+    capsule-cylinder distance can be 3.3e-4 m too large (the next test).
     """
     diagram, plant, scene_graph, _, ids, barriers = scene
     context = diagram.CreateDefaultContext()
@@ -318,6 +312,99 @@ def test_chain_rows_bound_the_shapes_signed_distance(scene, rng):
             else:
                 assert gap < 0
     assert worst_sg < 1e-3  # the exact phi agrees with SceneGraph's
+
+
+# A configuration of the random ones above where SceneGraph's capsule-cylinder
+# distance (the arm's upper capsule to the pillar) is 0.33 mm too large.
+Q_CAPSULE_CAP_NEAR_RIM = (2.0601072026044918, 0.2729752654823301)
+
+
+def _cylinder_projection(X_WC, cylinder):
+    """The closest point of a solid cylinder (the product of a disc and an
+    interval in its frame, so the projection is one of each): exact, and
+    independent of SceneGraph and of this project's barriers."""
+    X_CW = X_WC.inverse()
+
+    def project(p):
+        x = X_CW @ p
+        xy = x[:2] * min(1.0, cylinder.radius() / math.hypot(x[0], x[1]))
+        half = 0.5 * cylinder.length()
+        return X_WC @ np.array([xy[0], xy[1], min(max(x[2], -half), half)])
+
+    return project
+
+
+def test_scene_graph_overestimates_a_capsule_cylinder_distance(scene):
+    """SceneGraph (Drake 1.58) puts the arm's capsule 4.780 mm from the
+    pillar; two points, one on each, are 4.446 mm apart, so the distance is
+    at most that, and it is exactly that (the distance of the capsule's axis
+    segment to the cylinder is convex along it: its minimum, minus the
+    capsule's radius). This project's barriers give the exact figure. If this
+    test fails because the gap closed, Drake was fixed: update docs/api.md."""
+    diagram, plant, scene_graph, _, ids, barriers = scene
+    context = diagram.CreateDefaultContext()
+    plant_context = plant.GetMyMutableContextFromRoot(context)
+    plant.SetPositions(plant_context, Q_CAPSULE_CAP_NEAR_RIM)
+    query = scene_graph.get_query_output_port().Eval(
+        scene_graph.GetMyContextFromRoot(context)
+    )
+    inspector = scene_graph.model_inspector()
+    capsule_id, pillar_id = ids[scoped("upper_capsule")], ids[scoped("pillar")]
+
+    def pose(g):
+        body = plant.GetBodyFromFrameId(inspector.GetFrameId(g))
+        return plant.EvalBodyPoseInWorld(plant_context, body) @ (
+            inspector.GetPoseInFrame(g)
+        )
+
+    capsule, cylinder = inspector.GetShape(capsule_id), inspector.GetShape(pillar_id)
+    X_WA = pose(capsule_id)
+    a, b = (X_WA @ np.array([0, 0, s * capsule.length() / 2]) for s in (-1, 1))
+    project = _cylinder_projection(pose(pillar_id), cylinder)
+
+    def axis_gap(t):
+        p = a + t * (b - a)
+        return float(np.linalg.norm(p - project(p)))
+
+    # The minimum along the axis: a fine grid, then golden section around it.
+    grid = np.linspace(0.0, 1.0, 20001)
+    k = int(np.argmin([axis_gap(t) for t in grid]))
+    lo, hi = grid[max(k - 1, 0)], grid[min(k + 1, grid.size - 1)]
+    g = (math.sqrt(5.0) - 1.0) / 2.0
+    for _ in range(80):
+        t1, t2 = hi - g * (hi - lo), lo + g * (hi - lo)
+        lo, hi = (lo, t2) if axis_gap(t1) <= axis_gap(t2) else (t1, hi)
+    t = 0.5 * (lo + hi)
+    exact = axis_gap(t) - capsule.radius()
+    # Witnesses: y on the cylinder (its top rim), x on the capsule (its cap).
+    p = a + t * (b - a)
+    y = project(p)
+    x = p + capsule.radius() * (y - p) / np.linalg.norm(y - p)
+
+    def point_distance(p, geometry):
+        for r in query.ComputeSignedDistanceToPoint(p, 1.0):
+            if r.id_G == geometry:
+                return r.distance
+        raise AssertionError("no distance")
+
+    assert abs(point_distance(y, pillar_id)) < 1e-12
+    assert abs(point_distance(x, capsule_id)) < 1e-12
+    assert np.linalg.norm(x - y) == pytest.approx(exact, abs=1e-12)
+    assert exact == pytest.approx(4.446e-3, abs=1e-6)
+    # SceneGraph's figure, and its own witness points, are 0.334 mm farther.
+    pair = query.ComputeSignedDistancePairClosestPoints(pillar_id, capsule_id)
+    assert pair.distance == pytest.approx(4.780e-3, abs=1e-6)
+    assert pair.distance - exact > 3e-4
+    # The project: the pillar's row on the capsule's chain, grown by the
+    # chain's radius, has the exact distance along the axis.
+    (row,) = [
+        r
+        for r in barriers
+        if r.label == f"{scoped('pillar')}@{scoped('upper_capsule')}#0"
+    ]
+    cover_radius = sphere_cover(capsule).radius_m
+    ours = _segment_distance(row, cover_radius, a, b) - capsule.radius()
+    assert ours == pytest.approx(exact, abs=1e-9)
 
 
 def test_margin_moves_every_row_by_the_margin(scene, rng):

@@ -118,7 +118,10 @@ class Barrier(ABC):
 
     @abstractmethod
     def distance(self, p: np.ndarray) -> float:
-        """Signed Euclidean distance of p to the obstacle's surface, in metres."""
+        """Signed Euclidean distance of p to the surface the row guards, in
+        metres: the obstacle's, grown by its clearance (box, cylinder) and by
+        :meth:`inflated` (every shape: a sphere's or capsule's radius, a
+        plane's offset, a box's or cylinder's clearance). Negative inside."""
 
     def fill_row(
         self, b: np.ndarray, p: np.ndarray, K: np.ndarray

@@ -40,6 +40,7 @@ class PlaneBarrier(Barrier):
         return self._hessian
 
     def distance(self, p):
+        """Signed distance to the plane (moved, if it was grown)."""
         return self.value(p)
 
     def fill_row(self, b, p, K):
@@ -50,7 +51,8 @@ class PlaneBarrier(Barrier):
         return h, float(row[-1]), float(row[-2])
 
     def inflated(self, radius_m):
-        """The plane moved ``radius_m`` along its normal."""
+        """The plane moved ``radius_m`` along its normal (its ``distance``
+        then is to the moved plane, as for every shape)."""
         r = as_nonnegative(radius_m, "radius_m")
         return self._grown(
             PlaneBarrier(

@@ -8,6 +8,12 @@ beyond), with ``max(s,0)^2 <= psi(s) <= max(s,0)^2 + delta^2/3``. Every
 ``s`` is a convex function of p, so ``sum psi(s_k)`` is convex and C2.
 Subtracting ``n delta^2/3 + r^2`` (n terms) makes ``h >= 0`` imply a
 distance >= r whatever the mix of faces, edges and corners.
+
+``distance(p)``, for these shapes as for every shape, is the exact signed
+distance to the surface the row guards: the obstacle grown by its clearance
+(box, cylinder) or radius (capsule), and by :meth:`~Barrier.inflated`. For a
+convex shape K grown by r (the Minkowski sum of K and a ball of radius r)
+that is K's own signed distance minus r, exact inside and out.
 """
 
 import math
@@ -65,10 +71,10 @@ class BoxBarrier(Barrier):
 
     .. math:: d(p) = r \quad\text{and}\quad d(p) = \sqrt{r^2 + \delta^2},
 
-    so ``h >= 0`` implies ``distance(p) >= r`` (the whole box, corners
-    included, is unsafe), and every point farther than ``sqrt(r^2 +
-    delta^2)`` is safe (on a face, far from edges, the zero set is at
-    ``sqrt(r^2 + 2 delta^2/3)``). With r = 0 the gradient on the zero set is only
+    so ``h >= 0`` implies a distance >= r from the box, i.e. ``distance(p)
+    >= 0`` (the box grown by r, corners included, is unsafe), and every
+    point farther than ``sqrt(r^2 + delta^2)`` from the box is safe (on a
+    face, far from edges, the zero set is at ``sqrt(r^2 + 2 delta^2/3)``). With r = 0 the gradient on the zero set is only
     about delta in size; a clearance ``r`` of a few centimetres gives a
     barrier that behaves like the sphere's near its surface.
 
@@ -146,13 +152,15 @@ class BoxBarrier(Barrier):
         return h, float(row[-1]), float(row[-2]) + float(u @ (vals[:, 2] * u))
 
     def distance(self, p):
-        """Exact signed distance to the box (not to the clearance surface)."""
+        """Exact signed distance to the guarded surface, the box grown by
+        ``clearance_m``: the box's own signed distance minus the clearance."""
         x = self.R_WB.T @ (np.asarray(p, dtype=float) - self.center_m)
         s = np.abs(x) - self.half_extents_m
-        return _distance_from_excess(s)
+        return _distance_from_excess(s) - self.clearance_m
 
     def inflated(self, radius_m):
-        """The same box with its clearance grown by ``radius_m``."""
+        """The same box with its clearance grown by ``radius_m`` (its
+        ``distance`` then is to the grown surface, as for every shape)."""
         r = as_nonnegative(radius_m, "radius_m")
         return self._grown(
             BoxBarrier(
@@ -288,7 +296,7 @@ class CapsuleBarrier(_SegmentShape):
         return h, float(row[-1]), float(row[-2]) + curvature
 
     def distance(self, p):
-        """Exact signed distance to the capsule."""
+        """Exact signed distance to the capsule (grown, if it was)."""
         t, w = self._split(p)
         axial = max(t - self.length_m, -t, 0.0)
         return float(math.hypot(np.linalg.norm(w), axial) - self.radius_m)
@@ -326,8 +334,10 @@ class CylinderBarrier(_SegmentShape):
     .. math:: h(p) = \psi_\delta(s_1) + \psi_\delta(s_2) - 2\delta^2/3 - r^2,
 
     C2 and convex for ``delta < min(R, L/2)`` (then psi vanishes where
-    ``rho`` or ``|t|`` is not smooth). ``h >= 0`` implies ``distance(p) >=
-    r``, and points farther than ``sqrt(r^2 + 2 delta^2/3)`` are safe.
+    ``rho`` or ``|t|`` is not smooth). ``h >= 0`` implies a distance >= r
+    from the cylinder, i.e. ``distance(p) >= 0`` (the cylinder grown by r is
+    unsafe), and points farther than ``sqrt(r^2 + 2 delta^2/3)`` from the
+    cylinder are safe.
 
     Parameters (:meth:`~Barrier.parameters`): ``start_m`` (3), ``end_m`` (3),
     ``radius_m``, ``clearance_m``; ``smoothing_m`` is fixed when the filter
@@ -414,7 +424,9 @@ class CylinderBarrier(_SegmentShape):
         return h, float(row[-1]), float(row[-2]) + curvature
 
     def distance(self, p):
-        """Exact signed distance to the cylinder (not to the clearance surface)."""
+        """Exact signed distance to the guarded surface, the cylinder grown by
+        ``clearance_m``: the cylinder's own signed distance minus the
+        clearance."""
         t, w = self._split(p)
         s = np.array(
             [
@@ -422,10 +434,11 @@ class CylinderBarrier(_SegmentShape):
                 abs(t - 0.5 * self.length_m) - 0.5 * self.length_m,
             ]
         )
-        return _distance_from_excess(s)
+        return _distance_from_excess(s) - self.clearance_m
 
     def inflated(self, radius_m):
-        """The same cylinder with its clearance grown by ``radius_m``."""
+        """The same cylinder with its clearance grown by ``radius_m`` (its
+        ``distance`` then is to the grown surface, as for every shape)."""
         r = as_nonnegative(radius_m, "radius_m")
         return self._grown(
             CylinderBarrier(

@@ -38,6 +38,7 @@ class SphereBarrier(Barrier):
         return self._hessian
 
     def distance(self, p):
+        """Exact signed distance to the ball (grown, if it was)."""
         return float(np.linalg.norm(p - self.center_m) - self.radius_m)
 
     def fill_row(self, b, p, K):
@@ -50,7 +51,8 @@ class SphereBarrier(Barrier):
         return h, 2.0 * float(row[-1]), 2.0 * float(row[-2]) + 2.0 * float(jv @ jv)
 
     def inflated(self, radius_m):
-        """The ball with its radius grown by ``radius_m``."""
+        """The ball with its radius grown by ``radius_m`` (its ``distance``
+        then is to the grown surface, as for every shape)."""
         r = as_nonnegative(radius_m, "radius_m")
         return self._grown(
             SphereBarrier(
