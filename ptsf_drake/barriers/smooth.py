@@ -74,9 +74,10 @@ class BoxBarrier(Barrier):
     so ``h >= 0`` implies a distance >= r from the box, i.e. ``distance(p)
     >= 0`` (the box grown by r, corners included, is unsafe), and every
     point farther than ``sqrt(r^2 + delta^2)`` from the box is safe (on a
-    face, far from edges, the zero set is at ``sqrt(r^2 + 2 delta^2/3)``). With r = 0 the gradient on the zero set is only
-    about delta in size; a clearance ``r`` of a few centimetres gives a
-    barrier that behaves like the sphere's near its surface.
+    face, far from edges, the zero set is at ``sqrt(r^2 + 2 delta^2/3)``).
+    With r = 0 the gradient on the zero set is only about delta in size; a
+    clearance ``r`` of a few centimetres gives a barrier that behaves like
+    the sphere's near its surface.
 
     Parameters (:meth:`~Barrier.parameters`): ``center_m`` (3),
     ``half_extents_m`` (3), ``R_WB`` (3 x 3, row-major), ``clearance_m``;
