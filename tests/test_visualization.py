@@ -376,12 +376,16 @@ def _cli(tmp_path, *args, name):
 
 
 @pytest.mark.parametrize("fast", [False, True], ids=["live", "fast"])
-def test_cli_meshcat_records_the_run_and_returns_on_end_of_input(tmp_path, fast):
+def test_cli_meshcat_records_the_run_and_stops_serving_at_the_limit(tmp_path, fast):
     scenario = tmp_path / "short.yaml"
     scenario.write_text("sim_duration_s: 0.5\n")
-    flags = ["--meshcat", "--scenario", str(scenario)] + (["--fast"] if fast else [])
+    # Standard input (/dev/null) is not a terminal: the serving after the run
+    # ends at --duration-limit, not at its end.
+    flags = ["--meshcat", "--scenario", str(scenario), "--duration-limit", "0"]
+    flags += ["--fast"] if fast else []
     out, stdout = _cli(tmp_path, *flags, name="meshcat")
     assert re.search(r"Meshcat is serving at http://localhost:\d+", stdout)
+    assert "stopped serving: duration limit" in stdout
     # The visualizer only publishes: the run is the one made without it.
     live = np.load(out / "log.npz")
     ref = simulate(Scenario(sim_duration_s=0.5)).arrays()
