@@ -45,6 +45,7 @@ _MODULE_OF = {
     "PtsfError": "errors",
     "RobotTerms": "robot_terms",
     "SafetyFilter": "safety_filter",
+    "SelfCollisionBarrier": "barriers",
     "SphereCover": "scene",
     "SphereBarrier": "barriers",
     "UnsafeInitialStateError": "errors",

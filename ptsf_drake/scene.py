@@ -16,11 +16,16 @@ and control points.
   axis that contains it (:func:`sphere_cover`, with its reach beyond the
   shape);
 - a pair the scene's collision filters exclude (``CollisionFiltered``) gets
-  no row.
+  no row;
+- with ``self_collision=True``, every pair of robot spheres on two different
+  bodies gets a :class:`~ptsf_drake.barriers.SelfCollisionBarrier` row,
+  except the pairs the collision filters exclude (MultibodyPlant excludes
+  the bodies a joint connects) and those the user excludes.
 
 One row per (obstacle, robot sphere), labelled
 ``"<obstacle geometry>@<robot geometry>"`` (``#k`` for the k-th sphere of a
-chain).
+chain), then one per self-collision pair, ``"<robot geometry>|<robot
+geometry>"``.
 """
 
 import math
@@ -52,6 +57,7 @@ from ptsf_drake.barriers import (
     CylinderBarrier,
     PlaneBarrier,
     PointBarrier,
+    SelfCollisionBarrier,
     SphereBarrier,
     inflated,
 )
@@ -151,6 +157,7 @@ class _RobotSphere:
     radius_m: float
     name: str  # the row label's right-hand side
     geometries: tuple  # robot GeometryIds it stands for (for the filters)
+    body: int  # the index of its body
 
 
 def _describe(inspector: SceneGraphInspector, gid: GeometryId) -> str:
@@ -276,7 +283,9 @@ def scene_barriers(
     cover_tolerance_m: float = 0.01,
     bound_meshes: bool = False,
     skip_unsupported: bool = False,
-) -> list[PointBarrier]:
+    self_collision: bool = False,
+    self_collision_exclude: Sequence[tuple] = (),
+) -> list[PointBarrier | SelfCollisionBarrier]:
     """The filter's rows for every (obstacle, robot sphere) pair of a scene.
 
     Reads the model of ``scene_graph`` (``model_inspector()``): shapes, poses,
@@ -300,7 +309,7 @@ def scene_barriers(
     a robot body is one, with its radius; a capsule or cylinder becomes the
     chain of :func:`sphere_cover` (``cover_tolerance_m``). Robot bodies welded
     to the world are skipped (their points cannot move), and the robot's own
-    geometry is never an obstacle (no self-collision rows). Other robot shapes
+    geometry is never an obstacle (see self_collision below). Other robot shapes
     (Mesh, Convex, Box, ...) raise :class:`ConfigurationError`: add spheres to
     the model, or pass ``control_points``.
 
@@ -308,6 +317,16 @@ def scene_barriers(
     robot's geometry as control points. Such a point is guarded against
     every obstacle except those the collision filters exclude from all the
     proximity geometry of its body.
+
+    **Self-collision** (``self_collision=True``): a row for every pair of
+    control points on two different robot bodies, keeping their spheres
+    apart (radius: the sum of the two, plus ``margin_m``). No row for a pair
+    the collision filters exclude (for explicit points: every pair of their
+    bodies' geometries excluded; a body without geometry excludes nothing),
+    nor for a pair of bodies in ``self_collision_exclude``. MultibodyPlant
+    excludes the bodies a joint connects (and bodies welded together); two
+    spheres near one joint of two links further apart (e.g. across a short
+    link) may overlap in every pose: exclude those bodies.
 
     Args:
         plant: a finalized plant registered with ``scene_graph``.
@@ -325,17 +344,25 @@ def scene_barriers(
         skip_unsupported: skip unsupported geometry (with one
             ``UserWarning`` naming each skipped geometry, its frame and why)
             instead of raising :class:`ConfigurationError`.
+        self_collision: also add the self-collision rows (above).
+        self_collision_exclude: pairs ``(body_a, body_b)`` of robot bodies
+            (names, or ``RigidBody`` s) whose spheres get no self-collision
+            row.
 
     Returns:
         One :class:`PointBarrier` per guarded pair, obstacle-major, labelled
         ``"<obstacle>@<robot geometry>"`` (``#k`` for the k-th sphere of a
         chain; ``"<obstacle>@<frame>"`` for explicit points, with ``#k`` when
-        a frame holds several).
+        a frame holds several); then, with ``self_collision``, one
+        :class:`~ptsf_drake.barriers.SelfCollisionBarrier` per pair, labelled
+        ``"<robot geometry a>|<robot geometry b>"``, in the order of the
+        robot's spheres.
 
     Raises:
         ConfigurationError: an unsupported geometry (naming it and its
             frame) while ``skip_unsupported`` is False, bad arguments, or a
-            scene with no obstacle or no control point.
+            scene with no row (no obstacle and no self-collision pair) or no
+            control point.
     """
     if not plant.is_finalized():
         raise ConfigurationError("the plant must be finalized")
@@ -356,6 +383,16 @@ def scene_barriers(
     smoothing = as_nonnegative(smoothing_m, "smoothing_m")
     if smoothing <= 0:
         raise ConfigurationError(f"smoothing_m={smoothing_m!r} must be > 0")
+    if not isinstance(self_collision, bool):
+        raise ConfigurationError(
+            f"self_collision={self_collision!r} must be True or False"
+        )
+    exclude = _excluded_body_pairs(plant, robot, self_collision_exclude)
+    if exclude and not self_collision:
+        raise ConfigurationError(
+            "self_collision_exclude is given but self_collision is False; pass "
+            "self_collision=True"
+        )
 
     context = plant.CreateDefaultContext()
     world_id = inspector.world_frame_id()
@@ -433,15 +470,21 @@ def scene_barriers(
             UserWarning,
             stacklevel=2,
         )
-    if not obstacles:
-        raise ConfigurationError(
-            "the scene has no supported obstacle (collision geometry outside "
-            "robot_instances and ignore_instances)"
-        )
     if not spheres:
         raise ConfigurationError(
             f"the robot has no control point: no collision sphere, capsule or "
             f"cylinder on a moving body of robot_instances; {_FIX_ROBOT}"
+        )
+    pairs = (
+        _self_collision_rows(inspector, spheres, exclude, margin)
+        if self_collision
+        else []
+    )
+    if not obstacles and not pairs:
+        raise ConfigurationError(
+            "the scene has no supported obstacle (collision geometry outside "
+            "robot_instances and ignore_instances)"
+            + (" and no self-collision pair" if self_collision else "")
         )
     return [
         PointBarrier(
@@ -455,7 +498,77 @@ def scene_barriers(
             s.geometries
             and all(inspector.CollisionFiltered(gid, g) for g in s.geometries)
         )
+    ] + pairs
+
+
+def _excluded_body_pairs(plant, robot, pairs) -> set:
+    """``self_collision_exclude`` as a set of frozensets of body indices."""
+    bodies = [
+        plant.get_body(index)
+        for instance in sorted(robot, key=int)
+        for index in plant.GetBodyIndices(instance)
     ]
+    by_name: dict[str, list[int]] = {}
+    for body in bodies:
+        by_name.setdefault(body.name(), []).append(int(body.index()))
+    ours = {int(body.index()) for body in bodies}
+
+    def resolve(item) -> list[int]:
+        if isinstance(item, str):
+            if item not in by_name:
+                raise ConfigurationError(
+                    f"self_collision_exclude names body {item!r}, which is not a "
+                    f"body of robot_instances; its bodies: {', '.join(by_name)}"
+                )
+            return by_name[item]
+        index = getattr(item, "index", None)
+        if callable(index) and int(index()) in ours:
+            return [int(index())]
+        raise ConfigurationError(
+            f"self_collision_exclude holds {item!r}; each entry must be a pair "
+            "(body_a, body_b) of body names or bodies of robot_instances"
+        )
+
+    out = set()
+    for pair in pairs:
+        if isinstance(pair, str) or len(pair) != 2:
+            raise ConfigurationError(
+                f"self_collision_exclude holds {pair!r}; each entry must be a "
+                "pair (body_a, body_b)"
+            )
+        for a in resolve(pair[0]):
+            for b in resolve(pair[1]):
+                out.add(frozenset((a, b)))
+    return out
+
+
+def _self_collision_rows(inspector, spheres, exclude, margin):
+    """One row per pair of spheres on two bodies, unless the pair is excluded
+    (by the collision filters or by ``exclude``)."""
+    rows = []
+    for k, a in enumerate(spheres):
+        for b in spheres[k + 1 :]:
+            if a.body == b.body or frozenset((a.body, b.body)) in exclude:
+                continue
+            if (
+                a.geometries
+                and b.geometries
+                and all(
+                    inspector.CollisionFiltered(ga, gb)
+                    for ga in a.geometries
+                    for gb in b.geometries
+                )
+            ):
+                continue
+            rows.append(
+                SelfCollisionBarrier(
+                    point_a=a.point,
+                    point_b=b.point,
+                    radius_m=a.radius_m + b.radius_m + margin,
+                    name=f"{a.name}|{b.name}",
+                )
+            )
+    return rows
 
 
 def _robot_spheres(
@@ -472,7 +585,13 @@ def _robot_spheres(
         if isinstance(shape, Sphere):
             p_BQ = tuple(float(x) for x in X_BG.translation())
             spheres.append(
-                _RobotSphere(ControlPoint(frame, p_BQ), shape.radius(), name, (gid,))
+                _RobotSphere(
+                    ControlPoint(frame, p_BQ),
+                    shape.radius(),
+                    name,
+                    (gid,),
+                    int(body.index()),
+                )
             )
         elif isinstance(shape, Capsule | Cylinder):
             cover = sphere_cover(shape, tolerance_m=tolerance_m)
@@ -480,7 +599,11 @@ def _robot_spheres(
                 p_BQ = tuple(float(x) for x in X_BG @ c_G)
                 spheres.append(
                     _RobotSphere(
-                        ControlPoint(frame, p_BQ), cover.radius_m, f"{name}#{k}", (gid,)
+                        ControlPoint(frame, p_BQ),
+                        cover.radius_m,
+                        f"{name}#{k}",
+                        (gid,),
+                        int(body.index()),
                     )
                 )
         else:
@@ -521,5 +644,5 @@ def _explicit_points(plant, control_points, robot_geometry):
             label = f"{cp.frame}#{frames[:k].count(cp.frame)}"
         body = plant.GetFrameByName(_unique_frame_name(plant, cp.frame)).body()
         geometries = tuple(by_body.get(int(body.index()), ()))
-        spheres.append(_RobotSphere(cp, radius, label, geometries))
+        spheres.append(_RobotSphere(cp, radius, label, geometries, int(body.index())))
     return spheres

@@ -13,6 +13,11 @@ from ptsf_drake.barriers.point import (
     inflated,
     whole_arm_barriers,
 )
+from ptsf_drake.barriers.self_collision import (
+    SelfCollisionBarrier,
+    SelfCollisionBlock,
+    self_collision_rows,
+)
 from ptsf_drake.barriers.smooth import (
     BoxBarrier,
     CapsuleBarrier,
@@ -32,10 +37,13 @@ __all__ = [
     "PlaneBarrier",
     "PointBarrier",
     "RowFunction",
+    "SelfCollisionBarrier",
+    "SelfCollisionBlock",
     "SphereBarrier",
     "inflated",
     "joint_limit_barriers",
     "motion_matrix",
+    "self_collision_rows",
     "smooth_square",
     "whole_arm_barriers",
 ]
