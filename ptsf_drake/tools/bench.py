@@ -24,6 +24,7 @@ Examples:
 
   python -m ptsf_drake.tools.bench
   python -m ptsf_drake.tools.bench --repeats 5 --json bench.json
+  python -m ptsf_drake.tools.bench --scale     # ptsf_drake/tools/scale_bench.py
 """
 
 import argparse
@@ -541,6 +542,12 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--no-rss", action="store_true", help="skip the two memory subprocesses"
     )
+    parser.add_argument(
+        "--scale",
+        action="store_true",
+        help="the scale benchmark instead (ptsf_drake.tools.scale_bench; "
+        "--scale --help for its options)",
+    )
     return parser
 
 
@@ -570,6 +577,11 @@ def run_benchmark(
 
 
 def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if "--scale" in argv:
+        from ptsf_drake.tools import scale_bench
+
+        return scale_bench.main([a for a in argv if a != "--scale"])
     args = _parser().parse_args(argv)
     res = run_benchmark(repeats=args.repeats, states=args.states, rss=not args.no_rss)
     print(format_report(res))

@@ -6,7 +6,9 @@ and a table, for N = 0, 5, 20 and 40 (21 x 41 = 861 rows), and once more at
 N = 20 with self-collision rows (``scene_barriers(self_collision=True)``).
 The rows come from the scene (:func:`~ptsf_drake.scene.scene_barriers`). The
 nominal, Drake's ``InverseDynamicsController`` to the paper's goal, drives the
-arm through the clutter.
+arm through the clutter. The simulations have no contact (:func:`no_contact`):
+without the filter the arm goes through the obstacles, and the distances say
+how deep.
 
 Per run it prints and writes as JSON: the rows; the rows solved (the
 diagnostics' ``rows_solved`` where the filter reports it, else every row);
@@ -216,7 +218,11 @@ def build_loop(
     )
     controller = builder.AddSystem(
         InverseDynamicsController(
-            plant, kp=[KP] * n, ki=[0.0] * n, kd=[KD] * n, has_reference_acceleration=False
+            plant,
+            kp=[KP] * n,
+            ki=[0.0] * n,
+            kd=[KD] * n,
+            has_reference_acceleration=False,
         )
     )
     goal = builder.AddSystem(ConstantVectorSource(np.concatenate([Q_GOAL, [0.0] * n])))
@@ -259,9 +265,24 @@ def build_loop(
     )
 
 
+def no_contact(scene_graph: SceneGraph, root_context) -> None:
+    """Turns contact off in one simulation: every pair of proximity geometries
+    excluded in the scene graph's context (its model, which ``scene_barriers``
+    and :func:`closest_distances` read, keeps its filters). The arm then goes
+    through what it hits, and the distances say how deep."""
+    inspector = scene_graph.model_inspector()
+    everything = GeometrySet(inspector.GetAllGeometryIds(Role.kProximity))
+    context = scene_graph.GetMyMutableContextFromRoot(root_context)
+    scene_graph.collision_filter_manager(context).Apply(
+        CollisionFilterDeclaration().ExcludeWithin(everything)
+    )
+
+
 def _simulate(loop: _Loop, duration_s: float):
-    """Runs the loop; returns (context, wall seconds of Initialize + AdvanceTo)."""
+    """Runs the loop without contact (:func:`no_contact`); returns (context,
+    wall seconds of Initialize + AdvanceTo)."""
     simulator = Simulator(loop.diagram)
+    no_contact(loop.scene_graph, simulator.get_mutable_context())
     start = time.perf_counter()
     simulator.Initialize()
     simulator.AdvanceTo(duration_s)
