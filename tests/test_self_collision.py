@@ -51,7 +51,7 @@ from ptsf_drake.tools.scale_bench import (
 
 HAND = ControlPoint("right_hand", (0.0, 0.02, 0.12))
 ELBOW = ControlPoint("right_upper_elbow", (0.01, 0.0, 0.1))
-SHOULDER = ControlPoint("right_upper_shoulder", (0.0, 0.0, 0.05))
+SHOULDER = ControlPoint("right_upper_shoulder", (0.03, 0.02, 0.05))
 
 
 @pytest.fixture(scope="module")

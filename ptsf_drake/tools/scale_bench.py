@@ -20,9 +20,9 @@ SceneGraph signed distance between the robot's geometry and the obstacles,
 and between the robot's own geometries, with and without the filter. It
 saves a plot of the tick against the rows. Progress goes to stderr.
 
-Obstacles are seeded (``--seed``): radius 3-6 cm, centres in a box around
-the arm's path, at least 5 cm clear of every arm sphere at the start and
-the goal. Spheres across one short link (``NEAR_JOINT_PAIRS``, e.g. the
+Obstacles are seeded (``--seed``): radius 3-6 cm, centres within 20 cm of
+the arm's spheres along its way (:func:`random_obstacles`), at least 5 cm
+clear of every arm sphere at the start and the goal. Spheres across one short link (``NEAR_JOINT_PAIRS``, e.g. the
 upper shoulder and the upper elbow around the s1 joint's housing) are
 excluded in SceneGraph's collision filters, so neither the rows nor the
 distances count them.
@@ -105,7 +105,7 @@ nearly touch in many poses. Excluded like the adjacent links."""
 FRICTION = CoulombFriction(0.5, 0.5)
 TABLE = (Box(0.9, 1.3, 0.04), RigidTransform([0.75, -0.45, -0.14]))
 """The table: its top at z = -0.12 m in Baxter's base frame, under the path."""
-OBSTACLE_REGION_M = (np.array([0.3, -1.0, -0.05]), np.array([1.0, 0.1, 0.6]))
+OBSTACLE_SPREAD_M = 0.2
 OBSTACLE_RADII_M = (0.03, 0.06)
 START_CLEARANCE_M = 0.05
 RUNS = ((0, False), (5, False), (20, False), (40, False), (20, True))
@@ -158,22 +158,33 @@ def arm_sphere_centers(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def random_obstacles(count: int, seed: int) -> list[tuple[np.ndarray, float]]:
-    """``count`` (centre, radius) balls in :data:`OBSTACLE_REGION_M`, each at
-    least :data:`START_CLEARANCE_M` clear of the arm's spheres at the start
-    and the goal and above the table (seeded rejection sampling)."""
+    """``count`` (centre, radius) balls on the arm's way (seeded).
+
+    Each centre is an arm sphere's centre at a random point of the straight
+    joint-space path from the start to the goal (between 15 % and 85 % of
+    it), moved by up to :data:`OBSTACLE_SPREAD_M`; it is kept if the ball is
+    at least :data:`START_CLEARANCE_M` clear of every arm sphere at the start
+    and at the goal and above the table (rejection sampling).
+    """
     rng = np.random.default_rng(seed)
-    arm = [arm_sphere_centers(q) for q in (Q_START, Q_GOAL)]
+    q0, q1 = np.asarray(Q_START), np.asarray(Q_GOAL)
+    ends = [arm_sphere_centers(q) for q in (q0, q1)]
+    path = [
+        arm_sphere_centers(q0 + s * (q1 - q0))[0] for s in np.linspace(0.15, 0.85, 15)
+    ]
     table_top = TABLE[1].translation()[2] + 0.5 * TABLE[0].height()
-    lo, hi = OBSTACLE_REGION_M
     out = []
     for _ in range(10000 * max(count, 1)):
         if len(out) == count:
             break
-        c = rng.uniform(lo, hi)
+        on_path = path[rng.integers(len(path))]
+        offset = rng.normal(size=3)
+        offset *= OBSTACLE_SPREAD_M * rng.uniform() ** (1 / 3) / np.linalg.norm(offset)
+        c = on_path[rng.integers(len(on_path))] + offset
         r = float(rng.uniform(*OBSTACLE_RADII_M))
         if c[2] - r < table_top + 0.01:
             continue
-        gaps = [np.linalg.norm(P - c, axis=1) - R - r for P, R in arm]
+        gaps = [np.linalg.norm(P - c, axis=1) - R - r for P, R in ends]
         if min(g.min() for g in gaps) >= START_CLEARANCE_M:
             out.append((c, r))
     if len(out) < count:
