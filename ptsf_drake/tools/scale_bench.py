@@ -45,9 +45,9 @@ from pathlib import Path
 
 import numpy as np
 from pydrake.geometry import (
-    Box,
     CollisionFilterDeclaration,
     GeometrySet,
+    HalfSpace,
     Role,
     SceneGraph,
     Sphere,
@@ -103,8 +103,9 @@ NEAR_JOINT_PAIRS = (
 nearly touch in many poses. Excluded like the adjacent links."""
 
 FRICTION = CoulombFriction(0.5, 0.5)
-TABLE = (Box(0.9, 1.3, 0.04), RigidTransform([0.75, -0.45, -0.14]))
-"""The table: its top at z = -0.12 m in Baxter's base frame, under the path."""
+TABLE_TOP_Z_M = -0.12
+"""The table: the half space below z = -0.12 m (Baxter's base frame), under
+the path (its row is a plane's, eq. 57)."""
 OBSTACLE_SPREAD_M = 0.2
 OBSTACLE_RADII_M = (0.03, 0.06)
 START_CLEARANCE_M = 0.05
@@ -172,7 +173,7 @@ def random_obstacles(count: int, seed: int) -> list[tuple[np.ndarray, float]]:
     path = [
         arm_sphere_centers(q0 + s * (q1 - q0))[0] for s in np.linspace(0.15, 0.85, 15)
     ]
-    table_top = TABLE[1].translation()[2] + 0.5 * TABLE[0].height()
+    table_top = TABLE_TOP_Z_M
     out = []
     for _ in range(10000 * max(count, 1)):
         if len(out) == count:
@@ -212,7 +213,9 @@ def build_loop(
     plant, scene_graph = AddBaxterPlantSceneGraph(builder, PERIOD_S)
     AddArmSpheres(plant)
     world = plant.world_body()
-    plant.RegisterCollisionGeometry(world, TABLE[1], TABLE[0], "table", FRICTION)
+    plant.RegisterCollisionGeometry(
+        world, RigidTransform([0.0, 0.0, TABLE_TOP_Z_M]), HalfSpace(), "table", FRICTION
+    )
     for k, (c, r) in enumerate(obstacles):
         plant.RegisterCollisionGeometry(
             world, RigidTransform(c), Sphere(r), f"ball{k}", FRICTION
