@@ -22,9 +22,10 @@ saves a plot of the tick against the rows. Progress goes to stderr.
 
 Obstacles are seeded (``--seed``): radius 3-6 cm, centres within 20 cm of
 the arm's spheres along its way (:func:`random_obstacles`), at least 5 cm
-clear of every arm sphere at the start and the goal. Spheres across one short link (``NEAR_JOINT_PAIRS``, e.g. the
-upper shoulder and the upper elbow around the s1 joint's housing) are
-excluded in SceneGraph's collision filters, so neither the rows nor the
+clear of every arm sphere at the start and the goal. Spheres across one
+short link (``NEAR_JOINT_PAIRS``, e.g. the upper shoulder and the upper
+elbow around the s1 joint's housing) are excluded in SceneGraph's collision
+filters, so neither the rows nor the
 distances count them.
 
 Examples:
