@@ -56,6 +56,7 @@ from ptsf_drake.baxter.scenario import Scenario
 from ptsf_drake.baxter.simulation import simulate
 from ptsf_drake.cli import make_parser, positive_int
 from ptsf_drake.testing import FilterHarness, reference_tick
+from ptsf_drake.tools import scale_bench
 
 TARGET_FILTER_TICK_US = 50.0
 TARGET_CLOSED_LOOP_RATIO = 2.0
@@ -579,8 +580,6 @@ def run_benchmark(
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     if "--scale" in argv:
-        from ptsf_drake.tools import scale_bench
-
         return scale_bench.main([a for a in argv if a != "--scale"])
     args = _parser().parse_args(argv)
     res = run_benchmark(repeats=args.repeats, states=args.states, rss=not args.no_rss)
