@@ -25,8 +25,7 @@ the arm's spheres along its way (:func:`random_obstacles`), at least 5 cm
 clear of every arm sphere at the start and the goal. Spheres across one
 short link (``NEAR_JOINT_PAIRS``, e.g. the upper shoulder and the upper
 elbow around the s1 joint's housing) are excluded in SceneGraph's collision
-filters, so neither the rows nor the
-distances count them.
+filters, so neither the rows nor the distances count them.
 
 Examples:
 
