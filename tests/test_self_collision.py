@@ -373,3 +373,26 @@ def test_filter_keeps_a_folding_arm_off_itself():
     assert unfiltered < -0.01  # the nominal folds the hand into the shoulder
     assert filtered >= -0.5e-3
     assert np.linalg.norm(q[-1] - q[0]) > 0.5  # and the arm did move
+
+
+def test_explicit_points_pair_unless_their_bodies_are_filtered():
+    """With control_points, a pair of points on two bodies gets a row unless
+    the collision filters exclude every pair of their bodies' geometries."""
+    _, plant, scene_graph = _scene()
+    hand2 = ControlPoint("right_hand", (0.0, 0.0, 0.05))
+    wrist = ControlPoint("right_wrist", (0.0, 0.0, 0.02))
+    points = [(HAND, 0.04), (hand2, 0.03), (ELBOW, 0.06), (wrist, 0.05)]
+    rows = scene_barriers(
+        plant,
+        scene_graph,
+        robot_instances=plant.GetModelInstanceByName("baxter_right_arm"),
+        control_points=points,
+        self_collision=True,
+    )
+    got = {b.label: (b.point_a, b.point_b, b.radius_m) for b in rows}
+    # hand-hand: one body; hand-wrist: a joint connects them (filtered).
+    assert got == {
+        "right_hand#0|right_upper_elbow": (HAND, ELBOW, 0.1),
+        "right_hand#1|right_upper_elbow": (hand2, ELBOW, 0.09),
+        "right_upper_elbow|right_wrist": (ELBOW, wrist, 0.11),
+    }
