@@ -322,8 +322,9 @@ def scene_barriers(
     control points on two different robot bodies, keeping their spheres
     apart (radius: the sum of the two, plus ``margin_m``). No row for a pair
     the collision filters exclude (for explicit points: every pair of their
-    bodies' geometries excluded; a body without geometry excludes nothing),
-    nor for a pair of bodies in ``self_collision_exclude``. MultibodyPlant
+    bodies' geometries excluded; where a body has no geometry, a joint
+    between the two bodies excludes them, as MultibodyPlant's default
+    filters do), nor for a pair of bodies in ``self_collision_exclude``. MultibodyPlant
     excludes the bodies a joint connects (and bodies welded together); two
     spheres near one joint of two links further apart (e.g. across a short
     link) may overlap in every pose: exclude those bodies.
@@ -476,7 +477,7 @@ def scene_barriers(
             f"cylinder on a moving body of robot_instances; {_FIX_ROBOT}"
         )
     pairs = (
-        _self_collision_rows(inspector, spheres, exclude, margin)
+        _self_collision_rows(plant, inspector, spheres, exclude, margin)
         if self_collision
         else []
     )
@@ -542,23 +543,29 @@ def _excluded_body_pairs(plant, robot, pairs) -> set:
     return out
 
 
-def _self_collision_rows(inspector, spheres, exclude, margin):
-    """One row per pair of spheres on two bodies, unless the pair is excluded
-    (by the collision filters or by ``exclude``)."""
+def _self_collision_rows(plant, inspector, spheres, exclude, margin):
+    """One row per pair of spheres on two bodies, unless the pair is excluded:
+    by the collision filters (every pair of their geometries), by a joint
+    between the bodies when one has no geometry (MultibodyPlant's default
+    filter), or by ``exclude``."""
+    joined = {
+        frozenset((int(j.parent_body().index()), int(j.child_body().index())))
+        for j in (plant.get_joint(i) for i in plant.GetJointIndices())
+    }
     rows = []
     for k, a in enumerate(spheres):
         for b in spheres[k + 1 :]:
-            if a.body == b.body or frozenset((a.body, b.body)) in exclude:
+            bodies = frozenset((a.body, b.body))
+            if a.body == b.body or bodies in exclude:
                 continue
-            if (
-                a.geometries
-                and b.geometries
-                and all(
+            if a.geometries and b.geometries:
+                if all(
                     inspector.CollisionFiltered(ga, gb)
                     for ga in a.geometries
                     for gb in b.geometries
-                )
-            ):
+                ):
+                    continue
+            elif bodies in joined:
                 continue
             rows.append(
                 SelfCollisionBarrier(

@@ -381,7 +381,9 @@ def test_explicit_points_pair_unless_their_bodies_are_filtered():
     _, plant, scene_graph = _scene()
     hand2 = ControlPoint("right_hand", (0.0, 0.0, 0.05))
     wrist = ControlPoint("right_wrist", (0.0, 0.0, 0.02))
+    tool = [ControlPoint("right_tool", (0.0, 0.0, z)) for z in (0.0, -0.05)]
     points = [(HAND, 0.04), (hand2, 0.03), (ELBOW, 0.06), (wrist, 0.05)]
+    points += [(t, 0.02) for t in tool]  # right_tool: a body without geometry
     rows = scene_barriers(
         plant,
         scene_graph,
@@ -390,9 +392,19 @@ def test_explicit_points_pair_unless_their_bodies_are_filtered():
         self_collision=True,
     )
     got = {b.label: (b.point_a, b.point_b, b.radius_m) for b in rows}
-    # hand-hand: one body; hand-wrist: a joint connects them (filtered).
+    # hand-hand, tool-tool: one body; hand-wrist: a joint connects them
+    # (filtered); the tool has no geometry: only the joint to the hand
+    # excludes a pair.
     assert got == {
         "right_hand#0|right_upper_elbow": (HAND, ELBOW, 0.1),
         "right_hand#1|right_upper_elbow": (hand2, ELBOW, 0.09),
         "right_upper_elbow|right_wrist": (ELBOW, wrist, 0.11),
+        **{
+            f"{a}|right_tool#{k}": (p, t, r + 0.02)
+            for k, t in enumerate(tool)
+            for a, p, r in (
+                ("right_upper_elbow", ELBOW, 0.06),
+                ("right_wrist", wrist, 0.05),
+            )
+        },
     }
