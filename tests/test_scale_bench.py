@@ -1,6 +1,6 @@
 """``python -m ptsf_drake.tools.bench --scale --quick``: its figures make sense.
 
-The quick variant (0 obstacles, then 3 with self-collision; 0.3 s simulated)
+The quick variant (0 obstacles, then 3 with self-collision; 0.3 s simulated, twice)
 runs through the bench's own dispatch and writes JSON and a plot. Its rows are
 one per (arm sphere, obstacle or table) plus, with self-collision, one per
 pair of spheres on two links that no joint connects and that are not across
@@ -34,7 +34,8 @@ def _self_pairs() -> int:
 @pytest.fixture(scope="module")
 def quick(tmp_path_factory):
     out = tmp_path_factory.mktemp("scale")
-    argv = ["--scale", "--quick", "--duration", "0.3", "--output-dir", str(out)]
+    argv = ["--scale", "--quick", "--duration", "0.3", "--repeats", "2"]
+    argv += ["--output-dir", str(out)]
     assert bench.main([*argv, "--json", str(out / "copy.json")]) == 0
     return out, json.loads((out / "scale.json").read_text())
 
@@ -52,7 +53,8 @@ def test_quick_scale_bench_figures(quick):
         assert r["rows"] == spheres * (r["obstacles"] + 1) + pairs
         assert r["self_collision_rows"] == pairs
         assert 0 < r["rows_solved"]["median"] <= r["rows"]
-        assert r["ticks"] >= 200  # one per 1-ms period
+        assert r["ticks"] >= 2 * 300  # one per 1-ms period, in both repeats
+        assert len(r["filtered_wall_s_runs"]) == 2
         assert 0 < r["tick"]["median_us"] <= r["tick"]["p90_us"]
         assert {"robot_terms", "qp_solve"} <= set(r["phases"])
         assert (

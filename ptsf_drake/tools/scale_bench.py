@@ -338,18 +338,32 @@ def _us(x) -> dict:
 
 
 def measure(
-    n_obstacles: int, *, self_collision: bool, duration_s: float, seed: int
+    n_obstacles: int,
+    *,
+    self_collision: bool,
+    duration_s: float,
+    seed: int,
+    repeats: int = 1,
 ) -> dict:
-    """One run: the unfiltered loop, then the filtered one, on the same scene."""
+    """One scene: the unfiltered loop, then the filtered one, ``repeats``
+    times alternated. Ticks are pooled over the repeats; wall times are
+    medians (each repeat's in ``*_runs``)."""
     obstacles = random_obstacles(n_obstacles, seed)
     plain = build_loop(obstacles, self_collision=self_collision, filtered=False)
-    plain_context, plain_s = _simulate(plain, duration_s)
     loop = build_loop(obstacles, self_collision=self_collision, filtered=True)
-    context, loop_s = _simulate(loop, duration_s)
     sf = loop.safety_filter
-    filter_context = sf.GetMyContextFromRoot(context)
-    ticks = sf.tick_durations_s(filter_context)
-    phases = sf.tick_phases_s(filter_context)
+    plain_runs, loop_runs, tick_runs, phase_runs = [], [], [], []
+    for _ in range(repeats):
+        plain_context, seconds = _simulate(plain, duration_s)
+        plain_runs.append(seconds)
+        context, seconds = _simulate(loop, duration_s)
+        loop_runs.append(seconds)
+        filter_context = sf.GetMyContextFromRoot(context)
+        tick_runs.append(sf.tick_durations_s(filter_context))
+        phase_runs.append(sf.tick_phases_s(filter_context))
+    ticks = np.concatenate(tick_runs)
+    phases = {k: np.concatenate([p[k] for p in phase_runs]) for k in phase_runs[0]}
+    plain_s, loop_s = float(np.median(plain_runs)), float(np.median(loop_runs))
     rows = len(loop.rows)
     slices = sf.diagnostics_slices()
     if "rows_solved" in slices:
@@ -378,8 +392,11 @@ def measure(
         if "qp_solve" in phases and ticks.size
         else float("nan"),
         "simulated_s": duration_s,
+        "repeats": repeats,
         "filtered_wall_s": loop_s,
         "unfiltered_wall_s": plain_s,
+        "filtered_wall_s_runs": loop_runs,
+        "unfiltered_wall_s_runs": plain_runs,
         "real_time_factor": {
             "filtered": duration_s / loop_s,
             "unfiltered": duration_s / plain_s,
@@ -405,20 +422,31 @@ def machine() -> dict:
 
 
 def run_scale(
-    runs=RUNS, *, duration_s: float = 2.0, seed: int = 0, progress=sys.stderr
+    runs=RUNS,
+    *,
+    duration_s: float = 2.0,
+    seed: int = 1,
+    repeats: int = 1,
+    progress=sys.stderr,
 ) -> dict:
     """Every run of ``runs`` ((obstacles, self_collision) pairs); the figures."""
-    out = {"machine": machine(), "seed": seed, "runs": []}
+    out = {"machine": machine(), "seed": seed, "repeats": repeats, "runs": []}
     for n, self_collision in runs:
         if progress is not None:
             print(
                 f"scale: {n} obstacles{', self-collision' if self_collision else ''}"
-                f" ({duration_s:g} s simulated, twice)...",
+                f" ({duration_s:g} s simulated, {2 * repeats} loops)...",
                 file=progress,
                 flush=True,
             )
         out["runs"].append(
-            measure(n, self_collision=self_collision, duration_s=duration_s, seed=seed)
+            measure(
+                n,
+                self_collision=self_collision,
+                duration_s=duration_s,
+                seed=seed,
+                repeats=repeats,
+            )
         )
     return out
 
@@ -508,6 +536,12 @@ def _parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--seed", type=positive_int, default=1, help="obstacles' seed")
     parser.add_argument(
+        "--repeats",
+        type=positive_int,
+        default=1,
+        help="unfiltered and filtered loops per scene, alternated (default 1)",
+    )
+    parser.add_argument(
         "--json", metavar="FILE", default=None, help="also write the figures here"
     )
     parser.add_argument(
@@ -527,7 +561,10 @@ def main(argv=None) -> int:
         parser.error(f"--duration {duration!r} must be > 0")
     with exit_on_error(parser):
         res = run_scale(
-            QUICK_RUNS if args.quick else RUNS, duration_s=duration, seed=args.seed
+            QUICK_RUNS if args.quick else RUNS,
+            duration_s=duration,
+            seed=args.seed,
+            repeats=args.repeats,
         )
         res["command"] = "python -m ptsf_drake.tools.bench --scale " + " ".join(
             argv if argv is not None else sys.argv[1:]
