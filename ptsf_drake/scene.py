@@ -321,13 +321,12 @@ def scene_barriers(
     **Self-collision** (``self_collision=True``): a row for every pair of
     control points on two different robot bodies, keeping their spheres
     apart (radius: the sum of the two, plus ``margin_m``). No row for a pair
-    the collision filters exclude (for explicit points: every pair of their
-    bodies' geometries excluded; where a body has no geometry, a joint
-    between the two bodies excludes them, as MultibodyPlant's default
-    filters do), nor for a pair of bodies in ``self_collision_exclude``. MultibodyPlant
-    excludes the bodies a joint connects (and bodies welded together); two
-    spheres near one joint of two links further apart (e.g. across a short
-    link) may overlap in every pose: exclude those bodies.
+    the collision filters exclude (MultibodyPlant excludes the bodies a joint
+    connects; for explicit points: every pair of their bodies' geometries
+    excluded, or, where a body has no geometry, a joint between the two
+    bodies), nor for a pair of bodies in ``self_collision_exclude``. Two
+    spheres near one joint of links two apart (across a short link) may
+    overlap in every pose: exclude those bodies.
 
     Args:
         plant: a finalized plant registered with ``scene_graph``.
