@@ -61,6 +61,7 @@ def test_quick_scale_bench_figures(quick):
             sum(p["median_us"] for p in r["phases"].values())
             <= 1.5 * (r["tick"]["p90_us"])
         )
+        assert r["filtered_cpu_s"] > 0 and r["unfiltered_cpu_s"] > 0
         rtf = r["real_time_factor"]
         assert rtf["filtered"] > 0 and rtf["unfiltered"] > 0
         assert r["filtered_over_unfiltered"] == pytest.approx(

@@ -15,7 +15,8 @@ diagnostics' ``rows_solved`` where the filter reports it, else every row);
 the filter tick's median and 90th percentile with its phases
 (``SafetyFilter(record_timing=True)``, ``tick_phases_s``); the real-time
 factor of the filtered and of the unfiltered loop (simulated over wall
-seconds, run one after the other in the same process); the closest
+seconds, run one after the other in the same process; their process CPU
+seconds too, which another load on the machine disturbs less); the closest
 SceneGraph signed distance between the robot's geometry and the obstacles,
 and between the robot's own geometries, with and without the filter. It
 saves a plot of the tick against the rows. Progress goes to stderr.
@@ -294,13 +295,14 @@ def no_contact(scene_graph: SceneGraph, root_context) -> None:
 
 def _simulate(loop: _Loop, duration_s: float):
     """Runs the loop without contact (:func:`no_contact`); returns (context,
-    wall seconds of Initialize + AdvanceTo)."""
+    wall seconds, process CPU seconds) of Initialize + AdvanceTo."""
     simulator = Simulator(loop.diagram)
     no_contact(loop.scene_graph, simulator.get_mutable_context())
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     simulator.Initialize()
     simulator.AdvanceTo(duration_s)
-    return simulator.get_context(), time.perf_counter() - start
+    wall = time.perf_counter() - start
+    return simulator.get_context(), wall, time.process_time() - cpu
 
 
 def closest_distances(loop: _Loop, context) -> dict:
@@ -353,11 +355,14 @@ def measure(
     loop = build_loop(obstacles, self_collision=self_collision, filtered=True)
     sf = loop.safety_filter
     plain_runs, loop_runs, tick_runs, phase_runs = [], [], [], []
+    plain_cpu, loop_cpu = [], []
     for _ in range(repeats):
-        plain_context, seconds = _simulate(plain, duration_s)
+        plain_context, seconds, cpu = _simulate(plain, duration_s)
         plain_runs.append(seconds)
-        context, seconds = _simulate(loop, duration_s)
+        plain_cpu.append(cpu)
+        context, seconds, cpu = _simulate(loop, duration_s)
         loop_runs.append(seconds)
+        loop_cpu.append(cpu)
         filter_context = sf.GetMyContextFromRoot(context)
         tick_runs.append(sf.tick_durations_s(filter_context))
         phase_runs.append(sf.tick_phases_s(filter_context))
@@ -397,6 +402,8 @@ def measure(
         "unfiltered_wall_s": plain_s,
         "filtered_wall_s_runs": loop_runs,
         "unfiltered_wall_s_runs": plain_runs,
+        "filtered_cpu_s": float(np.median(loop_cpu)),
+        "unfiltered_cpu_s": float(np.median(plain_cpu)),
         "real_time_factor": {
             "filtered": duration_s / loop_s,
             "unfiltered": duration_s / plain_s,
@@ -456,7 +463,8 @@ def format_table(res: dict) -> str:
         f"{'obstacles':>9} {'self':>4} {'rows':>5} {'solved':>6} "
         f"{'tick med':>9} {'p90':>8} {'terms':>7} {'rows':>7} {'qp upd':>7} "
         f"{'qp solve':>8} {'output':>7} {'RTF filt':>8} {'RTF none':>8} "
-        f"{'ratio':>6} {'closest mm':>10} {'self mm':>8} {'no filter mm':>12}"
+        f"{'ratio':>6} {'cpu':>6} {'closest mm':>10} {'self mm':>8} "
+        f"{'no filter mm':>12}"
     )
     lines = [head, "-" * len(head)]
     for r in res["runs"]:
@@ -475,13 +483,15 @@ def format_table(res: dict) -> str:
             f"{phase('output'):>7.0f} {r['real_time_factor']['filtered']:>8.2f} "
             f"{r['real_time_factor']['unfiltered']:>8.2f} "
             f"{r['filtered_over_unfiltered']:>5.1f}x "
+            f"{r['filtered_cpu_s'] / r['unfiltered_cpu_s']:>5.1f}x "
             f"{dist['filtered']['robot_obstacle_m'] * 1e3:>10.1f} "
             f"{dist['filtered']['robot_robot_m'] * 1e3:>8.1f} "
             f"{min(dist['unfiltered'].values()) * 1e3:>12.1f}"
         )
     lines.append(
         "phases: median us of robot terms, rows, QP update, QP solve, output; "
-        "RTF: simulated / wall seconds; ratio: filtered / unfiltered wall time"
+        "RTF: simulated / wall seconds; ratio: filtered / unfiltered wall "
+        "time (cpu: of process CPU time, less sensitive to a shared machine)"
     )
     return "\n".join(lines)
 
