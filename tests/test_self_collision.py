@@ -114,7 +114,7 @@ def test_row_matches_central_differences_along_a_trajectory(arm, pair):
         hddot_fd = (hs[2] - 2 * hs[1] + hs[0]) / dt**2
         # Truncation ~dt^2 |h'''| and round-off ~eps |h| / dt^2 (~1e-8 here).
         scale = 1.0 + abs(hddot_fd)
-        assert h == pytest.approx(hs[1], abs=1e-12)
+        assert h == pytest.approx(hs[1], abs=1e-13 * (1.0 + abs(hs[1])))
         assert hdot == pytest.approx(hdot_fd, abs=1e-6 * (1.0 + abs(hdot)))
         assert b @ vdot + drift == pytest.approx(hddot_fd, abs=2e-5 * scale)
 
