@@ -70,10 +70,16 @@ b_i' nu) / ||b_i||`` (rad/s^2; the same whatever the scale of h). Stage 1
 minimises ``sum_i t_i^2`` subject to the torque limits and, when eq. 29
 meets the limits, ``t_i <= t_i(eq. 29)``: never worse than eq. 29 on any row.
 Stage 2 takes, among the nu with exactly those violations, the one closest to
-nu_nom (eq. 25 with the rows relaxed by ``||b_i|| t_i``). Both are solved
-with DAQP (stage 1 with proximal iterations: its cost is only semidefinite).
-The result is checked against eq. 29 row by row; if it is worse on a row (a
-solver inaccuracy) or a solve fails, eq. 29 is used (status 2). A violated
+nu_nom (eq. 25 with the rows relaxed by ``||b_i|| t_i``). Stage 1 runs on
+Clarabel (interior point: its cost is only semidefinite in nu, and the rows
+may have lost rank), stage 2 on DAQP. Both stages work on the normalised
+rows, with one tolerance in the same units, ``tol_i = 1e-9 (1 + |a_i| /
+||b_i||)`` rad/s^2: stage 2 loosens row i by it, and the result may exceed
+eq. 29's violation by at most ``2 tol_i`` (the loosening, and as much again
+for the solvers' accuracy); if it does (or a solve fails), eq. 29 is used
+(status 2). Where the QP is in fact feasible, stage 1's violations are
+Clarabel's round-off (at most 8e-8 rad/s^2 on 523 random Baxter states) and
+stage 2 is eq. 25's solution on rows loosened by that. A violated
 row with ``b_i = 0`` (no acceleration changes it: J lost rank along its
 gradient) is not relaxed: eq. 29, which brakes the joints, is kept (status 2).
 """
@@ -89,6 +95,7 @@ import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.multibody.plant import MultibodyPlant
 from pydrake.solvers import (
+    ClarabelSolver,
     DaqpSolver,
     MathematicalProgram,
     MathematicalProgramResult,
@@ -125,6 +132,9 @@ QP_FAILED_UNCERTIFIED_FALLBACK = 2  # eq. 29 used, but some row is not met (a
 QP_RELAXED = 3  # the QP failed and eq. 29 does not hold: the least-violation
 # relaxation (module docstring); ``max_violation`` says by how much
 _UNREACHABLE_ROW = 1e-9  # ||b_i|| below this: no acceleration changes the row
+_RELAX_TOL = 1e-9  # the relaxation's tolerance on a row's violation t_i, times
+# 1 + |a_i| / ||b_i|| (rad/s^2): stage 2's loosening and the final check's unit
+_STAGE1_SOLVER = ClarabelSolver  # stage 1's cost is only semidefinite in w
 
 _PHASES = ("robot_terms", "barrier_rows", "qp_update", "qp_solve", "output")
 
@@ -225,8 +235,10 @@ class _Relaxation:
 
     Variables (w, t): ``min 1/2 ||t||^2`` s.t. ``b_i' w / ||b_i|| + t_i >=
     a_i / ||b_i||``, ``0 <= t_i <= cap_i`` and the torque limits on w. The
-    cost is only semidefinite (w is free in it): DAQP with proximal
-    iterations. Stage 2 reuses the filter's own program (eq. 25).
+    cost is only semidefinite (w is free in it), and the rows may have lost
+    rank: Clarabel (DAQP with proximal iterations stopped with violations of
+    up to 1e-4 rad/s^2 where none was needed). Stage 2 reuses the filter's own
+    programs (eq. 25) on DAQP, its primal tolerance below the relaxation's.
     """
 
     def __init__(self, n, m, torque_limited):
@@ -250,11 +262,11 @@ class _Relaxation:
             if torque_limited
             else None
         )
-        self.solver = DaqpSolver()
-        self.options = SolverOptions()
-        self.options.SetOption(DaqpSolver.id(), "eps_prox", 1e-5)
+        self.solver = _STAGE1_SOLVER()
         self.result = MathematicalProgramResult()
         self.stage2_solver = DaqpSolver()
+        self.stage2_options = SolverOptions()
+        self.stage2_options.SetOption(DaqpSolver.id(), "primal_tol", _RELAX_TOL / 10)
         self.stage2_result = MathematicalProgramResult()
 
 
@@ -993,48 +1005,60 @@ class SafetyFilter(LeafSystem):
         m, n = A.shape
         norms = np.sqrt(np.einsum("ij,ij->i", A, A))
         reachable = norms > _UNREACHABLE_ROW
-        tol = 1e-9 * (1.0 + np.abs(a))
-        if np.any(~reachable & (slack29 < -tol)):
+        if np.any(~reachable & (slack29 < -1e-9 * (1.0 + np.abs(a)))):
             return None  # no acceleration changes that row: keep eq. 29
         scale = np.where(reachable, norms, 1.0)
+        # The rows normalised (b_i' w / ||b_i|| >= a_i / ||b_i||: the
+        # violation in rad/s^2) and the one tolerance of the relaxation, in
+        # the same units.
+        A_hat = relax_A = np.where(reachable[:, None], A / scale[:, None], 0.0)
+        a_hat = np.where(reachable, a / scale, -np.inf)
+        tol = _RELAX_TOL * (1.0 + np.abs(np.where(reachable, a_hat, 0.0)))
         # Eq. 29's violations: the caps of stage 1 when it meets the limits.
         t29 = np.maximum(-slack29, 0.0) / scale
         caps = t29 if eq29_within_limits else np.full(m, np.inf)
         relax = ws.relaxation
         if relax is None:
             relax = ws.relaxation = _Relaxation(n, m, self._tau_lo is not None)
-        relax.A[:, :n] = np.where(reachable[:, None], A / scale[:, None], 0.0)
-        lb1 = np.where(reachable, a / scale, -np.inf)
-        relax.rows.UpdateCoefficients(relax.A, lb1, np.full(m, np.inf))
+        relax.A[:, :n] = relax_A
+        relax.rows.UpdateCoefficients(relax.A, a_hat, np.full(m, np.inf))
         relax.caps.UpdateLowerBound(np.zeros(m))
         relax.caps.UpdateUpperBound(np.where(reachable, caps, np.inf))
         G = self._torque_map(terms) if self._tau_lo is not None else None
         if G is not None:
             self._update_torque_rows(relax.torque, G, tau_nom, nu_nom)
-        relax.solver.Solve(relax.prog, None, relax.options, relax.result)
+        relax.solver.Solve(relax.prog, None, None, relax.result)
         if relax.result.get_solution_result() != SolutionResult.kSolutionFound:
             return None
         w1 = relax.result.GetSolution(relax.w)
         if not math.isfinite(w1.sum()):
             return None
-        # Stage 2: eq. 25 with each row relaxed by the violation stage 1 left.
-        t1 = np.maximum(a - A @ w1, 0.0) / scale
-        lb2 = np.where(reachable, a - scale * t1 - tol, -np.inf)
+        # Stage 2: eq. 25 with each row relaxed by the violation stage 1 left
+        # (at most eq. 29's, which then keeps stage 2 feasible), plus tol.
+        t1 = np.maximum(a_hat - A_hat @ w1, 0.0)
+        if eq29_within_limits:
+            t1 = np.minimum(t1, t29)
+        lb2 = a_hat - t1 - tol
         if G is None:
             ws.cost.UpdateCoefficients(-nu_nom)
-            ws.constraint.UpdateCoefficients(A, lb2, ws.ub)
-            w2 = _solution(relax.stage2_solver, ws.prog, relax.stage2_result)
+            ws.constraint.UpdateCoefficients(A_hat, lb2, ws.ub)
+            w2 = _solution(
+                relax.stage2_solver, ws.prog, relax.stage2_result, relax.stage2_options
+            )
         else:
             qp = ws.limited
             qp.cost.UpdateCoefficients(-nu_nom)
-            qp.constraint.UpdateCoefficients(A, lb2, ws.ub)
+            qp.constraint.UpdateCoefficients(A_hat, lb2, ws.ub)
             self._update_torque_rows(qp.torque, G, tau_nom, nu_nom)
-            w2 = _solution(relax.stage2_solver, qp.prog, relax.stage2_result)
+            w2 = _solution(
+                relax.stage2_solver, qp.prog, relax.stage2_result, relax.stage2_options
+            )
         nu = w1 if w2 is None else w2
-        # Never worse than eq. 29 on a row (when eq. 29 meets the limits), and
-        # within the limits.
-        t = np.maximum(a - A @ nu, 0.0) / scale
-        if eq29_within_limits and np.any(t[reachable] > t29[reachable] + 1e-6):
+        # Never worse than eq. 29 on a row (when eq. 29 meets the limits)
+        # beyond the stage-2 loosening tol and as much again for the solvers'
+        # accuracy, and within the limits.
+        t = np.maximum(a_hat - A_hat @ nu, 0.0)
+        if eq29_within_limits and np.any(t > t29 + 2.0 * tol):
             return None
         if G is not None and not self._within_limits(tau_nom + G @ (nu - nu_nom), 1e-6):
             return None
@@ -1133,10 +1157,10 @@ class SafetyFilter(LeafSystem):
         diag[s["qp_failures"]] = failures
 
 
-def _solution(solver, prog, result) -> np.ndarray | None:
+def _solution(solver, prog, result, options=None) -> np.ndarray | None:
     """Solves ``prog`` (whose only variables are w) into ``result``: its
     solution, or None if not found or not finite."""
-    solver.Solve(prog, None, None, result)
+    solver.Solve(prog, None, options, result)
     if result.get_solution_result() != SolutionResult.kSolutionFound:
         return None
     nu = result.get_x_val()

@@ -14,16 +14,27 @@ optimiser), respects the limits, and is never worse than eq. 29 on a row.
 import numpy as np
 import pytest
 from conftest import make_planar_arm
-from pydrake.solvers import ClarabelSolver, MathematicalProgram, SolutionResult
-from scipy.optimize import minimize
+from pydrake.solvers import (
+    ClarabelSolver,
+    MathematicalProgram,
+    SolutionResult,
+    SolverOptions,
+)
+from scipy.optimize import linprog, minimize, nnls
 
 from ptsf_drake.barriers import (
+    Barrier,
     JointLimitBarrier,
     PlaneBarrier,
     PointBarrier,
+    SphereBarrier,
     joint_limit_barriers,
 )
-from ptsf_drake.baxter.diagram import make_barriers, make_filter_schedule
+from ptsf_drake.baxter.diagram import (
+    actuator_torque_limits,
+    make_barriers,
+    make_filter_schedule,
+)
 from ptsf_drake.baxter.model import MakeBaxterPlant
 from ptsf_drake.baxter.scenario import Q_START, Scenario
 from ptsf_drake.baxter.whole_arm import ARM_POINTS
@@ -287,7 +298,10 @@ def _independent_qp(A, a, *, nu_nom=None, G=None, lo=None, hi=None):
     prog.AddLinearConstraint(A, a, np.full(a.size, np.inf), w)
     if G is not None:
         prog.AddLinearConstraint(G, lo, hi, w)
-    result = ClarabelSolver().Solve(prog)
+    options = SolverOptions()
+    for name in ("tol_gap_abs", "tol_gap_rel", "tol_feas"):
+        options.SetOption(ClarabelSolver.id(), name, 1e-12)  # default 1e-8
+    result = ClarabelSolver().Solve(prog, None, options)
     return result.get_solution_result(), result.GetSolution(w)
 
 
@@ -460,3 +474,166 @@ def test_a_whole_arm_tick_with_limits_too_small_stays_within_them(baxter):
         if diag["qp_status"][0] == QP_RELAXED:
             assert diag["max_violation"][0] > 0
     assert QP_RELAXED in statuses
+
+
+class _Scaled(Barrier):
+    """``s h(p)``: the same safe set as h, in other units."""
+
+    def __init__(self, inner, s):
+        self.inner, self.s, self.name = inner, float(s), inner.name
+
+    def value(self, p):
+        return self.s * self.inner.value(p)
+
+    def gradient(self, p):
+        return self.s * self.inner.gradient(p)
+
+    def hessian(self, p):
+        return self.s * self.inner.hessian(p)
+
+    def distance(self, p):
+        return self.inner.distance(p)
+
+
+def test_relaxation_does_not_depend_on_the_units_of_h():
+    """A feasible QP whose solver fails, eq. 29 violating the shoulder's row:
+    the relaxation is eq. 25's solution whether the wall's h is in m or in km
+    (``||b|| = 4e-4``: a loosening of ``1e-9 (1 + |a|)`` on the raw row is
+    2.5e-6 rad/s^2, more than a check of 1e-6 rad/s^2 allowed)."""
+    plant = make_planar_arm()
+    q, v = np.array([0.41, -0.69]), np.array([-2.75, -2.90])
+    terms = RobotTerms(plant, [TIP]).Update(q, v)
+    p, J = terms.points[0].p, terms.points[0].J
+    n = np.array([-0.38, 0.0, 0.925]) / np.linalg.norm([-0.38, 0.0, 0.925])
+    nu_nom = -50.0 * np.linalg.pinv(J) @ n  # into the wall
+    tau_nom = terms.M @ nu_nom + terms.bias
+    wall = PlaneBarrier(normal=n.tolist(), offset_m=float(n @ p) - 0.2, name="wall")
+    shoulder = JointLimitBarrier(joint="shoulder", side="lower", limit=0.41 - 0.094)
+    commanded = []
+    for s in (1.0, 1e-3):
+        rows = [PointBarrier(barrier=_Scaled(wall, s), point=TIP), shoulder]
+        dut = SafetyFilter(
+            plant=plant, barriers=rows, schedule=SCHEDULE, solver=FailingSolver()
+        )
+        A, a, _, _ = dut.CalcRows(1.0, q, v)
+        assert A[0] @ nu_nom < a[0]  # nu_nom drives the tip into the wall
+        tau, diag = _tick(dut, 1.0, q, v, tau_nom)
+        assert diag["qp_status"][0] == QP_RELAXED
+        nu = _real_acceleration(plant, q, v, tau)
+        code, nu_qp = _independent_qp(A, a, nu_nom=nu_nom)
+        assert code == SolutionResult.kSolutionFound
+        scale = 1.0 + np.abs(nu_qp).max()
+        np.testing.assert_allclose(nu, nu_qp, atol=1e-7 * scale)
+        a_hat = a / np.linalg.norm(A, axis=1)
+        assert diag["max_violation"][0] <= 2e-9 * (1.0 + np.abs(a_hat).max())
+        commanded.append(nu)
+    np.testing.assert_allclose(commanded[1], commanded[0], atol=1e-7 * scale)
+
+
+def _baxter_rows_near(plant, q, v, gaps):
+    """The sphere and a table on five arm points, and one limit per joint
+    ``gaps`` ahead of q in the direction of v."""
+    points = [ControlPoint(frame=p.frame, p_BQ=tuple(p.p_BQ_m)) for p in ARM_POINTS]
+    shapes = (
+        SphereBarrier(center_m=[0.7, -0.45, 0.5], radius_m=0.12, name="ball"),
+        PlaneBarrier(offset_m=-0.3, name="table"),
+    )
+    joints = [b.joint for b in joint_limit_barriers(plant)][::2]
+    return [
+        PointBarrier(barrier=shape, point=point, name=f"{shape.name}{k}")
+        for shape in shapes
+        for k, point in enumerate(points)
+    ] + [
+        JointLimitBarrier(
+            joint=name,
+            side="lower" if v[j] < 0 else "upper",
+            limit=float(q[j] - gaps[j] if v[j] < 0 else q[j] + gaps[j]),
+        )
+        for j, name in enumerate(joints)
+    ]
+
+
+def _feasible(A, a, G=None, lo=None, hi=None):
+    """Do the rows (and torque rows lo <= G w <= hi) admit a nu? By a linear
+    program (HiGHS): the largest s <= 1 with ``b_i' w - a_i >= s ||b_i||``."""
+    n = A.shape[1]
+    A_ub = np.hstack([-A, np.linalg.norm(A, axis=1)[:, None]])
+    b_ub = -a
+    if G is not None:
+        zeros = np.zeros((G.shape[0], 1))
+        A_ub = np.vstack([A_ub, np.hstack([G, zeros]), np.hstack([-G, zeros])])
+        b_ub = np.concatenate([b_ub, hi, -lo])
+    cost = np.r_[np.zeros(n), -1.0]
+    result = linprog(
+        cost, A_ub=A_ub, b_ub=b_ub, bounds=[(None, None)] * n + [(None, 1)]
+    )
+    assert result.status == 0
+    return -result.fun >= 0.0
+
+
+def _kkt_residual(nu, nu_nom, A, a, G=None, lo=None, hi=None):
+    """How far nu is from eq. 25's stationarity: the least-squares residual of
+    ``nu - nu_nom = sum_i lambda_i c_i``, lambda >= 0, over the constraints
+    ``c_i' w >= d_i`` active at nu (the rows, and the torque rows as
+    ``G_j w >= lo_j`` and ``-G_j w >= -hi_j``). With nu feasible, 0 proves nu
+    optimal (KKT conditions of a convex QP)."""
+    C, d = A, a
+    if G is not None:
+        C, d = np.vstack([A, G, -G]), np.concatenate([a, lo, -hi])
+    norms = np.linalg.norm(C, axis=1)
+    slack = (C @ nu - d) / norms
+    active = slack <= 1e-6 * (1.0 + np.abs(d / norms))
+    return nnls(C[active].T, nu - nu_nom)[1] if active.any() else 0.0
+
+
+def test_relaxation_of_feasible_qps_on_random_baxter_states(baxter):
+    """Random states, joint-limit rows mixed with ten Cartesian rows, the
+    solver failing every time: wherever the QP is feasible (decided by a
+    linear program), the relaxation meets every row and is eq. 25's solution
+    (its KKT conditions), with and without torque limits. With stage 1 on
+    DAQP with proximal iterations, some of these kept a violation of 1e-4."""
+    rng = np.random.default_rng(1)
+    lo, hi = actuator_torque_limits(baxter)
+    B = baxter.MakeActuationMatrix()
+    relaxed = 0
+    for _ in range(60):
+        q = np.asarray(Q_START) + rng.uniform(-0.5, 0.5, 7)
+        v = rng.normal(0.0, 1.0, 7)
+        rows = _baxter_rows_near(baxter, q, v, rng.uniform(0.01, 0.3, 7))
+        for limits in (None, (lo, hi)):
+            dut = SafetyFilter(
+                plant=baxter,
+                barriers=rows,
+                schedule=SCHEDULE,
+                solver=FailingSolver(),
+                torque_limits=limits,
+            )
+            A, a, h, _ = dut.CalcRows(1.0, q, v)
+            if not np.all(h > 0):
+                continue
+            terms = RobotTerms(baxter).Update(q, v, kinematics=False)
+            tau_nom = np.clip(terms.bias + rng.normal(0.0, 5.0, 7), lo, hi)
+            nu_nom = np.linalg.solve(terms.M, B @ tau_nom - terms.bias)
+            G = np.linalg.solve(B, terms.M)  # eq. 28's torque map
+            box = (
+                {}
+                if limits is None
+                else {
+                    "G": G,
+                    "lo": lo - tau_nom + G @ nu_nom,
+                    "hi": hi - tau_nom + G @ nu_nom,
+                }
+            )
+            if not _feasible(A, a, **box):
+                continue
+            tau, diag = _tick(dut, 1.0, q, v, tau_nom)
+            if diag["qp_status"][0] != QP_RELAXED:
+                continue  # eq. 29 held (status 1)
+            relaxed += 1
+            a_hat = a / np.linalg.norm(A, axis=1)
+            assert diag["max_violation"][0] <= 2e-9 * (1.0 + np.abs(a_hat).max())
+            nu = _real_acceleration(baxter, q, v, tau)
+            assert _kkt_residual(nu, nu_nom, A, a, **box) <= 1e-9 * (
+                1.0 + np.linalg.norm(nu - nu_nom)
+            )
+    assert relaxed > 50
