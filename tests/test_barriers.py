@@ -172,17 +172,67 @@ def test_smooth_square_is_c2_convex_and_bounded():
     np.testing.assert_allclose(psi[s >= d, 0], exact[s >= d] + d * d / 3)
 
 
+def _spline_arguments(b):
+    """Each ``s`` given to psi_delta, as (s(p), ds/dp(p)): the box's ``+-x_k -
+    a_k``, the capsule's ``t - L`` and ``-t``, the cylinder's ``rho - R`` and
+    ``+-t - L/2`` (t from the middle)."""
+    if isinstance(b, BoxBarrier):
+        R, c, a = b.R_WB, b.center_m, b.half_extents_m
+        return [
+            (
+                lambda p, k=k, sg=sg: sg * R[:, k] @ (p - c) - a[k],
+                lambda p, k=k, sg=sg: sg * R[:, k],
+            )
+            for k in range(3)
+            for sg in (1.0, -1.0)
+        ]
+    u, p0, L = b.axis, b.start_m, b.length_m
+    if isinstance(b, CapsuleBarrier):
+        return [
+            (lambda p: u @ (p - p0) - L, lambda p: u),
+            (lambda p: -u @ (p - p0), lambda p: -u),
+        ]
+
+    def radial(p):
+        r = p - p0
+        return r - (u @ r) * u
+
+    return [
+        (
+            lambda p: np.linalg.norm(radial(p)) - b.radius_m,
+            lambda p: radial(p) / np.linalg.norm(radial(p)),
+        )
+    ] + [
+        (lambda p, sg=sg: sg * (u @ (p - p0) - L / 2) - L / 2, lambda p, sg=sg: sg * u)
+        for sg in (1.0, -1.0)
+    ]
+
+
 @pytest.mark.parametrize("name", SMOOTH)
-def test_hessian_is_continuous_across_the_spline_junctions(name):
-    """C2: the Hessian has no jump where a face meets an edge or a cap."""
+def test_hessian_is_continuous_at_the_spline_junctions(name):
+    """C2: on each side of every surface where a psi_delta changes piece (its
+    argument s at -delta and +delta) and where the exact squared distance's
+    Hessian jumps (s = 0: a face meets an edge, the side a cap), 1e-7 apart,
+    the Hessians differ by O(1e-7 / delta), not by the exact distance's jump
+    of ~2."""
     dut = SHAPES[name]()
+    delta, step = dut.smoothing_m, 1e-7
     rng = np.random.default_rng(3)
-    worst = 0.0
-    for p in _samples(dut, n=300, seed=4):
-        step = rng.normal(size=3) * 1e-7
-        worst = max(worst, np.abs(dut.hessian(p + step) - dut.hessian(p)).max())
-    # A jump (the exact squared distance's) would be ~2; C2 keeps it ~|step|/delta.
-    assert worst < 1e-3
+    worst, count = 0.0, 0
+    for s, grad in _spline_arguments(dut):
+        for level in (-delta, 0.0, delta):
+            for p in _samples(dut, n=60, seed=int(rng.integers(1 << 30))):
+                # Onto the surface s = level (one Newton step: s is affine
+                # along its gradient), then 1e-7 across it.
+                g = grad(p)
+                p = p - (s(p) - level) * g / (g @ g)
+                n = grad(p) / np.linalg.norm(grad(p))
+                assert abs(s(p) - level) < 1e-12
+                jump = dut.hessian(p + 0.5 * step * n) - dut.hessian(p - 0.5 * step * n)
+                worst = max(worst, np.abs(jump).max())
+                count += 1
+    assert count > 300
+    assert worst < 100 * step / delta  # psi''' = 1 / delta; the rest is smooth
 
 
 @pytest.mark.parametrize("name", SMOOTH)
