@@ -16,7 +16,12 @@ import pytest
 from pydrake.solvers import SolutionResult
 from pydrake.systems.analysis import Simulator
 
-from ptsf_drake.barriers import PlaneBarrier, PointBarrier, SphereBarrier
+from ptsf_drake.barriers import (
+    PlaneBarrier,
+    PointBarrier,
+    SphereBarrier,
+    joint_limit_barriers,
+)
 from ptsf_drake.baxter.metrics import obstacle_distance, summarize
 from ptsf_drake.baxter.model import MakeBaxterPlant
 from ptsf_drake.baxter.outputs import save_run
@@ -31,7 +36,7 @@ from ptsf_drake.safety_filter import (
     _sigma_min,
 )
 from ptsf_drake.schedules import PrescribedTimeSchedule
-from ptsf_drake.testing import CorruptedBarrier, FailingSolver
+from ptsf_drake.testing import CorruptedBarrier, FailingSolver, FilterHarness
 
 SCHEDULE = PrescribedTimeSchedule(T=6.0, c=1.2, mu2_max=6.25, blend=2.5)
 
@@ -268,3 +273,38 @@ def test_sigma_min_of_a_rank_one_jacobian_is_round_off_after_ulp_perturbations()
         # The perturbation itself moves sigma_min by at most ||dJ||_2.
         assert sigma <= bound + np.linalg.norm(J - base, 2)
         assert sigma <= 1e-12 * np.linalg.norm(J, 2)
+
+
+@pytest.mark.parametrize("fault", FAULTS)
+def test_failed_qp_on_joint_limit_rows_alone_uses_minus_k1_v(plant, fault):
+    """Joint-limit rows only (no control point): eq. 29 is ``nu = -k1 v``,
+    and ``b' nu - a = k0 h >= 0`` on every row (status 1)."""
+    rng = np.random.default_rng(8)
+    rows = joint_limit_barriers(plant, margin_rad=0.05)
+    dut = SafetyFilter(
+        plant=plant,
+        barriers=rows,
+        schedule=SCHEDULE,
+        solver=FailingSolver(**FAULTS[fault]),
+    )
+    harness = FilterHarness(dut)
+    t = 1.0
+    k1, k0 = SCHEDULE.gains(t)
+    for _ in range(5):
+        q = np.asarray(Scenario().q_start) + rng.uniform(-0.2, 0.2, 7)
+        v = rng.normal(0.0, 1.0, 7)
+        tau_nom = rng.normal(0.0, 10.0, 7)
+        A, a, h, _ = dut.CalcRows(t, q, v)
+        assert np.all(h > 0)
+        values = harness.Tick(t, q, v, tau_nom)
+        diag = harness.diagnostics(values)
+        assert diag["qp_status"][0] == QP_FAILED_FEASIBLE_FALLBACK
+        nu = _acceleration(plant, q, v, harness.safe_torque(values))
+        nu_nom = _acceleration(plant, q, v, tau_nom)
+        # nu = M^-1 (B tau - bias) of tau = tau_nom + M (nu_safe - nu_nom):
+        # round-off relative to the accelerations and M's conditioning.
+        M = RobotTerms(plant).Update(q, v, kinematics=False).M
+        scale = 1e-13 * np.linalg.cond(M) * (1.0 + np.abs(nu_nom).max())
+        np.testing.assert_allclose(nu, -k1 * v, rtol=0, atol=scale)
+        np.testing.assert_allclose(A @ nu - a, k0 * h, rtol=0, atol=scale)
+        assert diag["max_violation"][0] == 0.0
