@@ -85,19 +85,36 @@ FILTERED = ("ball", "tip_ball")  # excluded by the scene's collision filters
 
 def scoped(name):
     """The name SceneGraph gives a geometry of the test scene."""
-    if name in ROBOT_GEOMETRY or name == "block":
+    if name in ROBOT_GEOMETRY or name in ("block", "pedestal_ball", "post"):
         return f"planar_arm::{name}"
     if name in ("ball", "pillar", "loose"):
         return f"obstacles::{name}"
     return name
 
 
-def _build_scene(extra_obstacles=(), extra_robot=(), free_ball=False):
-    """The test scene: (diagram, plant, scene_graph, arm instance, ids by name)."""
+def _build_scene(
+    extra_obstacles=(), extra_robot=(), free_ball=False, welded_robot_body=False
+):
+    """The test scene: (diagram, plant, scene_graph, arm instance, ids by name).
+
+    ``welded_robot_body``: a "pedestal" body of the arm's instance, welded to
+    the world, with a sphere and a capsule on it."""
     builder = DiagramBuilder()
     plant, scene_graph = AddMultibodyPlantSceneGraph(builder, 0.0)
     (arm,) = Parser(plant).AddModelsFromString(PLANAR_ARM_URDF, "urdf")
     ids = {}
+    if welded_robot_body:
+        pedestal = plant.AddRigidBody("pedestal", arm)
+        plant.WeldFrames(
+            plant.world_frame(), pedestal.body_frame(), RigidTransform([0, 0, -0.2])
+        )
+        for name, shape in (
+            ("pedestal_ball", Sphere(0.1)),
+            ("post", Capsule(0.05, 0.3)),
+        ):
+            ids[name] = plant.RegisterCollisionGeometry(
+                pedestal, RigidTransform(), shape, name, FRICTION
+            )
     for name, (body, shape, X_BG) in [*ROBOT_GEOMETRY.items(), *extra_robot]:
         ids[name] = plant.RegisterCollisionGeometry(
             plant.GetBodyByName(body), X_BG, shape, name, FRICTION
@@ -123,6 +140,15 @@ def _build_scene(extra_obstacles=(), extra_robot=(), free_ball=False):
             GeometrySet(ids[a]), GeometrySet(ids[b])
         )
     )
+    if welded_robot_body:
+        # Finalize filters the pairs of bodies welded together (the pedestal,
+        # the world and the obstacles on it): allow them again, so that only
+        # scene_barriers' own rule keeps the pedestal out.
+        pedestal = GeometrySet([ids["pedestal_ball"], ids["post"]])
+        obstacles = GeometrySet([ids[name] for name in OBSTACLES])
+        scene_graph.collision_filter_manager().Apply(
+            CollisionFilterDeclaration().AllowBetween(pedestal, obstacles)
+        )
     inspector = scene_graph.model_inspector()
     by_name = {
         inspector.GetName(g): g for g in inspector.GetAllGeometryIds(Role.kProximity)
@@ -428,6 +454,22 @@ def test_an_obstacle_on_a_moving_body_is_refused_unless_ignored():
         )
 
 
+def test_robot_bodies_welded_to_the_world_give_no_control_point(scene):
+    """A robot body welded to the world (its points cannot move) gives no
+    row, even where the collision filters allow its pairs, and its geometry
+    is not an obstacle either (it is the robot's)."""
+    _, plant, scene_graph, arm, ids = _build_scene(welded_robot_body=True)
+    assert plant.GetBodyByName("pedestal", arm).index() in {
+        b.index() for b in plant.GetBodiesWeldedTo(plant.world_body())
+    }
+    inspector = scene_graph.model_inspector()
+    assert not inspector.CollisionFiltered(ids[scoped("post")], ids["table"])
+    rows = scene_barriers(plant, scene_graph, robot_instances=[arm])
+    assert [(b.label, b.point) for b in rows] == [(b.label, b.point) for b in scene[5]]
+    frames = {b.point.frame for b in rows}
+    assert "pedestal" not in frames and frames == {"link1", "link2", "tip"}
+
+
 def test_geometries_sharing_a_name_get_their_frame_in_the_label():
     builder = DiagramBuilder()
     plant, scene_graph = AddMultibodyPlantSceneGraph(builder, 0.0)
@@ -520,6 +562,40 @@ def test_sphere_cover_contains_the_shape_and_reaches_as_documented(shape, rng):
     reach = max(exact.distance(p) for p in surface)
     assert reach <= cover.reach_m + 1e-12
     assert reach >= cover.reach_m - 2e-3 * R
+
+
+def _measured_reach(cover, R, L, rng, samples=20000):
+    """The largest distance from the cylinder of a point of the balls' union,
+    sampled on the balls' surfaces (the distance is convex: its maximum over
+    a ball is on the sphere)."""
+    exact = CylinderBarrier(start_m=[0, 0, -L / 2], end_m=[0, 0, L / 2], radius_m=R)
+    d = rng.normal(size=(samples, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    k = rng.integers(len(cover[0]), size=samples)
+    return max(exact.distance(p) for p in cover[0][k] + cover[1] * d)
+
+
+@pytest.mark.parametrize("ratio", [1.3, 1.7, 2.2, 3.1])
+def test_cylinder_cover_takes_the_neighbour_of_l_over_2r_with_the_smaller_reach(
+    ratio, rng
+):
+    """The docstring's rule: of the integers next to L / 2R, the n whose
+    chain (n balls of radius sqrt(R^2 + s^2/4) at the centres of n slices)
+    reaches less far out of the cylinder, measured on the balls here. At 1.3
+    and 1.7 that is the ceiling, at 2.2 and 3.1 the floor."""
+    R = 0.05
+    L = 2.0 * R * ratio
+    cover = sphere_cover(Cylinder(R, L))
+    reach = {}
+    for n in (math.floor(ratio), math.ceil(ratio)):
+        s = L / n
+        centres = np.zeros((n, 3))
+        centres[:, 2] = -0.5 * L + s * (np.arange(n) + 0.5)
+        reach[n] = _measured_reach((centres, math.hypot(R, s / 2)), R, L, rng)
+    best, other = sorted(reach, key=reach.get)
+    assert reach[other] - reach[best] > 0.01 * R  # the choice matters here
+    assert len(cover.centers_G) == best
+    assert cover.reach_m == pytest.approx(reach[best], abs=2e-3 * R)
 
 
 # ---- Part 2: a closed loop on a 7-dof Franka Panda from a registry package ----
