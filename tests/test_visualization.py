@@ -10,13 +10,13 @@ import base64
 import re
 import subprocess
 import sys
-import time
 
 import msgpack
 import numpy as np
 import pytest
 from pydrake.systems.analysis import Simulator
 
+from ptsf_drake.baxter import replay
 from ptsf_drake.baxter.diagram import MakeStudyDiagram
 from ptsf_drake.baxter.meshcat_scene import BAR_MIN_SCALE
 from ptsf_drake.baxter.model import TOOL_FRAME, MakeBaxterPlant
@@ -438,17 +438,48 @@ def test_comparison_replay_shows_the_runs_side_by_side_under_their_labels(tmp_pa
         write_comparison_replay(logs, tmp_path / "x.html", spacing_m=0.0)
 
 
-def test_comparison_played_live_is_paced_at_real_time():
+class _FakeClock:
+    """Stands for the replay module's ``time``: a clock that advances by
+    ``work_s`` at every reading (the drawing between readings) and by the
+    requested delay at every ``sleep``, which it records."""
+
+    def __init__(self, work_s):
+        self.now, self.work_s, self.wakes = 0.0, work_s, []
+
+    def perf_counter(self):
+        self.now += self.work_s
+        return self.now
+
+    def sleep(self, delay):
+        assert delay > 0
+        self.now += delay
+        self.wakes.append(self.now)
+
+
+@pytest.mark.parametrize("rate", [1.0, 0.5])
+def test_comparison_played_live_is_paced_at_the_requested_rate(monkeypatch, rate):
+    """Live, frame f (simulated time f / fps) is shown no earlier than f /
+    (fps rate) after the first: the pacing the code requests, on a clock of
+    its own (a wall-clock window would depend on the machine's load)."""
     logs = {
         "PTSf": simulate(Scenario(sim_duration_s=0.3)),
         "none": simulate(Scenario(filter="none", sim_duration_s=0.3)),
     }
-    meshcat = MakeLocalMeshcat()
-    start = time.perf_counter()
-    scenes = RecordComparison(logs, meshcat, realtime_rate=1.0)
-    wall = time.perf_counter() - start
+    clock = _FakeClock(work_s=1e-4)
+    monkeypatch.setattr(replay, "time", clock)
+    scenes = RecordComparison(logs, MakeLocalMeshcat(), realtime_rate=rate)
     assert [s.prefix for s in scenes] == ["/ptsf/run0", "/ptsf/run1"]
-    assert 0.28 < wall < 3.0  # the frames are shown at their times, not faster
+    frames = round(0.3 * FRAMES_PER_SECOND) + 1
+    # Every frame but the first waited for its time, and woke exactly then.
+    assert len(clock.wakes) == frames - 1
+    start = clock.wakes[0] - 1.0 / (FRAMES_PER_SECOND * rate)
+    expected = start + np.arange(1, frames) / (FRAMES_PER_SECOND * rate)
+    np.testing.assert_allclose(clock.wakes, expected, rtol=1e-12)
+    # A machine slower than the frames: no sleep.
+    slow = _FakeClock(work_s=1.0)
+    monkeypatch.setattr(replay, "time", slow)
+    RecordComparison(logs, MakeLocalMeshcat(), realtime_rate=rate)
+    assert slow.wakes == []
 
 
 # ---- h bars and moved obstacles -----------------------------------------------
