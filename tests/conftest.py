@@ -68,3 +68,25 @@ def planar_arm():
 @pytest.fixture(scope="session")
 def rng():
     return np.random.default_rng(20231)
+
+
+@pytest.hookimpl(wrapper=True, tryfirst=True)
+def pytest_terminal_summary(terminalreporter):
+    """One line at the end of the run (after the short summary) when the
+    browser tests were skipped for want of Chromium
+    (tests/test_replay_browser.py), saying how to run them."""
+    result = yield
+    skipped = [
+        report
+        for report in terminalreporter.stats.get("skipped", [])
+        if "test_replay_browser.py" in report.nodeid
+        and "chromium" in str(report.longrepr).lower()
+    ]
+    if skipped:
+        terminalreporter.write_line(
+            f"{len(skipped)} browser test(s) skipped: no Chromium found. To run "
+            "them: apt-get install chromium (or set PTSF_CHROMIUM to a Chromium "
+            "binary); see README.md, 'Running the tests'.",
+            yellow=True,
+        )
+    return result
