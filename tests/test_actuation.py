@@ -221,7 +221,8 @@ def test_the_clipped_fallback_reports_the_real_accelerations_violation(arm):
         )
     )
     A, a, _, _ = dut.system.CalcRows(1.0, q, v)
-    assert np.linalg.norm(A[0]) < 1e-12 and a[0] > 0  # unreachable, violated
+    # b = n' J = 0 to round-off (unreachable), and violated.
+    assert np.linalg.norm(A[0]) < 1e-12 * np.linalg.norm(kin.J, 2) and a[0] > 0
     values = dut.Tick(1.0, q, v, np.zeros(3))
     diag = dut.diagnostics(values)
     assert diag["qp_status"][0] == QP_FAILED_UNCERTIFIED_FALLBACK

@@ -120,9 +120,10 @@ def planar(time_step):
 
 def test_exact_model_gives_zero_estimate_on_the_discrete_planar_arm():
     model = make_planar_arm()
-    _, x, _, r = run_loop(planar(H), model, [0.4, -0.7], gain=100.0, duration_s=1.0)
+    _, x, u, r = run_loop(planar(H), model, [0.4, -0.7], gain=100.0, duration_s=1.0)
     assert np.ptp(x[:, 2:], axis=0).min() > 0.3  # the arm really moves
-    assert np.abs(r).max() < 1e-10  # round-off only (torques ~ 10 N m)
+    # Round-off only: about 1000 eps of the torques (3.3 N m here).
+    assert np.abs(r).max() < 1e-12 * np.abs(u).max()
 
 
 def test_exact_model_gives_zero_estimate_on_the_discrete_baxter_arm():
@@ -136,7 +137,7 @@ def test_exact_model_gives_zero_estimate_on_the_discrete_baxter_arm():
     )
     assert np.ptp(x[:, 7:], axis=0).min() > 0.05
     assert np.abs(u).max() > 20.0  # gravity at s1
-    assert np.abs(r).max() < 1e-8
+    assert np.abs(r).max() < 1e-12 * np.abs(u).max()  # round-off
 
 
 def test_on_a_continuous_plant_the_estimate_is_the_stated_o_h_error():

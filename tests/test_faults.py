@@ -176,7 +176,8 @@ def test_rank_loss_makes_the_qp_infeasible_and_is_reported(plant):
     s = dut.diagnostics_slices()
     A, a, h, _ = dut.CalcRows(0.0, q, v)
     assert h[0] == pytest.approx(0.01)
-    assert np.linalg.norm(A) < 1e-12 and a[0] > 0.05  # 0 nu >= a > 0: infeasible
+    # b = n' J = 0 to round-off of J (0 nu >= a > 0: infeasible).
+    assert np.linalg.norm(A) < 1e-12 * np.linalg.norm(kin.J, 2) and a[0] > 0.05
     # Rank 1: sigma_min is 0 to the round-off of J's largest singular value.
     eps_scale = np.finfo(float).eps * np.linalg.norm(kin.J, 2)
     assert diag[s["sigma_min_J"]][0] <= 64 * eps_scale
@@ -251,7 +252,8 @@ def test_sigma_min_is_the_stacked_jacobians_smallest_singular_value():
         sigma = _sigma_min(terms)
         if expected_zero:
             assert sigma == 0.0
-            assert np.linalg.eigvalsh(J @ J.T)[0] < 1e-12  # singular indeed
+            eigenvalues = np.linalg.eigvalsh(J @ J.T)
+            assert eigenvalues[0] < 1e-12 * eigenvalues[-1]  # singular indeed
         else:
             assert singular.min() > 1e-4  # full row rank
             assert sigma == pytest.approx(singular.min(), rel=1e-9)

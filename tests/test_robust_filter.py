@@ -426,7 +426,8 @@ def test_relaxation_of_a_feasible_qp_is_the_qps_solution(baxter):
         code, nu_qp = _independent_qp(A, a, nu_nom=nu_nom)
         assert code == SolutionResult.kSolutionFound
         np.testing.assert_allclose(nu, nu_qp, atol=1e-5 * (1 + np.abs(nu_qp).max()))
-        assert diag["max_violation"][0] <= 1e-6
+        a_hat = a / np.linalg.norm(A, axis=1)  # the relaxation's tolerance
+        assert diag["max_violation"][0] <= 2e-9 * (1.0 + np.abs(a_hat).max())
 
 
 def test_rank_loss_keeps_eq29_and_reports_the_unreachable_row(baxter):

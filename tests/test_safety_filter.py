@@ -385,4 +385,6 @@ def test_controller_clock_runs_one_period_behind_the_state(ptsf_log):
             errors.append(
                 np.abs(terms.M @ nu + terms.bias - ptsf_log.tau_nominal[k]).max()
             )
-        assert errors[1] < 1e-9 < errors[0]
+        # Round-off of the torques, against a real difference one tick away.
+        tol = 1e-12 * (1.0 + np.abs(ptsf_log.tau_nominal[k]).max())
+        assert errors[1] < tol and errors[0] > 1e3 * tol
