@@ -496,20 +496,28 @@ class _Scaled(Barrier):
         return self.inner.distance(p)
 
 
-def test_relaxation_does_not_depend_on_the_units_of_h():
+@pytest.mark.parametrize("speed", [1.0, 8.0])
+def test_relaxation_does_not_depend_on_the_units_of_h(speed):
     """A feasible QP whose solver fails, eq. 29 violating the shoulder's row:
-    the relaxation is eq. 25's solution whether the wall's h is in m or in km
-    (``||b|| = 4e-4``: a loosening of ``1e-9 (1 + |a|)`` on the raw row is
-    2.5e-6 rad/s^2, more than a check of 1e-6 rad/s^2 allowed)."""
+    the relaxation is eq. 25's solution whether the wall's h is in m or in
+    km, and whatever ``|a| / ||b||``. The tolerances it replaced (stage 2
+    loosening row i by ``1e-9 (1 + |a_i|)``, the check allowing 1e-6 rad/s^2)
+    refused it, and fell back to eq. 29 (status 2, 3151 rad/s^2 of violation
+    at speed 8), where that loosening exceeded 1e-6 rad/s^2: on the km wall
+    (``||b|| = 4e-4``: 2.5e-6 rad/s^2), and on the wall in m at speed 8
+    (``a / ||b|| = 2337`` rad/s^2, as in a Baxter case with a = -154.3 and
+    ||b|| = 0.1396)."""
     plant = make_planar_arm()
-    q, v = np.array([0.41, -0.69]), np.array([-2.75, -2.90])
+    q, v = np.array([0.41, -0.69]), speed * np.array([-2.75, -2.90])
     terms = RobotTerms(plant, [TIP]).Update(q, v)
     p, J = terms.points[0].p, terms.points[0].J
     n = np.array([-0.38, 0.0, 0.925]) / np.linalg.norm([-0.38, 0.0, 0.925])
     nu_nom = -50.0 * np.linalg.pinv(J) @ n  # into the wall
     tau_nom = terms.M @ nu_nom + terms.bias
     wall = PlaneBarrier(normal=n.tolist(), offset_m=float(n @ p) - 0.2, name="wall")
-    shoulder = JointLimitBarrier(joint="shoulder", side="lower", limit=0.41 - 0.094)
+    shoulder = JointLimitBarrier(
+        joint="shoulder", side="lower", limit=0.41 - 0.094 * speed
+    )
     commanded = []
     for s in (1.0, 1e-3):
         rows = [PointBarrier(barrier=_Scaled(wall, s), point=TIP), shoulder]
