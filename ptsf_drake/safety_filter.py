@@ -236,9 +236,10 @@ class _Relaxation:
     Variables (w, t): ``min 1/2 ||t||^2`` s.t. ``b_i' w / ||b_i|| + t_i >=
     a_i / ||b_i||``, ``0 <= t_i <= cap_i`` and the torque limits on w. The
     cost is only semidefinite (w is free in it), and the rows may have lost
-    rank: Clarabel (DAQP with proximal iterations stopped with violations of
-    up to 1e-4 rad/s^2 where none was needed). Stage 2 reuses the filter's own
-    programs (eq. 25) on DAQP, its primal tolerance below the relaxation's.
+    rank: Clarabel (DAQP with proximal iterations reported success with
+    rows violated by up to 3.5e-4 rad/s^2 on feasible QPs). Stage 2 reuses
+    the filter's own programs (eq. 25) on DAQP, its primal tolerance below
+    the relaxation's.
     """
 
     def __init__(self, n, m, torque_limited):
