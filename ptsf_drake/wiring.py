@@ -8,10 +8,24 @@ your controller --tau_nom--> SafetyFilter --tau_safe--> plant actuation
 from collections.abc import Sequence
 
 from pydrake.multibody.plant import MultibodyPlant
+from pydrake.solvers import SolverInterface
 from pydrake.systems.framework import DiagramBuilder, InputPort, OutputPort
 
 from ptsf_drake.safety_filter import SafetyFilter
 from ptsf_drake.schedules import GainSchedule
+
+#: The keywords of ``SafetyFilter.__init__`` that ``AddSafetyFilter`` forwards
+#: under the same name and with the same default (besides ``barriers``,
+#: ``schedule`` and ``period_s``; ``plant`` is ``controller_plant or plant``).
+#: A new ``SafetyFilter`` keyword: add it to the signature below and here
+#: (tests/test_wiring.py checks that the two lists agree with the filter's).
+FORWARDED_OPTIONS = (
+    "solver",
+    "active_tolerance",
+    "record_timing",
+    "margin_rad_s2",
+    "torque_limits",
+)
 
 
 def AddSafetyFilter(
@@ -26,6 +40,13 @@ def AddSafetyFilter(
     state: OutputPort | None = None,
     actuation: InputPort | None = None,
     name: str = "safety_filter",
+    disturbance_torque: OutputPort | None = None,
+    nominal_acceleration: OutputPort | None = None,
+    solver: SolverInterface | None = None,
+    active_tolerance: float = 1e-6,
+    record_timing: bool = False,
+    margin_rad_s2: float = 0.0,
+    torque_limits: tuple[Sequence[float], Sequence[float]] | None = None,
 ) -> SafetyFilter:
     """Adds a :class:`SafetyFilter` between a controller and the plant.
 
@@ -55,10 +76,21 @@ def AddSafetyFilter(
         actuation: where the safe torque goes (default: the plant's actuation
             input port).
         name: the filter's name in the diagram.
+        disturbance_torque: connected to the filter's ``disturbance_torque``
+            input when given (an estimate dhat, one per velocity, e.g. a
+            ``DisturbanceObserver``'s output; ``SafetyFilter``).
+        nominal_acceleration: connected to the filter's
+            ``nominal_acceleration`` input when given (the nu_nom that
+            ``nominal_torque`` was computed from).
+        solver, active_tolerance, record_timing, margin_rad_s2,
+            torque_limits: passed to ``SafetyFilter`` as they are (its
+            docstring; same defaults). A bad value raises the filter's
+            ``ConfigurationError``.
 
     Returns:
         The filter, already added and connected.
     """
+    options = locals()
     dut = builder.AddNamedSystem(
         name,
         SafetyFilter(
@@ -66,6 +98,7 @@ def AddSafetyFilter(
             barriers=barriers,
             schedule=schedule,
             period_s=period_s,
+            **{key: options[key] for key in FORWARDED_OPTIONS},
         ),
     )
     builder.Connect(
@@ -73,6 +106,10 @@ def AddSafetyFilter(
         dut.get_state_input_port(),
     )
     builder.Connect(nominal_torque, dut.get_nominal_torque_input_port())
+    if disturbance_torque is not None:
+        builder.Connect(disturbance_torque, dut.get_disturbance_torque_input_port())
+    if nominal_acceleration is not None:
+        builder.Connect(nominal_acceleration, dut.get_nominal_acceleration_input_port())
     builder.Connect(
         dut.get_safe_torque_output_port(),
         actuation if actuation is not None else plant.get_actuation_input_port(),
