@@ -22,6 +22,7 @@ __version__ = "0.3.0"
 
 _MODULE_OF = {
     "AddSafetyFilter": "wiring",
+    "ApplySafetyFilterConfig": "config",
     "Barrier": "barriers",
     "BoxBarrier": "barriers",
     "CapsuleBarrier": "barriers",
@@ -34,6 +35,7 @@ _MODULE_OF = {
     "GainSchedule": "schedules",
     "JointFriction": "friction",
     "JointLimitBarrier": "barriers",
+    "LoadSafetyFilterConfig": "config",
     "MovingBarrier": "barriers",
     "MovingSphereBarrier": "barriers",
     "NonFiniteSignalError": "errors",
@@ -45,6 +47,7 @@ _MODULE_OF = {
     "PtsfError": "errors",
     "RobotTerms": "robot_terms",
     "SafetyFilter": "safety_filter",
+    "SafetyFilterConfig": "config",
     "SphereCover": "scene",
     "SphereBarrier": "barriers",
     "UnsafeInitialStateError": "errors",
