@@ -512,7 +512,7 @@ def LoadSafetyFilterConfig(
             raise ConfigurationError(f"{where} does not exist")
         data = path.read_text(encoding="utf-8")
     try:
-        raw = yaml.load(data, Loader=_TaggedLoader)
+        raw = tagged_yaml(data)
     except yaml.YAMLError as e:
         detail = " ".join(str(e).split())
         raise ConfigurationError(f"{where} cannot be read as YAML: {detail}") from None
@@ -559,6 +559,12 @@ def _construct_tagged(loader, suffix, node):
 
 
 _TaggedLoader.add_multi_constructor("!", _construct_tagged)
+
+
+def tagged_yaml(text: str):
+    """``text`` parsed as YAML, each ``!Tag`` mapping kept as a tagged value
+    (for :func:`CheckYamlKinds`); duplicate keys raise ``yaml.YAMLError``."""
+    return yaml.load(text, Loader=_TaggedLoader)
 
 
 def CheckYamlKinds(raw, schema, path: str) -> None:

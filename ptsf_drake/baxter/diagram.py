@@ -97,12 +97,18 @@ from ptsf_drake.baxter.model import (
 )
 from ptsf_drake.baxter.scenario import (
     Scenario,
-    make_obstacles,
+    filter_config,
+    make_obstacles,  # noqa: F401 (re-exported: tests, older callers)
     moving_sphere_barriers,
     moving_sphere_names,
     moving_sphere_path,
     scenario_obstacles,
     structure_of,
+)
+from ptsf_drake.config import (
+    MakeObstacleBarriers,
+    MakeSafetyFilterOptions,
+    MakeSchedule,
 )
 from ptsf_drake.disturbance import DisturbanceObserver
 from ptsf_drake.errors import ConfigurationError
@@ -112,25 +118,15 @@ from ptsf_drake.nominal import PrescribedTimeController
 from ptsf_drake.reference import ParabolicReference
 from ptsf_drake.robot_terms import ControlPoint, resolve_frame
 from ptsf_drake.safety_filter import SafetyFilter
-from ptsf_drake.schedules import (
-    ExponentialSchedule,
-    GainSchedule,
-    PrescribedTimeSchedule,
-)
+from ptsf_drake.schedules import GainSchedule, PrescribedTimeSchedule
 
 # ---- what the scenario asks for ---------------------------------------------
 
 
 def make_filter_schedule(scenario: Scenario) -> GainSchedule:
-    """The filter's gains: PTSf (T, c, mu2_max) or ESf (rho)."""
-    if scenario.filter == "esf":
-        return ExponentialSchedule(rho=scenario.rho)
-    return PrescribedTimeSchedule(
-        T=scenario.duration_s,
-        c=scenario.c,
-        mu2_max=scenario.mu2_max,
-        blend=scenario.mu2_blend,
-    )
+    """The filter's gains: PTSf (T, c, mu2_max) or ESf (rho), from
+    :func:`~ptsf_drake.baxter.scenario.filter_config`."""
+    return MakeSchedule(filter_config(scenario).schedule)
 
 
 def make_nominal_schedule(scenario: Scenario) -> GainSchedule:
@@ -148,7 +144,8 @@ def make_barriers(scenario: Scenario) -> list[PointBarrier]:
     then the moving spheres)."""
     if scenario.filter == "none":
         return []
-    shapes = make_obstacles(scenario) + moving_sphere_barriers(scenario)
+    shapes = MakeObstacleBarriers(filter_config(scenario).obstacles)
+    shapes += moving_sphere_barriers(scenario)
     points = [
         ControlPoint(frame=cp.frame, p_BQ=tuple(cp.p_BQ_m))
         for cp in scenario.control_points
@@ -201,9 +198,10 @@ def friction_velocity_scales(scenario: Scenario, plant: MultibodyPlant) -> np.nd
 
 def make_joint_limit_barriers(scenario: Scenario, plant: MultibodyPlant) -> list:
     """The joint-limit rows when ``scenario.joint_limits`` is set."""
-    if scenario.filter == "none" or not scenario.joint_limits:
+    limits = filter_config(scenario).joint_limits
+    if limits is None:
         return []
-    return joint_limit_barriers(plant, margin_rad=scenario.joint_limit_margin_rad)
+    return joint_limit_barriers(plant, margin_rad=limits.margin_rad)
 
 
 # ---- the plants ---------------------------------------------------------------
@@ -349,23 +347,27 @@ def AddStudySafetyFilter(
 ) -> SafetyFilter:
     """Adds the scenario's filter (``safety_filter``), unconnected.
 
-    Its barriers are :func:`make_barriers` (every obstacle on every control
-    point; none for ``filter: none``) and :func:`make_joint_limit_barriers`,
-    its gains :func:`make_filter_schedule`, sampled every
-    ``scenario.control_period_s``; ``solver`` is its QP solver (default DAQP).
+    The scenario's filter section is a ``SafetyFilterConfig``
+    (:func:`~ptsf_drake.baxter.scenario.filter_config`): its schedule, period
+    and options (margin, torque limits, timing) as ``ApplySafetyFilterConfig``
+    makes them. Its barriers are :func:`make_barriers` (the config's
+    obstacles on every control point and the moving spheres, labelled as the
+    study does; none for ``filter: none``) and
+    :func:`make_joint_limit_barriers`; ``solver`` is its QP solver (default
+    DAQP).
     """
+    config = filter_config(scenario)
+    options = MakeSafetyFilterOptions(config, controller_plant)
+    options["solver"] = solver
     return builder.AddNamedSystem(
         "safety_filter",
         SafetyFilter(
             plant=controller_plant,
             barriers=make_barriers(scenario)
             + make_joint_limit_barriers(scenario, controller_plant),
-            schedule=make_filter_schedule(scenario),
-            period_s=scenario.control_period_s,
-            solver=solver,
-            record_timing=True,
-            margin_rad_s2=scenario.robust_margin_rad_s2 if scenario.robust else 0.0,
-            torque_limits=filter_torque_limits(scenario, controller_plant),
+            schedule=MakeSchedule(config.schedule),
+            period_s=config.period_s,
+            **options,
         ),
     )
 
@@ -407,7 +409,7 @@ def AddStudyDisturbanceObserver(
         "disturbance_observer",
         DisturbanceObserver(
             plant=controller_plant,
-            gain_per_s=scenario.observer_gains_per_s,
+            gain_per_s=filter_config(scenario).disturbance_observer.gain_per_s,
             period_s=scenario.control_period_s,
         ),
     )

@@ -47,6 +47,22 @@ from ptsf_drake.barriers import (
     PlaneBarrier,
     SphereBarrier,
 )
+from ptsf_drake.config import (
+    BoxObstacle,
+    CapsuleObstacle,
+    CheckYamlKinds,
+    ControlPointConfig,
+    CylinderObstacle,
+    DisturbanceObserverConfig,
+    Esf,
+    JointLimitsConfig,
+    PlaneObstacle,
+    Ptsf,
+    SafetyFilterConfig,
+    SphereObstacle,
+    TorqueLimitsConfig,
+    tagged_yaml,
+)
 from ptsf_drake.errors import ConfigurationError
 
 FILTERS = ("ptsf", "esf", "none")
@@ -701,6 +717,10 @@ def load_scenario(path: str | Path) -> Scenario:
     Every entry of ``spheres``, ``planes`` and ``control_points`` must give all
     of its fields: an obstacle has no meaningful default size or place.
 
+    The filter may instead be one ``safety_filter:`` section, a
+    :class:`~ptsf_drake.config.SafetyFilterConfig` (:func:`with_filter_config`
+    says what the study can take; :data:`FILTER_FIELDS` are then not given).
+
     Raises:
         ConfigurationError: the file is missing, unreadable or malformed, has
             duplicate or unknown keys, wrong types or incomplete list entries,
@@ -712,10 +732,22 @@ def load_scenario(path: str | Path) -> Scenario:
         raise ConfigurationError(f"{where} does not exist")
     try:
         text = path.read_text(encoding="utf-8")
+        tagged = tagged_yaml(text)
+        if isinstance(tagged, dict) and "safety_filter" in tagged:
+            return _load_with_filter_section(tagged, text, where)
         raw = yaml.load(text, Loader=_StrictLoader)
     except (OSError, UnicodeDecodeError, yaml.YAMLError) as e:
         detail = " ".join(str(e).split())
         raise ConfigurationError(f"{where} cannot be read as YAML: {detail}") from None
+    scenario = _typed_scenario(raw, text, where)
+    try:
+        return scenario.validate()
+    except ConfigurationError as e:
+        raise ConfigurationError(f"{where}: {e}") from None
+
+
+def _typed_scenario(raw, text: str, where: str) -> Scenario:
+    """The Scenario of a parsed file ``raw`` (its ``text``), not validated."""
     if not isinstance(raw, dict):
         raise ConfigurationError(
             f"{where} must hold a mapping of scenario fields; "
@@ -723,14 +755,42 @@ def load_scenario(path: str | Path) -> Scenario:
         )
     _check_entries(raw, where)
     try:
-        scenario = yaml_load_typed(schema=Scenario, data=text, defaults=Scenario())
+        return yaml_load_typed(schema=Scenario, data=text, defaults=Scenario())
     except (RuntimeError, ValueError, TypeError, yaml.YAMLError) as e:
         detail = " ".join(str(e).split())
         raise ConfigurationError(f"{where}: {detail}") from None
+
+
+def _load_with_filter_section(tagged: dict, text: str, where: str) -> Scenario:
+    """A file whose filter is a ``safety_filter:`` section (a
+    ``SafetyFilterConfig``; ``null``: no filter) instead of the flat fields."""
+    section = tagged.pop("safety_filter")
+    both = [key for key in FILTER_FIELDS if key in tagged]
+    if both:
+        raise ConfigurationError(
+            f"{where}: safety_filter sets {', '.join(both)}; give them there "
+            "or as top-level fields, not both"
+        )
     try:
-        return scenario.validate()
+        rest = yaml.safe_dump(tagged)
+    except yaml.YAMLError:
+        raise ConfigurationError(
+            f"{where}: YAML tags (!Name) are allowed only in safety_filter"
+        ) from None
+    scenario = _typed_scenario(tagged, rest, where)
+    config = None
+    try:
+        if section is not None:
+            CheckYamlKinds(section, SafetyFilterConfig, "safety_filter")
+            config = yaml_load_typed(
+                schema=SafetyFilterConfig, data=text, child_name="safety_filter"
+            )
+        return with_filter_config(scenario, config).validate()
     except ConfigurationError as e:
         raise ConfigurationError(f"{where}: {e}") from None
+    except (RuntimeError, ValueError, TypeError) as e:
+        detail = " ".join(str(e).split())
+        raise ConfigurationError(f"{where}: safety_filter: {detail}") from None
 
 
 class _StrictLoader(yaml.SafeLoader):
@@ -828,3 +888,190 @@ def scenario_to_dict(scenario: Scenario) -> dict:
 
 def save_scenario(scenario: Scenario, path: str | Path) -> None:
     Path(path).write_text(yaml_dump_typed(scenario))
+
+
+# ---- the filter section as a SafetyFilterConfig (ptsf_drake/config.py) ---------
+
+FILTER_FIELDS = (
+    "filter",
+    "c",
+    "mu2_max",
+    "mu2_blend",
+    "rho",
+    *(kind.key for kind in OBSTACLE_KINDS),
+    "control_points",
+    "joint_limits",
+    "joint_limit_margin_rad",
+    "robust",
+    "observer_gains_per_s",
+    "robust_margin_rad_s2",
+    "torque_limits",
+    "control_period_s",
+)
+"""The flat fields a ``safety_filter:`` section sets (a file gives one or the
+other). ``mu2_max``, ``mu2_blend`` and ``control_period_s`` are the nominal
+controller's too."""
+
+_OBSTACLE_CONFIGS = {
+    "spheres": SphereObstacle,
+    "planes": PlaneObstacle,
+    "boxes": BoxObstacle,
+    "capsules": CapsuleObstacle,
+    "cylinders": CylinderObstacle,
+}
+
+
+def filter_config(scenario: Scenario) -> SafetyFilterConfig:
+    """The scenario's filter as a :class:`~ptsf_drake.config.SafetyFilterConfig`
+    (the study builds its filter from it): the schedule, the obstacles named
+    as in :func:`scenario_obstacles` on every control point, the joint limits,
+    and with ``robust`` the observer, the margin and the effort limits. For
+    ``filter: none``, a PTSf without rows. Moving spheres stay the scenario's
+    (``moving_spheres``)."""
+    if scenario.filter == "esf":
+        schedule = Esf(rho=scenario.rho)
+    else:
+        schedule = Ptsf(
+            T=scenario.duration_s,
+            c=scenario.c,
+            mu2_max=scenario.mu2_max,
+            blend=scenario.mu2_blend,
+        )
+    guarded = scenario.filter != "none"
+    obstacles = [
+        _OBSTACLE_CONFIGS[ob.kind.key](**dataclasses.asdict(ob.spec), name=ob.name)
+        for ob in scenario_obstacles(scenario)
+        if guarded
+    ]
+    robust = scenario.robust
+    return SafetyFilterConfig(
+        schedule=schedule,
+        control_points=[
+            ControlPointConfig(frame=cp.frame, p_BQ_m=list(cp.p_BQ_m))
+            for cp in scenario.control_points
+        ],
+        obstacles=obstacles,
+        joint_limits=(
+            JointLimitsConfig(margin_rad=scenario.joint_limit_margin_rad)
+            if guarded and scenario.joint_limits
+            else None
+        ),
+        margin_rad_s2=scenario.robust_margin_rad_s2 if robust else 0.0,
+        torque_limits=(
+            TorqueLimitsConfig() if scenario.torque_limits or robust else None
+        ),
+        disturbance_observer=(
+            DisturbanceObserverConfig(gain_per_s=list(scenario.observer_gains_per_s))
+            if robust
+            else None
+        ),
+        period_s=scenario.control_period_s,
+        record_timing=True,
+    )
+
+
+def with_filter_config(
+    scenario: Scenario, config: SafetyFilterConfig | None
+) -> Scenario:
+    """``scenario`` with the filter fields (:data:`FILTER_FIELDS`) set from
+    ``config`` (None: ``filter: none``); the inverse of :func:`filter_config`.
+
+    Raises:
+        ConfigurationError: ``config`` asks for what the study cannot do
+            (naming the field): a PTSf ``T`` other than ``duration_s`` (left
+            out: ``duration_s``), named
+            obstacles other than ``sphere0``, ..., a control point's
+            ``radius_m``, ``scene_barriers``, chosen joints, a margin without
+            the observer, explicit torque limits (the study's are the model's
+            effort limits), a solver other than DAQP.
+    """
+    if config is None:
+        return scenario.replace(filter="none")
+    changes: dict = {}
+    s = config.schedule
+    if isinstance(s, Esf):
+        changes.update(filter="esf", rho=s.rho)
+    else:
+        if not math.isnan(s.T) and scenario.duration_s != s.T:
+            raise ConfigurationError(
+                f"safety_filter.schedule.T={s.T!r} must equal duration_s="
+                f"{scenario.duration_s!r} (the study's prescribed time is its "
+                "task's duration)"
+            )
+        changes.update(filter="ptsf", c=s.c, mu2_max=s.mu2_max, mu2_blend=s.blend)
+    lists: dict[str, list] = {key: [] for key in _OBSTACLE_CONFIGS}
+    for i, ob in enumerate(config.obstacles):
+        key = next(k for k, t in _OBSTACLE_CONFIGS.items() if isinstance(ob, t))
+        kind = next(k for k in OBSTACLE_KINDS if k.key == key)
+        expected = f"{kind.prefix}{len(lists[key])}"
+        if ob.name not in ("", expected):
+            raise ConfigurationError(
+                f"safety_filter.obstacles[{i}].name={ob.name!r}: the study names "
+                f"its obstacles by kind and index ({expected!r} here); leave it out"
+            )
+        fields = {k: v for k, v in dataclasses.asdict(ob).items() if k != "name"}
+        lists[key].append(kind.spec(**fields))
+    changes.update(lists)
+    points = []
+    for i, cp in enumerate(config.control_points):
+        if cp.radius_m != 0.0:
+            raise ConfigurationError(
+                f"safety_filter.control_points[{i}].radius_m={cp.radius_m!r}: "
+                "the study's control points have no radius (use 0)"
+            )
+        points.append(ControlPointSpec(frame=cp.frame, p_BQ_m=list(cp.p_BQ_m)))
+    changes["control_points"] = points
+    limits = config.joint_limits
+    if limits is not None and limits.joints:
+        raise ConfigurationError(
+            f"safety_filter.joint_limits.joints={limits.joints!r}: the study "
+            "guards every joint (leave joints out)"
+        )
+    changes["joint_limits"] = limits is not None
+    if limits is not None:
+        changes["joint_limit_margin_rad"] = limits.margin_rad
+    if config.scene_barriers is not None:
+        raise ConfigurationError(
+            "safety_filter.scene_barriers: the study's obstacles are listed, "
+            "not read from a scene"
+        )
+    if config.torque_limits is not None and (
+        config.torque_limits.lower or config.torque_limits.upper
+    ):
+        raise ConfigurationError(
+            "safety_filter.torque_limits: the study's limits are the model's "
+            "effort limits (torque_limits: {})"
+        )
+    observer = config.disturbance_observer
+    if observer is not None:
+        if config.torque_limits is None:
+            raise ConfigurationError(
+                "safety_filter.disturbance_observer: the study's observer comes "
+                "with the effort limits (robust); add torque_limits: {}"
+            )
+        gains = list(observer.gain_per_s)
+        changes.update(
+            robust=True,
+            observer_gains_per_s=gains * 7 if len(gains) == 1 else gains,
+            robust_margin_rad_s2=config.margin_rad_s2,
+            torque_limits=False,
+        )
+    else:
+        if config.margin_rad_s2 != 0.0:
+            raise ConfigurationError(
+                f"safety_filter.margin_rad_s2={config.margin_rad_s2!r}: the "
+                "study's margin comes with the disturbance_observer (robust)"
+            )
+        changes.update(robust=False, torque_limits=config.torque_limits is not None)
+    if not isinstance(config.solver, str) or config.solver.lower() != "daqp":
+        raise ConfigurationError(
+            f"safety_filter.solver={config.solver!r}: the study's solver is "
+            "daqp (another: MakeStudyDiagram(solver=...))"
+        )
+    if config.active_tolerance != SafetyFilterConfig.active_tolerance:
+        raise ConfigurationError(
+            f"safety_filter.active_tolerance={config.active_tolerance!r}: the "
+            "study uses the default"
+        )
+    changes["control_period_s"] = config.period_s
+    return scenario.replace(**changes)
