@@ -39,6 +39,7 @@ class PrescribedTimeController(LeafSystem):
         - q_desired
         - v_desired
         - vdot_desired
+        - desired (optional)
         - disturbance_torque (optional)
         output_ports:
         - torque
@@ -49,6 +50,11 @@ class PrescribedTimeController(LeafSystem):
     take ``acceleration`` as its ``nominal_acceleration`` and skip eq. 27. The
     outputs have direct feedthrough; they are evaluated at the filter's (or a
     zero-order hold's) sample times only.
+
+    ``desired`` (optional): ``(q_desired, v_desired, vdot_desired)`` in one
+    vector (3n, ``ParabolicReference``'s ``desired``). When connected it is
+    used instead of the three inputs (leave those unconnected): one port
+    evaluation a tick instead of three, the same numbers.
 
     ``disturbance_torque`` (optional): an estimate dhat of the generalized
     force d the model lacks (``M vdot + C v + G + F = B tau + d``), e.g. a
@@ -83,6 +89,7 @@ class PrescribedTimeController(LeafSystem):
         self._q_d_port = self.DeclareVectorInputPort("q_desired", n)
         self._v_d_port = self.DeclareVectorInputPort("v_desired", n)
         self._vdot_d_port = self.DeclareVectorInputPort("vdot_desired", n)
+        self._desired_port = self.DeclareVectorInputPort("desired", 3 * n)
         self._dhat_port = self.DeclareVectorInputPort("disturbance_torque", n)
         # Scratch (a controller-side plant context), not a function of the
         # inputs: the torque port is evaluated once per sample.
@@ -108,12 +115,16 @@ class PrescribedTimeController(LeafSystem):
 
     def _CalcAccelerationOutput(self, context, output: BasicVector):
         x = self._state_port.Eval(context)
-        q_d = self._q_d_port.Eval(context)
-        v_d = self._v_d_port.Eval(context)
-        vdot_d = self._vdot_d_port.Eval(context)
+        n = self._n
+        if self._desired_port.HasValue(context):
+            desired = self._desired_port.Eval(context)
+            q_d, v_d, vdot_d = desired[:n], desired[n : 2 * n], desired[2 * n :]
+        else:
+            q_d = self._q_d_port.Eval(context)
+            v_d = self._v_d_port.Eval(context)
+            vdot_d = self._vdot_d_port.Eval(context)
         ws = self._workspace.Eval(context)
         start = time.perf_counter()
-        n = self._n
         nu = self.CalcAcceleration(context.get_time(), x[:n], x[n:], q_d, v_d, vdot_d)
         output.SetFromVector(nu)
         ws.acceleration_seconds = time.perf_counter() - start
@@ -166,6 +177,10 @@ class PrescribedTimeController(LeafSystem):
 
     def get_disturbance_torque_input_port(self):
         return self._dhat_port
+
+    def get_desired_input_port(self):
+        """``(q_desired, v_desired, vdot_desired)`` stacked (3n; optional)."""
+        return self._desired_port
 
     def get_torque_output_port(self):
         return self._torque_port

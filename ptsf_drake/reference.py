@@ -46,6 +46,11 @@ class ParabolicReference(LeafSystem):
         - q_desired
         - v_desired
         - vdot_desired
+        - desired
+
+    ``desired`` is ``(q_desired, v_desired, vdot_desired)`` in one vector
+    (3n), for a ``PrescribedTimeController``'s ``desired`` input: one port
+    evaluation a tick instead of three (docs/performance.md).
 
     Args:
         q_start: configuration at t = 0 (point A).
@@ -93,6 +98,9 @@ class ParabolicReference(LeafSystem):
         self._vdot_port = self.DeclareVectorOutputPort(
             "vdot_desired", n, self._CalcVdot, {self.time_ticket()}
         )
+        self._desired_port = self.DeclareVectorOutputPort(
+            "desired", 3 * n, self._CalcDesired, {self.time_ticket()}
+        )
 
     def Evaluate(self, t: float) -> tuple[np.ndarray, ...]:
         """Returns (q, v, vdot, jerk) of the reference at time t."""
@@ -121,6 +129,14 @@ class ParabolicReference(LeafSystem):
 
     def _CalcVdot(self, context, output: BasicVector):
         output.SetFromVector(self._at_time.Eval(context)[2])
+
+    def _CalcDesired(self, context, output: BasicVector):
+        # Rows 0-2 of the stacked product: the same numbers as the three ports.
+        output.SetFromVector(self._Stacked(context.get_time())[:3].reshape(-1))
+
+    def get_desired_output_port(self):
+        """``(q_desired, v_desired, vdot_desired)`` stacked (3n)."""
+        return self._desired_port
 
     def get_q_desired_output_port(self):
         return self._q_port

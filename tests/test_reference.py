@@ -85,3 +85,63 @@ def test_output_ports(dut):
     np.testing.assert_array_equal(dut.get_q_desired_output_port().Eval(context), q)
     np.testing.assert_array_equal(dut.get_v_desired_output_port().Eval(context), v)
     np.testing.assert_array_equal(dut.get_vdot_desired_output_port().Eval(context), a)
+
+
+def test_the_stacked_port_is_the_three_ports(dut):
+    """``desired`` is (q_desired, v_desired, vdot_desired), bit for bit, before
+    0, during the task, at T/2 and after T."""
+    context = dut.CreateDefaultContext()
+    for t in (0.0, 0.37, 1.9, T / 2, 4.41, T, T + 1.0):
+        context.SetTime(t)
+        stacked = dut.get_desired_output_port().Eval(context)
+        np.testing.assert_array_equal(
+            stacked,
+            np.concatenate(
+                [
+                    dut.get_q_desired_output_port().Eval(context),
+                    dut.get_v_desired_output_port().Eval(context),
+                    dut.get_vdot_desired_output_port().Eval(context),
+                ]
+            ),
+        )
+
+
+def test_the_nominal_reads_the_stacked_port_as_the_three():
+    """PrescribedTimeController with ``desired`` connected gives the torque and
+    the acceleration of the three inputs, bit for bit; the three are then not
+    read."""
+    from ptsf_drake.baxter.diagram import MakeControllerPlant, make_nominal_schedule
+    from ptsf_drake.nominal import PrescribedTimeController
+
+    plant = MakeControllerPlant()
+    scenario = Scenario()
+    three = PrescribedTimeController(
+        plant=plant, schedule=make_nominal_schedule(scenario)
+    )
+    stacked = PrescribedTimeController(
+        plant=plant, schedule=make_nominal_schedule(scenario)
+    )
+    ref = ParabolicReference(q_start=Q_START, q_apex=Q_APEX, q_goal=Q_GOAL)
+    rng = np.random.default_rng(7)
+    c3, cs = three.CreateDefaultContext(), stacked.CreateDefaultContext()
+    for t in (0.1, 2.2, 3.7, 5.9):
+        q_d, v_d, vdot_d, _ = ref.Evaluate(t)
+        x = np.concatenate(
+            [q_d + 0.05 * rng.standard_normal(7), rng.standard_normal(7)]
+        )
+        for context in (c3, cs):
+            context.SetTime(t)
+        three.get_state_input_port().FixValue(c3, x)
+        three.GetInputPort("q_desired").FixValue(c3, q_d)
+        three.GetInputPort("v_desired").FixValue(c3, v_d)
+        three.GetInputPort("vdot_desired").FixValue(c3, vdot_d)
+        stacked.get_state_input_port().FixValue(cs, x)
+        stacked.get_desired_input_port().FixValue(
+            cs, np.concatenate([q_d, v_d, vdot_d])
+        )
+        for name in ("q_desired", "v_desired", "vdot_desired"):  # not read
+            stacked.GetInputPort(name).FixValue(cs, np.full(7, np.nan))
+        for port in ("torque", "acceleration"):
+            np.testing.assert_array_equal(
+                stacked.GetOutputPort(port).Eval(cs), three.GetOutputPort(port).Eval(c3)
+            )

@@ -307,8 +307,8 @@ def AddReferenceAndController(
     builder: DiagramBuilder, scenario: Scenario, controller_plant: MultibodyPlant
 ) -> tuple[ParabolicReference, PrescribedTimeController]:
     """Adds the task's reference (A over B to C in T) and the prescribed-time
-    nominal controller on ``controller_plant``, the reference connected to the
-    controller's desired-trajectory inputs."""
+    nominal controller on ``controller_plant``, the reference's ``desired``
+    output connected to the controller's ``desired`` input."""
     reference = builder.AddNamedSystem(
         "reference",
         ParabolicReference(
@@ -326,14 +326,10 @@ def AddReferenceAndController(
             record_timing=True,  # summary.json's and the bench's tick figures
         ),
     )
+    # One stacked port (q_d, v_d, vdot_d): one Python callback and one port
+    # evaluation a tick instead of four and three (docs/performance.md).
     builder.Connect(
-        reference.get_q_desired_output_port(), nominal.GetInputPort("q_desired")
-    )
-    builder.Connect(
-        reference.get_v_desired_output_port(), nominal.GetInputPort("v_desired")
-    )
-    builder.Connect(
-        reference.get_vdot_desired_output_port(), nominal.GetInputPort("vdot_desired")
+        reference.get_desired_output_port(), nominal.get_desired_input_port()
     )
     return reference, nominal
 

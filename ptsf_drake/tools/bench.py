@@ -11,6 +11,10 @@ Prints, all measured in one run so that the ratios hold on any machine:
     ratio to a plant-only simulation (same plant, same step, zero torque);
   - the same loop with ``--robust`` (observer, margin, torque limits) and its
     ratio to the paper's loop, the two alternated run by run;
+  - where the closed loop's time goes per tick beyond the plant step (the
+    plant replaying the loop's torque): the filter tick, the filter's update
+    outside it, the nominal controller, the reference, the loggers and the
+    framework (:func:`measure_loop_breakdown`);
   - the ratio of a naive filter tick (a new ``MathematicalProgram`` per tick,
     solved with ``Solve()``) to the project's, on the same logged states,
     in alternating blocks;
@@ -27,6 +31,8 @@ Examples:
 """
 
 import argparse
+import contextlib
+import functools
 import json
 import os
 import platform
@@ -46,14 +52,25 @@ from pydrake.solvers import (
 )
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder, LeafSystem
-from pydrake.systems.primitives import ConstantVectorSource
+from pydrake.systems.primitives import ConstantVectorSource, TrajectorySource
+from pydrake.trajectories import PiecewisePolynomial
 
 from ptsf_drake.barriers import motion_matrix
-from ptsf_drake.baxter.diagram import MakeStudyDiagram
+from ptsf_drake.baxter.diagram import (
+    AddReferenceAndController,
+    AddStudyPlant,
+    AddStudySafetyFilter,
+    ConnectClosedLoop,
+    MakeControllerPlant,
+    MakeStudyDiagram,
+)
 from ptsf_drake.baxter.model import AddBaxterPlantSceneGraph
 from ptsf_drake.baxter.scenario import Scenario
 from ptsf_drake.baxter.simulation import simulate
 from ptsf_drake.cli import make_parser, positive_int
+from ptsf_drake.nominal import PrescribedTimeController
+from ptsf_drake.reference import ParabolicReference
+from ptsf_drake.safety_filter import SafetyFilter
 from ptsf_drake.testing import FilterHarness, reference_tick
 
 TARGET_FILTER_TICK_US = 50.0
@@ -360,10 +377,280 @@ def measure_calls(scenario: Scenario, log, n_states: int) -> dict:
     return {name: float(np.median(times[:, i]) * 1e6) for i, name in enumerate(names)}
 
 
+# ---- where the closed loop's time goes, beyond the plant step ----------------
+
+
+@contextlib.contextmanager
+def _exclusive_timers(groups: dict[str, list[tuple[type, str]]]):
+    """Replaces each ``(class, method)`` of ``groups`` by a wrapper that adds
+    its exclusive wall time (minus that of the wrapped calls nested in it) to
+    ``totals[group]``; yields ``totals``. Systems built inside the block keep
+    the wrappers (Drake binds their callbacks when they are declared); the
+    classes are restored on exit."""
+    totals = dict.fromkeys(groups, 0.0)
+    nested: list[float] = []
+    clock = time.perf_counter
+
+    def wrap(method, group):
+        @functools.wraps(method)
+        def timed(*args, **kwargs):
+            nested.append(0.0)
+            start = clock()
+            try:
+                return method(*args, **kwargs)
+            finally:
+                elapsed = clock() - start
+                totals[group] += elapsed - nested.pop()
+                if nested:
+                    nested[-1] += elapsed
+
+        return timed
+
+    saved = []
+    for group, methods in groups.items():
+        for cls, name in methods:
+            saved.append((cls, name, cls.__dict__[name]))
+            setattr(cls, name, wrap(cls.__dict__[name], group))
+    try:
+        yield totals
+    finally:
+        for cls, name, method in saved:
+            setattr(cls, name, method)
+
+
+def _loop_callbacks() -> dict[str, list[tuple[type, str]]]:
+    """The Python callbacks of the paper's closed loop, by system."""
+    return {
+        "filter_update": [(SafetyFilter, "_Update")],
+        "nominal": [
+            (PrescribedTimeController, "_CalcTorque"),
+            (PrescribedTimeController, "_CalcAccelerationOutput"),
+        ],
+        "reference": [
+            (ParabolicReference, name)
+            for name in ("_CalcQ", "_CalcV", "_CalcVdot", "_CalcDesired")
+            if name in ParabolicReference.__dict__
+        ],
+    }
+
+
+def _plant_simulator(scenario: Scenario, python_controller: bool) -> Simulator:
+    """The plant-only diagram of :func:`plant_only_seconds`, initialized."""
+    builder = DiagramBuilder()
+    plant, _ = AddBaxterPlantSceneGraph(builder, scenario.time_step_s)
+    for index in plant.GetJointActuatorIndices():
+        plant.get_joint_actuator(index).set_effort_limit(np.inf)
+    plant.Finalize()
+    plant.SetDefaultPositions(np.asarray(scenario.q_start))
+    if python_controller:
+        zero = builder.AddSystem(
+            _EmptyController(plant.num_actuators(), scenario.control_period_s)
+        )
+        builder.Connect(plant.get_state_output_port(), zero.get_input_port())
+    else:
+        zero = builder.AddSystem(ConstantVectorSource(np.zeros(plant.num_actuators())))
+    builder.Connect(zero.get_output_port(), plant.get_actuation_input_port())
+    simulator = Simulator(builder.Build())
+    simulator.Initialize()
+    return simulator
+
+
+def _set_start(plant, context, scenario: Scenario) -> None:
+    plant_context = plant.GetMyMutableContextFromRoot(context)
+    plant.SetPositions(
+        plant_context,
+        np.asarray(scenario.q_start) + np.asarray(scenario.initial_offset_rad),
+    )
+    plant.SetVelocities(plant_context, np.asarray(scenario.initial_velocity_rad_s))
+
+
+def _replay_simulator(scenario: Scenario, t: np.ndarray, tau: np.ndarray):
+    """The study's plant driven by a logged torque (rows of ``tau`` at times
+    ``t``, held) from a C++ source: the plant's own cost on the loop's
+    motion. Initialized; returns (simulator, plant)."""
+    builder = DiagramBuilder()
+    plant, _ = AddStudyPlant(builder, scenario)
+    source = builder.AddSystem(
+        TrajectorySource(PiecewisePolynomial.ZeroOrderHold(t, tau.T))
+    )
+    builder.Connect(source.get_output_port(), plant.get_actuation_input_port())
+    simulator = Simulator(builder.Build())
+    _set_start(plant, simulator.get_mutable_context(), scenario)
+    simulator.Initialize()
+    return simulator, plant
+
+
+def _loop_simulator(scenario: Scenario, loggers: bool):
+    """The study's closed loop (``MakeStudyDiagram``; ``loggers=False``: the
+    same loop without its three loggers), initialized; and its study."""
+    if loggers:
+        study = MakeStudyDiagram(scenario)
+        simulator = Simulator(study.diagram)
+        study.SetInitialState(simulator.get_mutable_context())
+        simulator.Initialize()
+        return simulator, study
+    builder = DiagramBuilder()
+    plant, _ = AddStudyPlant(builder, scenario)
+    controller_plant = MakeControllerPlant()
+    _, nominal = AddReferenceAndController(builder, scenario, controller_plant)
+    safety_filter = AddStudySafetyFilter(builder, scenario, controller_plant)
+    ConnectClosedLoop(
+        builder,
+        plant=plant,
+        measured_state=plant.get_state_output_port(),
+        nominal=nominal,
+        safety_filter=safety_filter,
+    )
+    simulator = Simulator(builder.Build())
+    _set_start(plant, simulator.get_mutable_context(), scenario)
+    simulator.Initialize()
+    return simulator, None
+
+
+def measure_loop_breakdown(
+    scenario: Scenario, repeats: int, slice_s: float = 0.1
+) -> dict:
+    """Where the closed loop's time goes, per tick, beyond the plant step.
+
+    Per repeat, six simulators are advanced side by side in slices of
+    ``slice_s`` (so a burst of load falls on all): the plant replaying the
+    loop's logged safe torque from a C++ source (the plant step on the
+    loop's own motion), the plant alone with zero torque (the bench's
+    "plant only": the arm falls onto its joint limits, where the discrete
+    plant's steps cost several times more), the same with an empty Python controller
+    sampled like the filter, the closed loop without its loggers, the study's
+    closed loop, and that loop with exclusive timers on every Python
+    callback (the filter's update, the nominal controller's two outputs,
+    the reference's outputs). Per tick (us, medians over the repeats):
+    ``plant_step``, ``filter_tick`` (as the filter records it),
+    ``filter_outside_tick`` (its update minus the tick: reading the inputs,
+    the context, bookkeeping), ``nominal_controller``, ``reference``
+    (exclusive times), ``loggers`` (the loop minus the loop without them)
+    and ``framework`` (the rest: event dispatch, entering and leaving the
+    Python callbacks, port plumbing). They add up to the closed loop; each
+    is also given in plant steps (``x_plant``, of the replayed plant). The
+    timers' own cost (``loop_timed`` against ``loop``) is in the callbacks'
+    figures, so ``framework`` is an estimate low by about that much.
+    """
+    log = simulate(scenario)
+    rows: list[dict] = []
+    replay_error = 0.0
+    for _ in range(repeats):
+        with _exclusive_timers(_loop_callbacks()) as totals:
+            timed, timed_study = _loop_simulator(scenario, loggers=True)
+        replay, replay_plant = _replay_simulator(scenario, log.t, log.tau_safe)
+        sims = {
+            "plant": replay,
+            "plant_zero_torque": _plant_simulator(scenario, python_controller=False),
+            "plant_python_controller": _plant_simulator(
+                scenario, python_controller=True
+            ),
+            "loop_without_loggers": _loop_simulator(scenario, loggers=False)[0],
+            "loop": _loop_simulator(scenario, loggers=True)[0],
+            "loop_timed": timed,
+        }
+        seconds = dict.fromkeys(sims, 0.0)
+        period = scenario.control_period_s
+        t_end = round(scenario.sim_duration_s / period) * period
+        n_slices = max(1, round(t_end / slice_s))
+        for i in range(n_slices):
+            t = t_end if i == n_slices - 1 else (i + 1) * slice_s
+            for name, simulator in sims.items():
+                start = time.perf_counter()
+                simulator.AdvanceTo(t)
+                seconds[name] += time.perf_counter() - start
+        q_replay = replay_plant.GetPositions(
+            replay_plant.GetMyContextFromRoot(replay.get_context())
+        )
+        replay_error = max(replay_error, float(np.abs(q_replay - log.q[-1]).max()))
+        sf = timed_study.safety_filter
+        filter_context = sf.GetMyContextFromRoot(timed.get_context())
+        ticks = sf.tick_durations_s(filter_context)
+        us = 1e6 / ticks.size
+        plant_us = seconds["plant"] * us
+        row = {
+            "plant_step": plant_us,
+            "filter_tick": ticks.sum() * us,
+            "filter_outside_tick": (totals["filter_update"] - ticks.sum()) * us,
+            "nominal_controller": totals["nominal"] * us,
+            "reference": totals["reference"] * us,
+            "loggers": (seconds["loop"] - seconds["loop_without_loggers"]) * us,
+        }
+        callbacks = sum(totals.values()) * us
+        row["framework"] = (seconds["loop_without_loggers"] * us - plant_us) - callbacks
+        row["loop"] = seconds["loop"] * us
+        row["loop_timed"] = seconds["loop_timed"] * us
+        row["plant_zero_torque"] = seconds["plant_zero_torque"] * us
+        row["empty_python_controller"] = (
+            seconds["plant_python_controller"] - seconds["plant_zero_torque"]
+        ) * us
+        rows.append(row)
+    per_tick = {k: _spread([r[k] for r in rows]) for k in rows[0]}
+    x_plant = {k: _spread([r[k] / r["plant_step"] for r in rows]) for k in rows[0]}
+    return {
+        "slice_s": slice_s,
+        "repeats": repeats,
+        "per_tick_us": per_tick,
+        "x_plant": x_plant,
+        "closed_loop_over_zero_torque_plant": _spread(
+            [r["loop"] / r["plant_zero_torque"] for r in rows]
+        ),
+        "replay_final_q_error_rad": replay_error,
+    }
+
+
+#: The parts of :func:`measure_loop_breakdown`, in the order they add up.
+BREAKDOWN_PARTS = (
+    "plant_step",
+    "filter_tick",
+    "filter_outside_tick",
+    "nominal_controller",
+    "reference",
+    "loggers",
+    "framework",
+)
+
+
+def format_breakdown(res: dict) -> list[str]:
+    """The report's lines for :func:`measure_loop_breakdown`."""
+    per, x = res["per_tick_us"], res["x_plant"]
+    lines = [
+        f"where the closed loop's time goes, per tick ({res['repeats']} runs side "
+        f"by side in {res['slice_s']:g}-s slices; median [min .. max]):",
+        f"  {'part':<24} {'us':>7} {'x plant step':>14}",
+    ]
+    for k in BREAKDOWN_PARTS:
+        lines.append(
+            f"  {k:<24} {per[k]['median']:7.1f} {x[k]['median']:8.2f} "
+            f"[{x[k]['min']:.2f} .. {x[k]['max']:.2f}]"
+        )
+    lines += [
+        f"  {'= closed loop':<24} {per['loop']['median']:7.1f} "
+        f"{x['loop']['median']:8.2f} [{x['loop']['min']:.2f} .. "
+        f"{x['loop']['max']:.2f}]",
+        f"  (plant step: the plant replaying the loop's torque; with the timers "
+        f"the loop is {x['loop_timed']['median']:.2f} x)",
+        f"  the bench's plant only (zero torque, on its joint limits): "
+        f"{per['plant_zero_torque']['median']:.1f} us = "
+        f"{x['plant_zero_torque']['median']:.2f} x the loop's plant step; closed "
+        f"loop / it {res['closed_loop_over_zero_torque_plant']['median']:.2f}",
+        f"  an empty Python controller on that plant adds "
+        f"{per['empty_python_controller']['median']:.1f} us a tick",
+    ]
+    return lines
+
+
 _RSS_CODE = """
 import resource, sys
 from ptsf_drake.barriers import motion_matrix
-from ptsf_drake.baxter.diagram import MakeStudyDiagram
+from ptsf_drake.baxter.diagram import (
+    AddReferenceAndController,
+    AddStudyPlant,
+    AddStudySafetyFilter,
+    ConnectClosedLoop,
+    MakeControllerPlant,
+    MakeStudyDiagram,
+)
 from ptsf_drake.baxter.scenario import Scenario
 from ptsf_drake.baxter.simulation import simulate
 study = MakeStudyDiagram(Scenario())
@@ -480,6 +767,8 @@ def format_report(res: dict) -> str:
         f"{cl['plant_empty_python_controller_s']['median']:.3f} s, "
         f"{cl['empty_python_controller_ratio']['median']:.2f} x plant only",
         "",
+        *(format_breakdown(res["breakdown"]) if "breakdown" in res else []),
+        "",
         f"naive tick ({nv['naive_solver']} via Solve(), new program per tick), "
         f"{nv['states']} logged states x {nv['repeats']}, alternating blocks:",
         row("naive", nv["naive_tick"]),
@@ -557,6 +846,7 @@ def run_benchmark(
     res = {"machine": machine(), "repeats": repeats, "scenario": scenario.filter}
     res["closed_loop"], log = measure_closed_loop(scenario, repeats)
     res["robust"] = measure_robust_cost(scenario, repeats)
+    res["breakdown"] = measure_loop_breakdown(scenario, repeats)
     res["naive"] = measure_naive(scenario, log, states, 3)
     res["calls"] = measure_calls(scenario, log, 2000)
     res["peak_rss"] = (
