@@ -265,3 +265,48 @@ def test_bad_values_name_the_field(text, message):
         ptsf.ApplySafetyFilterConfig(
             config, builder, plant, scene_graph, nominal_torque=tau.get_output_port()
         )
+
+
+def test_scene_barriers_from_yaml():
+    """``scene_barriers`` with model instances by name gives the rows of
+    ``ptsf.scene_barriers`` itself: a ball registered as collision geometry
+    on the world, guarded on the tool."""
+    from pydrake.geometry import Sphere
+    from pydrake.math import RigidTransform
+    from pydrake.multibody.plant import CoulombFriction
+
+    builder = DiagramBuilder()
+    plant, scene_graph = AddMultibodyPlantSceneGraph(builder, time_step=1e-3)
+    parser = Parser(plant)
+    ptsf.ConfigureParser(parser)
+    (arm,) = parser.AddModels(url="package://ptsf_drake/arm4.urdf")
+    plant.RegisterCollisionGeometry(
+        plant.world_body(),
+        RigidTransform(BALL_CENTER),
+        Sphere(BALL_RADIUS),
+        "ball",
+        CoulombFriction(1.0, 1.0),
+    )
+    plant.Finalize()
+    config = ptsf.LoadSafetyFilterConfig(
+        data="schedule: !Ptsf {T: 3.0}\n"
+        f"scene_barriers: {{robot_instances: [{plant.GetModelInstanceName(arm)}], "
+        "control_points: [{frame: tool, radius_m: 0.02}], margin_m: 0.01}\n"
+    )
+    rows = MakeSafetyFilterBarriers(config, plant, scene_graph)
+    expected = ptsf.scene_barriers(
+        plant,
+        scene_graph,
+        robot_instances=[arm],
+        control_points=[(ptsf.ControlPoint(frame="tool"), 0.02)],
+        margin_m=0.01,
+    )
+    assert [r.label for r in rows] == [r.label for r in expected]
+    p = np.array([0.9, 0.1, 0.5])
+    assert [r.barrier.distance(p) for r in rows] == [
+        r.barrier.distance(p) for r in expected
+    ]
+    # The grown ball: 0.12 + 0.02 + 0.01 m about its centre.
+    assert rows[0].barrier.distance(p) == pytest.approx(
+        np.linalg.norm(p - BALL_CENTER) - 0.15, abs=1e-12
+    )
