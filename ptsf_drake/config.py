@@ -516,8 +516,12 @@ def LoadSafetyFilterConfig(
     except yaml.YAMLError as e:
         detail = " ".join(str(e).split())
         raise ConfigurationError(f"{where} cannot be read as YAML: {detail}") from None
+    if raw is None:
+        raise ConfigurationError(
+            f"{where} is empty; it needs at least a schedule (!Ptsf or !Esf)"
+        )
     try:
-        CheckYamlKinds(raw if raw is not None else {}, SafetyFilterConfig, "")
+        CheckYamlKinds(raw, SafetyFilterConfig, "")
         return yaml_load_typed(schema=SafetyFilterConfig, data=data)
     except ConfigurationError as e:
         raise ConfigurationError(f"{where}: {e}") from None
@@ -587,6 +591,11 @@ def CheckYamlKinds(raw, schema, path: str) -> None:
                 f"{label}: the tag !{raw.tag} is unknown; allowed: "
                 f"{', '.join('!' + o.__name__ for o in options)}"
             )
+        if len(options) > 1 and not isinstance(raw, dict):
+            raise ConfigurationError(
+                f"{label}={raw!r} must be one of "
+                f"{', '.join('!' + o.__name__ + ' {...}' for o in options)}"
+            )
         return CheckYamlKinds(raw, options[0], path)
     if isinstance(raw, _Tagged):
         if getattr(schema, "__name__", None) != raw.tag:
@@ -600,8 +609,9 @@ def CheckYamlKinds(raw, schema, path: str) -> None:
         return
     if dataclasses.is_dataclass(schema):
         if not isinstance(raw, dict):
+            what = f"{label}={raw!r}" if path else f"the top level ({raw!r})"
             raise ConfigurationError(
-                f"{label}={raw!r} must be a mapping of {schema.__name__} fields"
+                f"{what} must be a mapping of {schema.__name__} fields"
             )
         hints = typing.get_type_hints(schema)
         for key, value in raw.items():

@@ -216,6 +216,10 @@ BAD = [
     ("obstacles: [!Ball {radius_m: 0.1}]", r"obstacles\[0\]: the tag !Ball is unknown"),
     ("schedule: !Esf {rho: 4, T: 3}", r"schedule\.T is not a field of Esf"),
     ("control_points: {frame: tool}", r"control_points=.* must be a list"),
+    ("schedule: 3", r"schedule=3 must be one of !Ptsf \{\.\.\.\}, !Esf"),
+    ("[1, 2]", r"the top level \(\[1, 2\]\) must be a mapping of Safety"),
+    ("# nothing\n", r"is empty; it needs at least a schedule"),
+    ("", r"is empty"),
 ]
 
 
