@@ -7,7 +7,11 @@ eq. 1 and the kinematics of a set of control points:
 - ``M``: mass matrix; ``bias``: ``C(q, v) v + G(q) + F(v)`` (eq. 1, with
   ``G = -tau_g`` and ``F = D v`` the viscous joint damping);
 - for each control point Q on a frame B: ``p`` (position in the world),
-  ``J = dp/dq`` (eq. 19) and ``Jdot_v = Jdot v`` (eq. 20), all in the world.
+  ``J = dp/dq`` (eq. 19) and ``Jdot_v = Jdot v`` (eq. 20), all in the world;
+  stacked over the N control points (in ``points`` order) as ``P`` (N, 3),
+  ``J`` (N, 3, n), ``Jdot_v`` (N, 3) and ``Jv`` (N, 3), views into the
+  motion matrices ``K`` (N, 3, n + 2): ``K[k] = [J_k, Jdot_k v, J_k v]``
+  (``barriers/base.py``), the input of the row blocks (``barriers/blocks.py``).
 
 Speed (see docs/performance.md): one call sets the state; the bias comes from
 one inverse-dynamics call when gravity is the plant's only force element (it
@@ -97,7 +101,20 @@ class RobotTerms:
         self._offsets = [
             np.asarray(cp.p_BQ, dtype=float).reshape(3, 1) for cp in points
         ]
-        self.points = [PointKinematics() for _ in points]
+        # The stacked kinematics: the motion matrices K (each K[k] a Fortran-
+        # ordered 3 x (n + 2) block, so that its products match a single
+        # point's bit for bit) and views into them.
+        n_points, n = len(points), self.nv
+        self._Kt = np.zeros((n_points, n + 2, 3))
+        self.K = self._Kt.transpose(0, 2, 1)
+        self.J = self.K[:, :, :n]
+        self.Jdot_v = self.K[:, :, n]
+        self.Jv = self.K[:, :, n + 1]
+        self.P = np.zeros((n_points, 3))
+        self.points = [
+            PointKinematics(p=self.P[i], J=self.J[i], Jdot_v=self.Jdot_v[i])
+            for i in range(n_points)
+        ]
         # Points on one frame: one call each for p, J and Jdot v (k points).
         groups: dict[int, list[int]] = {}
         for i, frame in enumerate(self._frames):
@@ -106,7 +123,7 @@ class RobotTerms:
             (
                 self._frames[members[0]],
                 np.hstack([self._offsets[i] for i in members]),
-                members,
+                np.array(members),
                 len(members) == 1 and not self._offsets[members[0]].any(),
             )
             for members in groups.values()
@@ -191,17 +208,16 @@ class RobotTerms:
                     ctx, kV, frame, p_BQ, world, world
                 )
                 if origin:  # one point, the frame's origin: its pose's translation
-                    out = self.points[members[0]]
-                    out.p = frame.CalcPoseInWorld(ctx).translation()
-                    out.J = J
-                    out.Jdot_v = Jdot_v[:, 0]
+                    i = members[0]
+                    self.P[i] = frame.CalcPoseInWorld(ctx).translation()
+                    self.J[i] = J
+                    self.Jdot_v[i] = Jdot_v[:, 0]
                     continue
-                p = plant.CalcPointsPositions(ctx, frame, p_BQ, world)
-                for k, i in enumerate(members):
-                    out = self.points[i]
-                    out.p = p[:, k]
-                    out.J = J[3 * k : 3 * k + 3]
-                    out.Jdot_v = Jdot_v[:, k]
+                self.P[members] = plant.CalcPointsPositions(ctx, frame, p_BQ, world).T
+                self.J[members] = J.reshape(len(members), 3, -1)
+                self.Jdot_v[members] = Jdot_v.T
+            if self.points:
+                np.matmul(self.J, v, out=self.Jv)  # J_k v of every point at once
         return self
 
 

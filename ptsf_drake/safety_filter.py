@@ -107,7 +107,8 @@ from pydrake.systems.framework import (
 )
 from scipy.linalg import lapack
 
-from ptsf_drake.barriers import JointLimitBarrier, PointBarrier, motion_matrix
+from ptsf_drake.barriers import JointLimitBarrier, PointBarrier
+from ptsf_drake.barriers.blocks import RowSet, block_type_of, input_ports_of
 from ptsf_drake.errors import (
     ConfigurationError,
     NonFiniteSignalError,
@@ -152,10 +153,7 @@ class _Workspace:
         self.active = self.diag[sl["active"]]
         self.nominal_torque = self.diag[sl["nominal_torque"]]
         self.active_threshold = np.zeros(n_rows)
-        # Per control point: its position P[k] and motion matrix K[k] = [J,
-        # Jdot v, J v] (3 x (n + 2)), the inputs of the rows (barriers/base.py).
-        self.P = [np.zeros(3) for _ in points]
-        self.K = [np.zeros((3, n + 2), order="F") for _ in points]
+        self.drift = np.zeros(n_rows)  # hddot at nu = 0 of every row (eq. 22)
         self.prog = MathematicalProgram()
         self.w = self.prog.NewContinuousVariables(n, "nu")
         self.prog.AddQuadraticCost(np.eye(n), np.zeros(n), self.w, is_convex=True)
@@ -373,11 +371,7 @@ class SafetyFilter(LeafSystem):
             )
         self._barriers = list(barriers)
         for item in self._barriers:
-            if not callable(getattr(item, "bind_row", None)):
-                raise TypeError(
-                    f"{item!r} is not a PointBarrier or a JointLimitBarrier "
-                    "(it has no bind_row method)"
-                )
+            block_type_of(item)  # raises TypeError for an object with no rows
         self._schedule = schedule
         self.period_s = float(period_s)
         self._tol = float(active_tolerance)
@@ -392,7 +386,7 @@ class SafetyFilter(LeafSystem):
         # context are bound to its parameters, see _CalcObstacleRows); the
         # distinct control points they need, in order of first use.
         self._input_sizes = _input_sizes(self._barriers)
-        self._built_rows = _BoundRows(plant, self._barriers, self._input_sizes)
+        self._built_rows = RowSet(plant, self._barriers, self._input_sizes)
         self._points: list[ControlPoint] = self._built_rows.points
         # Robustness options (module docstring): the margin, the torque limits.
         self._margin = _check_margin(margin_rad_s2)
@@ -705,8 +699,7 @@ class SafetyFilter(LeafSystem):
             h=np.zeros(m),
             hdot=np.zeros(m),
             active_threshold=np.zeros(m),
-            P=[None] * len(self._points),
-            K=[np.zeros((3, n + 2), order="F") for _ in self._points],
+            drift=np.zeros(m),
         )
         self._fill_rows(out, rows, terms, q, v, *self._schedule.gains(t))
         return out.A, out.lb, out.h, out.hdot
@@ -813,7 +806,7 @@ class SafetyFilter(LeafSystem):
         ws.RecordTick(start, t_terms, t_rows, t_qp, solve_s, mass_s)
         return EventStatus.Succeeded()
 
-    def _EvalRows(self, context) -> "_BoundRows":
+    def _EvalRows(self, context) -> RowSet:
         """The rows of ``context`` (bound to its parameters), with the motion
         inputs of its moving obstacles copied in; raises if one is not finite."""
         rows = self._rows.Eval(context)
@@ -839,7 +832,7 @@ class SafetyFilter(LeafSystem):
         current = value.get_value()
         if all(a is b for a, b in zip(current.items, items, strict=True)):
             return
-        rows = _BoundRows(self._plant, items, self._input_sizes)
+        rows = RowSet(self._plant, items, self._input_sizes)
         if rows.points != self._points:
             raise ConfigurationError(
                 "a barrier's with_parameters changed its control points"
@@ -849,34 +842,19 @@ class SafetyFilter(LeafSystem):
     def _fill_rows(self, out, rows, terms, q, v, k1, k0):
         """Eqs. 22-24 (or 58): row i, ``A[i] nu >= lb[i]``, of every barrier.
 
-        Into ``out`` (the workspace): per control point k its position
-        ``P[k]`` and ``K[k] = [J, Jdot v, J v]``; then each barrier's row of
-        ``rows`` (a context's, :class:`_BoundRows`) writes its ``b_i`` into
-        ``A[i]`` and gives (h_i, hdot_i, hddot_drift_i) (barriers/base.py);
-        the gains are the same for all.
+        Into ``out`` (the workspace): each block of ``rows`` (a context's
+        :class:`~ptsf_drake.barriers.blocks.RowSet`) writes its ``b_i``, h_i,
+        hdot_i and hddot_drift_i from the stacked kinematics ``terms``; then
+        the gains, the same for all rows, and the margin, in one pass.
         """
-        P, K = out.P, out.K
-        for k, kin in enumerate(terms.points):
-            P[k] = kin.p
-            motion_matrix(kin.J, kin.Jdot_v, v, out=K[k])
-        A, lb, h_out, hdot_out = out.A, out.lb, out.h, out.hdot
-        threshold = out.active_threshold
-        tol = self._tol
-        functions = rows.functions
-        # The margin ``a_i += eps ||b_i||`` (module docstring): row by row when
-        # the rows are few, else in one vectorized pass after the loop.
-        by_row = len(functions) <= _MARGIN_BY_ROW
-        margin = self._margin if by_row else 0.0
-        for i, fill_row in enumerate(functions):
-            b = A[i]
-            h, hdot, hddot_drift = fill_row(b, q, v, P, K)
-            a = -hddot_drift - (k1 * hdot + k0 * h)  # eq. 23 (PTSf) or eq. 58 (ESf)
-            lb[i] = a + margin * math.sqrt(b @ b) if margin else a
-            threshold[i] = tol * (1.0 + abs(a))  # of the "active" diagnostic
-            h_out[i] = h
-            hdot_out[i] = hdot
-        if self._margin and not by_row:
-            lb += self._margin * np.sqrt((A * A).sum(axis=1))
+        A, h, hdot, drift = out.A, out.h, out.hdot, out.drift
+        rows.fill(terms, q, v, A, h, hdot, drift)
+        a = -drift - (k1 * hdot + k0 * h)  # eq. 23 (PTSf) or eq. 58 (ESf)
+        if self._margin:  # a_i + eps ||b_i|| (module docstring)
+            np.add(a, self._margin * np.sqrt(np.einsum("ij,ij->i", A, A)), out=out.lb)
+        else:
+            out.lb[:] = a
+        np.multiply(self._tol, 1.0 + np.abs(a), out=out.active_threshold)
 
     def _nominal_acceleration(self, terms, tau_nom, dhat=None):
         """Eq. 27, ``nu_nom = M^-1 (B tau_nom - C v - G - F [+ dhat])``."""
@@ -1195,42 +1173,11 @@ def _check_torque_limits(limits, n_actuators: int):
     return lower, upper
 
 
-class _BoundRows:
-    """The rows of one context: each barrier bound to the plant, and the
-    arrays its rows read the moving obstacles' motion inputs from (filled
-    before every tick's rows). A copy (a cloned context) is bound anew."""
-
-    def __init__(self, plant, items, input_sizes):
-        self.items = list(items)
-        self.inputs = {name: np.zeros(size) for name, size in input_sizes.items()}
-        self.points: list[ControlPoint] = []
-        self.functions = [
-            item.bind_row(plant, self.points, self.inputs)
-            if _input_ports(item)
-            else item.bind_row(plant, self.points)
-            for item in self.items
-        ]
-        self._plant = plant
-        self._input_sizes = input_sizes
-
-    def __deepcopy__(self, memo):
-        out = _BoundRows(self._plant, self.items, self._input_sizes)
-        for name, value in self.inputs.items():
-            out.inputs[name][:] = value
-        return out
-
-
-def _input_ports(item) -> dict[str, int]:
-    """The input ports a barrier's row reads (``input_ports()``, or none)."""
-    ports = getattr(item, "input_ports", None)
-    return dict(ports()) if callable(ports) else {}
-
-
 def _input_sizes(items) -> dict[str, int]:
     """Every input port the rows read, once, with its size."""
     sizes: dict[str, int] = {}
     for item in items:
-        for name, size in _input_ports(item).items():
+        for name, size in input_ports_of(item).items():
             if sizes.setdefault(name, size) != size:
                 raise ConfigurationError(
                     f"the rows read input port {name!r} with sizes "
@@ -1269,11 +1216,6 @@ def _read_optional(context, port):
             f"values {value.tolist()} at t={context.get_time():g} s"
         )
     return value
-
-
-_MARGIN_BY_ROW = 4
-"""Up to this many rows the margin's norms are taken row by row (fewer numpy
-calls); beyond, in one vectorized pass."""
 
 
 def _sigma_min(terms: RobotTerms) -> float:

@@ -7,6 +7,8 @@
   non-finite after a number of evaluations (non-finite QP data).
 - :func:`reference_tick`: one filter tick (eqs. 22-28) computed the
   straightforward way, to check an optimized tick against.
+- :func:`reference_rows`: the rows (eqs. 22-24) one by one, each from its own
+  point's kinematics, to check the row blocks (``barriers/blocks.py``) against.
 - :class:`FilterHarness`: a standalone filter context with fixed inputs.
 
 See ``docs/reliability.md`` for what each fault does to a run.
@@ -29,7 +31,13 @@ from pydrake.solvers import (
     SolverInterface,
 )
 
-from ptsf_drake.barriers import Barrier, PointBarrier, motion_matrix
+from ptsf_drake.barriers import (
+    Barrier,
+    JointLimitBarrier,
+    MovingBarrier,
+    PointBarrier,
+    motion_matrix,
+)
 from ptsf_drake.robot_terms import joint_damping
 from ptsf_drake.safety_filter import SafetyFilter
 from ptsf_drake.schedules import GainSchedule
@@ -249,6 +257,73 @@ def reference_tick(
         solver=result.get_solver_id().name(),
         phases_s=(t_terms - start, t_rows - t_terms, t_solve - t_rows, end - t_solve),
     )
+
+
+def _point_kinematics(plant, context, point, v) -> tuple[np.ndarray, np.ndarray]:
+    """(p, K = [J, Jdot v, J v]) of one control point, by its own plant calls."""
+    world, kV = plant.world_frame(), JacobianWrtVariable.kV
+    frame = plant.GetFrameByName(point.frame)
+    p_BQ = np.asarray(point.p_BQ, dtype=float).reshape(3, 1)
+    p = plant.CalcPointsPositions(context, frame, p_BQ, world)[:, 0]
+    J = plant.CalcJacobianTranslationalVelocity(context, kV, frame, p_BQ, world, world)
+    Jdot_v = plant.CalcBiasTranslationalAcceleration(
+        context, kV, frame, p_BQ, world, world
+    )[:, 0]
+    return p, motion_matrix(J, Jdot_v, v)
+
+
+def reference_rows(
+    plant: MultibodyPlant,
+    barriers: Sequence,
+    q: np.ndarray,
+    v: np.ndarray,
+    motions: dict[str, np.ndarray] | None = None,
+):
+    """The rows of ``barriers`` at (q, v) one by one: ``(A, h, hdot, drift)``.
+
+    Each row from its own point's kinematics (one set of plant calls per
+    row) and the shape's :meth:`Barrier.fill_row`: a
+    :class:`~ptsf_drake.barriers.PointBarrier` on a static shape at ``(p,
+    K)``, on a moving one at ``p - c`` with ``K = [J, Jdot v - cddot, J v -
+    cdot]`` (``motions[port] = (c, cdot, cddot)``); a
+    :class:`~ptsf_drake.barriers.JointLimitBarrier` as ``b = sigma e_j``, ``h
+    = sigma (q_j - limit)``, ``hdot = sigma v_j``, drift 0; any other object by
+    its ``bind_row``. ``drift`` is hddot at nu = 0 (eq. 22); the gains are
+    not added. The reference of ``tests/test_blocks.py`` for every block.
+    """
+    context = plant.CreateDefaultContext()
+    plant.SetPositions(context, q)
+    plant.SetVelocities(context, v)
+    m, n = len(barriers), plant.num_velocities()
+    A, out = np.zeros((m, n)), np.zeros((3, m))
+    motions = motions or {}
+    for i, item in enumerate(barriers):
+        if isinstance(item, PointBarrier):
+            p, K = _point_kinematics(plant, context, item.point, v)
+            shape = item.barrier
+            if isinstance(shape, MovingBarrier):
+                motion = np.asarray(motions[shape.motion_port], dtype=float)
+                K = K.copy(order="F")
+                K[:, -2] -= motion[6:9]
+                K[:, -1] -= motion[3:6]
+                p, shape = p - motion[0:3], shape.shape
+            out[:, i] = shape.fill_row(A[i], p, K)
+        elif isinstance(item, JointLimitBarrier):
+            j, sigma = item.resolve(plant), item.sign
+            A[i, j] = sigma
+            out[:, i] = (sigma * (float(q[j]) - item.limit), sigma * float(v[j]), 0)
+        else:
+            points = []
+            ports = getattr(item, "input_ports", None)
+            fill_row = (
+                item.bind_row(plant, points, motions)
+                if callable(ports) and ports()
+                else item.bind_row(plant, points)
+            )
+            kin = [_point_kinematics(plant, context, cp, v) for cp in points]
+            P, K = [k[0] for k in kin], [k[1] for k in kin]
+            out[:, i] = fill_row(A[i], q, v, P, K)
+    return A, out[0], out[1], out[2]
 
 
 @dataclass

@@ -33,9 +33,7 @@ def test_row_is_the_second_order_cbf_condition(side, sigma):
     plant = MultibodyPlant(time_step=0.0)
     _add_arm4(plant)
     row = ptsf.JointLimitBarrier(joint="j3", side=side, limit=0.4)
-    points = []
-    row.bind_row(plant, points)
-    assert points == []  # a joint-limit row needs no control point
+    assert row.block_type.control_points(row) == ()  # needs no control point
     rng = np.random.default_rng(0)
     for _ in range(20):
         q, v, nu = rng.normal(size=(3, 4))

@@ -93,12 +93,19 @@ class Barrier(ABC):
     """How far this shape was grown (by :meth:`inflated`) from the obstacle
     its :meth:`parameters` describe."""
 
+    block_type: "type[ShapeRows]"
+    """The family of this shape's rows (:class:`ShapeRows`: its rows on many
+    points at once, with array operations); :class:`GenericShapeRows`, row
+    by row through :meth:`fill_row`, unless the shape defines its own."""
+
     def __init_subclass__(cls, **kwargs):
         super().__init_subclass__(**kwargs)
         own = vars(cls)
         redefines_h = any(m in own for m in ("value", "gradient", "hessian"))
         if "fill_row" not in own and redefines_h:
             cls.fill_row = Barrier.fill_row  # a new h: the generic row
+        if "block_type" not in own and redefines_h:
+            cls.block_type = GenericShapeRows  # a new h: the generic rows
         if "parameter_fields" not in own and (redefines_h or "__init__" in own):
             # A new h or constructor: the parent's fields may not describe it.
             cls.parameter_fields = ()
@@ -274,3 +281,51 @@ def motion_matrix(
     K[:, n] = Jdot_v
     np.dot(J, v, out=K[:, n + 1])
     return K
+
+
+def row_dots(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """``x[i] @ y[i]`` for every row i of two (N, 3) arrays (one dot product
+    each, as a single row computes it: bit for bit the same)."""
+    return np.matmul(x[:, None, :], y[:, :, None])[:, 0, 0]
+
+
+def row_products(g: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """``g[i] @ K[i]`` (N, n + 2) of gradients g (N, 3) and motion matrices K
+    (N, 3, n + 2): ``[b_i, dh/dp Jdot v, hdot]`` of every row at once."""
+    return np.matmul(g[:, None, :], K)[:, 0]
+
+
+class ShapeRows(ABC):
+    """The rows of one shape family on many points at once (a shape's
+    :attr:`Barrier.block_type`).
+
+    Built from the shapes of its rows (one per row, all of this family),
+    it stacks their parameters; :meth:`evaluate` computes every row with
+    array operations. It must equal :meth:`Barrier.fill_row` of each shape
+    to round-off (``tests/test_blocks.py`` checks every family).
+    """
+
+    def __init__(self, shapes: Sequence[Barrier]):
+        self.shapes = list(shapes)
+
+    @abstractmethod
+    def evaluate(
+        self, p: np.ndarray, K: np.ndarray, b: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Row i at the point ``p[i]`` (N, 3) with motion matrix ``K[i]`` (N,
+        3, n + 2): writes ``b[i] = dh/dp J`` (eq. 24) into ``b`` (N, n) and
+        returns the arrays (h, hdot, hddot_drift), each (N,)."""
+
+
+class GenericShapeRows(ShapeRows):
+    """Any shape, row by row through its :meth:`Barrier.fill_row` (for a
+    shape that defines only value, gradient and Hessian: slower, exact)."""
+
+    def evaluate(self, p, K, b):
+        out = np.empty((3, len(self.shapes)))
+        for i, shape in enumerate(self.shapes):
+            out[:, i] = shape.fill_row(b[i], p[i], K[i])
+        return out[0], out[1], out[2]
+
+
+Barrier.block_type = GenericShapeRows

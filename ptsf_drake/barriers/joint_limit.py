@@ -9,7 +9,7 @@ with ``hddot = +-nu_j``::
 
 that is ``b = sigma e_j`` and ``a = -k1 hdot - k0 h`` (eqs. 23-24 with
 ``J = sigma e_j'``, ``H = 0``, ``Jdot v = 0``; see
-:meth:`JointLimitBarrier.bind_row`). The rows use the filter's gain schedule,
+:class:`JointLimitRows`). The rows use the filter's gain schedule,
 so they are prescribed-time (PTSf) or exponential (ESf) like the obstacle rows
 of the same filter: ``h_j(t) > 0`` for every t while the row is enforced,
 given ``h_j(0) > 0`` and condition (13).
@@ -33,13 +33,34 @@ import math
 from collections.abc import Iterable
 from dataclasses import dataclass
 
+import numpy as np
 from pydrake.multibody.plant import MultibodyPlant
 
-from ptsf_drake.barriers.base import RowFunction
+from ptsf_drake.barriers.blocks import RowBlock
 from ptsf_drake.errors import ConfigurationError
-from ptsf_drake.robot_terms import ControlPoint
 
 SIDES = ("lower", "upper")
+
+
+class JointLimitRows(RowBlock):
+    """Every joint-limit row at once: ``b = sigma e_j``, ``h = sigma (q_j -
+    limit)``, ``hdot = sigma v_j``, ``hddot_drift = 0`` (eq. 24 with ``J =
+    sigma e_j'``, H = 0, ``Jdot v = 0``)."""
+
+    def __init__(self, items, rows, plant, points, inputs):
+        self.rows = np.asarray(rows, dtype=int)
+        self._j = np.array([item.resolve(plant) for item in items], dtype=int)
+        self._sigma = np.array([item.sign for item in items])
+        self._limit = np.array([float(item.limit) for item in items])
+        self._B = np.zeros((self.rows.size, plant.num_velocities()))
+        self._B[np.arange(self.rows.size), self._j] = self._sigma
+
+    def fill(self, kin, q, v, A, h, hdot, drift):
+        rows, j, sigma = self.rows, self._j, self._sigma
+        A[rows] = self._B
+        h[rows] = sigma * (q[j] - self._limit)
+        hdot[rows] = sigma * v[j]
+        drift[rows] = 0.0
 
 
 @dataclass(frozen=True)
@@ -105,25 +126,8 @@ class JointLimitBarrier:
             )
         return joint.velocity_start()
 
-    def bind_row(
-        self, plant: MultibodyPlant, points: list[ControlPoint]
-    ) -> RowFunction:
-        """This bound's row in a filter on ``plant`` (see ``barriers/base.py``).
-
-        Needs no control point (``points`` is left as it is). Returns
-        ``fill_row(b, q, v, P, K) -> (h, hdot, hddot_drift)`` with ``b = sigma
-        e_j`` (eq. 24 with ``J = sigma e_j'``) and ``hddot_drift = 0`` (H = 0,
-        ``Jdot v = 0``).
-        """
-        j = self.resolve(plant)
-        sigma, limit = self.sign, self.limit
-
-        def fill_row(b, q, v, P, K):
-            b[:] = 0.0
-            b[j] = sigma
-            return sigma * (float(q[j]) - limit), sigma * float(v[j]), 0.0
-
-        return fill_row
+    block_type = JointLimitRows
+    """Its rows are a :class:`JointLimitRows` block (``barriers/blocks.py``)."""
 
 
 def joint_limit_barriers(

@@ -82,25 +82,6 @@ class MovingBarrier(Barrier):
         """The shape's row at a relative point ``p - c`` and relative ``K``."""
         return self.shape.fill_row(b, p, K)
 
-    def moving_row(self, motion: np.ndarray, num_velocities: int):
-        """``fill_row(b, p, K)`` of a world point p with motion matrix K.
-
-        ``motion`` is the array ``(c, cdot, cddot)`` the filter refills every
-        tick; the row is the shape's at ``p - c`` with ``K = [J, Jdot v -
-        cddot, J v - cdot]`` (the module's formula).
-        """
-        c, cdot, cddot = motion[0:3], motion[3:6], motion[6:9]  # views
-        K_rel = np.zeros((3, num_velocities + 2), order="F")
-        shape_row = self.shape.fill_row
-
-        def fill_row(b, p, K):
-            np.copyto(K_rel, K)
-            K_rel[:, -2] -= cddot
-            K_rel[:, -1] -= cdot
-            return shape_row(b, p - c, K_rel)
-
-        return fill_row
-
     def inflated(self, radius_m):
         """The same moving obstacle with its shape grown by ``radius_m``."""
         out = copy.copy(self)

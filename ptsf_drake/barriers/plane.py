@@ -2,9 +2,24 @@
 
 import numpy as np
 
-from ptsf_drake.barriers.base import Barrier
+from ptsf_drake.barriers.base import Barrier, ShapeRows, row_dots, row_products
 from ptsf_drake.checks import as_finite, as_nonnegative, as_vector3
 from ptsf_drake.errors import ConfigurationError
+
+
+class PlaneRows(ShapeRows):
+    """Eq. 57 on many points: ``dh/dp = n'``, ``H = 0``."""
+
+    def __init__(self, shapes):
+        super().__init__(shapes)
+        self.normal = np.array([s.normal for s in self.shapes]).reshape(-1, 3)
+        self.offset = np.array([s.offset_m for s in self.shapes])
+
+    def evaluate(self, p, K, b):
+        row = row_products(self.normal, K)  # n' [J, Jdot v, J v]
+        b[:] = row[:, :-2]  # eq. 24
+        h = row_dots(self.normal, p) - self.offset
+        return h, row[:, -1].copy(), row[:, -2].copy()
 
 
 class PlaneBarrier(Barrier):
@@ -19,6 +34,7 @@ class PlaneBarrier(Barrier):
 
     parameter_fields = (("normal", (3,)), ("offset_m", (1,)))
     inflated_field = "offset_m"
+    block_type = PlaneRows
 
     def __init__(self, *, normal=(0.0, 0.0, 1.0), offset_m: float, name="plane"):
         n = as_vector3(normal, "normal")

@@ -1,13 +1,13 @@
 """Barriers on control points: a shape's row on a point, and whole-arm rows."""
 
 import dataclasses
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from pydrake.multibody.plant import MultibodyPlant
 
-from ptsf_drake.barriers.base import Barrier, RowFunction
+from ptsf_drake.barriers.base import Barrier
+from ptsf_drake.barriers.blocks import PointRows
 from ptsf_drake.barriers.moving import MOTION_SIZE, MovingBarrier
 from ptsf_drake.checks import as_nonnegative
 from ptsf_drake.errors import ConfigurationError
@@ -16,7 +16,14 @@ from ptsf_drake.robot_terms import ControlPoint
 
 @dataclass(frozen=True)
 class PointBarrier:
-    """A barrier h(p) applied to one control point of the plant."""
+    """A barrier h(p) applied to one control point of the plant.
+
+    Its row is the shape's (``barriers/base.py``) at the point; the filter
+    computes the rows of all the barriers of one shape family together
+    (:class:`~ptsf_drake.barriers.blocks.PointRows`).
+    """
+
+    block_type = PointRows
 
     barrier: Barrier
     point: ControlPoint
@@ -41,40 +48,6 @@ class PointBarrier:
         if isinstance(self.barrier, MovingBarrier):
             return {self.barrier.motion_port: MOTION_SIZE}
         return {}
-
-    def bind_row(
-        self,
-        plant: MultibodyPlant,
-        points: list[ControlPoint],
-        inputs: Mapping[str, np.ndarray] | None = None,
-    ) -> RowFunction:
-        """This barrier's row in a filter on ``plant`` (see ``barriers/base.py``).
-
-        Appends ``point`` to ``points`` unless it is there already and returns
-        ``fill_row(b, q, v, P, K) -> (h, hdot, hddot_drift)``: the shape's
-        :meth:`Barrier.fill_row` at the point's ``P[k]`` and ``K[k]``. For a
-        moving obstacle, ``inputs[barrier.motion_port]`` is the array of ``(c,
-        cdot, cddot)`` the filter refills every tick, and the row is the
-        shape's relative to c (:meth:`MovingBarrier.moving_row`).
-        """
-        if self.point not in points:
-            points.append(self.point)
-        k = points.index(self.point)
-        if isinstance(self.barrier, MovingBarrier):
-            port = self.barrier.motion_port
-            if inputs is None or port not in inputs:
-                raise ConfigurationError(
-                    f"{self.label}: a moving obstacle's row needs the input "
-                    f"{port!r} (bind_row(plant, points, inputs))"
-                )
-            shape_row = self.barrier.moving_row(inputs[port], plant.num_velocities())
-        else:
-            shape_row = self.barrier.fill_row
-
-        def fill_row(b, q, v, P, K):
-            return shape_row(b, P[k], K[k])
-
-        return fill_row
 
 
 def inflated(barrier: Barrier, radius_m: float) -> Barrier:

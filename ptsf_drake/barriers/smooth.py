@@ -14,7 +14,7 @@ import math
 
 import numpy as np
 
-from ptsf_drake.barriers.base import Barrier
+from ptsf_drake.barriers.base import Barrier, ShapeRows, row_products
 from ptsf_drake.checks import (
     as_finite,
     as_nonnegative,
@@ -46,6 +46,46 @@ def smooth_square(s: float, delta: float) -> tuple[float, float, float]:
         return s * s + delta * delta / 3.0, 2.0 * s, 2.0
     u = s + delta
     return u**3 / (6.0 * delta), u * u / (2.0 * delta), u / delta
+
+
+def smooth_square_array(s: np.ndarray, delta: np.ndarray):
+    """:func:`smooth_square` of every entry of ``s`` (``delta`` broadcast)."""
+    u = s + delta
+    above = s >= delta
+    below = s <= -delta
+    psi = np.where(above, s * s + delta * delta / 3.0, u**3 / (6.0 * delta))
+    d1 = np.where(above, 2.0 * s, u * u / (2.0 * delta))
+    d2 = np.where(above, 2.0, u / delta)
+    for x in (psi, d1, d2):
+        x[below] = 0.0
+    return psi, d1, d2
+
+
+def _sums(x: np.ndarray) -> np.ndarray:
+    return x.sum(axis=-1)
+
+
+class BoxRows(ShapeRows):
+    """The box's rows on many points (:meth:`BoxBarrier.fill_row` per row)."""
+
+    def __init__(self, shapes):
+        super().__init__(shapes)
+        self.center = np.array([s.center_m for s in self.shapes]).reshape(-1, 3)
+        self.half = np.array([s.half_extents_m for s in self.shapes]).reshape(-1, 3)
+        self.R = np.array([s.R_WB for s in self.shapes]).reshape(-1, 3, 3)
+        self.delta = np.array([s.smoothing_m for s in self.shapes])[:, None]
+        self.offset = np.array([s._offset for s in self.shapes])
+
+    def evaluate(self, p, K, b):
+        x = np.einsum("nji,nj->ni", self.R, p - self.center)  # R' (p - c)
+        sign = np.where(x >= 0, 1.0, -1.0)
+        psi, d1, d2 = smooth_square_array(np.abs(x) - self.half, self.delta)
+        grad = np.einsum("nij,nj->ni", self.R, sign * d1)
+        row = row_products(grad, K)  # dh/dp [J, Jdot v, J v]
+        b[:] = row[:, :-2]
+        u = np.einsum("ni,nij->nj", K[:, :, -1], self.R)  # R' J v
+        h = _sums(psi) - self.offset
+        return h, row[:, -1].copy(), row[:, -2] + _sums(d2 * u * u)
 
 
 class BoxBarrier(Barrier):
@@ -84,6 +124,7 @@ class BoxBarrier(Barrier):
         ("clearance_m", (1,)),
     )
     inflated_field = "clearance_m"
+    block_type = BoxRows
 
     def __init__(
         self,
@@ -209,6 +250,72 @@ class _SegmentShape(Barrier):
         return t, r - t * self.axis
 
 
+class _SegmentRows(ShapeRows):
+    """Stacked segment geometry: start, unit axis, length, radius, delta."""
+
+    def __init__(self, shapes):
+        super().__init__(shapes)
+        self.start = np.array([s.start_m for s in self.shapes]).reshape(-1, 3)
+        self.axis = np.array([s.axis for s in self.shapes]).reshape(-1, 3)
+        self.length = np.array([s.length_m for s in self.shapes])
+        self.radius = np.array([s.radius_m for s in self.shapes])
+        self.delta = np.array([s.smoothing_m for s in self.shapes])
+        self.offset = np.array([s._offset for s in self.shapes])
+
+    def _split(self, p):
+        r = p - self.start
+        t = _sums(self.axis * r)
+        return t, r - t[:, None] * self.axis
+
+
+class CapsuleRows(_SegmentRows):
+    """The capsule's rows on many points (:meth:`CapsuleBarrier.fill_row`)."""
+
+    def evaluate(self, p, K, b):
+        t, w = self._split(p)
+        hi = smooth_square_array(t - self.length, self.delta)
+        lo = smooth_square_array(-t, self.delta)
+        grad = 2.0 * w + (hi[1] - lo[1])[:, None] * self.axis
+        row = row_products(grad, K)
+        b[:] = row[:, :-2]
+        u = K[:, :, -1]
+        s = _sums(self.axis * u)
+        radial = u - s[:, None] * self.axis
+        curvature = 2.0 * _sums(radial * radial) + (hi[2] + lo[2]) * s * s
+        h = _sums(w * w) + hi[0] + lo[0] - self.offset
+        return h, row[:, -1].copy(), row[:, -2] + curvature
+
+
+class CylinderRows(_SegmentRows):
+    """The cylinder's rows on many points (:meth:`CylinderBarrier.fill_row`)."""
+
+    def evaluate(self, p, K, b):
+        t, w = self._split(p)
+        half = 0.5 * self.length
+        t = t - half
+        rho = np.sqrt(_sums(w * w))
+        radial = smooth_square_array(rho - self.radius, self.delta)
+        axial = smooth_square_array(np.abs(t) - half, self.delta)
+        u = K[:, :, -1]
+        s = _sums(self.axis * u)
+        curved = radial[1] > 0.0  # then rho > R - delta > 0
+        rho_safe = np.where(curved, rho, 1.0)
+        n = np.where(curved[:, None], w / rho_safe[:, None], 0.0)
+        grad = np.copysign(axial[1], t)[:, None] * self.axis + radial[1][:, None] * n
+        c = _sums(n * u)
+        tangential = u - s[:, None] * self.axis
+        curvature = axial[2] * s * s + np.where(
+            curved,
+            radial[2] * c * c
+            + (radial[1] / rho_safe) * (_sums(tangential * tangential) - c * c),
+            0.0,
+        )
+        row = row_products(grad, K)
+        b[:] = row[:, :-2]
+        h = radial[0] + axial[0] - self.offset
+        return h, row[:, -1].copy(), row[:, -2] + curvature
+
+
 class CapsuleBarrier(_SegmentShape):
     r"""Keeps a point outside a capsule (a segment swept by a ball).
 
@@ -233,6 +340,7 @@ class CapsuleBarrier(_SegmentShape):
 
     parameter_fields = (("start_m", (3,)), ("end_m", (3,)), ("radius_m", (1,)))
     inflated_field = "radius_m"
+    block_type = CapsuleRows
 
     def __init__(
         self,
@@ -341,6 +449,7 @@ class CylinderBarrier(_SegmentShape):
         ("clearance_m", (1,)),
     )
     inflated_field = "clearance_m"
+    block_type = CylinderRows
 
     def __init__(
         self,

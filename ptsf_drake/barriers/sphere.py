@@ -2,9 +2,26 @@
 
 import numpy as np
 
-from ptsf_drake.barriers.base import Barrier
+from ptsf_drake.barriers.base import Barrier, ShapeRows, row_dots, row_products
 from ptsf_drake.checks import as_finite, as_nonnegative, as_vector3
 from ptsf_drake.errors import ConfigurationError
+
+
+class SphereRows(ShapeRows):
+    """Eq. 56 on many points: ``dh/dp = 2 (p - c)'``, ``H = 2 I``."""
+
+    def __init__(self, shapes):
+        super().__init__(shapes)
+        self.center = np.array([s.center_m for s in self.shapes]).reshape(-1, 3)
+        self.radius2 = np.array([s.radius_m**2 for s in self.shapes])
+
+    def evaluate(self, p, K, b):
+        d = p - self.center
+        row = row_products(d, K)  # (p - c)' [J, Jdot v, J v]
+        np.multiply(row[:, :-2], 2.0, out=b)  # eq. 24
+        jv = K[:, :, -1]
+        h = row_dots(d, d) - self.radius2
+        return h, 2.0 * row[:, -1], 2.0 * row[:, -2] + 2.0 * row_dots(jv, jv)
 
 
 class SphereBarrier(Barrier):
@@ -18,6 +35,7 @@ class SphereBarrier(Barrier):
 
     parameter_fields = (("center_m", (3,)), ("radius_m", (1,)))
     inflated_field = "radius_m"
+    block_type = SphereRows
 
     def __init__(self, *, center_m, radius_m: float, name: str = "sphere"):
         self.center_m = as_vector3(center_m, "center_m")

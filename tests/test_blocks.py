@@ -1,0 +1,268 @@
+"""The row blocks (barriers/blocks.py) against the per-row reference.
+
+Every family's rows, computed at once with array operations, must equal the
+rows computed one by one (``ptsf_drake.testing.reference_rows``: each row from
+its own point's kinematics and the shape's ``fill_row``) to round-off, on
+random states of Baxter's arm, for every shape, moving obstacles, joint
+limits, a user's shape, an object with only ``bind_row``, margins and obstacle
+parameters changed in a context.
+"""
+
+import numpy as np
+import pytest
+
+from ptsf_drake.barriers import (
+    BoxBarrier,
+    CapsuleBarrier,
+    CylinderBarrier,
+    JointLimitBarrier,
+    MovingBarrier,
+    MovingSphereBarrier,
+    PlaneBarrier,
+    PointBarrier,
+    SphereBarrier,
+    inflated,
+)
+from ptsf_drake.barriers.base import Barrier, GenericShapeRows
+from ptsf_drake.barriers.blocks import BoundRows, PointRows, build_row_set
+from ptsf_drake.baxter.model import TOOL_FRAME, MakeBaxterPlant
+from ptsf_drake.robot_terms import ControlPoint, RobotTerms
+from ptsf_drake.safety_filter import SafetyFilter
+from ptsf_drake.schedules import PrescribedTimeSchedule
+from ptsf_drake.testing import reference_rows
+
+POINTS = [
+    ControlPoint(frame=TOOL_FRAME),
+    ControlPoint(frame="right_hand", p_BQ=(0.0, 0.02, 0.05)),
+    ControlPoint(frame="right_lower_forearm"),
+    ControlPoint(frame="right_lower_forearm", p_BQ=(0.05, 0.0, 0.1)),
+    ControlPoint(frame="right_upper_forearm", p_BQ=(0.0, 0.0, 0.135)),
+]
+
+
+def _rotation(rng):
+    Q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    return Q * np.sign(np.linalg.det(Q))
+
+
+class _Ellipsoid(Barrier):
+    """A user's shape with only h, its derivatives and the distance."""
+
+    def __init__(self, c, D):
+        self.c, self.D, self.name = np.asarray(c), np.diag(D), "ellipsoid"
+
+    def value(self, p):
+        return float((p - self.c) @ self.D @ (p - self.c) - 1.0)
+
+    def gradient(self, p):
+        return 2.0 * self.D @ (p - self.c)
+
+    def hessian(self, p):
+        return 2.0 * self.D
+
+    def distance(self, p):
+        return self.value(p)
+
+
+class _PairRow:
+    """An object with only ``bind_row``: h = |p_a - p_b|^2 - r^2 of two points
+    (both move; b = 2 (p_a - p_b)' (J_a - J_b))."""
+
+    def __init__(self, a, b, r):
+        self.a, self.b, self.r, self.label = a, b, r, "pair"
+
+    def bind_row(self, plant, points):
+        for cp in (self.a, self.b):
+            if cp not in points:
+                points.append(cp)
+        ka, kb = points.index(self.a), points.index(self.b)
+        r2 = self.r**2
+
+        def fill_row(b, q, v, P, K):
+            d = P[ka] - P[kb]
+            Kd = K[ka] - K[kb]
+            row = d @ Kd
+            b[:] = 2.0 * row[:-2]
+            jv = Kd[:, -1]
+            return float(d @ d) - r2, 2.0 * row[-1], 2.0 * row[-2] + 2.0 * jv @ jv
+
+        return fill_row
+
+
+def _shapes(rng):
+    """One or two obstacles of every shape, near the arm's workspace."""
+    c = lambda: rng.uniform([0.4, -0.8, -0.2], [1.0, 0.2, 0.6])  # noqa: E731
+    return [
+        SphereBarrier(center_m=c(), radius_m=0.1, name="s0"),
+        inflated(SphereBarrier(center_m=c(), radius_m=0.08, name="s1"), 0.04),
+        PlaneBarrier(normal=rng.normal(size=3), offset_m=-0.3, name="table"),
+        BoxBarrier(
+            center_m=c(),
+            half_extents_m=[0.1, 0.2, 0.15],
+            R_WB=_rotation(rng),
+            clearance_m=0.03,
+            smoothing_m=0.02,
+            name="box",
+        ),
+        CapsuleBarrier(start_m=c(), end_m=c(), radius_m=0.06, name="capsule"),
+        CylinderBarrier(
+            start_m=c(), end_m=c(), radius_m=0.07, clearance_m=0.02, name="cyl"
+        ),
+        _Ellipsoid(c(), [4.0, 9.0, 16.0]),
+        MovingSphereBarrier(radius_m=0.1, name="ball"),
+        MovingBarrier(
+            shape=BoxBarrier(center_m=np.zeros(3), half_extents_m=[0.1, 0.1, 0.1]),
+            name="crate",
+        ),
+    ]
+
+
+def _barriers(rng, plant):
+    """Every shape on every point, interleaved with joint limits and pair rows,
+    so that a block's rows are not consecutive."""
+    out = []
+    for shape in _shapes(rng):
+        for cp in POINTS:
+            out.append(PointBarrier(barrier=shape, point=cp))
+        if len(out) % 2:
+            out.append(JointLimitBarrier(joint="right_e1", side="lower", limit=-0.1))
+    out.insert(3, _PairRow(POINTS[0], POINTS[4], 0.1))
+    out.insert(17, JointLimitBarrier(joint="right_w1", side="upper", limit=1.2))
+    return out
+
+
+def _states(plant, rng, count):
+    lo, hi = plant.GetPositionLowerLimits(), plant.GetPositionUpperLimits()
+    for _ in range(count):
+        yield rng.uniform(lo, hi), rng.normal(scale=1.5, size=lo.size)
+
+
+def _close(got, want, rel=1e-12):
+    """Equal to round-off: ``|got - want| <= rel * max|want|`` (the data's scale)."""
+    scale = max(np.abs(want).max(), 1e-300)
+    assert np.abs(got - want).max() <= rel * scale, np.abs(got - want).max() / scale
+
+
+@pytest.fixture(scope="module")
+def plant():
+    return MakeBaxterPlant()
+
+
+def test_every_block_equals_the_reference_rows_on_random_states(plant):
+    rng = np.random.default_rng(17)
+    barriers = _barriers(rng, plant)
+    rows = build_row_set(plant, barriers)
+    families = {type(b) for b in rows.blocks}
+    # sphere (two obstacles), plane, box, capsule, cylinder, the user shape, the
+    # moving sphere and the moving box; the joint limits; the pair rows.
+    assert families >= {PointRows, BoundRows} and len(rows.blocks) == 10
+    terms = RobotTerms(plant, rows.points)
+    m, n = len(barriers), plant.num_velocities()
+    for q, v in _states(plant, rng, 20):
+        motions = {name: rng.normal(size=9) for name in rows.inputs}
+        for name, value in motions.items():
+            rows.inputs[name][:] = value
+        A, h, hdot, drift = np.full((m, n), np.nan), *np.full((3, m), np.nan)
+        rows.fill(terms.Update(q, v, dynamics=False), q, v, A, h, hdot, drift)
+        want = reference_rows(plant, barriers, q, v, motions)
+        for got, ref in zip((A, h, hdot, drift), want, strict=True):
+            _close(got, ref)
+
+
+def test_shape_blocks_equal_each_shapes_row_in_its_smoothing_band():
+    """Each family's kernel against the shape's own row at points on both
+    sides of its surface (within twice the smoothing), where the smooth
+    shapes switch between their branches."""
+    rng = np.random.default_rng(4)
+    for shape in _shapes(rng)[:7]:
+        N, n = 400, 7
+        # Points around the surface: from the shape's centre outwards.
+        centre = getattr(shape, "center_m", None)
+        if centre is None:
+            centre = (
+                0.5 * (shape.start_m + shape.end_m)
+                if hasattr(shape, "start_m")
+                else getattr(shape, "c", np.zeros(3))
+            )
+        p = centre + rng.normal(scale=0.15, size=(N, 3))
+        K = np.asfortranarray(rng.normal(size=(N, 3, n + 2)))
+        b = np.zeros((N, n))
+        h, hdot, drift = type(shape).block_type([shape] * N).evaluate(p, K, b)
+        for i in range(N):
+            bi = np.zeros(n)
+            want = shape.fill_row(bi, p[i], np.asfortranarray(K[i]))
+            _close(np.concatenate([b[i], [h[i], hdot[i], drift[i]]]), np.r_[bi, want])
+
+
+def test_the_papers_shapes_rows_are_bit_for_bit_a_single_rows():
+    """The sphere and plane blocks compute each row exactly as the shape's
+    ``fill_row`` does (the paper's runs stay identical)."""
+    plant = MakeBaxterPlant()
+    rng = np.random.default_rng(5)
+    shapes = [
+        SphereBarrier(center_m=[0.7, -0.4, 0.2], radius_m=0.15),
+        PlaneBarrier(normal=[0, 0, 1], offset_m=-0.2),
+    ]
+    barriers = [PointBarrier(barrier=s, point=POINTS[0]) for s in shapes]
+    rows = build_row_set(plant, barriers)
+    terms = RobotTerms(plant, rows.points)
+    for q, v in _states(plant, rng, 50):
+        A, out = np.zeros((2, 7)), np.zeros((3, 2))
+        terms.Update(q, v, dynamics=False)
+        rows.fill(terms, q, v, A, *out)
+        kin = terms.points[0]
+        K = np.zeros((3, 9), order="F")
+        K[:, :7], K[:, 7], K[:, 8] = kin.J, kin.Jdot_v, np.dot(kin.J, v)
+        for i, shape in enumerate(shapes):
+            b = np.zeros(7)
+            assert np.array_equal(shape.fill_row(b, kin.p.copy(), K), out[:, i])
+            assert np.array_equal(b, A[i])
+
+
+def test_a_subclass_redefining_h_gets_the_generic_block():
+    class Shifted(SphereBarrier):
+        def value(self, p):
+            return super().value(p) + 0.25
+
+    class Named(SphereBarrier):
+        name = "named"
+
+    assert Shifted.block_type is GenericShapeRows
+    assert Named.block_type is SphereBarrier.block_type
+
+
+def test_a_context_with_changed_obstacles_and_a_margin_gives_the_reference_rows(
+    plant,
+):
+    """SetObstacleParameters rebuilds the context's blocks; CalcRows then
+    gives the reference rows of the new geometry, with the gains (eq. 23)
+    and the margin ``eps ||b_i||``."""
+    rng = np.random.default_rng(23)
+    shapes = _shapes(rng)
+    statics = [s for s in shapes if not isinstance(s, MovingBarrier | _Ellipsoid)]
+    barriers = [PointBarrier(barrier=s, point=cp) for s in statics for cp in POINTS]
+    schedule = PrescribedTimeSchedule(T=2.0, c=1.5, mu2_max=1e3)
+    eps = 0.3
+    sf = SafetyFilter(
+        plant=plant, barriers=barriers, schedule=schedule, margin_rad_s2=eps
+    )
+    context = sf.CreateDefaultContext()
+    sf.SetObstacleParameters(context, "s0", center_m=[0.2, -0.3, 0.4], radius_m=0.2)
+    sf.SetObstacleParameters(context, "box", half_extents_m=[0.05, 0.3, 0.1])
+    moved = [
+        item.with_parameters(
+            item.barrier.parameter_vector(
+                sf.GetObstacleParameters(context, item.barrier.name)
+            )
+        )
+        for item in barriers
+    ]
+    for q, v in _states(plant, rng, 10):
+        t = rng.uniform(0.0, 1.9)
+        A, a, h, hdot = sf.CalcRows(t, q, v, context)
+        A0, h0, hdot0, drift0 = reference_rows(plant, moved, q, v)
+        k1, k0 = schedule.gains(t)
+        a0 = -drift0 - k1 * hdot0 - k0 * h0 + eps * np.linalg.norm(A0, axis=1)
+        for got, ref in ((A, A0), (h, h0), (hdot, hdot0), (a, a0)):
+            _close(got, ref, rel=1e-11)
+        assert not np.allclose(h, reference_rows(plant, barriers, q, v)[1])
