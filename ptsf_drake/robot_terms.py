@@ -119,11 +119,13 @@ class RobotTerms:
         groups: dict[int, list[int]] = {}
         for i, frame in enumerate(self._frames):
             groups.setdefault(int(frame.index()), []).append(i)
+        self._single = n_points == 1
         self._groups = [
             (
                 self._frames[members[0]],
                 np.hstack([self._offsets[i] for i in members]),
-                np.array(members),
+                _members_index(members),
+                len(members),
                 len(members) == 1 and not self._offsets[members[0]].any(),
             )
             for members in groups.values()
@@ -200,7 +202,7 @@ class RobotTerms:
                 )
         if kinematics:
             kV, world = JacobianWrtVariable.kV, self._world
-            for frame, p_BQ, members, origin in self._groups:
+            for frame, p_BQ, at, count, origin in self._groups:
                 J = plant.CalcJacobianTranslationalVelocity(
                     ctx, kV, frame, p_BQ, world, world
                 )
@@ -208,17 +210,28 @@ class RobotTerms:
                     ctx, kV, frame, p_BQ, world, world
                 )
                 if origin:  # one point, the frame's origin: its pose's translation
-                    i = members[0]
-                    self.P[i] = frame.CalcPoseInWorld(ctx).translation()
-                    self.J[i] = J
-                    self.Jdot_v[i] = Jdot_v[:, 0]
+                    self.P[at] = frame.CalcPoseInWorld(ctx).translation()
+                    self.J[at] = J
+                    self.Jdot_v[at] = Jdot_v[:, 0]
                     continue
-                self.P[members] = plant.CalcPointsPositions(ctx, frame, p_BQ, world).T
-                self.J[members] = J.reshape(len(members), 3, -1)
-                self.Jdot_v[members] = Jdot_v.T
-            if self.points:
+                self.P[at] = plant.CalcPointsPositions(ctx, frame, p_BQ, world).T
+                self.J[at] = J.reshape(count, 3, -1)
+                self.Jdot_v[at] = Jdot_v.T
+            if self._single:
+                np.dot(self.J[0], v, out=self.Jv[0])  # J v (eq. 20's J v)
+            elif self.points:
                 np.matmul(self.J, v, out=self.Jv)  # J_k v of every point at once
         return self
+
+
+def _members_index(members: list[int]) -> int | slice | np.ndarray:
+    """The index of a frame's points in the stacked arrays: an int for one
+    point, a slice for consecutive ones (views, not copies), else an array."""
+    if len(members) == 1:
+        return members[0]
+    if members == list(range(members[0], members[0] + len(members))):
+        return slice(members[0], members[0] + len(members))
+    return np.array(members)
 
 
 def joint_damping(plant: MultibodyPlant) -> np.ndarray:

@@ -849,12 +849,27 @@ class SafetyFilter(LeafSystem):
         """
         A, h, hdot, drift = out.A, out.h, out.hdot, out.drift
         rows.fill(terms, q, v, A, h, hdot, drift)
+        lb, threshold, tol, margin = (
+            out.lb,
+            out.active_threshold,
+            self._tol,
+            self._margin,
+        )
+        if lb.size <= _GAINS_BY_ROW:  # fewer numpy calls: Python floats
+            for i, (d_i, hdot_i, h_i) in enumerate(
+                zip(drift.tolist(), hdot.tolist(), h.tolist(), strict=True)
+            ):
+                a = -d_i - (k1 * hdot_i + k0 * h_i)  # eq. 23 (PTSf) or eq. 58 (ESf)
+                b = A[i]
+                lb[i] = a + margin * math.sqrt(b @ b) if margin else a
+                threshold[i] = tol * (1.0 + abs(a))  # of the "active" diagnostic
+            return
         a = -drift - (k1 * hdot + k0 * h)  # eq. 23 (PTSf) or eq. 58 (ESf)
-        if self._margin:  # a_i + eps ||b_i|| (module docstring)
-            np.add(a, self._margin * np.sqrt(np.einsum("ij,ij->i", A, A)), out=out.lb)
+        if margin:  # a_i + eps ||b_i|| (module docstring)
+            np.add(a, margin * np.sqrt(np.einsum("ij,ij->i", A, A)), out=lb)
         else:
-            out.lb[:] = a
-        np.multiply(self._tol, 1.0 + np.abs(a), out=out.active_threshold)
+            lb[:] = a
+        np.multiply(tol, 1.0 + np.abs(a), out=threshold)
 
     def _nominal_acceleration(self, terms, tau_nom, dhat=None):
         """Eq. 27, ``nu_nom = M^-1 (B tau_nom - C v - G - F [+ dhat])``."""
@@ -1216,6 +1231,11 @@ def _read_optional(context, port):
             f"values {value.tolist()} at t={context.get_time():g} s"
         )
     return value
+
+
+_GAINS_BY_ROW = 8
+"""Up to this many rows the gains and the margin are added row by row (fewer
+numpy calls); beyond, in one vectorized pass."""
 
 
 def _sigma_min(terms: RobotTerms) -> float:

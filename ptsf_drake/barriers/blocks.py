@@ -66,6 +66,13 @@ class RowBlock(ABC):
         ``drift[rows]`` (hddot at nu = 0, eq. 22) at the state (q, v)."""
 
 
+_BY_ROW = 4
+"""A static block of at most this many rows is filled row by row with each
+shape's :meth:`~ptsf_drake.barriers.Barrier.fill_row` (equal to its kernel's
+rows bit for bit for the sphere and the plane, ``tests/test_blocks.py``):
+fewer numpy calls than the array operations on so few rows."""
+
+
 def _gather(K: np.ndarray, k: np.ndarray) -> np.ndarray:
     """``K[k]`` with each 3 x (n + 2) matrix Fortran-ordered, as the
     filter's (so that the rows' products match a single point's)."""
@@ -120,8 +127,18 @@ class PointRows(RowBlock):
             shapes = [shape.shape for shape in shapes]
         self.kernel = type(shapes[0]).block_type(shapes)
         self._b = np.zeros((self.rows.size, plant.num_velocities()))
+        self._by_row = (
+            list(zip(self.rows.tolist(), self._k.tolist(), shapes, strict=True))
+            if self._motions is None and self.rows.size <= _BY_ROW
+            else None
+        )
 
     def fill(self, kin, q, v, A, h, hdot, drift):
+        if self._by_row is not None:
+            P, K = kin.P, kin.K
+            for i, k, shape in self._by_row:
+                h[i], hdot[i], drift[i] = shape.fill_row(A[i], P[k], K[k])
+            return
         if self._motions is None and self._all_points:
             p, K = kin.P, kin.K
         else:
