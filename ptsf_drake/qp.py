@@ -1,0 +1,159 @@
+"""The filter's QP (eqs. 25-26) on a working set of its rows, with the exact answer.
+
+``nu_safe = argmin ||w - nu_nom||^2  s.t.  A w >= lb`` (and, optionally, the
+torque rows ``lo <= G w <= hi`` of eq. 28) has hundreds of rows on a whole
+arm among obstacles, of which a few bind. :class:`WorkingSetQP` gives the
+solver only a working set W of them: the rows active at the last solve plus
+the rows nu_nom violates; it solves, checks every row at the solution, adds
+the violated ones to W and solves again, until none is violated. The last
+solution meets every row and minimises the cost over a superset of the
+feasible set, so it is the full QP's solution (the cost is strictly convex),
+to the solver's tolerance. A failed solve (infeasible rows in W are
+infeasible in the full set too; a solver error) fails the whole solve.
+
+The solver sees one program per size of W, built on first use and cached
+(DAQP through Drake needs a program of fixed size; a program of all m rows
+with the rows outside W given ``lb = -inf`` costs as much as the full QP).
+"""
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from pydrake.solvers import (
+    MathematicalProgram,
+    MathematicalProgramResult,
+    SolutionResult,
+    SolverInterface,
+)
+
+VIOLATION_TOLERANCE = 1e-9
+"""A row outside W is violated when its slack ``A_i w - lb_i`` is below
+``-VIOLATION_TOLERANCE (1 + |lb_i|)``."""
+
+
+class _Program:
+    """Eqs. 25-26 with k rows (and the torque rows when limited), built once."""
+
+    def __init__(self, n: int, k: int, limited: bool):
+        self.prog = MathematicalProgram()
+        self.w = self.prog.NewContinuousVariables(n, "nu")
+        self.prog.AddQuadraticCost(np.eye(n), np.zeros(n), self.w, is_convex=True)
+        self.cost = self.prog.AddLinearCost(np.zeros(n), 0.0, self.w).evaluator()
+        self.ub = np.full(k, np.inf)
+        self.rows = (
+            self.prog.AddLinearConstraint(
+                np.zeros((k, n)), np.zeros(k), self.ub, self.w
+            ).evaluator()
+            if k
+            else None
+        )
+        self.torque = (
+            self.prog.AddLinearConstraint(
+                np.eye(n), np.full(n, -np.inf), np.full(n, np.inf), self.w
+            ).evaluator()
+            if limited
+            else None
+        )
+        self.result = MathematicalProgramResult()
+
+
+@dataclass
+class WorkingSetSolution:
+    """What :meth:`WorkingSetQP.Solve` found."""
+
+    nu: np.ndarray | None
+    """The solution, or None when a solve failed or was not finite."""
+    rows_solved: int
+    """The rows given to the solver in the last round."""
+    rounds: int
+    """The solves needed (0: none)."""
+
+
+class WorkingSetQP:
+    """Eqs. 25-26 on a working set of the m rows of an n-dof filter.
+
+    Args:
+        n: the number of joints (variables).
+        m: the number of rows.
+        solver: the solver instance (e.g. ``DaqpSolver()``).
+        tolerance: see :data:`VIOLATION_TOLERANCE`.
+        active_tolerance: a row whose slack at the solution is below this
+            times ``1 + |lb_i|`` is active: it starts the next solve's W.
+    """
+
+    def __init__(
+        self,
+        n: int,
+        m: int,
+        solver: SolverInterface,
+        tolerance: float = VIOLATION_TOLERANCE,
+        active_tolerance: float = 1e-6,
+    ):
+        self.n, self.m = n, m
+        self.solver = solver
+        self.tolerance = float(tolerance)
+        self.active_tolerance = float(active_tolerance)
+        self._programs: dict[tuple[int, bool], _Program] = {}
+        self.active = np.zeros(m, dtype=bool)
+        """The rows active at the last solution (the next solve's start)."""
+
+    def __deepcopy__(self, memo):
+        return WorkingSetQP(
+            self.n, self.m, self.solver, self.tolerance, self.active_tolerance
+        )
+
+    def _program(self, k: int, limited: bool) -> _Program:
+        key = (k, limited)
+        program = self._programs.get(key)
+        if program is None:
+            program = self._programs[key] = _Program(self.n, k, limited)
+        return program
+
+    def Solve(
+        self,
+        A: np.ndarray,
+        lb: np.ndarray,
+        nu_nom: np.ndarray,
+        slack_nom: np.ndarray | None = None,
+        torque=None,
+    ) -> WorkingSetSolution:
+        """``argmin ||w - nu_nom||^2 s.t. A w >= lb`` (and ``torque``).
+
+        Args:
+            A, lb: the m rows.
+            nu_nom: the nominal acceleration.
+            slack_nom: ``A nu_nom - lb`` when already computed.
+            torque: optional ``(G, lo, hi)``: the rows ``lo <= G w <= hi``,
+                always given to the solver.
+        """
+        if slack_nom is None:
+            slack_nom = A @ nu_nom - lb
+        scale = 1.0 + np.abs(lb)
+        tol = self.tolerance * scale
+        working = self.active | (slack_nom < 0.0)
+        limited = torque is not None
+        rounds = 0
+        while True:
+            index = np.flatnonzero(working)
+            program = self._program(index.size, limited)
+            program.cost.UpdateCoefficients(-nu_nom)
+            if program.rows is not None:
+                program.rows.UpdateCoefficients(A[index], lb[index], program.ub)
+            if limited:
+                program.torque.UpdateCoefficients(*torque)
+            rounds += 1
+            self.solver.Solve(program.prog, None, None, program.result)
+            result = program.result
+            if result.get_solution_result() != SolutionResult.kSolutionFound:
+                return WorkingSetSolution(None, index.size, rounds)
+            nu = result.get_x_val()
+            if not math.isfinite(nu.sum()):
+                return WorkingSetSolution(None, index.size, rounds)
+            slack = A @ nu - lb
+            violated = (slack < -tol) & ~working
+            if not violated.any():
+                # The rows binding at the solution start the next solve.
+                self.active = working & (slack <= self.active_tolerance * scale)
+                return WorkingSetSolution(nu, index.size, rounds)
+            working |= violated
