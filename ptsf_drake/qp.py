@@ -11,7 +11,10 @@ feasible set, so it is the full QP's solution (the cost is strictly convex),
 to the solver's tolerance. A failed solve (infeasible rows in W are
 infeasible in the full set too; a solver error) fails the whole solve.
 
-The solver sees one program per size of W, built on first use and cached
+Up to :data:`ALL_ROWS` rows, or when W holds more than a quarter of them
+(:data:`WORKING_SET_SHARE`), the solver is given every row: the same answer,
+and a working set would not save time. The solver sees
+one program per size of W, built on first use and cached
 (DAQP through Drake needs a program of fixed size; a program of all m rows
 with the rows outside W given ``lb = -inf`` costs as much as the full QP).
 """
@@ -32,6 +35,17 @@ VIOLATION_TOLERANCE = 1e-9
 ``-VIOLATION_TOLERANCE (1 + |lb_i|)``."""
 
 
+ALL_ROWS = 8
+"""Up to this many rows the solver is given them all (a working set saves
+nothing on so few; the answer is the same)."""
+
+WORKING_SET_SHARE = 4
+"""W is given to the solver only while it holds at most 1/4 of the rows;
+beyond, every row (measured on a 21-sphere arm, DAQP through Drake: the
+solver's cost grows by about 0.1 us a row, while gathering W and checking
+the rows costs more than that for a W of a third of 441 rows)."""
+
+
 class _Program:
     """Eqs. 25-26 with k rows (and the torque rows when limited), built once."""
 
@@ -41,6 +55,8 @@ class _Program:
         self.prog.AddQuadraticCost(np.eye(n), np.zeros(n), self.w, is_convex=True)
         self.cost = self.prog.AddLinearCost(np.zeros(n), 0.0, self.w).evaluator()
         self.ub = np.full(k, np.inf)
+        self.A = np.zeros((k, n), order="F")  # W's rows, gathered in place
+        self.lb = np.zeros(k)
         self.rows = (
             self.prog.AddLinearConstraint(
                 np.zeros((k, n)), np.zeros(k), self.ub, self.w
@@ -58,7 +74,7 @@ class _Program:
         self.result = MathematicalProgramResult()
 
 
-@dataclass
+@dataclass(slots=True)
 class WorkingSetSolution:
     """What :meth:`WorkingSetQP.Solve` found."""
 
@@ -68,6 +84,8 @@ class WorkingSetSolution:
     """The rows given to the solver in the last round."""
     rounds: int
     """The solves needed (0: none)."""
+    slack: np.ndarray | None
+    """``A nu - lb`` of every row at the solution."""
 
 
 class WorkingSetQP:
@@ -117,6 +135,7 @@ class WorkingSetQP:
         nu_nom: np.ndarray,
         slack_nom: np.ndarray | None = None,
         torque=None,
+        active_threshold: np.ndarray | None = None,
     ) -> WorkingSetSolution:
         """``argmin ||w - nu_nom||^2 s.t. A w >= lb`` (and ``torque``).
 
@@ -126,34 +145,49 @@ class WorkingSetQP:
             slack_nom: ``A nu_nom - lb`` when already computed.
             torque: optional ``(G, lo, hi)``: the rows ``lo <= G w <= hi``,
                 always given to the solver.
+            active_threshold: per row, the slack below which it is active
+                (default: ``active_tolerance (1 + |lb_i|)``).
         """
         if slack_nom is None:
             slack_nom = A @ nu_nom - lb
-        scale = 1.0 + np.abs(lb)
-        tol = self.tolerance * scale
-        working = self.active | (slack_nom < 0.0)
         limited = torque is not None
+        m = self.m
+        # None: every row, one solve, nothing left to check.
+        working = None if m <= ALL_ROWS else self.active | (slack_nom < 0.0)
         rounds = 0
         while True:
-            index = np.flatnonzero(working)
-            program = self._program(index.size, limited)
+            k = m
+            if working is not None:
+                k = int(np.count_nonzero(working))
+                if WORKING_SET_SHARE * k > m:  # all the rows cost about as much
+                    working, k = None, m
+            program = self._program(k, limited)
             program.cost.UpdateCoefficients(-nu_nom)
             if program.rows is not None:
-                program.rows.UpdateCoefficients(A[index], lb[index], program.ub)
+                if working is None:
+                    program.rows.UpdateCoefficients(A, lb, program.ub)
+                else:
+                    np.compress(working, A, axis=0, out=program.A)
+                    np.compress(working, lb, out=program.lb)
+                    program.rows.UpdateCoefficients(program.A, program.lb, program.ub)
             if limited:
                 program.torque.UpdateCoefficients(*torque)
             rounds += 1
             self.solver.Solve(program.prog, None, None, program.result)
             result = program.result
             if result.get_solution_result() != SolutionResult.kSolutionFound:
-                return WorkingSetSolution(None, index.size, rounds)
+                return WorkingSetSolution(None, k, rounds, None)
             nu = result.get_x_val()
             if not math.isfinite(nu.sum()):
-                return WorkingSetSolution(None, index.size, rounds)
+                return WorkingSetSolution(None, k, rounds, None)
             slack = A @ nu - lb
-            violated = (slack < -tol) & ~working
-            if not violated.any():
-                # The rows binding at the solution start the next solve.
-                self.active = working & (slack <= self.active_tolerance * scale)
-                return WorkingSetSolution(nu, index.size, rounds)
-            working |= violated
+            if working is not None and slack.min() < 0.0:
+                violated = (slack < -self.tolerance * (1.0 + np.abs(lb))) & ~working
+                if violated.any():
+                    working |= violated
+                    continue
+            if m > ALL_ROWS:  # the rows binding at nu start the next solve
+                if active_threshold is None:
+                    active_threshold = self.active_tolerance * (1.0 + np.abs(lb))
+                self.active = slack <= active_threshold
+            return WorkingSetSolution(nu, k, rounds, slack)

@@ -114,6 +114,7 @@ from ptsf_drake.errors import (
     NonFiniteSignalError,
     UnsafeInitialStateError,
 )
+from ptsf_drake.qp import WorkingSetQP
 from ptsf_drake.robot_terms import ControlPoint, RobotTerms
 from ptsf_drake.schedules import GainSchedule
 
@@ -168,6 +169,11 @@ class _Workspace:
         self.limited = _LimitedProgram(n, n_rows) if torque_limited else None
         self.relaxation = None  # the stage-1 program, built on first use
         self.solver = solver
+        # Eqs. 25-26 on a working set of the rows (ptsf_drake/qp.py); the
+        # programs above (all the rows) serve the relaxation.
+        self.qp = WorkingSetQP(n, n_rows, solver)
+        self.rows_solved = 0  # of the tick's last solve, and its solves
+        self.rounds = 0
         self.result = MathematicalProgramResult()
         # With record_timing only (48 bytes a tick): the wall time of each tick,
         # and per tick its 5 phases (_PHASES), which sum to it.
@@ -315,7 +321,10 @@ class SafetyFilter(LeafSystem):
     ``max_violation`` (the largest ``max(0, a_i - b_i' nu) / ||b_i||`` of the
     commanded nu over the rows with ``b_i != 0``, rad/s^2; 0 when the QP was
     solved), ``unreachable_rows`` (violated rows with ``b_i = 0``) and
-    ``torque_limits_active`` (actuators at a torque limit). Use
+    ``torque_limits_active`` (actuators at a torque limit), ``rows_solved``
+    (the rows the QP's last solve was given: a working set, ``qp.py``; 0
+    when nu_nom met every row) and ``qp_rounds`` (the solves of the tick).
+    Use
     :meth:`diagnostics_slices` to index it.
 
     Args:
@@ -470,6 +479,8 @@ class SafetyFilter(LeafSystem):
         self._violation_index = sl["max_violation"].start
         self._unreachable_index = sl["unreachable_rows"].start
         self._limits_active_index = sl["torque_limits_active"].start
+        self._rows_solved_index = sl["rows_solved"].start
+        self._rounds_index = sl["qp_rounds"].start
         self._tau_index = self.DeclareDiscreteState(n)
         self._diag_index = self.DeclareDiscreteState(self._slices["_size"])
         self.DeclareInitializationDiscreteUpdateEvent(self._Initialize)
@@ -626,6 +637,8 @@ class SafetyFilter(LeafSystem):
             ("max_violation", 1),
             ("unreachable_rows", 1),
             ("torque_limits_active", 1),
+            ("rows_solved", 1),
+            ("qp_rounds", 1),
         ]
         slices, start = {}, 0
         for name, size in names:
@@ -911,6 +924,7 @@ class SafetyFilter(LeafSystem):
         its eq. 28 torque when the limits' check computed it (else None),
         slack A nu - a, solver seconds, seconds computing M)."""
         A, a = ws.A, ws.lb
+        ws.rows_solved = ws.rounds = 0
         slack = A @ nu_nom - a
         # Rows and nu_nom finite (a finite sum proves it); non-finite rows are
         # not given to the solver (the eq. 29 fallback handles them).
@@ -931,28 +945,37 @@ class SafetyFilter(LeafSystem):
             terms.UpdateMassMatrix()
             mass_s = clock() - t_mass
         t_solve = clock()
-        nu, tau = nu_nom, None
-        if slack.min() < 0.0:  # eqs. 25-26
-            ws.cost.UpdateCoefficients(-nu_nom)
-            ws.constraint.UpdateCoefficients(A, a, ws.ub)
-            nu = _solution(ws.solver, ws.prog, ws.result)
+        nu, tau, nu_slack = nu_nom, None, slack
+        if slack.min() < 0.0:  # eqs. 25-26, on a working set of the rows
+            solution = ws.qp.Solve(
+                A, a, nu_nom, slack, active_threshold=ws.active_threshold
+            )
+            nu, nu_slack = solution.nu, solution.slack
+            ws.rows_solved, ws.rounds = solution.rows_solved, solution.rounds
         if nu is not None and self._tau_lo is not None:
             # The limits' rows too, if that solution (or nu_nom) exceeds them.
             G = self._torque_map(terms)
             tau = tau_nom + G @ (nu - nu_nom)  # eq. 28
             if not self._within_limits(tau):
-                nu, tau = self._solve_limited(ws, G, a, tau_nom, nu_nom), None
+                solution = self._solve_limited(ws, G, a, tau_nom, nu_nom)
+                nu, nu_slack, tau = solution.nu, solution.slack, None
         solve_s = clock() - t_solve
-        return nu, tau, (None if nu is None else A @ nu - a), solve_s, mass_s
+        return nu, tau, nu_slack, solve_s, mass_s
 
     def _solve_limited(self, ws, G, lb, tau_nom, nu_nom):
-        """Eqs. 25-26 with the rows ``A w >= lb`` and the torque limits."""
-        qp = ws.limited
-        qp.cost.UpdateCoefficients(-nu_nom)
-        if qp.constraint is not None:
-            qp.constraint.UpdateCoefficients(ws.A, lb, ws.ub)
-        self._update_torque_rows(qp.torque, G, tau_nom, nu_nom)
-        return _solution(ws.solver, qp.prog, qp.result)
+        """Eqs. 25-26 with the rows ``A w >= lb`` (a working set of them) and
+        the torque limits: the :class:`~ptsf_drake.qp.WorkingSetSolution`."""
+        c = G @ nu_nom - tau_nom
+        solution = ws.qp.Solve(
+            ws.A,
+            lb,
+            nu_nom,
+            torque=(G, self._tau_lo + c, self._tau_hi + c),
+            active_threshold=ws.active_threshold,
+        )
+        ws.rows_solved = solution.rows_solved
+        ws.rounds += solution.rounds
+        return solution
 
     def _fallback(self, ws, terms, v, k1, tau_nom, nu_nom):
         """Eq. 29 with the stacked Jacobian where it meets every row and
@@ -1085,6 +1108,8 @@ class SafetyFilter(LeafSystem):
             diag[self._violation_index] = diag[self._unreachable_index] = 0.0
         if self._tau_lo is not None:
             diag[self._limits_active_index] = self._count_at_limits(tau)
+        diag[self._rows_solved_index] = ws.rows_solved
+        diag[self._rounds_index] = ws.rounds
         discrete_state.get_mutable_vector(self._diag_index).SetFromVector(diag)
 
     def _clip_to_limits(self, ws, terms, tau, tau_nom, nu_nom, slack):

@@ -31,7 +31,7 @@ def _scene(rng, m, n=7):
     A = rng.normal(size=(m, n)) * 10.0 ** rng.uniform(-2, 2, size=(m, 1))
     x0 = rng.normal(size=n)
     tight = rng.random(m) < min(0.2, 8.0 / m)
-    slack = np.where(tight, 0.0, rng.exponential(2.0, size=m))
+    slack = np.where(tight, 0.0, rng.exponential(4.0, size=m))
     return A, A @ x0 - slack * np.linalg.norm(A, axis=1), x0
 
 
@@ -39,7 +39,7 @@ def _scene(rng, m, n=7):
 def test_the_working_set_solution_is_the_full_qps(m):
     rng = np.random.default_rng(m)
     qp = WorkingSetQP(7, m, DaqpSolver())
-    several_rounds = 0
+    several_rounds = partial = 0
     for _ in range(30):
         A, lb, x0 = _scene(rng, m)
         for _ in range(4):  # ticks: the same scene, the nominal moving on
@@ -55,8 +55,9 @@ def test_the_working_set_solution_is_the_full_qps(m):
             assert slack.min() >= -1e-9 * (1.0 + np.abs(lb)).max()
             assert got.rows_solved <= m
             several_rounds += got.rounds > 1
-    if m > 3:  # the loop that adds violated rows is exercised
-        assert several_rounds > 0
+            partial += got.rows_solved < m
+    if m > 3:  # a working set, and the loop that adds violated rows, exercised
+        assert several_rounds > 0 and partial > 0
 
 
 def test_torque_rows_are_always_given_and_infeasible_rows_fail():
@@ -82,3 +83,72 @@ def test_torque_rows_are_always_given_and_infeasible_rows_fail():
     A = np.vstack([np.eye(n)[:1], -np.eye(n)[:1], rng.normal(size=(m - 2, n))])
     lb = np.r_[1.0, 1.0, np.full(m - 2, -1e3)]
     assert qp.Solve(A, lb, np.zeros(n)).nu is None
+
+
+def test_a_whole_arm_filter_on_a_working_set_gives_the_full_qps_torque():
+    """Closed loop of a 9-point arm among 20 spheres and a table (189 rows):
+    every tick's tau_safe equals the tick computed with one program of all
+    the rows (``reference_tick``), while the filter's solver was given only
+    a working set on some ticks."""
+    from ptsf_drake.barriers import PlaneBarrier, SphereBarrier, whole_arm_barriers
+    from ptsf_drake.baxter.model import MakeBaxterPlant
+    from ptsf_drake.baxter.scenario import Q_START
+    from ptsf_drake.robot_terms import ControlPoint, RobotTerms
+    from ptsf_drake.safety_filter import SafetyFilter
+    from ptsf_drake.schedules import PrescribedTimeSchedule
+    from ptsf_drake.testing import FilterHarness, reference_tick
+
+    plant = MakeBaxterPlant()
+    frames = ["right_upper_elbow", "right_lower_forearm", "right_hand"]
+    points = [
+        ControlPoint(frame=f, p_BQ=(0, 0, z)) for f in frames for z in (0, 0.06, 0.12)
+    ]
+    q0 = np.array(Q_START)
+    qg = q0 + np.array([0.6, 0.5, -0.4, -0.6, 0.5, 0.4, -0.3])
+    terms = RobotTerms(plant, points)
+    path = []
+    for s in np.linspace(0.0, 1.0, 30):
+        terms.Update(q0 + s * (qg - q0), np.zeros(7), dynamics=False)
+        path.append(terms.P.copy())
+    start, path = path[0], np.concatenate(path)
+    rng = np.random.default_rng(11)
+    spheres = []
+    while len(spheres) < 20:  # clear of the start, a few near the path
+        c = rng.uniform(path.min(0) - 0.5, path.max(0) + 0.5)
+        d0 = np.linalg.norm(start - c, axis=1).min()
+        near = np.linalg.norm(path - c, axis=1).min() < 0.2
+        if d0 > 0.2 and (near or len(spheres) >= 4):
+            spheres.append(
+                SphereBarrier(center_m=c, radius_m=0.05, name=f"s{len(spheres)}")
+            )
+    table = PlaneBarrier(offset_m=path[:, 2].min() - 0.1, name="table")
+    barriers = whole_arm_barriers([*spheres, table], points, radii_m=[0.05] * 9)
+    schedule = PrescribedTimeSchedule(T=10.0, c=2.0, mu2_max=1e3)
+    sf = SafetyFilter(plant=plant, barriers=barriers, schedule=schedule)
+    harness, context = FilterHarness(sf), plant.CreateDefaultContext()
+    model = RobotTerms(plant)
+    q, v, partial, m = q0.copy(), np.zeros(7), 0, len(barriers)
+    for k in range(400):
+        model.Update(q, v)
+        tau_nom = model.bias + model.M @ (4.0 * (qg - q) - 4.0 * v)
+        values = harness.Tick(1e-3 * k, q, v, tau_nom)
+        diag = harness.diagnostics(values)
+        tau = harness.safe_torque(values)
+        if diag["qp_rounds"][0] > 0:
+            ref = reference_tick(
+                plant,
+                context,
+                barriers,
+                schedule,
+                1e-3 * k,
+                q,
+                v,
+                tau_nom,
+                solver=DaqpSolver(),
+            )
+            scale = 1.0 + np.abs(ref.tau_safe).max()
+            assert np.abs(tau - ref.tau_safe).max() <= 1e-6 * scale
+            partial += 0 < diag["rows_solved"][0] < m
+        v = v + 1e-3 * np.linalg.solve(model.M, tau - model.bias)
+        q = q + 1e-3 * v
+    assert partial > 0
