@@ -80,22 +80,12 @@ gradient) is not relaxed: eq. 29, which brakes the joints, is kept (status 2).
 
 import copy
 import math
-import time
-from array import array
 from collections.abc import Sequence
-from types import SimpleNamespace
 
 import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.multibody.plant import MultibodyPlant
-from pydrake.solvers import (
-    DaqpSolver,
-    MathematicalProgram,
-    MathematicalProgramResult,
-    SolutionResult,
-    SolverInterface,
-    SolverOptions,
-)
+from pydrake.solvers import SolverInterface
 from pydrake.systems.framework import (
     BasicVector,
     Context,
@@ -105,161 +95,23 @@ from pydrake.systems.framework import (
     LeafSystem,
     ValueProducer,
 )
-from scipy.linalg import lapack
 
 from ptsf_drake.barriers import JointLimitBarrier, PointBarrier
-from ptsf_drake.barriers.blocks import RowSet, block_type_of, input_ports_of
+from ptsf_drake.barriers.blocks import RowSet
+from ptsf_drake.engine import (  # noqa: F401 (the status codes, re-exported)
+    _PHASES,
+    QP_FAILED_FEASIBLE_FALLBACK,
+    QP_FAILED_UNCERTIFIED_FALLBACK,
+    QP_RELAXED,
+    QP_SOLVED,
+    FilterEngine,
+)
 from ptsf_drake.errors import (
     ConfigurationError,
     NonFiniteSignalError,
     UnsafeInitialStateError,
 )
-from ptsf_drake.qp import WorkingSetQP
-from ptsf_drake.robot_terms import ControlPoint, RobotTerms
 from ptsf_drake.schedules import GainSchedule
-
-# Status codes reported in the diagnostics' ``qp_status`` entry.
-QP_SOLVED = 0
-QP_FAILED_FEASIBLE_FALLBACK = 1  # eq. 29 used, and it satisfies every row
-QP_FAILED_UNCERTIFIED_FALLBACK = 2  # eq. 29 used, but some row is not met (a
-# violated row with b = 0, non-finite rows, or the relaxation failed): no
-# guarantee for this tick
-QP_RELAXED = 3  # the QP failed and eq. 29 does not hold: the least-violation
-# relaxation (module docstring); ``max_violation`` says by how much
-_UNREACHABLE_ROW = 1e-9  # ||b_i|| below this: no acceleration changes the row
-
-_PHASES = ("robot_terms", "barrier_rows", "qp_update", "qp_solve", "output")
-
-
-class _Workspace:
-    """Per-context scratch: the controller-side model and the QP built once.
-
-    The cost of eq. 25, ``1/2 w'w - nu_nom' w``, is a fixed quadratic cost
-    plus a linear cost: a tick only updates the linear cost's vector (0.3 us
-    against 1.6 us for the quadratic cost's ``UpdateCoefficients``).
-    """
-
-    def __init__(self, plant, points, n_rows, solver, record_timing, torque_limited):
-        self.terms = RobotTerms(plant, points)
-        n = self.terms.nv
-        self.A = np.zeros((n_rows, n), order="F")
-        self.lb = np.zeros(n_rows)
-        self.ub = np.full(n_rows, np.inf)
-        # The diagnostics vector of the tick, written in place (h, hdot, active
-        # and nominal_torque are views into it) and copied out once.
-        self.diag = np.zeros(SafetyFilter._make_slices(n, n_rows)["_size"])
-        sl = SafetyFilter._make_slices(n, n_rows)
-        self.h = self.diag[sl["h"]]
-        self.hdot = self.diag[sl["hdot"]]
-        self.active = self.diag[sl["active"]]
-        self.nominal_torque = self.diag[sl["nominal_torque"]]
-        self.active_threshold = np.zeros(n_rows)
-        self.drift = np.zeros(n_rows)  # hddot at nu = 0 of every row (eq. 22)
-        self.prog = MathematicalProgram()
-        self.w = self.prog.NewContinuousVariables(n, "nu")
-        self.prog.AddQuadraticCost(np.eye(n), np.zeros(n), self.w, is_convex=True)
-        self.cost = self.prog.AddLinearCost(np.zeros(n), 0.0, self.w).evaluator()
-        self.constraint = (
-            self.prog.AddLinearConstraint(self.A, self.lb, self.ub, self.w).evaluator()
-            if n_rows
-            else None
-        )  # eq. 26
-        # With torque limits, the same program with their rows too, solved only
-        # when the solution without them exceeds them.
-        self.limited = _LimitedProgram(n, n_rows) if torque_limited else None
-        self.relaxation = None  # the stage-1 program, built on first use
-        self.solver = solver
-        # Eqs. 25-26 on a working set of the rows (ptsf_drake/qp.py); the
-        # programs above (all the rows) serve the relaxation.
-        self.qp = WorkingSetQP(n, n_rows, solver)
-        self.rows_solved = 0  # of the tick's last solve, and its solves
-        self.rounds = 0
-        self.result = MathematicalProgramResult()
-        # With record_timing only (48 bytes a tick): the wall time of each tick,
-        # and per tick its 5 phases (_PHASES), which sum to it.
-        self.tick_seconds = array("d") if record_timing else None
-        self.tick_phases = array("d") if record_timing else None
-        self._args = (plant, points, n_rows, solver, record_timing, torque_limited)
-
-    def __deepcopy__(self, memo):
-        return _Workspace(*self._args)
-
-    def RecordTick(self, start, t_terms, t_rows, t_qp, solve_s, mass_s):
-        """With record_timing, the tick's seconds and its phases (_PHASES),
-        from its clock readings and the seconds of the solver and of M."""
-        if self.tick_seconds is None:
-            return
-        end = time.perf_counter()
-        self.tick_seconds.append(end - start)
-        self.tick_phases.extend(
-            (
-                t_terms - start + mass_s,  # M counts as a robot term
-                t_rows - t_terms,
-                t_qp - t_rows - solve_s - mass_s,
-                solve_s,
-                end - t_qp,
-            )
-        )
-
-
-class _LimitedProgram:
-    """Eqs. 25-26 with the torque rows ``lower <= tau_nom + B^-1 M (w -
-    nu_nom) <= upper`` (eq. 28)."""
-
-    def __init__(self, n, m):
-        self.prog = MathematicalProgram()
-        self.w = self.prog.NewContinuousVariables(n, "nu")
-        self.prog.AddQuadraticCost(np.eye(n), np.zeros(n), self.w, is_convex=True)
-        self.cost = self.prog.AddLinearCost(np.zeros(n), 0.0, self.w).evaluator()
-        self.constraint = (
-            self.prog.AddLinearConstraint(
-                np.zeros((m, n)), np.zeros(m), np.full(m, np.inf), self.w
-            ).evaluator()
-            if m
-            else None
-        )
-        self.torque = self.prog.AddLinearConstraint(
-            np.eye(n), np.full(n, -np.inf), np.full(n, np.inf), self.w
-        ).evaluator()
-        self.result = MathematicalProgramResult()
-
-
-class _Relaxation:
-    """Stage 1 of the least-violation relaxation, built once per workspace.
-
-    Variables (w, t): ``min 1/2 ||t||^2`` s.t. ``b_i' w / ||b_i|| + t_i >=
-    a_i / ||b_i||``, ``0 <= t_i <= cap_i`` and the torque limits on w. The
-    cost is only semidefinite (w is free in it): DAQP with proximal
-    iterations. Stage 2 reuses the filter's own program (eq. 25).
-    """
-
-    def __init__(self, n, m, torque_limited):
-        self.prog = MathematicalProgram()
-        self.w = self.prog.NewContinuousVariables(n, "w")
-        self.t = self.prog.NewContinuousVariables(m, "t")
-        self.prog.AddQuadraticCost(np.eye(m), np.zeros(m), self.t, is_convex=True)
-        self.A = np.zeros((m, n + m), order="F")
-        self.A[:, n:] = np.eye(m)
-        wt = np.concatenate([self.w, self.t])
-        self.rows = self.prog.AddLinearConstraint(
-            self.A, np.zeros(m), np.full(m, np.inf), wt
-        ).evaluator()
-        self.caps = self.prog.AddBoundingBoxConstraint(
-            np.zeros(m), np.full(m, np.inf), self.t
-        ).evaluator()
-        self.torque = (
-            self.prog.AddLinearConstraint(
-                np.eye(n), np.full(n, -np.inf), np.full(n, np.inf), self.w
-            ).evaluator()
-            if torque_limited
-            else None
-        )
-        self.solver = DaqpSolver()
-        self.options = SolverOptions()
-        self.options.SetOption(DaqpSolver.id(), "eps_prox", 1e-5)
-        self.result = MathematicalProgramResult()
-        self.stage2_solver = DaqpSolver()
-        self.stage2_result = MathematicalProgramResult()
 
 
 class SafetyFilter(LeafSystem):
@@ -378,54 +230,30 @@ class SafetyFilter(LeafSystem):
             raise ConfigurationError(
                 f"period_s={period_s!r} must be shorter than T={horizon!r}"
             )
-        self._barriers = list(barriers)
-        for item in self._barriers:
-            block_type_of(item)  # raises TypeError for an object with no rows
+        # The computation (rows, QP, fallback, relaxation): ptsf_drake/engine.py.
+        self._engine = engine = FilterEngine(
+            plant=plant,
+            barriers=barriers,
+            schedule=schedule,
+            solver=solver,
+            active_tolerance=active_tolerance,
+            record_timing=record_timing,
+            margin_rad_s2=margin_rad_s2,
+            torque_limits=torque_limits,
+        )
+        self._barriers = engine.barriers
         self._schedule = schedule
         self.period_s = float(period_s)
-        self._tol = float(active_tolerance)
-        self._record_timing = bool(record_timing)
-        solver = solver if solver is not None else DaqpSolver()
-        if not solver.available() or not solver.enabled():
-            raise ConfigurationError(
-                f"the QP solver {solver.solver_id().name()} "
-                "is not available in this Drake build"
-            )
-        # Each barrier's row, bound to the plant (as built: the rows of a
-        # context are bound to its parameters, see _CalcObstacleRows); the
-        # distinct control points they need, in order of first use.
-        self._input_sizes = _input_sizes(self._barriers)
-        self._built_rows = RowSet(plant, self._barriers, self._input_sizes)
-        self._points: list[ControlPoint] = self._built_rows.points
-        # Robustness options (module docstring): the margin, the torque limits.
-        self._margin = _check_margin(margin_rad_s2)
-        self._tau_lo, self._tau_hi = _check_torque_limits(
-            torque_limits, plant.num_actuated_dofs()
-        )
-        if self._tau_lo is not None:
-            # Per actuator, as Python floats (the tick's checks on a few
-            # actuators cost less as a loop than as numpy calls): the limits,
-            # and where the "torque_limits_active" diagnostic counts one as hit.
-            lo, hi, tol = self._tau_lo.tolist(), self._tau_hi.tolist(), active_tolerance
-            self._limit_pairs = list(zip(lo, hi, strict=True))
-            self._at_limit_pairs = [
-                (lo_j + tol * (1.0 + abs(lo_j)), hi_j - tol * (1.0 + abs(hi_j)))
-                for lo_j, hi_j in self._limit_pairs
-            ]
-        model = _Workspace(
-            plant,
-            self._points,
-            len(self._barriers),
-            solver,
-            self._record_timing,
-            self._tau_lo is not None,
-        )
-        n, m = model.terms.nv, len(self._barriers)
+        self._record_timing = engine.record_timing
+        # The rows as built (a context's rows are bound to its parameters, see
+        # _CalcObstacleRows) and the distinct control points they need.
+        self._input_sizes = engine.input_sizes
+        self._built_rows = engine.built_rows
+        self._points = engine.points
+        model = engine.model_workspace
+        n, m = model.terms.nv, engine.num_rows
         self._n, self._m = n, m
         self._plant = plant
-        self._actuation_is_identity = bool(
-            np.array_equal(model.terms.actuation, np.eye(n))
-        )
 
         self._state_port = self.DeclareVectorInputPort("state", 2 * n)
         self._tau_nom_port = self.DeclareVectorInputPort("nominal_torque", n)
@@ -470,17 +298,8 @@ class SafetyFilter(LeafSystem):
             {self.all_parameters_ticket()},
         )
 
-        self._slices = self._make_slices(n, m)
-        sl = self._slices
-        self._failures_index = sl["qp_failures"].start
-        self._status_index = sl["qp_status"].start
-        self._delta_index = sl["delta_tau_norm"].start
-        self._sigma_index = sl["sigma_min_J"].start
-        self._violation_index = sl["max_violation"].start
-        self._unreachable_index = sl["unreachable_rows"].start
-        self._limits_active_index = sl["torque_limits_active"].start
-        self._rows_solved_index = sl["rows_solved"].start
-        self._rounds_index = sl["qp_rounds"].start
+        self._slices = engine._slices
+        self._failures_index = self._slices["qp_failures"].start
         self._tau_index = self.DeclareDiscreteState(n)
         self._diag_index = self.DeclareDiscreteState(self._slices["_size"])
         self.DeclareInitializationDiscreteUpdateEvent(self._Initialize)
@@ -512,14 +331,18 @@ class SafetyFilter(LeafSystem):
 
     @property
     def margin_rad_s2(self) -> float:
-        return self._margin
+        return self._engine.margin_rad_s2
 
     @property
     def torque_limits(self) -> tuple[np.ndarray, np.ndarray] | None:
         """``(lower, upper)`` per actuator, or None."""
-        if self._tau_lo is None:
-            return None
-        return self._tau_lo.copy(), self._tau_hi.copy()
+        return self._engine.torque_limits
+
+    @property
+    def engine(self) -> FilterEngine:
+        """The filter's computation (ptsf_drake/engine.py), callable with no
+        diagram."""
+        return self._engine
 
     def get_safe_torque_output_port(self):
         return self._safe_port
@@ -623,30 +446,6 @@ class SafetyFilter(LeafSystem):
         """Where each named quantity sits in the ``diagnostics`` vector."""
         return {k: v for k, v in self._slices.items() if not k.startswith("_")}
 
-    @staticmethod
-    def _make_slices(n, m):
-        names = [
-            ("h", m),
-            ("hdot", m),
-            ("active", m),
-            ("qp_status", 1),
-            ("qp_failures", 1),
-            ("delta_tau_norm", 1),
-            ("sigma_min_J", 1),
-            ("nominal_torque", n),
-            ("max_violation", 1),
-            ("unreachable_rows", 1),
-            ("torque_limits_active", 1),
-            ("rows_solved", 1),
-            ("qp_rounds", 1),
-        ]
-        slices, start = {}, 0
-        for name, size in names:
-            slices[name] = slice(start, start + size)
-            start += size
-        slices["_size"] = start
-        return slices
-
     def tick_durations_s(self, context) -> np.ndarray:
         """Wall-clock duration of every tick computed so far in ``context``.
 
@@ -704,18 +503,7 @@ class SafetyFilter(LeafSystem):
                         "TrajectorySource(trajectory, output_derivative_order=2)"
                     )
             rows = self._EvalRows(context)
-        terms = RobotTerms(self._plant, self._points).Update(q, v, dynamics=False)
-        m, n = self._m, self._n
-        out = SimpleNamespace(
-            A=np.zeros((m, n)),
-            lb=np.zeros(m),
-            h=np.zeros(m),
-            hdot=np.zeros(m),
-            active_threshold=np.zeros(m),
-            drift=np.zeros(m),
-        )
-        self._fill_rows(out, rows, terms, q, v, *self._schedule.gains(t))
-        return out.A, out.lb, out.h, out.hdot
+        return self._engine.CalcRows(t, q, v, rows)
 
     # ---- the tick -------------------------------------------------------
 
@@ -770,53 +558,25 @@ class SafetyFilter(LeafSystem):
         return self._Update(context, discrete_state)
 
     def _Update(self, context, discrete_state: DiscreteValues):
-        """One tick: robot terms, rows, nominal, solve or skip, fallback, output."""
+        """One tick of the engine (:meth:`FilterEngine.Tick`) into the state."""
         x, tau_nom = self._read_inputs(context)
         nu_nom = self._read_nominal_acceleration(context)
         ws = self._workspace.Eval(context)
         failures = context.get_discrete_state(self._diag_index).GetAtIndex(
             self._failures_index
         )
-        if self._m == 0:
-            self._HoldNominal(discrete_state, tau_nom, failures)
-            return EventStatus.Succeeded()
-        clock = time.perf_counter
-        start = clock()
-        terms = ws.terms.UpdateFromState(x, dynamics=nu_nom is None)
-        t_terms = clock()
-        q, v = x[: self._n], x[self._n :]
-        # The rows b_i' nu >= a_i (eqs. 22-24).
-        k1, k0 = self._schedule.gains(context.get_time())
-        self._fill_rows(ws, self._EvalRows(context), terms, q, v, k1, k0)
-        t_rows = clock()
-        # The nominal acceleration (eq. 27) unless given, then the QP (eqs.
-        # 25-26), or nu_nom itself when it meets every row (and limit).
-        if nu_nom is None:
-            dhat = self._read_disturbance(context)
-            nu_nom = self._nominal_acceleration(terms, tau_nom, dhat)
-        nu, tau, slack, solve_s, mass_s = self._solve_or_skip(
-            ws, terms, nu_nom, tau_nom
-        )
-        t_qp = clock()
-        # The feasible point (eq. 29) or the relaxation when the QP failed.
-        status = QP_SOLVED
-        if nu is None:
-            nu, slack, status = self._fallback(ws, terms, v, k1, tau_nom, nu_nom)
-            failures += 1
-        # The safe torque (eq. 28) and the diagnostics.
-        self._Output(
-            discrete_state,
+        self._engine.Tick(
             ws,
-            terms,
+            lambda: self._EvalRows(context),
+            context.get_time(),
+            x,
             tau_nom,
-            nu,
             nu_nom,
-            tau,
-            slack,
-            status,
+            lambda: self._read_disturbance(context),
             failures,
         )
-        ws.RecordTick(start, t_terms, t_rows, t_qp, solve_s, mass_s)
+        discrete_state.get_mutable_vector(self._tau_index).SetFromVector(ws.tau)
+        discrete_state.get_mutable_vector(self._diag_index).SetFromVector(ws.diag)
         return EventStatus.Succeeded()
 
     def _EvalRows(self, context) -> RowSet:
@@ -845,385 +605,7 @@ class SafetyFilter(LeafSystem):
         current = value.get_value()
         if all(a is b for a, b in zip(current.items, items, strict=True)):
             return
-        rows = RowSet(self._plant, items, self._input_sizes)
-        if rows.points != self._points:
-            raise ConfigurationError(
-                "a barrier's with_parameters changed its control points"
-            )
-        value.set_value(rows)
-
-    def _fill_rows(self, out, rows, terms, q, v, k1, k0):
-        """Eqs. 22-24 (or 58): row i, ``A[i] nu >= lb[i]``, of every barrier.
-
-        Into ``out`` (the workspace): each block of ``rows`` (a context's
-        :class:`~ptsf_drake.barriers.blocks.RowSet`) writes its ``b_i``, h_i,
-        hdot_i and hddot_drift_i from the stacked kinematics ``terms``; then
-        the gains, the same for all rows, and the margin, in one pass.
-        """
-        A, h, hdot, drift = out.A, out.h, out.hdot, out.drift
-        rows.fill(terms, q, v, A, h, hdot, drift)
-        lb, threshold, tol, margin = (
-            out.lb,
-            out.active_threshold,
-            self._tol,
-            self._margin,
-        )
-        if lb.size <= _GAINS_BY_ROW:  # fewer numpy calls: Python floats
-            for i, (d_i, hdot_i, h_i) in enumerate(
-                zip(drift.tolist(), hdot.tolist(), h.tolist(), strict=True)
-            ):
-                a = -d_i - (k1 * hdot_i + k0 * h_i)  # eq. 23 (PTSf) or eq. 58 (ESf)
-                b = A[i]
-                lb[i] = a + margin * math.sqrt(b @ b) if margin else a
-                threshold[i] = tol * (1.0 + abs(a))  # of the "active" diagnostic
-            return
-        a = -drift - (k1 * hdot + k0 * h)  # eq. 23 (PTSf) or eq. 58 (ESf)
-        if margin:  # a_i + eps ||b_i|| (module docstring)
-            np.add(a, margin * np.sqrt(np.einsum("ij,ij->i", A, A)), out=lb)
-        else:
-            lb[:] = a
-        np.multiply(tol, 1.0 + np.abs(a), out=threshold)
-
-    def _nominal_acceleration(self, terms, tau_nom, dhat=None):
-        """Eq. 27, ``nu_nom = M^-1 (B tau_nom - C v - G - F [+ dhat])``."""
-        tau_gen = tau_nom if self._actuation_is_identity else terms.actuation @ tau_nom
-        if dhat is None:
-            return _solve_spd(terms.M, tau_gen - terms.bias)
-        return _solve_spd(terms.M, tau_gen - terms.bias + dhat)
-
-    def _torque_map(self, terms):
-        """``B^-1 M``: the torque of an acceleration change (eq. 28)."""
-        if self._actuation_is_identity:
-            return terms.M
-        return terms.actuation_inverse @ terms.M
-
-    def _within_limits(self, tau, tol=0.0):
-        """Is ``tau`` within the torque limits (each widened by ``tol (1 +
-        |limit|)``)? True without limits."""
-        lo, hi = self._tau_lo, self._tau_hi
-        if lo is None:
-            return True
-        if tol:
-            return bool(
-                (tau >= lo - tol * (1.0 + np.abs(lo))).all()
-                and (tau <= hi + tol * (1.0 + np.abs(hi))).all()
-            )
-        for t, (lo_j, hi_j) in zip(tau.tolist(), self._limit_pairs, strict=True):
-            if not lo_j <= t <= hi_j:  # NaN included
-                return False
-        return True
-
-    def _update_torque_rows(self, constraint, G, tau_nom, nu_nom):
-        """``lower - tau_nom + G nu_nom <= G w <= upper - tau_nom + G nu_nom``."""
-        c = G @ nu_nom - tau_nom
-        constraint.UpdateCoefficients(G, self._tau_lo + c, self._tau_hi + c)
-
-    def _solve_or_skip(self, ws, terms, nu_nom, tau_nom):
-        """Eqs. 25-26: nu_safe, nu_nom itself when it meets every row (and
-        tau_nom every torque limit), or None when the QP fails; returns (nu,
-        its eq. 28 torque when the limits' check computed it (else None),
-        slack A nu - a, solver seconds, seconds computing M)."""
-        A, a = ws.A, ws.lb
-        ws.rows_solved = ws.rounds = 0
-        slack = A @ nu_nom - a
-        # Rows and nu_nom finite (a finite sum proves it); non-finite rows are
-        # not given to the solver (the eq. 29 fallback handles them).
-        finite = math.isfinite(slack.sum()) or (
-            bool(np.isfinite(A).all() and np.isfinite(a).all())
-            and bool(np.isfinite(nu_nom).all())
-        )
-        if not finite:
-            return None, None, slack, 0.0, 0.0
-        if slack.min() >= 0.0 and self._within_limits(tau_nom):
-            # nu_nom meets every row: it is the QP's solution (the cost's
-            # unconstrained minimiser is feasible), tau_safe = tau_nom.
-            return nu_nom, tau_nom, slack, 0.0, 0.0
-        clock = time.perf_counter
-        mass_s = 0.0
-        if not terms.has_mass_matrix:  # eq. 28 needs M
-            t_mass = clock()
-            terms.UpdateMassMatrix()
-            mass_s = clock() - t_mass
-        t_solve = clock()
-        nu, tau, nu_slack = nu_nom, None, slack
-        if slack.min() < 0.0:  # eqs. 25-26, on a working set of the rows
-            solution = ws.qp.Solve(
-                A, a, nu_nom, slack, active_threshold=ws.active_threshold
-            )
-            nu, nu_slack = solution.nu, solution.slack
-            ws.rows_solved, ws.rounds = solution.rows_solved, solution.rounds
-        if nu is not None and self._tau_lo is not None:
-            # The limits' rows too, if that solution (or nu_nom) exceeds them.
-            G = self._torque_map(terms)
-            tau = tau_nom + G @ (nu - nu_nom)  # eq. 28
-            if not self._within_limits(tau):
-                solution = self._solve_limited(ws, G, a, tau_nom, nu_nom)
-                nu, nu_slack, tau = solution.nu, solution.slack, None
-        solve_s = clock() - t_solve
-        return nu, tau, nu_slack, solve_s, mass_s
-
-    def _solve_limited(self, ws, G, lb, tau_nom, nu_nom):
-        """Eqs. 25-26 with the rows ``A w >= lb`` (a working set of them) and
-        the torque limits: the :class:`~ptsf_drake.qp.WorkingSetSolution`."""
-        c = G @ nu_nom - tau_nom
-        solution = ws.qp.Solve(
-            ws.A,
-            lb,
-            nu_nom,
-            torque=(G, self._tau_lo + c, self._tau_hi + c),
-            active_threshold=ws.active_threshold,
-        )
-        ws.rows_solved = solution.rows_solved
-        ws.rounds += solution.rounds
-        return solution
-
-    def _fallback(self, ws, terms, v, k1, tau_nom, nu_nom):
-        """Eq. 29 with the stacked Jacobian where it meets every row and
-        limit, else the relaxation: returns (nu, slack, status)."""
-        if not terms.has_mass_matrix:  # eq. 28 needs M
-            terms.UpdateMassMatrix()
-        A, a = ws.A, ws.lb
-        if terms.points:
-            J = np.vstack([p.J for p in terms.points])
-            Jdot_v = np.concatenate([p.Jdot_v for p in terms.points])
-            nu = -k1 * v - np.linalg.pinv(J) @ Jdot_v
-        else:  # joint-limit rows only: b' nu - a = k0 h >= 0 exactly
-            nu = -k1 * v
-        slack = A @ nu - a
-        within = self._tau_lo is None or self._within_limits(
-            tau_nom + self._torque_map(terms) @ (nu - nu_nom), 1e-9
-        )
-        if within and bool(np.all(slack >= -1e-9 * (1.0 + np.abs(a)))):
-            return nu, slack, QP_FAILED_FEASIBLE_FALLBACK
-        if math.isfinite(slack.sum()) and math.isfinite(nu_nom.sum()):
-            relaxed = self._relax(ws, terms, tau_nom, nu_nom, slack, within)
-            if relaxed is not None:
-                return relaxed, A @ relaxed - a, QP_RELAXED
-        return nu, slack, QP_FAILED_UNCERTIFIED_FALLBACK
-
-    def _relax(self, ws, terms, tau_nom, nu_nom, slack29, eq29_within_limits):
-        """The least-violation relaxation (module docstring): its nu, or None
-        (a violated row with b = 0, a failed solve, or worse than eq. 29 on
-        a row)."""
-        A, a = ws.A, ws.lb
-        m, n = A.shape
-        norms = np.sqrt(np.einsum("ij,ij->i", A, A))
-        reachable = norms > _UNREACHABLE_ROW
-        tol = 1e-9 * (1.0 + np.abs(a))
-        if np.any(~reachable & (slack29 < -tol)):
-            return None  # no acceleration changes that row: keep eq. 29
-        scale = np.where(reachable, norms, 1.0)
-        # Eq. 29's violations: the caps of stage 1 when it meets the limits.
-        t29 = np.maximum(-slack29, 0.0) / scale
-        caps = t29 if eq29_within_limits else np.full(m, np.inf)
-        relax = ws.relaxation
-        if relax is None:
-            relax = ws.relaxation = _Relaxation(n, m, self._tau_lo is not None)
-        relax.A[:, :n] = np.where(reachable[:, None], A / scale[:, None], 0.0)
-        lb1 = np.where(reachable, a / scale, -np.inf)
-        relax.rows.UpdateCoefficients(relax.A, lb1, np.full(m, np.inf))
-        relax.caps.UpdateLowerBound(np.zeros(m))
-        relax.caps.UpdateUpperBound(np.where(reachable, caps, np.inf))
-        G = self._torque_map(terms) if self._tau_lo is not None else None
-        if G is not None:
-            self._update_torque_rows(relax.torque, G, tau_nom, nu_nom)
-        relax.solver.Solve(relax.prog, None, relax.options, relax.result)
-        if relax.result.get_solution_result() != SolutionResult.kSolutionFound:
-            return None
-        w1 = relax.result.GetSolution(relax.w)
-        if not math.isfinite(w1.sum()):
-            return None
-        # Stage 2: eq. 25 with each row relaxed by the violation stage 1 left.
-        t1 = np.maximum(a - A @ w1, 0.0) / scale
-        lb2 = np.where(reachable, a - scale * t1 - tol, -np.inf)
-        if G is None:
-            ws.cost.UpdateCoefficients(-nu_nom)
-            ws.constraint.UpdateCoefficients(A, lb2, ws.ub)
-            w2 = _solution(relax.stage2_solver, ws.prog, relax.stage2_result)
-        else:
-            qp = ws.limited
-            qp.cost.UpdateCoefficients(-nu_nom)
-            qp.constraint.UpdateCoefficients(A, lb2, ws.ub)
-            self._update_torque_rows(qp.torque, G, tau_nom, nu_nom)
-            w2 = _solution(relax.stage2_solver, qp.prog, relax.stage2_result)
-        nu = w1 if w2 is None else w2
-        # Never worse than eq. 29 on a row (when eq. 29 meets the limits), and
-        # within the limits.
-        t = np.maximum(a - A @ nu, 0.0) / scale
-        if eq29_within_limits and np.any(t[reachable] > t29[reachable] + 1e-6):
-            return None
-        if G is not None and not self._within_limits(tau_nom + G @ (nu - nu_nom), 1e-6):
-            return None
-        return nu
-
-    def _Output(
-        self,
-        discrete_state,
-        ws,
-        terms,
-        tau_nom,
-        nu,
-        nu_nom,
-        tau,
-        slack,
-        status,
-        failures,
-    ):
-        """Eq. 28, ``tau_safe = tau_nom + B^-1 M (nu - nu_nom)`` (``tau`` when
-        the solve already evaluated it within the limits), and the
-        diagnostics, into the discrete state."""
-        tau_out = discrete_state.get_mutable_vector(self._tau_index)
-        diag = ws.diag  # h and hdot were written with the rows
-        if nu is nu_nom:
-            tau = tau_nom
-            tau_out.SetFromVector(tau_nom)
-            delta_norm = 0.0
-        elif tau is not None:
-            delta = tau - tau_nom
-            tau_out.SetFromVector(tau)
-            delta_norm = math.sqrt(delta @ delta)
-        else:
-            delta = terms.M @ (nu - nu_nom)
-            if not self._actuation_is_identity:
-                delta = terms.actuation_inverse @ delta
-            tau = tau_nom + delta
-            if self._tau_lo is not None and not self._within_limits(tau):
-                tau, slack = self._clip_to_limits(
-                    ws, terms, tau, tau_nom, nu_nom, slack
-                )
-                delta = tau - tau_nom
-            tau_out.SetFromVector(tau)
-            delta_norm = math.sqrt(delta @ delta)
-        np.less_equal(slack, ws.active_threshold, out=ws.active)
-        ws.nominal_torque[:] = tau_nom
-        diag[self._status_index] = status
-        diag[self._failures_index] = failures
-        diag[self._delta_index] = delta_norm
-        diag[self._sigma_index] = _sigma_min(terms)
-        if status != QP_SOLVED:
-            diag[self._violation_index], diag[self._unreachable_index] = _violations(
-                ws.A, ws.lb, slack
-            )
-        else:
-            diag[self._violation_index] = diag[self._unreachable_index] = 0.0
-        if self._tau_lo is not None:
-            diag[self._limits_active_index] = self._count_at_limits(tau)
-        diag[self._rows_solved_index] = ws.rows_solved
-        diag[self._rounds_index] = ws.rounds
-        discrete_state.get_mutable_vector(self._diag_index).SetFromVector(diag)
-
-    def _clip_to_limits(self, ws, terms, tau, tau_nom, nu_nom, slack):
-        """tau clipped to the torque limits (it moves only by the solver's
-        tolerance, unless eq. 29 exceeded them), and the rows' slack of the
-        acceleration it then commands."""
-        clipped = np.clip(tau, self._tau_lo, self._tau_hi)
-        # The acceleration the clipped torque commands (eq. 28 inverted).
-        B_delta = clipped - tau_nom
-        if not self._actuation_is_identity:
-            B_delta = terms.actuation @ B_delta
-        nu = nu_nom + _solve_spd(terms.M, B_delta)
-        return clipped, ws.A @ nu - ws.lb
-
-    def _count_at_limits(self, tau):
-        """How many actuators are at a torque limit (within the active
-        tolerance times ``1 + |limit|``)."""
-        return float(
-            sum(
-                t <= lo_j or t >= hi_j
-                for t, (lo_j, hi_j) in zip(
-                    tau.tolist(), self._at_limit_pairs, strict=True
-                )
-            )
-        )
-
-    def _HoldNominal(self, discrete_state, tau_nom, failures):
-        """A filter without barriers: tau_safe = tau_nom (clipped to the
-        torque limits, if any)."""
-        s = self._slices
-        diag = discrete_state.get_mutable_vector(self._diag_index).get_mutable_value()
-        diag[:] = 0.0
-        diag[s["nominal_torque"]] = tau_nom
-        tau = tau_nom
-        if self._tau_lo is not None:
-            tau = np.clip(tau_nom, self._tau_lo, self._tau_hi)
-            diag[s["torque_limits_active"]] = self._count_at_limits(tau)
-        discrete_state.get_mutable_vector(self._tau_index).SetFromVector(tau)
-        diag[s["qp_failures"]] = failures
-
-
-def _solution(solver, prog, result) -> np.ndarray | None:
-    """Solves ``prog`` (whose only variables are w) into ``result``: its
-    solution, or None if not found or not finite."""
-    solver.Solve(prog, None, None, result)
-    if result.get_solution_result() != SolutionResult.kSolutionFound:
-        return None
-    nu = result.get_x_val()
-    if not math.isfinite(nu.sum()) and not np.all(np.isfinite(nu)):
-        return None
-    return nu
-
-
-def _violations(A: np.ndarray, a: np.ndarray, slack: np.ndarray):
-    """(max_i max(0, -slack_i) / ||b_i|| over the rows with b_i != 0, the
-    number of violated rows with b_i = 0) of a tick's commanded nu."""
-    if not slack.size or not math.isfinite(slack.sum()):
-        return (math.nan if slack.size else 0.0), 0.0
-    norms = np.sqrt(np.einsum("ij,ij->i", A, A))
-    reachable = norms > _UNREACHABLE_ROW
-    violation = np.maximum(-slack, 0.0)
-    worst = violation[reachable] / norms[reachable]
-    unreachable = ~reachable & (violation > 1e-9 * (1.0 + np.abs(a)))
-    return (float(worst.max()) if worst.size else 0.0), float(unreachable.sum())
-
-
-def _check_margin(margin) -> float:
-    if not (
-        isinstance(margin, int | float)
-        and not isinstance(margin, bool)
-        and math.isfinite(margin)
-        and margin >= 0
-    ):
-        raise ConfigurationError(
-            f"margin_rad_s2={margin!r} must be a finite number >= 0"
-        )
-    return float(margin)
-
-
-def _check_torque_limits(limits, n_actuators: int):
-    """``(lower, upper)`` as arrays, or (None, None) for no limits."""
-    if limits is None:
-        return None, None
-    try:
-        lower, upper = (np.array(x, dtype=float).reshape(-1) for x in limits)
-    except (TypeError, ValueError):
-        raise ConfigurationError(
-            f"torque_limits={limits!r} must be (lower, upper), each "
-            f"{n_actuators} numbers"
-        ) from None
-    if lower.shape != (n_actuators,) or upper.shape != (n_actuators,):
-        raise ConfigurationError(
-            f"torque_limits={limits!r} must be (lower, upper), each "
-            f"{n_actuators} numbers (one per actuator)"
-        )
-    if np.any(np.isnan(lower)) or np.any(np.isnan(upper)) or np.any(lower >= upper):
-        raise ConfigurationError(
-            f"torque_limits={limits!r}: each lower limit must be below its "
-            "upper limit (+-inf allowed, NaN not)"
-        )
-    return lower, upper
-
-
-def _input_sizes(items) -> dict[str, int]:
-    """Every input port the rows read, once, with its size."""
-    sizes: dict[str, int] = {}
-    for item in items:
-        for name, size in input_ports_of(item).items():
-            if sizes.setdefault(name, size) != size:
-                raise ConfigurationError(
-                    f"the rows read input port {name!r} with sizes "
-                    f"{sizes[name]} and {size}"
-                )
-    return sizes
+        value.set_value(self._engine.BindRows(items))
 
 
 def _parameters_of(item) -> np.ndarray:
@@ -1232,16 +614,6 @@ def _parameters_of(item) -> np.ndarray:
     if not callable(parameters):
         return np.zeros(0)
     return np.asarray(parameters(), dtype=float).reshape(-1)
-
-
-def _solve_spd(M: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """M^-1 b for the (symmetric positive definite) mass matrix M.
-
-    LAPACK's Cholesky solve (1 us) instead of ``np.linalg.solve`` (4 us);
-    falls back to the LU solve if M is not numerically positive definite.
-    """
-    _, x, info = lapack.dposv(M, b)
-    return x if info == 0 else np.linalg.solve(M, b)
 
 
 def _read_optional(context, port):
@@ -1256,30 +628,3 @@ def _read_optional(context, port):
             f"values {value.tolist()} at t={context.get_time():g} s"
         )
     return value
-
-
-_GAINS_BY_ROW = 8
-"""Up to this many rows the gains and the margin are added row by row (fewer
-numpy calls); beyond, in one vectorized pass."""
-
-
-def _sigma_min(terms: RobotTerms) -> float:
-    """The smallest singular value of the stacked control-point Jacobian
-    (Assumption 1: J has full row rank), 0 when it has more rows than joints.
-
-    LAPACK's singular values of J itself (``dgesdd``, 4 us for 3 x 7), not
-    the eigenvalues of ``J J'``: their square root has an absolute error of
-    about ``sqrt(eps) sigma_max`` near a rank loss, where J's own singular
-    values are accurate to a few ``eps sigma_max``.
-    """
-    points = terms.points
-    if not points:  # joint-limit rows only: no Jacobian
-        return math.nan
-    if 3 * len(points) > terms.nv:
-        # More rows than joints: the stacked J cannot have full row rank.
-        return 0.0
-    J = points[0].J if len(points) == 1 else np.vstack([p.J for p in points])
-    singular, info = lapack.dgesdd(J, compute_uv=0)[1::2]
-    if info != 0:
-        return float(np.linalg.svd(J, compute_uv=False)[-1])
-    return float(singular[-1])
