@@ -22,13 +22,13 @@ from ptsf_drake.baxter.model import MakeBaxterPlant
 from ptsf_drake.baxter.outputs import save_run
 from ptsf_drake.baxter.scenario import Scenario
 from ptsf_drake.baxter.simulation import simulate
+from ptsf_drake.engine import _sigma_min
 from ptsf_drake.robot_terms import ControlPoint, RobotTerms
 from ptsf_drake.safety_filter import (
     QP_FAILED_FEASIBLE_FALLBACK,
     QP_FAILED_UNCERTIFIED_FALLBACK,
     QP_SOLVED,
     SafetyFilter,
-    _sigma_min,
 )
 from ptsf_drake.schedules import PrescribedTimeSchedule
 from ptsf_drake.testing import CorruptedBarrier, FailingSolver

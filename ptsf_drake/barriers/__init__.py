@@ -1,7 +1,12 @@
 """Barriers: shapes h(p) on control points, and joint-limit rows.
 
-Every barrier gives the filter its own QP row ``b' nu >= a`` (eqs. 22-24);
-the protocol is described in ``ptsf_drake/barriers/base.py``.
+Every barrier gives the filter its own QP row ``b' nu >= a`` (eqs. 22-24).
+The filter computes them in blocks, one family of rows at a time with array
+operations (``blocks.py``): a barrier's ``block_type`` names its block, and a
+shape's ``block_type`` its family (a ``ShapeRows``). To add a shape, write one
+file: the :class:`Barrier` subclass (value, gradient, Hessian, distance) and,
+for speed, its ``ShapeRows`` beside it (as ``sphere.py`` does); the protocol
+is described in ``ptsf_drake/barriers/base.py``.
 """
 
 from ptsf_drake.barriers.base import Barrier, RowFunction, motion_matrix

@@ -26,21 +26,37 @@ eq. 57: H = 0) that must equal the generic row to round-off. A subclass that
 redefines h (value, gradient or Hessian) without its own ``fill_row`` gets
 the generic row back, so a parent's closed form never describes another h.
 
-**The rows of the filter.** Each entry of ``SafetyFilter(barriers=...)`` (a
-:class:`~ptsf_drake.barriers.PointBarrier`, a shape on a control point, or a
-:class:`~ptsf_drake.barriers.JointLimitBarrier`) is bound once to the
-filter's model::
+**The rows of the filter, in blocks.** The filter computes the rows of many
+points at once (``barriers/blocks.py``). A shape's class names its family,
+:attr:`Barrier.block_type`: a :class:`ShapeRows` subclass whose ``evaluate(p,
+K, b)`` computes the rows of N points from the arrays ``p`` (N, 3) and ``K``
+(N, 3, n + 2) with array operations, equal to :meth:`Barrier.fill_row` of each
+row to round-off (``tests/test_blocks.py``). The default,
+:class:`GenericShapeRows`, calls :meth:`fill_row` row by row: a shape that
+defines only value, gradient and Hessian works, slower. The filter adds the
+gains of its schedule, the same for every row, to all the rows at once::
+
+    b' nu >= a,   a = -hddot_drift - k1 hdot - k0 h          (eq. 23, or 58)
+
+**Adding a shape** (one file, ``barriers/<shape>.py``): the :class:`Barrier`
+subclass with value, gradient, Hessian and distance, and optionally, for
+speed, its ``ShapeRows`` subclass beside it, set as the class's
+``block_type`` (``SphereRows`` in ``sphere.py`` is the pattern); add the
+shape to ``tests/test_blocks.py``. A subclass that redefines h without its
+own ``fill_row`` and ``block_type`` gets the generic ones back.
+
+**Rows of another kind** (not a shape on one point, e.g. a pair of points).
+An entry of ``SafetyFilter(barriers=...)`` that has a ``block_type`` (a
+:class:`~ptsf_drake.barriers.blocks.RowBlock`) is computed by that block;
+one that has only ``bind_row`` is bound once to the filter's model::
 
     fill_row = barrier.bind_row(plant, points)
     h, hdot, hddot_drift = fill_row(b, q, v, P, K)   # every tick
 
 ``bind_row`` appends the control points the row needs to ``points`` (once
-each: points shared by several rows are evaluated once) and returns a
-function of the tick: the state ``(q, v)``, and per control point ``points[k]``
-its position ``P[k]`` and motion matrix ``K[k]``. The filter stacks the rows
-and adds the gains of its schedule, the same for every row::
-
-    b' nu >= a,   a = -hddot_drift - k1 hdot - k0 h          (eq. 23, or 58)
+each) and returns a function of the tick: the state ``(q, v)``, and per
+control point ``points[k]`` its position ``P[k]`` and motion matrix ``K[k]``
+(the generic :class:`~ptsf_drake.barriers.blocks.BoundRows`, row by row).
 
 **Obstacle geometry as parameters.** A shape lists its obstacle's geometry in
 :attr:`Barrier.parameter_fields` (constructor keyword and array shape, e.g.
