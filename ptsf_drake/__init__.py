@@ -31,6 +31,7 @@ _MODULE_OF = {
     "CylinderBarrier": "barriers",
     "DisturbanceObserver": "disturbance",
     "ExponentialSchedule": "schedules",
+    "FilterEngine": "engine",
     "GainSchedule": "schedules",
     "JointFriction": "friction",
     "JointLimitBarrier": "barriers",
