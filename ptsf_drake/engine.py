@@ -19,9 +19,10 @@ Two layers, so that a filter of another relative degree reuses the first:
   :class:`~ptsf_drake.qp.WorkingSetQP`, the relaxation; they know nothing
   of torques;
 - relative degree 2 (torque control): eq. 27 (nu_nom from tau_nom, with M and
-  the bias), eq. 28 (``tau = tau_nom + B^-1 M (nu - nu_nom)``, the torque
-  limits as rows in w) and eq. 29 (``nu = -k1 v - J+ Jdot v``):
-  ``_nominal_acceleration``, ``_torque_map``, ``_fallback``.
+  the bias; ``M + h D`` for a discrete plant), eq. 28 (``tau = tau_nom +
+  B^-1 M (nu - nu_nom)``, the torque limits as rows in w) and eq. 29 (``nu =
+  -k1 v - J+ Jdot v``): ``_mass``, ``_nominal_acceleration``,
+  ``_torque_map``, ``_fallback``.
 """
 
 import math
@@ -237,6 +238,20 @@ def _check_margin(margin) -> float:
     return float(margin)
 
 
+def _check_damping_step(step, plant) -> float:
+    """``implicit_damping_step_s`` checked (None: the plant's time step)."""
+    if step is None:
+        return float(plant.time_step())
+    if isinstance(step, bool) or not (
+        isinstance(step, int | float) and math.isfinite(step) and step >= 0
+    ):
+        raise ConfigurationError(
+            f"implicit_damping_step_s={step!r} must be a finite number >= 0 "
+            "(the discrete plant's time step in s; 0 for a continuous plant)"
+        )
+    return float(step)
+
+
 def _check_torque_limits(limits, n_actuators: int):
     """``(lower, upper)`` as arrays, or (None, None) for no limits."""
     if limits is None:
@@ -359,6 +374,7 @@ class FilterEngine:
         record_timing: bool = False,
         margin_rad_s2: float = 0.0,
         torque_limits: tuple[Sequence[float], Sequence[float]] | None = None,
+        implicit_damping_step_s: float | None = None,
     ):
         if not isinstance(schedule, GainSchedule):
             raise TypeError(
@@ -408,6 +424,11 @@ class FilterEngine:
         )
         n, m = self.model_workspace.terms.nv, len(self._barriers)
         self._n, self._m = n, m
+        # h D of a discrete plant's implicit damping (safety_filter.py's module
+        # docstring), or None: then eqs. 27-28 use M itself.
+        h = _check_damping_step(implicit_damping_step_s, plant)
+        hD = h * self.model_workspace.terms.damping
+        self._implicit_damping = np.diag(hD) if hD.any() else None
         self.plant = plant
         self._actuation_is_identity = bool(
             np.array_equal(self.model_workspace.terms.actuation, np.eye(n))
@@ -522,6 +543,8 @@ class FilterEngine:
             if callable(dhat):
                 dhat = dhat()
             nu_nom = self._nominal_acceleration(terms, tau_nom, dhat)
+        elif self._implicit_damping is not None:
+            nu_nom = self._realized_nominal(terms, nu_nom)
         nu, tau, slack, solve_s, mass_s = self._solve_or_skip(
             ws, terms, nu_nom, tau_nom
         )
@@ -659,18 +682,35 @@ class FilterEngine:
             lb[:] = a
         np.multiply(tol, 1.0 + np.abs(a), out=threshold)
 
+    def _mass(self, terms):
+        """M, or ``M + h D`` for a discrete plant's implicit damping (the
+        module docstring): the map from acceleration to force of eqs. 27-28."""
+        if self._implicit_damping is None:
+            return terms.M
+        return terms.M + self._implicit_damping
+
     def _nominal_acceleration(self, terms, tau_nom, dhat=None):
-        """Eq. 27, ``nu_nom = M^-1 (B tau_nom - C v - G - F [+ dhat])``."""
+        """Eq. 27, ``nu_nom = M^-1 (B tau_nom - C v - G - F [+ dhat])`` (M + h D
+        for a discrete plant)."""
         tau_gen = tau_nom if self._actuation_is_identity else terms.actuation @ tau_nom
         if dhat is None:
-            return _solve_spd(terms.M, tau_gen - terms.bias)
-        return _solve_spd(terms.M, tau_gen - terms.bias + dhat)
+            return _solve_spd(self._mass(terms), tau_gen - terms.bias)
+        return _solve_spd(self._mass(terms), tau_gen - terms.bias + dhat)
+
+    def _realized_nominal(self, terms, nu_nom):
+        """The acceleration a discrete plant realises from the tau_nom of a
+        given nu_nom, ``B tau_nom - C v - G - F = M nu_nom`` (the input's
+        contract): ``(M + h D)^-1 M nu_nom`` (eq. 27, module docstring)."""
+        if not terms.has_mass_matrix:
+            terms.UpdateMassMatrix()
+        return _solve_spd(self._mass(terms), terms.M @ nu_nom)
 
     def _torque_map(self, terms):
-        """``B^-1 M``: the torque of an acceleration change (eq. 28)."""
+        """``B^-1 M``: the torque of an acceleration change (eq. 28; M + h D
+        for a discrete plant)."""
         if self._actuation_is_identity:
-            return terms.M
-        return terms.actuation_inverse @ terms.M
+            return self._mass(terms)
+        return terms.actuation_inverse @ self._mass(terms)
 
     def _within_limits(self, tau, tol=0.0):
         """Is ``tau`` within the torque limits (each widened by ``tol (1 +
@@ -856,7 +896,7 @@ class FilterEngine:
             ws.tau[:] = tau
             delta_norm = math.sqrt(delta @ delta)
         else:
-            delta = terms.M @ (nu - nu_nom)
+            delta = self._mass(terms) @ (nu - nu_nom)  # eq. 28
             if not self._actuation_is_identity:
                 delta = terms.actuation_inverse @ delta
             tau = tau_nom + delta
@@ -893,7 +933,7 @@ class FilterEngine:
         B_delta = clipped - tau_nom
         if not self._actuation_is_identity:
             B_delta = terms.actuation @ B_delta
-        nu = nu_nom + _solve_spd(terms.M, B_delta)
+        nu = nu_nom + _solve_spd(self._mass(terms), B_delta)
         return clipped, ws.A @ nu - ws.lb
 
     def _count_at_limits(self, tau):

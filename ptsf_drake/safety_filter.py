@@ -63,6 +63,17 @@ the filter is the paper's, bit for bit):
   commanded torque is within them in every tick (clipped, if eq. 29 had to be
   used and exceeds them).
 
+A discrete plant (``implicit_damping_step_s``, default the filter's plant's
+``time_step()``). Drake's discrete ``MultibodyPlant`` integrates the joint
+damping D implicitly: over a step h, ``(M + h D) v+ = M v + h (B tau - C v -
+G - D v)``, the damping evaluated at v+ (its ``D v+ = D v + h D (v+ - v)/h``).
+The acceleration the plant realises, ``(v+ - v) / h``, is then ``(M + h D)^-1
+(B tau - C v - G - F)``, and eqs. 27-28 use ``M + h D`` in place of M: ``nu_nom
+= (M + h D)^-1 (B tau_nom - C v - G - F)``, ``tau_safe = tau_nom + B^-1 (M +
+h D) (nu_safe - nu_nom)``. On Baxter's wrist w2, ``h D / m`` is 1.2 at h = 1
+ms: with M alone the plant realises less than half the acceleration the rows
+ask for. h = 0 (a continuous plant, the paper's) gives M.
+
 Least-violation relaxation (status 3), when the QP fails and eq. 29 does not
 meet every row and limit. Each row's violation is measured as the distance,
 in joint-acceleration space, from nu to its half-space, ``t_i = max(0, a_i -
@@ -200,6 +211,10 @@ class SafetyFilter(LeafSystem):
         torque_limits: ``(lower, upper)``, one value per actuator each (N m;
             N for a prismatic joint; +-inf: unlimited), lower < upper; rows
             of the same QP (module docstring). None: no limits.
+        implicit_damping_step_s: h >= 0, the time step of the discrete plant
+            the torque drives, which integrates ``plant``'s joint damping D
+            implicitly: eqs. 27-28 use ``M + h D`` (module docstring). None:
+            ``plant.time_step()`` (0 for a continuous model: M, the paper's).
     """
 
     def __init__(
@@ -214,6 +229,7 @@ class SafetyFilter(LeafSystem):
         record_timing: bool = False,
         margin_rad_s2: float = 0.0,
         torque_limits: tuple[Sequence[float], Sequence[float]] | None = None,
+        implicit_damping_step_s: float | None = None,
     ):
         super().__init__()
         if not isinstance(schedule, GainSchedule):
@@ -240,6 +256,7 @@ class SafetyFilter(LeafSystem):
             record_timing=record_timing,
             margin_rad_s2=margin_rad_s2,
             torque_limits=torque_limits,
+            implicit_damping_step_s=implicit_damping_step_s,
         )
         self._barriers = engine.barriers
         self._schedule = schedule
