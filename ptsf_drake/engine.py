@@ -671,8 +671,12 @@ class FilterEngine:
                 zip(drift.tolist(), hdot.tolist(), h.tolist(), strict=True)
             ):
                 a = -d_i - (k1 * hdot_i + k0 * h_i)  # eq. 23 (PTSf) or eq. 58 (ESf)
-                b = A[i]
-                lb[i] = a + margin * math.sqrt(b @ b) if margin else a
+                if margin:
+                    b = A[i]
+                    a_lb = a + margin * math.sqrt(b @ b)
+                else:
+                    a_lb = a
+                lb[i] = a_lb
                 threshold[i] = tol * (1.0 + abs(a))  # of the "active" diagnostic
             return
         a = -drift - (k1 * hdot + k0 * h)  # eq. 23 (PTSf) or eq. 58 (ESf)

@@ -120,6 +120,8 @@ class RobotTerms:
         for i, frame in enumerate(self._frames):
             groups.setdefault(int(frame.index()), []).append(i)
         self._single = n_points == 1
+        if self._single:  # views of the one point's J and J v
+            self._J0, self._Jv0 = self.J[0], self.Jv[0]
         self._groups = [
             (
                 self._frames[members[0]],
@@ -218,7 +220,7 @@ class RobotTerms:
                 self.J[at] = J.reshape(count, 3, -1)
                 self.Jdot_v[at] = Jdot_v.T
             if self._single:
-                np.dot(self.J[0], v, out=self.Jv[0])  # J v (eq. 20's J v)
+                np.dot(self._J0, v, out=self._Jv0)  # J v (eq. 20's J v)
             elif self.points:
                 np.matmul(self.J, v, out=self.Jv)  # J_k v of every point at once
         return self

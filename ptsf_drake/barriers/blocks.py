@@ -132,12 +132,21 @@ class PointRows(RowBlock):
             if self._motions is None and self.rows.size <= _BY_ROW
             else None
         )
+        self._views = None
 
     def fill(self, kin, q, v, A, h, hdot, drift):
         if self._by_row is not None:
-            P, K = kin.P, kin.K
-            for i, k, shape in self._by_row:
-                h[i], hdot[i], drift[i] = shape.fill_row(A[i], P[k], K[k])
+            views = self._views
+            if views is None or views[0] is not A or views[1] is not kin:
+                # Each row's views of A, P and K, made once per workspace.
+                P, K = kin.P, kin.K
+                views = self._views = (
+                    A,
+                    kin,
+                    [(i, A[i], P[k], K[k], s.fill_row) for i, k, s in self._by_row],
+                )
+            for i, b, p, K, fill_row in views[2]:
+                h[i], hdot[i], drift[i] = fill_row(b, p, K)
             return
         if self._motions is None and self._all_points:
             p, K = kin.P, kin.K
