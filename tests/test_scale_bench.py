@@ -52,7 +52,9 @@ def test_quick_scale_bench_figures(quick):
         pairs = _self_pairs() if r["self_collision"] else 0
         assert r["rows"] == spheres * (r["obstacles"] + 1) + pairs
         assert r["self_collision_rows"] == pairs
-        assert 0 < r["rows_solved"]["median"] <= r["rows"]
+        # rows_solved: the rows given to the solver (0 on a tick that skips it).
+        assert r["rows_solved"]["reported"]
+        assert 0 <= r["rows_solved"]["median"] <= r["rows_solved"]["max"] <= r["rows"]
         assert r["ticks"] >= 2 * 300  # one per 1-ms period, in both repeats
         assert len(r["filtered_wall_s_runs"]) == 2
         assert 0 < r["tick"]["median_us"] <= r["tick"]["p90_us"]

@@ -41,6 +41,7 @@ from ptsf_drake import (
 from ptsf_drake.barriers import SelfCollisionBlock, motion_matrix, self_collision_rows
 from ptsf_drake.baxter.model import AddBaxterPlantSceneGraph, AddBaxterRightArm
 from ptsf_drake.baxter.scenario import Q_START
+from ptsf_drake.testing import reference_rows
 from ptsf_drake.tools.scale_bench import (
     ARM_SPHERES,
     NEAR_JOINT_PAIRS,
@@ -63,7 +64,12 @@ def arm():
 
 
 def _row(plant, barrier, q, v):
-    """The barrier's row through the filter's protocol (``bind_row``)."""
+    """The barrier's row through the filter's protocol (``bind_row``; for a
+    PointBarrier, which has a block instead, the per-row reference)."""
+    if not hasattr(barrier, "bind_row"):
+        A, h, hdot, drift = reference_rows(plant, [barrier], q, v)
+        terms = RobotTerms(plant, [barrier.point]).Update(q, v, dynamics=False)
+        return A[0], h[0], hdot[0], drift[0], terms
     points = []
     fill_row = barrier.bind_row(plant, points)
     terms = RobotTerms(plant, points).Update(q, v, dynamics=False)
