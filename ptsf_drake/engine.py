@@ -332,10 +332,11 @@ class EngineResult:
 
     tau_safe: np.ndarray
     """The safe torque (eq. 28)."""
-    nu: np.ndarray
-    """The commanded acceleration (nu_safe, eq. 29's, or the relaxation's)."""
-    nu_nom: np.ndarray
-    """The nominal acceleration (eq. 27, or as given)."""
+    nu: np.ndarray | None
+    """The commanded acceleration (nu_safe, eq. 29's, or the relaxation's;
+    None for an engine without rows)."""
+    nu_nom: np.ndarray | None
+    """The nominal acceleration (eq. 27, or as given; None without rows)."""
     status: int
     """``QP_SOLVED`` (0), ``QP_FAILED_FEASIBLE_FALLBACK`` (1),
     ``QP_FAILED_UNCERTIFIED_FALLBACK`` (2) or ``QP_RELAXED`` (3)."""
@@ -606,8 +607,8 @@ class FilterEngine:
         sl = self.diagnostics_slices()
         return EngineResult(
             tau_safe=ws.tau.copy(),
-            nu=np.array(ws.last_nu, dtype=float) if self._m else np.array(tau_nom),
-            nu_nom=np.array(ws.last_nu_nom, dtype=float) if self._m else np.array([]),
+            nu=None if ws.last_nu is None else np.array(ws.last_nu, dtype=float),
+            nu_nom=None if ws.last_nu_nom is None else np.array(ws.last_nu_nom),
             status=int(diag[sl["qp_status"]][0]),
             diagnostics={k: diag[s] for k, s in sl.items()},
         )

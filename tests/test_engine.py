@@ -94,3 +94,4 @@ def test_an_engine_without_barriers_clips_the_nominal_torque():
     got = engine.Solve(0.0, np.zeros(7), np.zeros(7), tau_nom)
     np.testing.assert_array_equal(got.tau_safe, np.clip(tau_nom, -5.0, 5.0))
     assert got.diagnostics["torque_limits_active"][0] == 4
+    assert got.nu is None and got.status == QP_SOLVED
