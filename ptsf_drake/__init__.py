@@ -32,6 +32,7 @@ _MODULE_OF = {
     "CylinderBarrier": "barriers",
     "DisturbanceObserver": "disturbance",
     "ExponentialSchedule": "schedules",
+    "FilterEngine": "engine",
     "GainSchedule": "schedules",
     "JointFriction": "friction",
     "JointLimitBarrier": "barriers",

@@ -7,7 +7,11 @@ eq. 1 and the kinematics of a set of control points:
 - ``M``: mass matrix; ``bias``: ``C(q, v) v + G(q) + F(v)`` (eq. 1, with
   ``G = -tau_g`` and ``F = D v`` the viscous joint damping);
 - for each control point Q on a frame B: ``p`` (position in the world),
-  ``J = dp/dq`` (eq. 19) and ``Jdot_v = Jdot v`` (eq. 20), all in the world.
+  ``J = dp/dq`` (eq. 19) and ``Jdot_v = Jdot v`` (eq. 20), all in the world;
+  stacked over the N control points (in ``points`` order) as ``P`` (N, 3),
+  ``J`` (N, 3, n), ``Jdot_v`` (N, 3) and ``Jv`` (N, 3), views into the
+  motion matrices ``K`` (N, 3, n + 2): ``K[k] = [J_k, Jdot_k v, J_k v]``
+  (``barriers/base.py``), the input of the row blocks (``barriers/blocks.py``).
 
 Speed (see docs/performance.md): one call sets the state; the bias comes from
 one inverse-dynamics call when gravity is the plant's only force element (it
@@ -97,16 +101,33 @@ class RobotTerms:
         self._offsets = [
             np.asarray(cp.p_BQ, dtype=float).reshape(3, 1) for cp in points
         ]
-        self.points = [PointKinematics() for _ in points]
+        # The stacked kinematics: the motion matrices K (each K[k] a Fortran-
+        # ordered 3 x (n + 2) block, so that its products match a single
+        # point's bit for bit) and views into them.
+        n_points, n = len(points), self.nv
+        self._Kt = np.zeros((n_points, n + 2, 3))
+        self.K = self._Kt.transpose(0, 2, 1)
+        self.J = self.K[:, :, :n]
+        self.Jdot_v = self.K[:, :, n]
+        self.Jv = self.K[:, :, n + 1]
+        self.P = np.zeros((n_points, 3))
+        self.points = [
+            PointKinematics(p=self.P[i], J=self.J[i], Jdot_v=self.Jdot_v[i])
+            for i in range(n_points)
+        ]
         # Points on one frame: one call each for p, J and Jdot v (k points).
         groups: dict[int, list[int]] = {}
         for i, frame in enumerate(self._frames):
             groups.setdefault(int(frame.index()), []).append(i)
+        self._single = n_points == 1
+        if self._single:  # views of the one point's J and J v
+            self._J0, self._Jv0 = self.J[0], self.Jv[0]
         self._groups = [
             (
                 self._frames[members[0]],
                 np.hstack([self._offsets[i] for i in members]),
-                members,
+                _members_index(members),
+                len(members),
                 len(members) == 1 and not self._offsets[members[0]].any(),
             )
             for members in groups.values()
@@ -183,7 +204,7 @@ class RobotTerms:
                 )
         if kinematics:
             kV, world = JacobianWrtVariable.kV, self._world
-            for frame, p_BQ, members, origin in self._groups:
+            for frame, p_BQ, at, count, origin in self._groups:
                 J = plant.CalcJacobianTranslationalVelocity(
                     ctx, kV, frame, p_BQ, world, world
                 )
@@ -191,18 +212,28 @@ class RobotTerms:
                     ctx, kV, frame, p_BQ, world, world
                 )
                 if origin:  # one point, the frame's origin: its pose's translation
-                    out = self.points[members[0]]
-                    out.p = frame.CalcPoseInWorld(ctx).translation()
-                    out.J = J
-                    out.Jdot_v = Jdot_v[:, 0]
+                    self.P[at] = frame.CalcPoseInWorld(ctx).translation()
+                    self.J[at] = J
+                    self.Jdot_v[at] = Jdot_v[:, 0]
                     continue
-                p = plant.CalcPointsPositions(ctx, frame, p_BQ, world)
-                for k, i in enumerate(members):
-                    out = self.points[i]
-                    out.p = p[:, k]
-                    out.J = J[3 * k : 3 * k + 3]
-                    out.Jdot_v = Jdot_v[:, k]
+                self.P[at] = plant.CalcPointsPositions(ctx, frame, p_BQ, world).T
+                self.J[at] = J.reshape(count, 3, -1)
+                self.Jdot_v[at] = Jdot_v.T
+            if self._single:
+                np.dot(self._J0, v, out=self._Jv0)  # J v (eq. 20's J v)
+            elif self.points:
+                np.matmul(self.J, v, out=self.Jv)  # J_k v of every point at once
         return self
+
+
+def _members_index(members: list[int]) -> int | slice | np.ndarray:
+    """The index of a frame's points in the stacked arrays: an int for one
+    point, a slice for consecutive ones (views, not copies), else an array."""
+    if len(members) == 1:
+        return members[0]
+    if members == list(range(members[0], members[0] + len(members))):
+        return slice(members[0], members[0] + len(members))
+    return np.array(members)
 
 
 def joint_damping(plant: MultibodyPlant) -> np.ndarray:

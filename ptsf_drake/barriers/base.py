@@ -26,21 +26,37 @@ eq. 57: H = 0) that must equal the generic row to round-off. A subclass that
 redefines h (value, gradient or Hessian) without its own ``fill_row`` gets
 the generic row back, so a parent's closed form never describes another h.
 
-**The rows of the filter.** Each entry of ``SafetyFilter(barriers=...)`` (a
-:class:`~ptsf_drake.barriers.PointBarrier`, a shape on a control point, or a
-:class:`~ptsf_drake.barriers.JointLimitBarrier`) is bound once to the
-filter's model::
+**The rows of the filter, in blocks.** The filter computes the rows of many
+points at once (``barriers/blocks.py``). A shape's class names its family,
+:attr:`Barrier.block_type`: a :class:`ShapeRows` subclass whose ``evaluate(p,
+K, b)`` computes the rows of N points from the arrays ``p`` (N, 3) and ``K``
+(N, 3, n + 2) with array operations, equal to :meth:`Barrier.fill_row` of each
+row to round-off (``tests/test_blocks.py``). The default,
+:class:`GenericShapeRows`, calls :meth:`fill_row` row by row: a shape that
+defines only value, gradient and Hessian works, slower. The filter adds the
+gains of its schedule, the same for every row, to all the rows at once::
+
+    b' nu >= a,   a = -hddot_drift - k1 hdot - k0 h          (eq. 23, or 58)
+
+**Adding a shape** (one file, ``barriers/<shape>.py``): the :class:`Barrier`
+subclass with value, gradient, Hessian and distance, and optionally, for
+speed, its ``ShapeRows`` subclass beside it, set as the class's
+``block_type`` (``SphereRows`` in ``sphere.py`` is the pattern); add the
+shape to ``tests/test_blocks.py``. A subclass that redefines h without its
+own ``fill_row`` and ``block_type`` gets the generic ones back.
+
+**Rows of another kind** (not a shape on one point, e.g. a pair of points).
+An entry of ``SafetyFilter(barriers=...)`` that has a ``block_type`` (a
+:class:`~ptsf_drake.barriers.blocks.RowBlock`) is computed by that block;
+one that has only ``bind_row`` is bound once to the filter's model::
 
     fill_row = barrier.bind_row(plant, points)
     h, hdot, hddot_drift = fill_row(b, q, v, P, K)   # every tick
 
 ``bind_row`` appends the control points the row needs to ``points`` (once
-each: points shared by several rows are evaluated once) and returns a
-function of the tick: the state ``(q, v)``, and per control point ``points[k]``
-its position ``P[k]`` and motion matrix ``K[k]``. The filter stacks the rows
-and adds the gains of its schedule, the same for every row::
-
-    b' nu >= a,   a = -hddot_drift - k1 hdot - k0 h          (eq. 23, or 58)
+each) and returns a function of the tick: the state ``(q, v)``, and per
+control point ``points[k]`` its position ``P[k]`` and motion matrix ``K[k]``
+(the generic :class:`~ptsf_drake.barriers.blocks.BoundRows`, row by row).
 
 **Obstacle geometry as parameters.** A shape lists its obstacle's geometry in
 :attr:`Barrier.parameter_fields` (constructor keyword and array shape, e.g.
@@ -93,12 +109,19 @@ class Barrier(ABC):
     """How far this shape was grown (by :meth:`inflated`) from the obstacle
     its :meth:`parameters` describe."""
 
+    block_type: "type[ShapeRows]"
+    """The family of this shape's rows (:class:`ShapeRows`: its rows on many
+    points at once, with array operations); :class:`GenericShapeRows`, row
+    by row through :meth:`fill_row`, unless the shape defines its own."""
+
     def __init_subclass__(cls, **kwargs):
         super().__init_subclass__(**kwargs)
         own = vars(cls)
         redefines_h = any(m in own for m in ("value", "gradient", "hessian"))
         if "fill_row" not in own and redefines_h:
             cls.fill_row = Barrier.fill_row  # a new h: the generic row
+        if "block_type" not in own and redefines_h:
+            cls.block_type = GenericShapeRows  # a new h: the generic rows
         if "parameter_fields" not in own and (redefines_h or "__init__" in own):
             # A new h or constructor: the parent's fields may not describe it.
             cls.parameter_fields = ()
@@ -277,3 +300,51 @@ def motion_matrix(
     K[:, n] = Jdot_v
     np.dot(J, v, out=K[:, n + 1])
     return K
+
+
+def row_dots(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """``x[i] @ y[i]`` for every row i of two (N, 3) arrays (one dot product
+    each, as a single row computes it: bit for bit the same)."""
+    return np.matmul(x[:, None, :], y[:, :, None])[:, 0, 0]
+
+
+def row_products(g: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """``g[i] @ K[i]`` (N, n + 2) of gradients g (N, 3) and motion matrices K
+    (N, 3, n + 2): ``[b_i, dh/dp Jdot v, hdot]`` of every row at once."""
+    return np.matmul(g[:, None, :], K)[:, 0]
+
+
+class ShapeRows(ABC):
+    """The rows of one shape family on many points at once (a shape's
+    :attr:`Barrier.block_type`).
+
+    Built from the shapes of its rows (one per row, all of this family),
+    it stacks their parameters; :meth:`evaluate` computes every row with
+    array operations. It must equal :meth:`Barrier.fill_row` of each shape
+    to round-off (``tests/test_blocks.py`` checks every family).
+    """
+
+    def __init__(self, shapes: Sequence[Barrier]):
+        self.shapes = list(shapes)
+
+    @abstractmethod
+    def evaluate(
+        self, p: np.ndarray, K: np.ndarray, b: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Row i at the point ``p[i]`` (N, 3) with motion matrix ``K[i]`` (N,
+        3, n + 2): writes ``b[i] = dh/dp J`` (eq. 24) into ``b`` (N, n) and
+        returns the arrays (h, hdot, hddot_drift), each (N,)."""
+
+
+class GenericShapeRows(ShapeRows):
+    """Any shape, row by row through its :meth:`Barrier.fill_row` (for a
+    shape that defines only value, gradient and Hessian: slower, exact)."""
+
+    def evaluate(self, p, K, b):
+        out = np.empty((3, len(self.shapes)))
+        for i, shape in enumerate(self.shapes):
+            out[:, i] = shape.fill_row(b[i], p[i], K[i])
+        return out[0], out[1], out[2]
+
+
+Barrier.block_type = GenericShapeRows

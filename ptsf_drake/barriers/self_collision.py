@@ -21,9 +21,11 @@ h is constant and b = 0: :func:`~ptsf_drake.scene.scene_barriers` makes no
 row for such a pair.
 
 :class:`SelfCollisionBarrier` is one row in the filter's protocol
-(``bind_row``, ``barriers/base.py``); :func:`self_collision_rows` computes
-many pairs at once from stacked kinematics, and :class:`SelfCollisionBlock`
-wraps it as a block of rows.
+(``bind_row``, ``barriers/base.py``: the per-row reference);
+:func:`self_collision_rows` computes many pairs at once from stacked
+kinematics, :class:`SelfCollisionBlock` wraps it as a block of rows, and
+:class:`SelfCollisionRows` is that block in the filter's block protocol
+(``barriers/blocks.py``), the barrier's ``block_type``.
 """
 
 from collections.abc import Sequence
@@ -33,9 +35,33 @@ import numpy as np
 from pydrake.multibody.plant import MultibodyPlant
 
 from ptsf_drake.barriers.base import RowFunction
+from ptsf_drake.barriers.blocks import RowBlock
 from ptsf_drake.checks import as_finite
 from ptsf_drake.errors import ConfigurationError
 from ptsf_drake.robot_terms import ControlPoint
+
+
+class SelfCollisionRows(RowBlock):
+    """Every self-collision row of a filter as one block (``barriers/blocks.py``):
+    :class:`SelfCollisionBlock` on the filter's control points."""
+
+    @classmethod
+    def control_points(cls, item):
+        return (item.point_a, item.point_b)
+
+    def __init__(self, items, rows, plant, points, inputs):
+        for item in items:
+            for point in (item.point_a, item.point_b):
+                if not plant.HasFrameNamed(point.frame):
+                    raise ConfigurationError(
+                        f"{item.label}: frame {point.frame!r} is not a frame of "
+                        "the plant"
+                    )
+        self.block = SelfCollisionBlock.from_barriers(items, rows, points)
+        self.rows = self.block.rows
+
+    def fill(self, kin, q, v, A, h, hdot, drift):
+        self.block.fill(kin, q, v, A, h, hdot, drift)
 
 
 @dataclass(frozen=True)
@@ -75,6 +101,9 @@ class SelfCollisionBarrier:
     @property
     def label(self) -> str:
         return self.name or f"{self.point_a.frame}|{self.point_b.frame}"
+
+    block_type = SelfCollisionRows
+    """The filter computes these rows together (:class:`SelfCollisionRows`)."""
 
     def bind_row(
         self, plant: MultibodyPlant, points: list[ControlPoint]
