@@ -320,13 +320,13 @@ def _sigma_min(terms: RobotTerms) -> float:
     about ``sqrt(eps) sigma_max`` near a rank loss, where J's own singular
     values are accurate to a few ``eps sigma_max``.
     """
-    points = terms.points
-    if not points:  # joint-limit rows only: no Jacobian
+    n_points = len(terms.P)
+    if not n_points:  # joint-limit rows only: no Jacobian
         return math.nan
-    if 3 * len(points) > terms.nv:
+    if 3 * n_points > terms.nv:
         # More rows than joints: the stacked J cannot have full row rank.
         return 0.0
-    J = points[0].J if len(points) == 1 else np.vstack([p.J for p in points])
+    J = terms.J.reshape(3 * n_points, terms.nv)
     singular, info = lapack.dgesdd(J, compute_uv=0)[1::2]
     if info != 0:
         return float(np.linalg.svd(J, compute_uv=False)[-1])
@@ -810,9 +810,9 @@ class FilterEngine:
         if not terms.has_mass_matrix:  # eq. 28 needs M
             terms.UpdateMassMatrix()
         A, a = ws.A, ws.lb
-        if terms.points:
-            J = np.vstack([p.J for p in terms.points])
-            Jdot_v = np.concatenate([p.Jdot_v for p in terms.points])
+        if len(terms.P):
+            J = terms.J.reshape(-1, terms.nv)
+            Jdot_v = terms.Jdot_v.reshape(-1)
             nu = -k1 * v - np.linalg.pinv(J) @ Jdot_v
         else:  # joint-limit rows only: b' nu - a = k0 h >= 0 exactly
             nu = -k1 * v

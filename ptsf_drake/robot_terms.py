@@ -11,7 +11,8 @@ eq. 1 and the kinematics of a set of control points:
   stacked over the N control points (in ``points`` order) as ``P`` (N, 3),
   ``J`` (N, 3, n), ``Jdot_v`` (N, 3) and ``Jv`` (N, 3), views into the
   motion matrices ``K`` (N, 3, n + 2): ``K[k] = [J_k, Jdot_k v, J_k v]``
-  (``barriers/base.py``), the input of the row blocks (``barriers/blocks.py``).
+  (``barriers/base.py``), the input of the row blocks (``barriers/blocks.py``);
+  they are overwritten by the next update (``points`` gives copies).
 
 Speed (see docs/performance.md): one call sets the state; the bias comes from
 one inverse-dynamics call when gravity is the plant's only force element (it
@@ -111,10 +112,6 @@ class RobotTerms:
         self.Jdot_v = self.K[:, :, n]
         self.Jv = self.K[:, :, n + 1]
         self.P = np.zeros((n_points, 3))
-        self.points = [
-            PointKinematics(p=self.P[i], J=self.J[i], Jdot_v=self.Jdot_v[i])
-            for i in range(n_points)
-        ]
         # Points on one frame: one call each for p, J and Jdot v (k points).
         groups: dict[int, list[int]] = {}
         for i, frame in enumerate(self._frames):
@@ -182,6 +179,16 @@ class RobotTerms:
         self._Calc(x[self.nq :], True, False)
         return self.M @ vdot + self.bias
 
+    @property
+    def points(self) -> list[PointKinematics]:
+        """p, J and Jdot v of each control point at the state last set: copies,
+        which the next ``Update`` leaves as they are (the stacked ``P``, ``J``
+        and ``Jdot_v`` are overwritten in place)."""
+        return [
+            PointKinematics(p=p.copy(), J=J.copy(), Jdot_v=Jdot_v.copy())
+            for p, J, Jdot_v in zip(self.P, self.J, self.Jdot_v, strict=True)
+        ]
+
     def UpdateMassMatrix(self) -> None:
         """Computes M at the state last set (after ``Update(dynamics=False)``)."""
         self.M = self.plant.CalcMassMatrix(self.context)
@@ -221,7 +228,7 @@ class RobotTerms:
                 self.Jdot_v[at] = Jdot_v.T
             if self._single:
                 np.dot(self._J0, v, out=self._Jv0)  # J v (eq. 20's J v)
-            elif self.points:
+            elif len(self.P):
                 np.matmul(self.J, v, out=self.Jv)  # J_k v of every point at once
         return self
 

@@ -220,12 +220,13 @@ def test_the_papers_shapes_rows_are_bit_for_bit_a_single_rows():
         A, out = np.zeros((2, 7)), np.zeros((3, 2))
         terms.Update(q, v, dynamics=False)
         rows.fill(terms, q, v, A, *out)
-        kin = terms.points[0]
+        # The stacked arrays the blocks read (views, in their memory layout).
+        J, Jdot_v, p = terms.J[0], terms.Jdot_v[0], terms.P[0]
         K = np.zeros((3, 9), order="F")
-        K[:, :7], K[:, 7], K[:, 8] = kin.J, kin.Jdot_v, np.dot(kin.J, v)
+        K[:, :7], K[:, 7], K[:, 8] = J, Jdot_v, np.dot(J, v)
         for i, shape in enumerate(shapes):
             b = np.zeros(7)
-            assert np.array_equal(shape.fill_row(b, kin.p.copy(), K), out[:, i])
+            assert np.array_equal(shape.fill_row(b, p.copy(), K), out[:, i])
             assert np.array_equal(b, A[i])
 
 
@@ -276,3 +277,20 @@ def test_a_context_with_changed_obstacles_and_a_margin_gives_the_reference_rows(
         for got, ref in ((A, A0), (h, h0), (hdot, hdot0), (a, a0)):
             _close(got, ref, rel=1e-11)
         assert not np.allclose(h, reference_rows(plant, barriers, q, v)[1])
+
+
+def test_robot_terms_points_are_copies_the_next_update_leaves_alone():
+    """``points`` is a snapshot: a list of them over several states holds each
+    state's kinematics (the stacked P, J are overwritten in place)."""
+    plant = MakeBaxterPlant()
+    terms = RobotTerms(plant, POINTS[:2])
+    rng = np.random.default_rng(3)
+    states = list(_states(plant, rng, 3))
+    snapshots = [terms.Update(q, v, dynamics=False).points for q, v in states]
+    fresh = RobotTerms(plant, POINTS[:2])
+    for (q, v), points in zip(states, snapshots, strict=True):
+        fresh.Update(q, v, dynamics=False)
+        for k, point in enumerate(points):
+            np.testing.assert_array_equal(point.p, fresh.P[k])
+            np.testing.assert_array_equal(point.J, fresh.J[k])
+            np.testing.assert_array_equal(point.Jdot_v, fresh.Jdot_v[k])

@@ -269,7 +269,7 @@ def test_sigma_min_of_a_rank_one_jacobian_is_round_off_after_ulp_perturbations()
     for _ in range(200):
         ulps = rng.integers(-4, 5, size=base.shape)
         J = base + ulps * np.spacing(base)
-        terms = SimpleNamespace(points=[SimpleNamespace(J=J)], nv=7)
+        terms = SimpleNamespace(P=np.zeros((1, 3)), J=J[np.newaxis], nv=7)
         sigma = _sigma_min(terms)
         bound = 64 * np.finfo(float).eps * np.linalg.norm(J, 2)
         # The perturbation itself moves sigma_min by at most ||dJ||_2.

@@ -395,7 +395,9 @@ def test_cli_interactive_on_dev_null_runs_until_the_duration_limit(tmp_path):
     assert "2 s of wall time (--duration-limit)" in result.stdout
     assert "ended by duration limit" in result.stdout
     assert (out / "replay.html").stat().st_size > 100_000
-    assert 0.5 < _simulated_s(out) <= 2.0 + 1e-9  # wall-time limit at real time
+    # The wall-time limit at real time: the simulator's clock starts when it is
+    # initialised, a little before the limit's, so it may be a few ms ahead.
+    assert 0.5 < _simulated_s(out) <= 2.0 + 0.05
 
 
 def test_cli_interactive_ends_cleanly_at_sigterm_and_writes_the_run(tmp_path):
