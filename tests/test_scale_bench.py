@@ -78,3 +78,12 @@ def test_quick_scale_bench_figures(quick):
     assert runs[1]["self_collision_rows"] > 80
     # The obstacles are on the way: without the filter the arm goes into one.
     assert runs[1]["closest_distance"]["unfiltered"]["robot_obstacle_m"] < -5e-3
+
+
+def test_the_papers_tick_is_measured_beside_the_scale_runs(quick):
+    """The yardstick of the 21-row tick: the paper's PTSf run (tool point,
+    sphere and table), measured in the same process, one tick per period."""
+    _, res = quick
+    paper = res["paper"]
+    assert paper["rows"] == 2
+    assert 0 < paper["tick"]["median_us"] <= paper["tick"]["p90_us"]

@@ -61,7 +61,8 @@ from pydrake.systems.framework import Diagram, DiagramBuilder
 from pydrake.systems.primitives import ConstantVectorSource, LogVectorOutput
 
 from ptsf_drake.baxter.model import AddBaxterPlantSceneGraph, AddBaxterRightArm
-from ptsf_drake.baxter.scenario import Q_GOAL, Q_START
+from ptsf_drake.baxter.scenario import Q_GOAL, Q_START, Scenario
+from ptsf_drake.baxter.simulation import simulate
 from ptsf_drake.cli import exit_on_error, make_parser, positive_int
 from ptsf_drake.errors import ConfigurationError
 from ptsf_drake.safety_filter import SafetyFilter
@@ -428,6 +429,14 @@ def machine() -> dict:
     }
 
 
+def paper_tick(duration_s: float) -> dict:
+    """The filter tick of the paper's PTSf run (tool point, sphere and table:
+    2 rows), the first ``duration_s`` simulated seconds: the yardstick of the
+    21-row tick, measured in the same process."""
+    log = simulate(Scenario(sim_duration_s=min(duration_s, Scenario().duration_s)))
+    return {"rows": len(log.barrier_names), "tick": _us(log.tick_durations_s)}
+
+
 def run_scale(
     runs=RUNS,
     *,
@@ -438,6 +447,9 @@ def run_scale(
 ) -> dict:
     """Every run of ``runs`` ((obstacles, self_collision) pairs); the figures."""
     out = {"machine": machine(), "seed": seed, "repeats": repeats, "runs": []}
+    if progress is not None:
+        print("scale: the paper's PTSf run (2 rows)...", file=progress, flush=True)
+    out["paper"] = paper_tick(max(duration_s, 1.0))
     for n, self_collision in runs:
         if progress is not None:
             print(
@@ -487,6 +499,19 @@ def format_table(res: dict) -> str:
             f"{dist['filtered']['robot_obstacle_m'] * 1e3:>10.1f} "
             f"{dist['filtered']['robot_robot_m'] * 1e3:>8.1f} "
             f"{min(dist['unfiltered'].values()) * 1e3:>12.1f}"
+        )
+    paper = res.get("paper")
+    if paper is not None:
+        base = next((r for r in res["runs"] if r["obstacles"] == 0), None)
+        ratio = (
+            f"; the {base['rows']}-row tick is "
+            f"{base['tick']['median_us'] / paper['tick']['median_us']:.2f}x it"
+            if base is not None
+            else ""
+        )
+        lines.append(
+            f"the paper's PTSf run ({paper['rows']} rows): tick median "
+            f"{paper['tick']['median_us']:.0f}us{ratio}"
         )
     lines.append(
         "phases: median us of robot terms, rows, QP update, QP solve, output; "
