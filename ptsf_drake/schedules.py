@@ -16,6 +16,21 @@ in k0, so after the saturation the row is the valid exponential barrier
 ``(s + c mu2_max)^2`` and safety holds for every t, also past T. With
 ``blend > 0`` the saturation is C1 (a quadratic blend), which removes the
 jump of k0 where the clip starts.
+
+**Relative degree 1** (a velocity-commanded arm, ``velocity_filter.py``).
+The first stage of the paper's backstepping (eqs. 12, 14) is the row
+``hdot + alpha(t) h >= 0`` with :meth:`GainSchedule.first_order_gain`
+``alpha = c m(t)`` (PTSf, the same saturated m) or ``alpha = rho`` (ESf).
+Held as an equality it gives ``h(t) = h(0) exp(-int_0^t alpha)``
+(:meth:`GainSchedule.first_order_bound`, the lower bound of h whenever the
+row holds); before the saturation ``int_0^t c mu2 = c T (mu1(t) - 1)``, so
+``h(t) >= h(0) exp(c T (1 - mu1(t)))`` (eq. 32 at relative degree 1). Past
+the saturation (so also at and past T) ``alpha = c mu2_max`` is constant:
+the row is the exponential barrier ``hdot + c mu2_max h >= 0``, valid for
+every t. A command held for a period dt needs ``alpha dt <= 1``
+(``docs/velocity.md``): the velocity filter refuses a schedule whose
+:attr:`~GainSchedule.first_order_gain_max` times dt exceeds 1, so for the
+PTSf ``mu2_max <= 1 / (c dt)``.
 """
 
 import math
@@ -49,6 +64,31 @@ class GainSchedule(ABC):
         on [0, T), so that ``y2(0) > 0`` (condition (13), checked by the
         filter at its first tick) keeps ``y2 > 0`` and then ``h > 0``.
         """
+
+    def first_order_gain(self, t: float) -> float:
+        """alpha(t) of the relative-degree-1 row ``hdot + alpha h >= 0``."""
+        raise ConfigurationError(
+            f"{self!r} has no relative-degree-1 gain (first_order_gain)"
+        )
+
+    def first_order_integral(self, t: float) -> float:
+        """``int_0^t alpha(s) ds`` (closed form)."""
+        raise ConfigurationError(
+            f"{self!r} has no relative-degree-1 gain (first_order_integral)"
+        )
+
+    @property
+    def first_order_gain_max(self) -> float:
+        """The largest alpha(t) over every t >= 0."""
+        raise ConfigurationError(
+            f"{self!r} has no relative-degree-1 gain (first_order_gain_max)"
+        )
+
+    def first_order_bound(self, t: float, h0: float) -> float:
+        """``h0 exp(-int_0^t alpha)``: h(t) when ``hdot + alpha h = 0``, and a
+        lower bound of h(t) while ``hdot + alpha h >= 0`` holds (comparison
+        lemma, as eq. 32)."""
+        return h0 * math.exp(-self.first_order_integral(t))
 
 
 class PrescribedTimeSchedule(GainSchedule):
@@ -108,6 +148,39 @@ class PrescribedTimeSchedule(GainSchedule):
     def rate(self, t):
         return self.c * self.m(t)[0]
 
+    def first_order_gain(self, t):
+        """``alpha = c m(t)`` (eq. 12's first stage; ``c mu2_max`` past the
+        saturation, at and after T too)."""
+        return self.c * self.m(t)[0]
+
+    @property
+    def first_order_gain_max(self):
+        return self.c * self.mu2_max
+
+    def first_order_integral(self, t):
+        """``c int_0^t m``: ``c T (mu1(t) - 1)`` before the blend (eq. 32's
+        integral), then the blend's and the saturation's closed forms."""
+        T, x0, x1 = self.T, self._x0, self._x1
+        t = max(float(t), 0.0)
+        t0 = T * (1.0 - 1.0 / math.sqrt(x0))  # the blend starts (mu2 = x0)
+        t1 = self.t_saturation
+        if t <= t0:
+            return self.c * T * (T / (T - t) - 1.0)
+        total = T * (math.sqrt(x0) - 1.0)  # int_0^t0 mu2 = T (mu1(t0) - 1)
+        if x1 > x0:
+            # m = mu2 - (mu2 - x0)^2 / (2 w) on [t0, min(t, t1)], with
+            # int mu2 = T mu1 and int (mu2 - x0)^2 = T mu3 / 3 - 2 x0 T mu1 + x0^2 s
+            # (eq. 10: d/ds mu_k = (k / T) mu_{k+1}).
+            def F(s):
+                mu1 = T / (T - s)
+                quad = T * mu1**3 / 3.0 - 2.0 * x0 * T * mu1 + x0 * x0 * s
+                return T * mu1 - quad / (2.0 * (x1 - x0))
+
+            total += F(min(t, t1)) - F(t0)
+        if t > t1:
+            total += self.mu2_max * (t - t1)
+        return self.c * total
+
     def __repr__(self):
         return (
             f"PrescribedTimeSchedule(T={self.T}, c={self.c}, "
@@ -134,6 +207,17 @@ class ExponentialSchedule(GainSchedule):
 
     def rate(self, t):
         return 2.0 * self.rho
+
+    def first_order_gain(self, t):
+        """``alpha = rho``: the ESf's row ``hdot + rho h >= 0``."""
+        return self.rho
+
+    @property
+    def first_order_gain_max(self):
+        return self.rho
+
+    def first_order_integral(self, t):
+        return self.rho * max(float(t), 0.0)
 
     def __repr__(self):
         return f"ExponentialSchedule(rho={self.rho})"

@@ -90,3 +90,60 @@ def test_bad_ptsf_parameters_are_rejected(kwargs):
 def test_bad_rho_is_rejected(rho):
     with pytest.raises(ConfigurationError, match="rho"):
         ExponentialSchedule(rho=rho)
+
+
+# ---- relative degree 1: hdot + alpha(t) h >= 0 (velocity_filter.py) ----------
+
+
+@pytest.mark.parametrize("blend", [0.0, 2.5])
+def test_first_order_bound_is_the_equality_solution(blend):
+    """With hdot = -alpha(t) h, ln h follows ``-int_0^t alpha`` (integrated
+    numerically) and, before the saturation, ``c T (1 - mu1(t))`` (eq. 32 at
+    relative degree 1); past the saturation alpha = c mu2_max, also past T."""
+    from scipy.integrate import quad, solve_ivp
+
+    dut = PrescribedTimeSchedule(T=T, c=c, mu2_max=6.25, blend=blend)
+    h0 = 0.3
+    ts = np.linspace(0.0, T + 2.0, 81)
+    sol = solve_ivp(
+        lambda t, y: [-dut.first_order_gain(t) * y[0]],
+        (0.0, ts[-1]),
+        [h0],
+        t_eval=ts,
+        rtol=1e-12,
+        atol=1e-300,
+        max_step=0.01,
+    )
+    log_h = np.log(sol.y[0])
+    log_bound = np.log([dut.first_order_bound(t, h0) for t in ts])
+    # ln h spans ~ -c mu2_max * 2.4 s = -18; the integration error is ~1e-9
+    # of that range.
+    assert np.max(np.abs(log_h - log_bound)) < 1e-8 * np.ptp(log_h)
+    t0 = T * (1 - 1 / np.sqrt(6.25 - blend / 2))  # the blend starts
+    for t in ts[::8]:
+        kinks = [s for s in (t0, dut.t_saturation) if s < t]
+        integral = quad(dut.first_order_gain, 0.0, t, limit=200, points=kinks or None)
+        assert dut.first_order_integral(t) == pytest.approx(integral[0], rel=1e-10)
+    for t in np.linspace(0.0, t0, 12):
+        assert dut.first_order_bound(t, h0) == pytest.approx(
+            h0 * np.exp(c * T * (1 - mu(1, t))), rel=1e-12
+        )
+    for t in (dut.t_saturation + 0.1, T, T + 3.0):
+        assert dut.first_order_gain(t) == pytest.approx(c * 6.25, rel=1e-15)
+    assert dut.first_order_gain_max == c * 6.25
+
+
+def test_first_order_gain_unsaturated_is_c_mu2():
+    dut = PrescribedTimeSchedule(T=T, c=c, mu2_max=1e6)
+    for t in np.linspace(0, 5.99, 40):
+        assert dut.first_order_gain(t) == pytest.approx(c * mu(2, t), rel=1e-13)
+        assert dut.first_order_integral(t) == pytest.approx(
+            c * T * (mu(1, t) - 1), rel=1e-12
+        )
+
+
+def test_esf_first_order_gain_is_rho():
+    dut = ExponentialSchedule(rho=4.0)
+    assert dut.first_order_gain(2.0) == 4.0
+    assert dut.first_order_gain_max == 4.0
+    assert dut.first_order_bound(1.5, 2.0) == pytest.approx(2.0 * np.exp(-6.0))
