@@ -1,0 +1,716 @@
+r"""The PTSf and the ESf at relative degree 1: a filter on a joint-velocity command.
+
+For an arm commanded in joint velocity (its servo on the robot), each barrier
+``h_i(q, t)`` has relative degree 1 and the filter enforces the first stage of
+the paper's backstepping (eqs. 12, 14; ``docs/velocity.md``)::
+
+    hdot_i + alpha(t) h_i >= 0,     hdot_i = b_i' v + e_i,
+    b_i' = dh_i/dp J_i  (eq. 24),   e_i = dh_i/dt (a moving obstacle: -dh/dp cdot)
+
+with ``alpha = c m(t)`` (PTSf, m the saturated mu2) or ``rho`` (ESf):
+``GainSchedule.first_order_gain``. It solves, for a command held over one
+period dt::
+
+    v_safe = argmin (v - v_nom)' W (v - v_nom)
+             s.t.  b_i' v >= -alpha h_i - e_i + mu_i     (one row per barrier)
+                   lo <= v <= hi                          (velocity limits)
+                   |v - v_prev| <= a_max dt               (optional)
+
+**The sampled-data margin** mu_i. Along the held command, ``phi(s) = h(q + s
+v)`` has ``phi''(s) = (J v)' H (J v) + dh/dp Jdot(q + s v) v``; with H positive
+semidefinite (a convex obstacle) the first term is >= 0. Given a bound
+``lambda_i >= max(0, -phi''(s)) / |v|^2`` over the step (``curvature_bound``;
+:func:`chain_curvature_bound` bounds ``|v' d2p/dq2 v| / |v|^2`` of a control
+point, then ``lambda = kappa max |dh/dp|``), and ``mu_i = (dt / 2) lambda_i
+v_max^2`` with ``v_max`` the largest ``|v|`` of the tick's box, the row gives
+
+    h(q + s v) >= (1 - alpha s) h + (s / 2)(dt - s) lambda |v|^2 >= 0,   s in [0, dt],
+
+if ``alpha dt <= 1``: h stays >= 0 between samples, not only at them. The
+filter refuses a schedule with ``first_order_gain_max * dt > 1``. Joint-limit
+rows are linear in q (phi'' = 0): their margin is 0. For a moving obstacle
+phi'' also holds ``-dh/dp cddot``, which the margin does not cover: the
+guarantee between samples is for obstacles at constant velocity over a period.
+
+**Fallback.** When the QP fails (infeasible rows, e.g. the acceleration bound
+cannot brake in time, or a solver error), the filter commands ``v = 0``:
+h is then unchanged over the period for every static obstacle and joint
+limit, exactly (``qp_status`` 1). For a moving obstacle v = 0 keeps the row
+only when ``alpha h_i + e_i >= 0`` (the obstacle not approaching faster than
+the row allows); otherwise ``qp_status`` 2 (no guarantee for the tick). The
+fallback ignores the acceleration bound (a stop may exceed it). The torque
+filter's least-violation relaxation is not part of this filter.
+
+Rows come from the same barriers and blocks as the torque filter's
+(``barriers/blocks.py``, at ``v = 0``: ``A = b``, h and e), solved by the same
+working-set QP (``qp.py``).
+"""
+
+import copy
+import math
+from collections.abc import Sequence
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.multibody.plant import MultibodyPlant
+from pydrake.multibody.tree import JointIndex
+from pydrake.solvers import DaqpSolver, SolverInterface
+from pydrake.systems.framework import (
+    BasicVector,
+    Context,
+    DiagramBuilder,
+    DiscreteValues,
+    EventStatus,
+    InputPort,
+    LeafSystem,
+    OutputPort,
+    ValueProducer,
+)
+
+from ptsf_drake.barriers import JointLimitBarrier
+from ptsf_drake.barriers.blocks import RowSet, block_type_of, build_row_set
+from ptsf_drake.errors import (
+    ConfigurationError,
+    NonFiniteSignalError,
+    UnsafeInitialStateError,
+)
+from ptsf_drake.qp import WorkingSetQP
+from ptsf_drake.robot_terms import ControlPoint, RobotTerms, resolve_frame
+from ptsf_drake.schedules import GainSchedule
+
+QP_SOLVED = 0
+STOP_CERTIFIED = 1  # the QP failed; v = 0 keeps every row (static obstacles)
+STOP_UNCERTIFIED = 2  # the QP failed; v = 0, but a moving obstacle's row is not met
+
+_DIAGNOSTICS = (
+    ("h", "m"),
+    ("hdot", "m"),
+    ("active", "m"),
+    ("margin", "m"),
+    ("qp_status", 1),
+    ("qp_failures", 1),
+    ("delta_v_norm", 1),
+    ("nominal_velocity", "n"),
+    ("velocity_limits_active", 1),
+    ("rows_solved", 1),
+    ("qp_rounds", 1),
+)
+
+
+def _slices(n: int, m: int) -> dict[str, slice]:
+    out, start = {}, 0
+    for name, size in _DIAGNOSTICS:
+        k = {"m": m, "n": n}.get(size, size)
+        out[name] = slice(start, start + k)
+        start += k
+    out["_size"] = slice(start, start)
+    return out
+
+
+def chain_curvature_bound(plant: MultibodyPlant, point: ControlPoint) -> float:
+    """kappa >= ``|v' (d2p/dq2) v| / |v|^2`` of a control point, for every q.
+
+    For a chain of revolute joints, ``d2p/dq_j dq_i = w_j x (w_i x (p - o_i))``
+    (j before i), of norm at most ``L_i``, the distance from joint i's origin
+    to p along the chain (the sum of the fixed distances between the origins
+    of the joints after it, and to p). So ``|v' d2p/dq2 v| <= |v|' D |v|``
+    with ``D_ij = L_max(i,j)``, and kappa is D's largest eigenvalue. Joints
+    that do not move the point do not count. Prismatic joints are refused.
+    """
+    frame = resolve_frame(plant, point.frame)
+    context = plant.CreateDefaultContext()
+    # The chain of joints from the world to the point's body, base first.
+    body = frame.body()
+    chain = []
+    while body.index() != plant.world_body().index():
+        joint = next(
+            plant.get_joint(JointIndex(i))
+            for i in range(plant.num_joints())
+            if plant.get_joint(JointIndex(i)).child_body().index() == body.index()
+        )
+        if joint.num_velocities() == 1:
+            if "prismatic" in joint.type_name():
+                raise ConfigurationError(
+                    f"chain_curvature_bound: joint {joint.name()!r} is prismatic; "
+                    "only revolute chains are bounded"
+                )
+            chain.append(joint)
+        elif joint.num_velocities() != 0:
+            raise ConfigurationError(
+                f"chain_curvature_bound: joint {joint.name()!r} has "
+                f"{joint.num_velocities()} velocities"
+            )
+        body = joint.parent_body()
+    chain.reverse()
+    world = plant.world_frame()
+    origins = [
+        j.frame_on_child().CalcPoseInWorld(context).translation() for j in chain
+    ]
+    origins.append(
+        plant.CalcPointsPositions(
+            context, frame, np.asarray(point.p_BQ, float).reshape(3, 1), world
+        )[:, 0]
+    )
+    steps = [np.linalg.norm(b - a) for a, b in zip(origins, origins[1:], strict=False)]
+    L = np.cumsum(steps[::-1])[::-1]  # L_i: from joint i's origin to p
+    k = len(chain)
+    D = np.array([[L[max(i, j)] for j in range(k)] for i in range(k)])
+    return float(np.linalg.eigvalsh(D)[-1]) if k else 0.0
+
+
+def _check_limits(limits, plant: MultibodyPlant, n: int):
+    if limits is None:
+        lo = np.array(plant.GetVelocityLowerLimits(), dtype=float)
+        hi = np.array(plant.GetVelocityUpperLimits(), dtype=float)
+        what = "the plant's velocity limits"
+    else:
+        try:
+            arr = [np.array(x, dtype=float).reshape(-1) for x in limits]
+        except (TypeError, ValueError):
+            arr = None
+        if arr is None or len(arr) != 2 or any(a.shape != (n,) for a in arr):
+            raise ConfigurationError(
+                f"velocity_limits={limits!r} must be (lower, upper), each {n} numbers"
+            )
+        lo, hi = arr
+        what = f"velocity_limits={limits!r}"
+    if np.any(np.isnan(lo)) or np.any(np.isnan(hi)) or np.any(lo > 0) or np.any(hi < 0):
+        raise ConfigurationError(
+            f"{what}: each lower limit must be <= 0 and each upper limit >= 0 "
+            f"(v = 0 is the filter's fallback); lower={lo.tolist()}, upper={hi.tolist()}"
+        )
+    return lo, hi
+
+
+def _check_per_joint(value, name: str, n: int, allow_none=True):
+    if value is None and allow_none:
+        return None
+    try:
+        arr = np.broadcast_to(np.asarray(value, dtype=float), (n,)).copy()
+    except (TypeError, ValueError):
+        arr = None
+    if arr is None or not np.all(np.isfinite(arr)) or np.any(arr <= 0):
+        raise ConfigurationError(
+            f"{name}={value!r} must be one finite number > 0, or {n} of them"
+        )
+    return arr
+
+
+class VelocitySafetyFilter(LeafSystem):
+    """The PTSf / ESf on a joint-velocity command (the module docstring).
+
+    .. pydrake_system::
+
+        name: VelocitySafetyFilter
+        input_ports:
+        - state (or positions)
+        - nominal_velocity
+        - <obstacle>_motion (one per moving obstacle)
+        output_ports:
+        - safe_velocity
+        - diagnostics
+
+    Both outputs are held in discrete state, updated every ``period_s``: the
+    command computed from q(t_k) is held over [t_k, t_k + dt).
+
+    ``diagnostics`` (m rows, n joints; :meth:`diagnostics_slices`): ``h``,
+    ``hdot`` (``b' v_safe + e``, the rows' rate under the command), ``active``
+    (1 where a row binds), ``margin`` (mu_i), ``qp_status`` (0 solved, 1 or 2
+    the stop fallback, certified or not), ``qp_failures`` (count so far),
+    ``delta_v_norm`` (``|v_safe - v_nom|``), ``nominal_velocity`` (n),
+    ``velocity_limits_active`` (joints at a bound of the box),
+    ``rows_solved`` and ``qp_rounds`` (the working-set QP's, 0 when v_nom met
+    every row).
+
+    Obstacles: the same barriers as :class:`~ptsf_drake.safety_filter.SafetyFilter`
+    (``PointBarrier``, ``JointLimitBarrier``, moving obstacles with their
+    ``"<name>_motion"`` port of ``(c, cdot, cddot)``); their geometry is a
+    numeric parameter of the context (:meth:`SetObstacleParameters`).
+
+    Args:
+        plant: the controller's model (finalized; the kinematics of the
+            control points).
+        barriers: the rows.
+        schedule: ``PrescribedTimeSchedule`` or ``ExponentialSchedule``; its
+            ``first_order_gain_max * period_s`` must be <= 1.
+        period_s: the period the command is held for.
+        curvature_bound: lambda >= 0 (units of h per rad^2): one for every row
+            not a joint limit, or one per barrier; 0 gives the continuous-time
+            row only (no guarantee between samples).
+        velocity_limits: ``(lower, upper)`` per joint (rad/s; lower <= 0 <=
+            upper; default: the plant's).
+        acceleration_limit: optional a_max > 0 per joint (rad/s^2):
+            ``|v - v_prev| <= a_max dt``, v_prev the last command.
+        weights: optional W > 0 per joint (diagonal): the cost
+            ``(v - v_nom)' W (v - v_nom)``.
+        positions_input: read a ``positions`` port (n) instead of ``state``
+            (2n; its velocities are not used).
+        solver: the QP solver (default DAQP).
+        active_tolerance: a row is active when its slack is below this times
+            ``1 + |lb_i|``.
+    """
+
+    def __init__(
+        self,
+        *,
+        plant: MultibodyPlant,
+        barriers: Sequence,
+        schedule: GainSchedule,
+        period_s: float = 1e-3,
+        curvature_bound: float | Sequence[float] = 0.0,
+        velocity_limits=None,
+        acceleration_limit=None,
+        weights=None,
+        positions_input: bool = False,
+        solver: SolverInterface | None = None,
+        active_tolerance: float = 1e-6,
+    ):
+        super().__init__()
+        if not isinstance(schedule, GainSchedule):
+            raise TypeError(f"schedule={schedule!r} must be a GainSchedule")
+        if not (
+            isinstance(period_s, int | float) and math.isfinite(period_s) and period_s > 0
+        ):
+            raise ConfigurationError(f"period_s={period_s!r} must be a number > 0")
+        self.period_s = dt = float(period_s)
+        alpha_max = schedule.first_order_gain_max
+        if alpha_max * dt > 1.0:
+            hint = (
+                f"; use mu2_max <= 1 / (c dt) = {1.0 / (schedule.c * dt):g}"
+                if hasattr(schedule, "mu2_max")
+                else ""
+            )
+            raise ConfigurationError(
+                f"alpha_max * period_s = {alpha_max:g} * {dt:g} = {alpha_max * dt:g} "
+                f"> 1 for {schedule!r}: a command held for a period must have "
+                f"alpha dt <= 1{hint}"
+            )
+        self._schedule = schedule
+        self._barriers = list(barriers)
+        for item in self._barriers:
+            block_type_of(item)
+        self._plant = plant
+        self._built_rows = build_row_set(plant, self._barriers)
+        self._input_sizes = {k: v.size for k, v in self._built_rows.inputs.items()}
+        self._points = self._built_rows.points
+        terms = RobotTerms(plant, self._points)
+        n, m = terms.nv, len(self._barriers)
+        self._n, self._m = n, m
+        lam = np.asarray(curvature_bound, dtype=float)
+        if lam.ndim == 0:
+            lam = np.full(m, float(lam))
+        if lam.shape != (m,) or not np.all(np.isfinite(lam)) or np.any(lam < 0):
+            raise ConfigurationError(
+                f"curvature_bound={curvature_bound!r} must be one finite number "
+                f">= 0, or one per barrier ({m})"
+            )
+        linear = np.array([isinstance(b, JointLimitBarrier) for b in self._barriers])
+        self._lambda = np.where(linear, 0.0, lam) if m else lam
+        self._lo, self._hi = _check_limits(velocity_limits, plant, n)
+        if np.any(self._lambda > 0) and not (
+            np.all(np.isfinite(self._lo)) and np.all(np.isfinite(self._hi))
+        ):
+            raise ConfigurationError(
+                "curvature_bound > 0 needs finite velocity limits (the margin "
+                f"uses v_max); lower={self._lo.tolist()}, upper={self._hi.tolist()}"
+            )
+        self._accel = _check_per_joint(acceleration_limit, "acceleration_limit", n)
+        w = _check_per_joint(weights, "weights", n)
+        self._sqrt_w = None if w is None else np.sqrt(w)
+        self._tol = float(active_tolerance)
+        solver = solver if solver is not None else DaqpSolver()
+        if not solver.available() or not solver.enabled():
+            raise ConfigurationError(
+                f"the QP solver {solver.solver_id().name()} is not available"
+            )
+        self._solver = solver
+        model = _Workspace(plant, self._points, n, m, solver)
+
+        self._positions_input = bool(positions_input)
+        if self._positions_input:
+            self._q_port = self.DeclareVectorInputPort("positions", n)
+        else:
+            self._q_port = self.DeclareVectorInputPort("state", 2 * n)
+        self._v_nom_port = self.DeclareVectorInputPort("nominal_velocity", n)
+        self._workspace = self.DeclareCacheEntry(
+            "workspace",
+            ValueProducer(
+                allocate=lambda: AbstractValue.Make(copy.deepcopy(model)),
+                calc=lambda context, value: None,
+            ),
+            {self.nothing_ticket()},
+        )
+        # Obstacle geometry as numeric parameters, as SafetyFilter's.
+        self._parameter_index: dict[int, int] = {}
+        self._built_parameters: dict[int, np.ndarray] = {}
+        for i, item in enumerate(self._barriers):
+            params = getattr(item, "parameters", None)
+            vector = (
+                np.asarray(params(), float).reshape(-1) if callable(params) else []
+            )
+            if len(vector):
+                self._built_parameters[i] = vector
+                self._parameter_index[i] = self.DeclareNumericParameter(
+                    BasicVector(vector)
+                )
+        self._motion_ports: list[tuple[str, InputPort]] = []
+        for name, size in self._input_sizes.items():
+            if self.HasInputPort(name):
+                raise ConfigurationError(
+                    f"a barrier's input port {name!r} clashes with the filter's "
+                    "own port of that name; rename the obstacle"
+                )
+            self._motion_ports.append((name, self.DeclareVectorInputPort(name, size)))
+        self._rows = self.DeclareCacheEntry(
+            "obstacle_rows",
+            ValueProducer(
+                allocate=lambda: AbstractValue.Make(copy.deepcopy(self._built_rows)),
+                calc=self._CalcObstacleRows,
+            ),
+            {self.all_parameters_ticket()},
+        )
+        self._slices = _slices(n, m)
+        self._v_index = self.DeclareDiscreteState(n)
+        self._diag_index = self.DeclareDiscreteState(self._slices["_size"].start)
+        self.DeclareInitializationDiscreteUpdateEvent(self._Initialize)
+        self.DeclarePeriodicDiscreteUpdateEvent(dt, 0.0, self._Update)
+        self._safe_port = self.DeclareStateOutputPort("safe_velocity", self._v_index)
+        self._diag_port = self.DeclareStateOutputPort("diagnostics", self._diag_index)
+
+    # ---- ports and properties ----------------------------------------------
+
+    def get_state_input_port(self) -> InputPort:
+        """The ``state`` port (or ``positions``, with ``positions_input``)."""
+        return self._q_port
+
+    def get_nominal_velocity_input_port(self) -> InputPort:
+        return self._v_nom_port
+
+    def get_safe_velocity_output_port(self) -> OutputPort:
+        return self._safe_port
+
+    def get_diagnostics_output_port(self) -> OutputPort:
+        return self._diag_port
+
+    def get_motion_input_port(self, name: str) -> InputPort:
+        """The input port of moving obstacle ``name`` (``"<name>_motion"``)."""
+        for port_name, port in self._motion_ports:
+            if name in (port_name, port_name.removesuffix("_motion")):
+                return port
+        names = [p.removesuffix("_motion") for p, _ in self._motion_ports]
+        raise ConfigurationError(
+            f"{name!r} is not a moving obstacle of this filter; its moving "
+            f"obstacles: {', '.join(names) or 'none'}"
+        )
+
+    @property
+    def barriers(self) -> list:
+        return list(self._barriers)
+
+    @property
+    def schedule(self) -> GainSchedule:
+        return self._schedule
+
+    @property
+    def velocity_limits(self) -> tuple[np.ndarray, np.ndarray]:
+        return self._lo.copy(), self._hi.copy()
+
+    def diagnostics_slices(self) -> dict[str, slice]:
+        return {k: v for k, v in self._slices.items() if not k.startswith("_")}
+
+    # ---- obstacle parameters -------------------------------------------------
+
+    def obstacle_names(self) -> list[str]:
+        out = []
+        for i in self._parameter_index:
+            name = self._barriers[i].barrier.name
+            if name not in out:
+                out.append(name)
+        return out
+
+    def _rows_of_obstacle(self, name: str) -> list[int]:
+        rows = [
+            i
+            for i in self._parameter_index
+            if name in (self._barriers[i].barrier.name, self._barriers[i].label)
+        ]
+        if not rows:
+            raise ConfigurationError(
+                f"{name!r} is not an obstacle with parameters of this filter; "
+                f"its obstacles: {', '.join(self.obstacle_names()) or 'none'}"
+            )
+        return rows
+
+    def GetObstacleParameters(self, context: Context, name: str) -> dict:
+        """``{field: value}`` of obstacle ``name`` in the filter's ``context``."""
+        self.ValidateContext(context)
+        i = self._rows_of_obstacle(name)[0]
+        vector = context.get_numeric_parameter(self._parameter_index[i]).get_value()
+        return self._barriers[i].barrier.geometry(np.array(vector))
+
+    def SetObstacleParameters(self, context: Context, name: str, **geometry) -> None:
+        """Sets fields of obstacle ``name``'s geometry in the filter's ``context``
+        (as :meth:`SafetyFilter.SetObstacleParameters
+        <ptsf_drake.safety_filter.SafetyFilter.SetObstacleParameters>`)."""
+        self.ValidateContext(context)
+        updates = []
+        for i in self._rows_of_obstacle(name):
+            shape = self._barriers[i].barrier
+            index = self._parameter_index[i]
+            current = shape.geometry(
+                np.array(context.get_numeric_parameter(index).get_value())
+            )
+            unknown = [k for k in geometry if k not in current]
+            if unknown:
+                raise ConfigurationError(
+                    f"obstacle {name!r} ({type(shape).__name__}) has no parameter "
+                    f"{', '.join(unknown)}; its parameters: {', '.join(current)}"
+                )
+            vector = shape.parameter_vector({**current, **geometry})
+            shape.with_parameters(vector)  # validates
+            updates.append((index, vector))
+        for index, vector in updates:
+            context.get_mutable_numeric_parameter(index).SetFromVector(vector)
+
+    def _CalcObstacleRows(self, context, value: AbstractValue) -> None:
+        items = list(self._barriers)
+        for i, index in self._parameter_index.items():
+            vector = context.get_numeric_parameter(index).get_value()
+            if not np.array_equal(vector, self._built_parameters[i]):
+                items[i] = self._barriers[i].with_parameters(vector)
+        current = value.get_value()
+        if all(a is b for a, b in zip(current.items, items, strict=True)):
+            return
+        value.set_value(RowSet(self._plant, items, self._input_sizes))
+
+    def _EvalRows(self, context) -> RowSet:
+        rows = self._rows.Eval(context)
+        for name, port in self._motion_ports:
+            if not port.HasValue(context):
+                raise ConfigurationError(
+                    f"VelocitySafetyFilter: input port {name!r} is not connected; "
+                    "connect the obstacle's (c, cdot, cddot)"
+                )
+            value = port.Eval(context)
+            if not math.isfinite(value.sum()):
+                raise NonFiniteSignalError(
+                    f"VelocitySafetyFilter: input port '{name}' holds non-finite "
+                    f"values {value.tolist()} at t={context.get_time():g} s"
+                )
+            rows.inputs[name][:] = value
+        return rows
+
+    # ---- the rows ------------------------------------------------------------
+
+    def _box(self, v_prev: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The tick's bounds on v: the limits, and the acceleration bound."""
+        if self._accel is None:
+            return self._lo, self._hi
+        step = self._accel * self.period_s
+        return np.maximum(self._lo, v_prev - step), np.minimum(self._hi, v_prev + step)
+
+    def _fill(self, ws, rows, t, q, lo, hi) -> None:
+        """``A v >= lb`` (module docstring) of every barrier, at q."""
+        terms = ws.terms.Update(q, ws.zero, dynamics=False)
+        rows.fill(terms, q, ws.zero, ws.A, ws.h, ws.e, ws.drift)
+        alpha = self._schedule.first_order_gain(t)
+        v_max2 = float(np.sum(np.maximum(lo * lo, hi * hi)))
+        np.multiply(0.5 * self.period_s * v_max2, self._lambda, out=ws.margin)
+        ws.lb[:] = -alpha * ws.h - ws.e + ws.margin  # eqs. 12, 14 (first stage)
+        ws.alpha = alpha
+
+    def CalcRows(self, t: float, q: np.ndarray, context: Context | None = None):
+        """(A, lb, h, e) at (t, q): the rows ``A v >= lb``, h and e = dh/dt
+        (with the margin of the velocity limits' box). With ``context``, its
+        obstacle parameters and motion inputs. For tests and analysis."""
+        if context is None:
+            if self._motion_ports:
+                raise ConfigurationError(
+                    "CalcRows needs the filter's context for its moving obstacles"
+                )
+            rows = self._built_rows
+        else:
+            self.ValidateContext(context)
+            rows = self._EvalRows(context)
+        ws = _Workspace(self._plant, self._points, self._n, self._m, self._solver)
+        self._fill(ws, rows, t, np.asarray(q, float), self._lo, self._hi)
+        return ws.A.copy(), ws.lb.copy(), ws.h.copy(), ws.e.copy()
+
+    # ---- the tick --------------------------------------------------------------
+
+    def _read(self, context):
+        x = self._q_port.Eval(context)
+        v_nom = self._v_nom_port.Eval(context)
+        if not (math.isfinite(x.sum()) and math.isfinite(v_nom.sum())):
+            for port, value in ((self._q_port, x), (self._v_nom_port, v_nom)):
+                if not np.all(np.isfinite(value)):
+                    raise NonFiniteSignalError(
+                        f"VelocitySafetyFilter: input port '{port.get_name()}' holds "
+                        f"non-finite values {np.asarray(value).tolist()} at "
+                        f"t={context.get_time():g} s"
+                    )
+        return x[: self._n], v_nom
+
+    def _Initialize(self, context, discrete_state: DiscreteValues):
+        q, _ = self._read(context)
+        if self._m:
+            ws = self._workspace.Eval(context)
+            self._fill(ws, self._EvalRows(context), context.get_time(), q, self._lo, self._hi)
+            unsafe = [
+                f"{self._barriers[i].label} (h={ws.h[i]:.6g})"
+                for i in range(self._m)
+                if not ws.h[i] > 0
+            ]
+            if unsafe:
+                raise UnsafeInitialStateError(
+                    "the initial state is not safe: h_i(0) must be > 0 for every "
+                    "barrier; violated: " + ", ".join(unsafe)
+                )
+        return self._Update(context, discrete_state)
+
+    def _Update(self, context, discrete_state: DiscreteValues):
+        q, v_nom = self._read(context)
+        ws = self._workspace.Eval(context)
+        diag = ws.diag
+        failures = context.get_discrete_state(self._diag_index).GetAtIndex(
+            self._slices["qp_failures"].start
+        )
+        v_prev = context.get_discrete_state(self._v_index).get_value()
+        lo, hi = self._box(v_prev)
+        ws.nominal[:] = v_nom
+        status, v = QP_SOLVED, None
+        ws.rows_solved = ws.rounds = 0
+        if self._m:
+            self._fill(ws, self._EvalRows(context), context.get_time(), q, lo, hi)
+            slack = ws.A @ v_nom - ws.lb
+            inside = bool(np.all(v_nom >= lo) and np.all(v_nom <= hi))
+            if inside and slack.min() >= 0.0:
+                v = v_nom
+            else:
+                v = self._solve(ws, v_nom, lo, hi)
+            if v is None:  # the stop fallback (module docstring)
+                v = ws.zero
+                failures += 1
+                exact = ws.alpha * ws.h + ws.e  # the v = 0 row, margin 0
+                ok = bool(np.all(exact >= -1e-12 * (1.0 + np.abs(ws.lb))))
+                status = STOP_CERTIFIED if ok else STOP_UNCERTIFIED
+                slack = -ws.lb
+            else:
+                slack = ws.A @ v - ws.lb
+            np.less_equal(slack, self._tol * (1.0 + np.abs(ws.lb)), out=ws.active)
+            np.add(ws.A @ v, ws.e, out=ws.hdot)
+        else:
+            v = np.clip(v_nom, lo, hi)
+        diag[self._slices["qp_status"]] = status
+        diag[self._slices["qp_failures"]] = failures
+        d = v - v_nom
+        diag[self._slices["delta_v_norm"]] = math.sqrt(d @ d)
+        tol = self._tol
+        diag[self._slices["velocity_limits_active"]] = float(
+            np.count_nonzero(
+                (v <= lo + tol * (1 + np.abs(lo))) | (v >= hi - tol * (1 + np.abs(hi)))
+            )
+        )
+        diag[self._slices["rows_solved"]] = ws.rows_solved
+        diag[self._slices["qp_rounds"]] = ws.rounds
+        discrete_state.get_mutable_vector(self._v_index).SetFromVector(v)
+        discrete_state.get_mutable_vector(self._diag_index).SetFromVector(diag)
+        return EventStatus.Succeeded()
+
+    def _solve(self, ws, v_nom, lo, hi):
+        """The QP on the working set (``qp.py``), with u = W^(1/2) v when
+        weighted; None if it fails."""
+        s = self._sqrt_w
+        if s is None:
+            A, u_nom, G = ws.A, v_nom, ws.eye
+        else:
+            A, u_nom, G = ws.A / s, s * v_nom, np.diag(1.0 / s)
+        solution = ws.qp.Solve(A, ws.lb, u_nom, torque=(G, lo, hi))
+        ws.rows_solved, ws.rounds = solution.rows_solved, solution.rounds
+        if solution.nu is None:
+            return None
+        return solution.nu if s is None else solution.nu / s
+
+
+class _Workspace:
+    """Per-context scratch: the model's kinematics, the rows and the QP."""
+
+    def __init__(self, plant, points, n, m, solver):
+        self.terms = RobotTerms(plant, points)
+        self.zero = np.zeros(n)
+        self.eye = np.eye(n)
+        self.A = np.zeros((m, n), order="F")
+        self.lb = np.zeros(m)
+        self.e = np.zeros(m)
+        self.drift = np.zeros(m)
+        self.alpha = 0.0
+        sl = _slices(n, m)
+        self.diag = np.zeros(sl["_size"].start)
+        self.h = self.diag[sl["h"]]
+        self.hdot = self.diag[sl["hdot"]]
+        self.active = self.diag[sl["active"]]
+        self.margin = self.diag[sl["margin"]]
+        self.nominal = self.diag[sl["nominal_velocity"]]
+        self.qp = WorkingSetQP(n, m, solver)
+        self.rows_solved = self.rounds = 0
+        self._args = (plant, points, n, m, solver)
+
+    def __deepcopy__(self, memo):
+        return _Workspace(*self._args)
+
+
+def AddVelocitySafetyFilter(
+    *,
+    builder: DiagramBuilder,
+    plant: MultibodyPlant,
+    nominal_velocity: OutputPort,
+    barriers: Sequence,
+    schedule: GainSchedule,
+    period_s: float = 1e-3,
+    controller_plant: MultibodyPlant | None = None,
+    state: OutputPort | None = None,
+    safe_velocity: InputPort | None = None,
+    name: str = "velocity_safety_filter",
+    **options,
+) -> VelocitySafetyFilter:
+    """Adds a :class:`VelocitySafetyFilter` to ``builder`` and connects it.
+
+    ``state`` (default ``plant.get_state_output_port()``; a ``positions``
+    port with ``positions_input=True``) goes to its ``state`` input,
+    ``nominal_velocity`` (e.g. ``DifferentialInverseKinematicsSystem``'s
+    commanded velocity) to its ``nominal_velocity``, and its
+    ``safe_velocity`` to ``safe_velocity`` when given (else left for you:
+    integrate it for a position servo). Moving obstacles' ports are left to
+    connect. ``options`` are the filter's other keywords (``curvature_bound``,
+    ``velocity_limits``, ``acceleration_limit``, ``weights``,
+    ``positions_input``, ``solver``, ``active_tolerance``), forwarded as
+    given.
+    """
+    dut = builder.AddNamedSystem(
+        name,
+        VelocitySafetyFilter(
+            plant=controller_plant if controller_plant is not None else plant,
+            barriers=barriers,
+            schedule=schedule,
+            period_s=period_s,
+            **options,
+        ),
+    )
+    builder.Connect(
+        state if state is not None else plant.get_state_output_port(),
+        dut.get_state_input_port(),
+    )
+    builder.Connect(nominal_velocity, dut.get_nominal_velocity_input_port())
+    if safe_velocity is not None:
+        builder.Connect(dut.get_safe_velocity_output_port(), safe_velocity)
+    return dut
+
+
+__all__ = [
+    "QP_SOLVED",
+    "STOP_CERTIFIED",
+    "STOP_UNCERTIFIED",
+    "AddVelocitySafetyFilter",
+    "VelocitySafetyFilter",
+    "chain_curvature_bound",
+]
