@@ -47,6 +47,7 @@ working-set QP (``qp.py``).
 """
 
 import copy
+import itertools
 import math
 from collections.abc import Sequence
 
@@ -143,15 +144,13 @@ def chain_curvature_bound(plant: MultibodyPlant, point: ControlPoint) -> float:
         body = joint.parent_body()
     chain.reverse()
     world = plant.world_frame()
-    origins = [
-        j.frame_on_child().CalcPoseInWorld(context).translation() for j in chain
-    ]
+    origins = [j.frame_on_child().CalcPoseInWorld(context).translation() for j in chain]
     origins.append(
         plant.CalcPointsPositions(
             context, frame, np.asarray(point.p_BQ, float).reshape(3, 1), world
         )[:, 0]
     )
-    steps = [np.linalg.norm(b - a) for a, b in zip(origins, origins[1:], strict=False)]
+    steps = [np.linalg.norm(b - a) for a, b in itertools.pairwise(origins)]
     L = np.cumsum(steps[::-1])[::-1]  # L_i: from joint i's origin to p
     k = len(chain)
     D = np.array([[L[max(i, j)] for j in range(k)] for i in range(k)])
@@ -177,7 +176,8 @@ def _check_limits(limits, plant: MultibodyPlant, n: int):
     if np.any(np.isnan(lo)) or np.any(np.isnan(hi)) or np.any(lo > 0) or np.any(hi < 0):
         raise ConfigurationError(
             f"{what}: each lower limit must be <= 0 and each upper limit >= 0 "
-            f"(v = 0 is the filter's fallback); lower={lo.tolist()}, upper={hi.tolist()}"
+            f"(v = 0 is the filter's fallback); lower={lo.tolist()}, "
+            f"upper={hi.tolist()}"
         )
     return lo, hi
 
@@ -269,7 +269,9 @@ class VelocitySafetyFilter(LeafSystem):
         if not isinstance(schedule, GainSchedule):
             raise TypeError(f"schedule={schedule!r} must be a GainSchedule")
         if not (
-            isinstance(period_s, int | float) and math.isfinite(period_s) and period_s > 0
+            isinstance(period_s, int | float)
+            and math.isfinite(period_s)
+            and period_s > 0
         ):
             raise ConfigurationError(f"period_s={period_s!r} must be a number > 0")
         self.period_s = dt = float(period_s)
@@ -345,9 +347,7 @@ class VelocitySafetyFilter(LeafSystem):
         self._built_parameters: dict[int, np.ndarray] = {}
         for i, item in enumerate(self._barriers):
             params = getattr(item, "parameters", None)
-            vector = (
-                np.asarray(params(), float).reshape(-1) if callable(params) else []
-            )
+            vector = np.asarray(params(), float).reshape(-1) if callable(params) else []
             if len(vector):
                 self._built_parameters[i] = vector
                 self._parameter_index[i] = self.DeclareNumericParameter(
@@ -555,7 +555,9 @@ class VelocitySafetyFilter(LeafSystem):
         q, _ = self._read(context)
         if self._m:
             ws = self._workspace.Eval(context)
-            self._fill(ws, self._EvalRows(context), context.get_time(), q, self._lo, self._hi)
+            self._fill(
+                ws, self._EvalRows(context), context.get_time(), q, self._lo, self._hi
+            )
             unsafe = [
                 f"{self._barriers[i].label} (h={ws.h[i]:.6g})"
                 for i in range(self._m)

@@ -1,0 +1,489 @@
+"""The velocity filter (relative degree 1): rows, the sampled-data margin, the
+held command on Baxter with the paper's sphere and table, errors, options."""
+
+import numpy as np
+import pytest
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import DiagramBuilder, LeafSystem
+from pydrake.systems.primitives import (
+    ConstantVectorSource,
+    Integrator,
+    LogVectorOutput,
+)
+
+from ptsf_drake.barriers import (
+    JointLimitBarrier,
+    MovingSphereBarrier,
+    PlaneBarrier,
+    PointBarrier,
+)
+from ptsf_drake.baxter.diagram import make_barriers
+from ptsf_drake.baxter.model import MakeBaxterPlant
+from ptsf_drake.baxter.scenario import Q_APEX, Q_GOAL, Q_START, Scenario
+from ptsf_drake.errors import (
+    ConfigurationError,
+    NonFiniteSignalError,
+    UnsafeInitialStateError,
+)
+from ptsf_drake.robot_terms import ControlPoint
+from ptsf_drake.schedules import ExponentialSchedule, PrescribedTimeSchedule
+from ptsf_drake.velocity_filter import (
+    QP_SOLVED,
+    STOP_CERTIFIED,
+    STOP_UNCERTIFIED,
+    AddVelocitySafetyFilter,
+    VelocitySafetyFilter,
+    chain_curvature_bound,
+)
+
+TOOL = ControlPoint("right_tool")
+
+
+@pytest.fixture(scope="module")
+def plant():
+    return MakeBaxterPlant()
+
+
+def tool_positions(plant, Q):
+    ctx = plant.CreateDefaultContext()
+    frame = plant.GetFrameByName("right_tool")
+    out = np.empty((len(Q), 3))
+    for k, q in enumerate(Q):
+        plant.SetPositions(ctx, q)
+        out[k] = frame.CalcPoseInWorld(ctx).translation()
+    return out
+
+
+def one_tick(dut, q, v_nom, motion=None):
+    """The filter's first command (its initialization tick at t = 0)."""
+    sim = Simulator(dut)
+    ctx = sim.get_mutable_context()
+    dut.get_state_input_port().FixValue(ctx, q)
+    dut.get_nominal_velocity_input_port().FixValue(ctx, v_nom)
+    for name, value in (motion or {}).items():
+        dut.get_motion_input_port(name).FixValue(ctx, value)
+    sim.Initialize()
+    return (
+        dut.get_safe_velocity_output_port().Eval(ctx).copy(),
+        dut.get_diagnostics_output_port().Eval(ctx).copy(),
+    )
+
+
+# ---- the curvature bound and the rows ----------------------------------------
+
+
+def test_chain_curvature_bound_bounds_jdot_v(plant):
+    """|Jdot(q, v) v| = |v' d2p/dq2 v| <= kappa |v|^2 at random (q, v), and
+    the bound is not vacuous (the worst sample reaches a fair share of it)."""
+    kappa = chain_curvature_bound(plant, TOOL)
+    ctx = plant.CreateDefaultContext()
+    frame = plant.GetFrameByName("right_tool")
+    from pydrake.multibody.tree import JacobianWrtVariable
+
+    rng = np.random.default_rng(1)
+    lo, hi = plant.GetPositionLowerLimits(), plant.GetPositionUpperLimits()
+    worst = 0.0
+    for _ in range(2000):
+        v = rng.normal(size=7)
+        plant.SetPositions(ctx, rng.uniform(lo, hi))
+        plant.SetVelocities(ctx, v)
+        a = plant.CalcBiasTranslationalAcceleration(
+            ctx,
+            JacobianWrtVariable.kV,
+            frame,
+            np.zeros(3),
+            plant.world_frame(),
+            plant.world_frame(),
+        )[:, 0]
+        worst = max(worst, np.linalg.norm(a) / (v @ v))
+    assert worst <= kappa
+    assert worst > 0.2 * kappa
+
+
+@pytest.mark.parametrize("kind", ["ptsf", "esf"])
+def test_rows_are_dh_dq_and_the_first_order_gain(plant, kind):
+    """A = dh/dq (finite differences of h(q)), lb = -alpha(t) h + mu with
+    mu = (dt/2) lambda v_max^2 (0 on joint-limit rows)."""
+    dt, lam = 2e-3, 3.0
+    schedule = (
+        PrescribedTimeSchedule(T=6.0, c=1.2, mu2_max=6.25)
+        if kind == "ptsf"
+        else ExponentialSchedule(rho=4.0)
+    )
+    barriers = [
+        *make_barriers(Scenario()),
+        JointLimitBarrier(joint="right_e1", side="lower", limit=0.5),
+    ]
+    limits = (-np.full(7, 1.5), np.full(7, 2.0))
+    dut = VelocitySafetyFilter(
+        plant=plant,
+        barriers=barriers,
+        schedule=schedule,
+        period_s=dt,
+        curvature_bound=lam,
+        velocity_limits=limits,
+    )
+    q = np.array(Q_START)
+    t = 2.0
+    A, lb, h, e = dut.CalcRows(t, q)
+    eps = 1e-6
+    fd = np.empty_like(A)
+    for j in range(7):
+        dq = np.zeros(7)
+        dq[j] = eps
+        fd[:, j] = (dut.CalcRows(t, q + dq)[2] - dut.CalcRows(t, q - dq)[2]) / (2 * eps)
+    assert np.max(np.abs(A - fd)) < 1e-7 * np.max(np.abs(A))
+    mu = 0.5 * dt * lam * 7 * 2.0**2
+    alpha = schedule.first_order_gain(t)
+    np.testing.assert_allclose(lb, -alpha * h + np.array([mu, mu, 0.0]), rtol=1e-13)
+    assert np.all(e == 0.0)
+
+
+def test_moving_obstacle_row_has_its_explicit_time_derivative(plant):
+    """e = dh/dt = -dh/dp cdot of a moving ball (finite difference in c)."""
+    ball = MovingSphereBarrier(radius_m=0.1, name="ball")
+    dut = VelocitySafetyFilter(
+        plant=plant,
+        barriers=[PointBarrier(barrier=ball, point=TOOL)],
+        schedule=ExponentialSchedule(rho=4.0),
+        positions_input=True,
+    )
+    ctx = dut.CreateDefaultContext()
+    c, cdot = np.array([0.9, -0.5, 0.1]), np.array([0.3, -0.2, 0.5])
+    port = dut.get_motion_input_port("ball")
+    port.FixValue(ctx, np.r_[c, cdot, np.zeros(3)])
+    q = np.array(Q_START)
+    _, lb, h, e = dut.CalcRows(0.0, q, ctx)
+    d = 1e-6
+    port.FixValue(ctx, np.r_[c + d * cdot, cdot, np.zeros(3)])
+    h_plus = dut.CalcRows(0.0, q, ctx)[2]
+    assert e[0] == pytest.approx((h_plus[0] - h[0]) / d, rel=1e-5)
+    assert lb[0] == pytest.approx(-4.0 * h[0] - e[0], rel=1e-14)
+
+
+# ---- a held command: safe at and between samples -------------------------------
+
+
+class TwoTargets(LeafSystem):
+    """v_nom = K (target - q): the apex (inside the sphere) until 1.5 s, then
+    a point below the table."""
+
+    def __init__(self, K=2.0):
+        super().__init__()
+        qs, qg = np.array(Q_START), np.array(Q_GOAL)
+        self.K = K
+        self.targets = (np.array(Q_APEX), qs + 1.3 * (qg - qs))
+        self.DeclareVectorInputPort("q", 7)
+        self.DeclareVectorOutputPort("v", 7, self._calc)
+
+    def _calc(self, context, out):
+        q = self.get_input_port().Eval(context)
+        target = self.targets[int(context.get_time() >= 1.5)]
+        out.SetFromVector(self.K * (target - q))
+
+
+def run_held(plant, schedule, dt, lam, duration=3.0):
+    """The filter on an integrator plant q' = v_safe (the fine step: 0.1 ms,
+    exact for a held v), logged every 0.1 ms; returns the rows' h along the
+    run (sphere, table) and the filter's diagnostics."""
+    barriers = make_barriers(Scenario())
+    builder = DiagramBuilder()
+    arm = builder.AddSystem(Integrator(7))
+    nominal = builder.AddSystem(TwoTargets())
+    dut = AddVelocitySafetyFilter(
+        builder=builder,
+        plant=plant,
+        nominal_velocity=nominal.get_output_port(),
+        barriers=barriers,
+        schedule=schedule,
+        period_s=dt,
+        state=arm.get_output_port(),
+        safe_velocity=arm.get_input_port(),
+        curvature_bound=lam,
+        velocity_limits=(-np.ones(7), np.ones(7)),
+        positions_input=True,
+    )
+    builder.Connect(arm.get_output_port(), nominal.get_input_port())
+    q_log = LogVectorOutput(arm.get_output_port(), builder, publish_period=1e-4)
+    d_log = LogVectorOutput(dut.get_diagnostics_output_port(), builder, dt)
+    diagram = builder.Build()
+    sim = Simulator(diagram)
+    ctx = sim.get_mutable_context()
+    arm.set_integral_value(arm.GetMyMutableContextFromRoot(ctx), np.array(Q_START))
+    sim.get_mutable_integrator().set_maximum_step_size(1e-4)
+    sim.AdvanceTo(duration)
+    P = tool_positions(plant, q_log.FindLog(ctx).data().T)
+    h = np.array([[b.barrier.value(p) for b in barriers] for p in P])
+    center = np.array(Scenario().spheres[0].center_m)
+    return h, d_log.FindLog(ctx).data(), dut.diagnostics_slices(), P, center
+
+
+@pytest.mark.parametrize("dt", [1e-3, 5e-3, 1e-2])
+@pytest.mark.parametrize("kind", ["ptsf", "esf"])
+def test_held_command_is_safe_between_samples(plant, kind, dt):
+    """h >= 0 at every 0.1 ms between the samples, for the PTSf (alpha
+    saturated at 1/dt) and the ESf, with a nominal that drives through the
+    sphere and into the table; the rows bind (the filter did work)."""
+    kappa = chain_curvature_bound(plant, TOOL)
+    # lambda: the plane's |dh/dp| = 1; the sphere's |dh/dp| = 2 |p - c| <= 2 m
+    # (checked below on the run).
+    lam = [2.0 * kappa * 1.0, kappa]
+    schedule = (
+        PrescribedTimeSchedule(T=3.0, c=1.2, mu2_max=1.0 / (1.2 * dt))
+        if kind == "ptsf"
+        else ExponentialSchedule(rho=4.0)
+    )
+    h, diag, sl, P, center = run_held(plant, schedule, dt, lam)
+    assert np.max(np.linalg.norm(P - center, axis=1)) <= 1.0  # lambda's bound held
+    assert h.min() >= 0.0
+    assert np.all(diag[sl["qp_status"]] == QP_SOLVED)
+    active = diag[sl["active"]]
+    assert active[0].any() and active[1].any()  # both obstacles bound the command
+    # Without the filter the same nominal goes through both.
+    assert TwoTargetsPenetrates.checked(plant)
+
+
+class TwoTargetsPenetrates:
+    _result = None
+
+    @classmethod
+    def checked(cls, plant):
+        if cls._result is None:
+            nominal = TwoTargets()
+            p_apex, p_low = tool_positions(plant, nominal.targets)
+            sphere, table = (b.barrier for b in make_barriers(Scenario()))
+            cls._result = sphere.value(p_apex) < 0 and table.value(p_low) < 0
+        return cls._result
+
+
+# A state near the table and a nominal found by a seeded search (400 random
+# draws with 1 mm < h < 30 mm, 31 of which went below h = 0 without the margin).
+Q_CURVED = np.array([0.0008132, 0.5083536, -0.5912797, 0.2883399, -1.4584144,
+                     1.1021227, -2.9323471])  # fmt: skip
+V_CURVED = np.array([-1.2728718, 3.3052460, 4.5794551, -0.1187642, 2.7068713,
+                     1.7490877, -0.5504515])  # fmt: skip
+
+
+def test_without_the_margin_a_held_command_goes_below_zero(plant):
+    """alpha dt = 1 on the table's row: the continuous-time row (lambda = 0)
+    lets h(q + s v) < 0 within the period; with lambda = kappa it stays >= 0."""
+    dt = 0.02
+    table = PlaneBarrier(normal=[0, 0, 1], offset_m=-0.05, name="table")
+    rows = [PointBarrier(barrier=table, point=TOOL)]
+    limits = (-np.full(7, 3.0), np.full(7, 3.0))
+
+    def h_along(lam):
+        dut = VelocitySafetyFilter(
+            plant=plant,
+            barriers=rows,
+            schedule=ExponentialSchedule(rho=1.0 / dt),
+            period_s=dt,
+            curvature_bound=lam,
+            velocity_limits=limits,
+            positions_input=True,
+        )
+        v, _ = one_tick(dut, Q_CURVED, V_CURVED)
+        s = np.linspace(0.0, dt, 201)
+        P = tool_positions(plant, Q_CURVED + s[:, None] * v)
+        return np.array([table.value(p) for p in P])
+
+    h0 = h_along(0.0)
+    assert 1e-3 < h0[0] < 0.03
+    assert h0.min() < -0.1 * h0[0]
+    assert h_along(chain_curvature_bound(plant, TOOL)).min() >= 0.0
+
+
+# ---- fallback, joint limits, parameters -----------------------------------------
+
+
+def test_infeasible_rows_stop_the_arm(plant):
+    """A margin no v within the limits can meet: the QP fails, v = 0, which
+    keeps every static row exactly (status 1)."""
+    dut = VelocitySafetyFilter(
+        plant=plant,
+        barriers=make_barriers(Scenario()),
+        schedule=ExponentialSchedule(rho=4.0),
+        curvature_bound=1e4,
+        velocity_limits=(-np.full(7, 0.1), np.full(7, 0.1)),
+        positions_input=True,
+    )
+    v, diag = one_tick(dut, np.array(Q_START), np.ones(7))
+    sl = dut.diagnostics_slices()
+    assert np.all(v == 0.0)
+    assert diag[sl["qp_status"]][0] == STOP_CERTIFIED
+    assert diag[sl["qp_failures"]][0] == 1
+
+
+def test_stop_is_uncertified_when_a_ball_approaches(plant):
+    """A ball coming at the tool faster than alpha h allows: v = 0 does not
+    meet its row (status 2)."""
+    ball = MovingSphereBarrier(radius_m=0.05, name="ball")
+    dut = VelocitySafetyFilter(
+        plant=plant,
+        barriers=[PointBarrier(barrier=ball, point=TOOL)],
+        schedule=ExponentialSchedule(rho=1.0),
+        velocity_limits=(-np.full(7, 1e-3), np.full(7, 1e-3)),
+        positions_input=True,
+    )
+    q = np.array(Q_START)
+    p = tool_positions(plant, [q])[0]
+    c = p + np.array([0.2, 0.0, 0.0])
+    motion = {"ball": np.r_[c, -5.0, 0.0, 0.0, np.zeros(3)]}
+    v, diag = one_tick(dut, q, np.zeros(7), motion)
+    assert np.all(v == 0.0)
+    assert diag[dut.diagnostics_slices()["qp_status"]][0] == STOP_UNCERTIFIED
+
+
+def test_joint_limit_rows_and_acceleration_bound(plant):
+    """Joint-limit rows get no margin and bind exactly: at h = q_j - limit the
+    command meets v_j >= -alpha h; the acceleration bound caps |v - v_prev|."""
+    limit = Q_START[3] - 0.01
+    dut = VelocitySafetyFilter(
+        plant=plant,
+        barriers=[JointLimitBarrier(joint="right_e1", side="lower", limit=limit)],
+        schedule=ExponentialSchedule(rho=4.0),
+        curvature_bound=100.0,
+        positions_input=True,
+        acceleration_limit=50.0,
+        period_s=0.01,
+    )
+    v_nom = np.zeros(7)
+    v_nom[3] = -1.0
+    v, diag = one_tick(dut, np.array(Q_START), v_nom)
+    sl = dut.diagnostics_slices()
+    assert diag[sl["margin"]][0] == 0.0
+    # v_prev = 0: |v_j| <= 50 * 0.01 = 0.5; the row asks v_3 >= -4 * 0.01.
+    assert v[3] == pytest.approx(-0.04, rel=1e-9)
+    bounded = VelocitySafetyFilter(
+        plant=plant,
+        barriers=[JointLimitBarrier(joint="right_e1", side="lower", limit=-0.05)],
+        schedule=ExponentialSchedule(rho=4.0),
+        positions_input=True,
+        acceleration_limit=50.0,
+        period_s=0.01,
+    )
+    v, _ = one_tick(bounded, np.array(Q_START), np.full(7, 2.0))
+    np.testing.assert_allclose(v, 0.5, rtol=1e-9)
+
+
+def test_weights_change_which_joint_moves(plant):
+    """min (v - v_nom)' W (v - v_nom) s.t. b' v >= lb: v = v_nom + t W^-1 b,
+    t = (lb - b' v_nom) / (b' W^-1 b) (closed form for one active row)."""
+    table = PlaneBarrier(normal=[0, 0, 1], offset_m=-0.05, name="table")
+    w = np.array([1.0, 2.0, 3.0, 0.5, 1.0, 4.0, 1.0])
+    dut = VelocitySafetyFilter(
+        plant=plant,
+        barriers=[PointBarrier(barrier=table, point=TOOL)],
+        schedule=ExponentialSchedule(rho=4.0),
+        positions_input=True,
+        weights=w,
+    )
+    q = np.array(Q_START)
+    A, lb, _, _ = dut.CalcRows(0.0, q)
+    b = A[0]
+    v_nom = -0.3 * b / (b @ b)  # drives the tool down at 0.3 m/s
+    v, _ = one_tick(dut, q, v_nom)
+    t = (lb[0] - b @ v_nom) / (b @ (b / w))
+    np.testing.assert_allclose(v, v_nom + t * b / w, rtol=1e-8, atol=1e-10)
+    assert b @ v == pytest.approx(lb[0], rel=1e-8)
+
+
+def test_obstacle_parameters_move_the_rows(plant):
+    dut = VelocitySafetyFilter(
+        plant=plant,
+        barriers=make_barriers(Scenario()),
+        schedule=ExponentialSchedule(rho=4.0),
+        positions_input=True,
+    )
+    ctx = dut.CreateDefaultContext()
+    q = np.array(Q_START)
+    h_before = dut.CalcRows(0.0, q, ctx)[2]
+    dut.SetObstacleParameters(ctx, "sphere0", radius_m=0.2)
+    assert dut.GetObstacleParameters(ctx, "sphere0")["radius_m"] == 0.2
+    h_after = dut.CalcRows(0.0, q, ctx)[2]
+    assert h_after[0] == pytest.approx(h_before[0] - (0.2**2 - 0.15**2), rel=1e-12)
+    assert h_after[1] == h_before[1]
+    with pytest.raises(ConfigurationError, match="radius_m"):
+        dut.SetObstacleParameters(ctx, "sphere0", radius_m=-1.0)
+
+
+# ---- errors ----------------------------------------------------------------------
+
+
+def test_errors(plant):
+    rows = make_barriers(Scenario())
+    sched = PrescribedTimeSchedule(T=6.0, c=1.2, mu2_max=6.25)
+    with pytest.raises(
+        ConfigurationError, match=r"alpha dt <= 1.*mu2_max <= 1 / \(c dt\)"
+    ):
+        VelocitySafetyFilter(plant=plant, barriers=rows, schedule=sched, period_s=0.2)
+    with pytest.raises(ConfigurationError, match="curvature_bound"):
+        VelocitySafetyFilter(
+            plant=plant, barriers=rows, schedule=sched, curvature_bound=[1.0]
+        )
+    with pytest.raises(ConfigurationError, match="velocity_limits"):
+        VelocitySafetyFilter(
+            plant=plant, barriers=rows, schedule=sched, velocity_limits=([0.0], [1.0])
+        )
+    with pytest.raises(ConfigurationError, match="lower limit must be <= 0"):
+        VelocitySafetyFilter(
+            plant=plant,
+            barriers=rows,
+            schedule=sched,
+            velocity_limits=(np.full(7, 0.1), np.ones(7)),
+        )
+    with pytest.raises(ConfigurationError, match="acceleration_limit"):
+        VelocitySafetyFilter(
+            plant=plant, barriers=rows, schedule=sched, acceleration_limit=-1.0
+        )
+    dut = VelocitySafetyFilter(
+        plant=plant, barriers=rows, schedule=sched, positions_input=True
+    )
+    q = np.array(Q_START)
+    with pytest.raises(NonFiniteSignalError, match="nominal_velocity"):
+        one_tick(dut, q, np.full(7, np.nan))
+    inside = np.array(Q_APEX)  # the tool inside the sphere
+    with pytest.raises(UnsafeInitialStateError, match="sphere0"):
+        one_tick(dut, inside, np.zeros(7))
+
+
+def test_add_forwards_every_option(plant):
+    builder = DiagramBuilder()
+    source = builder.AddSystem(ConstantVectorSource(np.zeros(7)))
+    q_source = builder.AddSystem(ConstantVectorSource(np.array(Q_START)))
+    dut = AddVelocitySafetyFilter(
+        builder=builder,
+        plant=plant,
+        nominal_velocity=source.get_output_port(),
+        barriers=make_barriers(Scenario()),
+        schedule=ExponentialSchedule(rho=4.0),
+        period_s=0.004,
+        state=q_source.get_output_port(),
+        positions_input=True,
+        curvature_bound=2.0,
+        velocity_limits=(-np.full(7, 0.5), np.full(7, 0.5)),
+        acceleration_limit=3.0,
+        weights=2.0,
+    )
+    assert dut.period_s == 0.004
+    _lo, hi = dut.velocity_limits
+    assert np.all(hi == 0.5)
+    assert np.all(dut._lambda == 2.0) and np.all(dut._accel == 3.0)
+    assert np.allclose(dut._sqrt_w, np.sqrt(2.0))
+    builder.Build()
+
+
+def test_state_input_reads_the_positions_only(plant):
+    """``state`` (2n; its velocities unused) commands as ``positions`` does."""
+    kw = dict(
+        plant=plant,
+        barriers=make_barriers(Scenario()),
+        schedule=ExponentialSchedule(rho=4.0),
+    )
+    q = np.array(Q_START)
+    b = VelocitySafetyFilter(**kw).CalcRows(0.0, q)[0][1]
+    v_nom = -0.5 * b / (b @ b)  # down into the table at 0.5 m/s
+    v_state, _ = one_tick(VelocitySafetyFilter(**kw), np.r_[q, np.ones(7)], v_nom)
+    v_q, _ = one_tick(VelocitySafetyFilter(**kw, positions_input=True), q, v_nom)
+    np.testing.assert_array_equal(v_state, v_q)
+    assert not np.allclose(v_q, v_nom)  # a row binds
