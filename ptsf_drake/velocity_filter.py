@@ -317,6 +317,13 @@ class VelocitySafetyFilter(LeafSystem):
                 f"uses v_max); lower={self._lo.tolist()}, upper={self._hi.tolist()}"
             )
         self._accel = _check_per_joint(acceleration_limit, "acceleration_limit", n)
+        self._has_margin = bool(np.any(self._lambda > 0))
+        self._v_max2 = (
+            float(np.sum(np.maximum(self._lo**2, self._hi**2)))
+            if self._accel is None and self._has_margin
+            else None
+        )
+        self._box_pairs = list(zip(self._lo.tolist(), self._hi.tolist(), strict=True))
         w = _check_per_joint(weights, "weights", n)
         self._sqrt_w = None if w is None else np.sqrt(w)
         self._tol = float(active_tolerance)
@@ -370,6 +377,7 @@ class VelocitySafetyFilter(LeafSystem):
             {self.all_parameters_ticket()},
         )
         self._slices = _slices(n, m)
+        self._at = {k: sl.start for k, sl in self._slices.items()}
         self._v_index = self.DeclareDiscreteState(n)
         self._diag_index = self.DeclareDiscreteState(self._slices["_size"].start)
         self.DeclareInitializationDiscreteUpdateEvent(self._Initialize)
@@ -513,11 +521,16 @@ class VelocitySafetyFilter(LeafSystem):
         """``A v >= lb`` (module docstring) of every barrier, at q."""
         terms = ws.terms.Update(q, ws.zero, dynamics=False)
         rows.fill(terms, q, ws.zero, ws.A, ws.h, ws.e, ws.drift)
-        alpha = self._schedule.first_order_gain(t)
-        v_max2 = float(np.sum(np.maximum(lo * lo, hi * hi)))
-        np.multiply(0.5 * self.period_s * v_max2, self._lambda, out=ws.margin)
-        ws.lb[:] = -alpha * ws.h - ws.e + ws.margin  # eqs. 12, 14 (first stage)
-        ws.alpha = alpha
+        alpha = ws.alpha = self._schedule.first_order_gain(t)
+        lb = ws.lb
+        np.multiply(ws.h, -alpha, out=lb)  # eqs. 12, 14 (the first stage)
+        lb -= ws.e
+        if self._has_margin:  # mu_i = (dt / 2) lambda_i v_max^2
+            v_max2 = self._v_max2
+            if v_max2 is None:  # the tick's box (acceleration bound)
+                v_max2 = float(np.sum(np.maximum(lo * lo, hi * hi)))
+            np.multiply(0.5 * self.period_s * v_max2, self._lambda, out=ws.margin)
+            lb += ws.margin
 
     def CalcRows(self, t: float, q: np.ndarray, context: Context | None = None):
         """(A, lb, h, e) at (t, q): the rows ``A v >= lb``, h and e = dh/dt
@@ -574,52 +587,55 @@ class VelocitySafetyFilter(LeafSystem):
         q, v_nom = self._read(context)
         ws = self._workspace.Eval(context)
         diag = ws.diag
+        at = self._at
         failures = context.get_discrete_state(self._diag_index).GetAtIndex(
-            self._slices["qp_failures"].start
+            at["qp_failures"]
         )
-        v_prev = context.get_discrete_state(self._v_index).get_value()
-        lo, hi = self._box(v_prev)
+        if self._accel is None:
+            lo, hi, pairs = self._lo, self._hi, self._box_pairs
+        else:
+            lo, hi = self._box(context.get_discrete_state(self._v_index).get_value())
+            pairs = list(zip(lo.tolist(), hi.tolist(), strict=True))
         ws.nominal[:] = v_nom
-        status, v = QP_SOLVED, None
+        status = QP_SOLVED
         ws.rows_solved = ws.rounds = 0
         if self._m:
             self._fill(ws, self._EvalRows(context), context.get_time(), q, lo, hi)
             slack = ws.A @ v_nom - ws.lb
-            inside = bool(np.all(v_nom >= lo) and np.all(v_nom <= hi))
-            if inside and slack.min() >= 0.0:
+            if slack.min() >= 0.0 and _inside(v_nom, pairs):
                 v = v_nom
             else:
-                v = self._solve(ws, v_nom, lo, hi)
-            if v is None:  # the stop fallback (module docstring)
-                v = ws.zero
-                failures += 1
-                exact = ws.alpha * ws.h + ws.e  # the v = 0 row, margin 0
-                ok = bool(np.all(exact >= -1e-12 * (1.0 + np.abs(ws.lb))))
-                status = STOP_CERTIFIED if ok else STOP_UNCERTIFIED
-                slack = -ws.lb
-            else:
-                slack = ws.A @ v - ws.lb
+                v = self._solve(ws, v_nom, lo, hi, pairs)
+                if v is None:  # the stop fallback (module docstring)
+                    v = ws.zero
+                    failures += 1
+                    exact = ws.alpha * ws.h + ws.e  # the v = 0 row, margin 0
+                    ok = bool(np.all(exact >= -1e-12 * (1.0 + np.abs(ws.lb))))
+                    status = STOP_CERTIFIED if ok else STOP_UNCERTIFIED
+                    slack = -ws.lb
+                else:
+                    slack = ws.A @ v - ws.lb
             np.less_equal(slack, self._tol * (1.0 + np.abs(ws.lb)), out=ws.active)
-            np.add(ws.A @ v, ws.e, out=ws.hdot)
+            np.add(slack, ws.lb, out=ws.hdot)
+            ws.hdot += ws.e  # b' v + e
         else:
             v = np.clip(v_nom, lo, hi)
-        diag[self._slices["qp_status"]] = status
-        diag[self._slices["qp_failures"]] = failures
+        diag[at["qp_status"]] = status
+        diag[at["qp_failures"]] = failures
         d = v - v_nom
-        diag[self._slices["delta_v_norm"]] = math.sqrt(d @ d)
+        diag[at["delta_v_norm"]] = math.sqrt(d @ d)
         tol = self._tol
-        diag[self._slices["velocity_limits_active"]] = float(
-            np.count_nonzero(
-                (v <= lo + tol * (1 + np.abs(lo))) | (v >= hi - tol * (1 + np.abs(hi)))
-            )
+        diag[at["velocity_limits_active"]] = sum(
+            x <= lo_j + tol * (1.0 + abs(lo_j)) or x >= hi_j - tol * (1.0 + abs(hi_j))
+            for x, (lo_j, hi_j) in zip(v.tolist(), pairs, strict=True)
         )
-        diag[self._slices["rows_solved"]] = ws.rows_solved
-        diag[self._slices["qp_rounds"]] = ws.rounds
+        diag[at["rows_solved"]] = ws.rows_solved
+        diag[at["qp_rounds"]] = ws.rounds
         discrete_state.get_mutable_vector(self._v_index).SetFromVector(v)
         discrete_state.get_mutable_vector(self._diag_index).SetFromVector(diag)
         return EventStatus.Succeeded()
 
-    def _solve(self, ws, v_nom, lo, hi):
+    def _solve(self, ws, v_nom, lo, hi, pairs):
         """The QP on the working set (``qp.py``), with u = W^(1/2) v when
         weighted; None if it fails."""
         s = self._sqrt_w
@@ -627,11 +643,30 @@ class VelocitySafetyFilter(LeafSystem):
             A, u_nom, G = ws.A, v_nom, ws.eye
         else:
             A, u_nom, G = ws.A / s, s * v_nom, np.diag(1.0 / s)
-        solution = ws.qp.Solve(A, ws.lb, u_nom, torque=(G, lo, hi))
+        # The rows first; the box's rows too only if that solution leaves it
+        # (the solution of fewer rows, inside the box, is the full one's).
+        solution = ws.qp.Solve(A, ws.lb, u_nom)
         ws.rows_solved, ws.rounds = solution.rows_solved, solution.rounds
         if solution.nu is None:
             return None
+        v = solution.nu if s is None else solution.nu / s
+        if _inside(v, pairs):
+            return v
+        solution = ws.qp.Solve(A, ws.lb, u_nom, torque=(G, lo, hi))
+        ws.rows_solved = solution.rows_solved
+        ws.rounds += solution.rounds
+        if solution.nu is None:
+            return None
         return solution.nu if s is None else solution.nu / s
+
+
+def _inside(v: np.ndarray, pairs) -> bool:
+    """lo_j <= v_j <= hi_j for every joint (a loop over floats: cheaper than
+    numpy calls on 7 joints; False for NaN)."""
+    for x, (lo_j, hi_j) in zip(v.tolist(), pairs, strict=True):
+        if not lo_j <= x <= hi_j:
+            return False
+    return True
 
 
 class _Workspace:
