@@ -25,6 +25,7 @@ from ptsf_drake.barriers import (
 )
 from ptsf_drake.barriers.base import Barrier, GenericShapeRows
 from ptsf_drake.barriers.blocks import BoundRows, PointRows, build_row_set
+from ptsf_drake.barriers.self_collision import SelfCollisionBarrier, SelfCollisionRows
 from ptsf_drake.baxter.model import TOOL_FRAME, MakeBaxterPlant
 from ptsf_drake.robot_terms import ControlPoint, RobotTerms
 from ptsf_drake.safety_filter import SafetyFilter
@@ -128,6 +129,13 @@ def _barriers(rng, plant):
             out.append(JointLimitBarrier(joint="right_e1", side="lower", limit=-0.1))
     out.insert(3, _PairRow(POINTS[0], POINTS[4], 0.1))
     out.insert(17, JointLimitBarrier(joint="right_w1", side="upper", limit=1.2))
+    # Self-collision pairs (both points move; reference: their bind_row).
+    out.insert(
+        9, SelfCollisionBarrier(point_a=POINTS[0], point_b=POINTS[2], radius_m=0.1)
+    )
+    out.append(
+        SelfCollisionBarrier(point_a=POINTS[4], point_b=POINTS[1], radius_m=0.12)
+    )
     return out
 
 
@@ -154,8 +162,10 @@ def test_every_block_equals_the_reference_rows_on_random_states(plant):
     rows = build_row_set(plant, barriers)
     families = {type(b) for b in rows.blocks}
     # sphere (two obstacles), plane, box, capsule, cylinder, the user shape, the
-    # moving sphere and the moving box; the joint limits; the pair rows.
-    assert families >= {PointRows, BoundRows} and len(rows.blocks) == 10
+    # moving sphere and the moving box; the joint limits; the self-collision
+    # rows; the bind_row-only pair rows.
+    assert families >= {PointRows, BoundRows, SelfCollisionRows}
+    assert len(rows.blocks) == 11
     terms = RobotTerms(plant, rows.points)
     m, n = len(barriers), plant.num_velocities()
     for q, v in _states(plant, rng, 20):

@@ -1,7 +1,12 @@
 """Barriers: shapes h(p) on control points, and joint-limit rows.
 
-Every barrier gives the filter its own QP row ``b' nu >= a`` (eqs. 22-24);
-the protocol is described in ``ptsf_drake/barriers/base.py``.
+Every barrier gives the filter its own QP row ``b' nu >= a`` (eqs. 22-24).
+The filter computes them in blocks, one family of rows at a time with array
+operations (``blocks.py``): a barrier's ``block_type`` names its block, and a
+shape's ``block_type`` its family (a ``ShapeRows``). To add a shape, write one
+file: the :class:`Barrier` subclass (value, gradient, Hessian, distance) and,
+for speed, its ``ShapeRows`` beside it (as ``sphere.py`` does); the protocol
+is described in ``ptsf_drake/barriers/base.py``.
 """
 
 from ptsf_drake.barriers.base import Barrier, RowFunction, motion_matrix
@@ -12,6 +17,11 @@ from ptsf_drake.barriers.point import (
     PointBarrier,
     inflated,
     whole_arm_barriers,
+)
+from ptsf_drake.barriers.self_collision import (
+    SelfCollisionBarrier,
+    SelfCollisionBlock,
+    self_collision_rows,
 )
 from ptsf_drake.barriers.smooth import (
     BoxBarrier,
@@ -32,10 +42,13 @@ __all__ = [
     "PlaneBarrier",
     "PointBarrier",
     "RowFunction",
+    "SelfCollisionBarrier",
+    "SelfCollisionBlock",
     "SphereBarrier",
     "inflated",
     "joint_limit_barriers",
     "motion_matrix",
+    "self_collision_rows",
     "smooth_square",
     "whole_arm_barriers",
 ]
