@@ -17,6 +17,7 @@ from ptsf_drake.barriers import (
     PlaneBarrier,
     PointBarrier,
 )
+from ptsf_drake.barriers.self_collision import SelfCollisionBarrier
 from ptsf_drake.baxter.diagram import make_barriers
 from ptsf_drake.baxter.model import MakeBaxterPlant
 from ptsf_drake.baxter.scenario import Q_APEX, Q_GOAL, Q_START, Scenario
@@ -113,6 +114,9 @@ def test_rows_are_dh_dq_and_the_first_order_gain(plant, kind):
     barriers = [
         *make_barriers(Scenario()),
         JointLimitBarrier(joint="right_e1", side="lower", limit=0.5),
+        SelfCollisionBarrier(
+            point_a=TOOL, point_b=ControlPoint("right_upper_shoulder"), radius_m=0.2
+        ),
     ]
     limits = (-np.full(7, 1.5), np.full(7, 2.0))
     dut = VelocitySafetyFilter(
@@ -135,7 +139,8 @@ def test_rows_are_dh_dq_and_the_first_order_gain(plant, kind):
     assert np.max(np.abs(A - fd)) < 1e-7 * np.max(np.abs(A))
     mu = 0.5 * dt * lam * 7 * 2.0**2
     alpha = schedule.first_order_gain(t)
-    np.testing.assert_allclose(lb, -alpha * h + np.array([mu, mu, 0.0]), rtol=1e-13)
+    np.testing.assert_allclose(lb, -alpha * h + np.array([mu, mu, 0.0, mu]), rtol=1e-13)
+    assert np.all(h > 0)
     assert np.all(e == 0.0)
 
 
