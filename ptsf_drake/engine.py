@@ -35,6 +35,7 @@ from types import SimpleNamespace
 import numpy as np
 from pydrake.multibody.plant import MultibodyPlant
 from pydrake.solvers import (
+    ClarabelSolver,
     DaqpSolver,
     MathematicalProgram,
     MathematicalProgramResult,
@@ -60,6 +61,9 @@ QP_RELAXED = 3  # the QP failed and eq. 29 does not hold: the least-violation
 # relaxation (module docstring); ``max_violation`` says by how much
 
 _UNREACHABLE_ROW = 1e-9  # ||b_i|| below this: no acceleration changes the row
+_RELAX_TOL = 1e-9  # the relaxation's tolerance on a row's violation t_i, times
+# 1 + |a_i| / ||b_i|| (rad/s^2): stage 2's loosening and the final check's unit
+_STAGE1_SOLVER = ClarabelSolver  # stage 1's cost is only semidefinite in w
 
 
 _PHASES = ("robot_terms", "barrier_rows", "qp_update", "qp_solve", "output")
@@ -167,8 +171,11 @@ class _Relaxation:
 
     Variables (w, t): ``min 1/2 ||t||^2`` s.t. ``b_i' w / ||b_i|| + t_i >=
     a_i / ||b_i||``, ``0 <= t_i <= cap_i`` and the torque limits on w. The
-    cost is only semidefinite (w is free in it): DAQP with proximal
-    iterations. Stage 2 reuses the filter's own program (eq. 25).
+    cost is only semidefinite (w is free in it), and the rows may have lost
+    rank: Clarabel (DAQP with proximal iterations reported success with
+    rows violated by up to 3.5e-4 rad/s^2 on feasible QPs). Stage 2 reuses
+    the filter's own programs (eq. 25) on DAQP, its primal tolerance below
+    the relaxation's.
     """
 
     def __init__(self, n, m, torque_limited):
@@ -192,18 +199,18 @@ class _Relaxation:
             if torque_limited
             else None
         )
-        self.solver = DaqpSolver()
-        self.options = SolverOptions()
-        self.options.SetOption(DaqpSolver.id(), "eps_prox", 1e-5)
+        self.solver = _STAGE1_SOLVER()
         self.result = MathematicalProgramResult()
         self.stage2_solver = DaqpSolver()
+        self.stage2_options = SolverOptions()
+        self.stage2_options.SetOption(DaqpSolver.id(), "primal_tol", _RELAX_TOL / 10)
         self.stage2_result = MathematicalProgramResult()
 
 
-def _solution(solver, prog, result) -> np.ndarray | None:
+def _solution(solver, prog, result, options=None) -> np.ndarray | None:
     """Solves ``prog`` (whose only variables are w) into ``result``: its
     solution, or None if not found or not finite."""
-    solver.Solve(prog, None, None, result)
+    solver.Solve(prog, None, options, result)
     if result.get_solution_result() != SolutionResult.kSolutionFound:
         return None
     nu = result.get_x_val()
@@ -332,10 +339,11 @@ class EngineResult:
 
     tau_safe: np.ndarray
     """The safe torque (eq. 28)."""
-    nu: np.ndarray
-    """The commanded acceleration (nu_safe, eq. 29's, or the relaxation's)."""
-    nu_nom: np.ndarray
-    """The nominal acceleration (eq. 27, or as given)."""
+    nu: np.ndarray | None
+    """The commanded acceleration (nu_safe, eq. 29's, or the relaxation's;
+    None for an engine without rows)."""
+    nu_nom: np.ndarray | None
+    """The nominal acceleration (eq. 27, or as given; None without rows)."""
     status: int
     """``QP_SOLVED`` (0), ``QP_FAILED_FEASIBLE_FALLBACK`` (1),
     ``QP_FAILED_UNCERTIFIED_FALLBACK`` (2) or ``QP_RELAXED`` (3)."""
@@ -606,8 +614,8 @@ class FilterEngine:
         sl = self.diagnostics_slices()
         return EngineResult(
             tau_safe=ws.tau.copy(),
-            nu=np.array(ws.last_nu, dtype=float) if self._m else np.array(tau_nom),
-            nu_nom=np.array(ws.last_nu_nom, dtype=float) if self._m else np.array([]),
+            nu=None if ws.last_nu is None else np.array(ws.last_nu, dtype=float),
+            nu_nom=None if ws.last_nu_nom is None else np.array(ws.last_nu_nom),
             status=int(diag[sl["qp_status"]][0]),
             diagnostics={k: diag[s] for k, s in sl.items()},
         )
@@ -828,48 +836,60 @@ class FilterEngine:
         m, n = A.shape
         norms = np.sqrt(np.einsum("ij,ij->i", A, A))
         reachable = norms > _UNREACHABLE_ROW
-        tol = 1e-9 * (1.0 + np.abs(a))
-        if np.any(~reachable & (slack29 < -tol)):
+        if np.any(~reachable & (slack29 < -1e-9 * (1.0 + np.abs(a)))):
             return None  # no acceleration changes that row: keep eq. 29
         scale = np.where(reachable, norms, 1.0)
+        # The rows normalised (b_i' w / ||b_i|| >= a_i / ||b_i||: the
+        # violation in rad/s^2) and the one tolerance of the relaxation, in
+        # the same units.
+        A_hat = relax_A = np.where(reachable[:, None], A / scale[:, None], 0.0)
+        a_hat = np.where(reachable, a / scale, -np.inf)
+        tol = _RELAX_TOL * (1.0 + np.abs(np.where(reachable, a_hat, 0.0)))
         # Eq. 29's violations: the caps of stage 1 when it meets the limits.
         t29 = np.maximum(-slack29, 0.0) / scale
         caps = t29 if eq29_within_limits else np.full(m, np.inf)
         relax = ws.relaxation
         if relax is None:
             relax = ws.relaxation = _Relaxation(n, m, self._tau_lo is not None)
-        relax.A[:, :n] = np.where(reachable[:, None], A / scale[:, None], 0.0)
-        lb1 = np.where(reachable, a / scale, -np.inf)
-        relax.rows.UpdateCoefficients(relax.A, lb1, np.full(m, np.inf))
+        relax.A[:, :n] = relax_A
+        relax.rows.UpdateCoefficients(relax.A, a_hat, np.full(m, np.inf))
         relax.caps.UpdateLowerBound(np.zeros(m))
         relax.caps.UpdateUpperBound(np.where(reachable, caps, np.inf))
         G = self._torque_map(terms) if self._tau_lo is not None else None
         if G is not None:
             self._update_torque_rows(relax.torque, G, tau_nom, nu_nom)
-        relax.solver.Solve(relax.prog, None, relax.options, relax.result)
+        relax.solver.Solve(relax.prog, None, None, relax.result)
         if relax.result.get_solution_result() != SolutionResult.kSolutionFound:
             return None
         w1 = relax.result.GetSolution(relax.w)
         if not math.isfinite(w1.sum()):
             return None
-        # Stage 2: eq. 25 with each row relaxed by the violation stage 1 left.
-        t1 = np.maximum(a - A @ w1, 0.0) / scale
-        lb2 = np.where(reachable, a - scale * t1 - tol, -np.inf)
+        # Stage 2: eq. 25 with each row relaxed by the violation stage 1 left
+        # (at most eq. 29's, which then keeps stage 2 feasible), plus tol.
+        t1 = np.maximum(a_hat - A_hat @ w1, 0.0)
+        if eq29_within_limits:
+            t1 = np.minimum(t1, t29)
+        lb2 = a_hat - t1 - tol
         if G is None:
             ws.cost.UpdateCoefficients(-nu_nom)
-            ws.constraint.UpdateCoefficients(A, lb2, ws.ub)
-            w2 = _solution(relax.stage2_solver, ws.prog, relax.stage2_result)
+            ws.constraint.UpdateCoefficients(A_hat, lb2, ws.ub)
+            w2 = _solution(
+                relax.stage2_solver, ws.prog, relax.stage2_result, relax.stage2_options
+            )
         else:
             qp = ws.limited
             qp.cost.UpdateCoefficients(-nu_nom)
-            qp.constraint.UpdateCoefficients(A, lb2, ws.ub)
+            qp.constraint.UpdateCoefficients(A_hat, lb2, ws.ub)
             self._update_torque_rows(qp.torque, G, tau_nom, nu_nom)
-            w2 = _solution(relax.stage2_solver, qp.prog, relax.stage2_result)
+            w2 = _solution(
+                relax.stage2_solver, qp.prog, relax.stage2_result, relax.stage2_options
+            )
         nu = w1 if w2 is None else w2
-        # Never worse than eq. 29 on a row (when eq. 29 meets the limits), and
-        # within the limits.
-        t = np.maximum(a - A @ nu, 0.0) / scale
-        if eq29_within_limits and np.any(t[reachable] > t29[reachable] + 1e-6):
+        # Never worse than eq. 29 on a row (when eq. 29 meets the limits)
+        # beyond the stage-2 loosening tol and as much again for the solvers'
+        # accuracy, and within the limits.
+        t = np.maximum(a_hat - A_hat @ nu, 0.0)
+        if eq29_within_limits and np.any(t > t29 + 2.0 * tol):
             return None
         if G is not None and not self._within_limits(tau_nom + G @ (nu - nu_nom), 1e-6):
             return None

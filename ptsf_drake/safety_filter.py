@@ -81,10 +81,16 @@ b_i' nu) / ||b_i||`` (rad/s^2; the same whatever the scale of h). Stage 1
 minimises ``sum_i t_i^2`` subject to the torque limits and, when eq. 29
 meets the limits, ``t_i <= t_i(eq. 29)``: never worse than eq. 29 on any row.
 Stage 2 takes, among the nu with exactly those violations, the one closest to
-nu_nom (eq. 25 with the rows relaxed by ``||b_i|| t_i``). Both are solved
-with DAQP (stage 1 with proximal iterations: its cost is only semidefinite).
-The result is checked against eq. 29 row by row; if it is worse on a row (a
-solver inaccuracy) or a solve fails, eq. 29 is used (status 2). A violated
+nu_nom (eq. 25 with the rows relaxed by ``||b_i|| t_i``). Stage 1 runs on
+Clarabel (interior point: its cost is only semidefinite in nu, and the rows
+may have lost rank), stage 2 on DAQP. Both stages work on the normalised
+rows, with one tolerance in the same units, ``tol_i = 1e-9 (1 + |a_i| /
+||b_i||)`` rad/s^2: stage 2 loosens row i by it, and the result may exceed
+eq. 29's violation by at most ``2 tol_i`` (the loosening, and as much again
+for the solvers' accuracy); if it does (or a solve fails), eq. 29 is used
+(status 2). Where the QP is in fact feasible, stage 1's violations are
+Clarabel's round-off (at most 8e-8 rad/s^2 on 523 random Baxter states) and
+stage 2 is eq. 25's solution on rows loosened by that. A violated
 row with ``b_i = 0`` (no acceleration changes it: J lost rank along its
 gradient) is not relaxed: eq. 29, which brakes the joints, is kept (status 2).
 """
