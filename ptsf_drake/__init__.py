@@ -49,6 +49,7 @@ _MODULE_OF = {
     "RobotTerms": "robot_terms",
     "SafetyFilter": "safety_filter",
     "SafetyFilterConfig": "config",
+    "SceneDistanceBarrier": "barriers",
     "SelfCollisionBarrier": "barriers",
     "SphereCover": "scene",
     "SphereBarrier": "barriers",

@@ -391,7 +391,15 @@ class FilterEngine:
             )
         self._barriers = list(barriers)
         for item in self._barriers:
-            block_type_of(item)  # raises TypeError for an object with no rows
+            block = block_type_of(item)  # TypeError for an object with no rows
+            if block is not None and not block.second_order:
+                label = getattr(item, "label", None) or repr(item)
+                raise ConfigurationError(
+                    f"{label}: its rows ({block.__name__}) give h and dh/dq only "
+                    "(relative degree 1); the torque filter needs hddot (eq. 22, "
+                    "the Hessian of h). Use it in a VelocitySafetyFilter, or "
+                    "closed-form rows (scene_barriers without distance_queries)"
+                )
         self._schedule = schedule
         self._tol = float(active_tolerance)
         self._record_timing = bool(record_timing)

@@ -22,6 +22,11 @@ and control points.
   except the pairs the collision filters exclude (MultibodyPlant excludes
   the bodies a joint connects) and those the user excludes.
 
+With ``distance_queries=True`` the rows are instead SceneGraph's own signed
+distance between each obstacle and each robot collision geometry, any
+convex shape or mesh (``barriers/scene_distance.py``): relative degree 1,
+for the :class:`~ptsf_drake.velocity_filter.VelocitySafetyFilter` only.
+
 One row per (obstacle, robot sphere), labelled
 ``"<obstacle geometry>@<robot geometry>"`` (``#k`` for the k-th sphere of a
 chain), then one per self-collision pair, ``"<robot geometry>|<robot
@@ -60,6 +65,11 @@ from ptsf_drake.barriers import (
     SelfCollisionBarrier,
     SphereBarrier,
     inflated,
+)
+from ptsf_drake.barriers.scene_distance import (
+    SceneDistanceBarrier,
+    SceneQueries,
+    pair_distance,
 )
 from ptsf_drake.checks import as_nonnegative
 from ptsf_drake.errors import ConfigurationError
@@ -285,7 +295,8 @@ def scene_barriers(
     skip_unsupported: bool = False,
     self_collision: bool = False,
     self_collision_exclude: Sequence[tuple] = (),
-) -> list[PointBarrier | SelfCollisionBarrier]:
+    distance_queries: bool = False,
+) -> list[PointBarrier | SelfCollisionBarrier | SceneDistanceBarrier]:
     """The filter's rows for every (obstacle, robot sphere) pair of a scene.
 
     Reads the model of ``scene_graph`` (``model_inspector()``): shapes, poses,
@@ -348,6 +359,28 @@ def scene_barriers(
         self_collision_exclude: pairs ``(body_a, body_b)`` of robot bodies
             (names, or ``RigidBody`` s) whose spheres get no self-collision
             row.
+        distance_queries: rows from SceneGraph's signed distance between
+            the robot's own collision geometry and each obstacle
+            (:class:`~ptsf_drake.barriers.scene_distance.SceneDistanceBarrier`,
+            for the velocity filter only; below).
+
+    **With** ``distance_queries=True`` (relative degree 1: the
+    :class:`~ptsf_drake.velocity_filter.VelocitySafetyFilter`; the torque
+    filter refuses these rows): one row per (obstacle geometry, robot
+    geometry) pair, ``h = phi - margin_m``, with phi SceneGraph's signed
+    distance of the two shapes themselves (no sphere cover, no smoothing, no
+    inflation). Every shape SceneGraph measures is supported: obstacles
+    Box, Capsule, Convex, Cylinder, Ellipsoid, Mesh (as its convex hull) and
+    Sphere, and any of these on the robot's moving bodies; a HalfSpace only
+    against a robot Sphere (SceneGraph's table), other pairs are
+    unsupported (``skip_unsupported``). With ``self_collision``, one row per
+    pair of robot geometries on two moving bodies, the collision filters and
+    ``self_collision_exclude`` applied as above. ``control_points``,
+    ``smoothing_m``, ``cover_tolerance_m`` and ``bound_meshes`` do not apply
+    (explicit points are refused). Labels: ``"<obstacle>@<robot
+    geometry>"`` and ``"<robot geometry a>|<robot geometry b>"``. The filter
+    must be built on this ``plant`` (the rows query this ``scene_graph``,
+    ``barriers/scene_distance.py``).
 
     Returns:
         One :class:`PointBarrier` per guarded pair, obstacle-major, labelled
@@ -393,6 +426,15 @@ def scene_barriers(
             "self_collision_exclude is given but self_collision is False; pass "
             "self_collision=True"
         )
+    if not isinstance(distance_queries, bool):
+        raise ConfigurationError(
+            f"distance_queries={distance_queries!r} must be True or False"
+        )
+    if distance_queries and control_points is not None:
+        raise ConfigurationError(
+            "control_points with distance_queries=True: the distance rows are "
+            "the robot's own collision geometry; pass one or the other"
+        )
 
     context = plant.CreateDefaultContext()
     world_id = inspector.world_frame_id()
@@ -437,6 +479,9 @@ def scene_barriers(
             )
             continue
         name = label[gid]
+        if distance_queries:
+            obstacles.append((gid, name))
+            continue
         shape = inspector.GetShape(gid)
         barrier = _obstacle_barrier(shape, X_WG, name, smoothing)
         if barrier is None and bound_meshes and not isinstance(shape, HalfSpace):
@@ -451,6 +496,28 @@ def scene_barriers(
             continue
         obstacles.append((gid, barrier))
 
+    if distance_queries:
+        rows = _distance_rows(
+            plant,
+            scene_graph,
+            obstacles,
+            robot_geometry,
+            welded,
+            label,
+            margin,
+            self_collision,
+            exclude,
+            unsupported,
+        )
+        if skipped:
+            _warn_skipped(skipped)
+        if not rows:
+            raise ConfigurationError(
+                "the scene has no distance row: no pair of a supported obstacle "
+                "and a collision geometry on a moving body of robot_instances"
+                + (" and no self-collision pair" if self_collision else "")
+            )
+        return rows
     if control_points is None:
         spheres = _robot_spheres(
             plant,
@@ -464,12 +531,7 @@ def scene_barriers(
     else:
         spheres = _explicit_points(plant, control_points, robot_geometry)
     if skipped:
-        count = f"{len(skipped)} geometr{'y' if len(skipped) == 1 else 'ies'}"
-        warnings.warn(
-            f"scene_barriers skipped {count}: " + "; ".join(skipped),
-            UserWarning,
-            stacklevel=2,
-        )
+        _warn_skipped(skipped)
     if not spheres:
         raise ConfigurationError(
             f"the robot has no control point: no collision sphere, capsule or "
@@ -499,6 +561,72 @@ def scene_barriers(
             and all(inspector.CollisionFiltered(gid, g) for g in s.geometries)
         )
     ] + pairs
+
+
+def _warn_skipped(skipped):
+    count = f"{len(skipped)} geometr{'y' if len(skipped) == 1 else 'ies'}"
+    warnings.warn(
+        f"scene_barriers skipped {count}: " + "; ".join(skipped),
+        UserWarning,
+        stacklevel=3,
+    )
+
+
+def _distance_rows(
+    plant,
+    scene_graph,
+    obstacles,
+    robot_geometry,
+    welded,
+    label,
+    margin,
+    self_collision,
+    exclude,
+    unsupported,
+):
+    """The SceneDistanceBarrier rows (``distance_queries=True``): every
+    (obstacle, moving robot geometry) pair, then the self-collision pairs;
+    each pair checked to be one SceneGraph measures."""
+    inspector = scene_graph.model_inspector()
+    query = SceneQueries(plant, scene_graph).Update(plant.CreateDefaultContext())
+    moving = [(g, b) for g, b in robot_geometry if int(b.index()) not in welded]
+    pairs = [
+        (rid, oid, f"{name}@{label[rid]}")
+        for oid, name in obstacles
+        for rid, _ in moving
+        if not inspector.CollisionFiltered(oid, rid)
+    ]
+    if self_collision:
+        for k, (ga, ba) in enumerate(moving):
+            for gb, bb in moving[k + 1 :]:
+                a, b = int(ba.index()), int(bb.index())
+                if a == b or frozenset((a, b)) in exclude:
+                    continue
+                if inspector.CollisionFiltered(ga, gb):
+                    continue
+                pairs.append((ga, gb, f"{label[ga]}|{label[gb]}"))
+    rows = []
+    for ga, gb, name in pairs:
+        try:
+            pair_distance(query, ga, gb)
+        except RuntimeError:
+            kinds = (type(inspector.GetShape(g)).__name__ for g in (ga, gb))
+            unsupported(
+                gb,
+                f"SceneGraph has no signed distance between a {' and a '.join(kinds)}"
+                f" (row {name!r}); a HalfSpace is measured only against a Sphere",
+            )
+            continue
+        rows.append(
+            SceneDistanceBarrier(
+                scene_graph=scene_graph,
+                geometry_a=ga,
+                geometry_b=gb,
+                margin_m=margin,
+                name=name,
+            )
+        )
+    return rows
 
 
 def _excluded_body_pairs(plant, robot, pairs) -> set:

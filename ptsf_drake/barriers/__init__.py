@@ -6,7 +6,10 @@ operations (``blocks.py``): a barrier's ``block_type`` names its block, and a
 shape's ``block_type`` its family (a ``ShapeRows``). To add a shape, write one
 file: the :class:`Barrier` subclass (value, gradient, Hessian, distance) and,
 for speed, its ``ShapeRows`` beside it (as ``sphere.py`` does); the protocol
-is described in ``ptsf_drake/barriers/base.py``.
+is described in ``ptsf_drake/barriers/base.py``. Rows of relative degree 1
+only (h and dh/dq, no Hessian) come from SceneGraph's signed distance
+(``scene_distance.py``): the velocity filter takes them, the torque filter
+refuses them (their block's ``second_order`` is False).
 """
 
 from ptsf_drake.barriers.base import Barrier, RowFunction, motion_matrix
@@ -18,6 +21,7 @@ from ptsf_drake.barriers.point import (
     inflated,
     whole_arm_barriers,
 )
+from ptsf_drake.barriers.scene_distance import SceneDistanceBarrier
 from ptsf_drake.barriers.self_collision import (
     SelfCollisionBarrier,
     SelfCollisionBlock,
@@ -42,6 +46,7 @@ __all__ = [
     "PlaneBarrier",
     "PointBarrier",
     "RowFunction",
+    "SceneDistanceBarrier",
     "SelfCollisionBarrier",
     "SelfCollisionBlock",
     "SphereBarrier",

@@ -23,7 +23,8 @@ Which block a barrier belongs to is its class's ``block_type``:
 A ``block_type`` is a :class:`RowBlock` subclass with the class methods
 ``group_key(item)`` (barriers with equal keys share one block),
 ``control_points(item)`` (the points its rows read, registered in barrier
-order) and the constructor ``(items, rows, plant, points, inputs)``.
+order) and the constructor ``(items, rows, plant, points, inputs)``; its
+class attribute ``second_order`` says whether it gives ``hddot_drift``.
 """
 
 from abc import ABC, abstractmethod
@@ -49,6 +50,11 @@ class RowBlock(ABC):
 
     rows: np.ndarray
     """The indices of its rows among the filter's barriers (barrier order)."""
+
+    second_order: bool = True
+    """Whether its rows give ``hddot_drift`` (eq. 22), as the torque filter
+    needs. False for rows with h and dh/dq only (relative degree 1, e.g.
+    ``scene_distance.py``): the torque filter refuses them."""
 
     @classmethod
     def group_key(cls, item) -> Hashable:

@@ -1,0 +1,262 @@
+r"""Rows from SceneGraph's signed distance: any pair of convex shapes, meshes too.
+
+At relative degree 1 (the velocity filter, ``velocity_filter.py``) a row needs
+only h and ``b = dh/dq``, no Hessian. For two proximity geometries A (on a
+robot body) and B (an obstacle, or a geometry on another robot body),
+SceneGraph's ``ComputeSignedDistancePairClosestPoints`` gives the signed
+distance phi, the witness points Ca on A and Cb on B and the unit normal
+``nhat_BA_W`` (the direction in which moving A away from B increases phi).
+With the witness points held fixed on their bodies, the translational
+Jacobians of Ca and Cb (``CalcJacobianTranslationalVelocity``) give
+
+.. math:: h = \phi(A, B) - \text{margin}, \qquad
+          b^T = \frac{\partial \phi}{\partial q}
+              = \hat n_{BA}^T (J_{Ca} - J_{Cb})
+
+(the form Drake's ``MinimumDistanceLowerBoundConstraint`` uses). It holds
+wherever the witness pair is unique (the distance is then differentiable):
+for smooth strictly convex shapes everywhere outside contact; for polytopes
+(Box, Convex, a Mesh's convex hull) except where the closest features switch
+(e.g. two faces parallel), where phi has a concave kink and b jumps.
+
+SceneGraph's support (its query's table): every pair of Box, Capsule,
+Convex, Cylinder, Ellipsoid, Mesh (its convex hull) and Sphere; a HalfSpace
+only against a Sphere. A Mesh stands for its convex hull, which contains it:
+a row keeps A out of the hull.
+
+**The query object.** :class:`SceneQueries` holds a context of the scene's
+``SceneGraph`` alone, whose source-pose input (the plant's) is fixed to the
+plant's geometry poses at the filter's own plant context
+(:class:`~ptsf_drake.robot_terms.RobotTerms`, set to q every tick); the
+query object is its query output port. The filter's plant must be the one
+registered with that SceneGraph (e.g. the controller's copy of the scene,
+built with ``AddMultibodyPlantSceneGraph``), and the scene must have no other
+geometry source with frames (their poses would be unset).
+
+**Relative degree 1 only.** The rows give no ``hddot_drift`` (it needs the
+distance's Hessian): :class:`SceneDistanceRows` has ``second_order = False``
+and the torque filter (``engine.py``) refuses it with a
+:class:`~ptsf_drake.errors.ConfigurationError`.
+"""
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from pydrake.geometry import GeometryId, Role, SceneGraph
+from pydrake.multibody.plant import MultibodyPlant
+from pydrake.multibody.tree import JacobianWrtVariable
+
+from ptsf_drake.barriers.blocks import RowBlock
+from ptsf_drake.checks import as_finite
+from ptsf_drake.errors import ConfigurationError
+from ptsf_drake.robot_terms import RobotTerms
+
+
+class SceneQueries:
+    """A SceneGraph context whose geometry poses are a plant context's.
+
+    Args:
+        plant: a finalized plant registered with ``scene_graph``.
+        scene_graph: its SceneGraph.
+    """
+
+    def __init__(self, plant: MultibodyPlant, scene_graph: SceneGraph):
+        inspector = scene_graph.model_inspector()
+        if not (
+            plant.is_finalized()
+            and plant.geometry_source_is_registered()
+            and inspector.SourceIsRegistered(plant.get_source_id())
+        ):
+            raise ConfigurationError(
+                "the filter's plant is not registered with the scene_graph of its "
+                "distance rows: give the filter the plant built with that "
+                "scene_graph (AddMultibodyPlantSceneGraph), finalized"
+            )
+        self.plant = plant
+        self.scene_graph = scene_graph
+        self.inspector = inspector
+        self.context = scene_graph.CreateDefaultContext()
+        self._poses_port = plant.get_geometry_pose_output_port()
+        self._fixed = scene_graph.get_source_pose_port(plant.get_source_id()).FixValue(
+            self.context, self._poses_port.Allocate()
+        )
+        self._query_port = scene_graph.get_query_output_port()
+
+    def Update(self, plant_context):
+        """The query object at the plant's configuration in ``plant_context``."""
+        poses = self._poses_port.Eval(plant_context)
+        self._fixed.GetMutableData().set_value(poses)
+        return self._query_port.Eval(self.context)
+
+
+def pair_distance(query, id_a: GeometryId, id_b: GeometryId):
+    """SceneGraph's signed distance of (A, B), its witness points and normal
+    as (phi, p_ACa, p_BCb, nhat_BA_W), in the order (A, B) asked."""
+    r = query.ComputeSignedDistancePairClosestPoints(id_a, id_b)
+    if r.id_A == id_a:
+        return r.distance, r.p_ACa, r.p_BCb, r.nhat_BA_W
+    return r.distance, r.p_BCb, r.p_ACa, -r.nhat_BA_W
+
+
+class SceneDistanceRows(RowBlock):
+    """Every :class:`SceneDistanceBarrier` of one SceneGraph as one block:
+    one SceneGraph query and two Jacobians (one for a static B) per row.
+
+    ``hddot_drift`` is NaN: the rows are for a relative-degree-1 filter."""
+
+    second_order = False
+
+    @classmethod
+    def group_key(cls, item):
+        return (cls, id(item.scene_graph))
+
+    def __init__(self, items, rows, plant, points, inputs):
+        self.rows = np.asarray(rows, dtype=int)
+        self.items = list(items)
+        self._queries = SceneQueries(plant, items[0].scene_graph)
+        inspector = self._queries.inspector
+        proximity = set(inspector.GetAllGeometryIds(Role.kProximity))
+        welded = {int(b.index()) for b in plant.GetBodiesWeldedTo(plant.world_body())}
+        self._pairs = []
+        for item in self.items:
+            sides = []
+            for gid in (item.geometry_a, item.geometry_b):
+                if gid not in proximity:
+                    raise ConfigurationError(
+                        f"{item.label}: {gid!r} is not a proximity geometry of "
+                        "the scene_graph"
+                    )
+                body = plant.GetBodyFromFrameId(inspector.GetFrameId(gid))
+                if body is None:
+                    raise ConfigurationError(
+                        f"{item.label}: geometry {inspector.GetName(gid)!r} is "
+                        "not on a body of the filter's plant"
+                    )
+                moving = int(body.index()) not in welded
+                sides.append((body.body_frame(), inspector.GetPoseInFrame(gid), moving))
+            if not (sides[0][2] or sides[1][2]):
+                raise ConfigurationError(
+                    f"{item.label}: both geometries are on bodies welded to the "
+                    "world; the distance cannot change"
+                )
+            self._pairs.append((item.geometry_a, item.geometry_b, *sides))
+        self._margin = np.array([item.margin_m for item in self.items])
+        self._world = plant.world_frame()
+        self._plant = plant
+        # Every pair must be one SceneGraph can measure (its table).
+        query = self._queries.Update(plant.CreateDefaultContext())
+        for item in self.items:
+            try:
+                pair_distance(query, item.geometry_a, item.geometry_b)
+            except RuntimeError as e:
+                raise ConfigurationError(
+                    f"{item.label}: SceneGraph has no signed distance for this "
+                    f"pair ({e})"
+                ) from None
+
+    def fill(self, kin, q, v, A, h, hdot, drift):
+        plant, ctx, world = self._plant, kin.context, self._world
+        query = self._queries.Update(ctx)
+        kV = JacobianWrtVariable.kV
+        for i, (id_a, id_b, side_a, side_b), margin in zip(
+            self.rows.tolist(), self._pairs, self._margin.tolist(), strict=True
+        ):
+            phi, p_ACa, p_BCb, nhat = pair_distance(query, id_a, id_b)
+            b = A[i]
+            b[:] = 0.0
+            for (frame, X_FG, moving), p_GC, sign in (
+                (side_a, p_ACa, 1.0),
+                (side_b, p_BCb, -1.0),
+            ):
+                if moving:  # the witness point fixed on its body: eq. 19
+                    J = plant.CalcJacobianTranslationalVelocity(
+                        ctx, kV, frame, X_FG @ p_GC, world, world
+                    )
+                    b += sign * (nhat @ J)
+            h[i] = phi - margin
+            hdot[i] = float(b @ v)
+            drift[i] = math.nan
+
+
+@dataclass(frozen=True, eq=False)
+class SceneDistanceBarrier:
+    """Keeps proximity geometry A at least ``margin_m`` from geometry B:
+    ``h = phi(A, B) - margin_m`` from SceneGraph (module docstring).
+
+    For the velocity filter only (relative degree 1); the torque filter
+    refuses it.
+
+    Attributes:
+        scene_graph: the SceneGraph that holds both geometries (and the
+            filter's plant).
+        geometry_a: a geometry on a body of the robot.
+        geometry_b: an obstacle (on the world or a body welded to it), or a
+            geometry on another body of the robot.
+        margin_m: the least distance allowed (>= 0).
+        name: a label for logs (default ``"<A>@<B>"`` from the scene's names).
+    """
+
+    scene_graph: SceneGraph
+    geometry_a: GeometryId
+    geometry_b: GeometryId
+    margin_m: float = 0.0
+    name: str = ""
+
+    block_type = SceneDistanceRows
+
+    def __post_init__(self):
+        if not isinstance(self.scene_graph, SceneGraph):
+            raise ConfigurationError(
+                f"scene_graph={self.scene_graph!r} must be a SceneGraph"
+            )
+        for field in ("geometry_a", "geometry_b"):
+            if not isinstance(getattr(self, field), GeometryId):
+                raise ConfigurationError(
+                    f"{field}={getattr(self, field)!r} must be a GeometryId"
+                )
+        if self.geometry_a == self.geometry_b:
+            raise ConfigurationError(
+                "geometry_a and geometry_b are the same geometry; a distance "
+                "row needs two"
+            )
+        margin = as_finite(self.margin_m, "margin_m")
+        if margin < 0:
+            raise ConfigurationError(f"margin_m={self.margin_m!r} must be >= 0")
+        object.__setattr__(self, "margin_m", margin)
+
+    @property
+    def label(self) -> str:
+        if self.name:
+            return self.name
+        inspector = self.scene_graph.model_inspector()
+        return (
+            f"{inspector.GetName(self.geometry_a)}@{inspector.GetName(self.geometry_b)}"
+        )
+
+
+def scene_distance_rows(
+    plant: MultibodyPlant,
+    barriers: Sequence[SceneDistanceBarrier],
+    q: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """(h, A) of ``barriers`` at q on ``plant``, with no filter (for tests
+    and analysis): ``h`` (m,) and ``A`` (m, n), ``A[i] = dh_i/dq``."""
+    terms = RobotTerms(plant)
+    terms.SetState(np.asarray(q, float), np.zeros(plant.num_velocities()))
+    m, n = len(barriers), plant.num_velocities()
+    A, h, hdot, drift = np.zeros((m, n)), np.zeros(m), np.zeros(m), np.zeros(m)
+    SceneDistanceRows(list(barriers), np.arange(m), plant, [], {}).fill(
+        terms, q, np.zeros(n), A, h, hdot, drift
+    )
+    return h, A
+
+
+__all__ = [
+    "SceneDistanceBarrier",
+    "SceneDistanceRows",
+    "SceneQueries",
+    "pair_distance",
+    "scene_distance_rows",
+]
