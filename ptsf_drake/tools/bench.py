@@ -29,6 +29,7 @@ Examples:
   python -m ptsf_drake.tools.bench
   python -m ptsf_drake.tools.bench --repeats 5 --json bench.json
   python -m ptsf_drake.tools.bench --scale     # ptsf_drake/tools/scale_bench.py
+  python -m ptsf_drake.tools.bench --velocity  # ptsf_drake/tools/velocity_tick.py
 """
 
 import argparse
@@ -73,7 +74,7 @@ from ptsf_drake.nominal import PrescribedTimeController
 from ptsf_drake.reference import ParabolicReference
 from ptsf_drake.safety_filter import SafetyFilter
 from ptsf_drake.testing import FilterHarness, reference_tick
-from ptsf_drake.tools import scale_bench
+from ptsf_drake.tools import scale_bench, velocity_tick
 
 TARGET_FILTER_TICK_US = 50.0
 TARGET_CLOSED_LOOP_RATIO = 2.0
@@ -838,6 +839,13 @@ def _parser() -> argparse.ArgumentParser:
         help="the scale benchmark instead (ptsf_drake.tools.scale_bench; "
         "--scale --help for its options)",
     )
+    parser.add_argument(
+        "--velocity",
+        action="store_true",
+        help="the velocity filter's tick beside the torque filter's at 21 and "
+        "441 rows instead (ptsf_drake.tools.velocity_tick; --velocity --help "
+        "for its options)",
+    )
     return parser
 
 
@@ -871,6 +879,8 @@ def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     if "--scale" in argv:
         return scale_bench.main([a for a in argv if a != "--scale"])
+    if "--velocity" in argv:
+        return velocity_tick.main([a for a in argv if a != "--velocity"])
     args = _parser().parse_args(argv)
     res = run_benchmark(repeats=args.repeats, states=args.states, rss=not args.no_rss)
     print(format_report(res))

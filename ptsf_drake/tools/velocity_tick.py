@@ -6,12 +6,19 @@ towards the paper's apex (through the sphere), the nominal pushing along it:
 ``v_nom`` for the velocity filter, ``v`` with ``nu_nom = 0`` for the torque
 filter. Each filter's periodic update runs through the framework
 (``EvalUniquePeriodicDiscreteUpdate``) on the same states, in alternating
-blocks; the medians and their ratio are printed.
+blocks (one block per filter per repeat); the medians over every tick, the
+spread of the per-repeat medians and their ratio are printed.
 
-  python -m ptsf_drake.tools.velocity_tick [--states 200] [--repeats 5]
+Examples:
+
+  python -m ptsf_drake.tools.bench --velocity
+  python -m ptsf_drake.tools.bench --velocity --repeats 5 --json velocity.json
+  python -m ptsf_drake.tools.velocity_tick --sizes 3x7,21x21
 """
 
 import argparse
+import json
+import os
 import time
 
 import numpy as np
@@ -19,6 +26,7 @@ import numpy as np
 from ptsf_drake.barriers import PointBarrier, SphereBarrier
 from ptsf_drake.baxter.model import MakeBaxterPlant
 from ptsf_drake.baxter.scenario import Q_APEX, Q_START
+from ptsf_drake.cli import make_parser, positive_int
 from ptsf_drake.robot_terms import ControlPoint
 from ptsf_drake.safety_filter import SafetyFilter
 from ptsf_drake.schedules import PrescribedTimeSchedule
@@ -67,7 +75,11 @@ def _safe_rows(plant, barriers, q):
     return [b for b, hi in zip(barriers, h, strict=True) if hi > 1e-3]
 
 
-def measure(n_spheres, n_points, n_states=200, repeats=5):
+def measure(n_spheres, n_points, n_states=200, repeats=5) -> dict:
+    """The two ticks on the scene of ``n_spheres`` x ``n_points`` rows (those
+    safe at the start): medians over every tick (us), the min-max of the
+    per-repeat medians, the share of ticks that call the solver and the mean
+    of the rows it gets."""
     plant = MakeBaxterPlant()
     q0, q1 = np.array(Q_START), np.array(Q_APEX)
     barriers = _safe_rows(plant, scene(n_spheres, n_points), q0)
@@ -88,6 +100,7 @@ def measure(n_spheres, n_points, n_states=200, repeats=5):
     x_torque = [np.r_[q, direction] for q in states]
     x_velocity = [np.r_[q, np.zeros(7)] for q in states]
     times = {"torque": [], "velocity": []}
+    medians = {"torque": [], "velocity": []}
     solved = {"torque": 0, "velocity": 0}
     rows_solved = {"torque": 0.0, "velocity": 0.0}
     for _ in range(repeats):
@@ -97,18 +110,22 @@ def measure(n_spheres, n_points, n_states=200, repeats=5):
         ):
             port = system.get_state_input_port()
             slices = system.diagnostics_slices()["rows_solved"]
+            block = []
             for k, x in enumerate(xs):
                 ctx.SetTime(0.01 * k)
                 port.FixValue(ctx, x)
                 start = time.perf_counter()
                 values = system.EvalUniquePeriodicDiscreteUpdate(ctx)
-                times[name].append(time.perf_counter() - start)
+                block.append(time.perf_counter() - start)
                 k_rows = values.get_vector(1).value()[slices][0]
                 solved[name] += k_rows > 0
                 rows_solved[name] += k_rows
-    out = {"rows": len(barriers)}
+            times[name] += block
+            medians[name].append(1e6 * float(np.median(block)))
+    out = {"rows": len(barriers), "spheres": n_spheres, "points": n_points}
     for name in times:
         out[f"{name}_median_us"] = 1e6 * float(np.median(times[name]))
+        out[f"{name}_median_spread_us"] = [min(medians[name]), max(medians[name])]
         out[f"{name}_solved_share"] = solved[name] / (repeats * n_states)
         out[f"{name}_rows_solved_mean"] = rows_solved[name] / (repeats * n_states)
     out["ratio_velocity_to_torque"] = (
@@ -117,22 +134,79 @@ def measure(n_spheres, n_points, n_states=200, repeats=5):
     return out
 
 
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--states", type=int, default=200)
-    parser.add_argument("--repeats", type=int, default=5)
-    args = parser.parse_args(argv)
-    for n_s, n_p in ((3, 7), (21, 21)):
-        r = measure(n_s, n_p, args.states, args.repeats)
-        print(
+def _sizes(text: str) -> list[tuple[int, int]]:
+    """``"3x7,21x21"`` -> [(3, 7), (21, 21)]."""
+    try:
+        out = [tuple(int(x) for x in item.split("x")) for item in text.split(",")]
+    except ValueError:
+        out = []
+    if not out or any(len(p) != 2 or min(p) < 1 for p in out):
+        raise argparse.ArgumentTypeError(
+            f"{text!r} must be spheres x points pairs, e.g. 3x7,21x21"
+        )
+    return out
+
+
+def run(sizes=((3, 7), (21, 21)), states=200, repeats=5) -> dict:
+    """Every size, in one process; the machine's load beside them."""
+    start = time.perf_counter()
+    runs = [measure(n_s, n_p, states, repeats) for n_s, n_p in sizes]
+    return {
+        "command": "python -m ptsf_drake.tools.bench --velocity",
+        "states": states,
+        "repeats": repeats,
+        "cpus": os.cpu_count(),
+        "load_average_1min": os.getloadavg()[0],
+        "runs": runs,
+        "bench_seconds": time.perf_counter() - start,
+    }
+
+
+def format_report(res: dict) -> str:
+    lines = [
+        f"velocity vs torque filter tick ({res['states']} states x "
+        f"{res['repeats']} repeats, load {res['load_average_1min']:.1f} on "
+        f"{res['cpus']} cpus)"
+    ]
+    for r in res["runs"]:
+        t_lo, t_hi = r["torque_median_spread_us"]
+        v_lo, v_hi = r["velocity_median_spread_us"]
+        lines.append(
             f"{r['rows']:4d} rows: torque {r['torque_median_us']:7.1f} us "
-            f"(QP in {100 * r['torque_solved_share']:3.0f} % of ticks, "
-            f"{r['torque_rows_solved_mean']:5.1f} rows solved), "
-            f"velocity {r['velocity_median_us']:7.1f} us "
+            f"[{t_lo:.0f}-{t_hi:.0f}] (QP in {100 * r['torque_solved_share']:3.0f} % "
+            f"of ticks, {r['torque_rows_solved_mean']:5.1f} rows solved), "
+            f"velocity {r['velocity_median_us']:7.1f} us [{v_lo:.0f}-{v_hi:.0f}] "
             f"({100 * r['velocity_solved_share']:3.0f} %, "
             f"{r['velocity_rows_solved_mean']:5.1f} rows), "
             f"ratio {r['ratio_velocity_to_torque']:.2f}"
         )
+    return "\n".join(lines)
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = make_parser("python -m ptsf_drake.tools.bench --velocity", __doc__)
+    parser.add_argument("--states", type=positive_int, default=200)
+    parser.add_argument("--repeats", type=positive_int, default=5)
+    parser.add_argument(
+        "--sizes",
+        type=_sizes,
+        default=[(3, 7), (21, 21)],
+        help="spheres x points per scene (default 3x7,21x21: 21 and 441 rows)",
+    )
+    parser.add_argument(
+        "--json", metavar="FILE", default=None, help="also write the figures here"
+    )
+    return parser
+
+
+def main(argv=None) -> int:
+    args = _parser().parse_args(argv)
+    res = run(args.sizes, args.states, args.repeats)
+    print(format_report(res))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(res, f, indent=2)
+            f.write("\n")
     return 0
 
 
