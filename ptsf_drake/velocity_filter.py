@@ -609,7 +609,7 @@ class VelocitySafetyFilter(LeafSystem):
             if slack.min() >= 0.0 and _inside(v_nom, pairs):
                 v = v_nom
             else:
-                v = self._solve(ws, v_nom, lo, hi, pairs)
+                v, slack = self._solve(ws, v_nom, slack, lo, hi, pairs)
                 if v is None:  # the stop fallback (module docstring)
                     v = ws.zero
                     failures += 1
@@ -617,8 +617,6 @@ class VelocitySafetyFilter(LeafSystem):
                     ok = bool(np.all(exact >= -1e-12 * (1.0 + np.abs(ws.lb))))
                     status = STOP_CERTIFIED if ok else STOP_UNCERTIFIED
                     slack = -ws.lb
-                else:
-                    slack = ws.A @ v - ws.lb
             np.less_equal(slack, self._tol * (1.0 + np.abs(ws.lb)), out=ws.active)
             np.add(slack, ws.lb, out=ws.hdot)
             ws.hdot += ws.e  # b' v + e
@@ -639,9 +637,10 @@ class VelocitySafetyFilter(LeafSystem):
         discrete_state.get_mutable_vector(self._diag_index).SetFromVector(diag)
         return EventStatus.Succeeded()
 
-    def _solve(self, ws, v_nom, lo, hi, pairs):
+    def _solve(self, ws, v_nom, slack_nom, lo, hi, pairs):
         """The QP on the working set (``qp.py``), with u = W^(1/2) v when
-        weighted; None if it fails."""
+        weighted: (v, A v - lb), or (None, None) if it fails. ``slack_nom``
+        is ``A v_nom - lb`` (the same in u)."""
         s = self._sqrt_w
         if s is None:
             A, u_nom, G = ws.A, v_nom, ws.eye
@@ -649,19 +648,19 @@ class VelocitySafetyFilter(LeafSystem):
             A, u_nom, G = ws.A / s, s * v_nom, np.diag(1.0 / s)
         # The rows first; the box's rows too only if that solution leaves it
         # (the solution of fewer rows, inside the box, is the full one's).
-        solution = ws.qp.Solve(A, ws.lb, u_nom)
+        solution = ws.qp.Solve(A, ws.lb, u_nom, slack_nom=slack_nom)
         ws.rows_solved, ws.rounds = solution.rows_solved, solution.rounds
         if solution.nu is None:
-            return None
+            return None, None
         v = solution.nu if s is None else solution.nu / s
         if _inside(v, pairs):
-            return v
-        solution = ws.qp.Solve(A, ws.lb, u_nom, torque=(G, lo, hi))
+            return v, solution.slack
+        solution = ws.qp.Solve(A, ws.lb, u_nom, slack_nom=slack_nom, torque=(G, lo, hi))
         ws.rows_solved = solution.rows_solved
         ws.rounds += solution.rounds
         if solution.nu is None:
-            return None
-        return solution.nu if s is None else solution.nu / s
+            return None, None
+        return (solution.nu if s is None else solution.nu / s), solution.slack
 
 
 def _inside(v: np.ndarray, pairs) -> bool:

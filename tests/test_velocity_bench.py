@@ -29,10 +29,15 @@ def test_velocity_bench_reports_both_ticks_per_size(tiny, capsys):
             median = r[f"{name}_median_us"]
             lo, hi = r[f"{name}_median_spread_us"]
             assert math.isfinite(median) and 0 < lo <= hi
+            assert math.isfinite(r[f"{name}_cpu_median_us"])
+            assert r[f"{name}_cpu_median_us"] > 0
             assert 0.0 <= r[f"{name}_solved_share"] <= 1.0
             assert 0.0 <= r[f"{name}_rows_solved_mean"] <= r["rows"]
         assert r["ratio_velocity_to_torque"] == pytest.approx(
             r["velocity_median_us"] / r["torque_median_us"], rel=1e-12
+        )
+        assert r["cpu_ratio_velocity_to_torque"] == pytest.approx(
+            r["velocity_cpu_median_us"] / r["torque_cpu_median_us"], rel=1e-12
         )
     # The nominal pushes into the spheres: both filters solve on some ticks.
     assert runs[0]["torque_solved_share"] > 0 and runs[0]["velocity_solved_share"] > 0

@@ -5,9 +5,11 @@ Baxter's arm with n_s spheres on n_p control points (n_s x n_p rows: 3 x 7 =
 towards the paper's apex (through the sphere), the nominal pushing along it:
 ``v_nom`` for the velocity filter, ``v`` with ``nu_nom = 0`` for the torque
 filter. Each filter's periodic update runs through the framework
-(``EvalUniquePeriodicDiscreteUpdate``) on the same states, in alternating
-blocks (one block per filter per repeat); the medians over every tick, the
-spread of the per-repeat medians and their ratio are printed.
+(``EvalUniquePeriodicDiscreteUpdate``) on the same states, the two filters
+tick by tick in turn; the medians over every tick, the
+spread of the per-repeat medians and their ratio are printed, and the same
+in thread CPU time (``time.thread_time``: what the tick itself used, less
+sensitive to a shared machine's load than the wall time).
 
 Examples:
 
@@ -100,36 +102,49 @@ def measure(n_spheres, n_points, n_states=200, repeats=5) -> dict:
     x_torque = [np.r_[q, direction] for q in states]
     x_velocity = [np.r_[q, np.zeros(7)] for q in states]
     times = {"torque": [], "velocity": []}
+    cpu = {"torque": [], "velocity": []}
     medians = {"torque": [], "velocity": []}
     solved = {"torque": 0, "velocity": 0}
     rows_solved = {"torque": 0.0, "velocity": 0.0}
+    filters = (
+        ("torque", torque, t_ctx, x_torque),
+        ("velocity", velocity, v_ctx, x_velocity),
+    )
+    ports = {name: system.get_state_input_port() for name, system, _, _ in filters}
+    slices = {
+        name: system.diagnostics_slices()["rows_solved"]
+        for name, system, _, _ in filters
+    }
     for _ in range(repeats):
-        for name, system, ctx, xs in (
-            ("torque", torque, t_ctx, x_torque),
-            ("velocity", velocity, v_ctx, x_velocity),
-        ):
-            port = system.get_state_input_port()
-            slices = system.diagnostics_slices()["rows_solved"]
-            block = []
-            for k, x in enumerate(xs):
+        blocks = {"torque": [], "velocity": []}
+        for k in range(n_states):
+            # Tick by tick, the two filters on the same state, in turn first:
+            # the machine's load drifts alike over both.
+            for name, system, ctx, xs in filters[:: 1 if k % 2 else -1]:
                 ctx.SetTime(0.01 * k)
-                port.FixValue(ctx, x)
-                start = time.perf_counter()
+                ports[name].FixValue(ctx, xs[k])
+                start, start_cpu = time.perf_counter(), time.thread_time()
                 values = system.EvalUniquePeriodicDiscreteUpdate(ctx)
-                block.append(time.perf_counter() - start)
-                k_rows = values.get_vector(1).value()[slices][0]
+                blocks[name].append(time.perf_counter() - start)
+                cpu[name].append(time.thread_time() - start_cpu)
+                k_rows = values.get_vector(1).value()[slices[name]][0]
                 solved[name] += k_rows > 0
                 rows_solved[name] += k_rows
+        for name, block in blocks.items():
             times[name] += block
             medians[name].append(1e6 * float(np.median(block)))
     out = {"rows": len(barriers), "spheres": n_spheres, "points": n_points}
     for name in times:
         out[f"{name}_median_us"] = 1e6 * float(np.median(times[name]))
         out[f"{name}_median_spread_us"] = [min(medians[name]), max(medians[name])]
+        out[f"{name}_cpu_median_us"] = 1e6 * float(np.median(cpu[name]))
         out[f"{name}_solved_share"] = solved[name] / (repeats * n_states)
         out[f"{name}_rows_solved_mean"] = rows_solved[name] / (repeats * n_states)
     out["ratio_velocity_to_torque"] = (
         out["velocity_median_us"] / out["torque_median_us"]
+    )
+    out["cpu_ratio_velocity_to_torque"] = (
+        out["velocity_cpu_median_us"] / out["torque_cpu_median_us"]
     )
     return out
 
@@ -178,7 +193,10 @@ def format_report(res: dict) -> str:
             f"velocity {r['velocity_median_us']:7.1f} us [{v_lo:.0f}-{v_hi:.0f}] "
             f"({100 * r['velocity_solved_share']:3.0f} %, "
             f"{r['velocity_rows_solved_mean']:5.1f} rows), "
-            f"ratio {r['ratio_velocity_to_torque']:.2f}"
+            f"ratio {r['ratio_velocity_to_torque']:.2f}; thread CPU time: torque "
+            f"{r['torque_cpu_median_us']:.1f} us, velocity "
+            f"{r['velocity_cpu_median_us']:.1f} us, ratio "
+            f"{r['cpu_ratio_velocity_to_torque']:.2f}"
         )
     return "\n".join(lines)
 
