@@ -98,12 +98,6 @@ class WorkingSetQP:
         tolerance: see :data:`VIOLATION_TOLERANCE`.
         active_tolerance: a row whose slack at the solution is below this
             times ``1 + |lb_i|`` is active: it starts the next solve's W.
-        first_violated: optional cap on the rows nu_nom violates that start
-            W (None: all of them): the ``first_violated`` deepest, by
-            ``-slack_i / |A_i|`` (how far nu_nom is from the row's half
-            space); the others join on later rounds if the solution
-            violates them. The answer is the same; W stays small when
-            nu_nom violates many rows of which few bind.
     """
 
     def __init__(
@@ -113,25 +107,18 @@ class WorkingSetQP:
         solver: SolverInterface,
         tolerance: float = VIOLATION_TOLERANCE,
         active_tolerance: float = 1e-6,
-        first_violated: int | None = None,
     ):
         self.n, self.m = n, m
         self.solver = solver
         self.tolerance = float(tolerance)
         self.active_tolerance = float(active_tolerance)
-        self.first_violated = first_violated
         self._programs: dict[tuple[int, bool], _Program] = {}
         self.active = np.zeros(m, dtype=bool)
         """The rows active at the last solution (the next solve's start)."""
 
     def __deepcopy__(self, memo):
         return WorkingSetQP(
-            self.n,
-            self.m,
-            self.solver,
-            self.tolerance,
-            self.active_tolerance,
-            self.first_violated,
+            self.n, self.m, self.solver, self.tolerance, self.active_tolerance
         )
 
     def _program(self, k: int, limited: bool) -> _Program:
@@ -167,16 +154,6 @@ class WorkingSetQP:
         m = self.m
         # None: every row, one solve, nothing left to check.
         working = None if m <= ALL_ROWS else self.active | (slack_nom < 0.0)
-        cap = self.first_violated
-        if working is not None and cap is not None:
-            violated = slack_nom < 0.0
-            if np.count_nonzero(violated) > cap:
-                depth = np.where(violated, slack_nom, 0.0) / np.sqrt(
-                    np.einsum("ij,ij->i", A, A) + 1e-300
-                )
-                first = np.zeros(m, dtype=bool)
-                first[np.argpartition(depth, cap)[:cap]] = True
-                working = self.active | (first & violated)
         rounds = 0
         while True:
             k = m

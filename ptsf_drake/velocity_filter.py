@@ -82,10 +82,6 @@ from ptsf_drake.schedules import GainSchedule
 QP_SOLVED = 0
 STOP_CERTIFIED = 1  # the QP failed; v = 0 keeps every row (static obstacles)
 STOP_UNCERTIFIED = 2  # the QP failed; v = 0, but a moving obstacle's row is not met
-FIRST_VIOLATED_PER_JOINT = 2
-"""The working set starts from the active rows and at most this many per
-joint of the rows v_nom violates, the deepest (``WorkingSetQP``'s
-``first_violated``)."""
 
 _DIAGNOSTICS = (
     ("h", "m"),
@@ -691,11 +687,7 @@ class _Workspace:
         self.active = self.diag[sl["active"]]
         self.margin = self.diag[sl["margin"]]
         self.nominal = self.diag[sl["nominal_velocity"]]
-        # W starts from the active rows and the 2n deepest rows v_nom
-        # violates (qp.py): a teleop command may push into many rows at once.
-        self.qp = WorkingSetQP(
-            n, m, solver, first_violated=FIRST_VIOLATED_PER_JOINT * n
-        )
+        self.qp = WorkingSetQP(n, m, solver)
         self.rows_solved = self.rounds = 0
         self._args = (plant, points, n, m, solver)
 

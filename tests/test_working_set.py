@@ -60,33 +60,6 @@ def test_the_working_set_solution_is_the_full_qps(m):
         assert several_rounds > 0 and partial > 0
 
 
-def test_a_capped_first_working_set_gives_the_full_qps_answer():
-    """``first_violated``: W starts from the 14 deepest of the many rows the
-    nominal violates (far outside, so about half of the 441 are); the
-    rounds add the others it needs, and the answer is the full QP's; on
-    some scenes the solver gets fewer rows than the uncapped W (every row,
-    past a quarter)."""
-    rng = np.random.default_rng(7)
-    m = 441
-    capped = WorkingSetQP(7, m, DaqpSolver(), first_violated=14)
-    uncapped = WorkingSetQP(7, m, DaqpSolver())
-    several_rounds = fewer = 0
-    for _ in range(20):
-        A, lb, x0 = _scene(rng, m)
-        nu_nom = x0 + rng.normal(scale=20.0, size=7)
-        violated = np.count_nonzero(A @ nu_nom < lb)
-        assert violated > m // 4  # the uncapped W would be every row
-        got = capped.Solve(A, lb, nu_nom)
-        want = _full_qp(A, lb, nu_nom)
-        scale = 1.0 + np.abs(want).max()
-        assert np.abs(got.nu - want).max() <= 1e-6 * scale
-        assert uncapped.Solve(A, lb, nu_nom).rows_solved == m
-        several_rounds += got.rounds > 1
-        fewer += got.rows_solved < m
-    assert several_rounds > 0  # the loop that adds violated rows ran
-    assert fewer > 0  # and W stayed below every row on some scenes
-
-
 def test_torque_rows_are_always_given_and_infeasible_rows_fail():
     rng = np.random.default_rng(2)
     m, n = 60, 7
