@@ -132,6 +132,8 @@ EXACT = [
     ("elbow", "ball"),
     ("tip", "upper_box"),  # both on the robot: J_Ca - J_Cb
     ("link_oct", "upper_box"),
+    ("oct", "link_oct"),  # asked (obstacle, robot): SceneGraph answers swapped
+    ("box", "tip"),
 ]
 
 

@@ -142,6 +142,26 @@ class SceneDistanceRows(RowBlock):
                     "world; the distance cannot change"
                 )
             self._pairs.append((item.geometry_a, item.geometry_b, *sides))
+        # The witness points of each moving frame, in one Jacobian call per
+        # frame: (frame, [(row k, side, R_FG, p_FG)], sign per member).
+        by_frame: dict[int, tuple] = {}
+        for k, (_, _, side_a, side_b) in enumerate(self._pairs):
+            for side, (frame, X_FG, moving) in enumerate((side_a, side_b)):
+                if moving:
+                    entry = by_frame.setdefault(int(frame.index()), (frame, []))
+                    entry[1].append(
+                        (k, side, X_FG.rotation().matrix(), X_FG.translation())
+                    )
+        self._frames = [
+            (
+                frame,
+                np.array([k for k, _, _, _ in members]),
+                np.array([1.0 if side == 0 else -1.0 for _, side, _, _ in members]),
+                members,
+            )
+            for frame, members in by_frame.values()
+        ]
+        self._b = np.zeros((len(self._pairs), plant.num_velocities()))
         self._margin = np.array([item.margin_m for item in self.items])
         self._world = plant.world_frame()
         self._plant = plant
@@ -159,25 +179,24 @@ class SceneDistanceRows(RowBlock):
     def fill(self, kin, q, v, A, h, hdot, drift):
         plant, ctx, world = self._plant, kin.context, self._world
         query = self._queries.Update(ctx)
-        kV = JacobianWrtVariable.kV
-        for i, (id_a, id_b, side_a, side_b), margin in zip(
-            self.rows.tolist(), self._pairs, self._margin.tolist(), strict=True
-        ):
-            phi, p_ACa, p_BCb, nhat = pair_distance(query, id_a, id_b)
-            b = A[i]
-            b[:] = 0.0
-            for (frame, X_FG, moving), p_GC, sign in (
-                (side_a, p_ACa, 1.0),
-                (side_b, p_BCb, -1.0),
-            ):
-                if moving:  # the witness point fixed on its body: eq. 19
-                    J = plant.CalcJacobianTranslationalVelocity(
-                        ctx, kV, frame, X_FG @ p_GC, world, world
-                    )
-                    b += sign * (nhat @ J)
-            h[i] = phi - margin
-            hdot[i] = float(b @ v)
-            drift[i] = math.nan
+        found = [pair_distance(query, a, b) for a, b, _, _ in self._pairs]
+        b = self._b
+        b[:] = 0.0
+        for frame, rows, signs, members in self._frames:
+            # The witness points fixed on their body (eq. 19), in its frame.
+            p_F = np.column_stack(
+                [R @ found[k][1 + side] + t for k, side, R, t in members]
+            )
+            J = plant.CalcJacobianTranslationalVelocity(
+                ctx, JacobianWrtVariable.kV, frame, p_F, world, world
+            ).reshape(len(members), 3, -1)
+            nhat = np.array([found[k][3] for k in rows.tolist()]) * signs[:, None]
+            np.add.at(b, rows, np.einsum("ki,kin->kn", nhat, J))
+        at = self.rows
+        A[at] = b
+        h[at] = np.array([r[0] for r in found]) - self._margin
+        hdot[at] = b @ v
+        drift[at] = math.nan
 
 
 @dataclass(frozen=True, eq=False)
