@@ -154,10 +154,21 @@ class RobotTerms:
         x[self.nq :] = v
         self.plant.SetPositionsAndVelocities(self.context, x)
 
-    def Update(self, q, v, *, dynamics: bool = True, kinematics: bool = True):
-        """Sets (q, v) and recomputes the requested terms in place."""
+    def Update(
+        self,
+        q,
+        v,
+        *,
+        dynamics: bool = True,
+        kinematics: bool = True,
+        bias_acceleration: bool = True,
+    ):
+        """Sets (q, v) and recomputes the requested terms in place.
+
+        ``bias_acceleration=False`` skips ``Jdot v`` and sets it to 0, exact
+        at v = 0 (the velocity filter's rows, evaluated at v = 0)."""
         self.SetState(q, v)
-        return self._Calc(v, dynamics, kinematics)
+        return self._Calc(v, dynamics, kinematics, bias_acceleration)
 
     def UpdateFromState(
         self, x: np.ndarray, *, dynamics: bool = True, kinematics: bool = True
@@ -187,7 +198,7 @@ class RobotTerms:
         self.M = self.plant.CalcMassMatrix(self.context)
         self.has_mass_matrix = True
 
-    def _Calc(self, v, dynamics: bool, kinematics: bool):
+    def _Calc(self, v, dynamics: bool, kinematics: bool, bias_acceleration=True):
         plant, ctx = self.plant, self.context
         self.has_mass_matrix = dynamics
         if dynamics:
@@ -204,21 +215,26 @@ class RobotTerms:
                 )
         if kinematics:
             kV, world = JacobianWrtVariable.kV, self._world
+            if not bias_acceleration:
+                self.Jdot_v[...] = 0.0
             for frame, p_BQ, at, count, origin in self._groups:
                 J = plant.CalcJacobianTranslationalVelocity(
                     ctx, kV, frame, p_BQ, world, world
                 )
-                Jdot_v = plant.CalcBiasTranslationalAcceleration(
-                    ctx, kV, frame, p_BQ, world, world
-                )
+                if bias_acceleration:
+                    Jdot_v = plant.CalcBiasTranslationalAcceleration(
+                        ctx, kV, frame, p_BQ, world, world
+                    )
                 if origin:  # one point, the frame's origin: its pose's translation
                     self.P[at] = frame.CalcPoseInWorld(ctx).translation()
                     self.J[at] = J
-                    self.Jdot_v[at] = Jdot_v[:, 0]
+                    if bias_acceleration:
+                        self.Jdot_v[at] = Jdot_v[:, 0]
                     continue
                 self.P[at] = plant.CalcPointsPositions(ctx, frame, p_BQ, world).T
                 self.J[at] = J.reshape(count, 3, -1)
-                self.Jdot_v[at] = Jdot_v.T
+                if bias_acceleration:
+                    self.Jdot_v[at] = Jdot_v.T
             if self._single:
                 np.dot(self._J0, v, out=self._Jv0)  # J v (eq. 20's J v)
             elif self.points:

@@ -519,7 +519,8 @@ class VelocitySafetyFilter(LeafSystem):
 
     def _fill(self, ws, rows, t, q, lo, hi) -> None:
         """``A v >= lb`` (module docstring) of every barrier, at q."""
-        terms = ws.terms.Update(q, ws.zero, dynamics=False)
+        # At v = 0: no Jdot v (0), which the rows' drift (unused) would read.
+        terms = ws.terms.Update(q, ws.zero, dynamics=False, bias_acceleration=False)
         rows.fill(terms, q, ws.zero, ws.A, ws.h, ws.e, ws.drift)
         alpha = ws.alpha = self._schedule.first_order_gain(t)
         lb = ws.lb

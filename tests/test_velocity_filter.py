@@ -26,7 +26,7 @@ from ptsf_drake.errors import (
     NonFiniteSignalError,
     UnsafeInitialStateError,
 )
-from ptsf_drake.robot_terms import ControlPoint
+from ptsf_drake.robot_terms import ControlPoint, RobotTerms
 from ptsf_drake.schedules import ExponentialSchedule, PrescribedTimeSchedule
 from ptsf_drake.velocity_filter import (
     QP_SOLVED,
@@ -492,3 +492,23 @@ def test_state_input_reads_the_positions_only(plant):
     v_q, _ = one_tick(VelocitySafetyFilter(**kw, positions_input=True), q, v_nom)
     np.testing.assert_array_equal(v_state, v_q)
     assert not np.allclose(v_q, v_nom)  # a row binds
+
+
+def test_kinematics_without_the_bias_acceleration_are_those_at_v_zero(plant):
+    """``RobotTerms.Update(..., bias_acceleration=False)`` (the velocity
+    filter's, at v = 0) gives the same P and J as the full update, and
+    Jdot v = 0, which is the full update's at v = 0 (and not its value at
+    another v, so a stale Jdot v would show)."""
+    points = [ControlPoint(f) for f in ("right_tool", "right_wrist")]
+    points.append(ControlPoint("right_wrist", (0.0, 0.05, 0.1)))
+    full, lean = RobotTerms(plant, points), RobotTerms(plant, points)
+    rng = np.random.default_rng(3)
+    for q in rng.uniform(-1.0, 1.0, size=(5, 7)):
+        lean.Update(q, rng.normal(size=7), dynamics=False)  # a stale Jdot v
+        assert np.abs(lean.Jdot_v).max() > 1e-3
+        lean.Update(q, np.zeros(7), dynamics=False, bias_acceleration=False)
+        full.Update(q, np.zeros(7), dynamics=False)
+        np.testing.assert_array_equal(lean.P, full.P)
+        np.testing.assert_array_equal(lean.J, full.J)
+        np.testing.assert_array_equal(lean.Jdot_v, 0.0)
+        np.testing.assert_allclose(full.Jdot_v, 0.0, atol=1e-12)

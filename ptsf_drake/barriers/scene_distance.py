@@ -102,7 +102,8 @@ def pair_distance(query, id_a: GeometryId, id_b: GeometryId):
 
 class SceneDistanceRows(RowBlock):
     """Every :class:`SceneDistanceBarrier` of one SceneGraph as one block:
-    one SceneGraph query and two Jacobians (one for a static B) per row.
+    one SceneGraph pair query per row, and one Jacobian call per moving
+    frame for all the witness points on it.
 
     ``hddot_drift`` is NaN: the rows are for a relative-degree-1 filter."""
 
