@@ -1,0 +1,749 @@
+"""Drake's differential IK through the velocity filter, on a position-servoed arm.
+
+  python -m ptsf_drake.examples.teleop                      # Baxter, PTSf, headless
+  python -m ptsf_drake.examples.teleop --robot panda --filter esf
+  python -m ptsf_drake.examples.teleop --meshcat            # sliders move the target
+  python -m ptsf_drake.examples.teleop --compare --output-dir out/
+
+The diagram (:func:`MakeTeleopDiagram`), every ``period_s``::
+
+  pose (scripted, or Meshcat sliders) -> DifferentialInverseKinematicsSystem
+      -> commanded_velocity -> VelocitySafetyFilter (or a zero-order hold)
+      -> v_safe -> Integrator -> q_d -> plant.desired_state = (q_d, v_safe)
+
+The plant is discrete; each joint actuator has PD gains
+(``JointActuator.set_controller_gains``) and a gravity feedforward on the
+actuation port, as a position-controlled arm's own servo. The differential
+IK and the filter both read the commanded position q_d (as Drake's
+``DifferentialInverseKinematicsController`` feeds back its own integral);
+the integrator is continuous, so q_d(t) = q_d(t_k) + (t - t_k) v_k is exactly
+the held command the filter's sampled-data margin is about. The measured arm
+follows q_d through its servo, with a lag.
+
+``--filter``: ``ptsf`` (PrescribedTimeSchedule, T the end of the scripted
+path), ``esf`` (ExponentialSchedule), ``none`` (the IK alone), ``drake`` (the
+IK with Drake's own ``CollisionConstraint`` in its recipe, no filter).
+``--compare`` runs the four on the same scene and path
+(:func:`compare`, :func:`comparison_markdown`). Obstacles come from the
+scene (``scene_barriers``); with ``--meshcat`` the filter's h bars are drawn
+(:class:`~ptsf_drake.examples.hbars.HBarsVisualizer`).
+"""
+
+import contextlib
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.geometry import Meshcat, MeshcatVisualizer, MeshcatVisualizerParams, Role
+from pydrake.math import RigidTransform
+from pydrake.multibody.inverse_kinematics import DifferentialInverseKinematicsSystem
+from pydrake.multibody.math import SpatialVelocity
+from pydrake.multibody.plant import AddMultibodyPlantSceneGraph
+from pydrake.multibody.tree import PdControllerGains
+from pydrake.planning import (
+    CollisionCheckerParams,
+    DofMask,
+    JointLimits,
+    RobotDiagramBuilder,
+    SceneGraphCollisionChecker,
+)
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import BusValue, DiagramBuilder, LeafSystem
+from pydrake.systems.primitives import (
+    ConstantVectorSource,
+    Integrator,
+    Multiplexer,
+    VectorLogSink,
+    ZeroOrderHold,
+)
+
+from ptsf_drake.barriers import SphereBarrier
+from ptsf_drake.cli import exit_on_error, finite_float, make_parser
+from ptsf_drake.errors import ConfigurationError
+from ptsf_drake.examples.hbars import HBarsVisualizer
+from ptsf_drake.examples.teleop_scene import (
+    ROBOTS,
+    AddTeleopScene,
+    FinalizeTeleopScene,
+    RobotScene,
+    panda_control_points,
+    robot_scene,
+)
+from ptsf_drake.scene import scene_barriers
+from ptsf_drake.schedules import ExponentialSchedule, PrescribedTimeSchedule
+from ptsf_drake.velocity_filter import VelocitySafetyFilter, chain_curvature_bound
+
+METHODS = ("ptsf", "esf", "drake", "none")
+METHOD_LABELS = {
+    "ptsf": "PTSf (VelocitySafetyFilter)",
+    "esf": "ESf (VelocitySafetyFilter)",
+    "drake": "Drake CollisionConstraint (DiffIK recipe)",
+    "none": "none (DiffIK alone)",
+}
+PERIOD_S = 2e-3
+"""The IK's and the filter's period (both run at 500 Hz)."""
+PLANT_STEP_S = 1e-3
+HOLD_S = 0.25
+"""The scripted path waits this long at the start pose."""
+NEAR_CONTACT_M = 0.05
+"""'Near contact': the closest robot-obstacle distance below 5 cm."""
+GOAL_TOLERANCE_M = 0.01
+"""'Goal reached': the end effector within 1 cm of the goal position."""
+PTSF_C = 2.0
+PTSF_MU2_MAX = 25.0
+ESF_RHO = 4.0
+ACCELERATION_LIMIT = 20.0
+"""The filter's |v - v_prev| / dt bound (rad/s^2): its sampled-data margin
+then uses the tick's box v_prev +- a dt instead of the velocity limits (a
+margin ~ |v|^2 of the motion, not of the limits)."""
+REACH_M = 1.4
+"""Bounds |p - o| for every control point p and the first joint's origin o
+(Baxter's arm is 1.1 m from its shoulder, the Panda's 1.2 m from link 1): for
+the sphere rows' gradient bound |dh/dp| = 2 |p - c| in the curvature bound."""
+
+
+def _check_method(method: str) -> str:
+    if method not in METHODS:
+        raise ConfigurationError(
+            f"filter={method!r} is not one of {', '.join(METHODS)}"
+        )
+    return method
+
+
+def _check_positive(value, name: str) -> float:
+    if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+        raise ConfigurationError(f"{name}={value!r} must be a number > 0")
+    return float(value)
+
+
+@contextlib.contextmanager
+def _quiet_stdout():
+    """Drake's OSQP (the IK's QP) prints "Polishing not needed ..." to the C
+    stdout at every tick whatever its verbosity: file descriptor 1 goes to
+    /dev/null meanwhile (Python's own sys.stdout is flushed first)."""
+    sys.stdout.flush()
+    try:
+        saved = os.dup(1)
+    except OSError:  # no file descriptor 1 (some embedded interpreters)
+        yield
+        return
+    with open(os.devnull, "w") as null:
+        os.dup2(null.fileno(), 1)
+        try:
+            yield
+        finally:
+            os.dup2(saved, 1)
+            os.close(saved)
+
+
+def min_jerk(s: float) -> float:
+    """The quintic 10 s^3 - 15 s^4 + 6 s^5 on [0, 1], clamped outside."""
+    s = min(max(s, 0.0), 1.0)
+    return s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
+
+
+class PoseCommand(LeafSystem):
+    """The desired end-effector pose, as the IK's ``BusValue``: a scripted
+    straight line (minimum jerk, ``move_s`` long after ``HOLD_S``) from the
+    start pose to the goal position at the start orientation, or, with
+    ``meshcat``, the start pose moved by three sliders (x, y, z)."""
+
+    def __init__(self, key: str, X_WE0: RigidTransform, p_goal_W, move_s: float,
+                 meshcat: Meshcat | None = None):  # fmt: skip
+        super().__init__()
+        self._key = key
+        self._X0 = X_WE0
+        self._p0 = X_WE0.translation().copy()
+        self._p1 = np.asarray(p_goal_W, float)
+        self._move_s = move_s
+        self._meshcat = meshcat
+        if meshcat is not None:
+            for axis, value in zip("xyz", self._p0, strict=True):
+                meshcat.AddSlider(
+                    f"target {axis} (m)", value - 0.6, value + 0.6, 0.005, value
+                )
+        self.DeclareAbstractOutputPort(
+            "desired_poses", lambda: AbstractValue.Make(BusValue()), self._Calc
+        )
+
+    def position(self, t: float) -> np.ndarray:
+        if self._meshcat is not None:
+            return np.array(
+                [self._meshcat.GetSliderValue(f"target {a} (m)") for a in "xyz"]
+            )
+        s = min_jerk((t - HOLD_S) / self._move_s)
+        return self._p0 + s * (self._p1 - self._p0)
+
+    def _Calc(self, context, value):
+        X = RigidTransform(self._X0.rotation(), self.position(context.get_time()))
+        bus = value.get_mutable_value()
+        bus.Set(self._key, AbstractValue.Make(X))
+
+
+class GravityFeedforward(LeafSystem):
+    """u_ff = -tau_g(q): the servo's gravity compensation (actuation port)."""
+
+    def __init__(self, plant):
+        super().__init__()
+        self._plant = plant
+        self._context = plant.CreateDefaultContext()
+        n = plant.num_positions()
+        self._n = n
+        self.DeclareVectorInputPort("state", 2 * n)
+        self.DeclareVectorOutputPort("actuation", n, self._Calc)
+
+    def _Calc(self, context, output):
+        q = self.get_input_port().Eval(context)[: self._n]
+        self._plant.SetPositions(self._context, q)
+        output.SetFromVector(-self._plant.CalcGravityGeneralizedForces(self._context))
+
+
+def _curvature_bounds(plant, barriers) -> list[float]:
+    """lambda per row (VelocitySafetyFilter's curvature_bound): kappa of the
+    row's control point times the row's gradient bound (1 for a distance-like
+    shape; 2 (|c - o| + REACH_M) for SphereBarrier's |p - c|^2 - r^2)."""
+    kappa = {}
+    context = plant.CreateDefaultContext()
+    first = plant.get_joint(plant.GetJointIndices(plant.GetModelInstanceByName(
+        "baxter_right_arm") if plant.HasModelInstanceNamed("baxter_right_arm")
+        else plant.GetModelInstanceByName("panda"))[0])  # fmt: skip
+    o = first.frame_on_child().CalcPoseInWorld(context).translation()
+    out = []
+    for b in barriers:
+        key = (b.point.frame, tuple(b.point.p_BQ))
+        if key not in kappa:
+            kappa[key] = chain_curvature_bound(plant, b.point)
+        grad = 1.0
+        if isinstance(b.barrier, SphereBarrier):
+            grad = 2.0 * (np.linalg.norm(b.barrier.center_m - o) + REACH_M)
+        out.append(kappa[key] * grad)
+    return out
+
+
+@dataclass
+class TeleopDiagram:
+    """What :func:`MakeTeleopDiagram` returns."""
+
+    diagram: object
+    plant: object
+    scene_graph: object
+    robot: object
+    scene: RobotScene
+    method: str
+    diff_ik: DifferentialInverseKinematicsSystem
+    filter: VelocitySafetyFilter | None
+    barriers: list
+    pose: PoseCommand
+    logs: dict = field(default_factory=dict)
+    T: float = 0.0
+
+
+def MakeTeleopDiagram(
+    robot: str = "baxter",
+    method: str = "ptsf",
+    *,
+    move_s: float = 2.5,
+    period_s: float = PERIOD_S,
+    meshcat: Meshcat | None = None,
+) -> TeleopDiagram:
+    """The example's diagram (module docstring) for ``robot`` and ``method``."""
+    scene = robot_scene(robot)
+    method = _check_method(method)
+    move_s = _check_positive(move_s, "move_s")
+    period_s = _check_positive(period_s, "period_s")
+
+    builder = DiagramBuilder()
+    plant, scene_graph = AddMultibodyPlantSceneGraph(builder, PLANT_STEP_S)
+    instance = AddTeleopScene(plant, scene)
+    FinalizeTeleopScene(plant, scene_graph, instance)
+    for index in plant.GetJointActuatorIndices(instance):
+        actuator = plant.get_joint_actuator(index)
+        j = actuator.joint().velocity_start()
+        actuator.set_controller_gains(PdControllerGains(p=scene.kp[j], d=scene.kd[j]))
+    n = plant.num_positions()
+
+    # Drake's collision checker owns its own copy of the scene.
+    rdb = RobotDiagramBuilder(time_step=0.0)
+    checker_robot = AddTeleopScene(rdb.plant(), scene)
+    FinalizeTeleopScene(rdb.plant(), rdb.scene_graph(), checker_robot)
+    checker = SceneGraphCollisionChecker(
+        CollisionCheckerParams(
+            model=rdb.Build(),
+            robot_model_instances=[checker_robot],
+            edge_step_size=0.05,
+            env_collision_padding=0.0,
+        )
+    )
+    ik_plant = checker.plant()
+    active = DofMask(n, True)
+    limits = JointLimits(
+        ik_plant.GetPositionLowerLimits(),
+        ik_plant.GetPositionUpperLimits(),
+        -scene.velocity_limit,
+        scene.velocity_limit,
+        np.full(n, -np.inf),
+        np.full(n, np.inf),
+    )
+    D = DifferentialInverseKinematicsSystem
+    recipe = D.Recipe()
+    recipe.AddIngredient(D.LeastSquaresCost(D.LeastSquaresCost.Config()))
+    recipe.AddIngredient(
+        D.JointCenteringCost(D.JointCenteringCost.Config(posture_gain=0.2))
+    )
+    recipe.AddIngredient(
+        D.JointVelocityLimitConstraint(D.JointVelocityLimitConstraint.Config(), limits)
+    )
+    if method == "drake":
+        recipe.AddIngredient(
+            D.CollisionConstraint(
+                D.CollisionConstraint.Config(
+                    safety_distance=0.0, influence_distance=0.1
+                )
+            )
+        )
+    ee = ik_plant.GetFrameByName(scene.end_effector)
+    diff_ik = builder.AddNamedSystem(
+        "diff_ik",
+        D(
+            recipe=recipe,
+            task_frame=ik_plant.world_frame().scoped_name().to_string(),
+            collision_checker=checker,
+            active_dof=active,
+            time_step=period_s,
+            K_VX=1.0,
+            Vd_TG_limit=SpatialVelocity(w=np.full(3, 1.0), v=np.full(3, 0.5)),
+        ),
+    )
+    context = plant.CreateDefaultContext()
+    X_WE0 = plant.GetFrameByName(scene.end_effector).CalcPoseInWorld(context)
+    pose = builder.AddNamedSystem(
+        "pose_command",
+        PoseCommand(
+            ee.scoped_name().to_string(), X_WE0, scene.p_goal_W, move_s, meshcat
+        ),
+    )
+    builder.Connect(
+        pose.get_output_port(), diff_ik.get_input_port_desired_cartesian_poses()
+    )
+    posture = builder.AddSystem(ConstantVectorSource(scene.q_start))
+    builder.Connect(posture.get_output_port(), diff_ik.get_input_port_nominal_posture())
+
+    integrator = builder.AddNamedSystem("integrator", Integrator(n))
+    q_d = integrator.get_output_port()
+    builder.Connect(q_d, diff_ik.get_input_port_position())
+    T = HOLD_S + move_s
+    barriers, dut = [], None
+    if method in ("ptsf", "esf"):
+        if scene.name == "panda":
+            points = panda_control_points(plant, scene_graph, instance)
+            barriers = scene_barriers(
+                plant, scene_graph, robot_instances=[instance], control_points=points
+            )
+        else:
+            barriers = scene_barriers(plant, scene_graph, robot_instances=[instance])
+        schedule = (
+            PrescribedTimeSchedule(T=T, c=PTSF_C, mu2_max=PTSF_MU2_MAX)
+            if method == "ptsf"
+            else ExponentialSchedule(rho=ESF_RHO)
+        )
+        dut = builder.AddNamedSystem(
+            "velocity_safety_filter",
+            VelocitySafetyFilter(
+                plant=plant,
+                barriers=barriers,
+                schedule=schedule,
+                period_s=period_s,
+                curvature_bound=_curvature_bounds(plant, barriers),
+                velocity_limits=(-scene.velocity_limit, scene.velocity_limit),
+                acceleration_limit=ACCELERATION_LIMIT,
+                positions_input=True,
+            ),
+        )
+        builder.Connect(q_d, dut.get_state_input_port())
+        builder.Connect(
+            diff_ik.get_output_port_commanded_velocity(),
+            dut.get_nominal_velocity_input_port(),
+        )
+        v_cmd = dut.get_safe_velocity_output_port()
+    else:
+        hold = builder.AddNamedSystem("hold", ZeroOrderHold(period_s, n))
+        builder.Connect(
+            diff_ik.get_output_port_commanded_velocity(), hold.get_input_port()
+        )
+        v_cmd = hold.get_output_port()
+    builder.Connect(v_cmd, integrator.get_input_port())
+    mux = builder.AddSystem(Multiplexer([n, n]))
+    builder.Connect(q_d, mux.get_input_port(0))
+    builder.Connect(v_cmd, mux.get_input_port(1))
+    builder.Connect(mux.get_output_port(), plant.get_desired_state_input_port(instance))
+    gravity = builder.AddNamedSystem("gravity_feedforward", GravityFeedforward(plant))
+    builder.Connect(plant.get_state_output_port(), gravity.get_input_port())
+    builder.Connect(gravity.get_output_port(), plant.get_actuation_input_port())
+
+    logs = {}
+    for name, port, size in (
+        ("state", plant.get_state_output_port(), 2 * n),
+        ("q_d", q_d, n),
+        ("v_cmd", v_cmd, n),
+        ("v_nom", diff_ik.get_output_port_commanded_velocity(), n),
+    ):
+        sink = builder.AddNamedSystem(f"log_{name}", VectorLogSink(size, period_s))
+        builder.Connect(port, sink.get_input_port())
+        logs[name] = sink
+    if dut is not None:
+        size = dut.get_diagnostics_output_port().size()
+        sink = builder.AddNamedSystem("log_diagnostics", VectorLogSink(size, period_s))
+        builder.Connect(dut.get_diagnostics_output_port(), sink.get_input_port())
+        logs["diagnostics"] = sink
+    if meshcat is not None:
+        MeshcatVisualizer.AddToBuilder(
+            builder,
+            scene_graph,
+            meshcat,
+            MeshcatVisualizerParams(role=Role.kIllustration),
+        )
+        if dut is not None:
+            bars = builder.AddNamedSystem(
+                "h_bars",
+                HBarsVisualizer(meshcat, [b.label for b in barriers], dut),
+            )
+            builder.Connect(dut.get_diagnostics_output_port(), bars.get_input_port())
+    diagram = builder.Build()
+    return TeleopDiagram(
+        diagram=diagram,
+        plant=plant,
+        scene_graph=scene_graph,
+        robot=instance,
+        scene=scene,
+        method=method,
+        diff_ik=diff_ik,
+        filter=dut,
+        barriers=barriers,
+        pose=pose,
+        logs=logs,
+        T=T,
+    )
+
+
+# ---- a run and its measures ----------------------------------------------------
+
+
+@dataclass
+class TeleopRun:
+    """A simulated run: its logs (every ``period_s``) and :func:`measure`'s
+    summary."""
+
+    robot: str
+    method: str
+    t: np.ndarray
+    q: np.ndarray
+    v: np.ndarray
+    q_d: np.ndarray
+    v_cmd: np.ndarray
+    v_nom: np.ndarray
+    distance_m: np.ndarray
+    """Closest SceneGraph signed distance robot-obstacle, measured arm."""
+    distance_commanded_m: np.ndarray
+    """The same at the commanded position q_d."""
+    p_ee: np.ndarray
+    summary: dict
+
+
+def simulate_teleop(
+    robot: str = "baxter",
+    method: str = "ptsf",
+    *,
+    duration_s: float = 4.0,
+    move_s: float = 2.5,
+    period_s: float = PERIOD_S,
+    meshcat: Meshcat | None = None,
+    realtime_rate: float = 0.0,
+    tick_samples: int = 200,
+) -> TeleopRun:
+    """Builds and simulates the example; returns the run with its measures."""
+    duration_s = _check_positive(duration_s, "duration_s")
+    teleop = MakeTeleopDiagram(
+        robot, method, move_s=move_s, period_s=period_s, meshcat=meshcat
+    )
+    plant, diagram = teleop.plant, teleop.diagram
+    simulator = Simulator(diagram)
+    context = simulator.get_mutable_context()
+    integrator = diagram.GetSubsystemByName("integrator")
+    integrator.set_integral_value(
+        integrator.GetMyMutableContextFromRoot(context), teleop.scene.q_start
+    )
+    simulator.set_target_realtime_rate(realtime_rate)
+    with _quiet_stdout():
+        simulator.Initialize()
+        simulator.AdvanceTo(duration_s)
+    logs = {k: s.FindLog(context) for k, s in teleop.logs.items()}
+    t = logs["state"].sample_times()
+    n = plant.num_positions()
+    x = logs["state"].data().T
+    q, v = x[:, :n], x[:, n:]
+    k = min(len(t), logs["q_d"].data().shape[1])
+    run = TeleopRun(
+        robot=robot,
+        method=method,
+        t=t[:k],
+        q=q[:k],
+        v=v[:k],
+        q_d=logs["q_d"].data().T[:k],
+        v_cmd=logs["v_cmd"].data().T[:k],
+        v_nom=logs["v_nom"].data().T[:k],
+        distance_m=np.empty(0),
+        distance_commanded_m=np.empty(0),
+        p_ee=np.empty((0, 3)),
+        summary={},
+    )
+    run.distance_m, run.p_ee = _distances(teleop, run.q)
+    run.distance_commanded_m, _ = _distances(teleop, run.q_d)
+    run.summary = measure(teleop, run, period_s)
+    with _quiet_stdout():
+        run.summary.update(_ticks(teleop, run, tick_samples))
+    if "diagnostics" in logs:
+        sl = teleop.filter.diagnostics_slices()
+        diag = logs["diagnostics"].data()[:, 1:]  # the t = 0 sample precedes the
+        # filter's initialization tick
+        run.summary["h_min"] = float(diag[sl["h"]].min())
+        run.summary["qp_failures"] = int(diag[sl["qp_failures"]].max())
+    return run
+
+
+def _distances(teleop: TeleopDiagram, Q: np.ndarray):
+    """Per row of Q: the least signed distance between a robot's collision
+    geometry and an obstacle (SceneGraph, ComputeSignedDistancePairwiseClosestPoints;
+    the robot's self pairs are filtered out), and the end effector's position."""
+    plant, scene_graph = teleop.plant, teleop.scene_graph
+    context = teleop.diagram.CreateDefaultContext()
+    plant_context = plant.GetMyMutableContextFromRoot(context)
+    sg_context = scene_graph.GetMyContextFromRoot(context)
+    frame = plant.GetFrameByName(teleop.scene.end_effector)
+    d = np.empty(len(Q))
+    p = np.empty((len(Q), 3))
+    for k, qk in enumerate(Q):
+        plant.SetPositions(plant_context, teleop.robot, qk)
+        query = scene_graph.get_query_output_port().Eval(sg_context)
+        pairs = query.ComputeSignedDistancePairwiseClosestPoints(1.0)
+        d[k] = min((x.distance for x in pairs), default=np.inf)
+        p[k] = frame.CalcPoseInWorld(plant_context).translation()
+    return d, p
+
+
+SUMMARY_FIELDS = (
+    "robot",
+    "method",
+    "closest_distance_mm",
+    "closest_distance_commanded_mm",
+    "time_near_contact_s",
+    "peak_accel_near_contact",
+    "peak_jerk_near_contact",
+    "time_to_goal_s",
+    "final_goal_error_mm",
+    "ik_tick_us",
+    "filter_tick_us",
+    "rows",
+)
+
+
+def measure(teleop: TeleopDiagram, run: TeleopRun, period_s: float) -> dict:
+    """The comparison's measures of a run.
+
+    - ``closest_distance_mm``: the least robot-obstacle signed distance of the
+      measured arm (SceneGraph; < 0: in contact); ``closest_distance_commanded_mm``
+      the same at q_d.
+    - ``peak_accel_near_contact``, ``peak_jerk_near_contact``: max over joints
+      and over the samples "near contact" (closest distance < ``NEAR_CONTACT_M``
+      = 5 cm) of |a_j| and |j_j|, from finite differences of the measured joint
+      velocities sampled every ``period_s`` (rad/s^2, rad/s^3); None if the
+      run never comes near.
+    - ``time_to_goal_s``: the first time the end effector is within
+      ``GOAL_TOLERANCE_M`` = 1 cm of the goal position (None: never).
+    - ``final_goal_error_mm``: at the end of the run.
+    """
+    t, d = run.t, run.distance_m
+    a = np.diff(run.v, axis=0) / period_s
+    j = np.diff(a, axis=0) / period_s
+    near = d < NEAR_CONTACT_M
+    near_a = near[1:] | near[:-1]
+    near_j = near[2:] | near[1:-1] | near[:-2]
+    err = np.linalg.norm(run.p_ee - teleop.scene.p_goal_W, axis=1)
+    reached = np.flatnonzero(err <= GOAL_TOLERANCE_M)
+    return {
+        "robot": run.robot,
+        "method": run.method,
+        "closest_distance_mm": float(d.min() * 1e3),
+        "closest_distance_commanded_mm": float(run.distance_commanded_m.min() * 1e3),
+        "time_near_contact_s": float(near.sum() * period_s),
+        "peak_accel_near_contact": float(np.abs(a[near_a]).max())
+        if near_a.any()
+        else None,
+        "peak_jerk_near_contact": float(np.abs(j[near_j]).max())
+        if near_j.any()
+        else None,
+        "time_to_goal_s": float(t[reached[0]]) if reached.size else None,
+        "final_goal_error_mm": float(err[-1] * 1e3),
+    }
+
+
+def _ticks(teleop: TeleopDiagram, run: TeleopRun, samples: int) -> dict:
+    """Wall time of one tick of the IK (its commanded_velocity) and of the
+    filter (its discrete update), replayed on ``samples`` logged inputs
+    spread over the run (each a fresh input, so nothing is cached): median
+    and max, in microseconds."""
+    out = {}
+    index = np.linspace(0, len(run.t) - 1, min(samples, len(run.t))).astype(int)
+    ik = teleop.diff_ik
+    ik_context = ik.CreateDefaultContext()
+    ik.get_input_port_nominal_posture().FixValue(ik_context, teleop.scene.q_start)
+    pose_context = teleop.pose.CreateDefaultContext()
+    times = []
+    for k in index:
+        pose_context.SetTime(run.t[k])
+        ik.get_input_port_desired_cartesian_poses().FixValue(
+            ik_context, teleop.pose.get_output_port().Eval(pose_context)
+        )
+        ik.get_input_port_position().FixValue(ik_context, run.q_d[k])
+        start = time.perf_counter()
+        ik.get_output_port_commanded_velocity().Eval(ik_context)
+        times.append(time.perf_counter() - start)
+    out["ik_tick_us"] = _median_max(times)
+    dut = teleop.filter
+    if dut is not None:
+        ctx = dut.CreateDefaultContext()
+        times = []
+        for k in index:
+            ctx.SetTime(run.t[k])
+            dut.get_state_input_port().FixValue(ctx, run.q_d[k])
+            dut.get_nominal_velocity_input_port().FixValue(ctx, run.v_nom[k])
+            start = time.perf_counter()
+            dut.EvalUniquePeriodicDiscreteUpdate(ctx)
+            times.append(time.perf_counter() - start)
+        out["filter_tick_us"] = _median_max(times)
+        out["rows"] = len(teleop.barriers)
+    else:
+        out["filter_tick_us"] = None
+        out["rows"] = 0
+    return out
+
+
+def _median_max(seconds) -> dict:
+    us = np.asarray(seconds) * 1e6
+    return {"median": float(np.median(us)), "max": float(us.max())}
+
+
+# ---- the comparison -------------------------------------------------------------
+
+
+def compare(
+    robot: str = "baxter", *, duration_s: float = 4.0, move_s: float = 2.5,
+    tick_samples: int = 200,
+) -> list[dict]:  # fmt: skip
+    """The four methods (``METHODS``) on the same scene and scripted path:
+    each run's :func:`measure` summary and ticks."""
+    return [
+        simulate_teleop(
+            robot, m, duration_s=duration_s, move_s=move_s, tick_samples=tick_samples
+        ).summary
+        for m in METHODS
+    ]
+
+
+def _fmt(x, digits=1):
+    return "never" if x is None else f"{x:.{digits}f}"
+
+
+def comparison_markdown(rows: list[dict]) -> str:
+    """The comparison as a markdown table."""
+    lines = [
+        "| robot | method | closest distance, arm (mm) | at q_d (mm) "
+        "| peak accel. near contact (rad/s²) | peak jerk near contact (rad/s³) "
+        "| time to goal (s) | IK tick (µs, median/max) "
+        "| filter tick (µs, median/max) | rows |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        ft = r["filter_tick_us"]
+        lines.append(
+            f"| {r['robot']} | {METHOD_LABELS[r['method']]} "
+            f"| {_fmt(r['closest_distance_mm'], 2)} "
+            f"| {_fmt(r['closest_distance_commanded_mm'], 2)} "
+            f"| {_fmt(r['peak_accel_near_contact'])} "
+            f"| {_fmt(r['peak_jerk_near_contact'], 0)} "
+            f"| {_fmt(r['time_to_goal_s'], 2)} "
+            f"| {r['ik_tick_us']['median']:.0f} / {r['ik_tick_us']['max']:.0f} "
+            f"| {'-' if ft is None else f'{ft["median"]:.0f} / {ft["max"]:.0f}'} "
+            f"| {r['rows']} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+# ---- the command line -------------------------------------------------------------
+
+
+def main(argv=None) -> int:
+    parser = make_parser("python -m ptsf_drake.examples.teleop", __doc__)
+    parser.add_argument("--robot", choices=ROBOTS, default="baxter")
+    parser.add_argument("--filter", choices=METHODS, default="ptsf")
+    parser.add_argument(
+        "--compare", action="store_true", help="run the four methods; print the table"
+    )
+    parser.add_argument("--meshcat", action="store_true", help="sliders, h bars")
+    parser.add_argument(
+        "--duration", type=finite_float, default=None,
+        help="simulated seconds (default 4; 60 with --meshcat)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--move", type=finite_float, default=2.5,
+        help="seconds of the scripted path from start to goal",
+    )  # fmt: skip
+    parser.add_argument("--output-dir", type=Path, default=None)
+    args = parser.parse_args(argv)
+    with exit_on_error(parser):
+        if args.compare and args.meshcat:
+            raise ConfigurationError("--compare runs headless: drop --meshcat")
+        duration = args.duration
+        if duration is None:
+            duration = 60.0 if args.meshcat else 4.0
+        _check_positive(duration, "--duration")
+        _check_positive(args.move, "--move")
+        if args.compare:
+            rows = compare(args.robot, duration_s=duration, move_s=args.move)
+            table = comparison_markdown(rows)
+            print(table, end="")
+            if args.output_dir is not None:
+                args.output_dir.mkdir(parents=True, exist_ok=True)
+                (args.output_dir / "comparison.json").write_text(
+                    json.dumps(rows, indent=2) + "\n"
+                )
+                (args.output_dir / "comparison.md").write_text(table)
+            return 0
+        meshcat = None
+        if args.meshcat:
+            meshcat = Meshcat()
+            print(f"Meshcat: {meshcat.web_url()} (the sliders move the target)")
+        run = simulate_teleop(
+            args.robot,
+            args.filter,
+            duration_s=duration,
+            move_s=args.move,
+            meshcat=meshcat,
+            realtime_rate=1.0 if meshcat is not None else 0.0,
+        )
+        print(json.dumps(run.summary, indent=2))
+        if args.output_dir is not None:
+            args.output_dir.mkdir(parents=True, exist_ok=True)
+            (args.output_dir / "summary.json").write_text(
+                json.dumps(run.summary, indent=2) + "\n"
+            )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,100 @@
+"""The teleop example (ptsf_drake/examples/teleop.py): Drake's differential IK
+through the velocity filter on a PD-servoed arm, Baxter and the Panda.
+
+Short scripted paths (1.5 s, the pose moving for 1 s): the IK alone drives
+the arm into the ball; with the PTSf the commanded position q_d (what the
+filter certifies, integrated exactly) keeps every robot-obstacle distance
+>= 0, and the measured arm, which follows q_d through its PD servo, stays
+within SERVO_LAG_M of it."""
+
+import json
+
+import numpy as np
+import pytest
+
+from ptsf_drake.errors import ConfigurationError
+from ptsf_drake.examples import teleop
+
+SHORT = dict(duration_s=1.5, move_s=1.0, tick_samples=5)
+SERVO_LAG_M = 5e-4
+"""The measured arm may come this much closer than q_d: the servo lags q_d by
+up to ~0.01 rad on these runs (measured: Baxter -0.02 mm, the Panda +0.6 mm
+at the closest); 0.5 mm is the allowance the issue grants."""
+EXACT_M = 1e-6
+"""SceneGraph's distances on q_d, and the row's sphere covers being
+conservative: q_d's distance is >= 0 up to round-off of the distance query."""
+
+
+@pytest.fixture(scope="module", params=["baxter", "panda"])
+def runs(request):
+    robot = request.param
+    return {m: teleop.simulate_teleop(robot, m, **SHORT) for m in ("none", "ptsf")}
+
+
+def test_the_ik_alone_drives_the_arm_into_the_ball(runs):
+    run = runs["none"]
+    # q_d goes centimetres deep; the simulated arm is stopped by contact.
+    assert run.summary["closest_distance_commanded_mm"] < -10.0
+    assert run.summary["closest_distance_mm"] < 0.0
+
+
+def test_ptsf_keeps_every_pair_out(runs):
+    run = runs["ptsf"]
+    assert run.distance_commanded_m.min() >= -EXACT_M
+    assert run.distance_m.min() >= -SERVO_LAG_M
+    # It came near (the filter worked for it), and its QP never failed.
+    assert run.summary["closest_distance_commanded_mm"] < 15.0
+    assert run.summary["qp_failures"] == 0
+    # The servo followed: the arm within 2 cm rad of q_d all along.
+    assert np.abs(run.q - run.q_d).max() < 0.02
+
+
+def test_summary_has_every_field_and_is_json(runs):
+    for run in runs.values():
+        s = json.loads(json.dumps(run.summary))
+        for key in teleop.SUMMARY_FIELDS:
+            assert key in s, key
+        assert s["ik_tick_us"]["median"] > 0
+    assert runs["ptsf"].summary["filter_tick_us"]["median"] > 0
+    assert runs["ptsf"].summary["rows"] > 0
+    assert runs["none"].summary["filter_tick_us"] is None
+
+
+def test_comparison_runs_the_four_methods_with_every_field():
+    rows = teleop.compare("baxter", duration_s=0.4, move_s=0.3, tick_samples=2)
+    assert [r["method"] for r in rows] == list(teleop.METHODS)
+    for r in rows:
+        assert set(teleop.SUMMARY_FIELDS) <= set(r)
+    table = teleop.comparison_markdown(rows).splitlines()
+    assert len(table) == 2 + len(rows)
+    assert all(line.count("|") == table[0].count("|") for line in table)
+
+
+def test_bad_arguments_give_clear_errors(capsys):
+    with pytest.raises(ConfigurationError, match=r"robot='ur5'.*baxter, panda"):
+        teleop.MakeTeleopDiagram("ur5")
+    with pytest.raises(ConfigurationError, match=r"filter='cbf'.*ptsf, esf"):
+        teleop.MakeTeleopDiagram("baxter", "cbf")
+    with pytest.raises(ConfigurationError, match=r"move_s=0.*> 0"):
+        teleop.MakeTeleopDiagram("baxter", move_s=0)
+    with pytest.raises(ConfigurationError, match=r"duration_s=-1.*> 0"):
+        teleop.simulate_teleop("baxter", duration_s=-1)
+    for argv, message in (
+        (["--robot", "ur5"], "invalid choice: 'ur5'"),
+        (["--filter", "cbf"], "invalid choice: 'cbf'"),
+        (["--duration", "-2"], "--duration=-2.0 must be a number > 0"),
+        (["--duration", "nan"], "'nan' is not finite"),
+        (["--compare", "--meshcat"], "--compare runs headless"),
+    ):
+        with pytest.raises(SystemExit) as exit_info:
+            teleop.main(argv)
+        assert exit_info.value.code == 2
+        err = capsys.readouterr().err
+        assert message in err and "Traceback" not in err, err
+
+
+def test_min_jerk_path_ends_at_the_goal():
+    assert teleop.min_jerk(0.0) == 0.0 and teleop.min_jerk(1.0) == 1.0
+    assert teleop.min_jerk(-1.0) == 0.0 and teleop.min_jerk(2.0) == 1.0
+    s = np.linspace(0, 1, 101)
+    assert np.all(np.diff([teleop.min_jerk(x) for x in s]) >= 0)
