@@ -25,13 +25,14 @@ import matplotlib
 matplotlib.use("Agg")"""
 
 
-def test_the_five_notebooks_are_there():
+def test_the_six_notebooks_are_there():
     assert [p.stem for p in NOTEBOOKS] == [
         "01_quickstart",
         "02_reproduce_paper",
         "03_reuse_the_filter",
         "04_real_robot_conditions",
         "05_interactive",
+        "06_velocity_filter",
     ]
 
 

@@ -42,8 +42,9 @@ def test_ptsf_keeps_every_pair_out(runs):
     run = runs["ptsf"]
     assert run.distance_commanded_m.min() >= -EXACT_M
     assert run.distance_m.min() >= -SERVO_LAG_M
-    # It came near (the filter worked for it), and its QP never failed.
-    assert run.summary["closest_distance_commanded_mm"] < 15.0
+    # The filter changed the IK's command (it had work to do), and its QP
+    # never failed.
+    assert np.abs(run.v_cmd - run.v_nom).max() > 0.05
     assert run.summary["qp_failures"] == 0
     # The servo followed: the arm within 2 cm rad of q_d all along.
     assert np.abs(run.q - run.q_d).max() < 0.02
@@ -98,3 +99,17 @@ def test_min_jerk_path_ends_at_the_goal():
     assert teleop.min_jerk(-1.0) == 0.0 and teleop.min_jerk(2.0) == 1.0
     s = np.linspace(0, 1, 101)
     assert np.all(np.diff([teleop.min_jerk(x) for x in s]) >= 0)
+
+
+def test_meshcat_run_draws_the_h_bars_and_the_sliders_hold_the_target():
+    from ptsf_drake.baxter.meshcat_scene import MakeLocalMeshcat
+
+    meshcat = MakeLocalMeshcat()
+    run = teleop.simulate_teleop(
+        "baxter", "ptsf", duration_s=0.3, meshcat=meshcat, tick_samples=2
+    )
+    for name in ("ball", "table"):
+        assert meshcat.HasPath(f"/h_bars/{name}/scaled/idle")
+    # The sliders start at the start pose: the target does not move.
+    assert meshcat.GetSliderValue("target dx (m)") == 0.0
+    assert np.abs(run.q_d - run.q_d[0]).max() < 1e-3

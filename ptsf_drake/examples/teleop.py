@@ -64,6 +64,7 @@ from pydrake.systems.primitives import (
 )
 
 from ptsf_drake.barriers import SphereBarrier
+from ptsf_drake.baxter.meshcat_scene import MakeLocalMeshcat
 from ptsf_drake.cli import exit_on_error, finite_float, make_parser
 from ptsf_drake.errors import ConfigurationError
 from ptsf_drake.examples.hbars import HBarsVisualizer
@@ -95,6 +96,13 @@ NEAR_CONTACT_M = 0.05
 """'Near contact': the closest robot-obstacle distance below 5 cm."""
 GOAL_TOLERANCE_M = 0.01
 """'Goal reached': the end effector within 1 cm of the goal position."""
+TRACK_ORIENTATION = False
+K_VX = 0.02
+"""The IK's pose gain: Vd = K_VX (X_desired - X) / period_s = 10 s^-1 times
+the pose error at 2 ms. With K_VX = 1 (dead-beat) Vd sits at its clamp
+``Vd_TG_limit`` per component, which pins the end effector to the
+target's line across it and pushes along it: any filter then stalls it in
+front of an obstacle on that line. A proportional pull slides around."""
 PTSF_C = 2.0
 PTSF_MU2_MAX = 25.0
 ESF_RHO = 4.0
@@ -152,7 +160,8 @@ class PoseCommand(LeafSystem):
     """The desired end-effector pose, as the IK's ``BusValue``: a scripted
     straight line (minimum jerk, ``move_s`` long after ``HOLD_S``) from the
     start pose to the goal position at the start orientation, or, with
-    ``meshcat``, the start pose moved by three sliders (x, y, z)."""
+    ``meshcat``, the start pose moved by three sliders (dx, dy, dz from the
+    start position)."""
 
     def __init__(self, key: str, X_WE0: RigidTransform, p_goal_W, move_s: float,
                  meshcat: Meshcat | None = None):  # fmt: skip
@@ -164,18 +173,16 @@ class PoseCommand(LeafSystem):
         self._move_s = move_s
         self._meshcat = meshcat
         if meshcat is not None:
-            for axis, value in zip("xyz", self._p0, strict=True):
-                meshcat.AddSlider(
-                    f"target {axis} (m)", value - 0.6, value + 0.6, 0.005, value
-                )
+            for axis in "xyz":
+                meshcat.AddSlider(f"target d{axis} (m)", -0.6, 0.6, 0.005, 0.0)
         self.DeclareAbstractOutputPort(
             "desired_poses", lambda: AbstractValue.Make(BusValue()), self._Calc
         )
 
     def position(self, t: float) -> np.ndarray:
         if self._meshcat is not None:
-            return np.array(
-                [self._meshcat.GetSliderValue(f"target {a} (m)") for a in "xyz"]
+            return self._p0 + np.array(
+                [self._meshcat.GetSliderValue(f"target d{a} (m)") for a in "xyz"]
             )
         s = min_jerk((t - HOLD_S) / self._move_s)
         return self._p0 + s * (self._p1 - self._p0)
@@ -292,7 +299,11 @@ def MakeTeleopDiagram(
     )
     D = DifferentialInverseKinematicsSystem
     recipe = D.Recipe()
-    recipe.AddIngredient(D.LeastSquaresCost(D.LeastSquaresCost.Config()))
+    ee_key = ik_plant.GetFrameByName(scene.end_effector).scoped_name().to_string()
+    masks = {} if TRACK_ORIENTATION else {ee_key: np.array([0, 0, 0, 1, 1, 1.0])}
+    recipe.AddIngredient(
+        D.LeastSquaresCost(D.LeastSquaresCost.Config(cartesian_axis_masks=masks))
+    )
     recipe.AddIngredient(
         D.JointCenteringCost(D.JointCenteringCost.Config(posture_gain=0.2))
     )
@@ -316,7 +327,7 @@ def MakeTeleopDiagram(
             collision_checker=checker,
             active_dof=active,
             time_step=period_s,
-            K_VX=1.0,
+            K_VX=K_VX,
             Vd_TG_limit=SpatialVelocity(w=np.full(3, 1.0), v=np.full(3, 0.5)),
         ),
     )
@@ -726,7 +737,7 @@ def main(argv=None) -> int:
             return 0
         meshcat = None
         if args.meshcat:
-            meshcat = Meshcat()
+            meshcat = MakeLocalMeshcat(port=None, quiet=False)
             print(f"Meshcat: {meshcat.web_url()} (the sliders move the target)")
         run = simulate_teleop(
             args.robot,
