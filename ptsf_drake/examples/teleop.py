@@ -257,13 +257,16 @@ def MakeTeleopDiagram(
     *,
     move_s: float = 2.5,
     period_s: float = PERIOD_S,
+    k_vx: float = K_VX,
     meshcat: Meshcat | None = None,
 ) -> TeleopDiagram:
-    """The example's diagram (module docstring) for ``robot`` and ``method``."""
+    """The example's diagram (module docstring) for ``robot`` and ``method``
+    (``k_vx``: the IK's pose gain K_VX)."""
     scene = robot_scene(robot)
     method = _check_method(method)
     move_s = _check_positive(move_s, "move_s")
     period_s = _check_positive(period_s, "period_s")
+    k_vx = _check_positive(k_vx, "k_vx")
 
     builder = DiagramBuilder()
     plant, scene_graph = AddMultibodyPlantSceneGraph(builder, PLANT_STEP_S)
@@ -327,7 +330,7 @@ def MakeTeleopDiagram(
             collision_checker=checker,
             active_dof=active,
             time_step=period_s,
-            K_VX=K_VX,
+            K_VX=k_vx,
             Vd_TG_limit=SpatialVelocity(w=np.full(3, 1.0), v=np.full(3, 0.5)),
         ),
     )
@@ -473,6 +476,7 @@ def simulate_teleop(
     duration_s: float = 4.0,
     move_s: float = 2.5,
     period_s: float = PERIOD_S,
+    k_vx: float = K_VX,
     meshcat: Meshcat | None = None,
     realtime_rate: float = 0.0,
     tick_samples: int = 200,
@@ -480,7 +484,7 @@ def simulate_teleop(
     """Builds and simulates the example; returns the run with its measures."""
     duration_s = _check_positive(duration_s, "duration_s")
     teleop = MakeTeleopDiagram(
-        robot, method, move_s=move_s, period_s=period_s, meshcat=meshcat
+        robot, method, move_s=move_s, period_s=period_s, k_vx=k_vx, meshcat=meshcat
     )
     plant, diagram = teleop.plant, teleop.diagram
     simulator = Simulator(diagram)
@@ -654,13 +658,18 @@ def _median_max(seconds) -> dict:
 
 def compare(
     robot: str = "baxter", *, duration_s: float = 4.0, move_s: float = 2.5,
-    tick_samples: int = 200,
+    k_vx: float = K_VX, tick_samples: int = 200,
 ) -> list[dict]:  # fmt: skip
     """The four methods (``METHODS``) on the same scene and scripted path:
     each run's :func:`measure` summary and ticks."""
     return [
         simulate_teleop(
-            robot, m, duration_s=duration_s, move_s=move_s, tick_samples=tick_samples
+            robot,
+            m,
+            duration_s=duration_s,
+            move_s=move_s,
+            k_vx=k_vx,
+            tick_samples=tick_samples,
         ).summary
         for m in METHODS
     ]
@@ -714,6 +723,10 @@ def main(argv=None) -> int:
         "--move", type=finite_float, default=2.5,
         help="seconds of the scripted path from start to goal",
     )  # fmt: skip
+    parser.add_argument(
+        "--k-vx", type=finite_float, default=K_VX,
+        help=f"the IK's pose gain K_VX (default {K_VX})",
+    )  # fmt: skip
     parser.add_argument("--output-dir", type=Path, default=None)
     args = parser.parse_args(argv)
     with exit_on_error(parser):
@@ -724,8 +737,11 @@ def main(argv=None) -> int:
             duration = 60.0 if args.meshcat else 4.0
         _check_positive(duration, "--duration")
         _check_positive(args.move, "--move")
+        _check_positive(args.k_vx, "--k-vx")
         if args.compare:
-            rows = compare(args.robot, duration_s=duration, move_s=args.move)
+            rows = compare(
+                args.robot, duration_s=duration, move_s=args.move, k_vx=args.k_vx
+            )
             table = comparison_markdown(rows)
             print(table, end="")
             if args.output_dir is not None:
@@ -744,6 +760,7 @@ def main(argv=None) -> int:
             args.filter,
             duration_s=duration,
             move_s=args.move,
+            k_vx=args.k_vx,
             meshcat=meshcat,
             realtime_rate=1.0 if meshcat is not None else 0.0,
         )
