@@ -203,3 +203,76 @@ class _Workspace:
 
     def __deepcopy__(self, memo):
         return _Workspace(*self._args)
+
+
+class PrescribedTimeVelocityController(LeafSystem):
+    """A joint-velocity nominal with a prescribed-time tracking term.
+
+    .. pydrake_system::
+
+        name: PrescribedTimeVelocityController
+        input_ports:
+        - state
+        - desired
+        output_ports:
+        - velocity
+
+    With ``e = q - q_d`` and the schedule's relative-degree-1 gain
+    ``alpha(t) = GainSchedule.first_order_gain`` (``k m(t)`` for
+    ``PrescribedTimeSchedule(c=k)``)::
+
+        v_nom = v_d - alpha(t) e.
+
+    It is the first stage of :class:`PrescribedTimeController`'s error
+    dynamics, whose row ``(d/dt + k m)(edot + k m e) = 0`` factors as the
+    paper's eq. 12: a velocity-commanded arm that follows ``v_nom`` exactly
+    has ``edot + k m e = 0``, so ``e(t) = e(0) exp(k T (1 - mu1(t)))`` until
+    m saturates (eq. 32 at relative degree 1; then ``exp(-k mu2_max t)``).
+    The output has direct feedthrough from ``state`` (only its positions are
+    read) and ``desired`` (``(q_d, v_d, vdot_d)``, 3n, as
+    ``ParabolicReference``'s ``desired``; ``vdot_d`` is not used).
+
+    Args:
+        num_positions: n.
+        schedule: the tracking gains (a :class:`GainSchedule` with a
+            ``first_order_gain``).
+    """
+
+    def __init__(self, *, num_positions: int, schedule: GainSchedule):
+        super().__init__()
+        if not (isinstance(num_positions, int) and num_positions > 0):
+            raise ConfigurationError(
+                f"num_positions={num_positions!r} must be an integer > 0"
+            )
+        if not isinstance(schedule, GainSchedule):
+            raise ConfigurationError(f"schedule={schedule!r} must be a GainSchedule")
+        schedule.first_order_gain(0.0)  # raises if it has none
+        self._schedule = schedule
+        n = self._n = num_positions
+        self._state_port = self.DeclareVectorInputPort("state", 2 * n)
+        self._desired_port = self.DeclareVectorInputPort("desired", 3 * n)
+        self._velocity_port = self.DeclareVectorOutputPort(
+            "velocity", n, self._CalcVelocity
+        )
+
+    def CalcVelocity(self, t, q, q_d, v_d) -> np.ndarray:
+        """``v_d - alpha(t) (q - q_d)``."""
+        return v_d - self._schedule.first_order_gain(t) * (q - q_d)
+
+    def _CalcVelocity(self, context, output: BasicVector):
+        n = self._n
+        q = self._state_port.Eval(context)[:n]
+        desired = self._desired_port.Eval(context)
+        output.SetFromVector(
+            self.CalcVelocity(context.get_time(), q, desired[:n], desired[n : 2 * n])
+        )
+
+    def get_state_input_port(self):
+        return self._state_port
+
+    def get_desired_input_port(self):
+        """``(q_desired, v_desired, vdot_desired)`` stacked (3n)."""
+        return self._desired_port
+
+    def get_velocity_output_port(self):
+        return self._velocity_port

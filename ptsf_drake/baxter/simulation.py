@@ -54,12 +54,25 @@ class SimulationLog:
     """Per tick, how many actuators are at the filter's torque limits."""
     disturbance_torque: np.ndarray | None = None
     """Per tick, the observer's estimate dhat (with ``scenario.robust``)."""
+    command: str = "torque"
+    """How the arm was commanded: ``torque`` (this module) or ``velocity``
+    (``velocity_study.py``: ``tau_safe`` is then the plant's net actuation,
+    ``tau_nominal`` the servo's feedforward)."""
+    v_nominal: np.ndarray | None = None
+    """Velocity runs, per tick: the nominal velocity v_nom (rad/s)."""
+    v_safe: np.ndarray | None = None
+    """Velocity runs, per tick: the filter's command v_safe (rad/s)."""
+    q_command: np.ndarray | None = None
+    """Velocity runs, per tick: the servo's desired position q_cmd (rad)."""
+    margin: np.ndarray | None = None
+    """Velocity runs, per tick and row: the sampled-data margin mu_i."""
 
     def arrays(self) -> dict[str, np.ndarray]:
         """The arrays written to ``log.npz``: the paper's, and with
         ``scenario.robust`` or ``scenario.torque_limits`` also
         ``max_violation``, ``unreachable_rows``, ``torque_limits_active``
-        (and ``disturbance_torque`` with the observer)."""
+        (and ``disturbance_torque`` with the observer); velocity runs add
+        ``v_nominal``, ``v_safe``, ``q_command`` and ``margin``."""
         out = self._paper_arrays()
         sc = self.scenario
         if sc.robust or sc.torque_limits:
@@ -67,6 +80,9 @@ class SimulationLog:
                 out[name] = getattr(self, name)
         if self.disturbance_torque is not None:
             out["disturbance_torque"] = self.disturbance_torque
+        if self.command == "velocity":
+            for name in ("v_nominal", "v_safe", "q_command", "margin"):
+                out[name] = getattr(self, name)
         return out
 
     def _paper_arrays(self) -> dict[str, np.ndarray]:
