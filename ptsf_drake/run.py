@@ -45,6 +45,7 @@ Examples:
   python -m ptsf_drake.run --robust --payload-kg 0.3   # a real arm's configuration
   python -m ptsf_drake.run --friction-nm 0.5        # unmodelled joint friction
   python -m ptsf_drake.run --experiment --filter esf --rho 1.5
+  python -m ptsf_drake.run --filter ptsf --command velocity   # a velocity-commanded arm
 
 --robust turns on what the project recommends for a real arm
 (docs/robustness.md): a disturbance observer (a generalized-momentum observer
@@ -56,6 +57,14 @@ default: the paper's runs are unchanged. --experiment is the paper's
 experiment as simulated here: unmodelled friction of 0.5 N m on every joint
 and velocity noise of 0.02 rad/s (other options still apply).
 
+--command velocity runs the task on a velocity-commanded arm
+(ptsf_drake/baxter/velocity_study.py): a velocity nominal (the reference's
+velocity and a prescribed-time tracking term), the VelocitySafetyFilter on
+the same sphere and table, and the plant's own PD servo following the
+integrated command. It writes the same files (summary.json with "command":
+"velocity"); --meshcat, --interactive, --compare, --height-study, --robust
+and --torque-limits are for the torque-commanded arm (the default).
+
 Bad input (an invalid value, scenario file or output directory) ends the
 program with exit status 2 and a one-line message.
 """
@@ -65,6 +74,8 @@ import sys
 import threading
 import time
 from pathlib import Path
+
+from tqdm import tqdm
 
 from ptsf_drake.baxter import compare, height_study
 from ptsf_drake.baxter.interactive import run_interactive, stop_conditions
@@ -84,6 +95,12 @@ from ptsf_drake.baxter.robustness import (
     experiment_changes,
 )
 from ptsf_drake.baxter.scenario import FILTERS, Scenario, load_scenario
+from ptsf_drake.baxter.velocity_study import (
+    COMMANDS,
+    check_velocity_scenario,
+    simulate_velocity,
+    summarize_velocity,
+)
 from ptsf_drake.baxter.visualization import (
     MakeLocalMeshcat,
     RecordComparison,
@@ -108,6 +125,14 @@ def _parser() -> argparse.ArgumentParser:
         choices=FILTERS,
         default=None,
         help=f"safety filter (default: the scenario's, {_DEFAULTS.filter})",
+    )
+    parser.add_argument(
+        "--command",
+        choices=COMMANDS,
+        default="torque",
+        help="how the arm is commanded: joint torques (the paper's study, the "
+        "default) or joint velocities followed by the arm's PD servo "
+        "(ptsf_drake/baxter/velocity_study.py)",
     )
     parser.add_argument(
         "--rho",
@@ -510,9 +535,52 @@ def _main_interactive(parser, args) -> int:
     return 0
 
 
+def _main_velocity(parser, args) -> int:
+    """``--command velocity``: one run on the velocity-commanded arm."""
+    with exit_on_error(parser):
+        others = [
+            name
+            for name in ("meshcat", "interactive", "compare", "height_study", "fast")
+            if getattr(args, name)
+        ]
+        if others or args.duration_limit is not None:
+            flags = ", ".join("--" + n.replace("_", "-") for n in others)
+            raise PtsfError(
+                f"--command velocity runs one simulation; {flags or '--duration-limit'}"
+                " is for --command torque"
+            )
+        scenario = check_velocity_scenario(scenario_from_args(args))
+        out = args.output_dir or stamped_dir(f"{scenario.filter}-velocity")
+        check_output_dir(out, args.overwrite)
+        if args.quiet:
+            log = simulate_velocity(scenario)
+        else:
+            with tqdm(
+                total=scenario.sim_duration_s,
+                unit="s",
+                desc=f"{scenario.filter:>4}",
+                bar_format="{desc} {bar} {n:.2f}/{total:.2f} s sim [{elapsed}]",
+                file=sys.stderr,
+                leave=False,
+            ) as bar:
+                log = simulate_velocity(
+                    scenario, progress=lambda t: bar.update(t - bar.n)
+                )
+        summary = summarize_velocity(log)
+        save_run(out, log, summary, args.overwrite)
+    print(format_summary(summary))
+    written = [
+        n for n in ("summary.json", "log.npz", "replay.html") if (out / n).exists()
+    ]
+    print(f"  wrote {out}/{', '.join(written)}")
+    return 0
+
+
 def main(argv=None) -> int:
     parser = _parser()
     args = parser.parse_args(argv)
+    if args.command == "velocity":
+        return _main_velocity(parser, args)
     if args.interactive:
         return _main_interactive(parser, args)
     if args.duration_limit is not None:

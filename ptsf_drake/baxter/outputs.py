@@ -81,6 +81,7 @@ def format_summary(summary: dict) -> str:
     act = summary["activation_time_s"]
     rows = [
         ("filter", summary["filter"]),
+        *([("command", summary["command"])] if "command" in summary else []),
         ("min distance to sphere", mm(summary["min_sphere_distance_m"])),
         ("min table gap", mm(summary["min_table_gap_m"])),
         ("table gap at T", mm(summary["final_table_gap_m"])),
