@@ -62,7 +62,8 @@ and velocity noise of 0.02 rad/s (other options still apply).
 velocity and a prescribed-time tracking term), the VelocitySafetyFilter on
 the same sphere and table, and the plant's own PD servo following the
 integrated command. It writes the same files (summary.json with "command":
-"velocity"); --meshcat, --interactive, --compare, --height-study, --robust
+"velocity"); with --compare, the four runs, the table and Figs. 3-9 of the
+velocity-commanded arm. --meshcat, --interactive, --height-study, --robust
 and --torque-limits are for the torque-commanded arm (the default).
 
 Bad input (an invalid value, scenario file or output directory) ends the
@@ -463,10 +464,16 @@ def _main_compare(parser, args) -> int:
         if args.height_study:
             raise PtsfError("--compare and --height-study are separate runs")
         base = scenario_from_args(args)
-        out = args.output_dir or stamped_dir("compare")
+        if args.command == "velocity" and args.meshcat:
+            raise PtsfError("--compare --command velocity: --meshcat is for torque")
+        out = args.output_dir or stamped_dir(
+            "compare" if args.command == "torque" else "compare-velocity"
+        )
         check_output_dir(out, args.overwrite)
         meshcat = _start_meshcat() if args.meshcat else None
-        runs = compare.run_methods(base, compare.ALL_METHODS, quiet=args.quiet)
+        runs = compare.run_methods(
+            base, compare.ALL_METHODS, quiet=args.quiet, command=args.command
+        )
         table = compare.save_comparison(out, runs, args.overwrite)
     print(table, end="")
     print(f"  wrote {out}/table.md, table.csv, figures/, runs/ and replay.html")
@@ -540,7 +547,7 @@ def _main_velocity(parser, args) -> int:
     with exit_on_error(parser):
         others = [
             name
-            for name in ("meshcat", "interactive", "compare", "height_study", "fast")
+            for name in ("meshcat", "interactive", "height_study", "fast")
             if getattr(args, name)
         ]
         if others or args.duration_limit is not None:
@@ -579,7 +586,7 @@ def _main_velocity(parser, args) -> int:
 def main(argv=None) -> int:
     parser = _parser()
     args = parser.parse_args(argv)
-    if args.command == "velocity":
+    if args.command == "velocity" and not args.compare:
         return _main_velocity(parser, args)
     if args.interactive:
         return _main_interactive(parser, args)

@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 
+from ptsf_drake.baxter import compare, plots
 from ptsf_drake.baxter.metrics import plane_gaps, sphere_distances
 from ptsf_drake.baxter.scenario import Scenario
 from ptsf_drake.baxter.velocity_study import (
@@ -192,3 +193,43 @@ def test_cli_velocity_run_writes_the_torque_layout(tmp_path):
     with pytest.raises(SystemExit) as exc:
         main([*short, "--command", "velocity", "--robust"])
     assert exc.value.code == 2
+
+
+@SLOW
+def test_compare_velocity_has_the_torque_figures_and_table(tmp_path, monkeypatch):
+    """``--compare --command velocity``: Figs. 3-9 under the torque
+    comparison's names (Fig. 5 is the velocity the filter changes; it and
+    Fig. 9 are rendered, the others only drawn), the same table columns, and
+    the jerk the filter adds against the nominal run."""
+    base = Scenario(sim_duration_s=2.0)  # past the PTSf's activation (1.9 s)
+    runs = compare.run_methods(
+        base, [compare.PTSF, compare.NOMINAL], quiet=True, command="velocity"
+    )
+    save = plots.save_figure
+
+    def save_some(fig, directory, name, formats=("png",), **kw):
+        if name.startswith(("fig5", "fig9")):
+            return save(fig, directory, name, formats, **kw)
+        return [directory / f"{name}.png"]
+
+    monkeypatch.setattr(plots, "save_figure", save_some)
+    names = {p.stem for p in compare.write_figures(runs, tmp_path, ("png",))}
+    assert (tmp_path / "fig5_filter_velocity.png").stat().st_size > 0
+    assert names == {
+        "fig3_tool_path",
+        "fig4_distance",
+        "fig5_filter_velocity",
+        "fig6_joints",
+        "fig7_errors",
+        "fig8_torques",
+        "fig8_torque_detail",
+        "fig9_jerk",
+    }
+    rows = compare.comparison_rows(runs)
+    assert [list(r) for r in rows] == [
+        ["method", *(c[0] for c in compare._columns())]
+    ] * 2
+    ptsf_row = rows[0]
+    assert ptsf_row["activation_time_s"] is not None
+    assert ptsf_row["peak_early_filter_jerk_rad_s3"] > 0
+    assert runs["ptsf"].summary["command"] == "velocity"

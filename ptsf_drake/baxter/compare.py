@@ -5,6 +5,7 @@ paper's Figs. 3-9, see ``plots.py``) and a table of the figures of merit as
 Markdown and CSV. From the command line::
 
     python -m ptsf_drake.run --compare [--output-dir DIR]
+    python -m ptsf_drake.run --compare --command velocity   # velocity-commanded
 
 The nominal controller without a filter is always run too: it is drawn as
 the "what the filter prevents" baseline, and the jerk the filter adds is
@@ -14,6 +15,7 @@ writes into DIR::
 
     table.md, table.csv     one row per method
     figures/               fig3_tool_path ... fig9_jerk, .png and .svg
+                           (velocity: fig5_filter_velocity, jerk of the command)
     runs/<method>/         summary.json and log.npz of each run
     replay.html            the runs in Meshcat, side by side, labelled
 """
@@ -37,6 +39,13 @@ from ptsf_drake.baxter.outputs import csv_text, run_one, write_outputs, write_ru
 from ptsf_drake.baxter.plots import Series
 from ptsf_drake.baxter.scenario import Scenario, method_label
 from ptsf_drake.baxter.simulation import SimulationLog
+from ptsf_drake.baxter.velocity_study import (
+    check_velocity_scenario,
+    command_jerk,
+    filter_acts,
+    simulate_velocity,
+    summarize_velocity,
+)
 from ptsf_drake.baxter.visualization import write_comparison_replay
 from ptsf_drake.errors import PtsfError
 
@@ -92,6 +101,8 @@ class MethodRun:
     jerk_t: np.ndarray
     jerk: np.ndarray
     torque_beyond_gravity: np.ndarray
+    active: np.ndarray | None = None
+    """Velocity runs: per jerk row, whether the filter acts (``Series.active``)."""
 
     def series(self):
         return Series(
@@ -100,6 +111,7 @@ class MethodRun:
             log=self.log,
             jerk_t=self.jerk_t,
             jerk=self.jerk,
+            active=self.active,
         )
 
 
@@ -108,14 +120,20 @@ def run_methods(
     methods: Sequence[Method] = ALL_METHODS,
     *,
     quiet: bool = False,
+    command: str = "torque",
 ) -> dict[str, MethodRun]:
     """Runs each method on ``base`` (default: the paper's scenario).
 
     Shows one progress bar per run unless ``quiet``. Returns the runs by key.
     If a method without a filter is among them (it runs first), every
     filtered run's summary also gets ``peak_early_filter_jerk_rad_s3``, the
-    jerk beyond that paired run's (``metrics.jerk_summary``).
+    jerk beyond that paired run's (``metrics.jerk_summary``). ``command``
+    ``"velocity"``: the velocity-commanded arm (:func:`run_velocity_methods`).
     """
+    if command == "velocity":
+        return run_velocity_methods(base, methods, quiet=quiet)
+    if command != "torque":
+        raise PtsfError(f"command={command!r} must be 'torque' or 'velocity'")
     base = (base or Scenario()).validate()
     keys = [m.key for m in methods]
     if len(set(keys)) != len(keys):
@@ -137,6 +155,54 @@ def run_methods(
             jerk_t=jerk_t,
             jerk=jerk,
             torque_beyond_gravity=torque_beyond_gravity(log),
+        )
+        if not quiet:
+            print(f"  {method.label}: done in {log.wall_time_s:.1f} s", file=sys.stderr)
+    return {m.key: runs[m.key] for m in methods}
+
+
+def run_velocity_methods(
+    base: Scenario | None = None,
+    methods: Sequence[Method] = ALL_METHODS,
+    *,
+    quiet: bool = False,
+) -> dict[str, MethodRun]:
+    """:func:`run_methods` on the velocity-commanded arm (``velocity_study``):
+    the summaries of ``summarize_velocity``, the jerk of the command
+    (``command_jerk``), and with a method without a filter
+    ``peak_early_filter_jerk_rad_s3``, the largest ``|jerk - nominal jerk|``
+    before T/2 where the filter acts."""
+    base = check_velocity_scenario((base or Scenario()).validate())
+    keys = [m.key for m in methods]
+    if len(set(keys)) != len(keys):
+        raise PtsfError(f"method keys {keys} must be distinct")
+    order = sorted(methods, key=lambda m: m.filter != "none")
+    runs, nominal_jerk = {}, None
+    for method in order:
+        scenario = method.scenario(base)
+        if quiet:
+            log = simulate_velocity(scenario)
+        else:
+            print(f"  {method.label} (velocity)...", file=sys.stderr, flush=True)
+            log = simulate_velocity(scenario)
+        summary = summarize_velocity(log)
+        jerk_t, jerk = command_jerk(log)
+        active = filter_acts(log)
+        if method.filter == "none" and nominal_jerk is None:
+            nominal_jerk = jerk
+        elif nominal_jerk is not None:
+            early = active & (jerk_t < 0.5 * scenario.duration_s)
+            summary["peak_early_filter_jerk_rad_s3"] = (
+                float(np.abs(jerk - nominal_jerk)[early].max()) if early.any() else None
+            )
+        runs[method.key] = MethodRun(
+            method=method,
+            log=log,
+            summary=summary,
+            jerk_t=jerk_t,
+            jerk=jerk,
+            torque_beyond_gravity=torque_beyond_gravity(log),
+            active=active,
         )
         if not quiet:
             print(f"  {method.label}: done in {log.wall_time_s:.1f} s", file=sys.stderr)
@@ -282,10 +348,14 @@ def write_figures(
     """Figs. 3-9 of the runs into ``directory``; returns the files written."""
     series = [r.series() for r in runs.values()]
     filtered = [r.series() for r in runs.values() if r.method.filter != "none"]
+    if series[0].log.command == "velocity":  # Fig. 5 of the velocity command
+        fig5 = {"fig5_filter_velocity": plots.plot_filter_velocity(filtered)}
+    else:
+        fig5 = {"fig5_filter_torque": plots.plot_filter_torque(filtered)}
     figures = {
         "fig3_tool_path": plots.plot_tool_path(series),
         "fig4_distance": plots.plot_distance(series),
-        "fig5_filter_torque": plots.plot_filter_torque(filtered),
+        **fig5,
         "fig6_joints": plots.plot_joints(series),
         "fig7_errors": plots.plot_errors(series),
         "fig8_torques": plots.plot_torques(series, EFFORT_LIMITS_NM),

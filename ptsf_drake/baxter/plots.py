@@ -12,6 +12,7 @@ Figure numbers refer to the paper (Section V):
 - Fig. 3 :func:`plot_tool_path` tool path in 3-D, the sphere and the table
 - Fig. 4 :func:`plot_distance` distance to the nearest obstacle
 - Fig. 5 :func:`plot_filter_torque` ``||tau_safe - tau_nom||``
+  (:func:`plot_filter_velocity` ``||v_safe - v_nom||`` for a velocity run)
 - Fig. 6 :func:`plot_joints` joint trajectories and the reference
 - Fig. 7 :func:`plot_errors` tracking errors
 - Fig. 8 :func:`plot_torques` joint torques with the effort limits
@@ -34,6 +35,7 @@ from ptsf_drake.baxter.metrics import (
     obstacle_distance,
 )
 from ptsf_drake.baxter.simulation import SimulationLog
+from ptsf_drake.baxter.velocity_study import ACTIVATION_THRESHOLD_RAD_S, delta_v_norm
 
 REFERENCE_STYLE = {
     "color": "black",
@@ -57,6 +59,10 @@ class Series:
     log: SimulationLog
     jerk_t: np.ndarray | None = None
     jerk: np.ndarray | None = None
+    active: np.ndarray | None = None
+    """Per ``jerk`` row, whether the filter acts (default: the torque study's
+    :func:`~ptsf_drake.baxter.metrics.filter_active` at ``jerk_t``; a
+    velocity run's is ``velocity_study.filter_acts``)."""
 
 
 def _figure(width_in: float, height_in: float) -> Figure:
@@ -310,6 +316,42 @@ def plot_filter_torque(series: Sequence[Series]) -> Figure:
     return fig
 
 
+def plot_filter_velocity(series: Sequence[Series]) -> Figure:
+    """Fig. 5 of a velocity-commanded run: ``||v_safe - v_nom||`` (rad/s);
+    dots mark activation (``velocity_study.ACTIVATION_THRESHOLD_RAD_S``)."""
+    fig = _figure(8.0, 4.0)
+    ax = fig.subplots()
+    inset = ax.inset_axes((0.05, 0.45, 0.3, 0.45))
+    peak = 0.0
+    for i, s in enumerate(series):
+        dv = delta_v_norm(s.log)
+        z = _z(i, len(series))
+        ax.plot(s.log.t, dv, color=s.colour, zorder=z, label=s.label)
+        inset.plot(s.log.t, dv, color=s.colour, zorder=z)
+        on = np.flatnonzero(dv > ACTIVATION_THRESHOLD_RAD_S)
+        if on.size:
+            ax.plot(s.log.t[on[0]], 0.0, "o", color=s.colour, zorder=z, markersize=6)
+        onset = s.log.t < 0.45 * s.log.scenario.duration_s
+        peak = max(peak, float(dv[onset].max(initial=0.0)))
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel(r"$\|v_{safe} - v_{nom}\|$ (rad/s)")
+    ax.grid(alpha=0.3)
+    _mark_turn(ax, series[0].log)
+    ax.legend(
+        fontsize=8,
+        title=f"dots: first time above {ACTIVATION_THRESHOLD_RAD_S} rad/s",
+        title_fontsize=8,
+    )
+    ax.set_title("Velocity changed by the filter (Fig. 5)", fontsize=11)
+    inset.set_xlim(1.0, 0.45 * series[0].log.scenario.duration_s)
+    inset.set_ylim(-0.05 * peak - 1e-4, 1.1 * peak + 1e-4)
+    inset.set_title("onset", fontsize=8, pad=2)
+    inset.tick_params(labelsize=7)
+    inset.grid(alpha=0.3)
+    fig.tight_layout()
+    return fig
+
+
 # ---- Figs. 6-9: one panel per joint ------------------------------------------
 
 
@@ -397,7 +439,7 @@ def plot_jerk(series: Sequence[Series]) -> Figure:
             raise ValueError(f"series {s.label!r} has no jerk; compute it first")
     for j in range(series[0].log.q.shape[1]):
         for i, s in enumerate(series):
-            on = filter_active(s.log)[1:]
+            on = filter_active(s.log)[1:] if s.active is None else s.active
             y = np.where(on, s.jerk[:, j], np.nan)
             axes[j].plot(
                 s.jerk_t,

@@ -466,6 +466,11 @@ def _collect(study: VelocityStudyDiagram, simulator, n_ticks: int, wall: float):
     q = x[:, :n]
     v_safe, v_nom = logs["safe_velocity"], diag[:, sl["nominal_velocity"]]
     barriers = study.safety_filter.barriers
+    # The plant's (sampled) net actuation at t_k is that of its step from
+    # t_(k-1): row k gets the torque applied from t_k to t_(k+1), as in the
+    # torque study's log; the last row repeats the one before (the step after
+    # the run is not simulated).
+    actuation = np.vstack([logs["actuation"][1:], logs["actuation"][-1:]])
     return SimulationLog(
         t=t,
         q=q,
@@ -474,12 +479,12 @@ def _collect(study: VelocityStudyDiagram, simulator, n_ticks: int, wall: float):
         v_desired=np.array([r[1] for r in refs]),
         vdot_desired=np.array([r[2] for r in refs]),
         tau_nominal=logs["feedforward"],
-        tau_safe=logs["actuation"],
+        tau_safe=actuation,
         h=diag[:, sl["h"]],
         hdot=diag[:, sl["hdot"]],
         active=diag[:, sl["active"]] > 0.5,
         qp_status=diag[:, sl["qp_status"]][:, 0].astype(int),
-        delta_tau_norm=np.linalg.norm(logs["actuation"] - logs["feedforward"], axis=1),
+        delta_tau_norm=np.linalg.norm(actuation - logs["feedforward"], axis=1),
         sigma_min_J=_sigma_min(study.controller_plant, q) if barriers else np.zeros(0),
         p_tool=tool_positions(study.controller_plant, q),
         p_tool_desired=tool_positions(study.controller_plant, q_d),
