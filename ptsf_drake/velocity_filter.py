@@ -33,13 +33,26 @@ phi'' also holds ``-dh/dp cddot``, which the margin does not cover: the
 guarantee between samples is for obstacles at constant velocity over a period.
 
 **Fallback.** When the QP fails (infeasible rows, e.g. the acceleration bound
-cannot brake in time, or a solver error), the filter commands ``v = 0``:
-h is then unchanged over the period for every static obstacle and joint
-limit, exactly (``qp_status`` 1). For a moving obstacle v = 0 keeps the row
-only when ``alpha h_i + e_i >= 0`` (the obstacle not approaching faster than
-the row allows); otherwise ``qp_status`` 2 (no guarantee for the tick). The
-fallback ignores the acceleration bound (a stop may exceed it). The torque
-filter's least-violation relaxation is not part of this filter.
+cannot brake in time, or a solver error), the filter commands ``v = 0``
+when that keeps every row: h is then unchanged over the period for every
+static obstacle and joint limit, exactly (``qp_status`` 1). The stop ignores
+the acceleration bound (it may exceed it). For a moving obstacle v = 0 keeps
+the row only when ``alpha h_i + e_i >= 0`` (the obstacle not approaching
+faster than the row allows). Otherwise, the torque filter's least-violation
+relaxation (``engine.py``), at relative degree 1 (``qp_status`` 3):
+
+1. ``t* = argmin ||t||^2`` over (v, t) s.t. ``b_i' v / ||b_i|| + t_i >= lb_i
+   / ||b_i||``, ``t >= 0``, v in the tick's box (velocity limits and
+   acceleration bound), and, when the box holds v = 0, ``t_i <=`` the stop's
+   violation ``max(lb_i, 0) / ||b_i||`` (Clarabel: the cost is only
+   semidefinite);
+2. v = the QP (closest to v_nom, weighted) with each row relaxed by ``t*_i``
+   (and a tolerance of 1e-9 (1 + |lb_i / ||b_i|||)), in the box.
+
+Its ``max_violation`` (``max_i t_i``, units of h/s per unit of ``||b_i||``:
+m/s for a distance) is never worse than the stop's on any row when the box
+holds v = 0. If a violated row has ``b_i = 0`` or a stage fails, the stop is
+kept (``qp_status`` 2: no guarantee for the tick).
 
 Rows come from the same barriers and blocks as the torque filter's
 (``barriers/blocks.py``, at ``v = 0``: ``A = b``, h and e), solved by the same
@@ -55,7 +68,14 @@ import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.multibody.plant import MultibodyPlant
 from pydrake.multibody.tree import JointIndex
-from pydrake.solvers import DaqpSolver, SolverInterface
+from pydrake.solvers import (
+    ClarabelSolver,
+    DaqpSolver,
+    MathematicalProgram,
+    MathematicalProgramResult,
+    SolutionResult,
+    SolverInterface,
+)
 from pydrake.systems.framework import (
     BasicVector,
     Context,
@@ -82,6 +102,11 @@ from ptsf_drake.schedules import GainSchedule
 QP_SOLVED = 0
 STOP_CERTIFIED = 1  # the QP failed; v = 0 keeps every row (static obstacles)
 STOP_UNCERTIFIED = 2  # the QP failed; v = 0, but a moving obstacle's row is not met
+QP_RELAXED = 3  # the QP failed and v = 0 does not keep every row: the
+# least-violation relaxation (module docstring); ``max_violation`` says by how much
+
+_UNREACHABLE_ROW = 1e-9  # ||b_i|| below this: no velocity changes the row
+_RELAX_TOL = 1e-9  # the relaxation's tolerance on t_i, times 1 + |lb_i / ||b_i|||
 
 _DIAGNOSTICS = (
     ("h", "m"),
@@ -95,6 +120,7 @@ _DIAGNOSTICS = (
     ("velocity_limits_active", 1),
     ("rows_solved", 1),
     ("qp_rounds", 1),
+    ("max_violation", 1),
 )
 
 
@@ -216,11 +242,13 @@ class VelocitySafetyFilter(LeafSystem):
     ``diagnostics`` (m rows, n joints; :meth:`diagnostics_slices`): ``h``,
     ``hdot`` (``b' v_safe + e``, the rows' rate under the command), ``active``
     (1 where a row binds), ``margin`` (mu_i), ``qp_status`` (0 solved, 1 or 2
-    the stop fallback, certified or not), ``qp_failures`` (count so far),
+    the stop fallback, certified or not, 3 relaxed), ``qp_failures`` (count
+    so far),
     ``delta_v_norm`` (``|v_safe - v_nom|``), ``nominal_velocity`` (n),
     ``velocity_limits_active`` (joints at a bound of the box),
     ``rows_solved`` and ``qp_rounds`` (the working-set QP's, 0 when v_nom met
-    every row).
+    every row), ``max_violation`` (``max_i max(0, lb_i - b_i' v) / ||b_i||``
+    of the command when the QP failed; 0 when it solved).
 
     Obstacles: the same barriers as :class:`~ptsf_drake.safety_filter.SafetyFilter`
     (``PointBarrier``, ``JointLimitBarrier``, moving obstacles with their
@@ -606,13 +634,18 @@ class VelocitySafetyFilter(LeafSystem):
                 v = v_nom
             else:
                 v = self._solve(ws, v_nom, lo, hi, pairs)
-                if v is None:  # the stop fallback (module docstring)
-                    v = ws.zero
+                if v is None:  # the fallbacks (module docstring)
                     failures += 1
                     exact = ws.alpha * ws.h + ws.e  # the v = 0 row, margin 0
                     ok = bool(np.all(exact >= -1e-12 * (1.0 + np.abs(ws.lb))))
-                    status = STOP_CERTIFIED if ok else STOP_UNCERTIFIED
-                    slack = -ws.lb
+                    v = None if ok else self._relax(ws, v_nom, lo, hi, pairs)
+                    if v is None:
+                        v = ws.zero
+                        status = STOP_CERTIFIED if ok else STOP_UNCERTIFIED
+                        slack = -ws.lb
+                    else:
+                        status = QP_RELAXED
+                        slack = ws.A @ v - ws.lb
                 else:
                     slack = ws.A @ v - ws.lb
             np.less_equal(slack, self._tol * (1.0 + np.abs(ws.lb)), out=ws.active)
@@ -620,6 +653,9 @@ class VelocitySafetyFilter(LeafSystem):
             ws.hdot += ws.e  # b' v + e
         else:
             v = np.clip(v_nom, lo, hi)
+        diag[at["max_violation"]] = (
+            _max_violation(ws.A, slack) if self._m and status != QP_SOLVED else 0.0
+        )
         diag[at["qp_status"]] = status
         diag[at["qp_failures"]] = failures
         d = v - v_nom
@@ -635,9 +671,11 @@ class VelocitySafetyFilter(LeafSystem):
         discrete_state.get_mutable_vector(self._diag_index).SetFromVector(diag)
         return EventStatus.Succeeded()
 
-    def _solve(self, ws, v_nom, lo, hi, pairs):
+    def _solve(self, ws, v_nom, lo, hi, pairs, lb=None):
         """The QP on the working set (``qp.py``), with u = W^(1/2) v when
-        weighted; None if it fails."""
+        weighted, on the rows ``A v >= lb`` (default the tick's); None if it
+        fails."""
+        lb = ws.lb if lb is None else lb
         s = self._sqrt_w
         if s is None:
             A, u_nom, G = ws.A, v_nom, ws.eye
@@ -645,19 +683,61 @@ class VelocitySafetyFilter(LeafSystem):
             A, u_nom, G = ws.A / s, s * v_nom, np.diag(1.0 / s)
         # The rows first; the box's rows too only if that solution leaves it
         # (the solution of fewer rows, inside the box, is the full one's).
-        solution = ws.qp.Solve(A, ws.lb, u_nom)
+        solution = ws.qp.Solve(A, lb, u_nom)
         ws.rows_solved, ws.rounds = solution.rows_solved, solution.rounds
         if solution.nu is None:
             return None
         v = solution.nu if s is None else solution.nu / s
         if _inside(v, pairs):
             return v
-        solution = ws.qp.Solve(A, ws.lb, u_nom, torque=(G, lo, hi))
+        solution = ws.qp.Solve(A, lb, u_nom, torque=(G, lo, hi))
         ws.rows_solved = solution.rows_solved
         ws.rounds += solution.rounds
         if solution.nu is None:
             return None
         return solution.nu if s is None else solution.nu / s
+
+    def _relax(self, ws, v_nom, lo, hi, pairs):
+        """The least-violation relaxation (module docstring): its v, or None
+        (a violated row with b = 0, a failed stage, or worse than the stop
+        on a row)."""
+        A, lb = ws.A, ws.lb
+        m, n = A.shape
+        norms = np.sqrt(np.einsum("ij,ij->i", A, A))
+        reachable = norms > _UNREACHABLE_ROW
+        if np.any(~reachable & (lb > 1e-9 * (1.0 + np.abs(lb)))):
+            return None  # no velocity changes that row: keep the stop
+        scale = np.where(reachable, norms, 1.0)
+        A_hat = np.where(reachable[:, None], A / scale[:, None], 0.0)
+        lb_hat = np.where(reachable, lb / scale, -np.inf)
+        tol = _RELAX_TOL * (1.0 + np.abs(np.where(reachable, lb_hat, 0.0)))
+        stop_in_box = bool(np.all(lo <= 0.0) and np.all(hi >= 0.0))
+        t_stop = np.maximum(lb, 0.0) / scale  # the stop's violations
+        relax = ws.relaxation
+        if relax is None:
+            relax = ws.relaxation = _Relaxation(n, m)
+        relax.A[:, :n] = A_hat
+        relax.rows.UpdateCoefficients(relax.A, lb_hat, np.full(m, np.inf))
+        relax.caps.UpdateUpperBound(np.where(reachable & stop_in_box, t_stop, np.inf))
+        relax.box.UpdateLowerBound(lo)
+        relax.box.UpdateUpperBound(hi)
+        relax.solver.Solve(relax.prog, None, None, relax.result)
+        if relax.result.get_solution_result() != SolutionResult.kSolutionFound:
+            return None
+        v1 = np.clip(relax.result.GetSolution(relax.v), lo, hi)
+        if not math.isfinite(v1.sum()):
+            return None
+        # Stage 2: the QP with each row relaxed by what stage 1 left.
+        t1 = np.maximum(lb_hat - A_hat @ v1, 0.0)
+        if stop_in_box:
+            t1 = np.minimum(t1, t_stop)
+        lb2 = np.where(reachable, (lb_hat - t1 - tol) * scale, -np.inf)
+        v2 = self._solve(ws, v_nom, lo, hi, pairs, lb2)
+        v = v1 if v2 is None else np.clip(v2, lo, hi)
+        t = np.where(reachable, np.maximum(lb_hat - A_hat @ v, 0.0), 0.0)
+        if stop_in_box and np.any(t > t_stop + 2.0 * tol + 1e-9):
+            return None
+        return v
 
 
 def _inside(v: np.ndarray, pairs) -> bool:
@@ -667,6 +747,40 @@ def _inside(v: np.ndarray, pairs) -> bool:
         if not lo_j <= x <= hi_j:
             return False
     return True
+
+
+def _max_violation(A: np.ndarray, slack: np.ndarray) -> float:
+    """``max_i max(0, -slack_i) / ||b_i||`` over the rows with b_i != 0."""
+    norms = np.sqrt(np.einsum("ij,ij->i", A, A))
+    reachable = norms > _UNREACHABLE_ROW
+    if not reachable.any():
+        return 0.0
+    return float(np.max(np.maximum(-slack[reachable], 0.0) / norms[reachable]))
+
+
+class _Relaxation:
+    """Stage 1 of the relaxation, built once per workspace: ``min 1/2
+    ||t||^2`` over (v, t) s.t. ``A_hat v + t >= lb_hat``, ``0 <= t <= cap``,
+    ``lo <= v <= hi``."""
+
+    def __init__(self, n, m):
+        self.prog = MathematicalProgram()
+        self.v = self.prog.NewContinuousVariables(n, "v")
+        self.t = self.prog.NewContinuousVariables(m, "t")
+        self.prog.AddQuadraticCost(np.eye(m), np.zeros(m), self.t, is_convex=True)
+        self.A = np.zeros((m, n + m), order="F")
+        self.A[:, n:] = np.eye(m)
+        self.rows = self.prog.AddLinearConstraint(
+            self.A, np.zeros(m), np.full(m, np.inf), np.concatenate([self.v, self.t])
+        ).evaluator()
+        self.caps = self.prog.AddBoundingBoxConstraint(
+            np.zeros(m), np.full(m, np.inf), self.t
+        ).evaluator()
+        self.box = self.prog.AddBoundingBoxConstraint(
+            np.full(n, -np.inf), np.full(n, np.inf), self.v
+        ).evaluator()
+        self.solver = ClarabelSolver()
+        self.result = MathematicalProgramResult()
 
 
 class _Workspace:
@@ -689,6 +803,7 @@ class _Workspace:
         self.margin = self.diag[sl["margin"]]
         self.nominal = self.diag[sl["nominal_velocity"]]
         self.qp = WorkingSetQP(n, m, solver)
+        self.relaxation = None  # built at the first relaxed tick
         self.rows_solved = self.rounds = 0
         self._args = (plant, points, n, m, solver)
 
@@ -744,6 +859,7 @@ def AddVelocitySafetyFilter(
 
 
 __all__ = [
+    "QP_RELAXED",
     "QP_SOLVED",
     "STOP_CERTIFIED",
     "STOP_UNCERTIFIED",

@@ -29,6 +29,7 @@ from ptsf_drake.errors import (
 from ptsf_drake.robot_terms import ControlPoint
 from ptsf_drake.schedules import ExponentialSchedule, PrescribedTimeSchedule
 from ptsf_drake.velocity_filter import (
+    QP_RELAXED,
     QP_SOLVED,
     STOP_CERTIFIED,
     STOP_UNCERTIFIED,
@@ -319,22 +320,74 @@ def test_infeasible_rows_stop_the_arm(plant):
     assert diag[sl["qp_failures"]][0] == 1
 
 
-def test_stop_is_uncertified_when_a_ball_approaches(plant):
-    """A ball coming at the tool faster than alpha h allows: v = 0 does not
-    meet its row (status 2)."""
+def test_relaxation_beats_the_stop_when_a_ball_approaches(plant):
+    """A ball coming at the tool faster than the acceleration bound lets the
+    arm get away: the QP is infeasible, v = 0 does not meet the row either,
+    and the relaxation moves away as far as the box allows (status 3).
+
+    For one row and the box |v_j| <= a dt, the least violation is at the
+    box's vertex ``v_j = a dt sign(b_j)``: it violates the row by
+    ``(lb - a dt ||b||_1) / ||b||``, less than the stop's ``lb / ||b||``.
+    w2 does not move the tool (b_7 = 0): stage 2 sets it to v_nom's. One
+    period later the ball is farther from the relaxed tool than from a
+    stopped one."""
     ball = MovingSphereBarrier(radius_m=0.05, name="ball")
+    dt, a = 1e-3, 2.0
     dut = VelocitySafetyFilter(
         plant=plant,
         barriers=[PointBarrier(barrier=ball, point=TOOL)],
         schedule=ExponentialSchedule(rho=1.0),
-        velocity_limits=(-np.full(7, 1e-3), np.full(7, 1e-3)),
+        period_s=dt,
+        acceleration_limit=a,
         positions_input=True,
     )
     q = np.array(Q_START)
     p = tool_positions(plant, [q])[0]
-    c = p + np.array([0.2, 0.0, 0.0])
-    motion = {"ball": np.r_[c, -5.0, 0.0, 0.0, np.zeros(3)]}
-    v, diag = one_tick(dut, q, np.zeros(7), motion)
+    c, cdot = p + np.array([0.2, 0.0, 0.0]), np.array([-5.0, 0.0, 0.0])
+    motion = {"ball": np.r_[c, cdot, np.zeros(3)]}
+    v_nom = np.zeros(7)
+    v_nom[6] = 0.5 * a * dt
+    v, diag = one_tick(dut, q, v_nom, motion)
+    sl = dut.diagnostics_slices()
+    assert diag[sl["qp_status"]][0] == QP_RELAXED
+    ctx = dut.CreateDefaultContext()
+    dut.get_motion_input_port("ball").FixValue(ctx, motion["ball"])
+    A, lb, _, _ = dut.CalcRows(0.0, q, ctx)
+    b, step = A[0], a * dt
+    assert abs(b[6]) < 1e-12 * np.abs(b).max()
+    # At the vertex, up to stage 2's loosening of the row by the relaxation's
+    # tolerance 1e-9 (1 + |lb / ||b|||) (twice, for the solvers' accuracy).
+    norm = np.linalg.norm(b)
+    tol = 2e-9 * (1 + abs(lb[0] / norm)) * norm
+    assert np.all(np.abs(v) <= step * (1 + 1e-9))
+    assert 0 <= step * np.abs(b).sum() - b @ v <= tol
+    assert v[6] == pytest.approx(v_nom[6], rel=1e-6)
+    relaxed, stop = (lb[0] - b @ v) / norm, lb[0] / norm
+    assert 0 < relaxed < stop
+    assert diag[sl["max_violation"]][0] == pytest.approx(relaxed, rel=1e-9)
+    # One period on: the ball has moved; h along the relaxed command > stopped.
+    dut.get_motion_input_port("ball").FixValue(ctx, np.r_[c + dt * cdot, cdot, [0] * 3])
+    h_relaxed = dut.CalcRows(dt, q + dt * v, ctx)[2][0]
+    A_next, _, h_stop, _ = dut.CalcRows(dt, q, ctx)
+    h_stop = h_stop[0]
+    assert h_relaxed - h_stop == pytest.approx(dt * (A_next[0] @ v), rel=1e-3)
+    assert h_relaxed > h_stop
+
+
+def test_stop_is_uncertified_when_no_velocity_changes_the_row(plant):
+    """A ball coming at a point the joints do not move (the base): b = 0, no
+    command helps, the relaxation is skipped and the stop is kept, without a
+    guarantee (status 2)."""
+    ball = MovingSphereBarrier(radius_m=0.05, name="ball")
+    base = ControlPoint("base")
+    dut = VelocitySafetyFilter(
+        plant=plant,
+        barriers=[PointBarrier(barrier=ball, point=base)],
+        schedule=ExponentialSchedule(rho=1.0),
+        positions_input=True,
+    )
+    motion = {"ball": np.r_[0.3, 0.0, 0.0, -5.0, 0.0, 0.0, np.zeros(3)]}
+    v, diag = one_tick(dut, np.array(Q_START), np.ones(7), motion)
     assert np.all(v == 0.0)
     assert diag[dut.diagnostics_slices()["qp_status"]][0] == STOP_UNCERTIFIED
 
