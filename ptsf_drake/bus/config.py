@@ -1,0 +1,163 @@
+"""The guard's YAML: the filter, the robot, the bus, the time-outs.
+
+:class:`GuardConfig` is plain data, as :class:`~ptsf_drake.config.
+SafetyFilterConfig` (which it holds under ``safety_filter``); load it with
+:func:`LoadGuardConfig` (errors name the field) and build the guard's core
+with :func:`MakeGuardCore`. An example: ``models/panda_guard.yaml``.
+"""
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+from pydrake.common.yaml import yaml_load_typed
+from pydrake.multibody.parsing import Parser
+from pydrake.multibody.plant import AddMultibodyPlantSceneGraph, MultibodyPlant
+from pydrake.systems.framework import DiagramBuilder
+
+from ptsf_drake.bus.guard import GuardCore
+from ptsf_drake.bus.panda import PANDA_DRIVER_KD, AddPanda
+from ptsf_drake.config import (
+    CheckYamlKinds,
+    MakeSafetyFilterBarriers,
+    MakeSafetyFilterOptions,
+    MakeSchedule,
+    SafetyFilterConfig,
+    tagged_yaml,
+)
+from ptsf_drake.engine import FilterEngine
+from ptsf_drake.errors import ConfigurationError
+
+
+@dataclass
+class ChannelsConfig:
+    """The LCM channels (drake-franka-driver's defaults for the driver's)."""
+
+    status: str = "PANDA_STATUS"
+    nominal: str = "PANDA_COMMAND_NOMINAL"
+    command: str = "PANDA_COMMAND"
+
+
+@dataclass
+class GuardConfig:
+    """Everything the guard process reads (module docstring).
+
+    ``robot``: ``panda`` (ptsf_drake/bus/panda.py) or a model file (URDF,
+    SDFormat, MuJoCo XML) whose joints are actuated. ``lcm_url``: empty for
+    LCM's default (UDP multicast), ``memq://`` in one process. The period is
+    ``safety_filter.period_s`` (the driver's status period). ``hold_damping``
+    empty: the Panda driver's K_d. ``log_file`` empty: no log.
+    """
+
+    safety_filter: SafetyFilterConfig = field(default_factory=SafetyFilterConfig)
+    robot: str = "panda"
+    channels: ChannelsConfig = field(default_factory=ChannelsConfig)
+    lcm_url: str = ""
+    stale_status_periods: int = 5
+    nominal_timeout_s: float = 0.02
+    hold_damping: list[float] = field(default_factory=list)
+    driver_adds_gravity: bool = True
+    log_file: str = ""
+    log_flush_ticks: int = 100
+
+
+def LoadGuardConfig(
+    filename: str | Path | None = None, *, data: str | None = None
+) -> GuardConfig:
+    """A :class:`GuardConfig` from a file or a string.
+
+    Raises:
+        ConfigurationError: unreadable YAML, an unknown field, a value of the
+            wrong kind (the message gives its path).
+    """
+    if (filename is None) == (data is None):
+        raise ConfigurationError("give a filename or data, not both")
+    where = "guard config" if data is not None else f"{str(filename)!r}"
+    if data is None:
+        path = Path(filename)
+        if not path.is_file():
+            raise ConfigurationError(f"{where} does not exist")
+        data = path.read_text(encoding="utf-8")
+    try:
+        raw = tagged_yaml(data)
+    except yaml.YAMLError as e:
+        detail = " ".join(str(e).split())
+        raise ConfigurationError(f"{where} cannot be read as YAML: {detail}") from None
+    if raw is None:
+        raise ConfigurationError(f"{where} is empty; it needs a safety_filter")
+    try:
+        CheckYamlKinds(raw, GuardConfig, "")
+        return yaml_load_typed(schema=GuardConfig, data=data)
+    except ConfigurationError as e:
+        raise ConfigurationError(f"{where}: {e}") from None
+    except (RuntimeError, ValueError, TypeError) as e:
+        detail = " ".join(str(e).split())
+        raise ConfigurationError(f"{where}: {detail}") from None
+
+
+def MakeRobotPlant(robot: str, *, time_step: float = 0.0, scene_graph: bool = False):
+    """``(plant, scene_graph or None)`` of ``robot`` (GuardConfig.robot),
+    finalized; with ``scene_graph`` its geometry is registered (for
+    ``scene_barriers``)."""
+    if scene_graph:
+        builder = DiagramBuilder()
+        plant, sg = AddMultibodyPlantSceneGraph(builder, time_step)
+    else:
+        plant, sg = MultibodyPlant(time_step), None
+    if robot == "panda":
+        AddPanda(plant)
+    else:
+        path = Path(robot)
+        if not path.is_file():
+            raise ConfigurationError(
+                f"robot={robot!r} must be 'panda' or an existing model file"
+            )
+        Parser(plant).AddModels(str(path))
+    plant.Finalize()
+    if plant.num_actuators() != plant.num_velocities():
+        raise ConfigurationError(
+            f"robot={robot!r} has {plant.num_actuators()} actuators for "
+            f"{plant.num_velocities()} joints: the guard needs one per joint"
+        )
+    return plant, sg
+
+
+def MakeGuardCore(config: GuardConfig, **kwargs) -> GuardCore:
+    """The :class:`GuardCore` of ``config`` (``kwargs``: e.g. ``clock``)."""
+    if not isinstance(config, GuardConfig):
+        raise ConfigurationError(f"config={config!r} must be a GuardConfig")
+    sf = config.safety_filter
+    plant, sg = MakeRobotPlant(config.robot, scene_graph=sf.scene_barriers is not None)
+    options = MakeSafetyFilterOptions(sf, plant)
+    engine = FilterEngine(
+        plant=plant,
+        barriers=MakeSafetyFilterBarriers(sf, plant, sg),
+        schedule=MakeSchedule(sf.schedule),
+        implicit_damping_step_s=0.0,
+        **options,
+    )
+    kd = config.hold_damping or (
+        PANDA_DRIVER_KD.tolist() if config.robot == "panda" else None
+    )
+    if kd is None:
+        raise ConfigurationError(
+            f"hold_damping must be given for robot={config.robot!r} (N m s/rad "
+            "per joint)"
+        )
+    if isinstance(config.log_flush_ticks, bool) or config.log_flush_ticks < 1:
+        raise ConfigurationError(
+            f"log_flush_ticks={config.log_flush_ticks!r} must be an integer >= 1"
+        )
+    period = sf.period_s
+    if not (isinstance(period, int | float) and math.isfinite(period)):
+        raise ConfigurationError(f"safety_filter.period_s={period!r} must be > 0")
+    return GuardCore(
+        engine,
+        period_s=period,
+        stale_status_periods=config.stale_status_periods,
+        nominal_timeout_s=config.nominal_timeout_s,
+        hold_damping=kd,
+        driver_adds_gravity=config.driver_adds_gravity,
+        **kwargs,
+    )

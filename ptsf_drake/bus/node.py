@@ -1,0 +1,70 @@
+"""The guard on an LCM bus: :class:`GuardNode` (the process's loop body).
+
+It subscribes to the status and nominal channels of a ``DrakeLcm`` and, in
+:meth:`GuardNode.Spin`, handles what is pending (``HandleSubscriptions``),
+computes only the newest status (older ones queued behind it are counted as
+skipped: a late tick must not be followed by a later one), publishes the
+command, logs the tick and, when no status came, lets the core declare the
+status stale. Its handlers only copy bytes: they never raise into LCM.
+"""
+
+import time
+
+from ptsf_drake.bus.guard import GuardCore
+from ptsf_drake.bus.log import TickLog
+
+
+class GuardNode:
+    """``core`` on ``lcm`` (channels: status, nominal, command)."""
+
+    def __init__(
+        self,
+        core: GuardCore,
+        lcm,
+        *,
+        status_channel: str,
+        nominal_channel: str,
+        command_channel: str,
+        log: TickLog | None = None,
+    ):
+        self.core = core
+        self.lcm = lcm
+        self.command_channel = command_channel
+        self.log = log
+        self._statuses: list[tuple[bytes, float]] = []
+        self.published = 0
+        lcm.Subscribe(status_channel, self._OnStatus)
+        lcm.Subscribe(nominal_channel, self._OnNominal)
+
+    def _OnStatus(self, data: bytes) -> None:
+        self._statuses.append((bytes(data), self.core.clock()))
+
+    def _OnNominal(self, data: bytes) -> None:
+        self.core.OnNominal(bytes(data), self.core.clock())
+
+    def Spin(self, timeout_ms: int = 0) -> int:
+        """One round (module docstring); returns the messages handled."""
+        handled = self.lcm.HandleSubscriptions(timeout_ms)
+        while more := self.lcm.HandleSubscriptions(0):
+            handled += more
+        if self._statuses:
+            statuses, self._statuses = self._statuses, []
+            if len(statuses) > 1:
+                self.core.NoteSuperseded(len(statuses) - 1)
+            data, received = statuses[-1]
+            tick = self.core.OnStatus(data, received)
+        else:
+            tick = self.core.OnIdle(self.core.clock())
+        if tick is not None:
+            if tick.command is not None:
+                self.lcm.Publish(self.command_channel, tick.command.encode())
+                self.published += 1
+            if self.log is not None:
+                self.log.Write(tick.record)
+        return handled
+
+    def SpinFor(self, seconds: float, timeout_ms: int = 1) -> None:
+        """Spins for ``seconds`` of wall time."""
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            self.Spin(timeout_ms)
