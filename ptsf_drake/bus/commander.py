@@ -13,6 +13,10 @@ import numpy as np
 from ptsf_drake.bus.messages import DecodeStatus, MalformedMessageError, TorqueCommand
 from ptsf_drake.errors import ConfigurationError
 
+#: The Panda's sweep of joint 1 (tests/test_scene.py's start and goal).
+PANDA_Q_START = np.array([-1.2, 0.2, 0.0, -1.9, 0.0, 2.1, 0.8])
+PANDA_Q_GOAL = np.array([1.2, 0.2, 0.0, -1.9, 0.0, 2.1, 0.8])
+
 #: Joint gains for the Panda (N m/rad, N m s/rad): stiff on the heavy joints,
 #: soft on the wrist (whose links are light: a 1-2 ms delay would make stiff
 #: wrist gains unstable).

@@ -1,0 +1,74 @@
+"""A scripted commander on the bus: joint waypoints, nominal torques.
+
+  python -m ptsf_drake.tools.commander [--duration 10] [--lcm-url URL] \\
+      [--status-channel PANDA_STATUS] [--nominal-channel PANDA_COMMAND_NOMINAL] \\
+      [--segment-s 2.0] [--waypoints "q1 ... q7; q1 ... q7; ..."]
+
+It answers every status with a gravity-free torque command
+(``WaypointCommander``: a PD along the waypoints; default: the Panda's sweep
+of joint 1 from -1.2 to 1.2 rad and back, through the box and the ball of
+models/panda_guard.yaml). It knows nothing of the obstacles; put the guard
+between it and the arm.
+"""
+
+import argparse
+import json
+import signal
+import sys
+import time
+
+import numpy as np
+from pydrake.lcm import DrakeLcm
+
+from ptsf_drake.bus.commander import PANDA_Q_GOAL, PANDA_Q_START, WaypointCommander
+
+
+def _parser():
+    p = argparse.ArgumentParser(
+        prog="python -m ptsf_drake.tools.commander",
+        description=__doc__.split("\n")[0],
+    )
+    p.add_argument("--duration", type=float, default=10.0)
+    p.add_argument("--lcm-url", default="")
+    p.add_argument("--status-channel", default="PANDA_STATUS")
+    p.add_argument("--nominal-channel", default="PANDA_COMMAND_NOMINAL")
+    p.add_argument("--segment-s", type=float, default=2.0)
+    p.add_argument("--waypoints", default=None)
+    return p
+
+
+def main(argv=None) -> int:
+    args = _parser().parse_args(argv)
+    if args.waypoints:
+        waypoints = [
+            [float(x) for x in row.split()] for row in args.waypoints.split(";")
+        ]
+    else:
+        waypoints = [PANDA_Q_START, PANDA_Q_GOAL, PANDA_Q_START]
+    commander = WaypointCommander(
+        np.array(waypoints), [args.segment_s] * (len(waypoints) - 1)
+    )
+    lcm = DrakeLcm(args.lcm_url)
+    statuses = []
+    lcm.Subscribe(args.status_channel, lambda d: statuses.append(bytes(d)))
+    sent = 0
+    signal.signal(signal.SIGTERM, signal.default_int_handler)  # as Ctrl-C
+    print(json.dumps({"ready": True}), flush=True)
+    end = time.monotonic() + args.duration
+    try:
+        while time.monotonic() < end:
+            lcm.HandleSubscriptions(1)
+            if statuses:
+                nominal = commander.OnStatus(statuses[-1])  # the newest only
+                statuses.clear()
+                if nominal is not None:
+                    lcm.Publish(args.nominal_channel, nominal.encode())
+                    sent += 1
+    except KeyboardInterrupt:
+        pass
+    print(json.dumps({"summary": {"sent": sent}}), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

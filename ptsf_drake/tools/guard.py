@@ -1,0 +1,95 @@
+"""The guard process: the safety filter between a commander and the driver.
+
+  python -m ptsf_drake.tools.guard --config models/panda_guard.yaml \\
+      [--log guard.jsonl] [--duration 10] [--lcm-url URL]
+
+It subscribes to the status and nominal channels of the config
+(``GuardConfig``, ptsf_drake/bus/config.py), runs the filter once per status
+(``GuardCore``) and publishes the safe command on the driver's channel, in a
+``HandleSubscriptions(1 ms)`` loop; the faults' answers are in
+ptsf_drake/bus/guard.py and docs/hardware.md. Every tick goes to the log
+(JSON lines, flushed every ``log_flush_ticks``); on Ctrl-C, SIGTERM or
+``--duration`` it writes the summary (counts: ticks, holds, malformed, stale,
+missed deadlines) to the log and to stdout as one JSON line.
+"""
+
+import argparse
+import json
+import signal
+import sys
+import time
+
+from pydrake.lcm import DrakeLcm
+
+from ptsf_drake.bus.config import LoadGuardConfig, MakeGuardCore
+from ptsf_drake.bus.log import TickLog
+from ptsf_drake.bus.node import GuardNode
+from ptsf_drake.errors import PtsfError
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m ptsf_drake.tools.guard", description=__doc__.split("\n")[0]
+    )
+    p.add_argument("--config", required=True, help="the guard's YAML (GuardConfig)")
+    p.add_argument("--log", default=None, help="the tick log (default: log_file)")
+    p.add_argument("--duration", type=float, default=None, help="seconds, then exit")
+    p.add_argument("--lcm-url", default=None, help="overrides lcm_url")
+    return p
+
+
+def main(argv=None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        config = LoadGuardConfig(args.config)
+        core = MakeGuardCore(config)
+    except PtsfError as e:
+        print(f"guard: {e}", file=sys.stderr)
+        return 2
+    url = config.lcm_url if args.lcm_url is None else args.lcm_url
+    lcm = DrakeLcm(url)
+    log_path = args.log if args.log is not None else config.log_file
+    log = None
+    if log_path:
+        header = dict(
+            config=str(args.config),
+            robot=config.robot,
+            period_s=core.period_s,
+            rows=[
+                getattr(b, "label", None) or getattr(b, "name", str(i))
+                for i, b in enumerate(core.engine.barriers)
+            ],
+            channels=vars(config.channels),
+        )
+        log = TickLog(log_path, header, flush_ticks=config.log_flush_ticks)
+    ch = config.channels
+    node = GuardNode(
+        core,
+        lcm,
+        status_channel=ch.status,
+        nominal_channel=ch.nominal,
+        command_channel=ch.command,
+        log=log,
+    )
+    signal.signal(signal.SIGTERM, signal.default_int_handler)  # as Ctrl-C
+    print(
+        json.dumps({"ready": True, "status": ch.status, "command": ch.command}),
+        flush=True,
+    )
+    end = time.monotonic() + args.duration if args.duration else float("inf")
+    try:
+        while time.monotonic() < end:
+            node.Spin(1)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        summary = core.Summary()
+        summary["published"] = node.published
+        if log is not None:
+            log.Close(summary)
+        print(json.dumps({"summary": summary}), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

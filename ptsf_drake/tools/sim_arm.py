@@ -1,0 +1,170 @@
+"""A simulated Panda on the bus, in real time, as its driver behaves.
+
+  python -m ptsf_drake.tools.sim_arm [--duration 10] [--lcm-url URL] \\
+      [--status-channel PANDA_STATUS] [--command-channel PANDA_COMMAND] \\
+      [--expire-s 0.05] [--record arm.npz] \\
+      [--command-delay-periods 0] [--drop-status 0] [--drop-command 0] \\
+      [--burst FIRST_S:LENGTH_S ...]
+
+Every period (1 ms) it publishes ``lcmt_panda_status`` (utime: the wall clock
+at start plus the plant's time, microseconds), applies the last torque
+command (``SimArm``: FCI's gravity compensation added; its watchdog's gravity
+compensation and damping after ``--expire-s`` without a fresh command) and
+steps the plant, sleeping to keep real time. The fault options act on its
+side of the bus: commands applied N periods late, statuses or commands
+dropped at random (seeded), all dropped in bursts. At exit it prints one
+JSON line: ticks, the watchdog's ticks, overruns (periods it ran late),
+dropped messages and the status-to-command latency (median, p99, max, in
+ms: from a status's publication to the arrival of the command answering it,
+matched by utime); ``--record`` saves t, q, v, the watchdog flags and the
+latencies (npz).
+"""
+
+import argparse
+import json
+import signal
+import sys
+import time
+
+import numpy as np
+from pydrake.lcm import DrakeLcm
+
+from ptsf_drake.bus.commander import PANDA_Q_START
+from ptsf_drake.bus.loop import FaultyLink
+from ptsf_drake.bus.messages import DecodeTorqueCommand, MalformedMessageError
+from ptsf_drake.bus.panda import PANDA_DRIVER_KD, MakePandaPlant
+from ptsf_drake.bus.sim_arm import SimArm
+
+
+def _parser():
+    p = argparse.ArgumentParser(
+        prog="python -m ptsf_drake.tools.sim_arm", description=__doc__.split("\n")[0]
+    )
+    p.add_argument("--duration", type=float, default=10.0)
+    p.add_argument("--period", type=float, default=1e-3)
+    p.add_argument("--lcm-url", default="")
+    p.add_argument("--status-channel", default="PANDA_STATUS")
+    p.add_argument("--command-channel", default="PANDA_COMMAND")
+    p.add_argument("--expire-s", type=float, default=0.05)
+    p.add_argument("--record", default=None)
+    p.add_argument("--command-delay-periods", type=int, default=0)
+    p.add_argument("--drop-status", type=float, default=0.0)
+    p.add_argument("--drop-command", type=float, default=0.0)
+    p.add_argument("--burst", action="append", default=[], help="FIRST_S:LENGTH_S")
+    p.add_argument("--seed", type=int, default=0)
+    return p
+
+
+def _bursts(items, period):
+    out = []
+    for item in items:
+        first, length = (float(x) for x in item.split(":"))
+        out.append((round(first / period), max(1, round(length / period))))
+    return out
+
+
+def _stats(latencies_s) -> dict:
+    if not len(latencies_s):
+        return {"count": 0}
+    ms = 1e3 * np.asarray(latencies_s)
+    return {
+        "count": len(ms),
+        "median_ms": float(np.median(ms)),
+        "p99_ms": float(np.percentile(ms, 99)),
+        "max_ms": float(ms.max()),
+    }
+
+
+def main(argv=None) -> int:
+    args = _parser().parse_args(argv)
+    lcm = DrakeLcm(args.lcm_url)
+    utime0 = int(time.time() * 1e6)
+    arm = SimArm(
+        MakePandaPlant(args.period),
+        PANDA_Q_START,
+        kd=PANDA_DRIVER_KD,
+        expire_s=args.expire_s,
+        utime0=utime0,
+    )
+    bursts = _bursts(args.burst, args.period)
+    status_link = FaultyLink(drop=args.drop_status, bursts=bursts, seed=args.seed)
+    command_link = FaultyLink(
+        delay_periods=args.command_delay_periods,
+        drop=args.drop_command,
+        bursts=bursts,
+        seed=args.seed + 1,
+    )
+    received = []
+    lcm.Subscribe(args.command_channel, lambda d: received.append(bytes(d)))
+    published_at: dict[int, float] = {}
+    latencies = []
+    t, q, v, wd = [], [], [], []
+    overruns = 0
+    steps = round(args.duration / args.period)
+    signal.signal(signal.SIGTERM, signal.default_int_handler)  # as Ctrl-C
+    start = time.monotonic()
+    try:
+        for k in range(steps):
+            status = arm.Status()
+            status_link.Send(k, status.encode())
+            for data in status_link.Due(k):
+                lcm.Publish(args.status_channel, data)
+                published_at[status.utime] = time.monotonic()
+            # Until the period ends: take the commands as they come.
+            deadline = start + (k + 1) * args.period
+            while True:
+                remaining_ms = int((deadline - time.monotonic()) * 1e3)
+                lcm.HandleSubscriptions(max(0, min(remaining_ms, 1)))
+                if time.monotonic() >= deadline - 2e-4:
+                    break
+            now = time.monotonic()
+            for data in received:
+                try:
+                    utime, _ = DecodeTorqueCommand(data, arm.n)
+                except MalformedMessageError:
+                    utime = None
+                sent = published_at.pop(utime, None)
+                if sent is not None:
+                    latencies.append(now - sent)
+                command_link.Send(k, data)
+            received.clear()
+            for data in command_link.Due(k):
+                arm.OnCommand(data)
+            if len(published_at) > 1000:
+                for key in sorted(published_at)[:-1000]:
+                    del published_at[key]
+            arm.Step()
+            t.append(arm.context.get_time())
+            q.append(arm.q)
+            v.append(arm.v)
+            wd.append(arm.last_watchdog)
+            if time.monotonic() > deadline + args.period:
+                overruns += 1
+    except KeyboardInterrupt:
+        pass
+    summary = dict(
+        ticks=len(t),
+        wall_s=time.monotonic() - start,
+        watchdog_ticks=arm.watchdog_ticks,
+        commanded_ticks=arm.commanded_ticks,
+        malformed_commands=arm.malformed,
+        overruns=overruns,
+        dropped_status=status_link.dropped,
+        dropped_command=command_link.dropped,
+        latency=_stats(latencies),
+    )
+    if args.record:
+        np.savez(
+            args.record,
+            t=np.array(t),
+            q=np.array(q),
+            v=np.array(v),
+            watchdog=np.array(wd),
+            latency_s=np.array(latencies),
+        )
+    print(json.dumps({"summary": summary}), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
