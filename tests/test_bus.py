@@ -148,6 +148,33 @@ def test_a_stale_nominal_gives_the_hold_once_and_is_never_replayed(config):
     tick = core.OnStatus(_status(40), clock.now)
     assert tick.record["mode"] == MODE_FILTER
     assert any("nominal back" in f for f in tick.record["faults"])
+    # A second episode is said again.
+    clock.now += 2 * config.nominal_timeout_s
+    tick = core.OnStatus(_status(41), clock.now)
+    assert tick.record["mode"] == MODE_HOLD
+    assert core.counters.stale_nominal_events == 2
+
+
+def test_the_filter_time_is_the_status_utime_not_the_wall_clock(config):
+    # Moving towards the box: its rows act, and the PTSf gains (eq. 12) change
+    # with t. Two statuses, the same state and receipt time, 2.9 s apart by
+    # their utime: the commands are the engine's at t = 0 and t = 2.9 s.
+    clock = FakeClock()
+    core = MakeGuardCore(config, clock=clock)
+    reference = MakeGuardCore(config, clock=clock).engine
+    v = np.array([1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    tau = np.array([30.0, 0, 0, 0, 0, 0, 0])
+    got = []
+    for utime in (1_000_000, 3_900_000):
+        core.OnNominal(TorqueCommand(utime, tau).encode(), 0.0)
+        tick = core.OnStatus(StatusMessage(utime, Q_START, v).encode(), 0.0)
+        t = (utime - 1_000_000) * 1e-6
+        assert tick.record["t"] == pytest.approx(t)
+        g = core.gravity(Q_START)
+        want = reference.Solve(t, Q_START, v, tau + g).tau_safe - g
+        np.testing.assert_allclose(_torques(tick), want, rtol=1e-9, atol=1e-9)
+        got.append(_torques(tick))
+    assert np.abs(got[0] - got[1]).max() > 1.0  # t matters here
 
 
 def _bad_nominals():
