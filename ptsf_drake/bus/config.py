@@ -96,12 +96,14 @@ def LoadGuardConfig(
         raise ConfigurationError(f"{where}: {detail}") from None
 
 
-def MakeRobotPlant(robot: str, *, time_step: float = 0.0, scene_graph: bool = False):
+def MakeRobotPlant(
+    robot: str, *, time_step: float = 0.0, scene_graph: bool = False, builder=None
+):
     """``(plant, scene_graph or None)`` of ``robot`` (GuardConfig.robot),
     finalized; with ``scene_graph`` its geometry is registered (for
-    ``scene_barriers``)."""
+    ``scene_barriers``), in ``builder`` if given."""
     if scene_graph:
-        builder = DiagramBuilder()
+        builder = builder if builder is not None else DiagramBuilder()
         plant, sg = AddMultibodyPlantSceneGraph(builder, time_step)
     else:
         plant, sg = MultibodyPlant(time_step), None

@@ -297,6 +297,7 @@ class GuardCore:
             safe=result.tau_safe.tolist(),
             command=tau_msg.tolist(),
             h=result.h.tolist(),
+            nu=None if result.nu is None else result.nu.tolist(),
             qp_status=int(result.status),
         )
         latency = self.clock() - received_s

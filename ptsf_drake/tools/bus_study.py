@@ -1,0 +1,147 @@
+"""The guard's fault study: each fault injected on the bus, its outcome.
+
+  python -m ptsf_drake.tools.bus_study [--config models/panda_guard.yaml] \\
+      [--margin EPS] [--duration 2.5] [--out docs/bus_faults.csv]
+
+In one process on ``memq://``, in lockstep at the config's period
+(``ptsf_drake.bus.loop``: deterministic, no wall clock), the Panda sweeps
+joint 1 through the box and the ball (``WaypointCommander``, 2 s) behind the
+guard, once per case: no fault; the commands 1, 2 and 5 periods late;
+statuses and commands dropped at 1 % and 10 %; all dropped in bursts of 20
+and 100 ms as the hand reaches the box; the commander killed; the guard
+killed; and no guard at all. Per case: the least h over every row along the
+arm's motion (h < 0: a row violated), the guard's holds and skipped
+statuses, the arm's watchdog ticks, the final distance to the goal.
+
+Delay and the margin: a command d periods late applies the acceleration
+computed d periods ago, off by about ``||nu_k - nu_{k-d}||``; the rows hold
+for an acceleration error up to ``margin_rad_s2`` (docs/robustness.md, item
+3). The study prints that error's p99 and max along the no-fault run, so
+the delay the margin covers can be read off.
+"""
+
+import argparse
+import csv
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ptsf_drake.bus.commander import PANDA_Q_GOAL, PANDA_Q_START, WaypointCommander
+from ptsf_drake.bus.config import LoadGuardConfig, MakeGuardCore
+from ptsf_drake.bus.loop import ArmClock, FaultyLink, RunInProcess
+from ptsf_drake.bus.panda import PANDA_DRIVER_KD, MakePandaPlant
+from ptsf_drake.bus.sim_arm import SimArm
+
+_ROOT = Path(__file__).resolve().parents[2]
+
+
+def _cases(period):
+    burst_at = round(0.55 / period)
+
+    def both(**kw):
+        return dict(
+            status_link=FaultyLink(seed=1, **kw), command_link=FaultyLink(seed=2, **kw)
+        )
+
+    return {
+        "no fault": {},
+        "command 1 period late": dict(command_link=FaultyLink(delay_periods=1)),
+        "command 2 periods late": dict(command_link=FaultyLink(delay_periods=2)),
+        "command 5 periods late": dict(command_link=FaultyLink(delay_periods=5)),
+        "1 % dropped": both(drop=0.01),
+        "10 % dropped": both(drop=0.10),
+        "20 ms burst dropped": both(bursts=[(burst_at, round(0.02 / period))]),
+        "100 ms burst dropped": both(bursts=[(burst_at, round(0.1 / period))]),
+        "commander killed at 0.6 s": dict(commander_dies_s=0.6),
+        "guard killed at 0.6 s": dict(guard_dies_s=0.6),
+        "no guard": {"guarded": False},
+    }
+
+
+def RunCase(config, duration_s, guarded=True, **faults):
+    """One case: (LoopResult, h along the motion, the guard's core)."""
+    period = config.safety_filter.period_s
+    arm = SimArm(MakePandaPlant(period), PANDA_Q_START, kd=PANDA_DRIVER_KD)
+    commander = WaypointCommander([PANDA_Q_START, PANDA_Q_GOAL], [2.0])
+    core = MakeGuardCore(config, clock=ArmClock(arm))
+    result = RunInProcess(
+        arm, commander, core if guarded else None, duration_s, **faults
+    )
+    engine = core.engine
+    rows = engine.BindRows()
+    h = np.array([engine.CalcRows(0.0, q, np.zeros(7), rows)[2] for q in result.q[::2]])
+    return result, h, core
+
+
+def _delay_error(records, d):
+    nu = np.array([r["nu"] for r in records if r.get("nu") is not None])
+    if len(nu) <= d:
+        return np.nan, np.nan
+    err = np.linalg.norm(nu[d:] - nu[:-d], axis=1)
+    return float(np.percentile(err, 99)), float(err.max())
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m ptsf_drake.tools.bus_study")
+    p.add_argument("--config", default=str(_ROOT / "models" / "panda_guard.yaml"))
+    p.add_argument("--margin", type=float, default=None, help="margin_rad_s2")
+    p.add_argument("--duration", type=float, default=2.5)
+    p.add_argument("--out", default=None, help="a CSV of the table")
+    args = p.parse_args(argv)
+    config = LoadGuardConfig(args.config)
+    if args.margin is not None:
+        config.safety_filter.margin_rad_s2 = args.margin
+    eps = config.safety_filter.margin_rad_s2
+    period = config.safety_filter.period_s
+    rows = []
+    print(f"margin_rad_s2 = {eps:g}, period = {period * 1e3:g} ms")
+    header = (
+        "case",
+        "min_h",
+        "worst_row",
+        "safe",
+        "holds",
+        "skipped_status",
+        "arm_watchdog_ticks",
+        "goal_error_rad",
+        "wall_s",
+    )
+    print(" | ".join(header))
+    for name, faults in _cases(period).items():
+        start = time.perf_counter()
+        result, h, core = RunCase(config, args.duration, **faults)
+        worst = np.unravel_index(np.argmin(h), h.shape)[1]
+        label = getattr(core.engine.barriers[worst], "label", str(worst))
+        guarded = faults.get("guarded", True)
+        row = (
+            name,
+            f"{h.min():.2e}",
+            label,
+            "yes" if h.min() >= -1e-4 else "NO",
+            core.counters.holds if guarded else "",
+            core.counters.skipped_status if guarded else "",
+            result.arm.watchdog_ticks,
+            f"{np.abs(result.q[-1] - PANDA_Q_GOAL).max():.3f}",
+            f"{time.perf_counter() - start:.1f}",
+        )
+        rows.append(row)
+        print(" | ".join(str(x) for x in row), flush=True)
+        if name == "no fault":
+            for d in (1, 2, 5):
+                p99, worst_err = _delay_error(result.records, d)
+                print(
+                    f"  ||nu_k - nu_(k-{d})||: p99 {p99:.3g}, max {worst_err:.3g} "
+                    f"rad/s^2 (margin {eps:g})"
+                )
+    if args.out:
+        with open(args.out, "w", newline="") as f:
+            writer = csv.writer(f)
+            writer.writerow(header)
+            writer.writerows(rows)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
