@@ -91,6 +91,7 @@ def main(argv=None) -> int:
     p.add_argument("--duration", type=float, default=5.0)
     p.add_argument("--cases", default="all", help="'all' or names joined by ','")
     p.add_argument("--out", default=None)
+    p.add_argument("--keep", default=None, help="a folder: keep each case's files")
     args = p.parse_args(argv)
     names = list(CASES) if args.cases == "all" else args.cases.split(",")
     engine = MakeGuardCore(LoadGuardConfig(args.config)).engine
@@ -107,13 +108,19 @@ def main(argv=None) -> int:
         "arm_watchdog_ticks",
         "arm_overruns",
         "min_h",
+        "worst_row",
         "safe",
     )
     print(" | ".join(header), flush=True)
     table = []
     for name in names:
-        with tempfile.TemporaryDirectory() as tmp:
-            out = RunCase(args.config, CASES[name], args.duration, Path(tmp))
+        if args.keep:
+            folder = Path(args.keep) / name.replace(" ", "_").replace("%", "pc")
+            folder.mkdir(parents=True, exist_ok=True)
+            out = RunCase(args.config, CASES[name], args.duration, folder)
+        else:
+            with tempfile.TemporaryDirectory() as tmp:
+                out = RunCase(args.config, CASES[name], args.duration, Path(tmp))
         arm, guard, rec = out["arm"], out["guard"], out["record"]
         lat = arm.get("latency", {})
         h = np.array(
@@ -131,6 +138,7 @@ def main(argv=None) -> int:
             arm.get("watchdog_ticks"),
             arm.get("overruns"),
             f"{h.min():.2e}",
+            engine.barriers[int(np.argmin(h.min(axis=0)))].label,
             "yes" if h.min() >= -1e-4 else "NO",
         )
         table.append(row)
