@@ -31,7 +31,7 @@ from ptsf_drake.barriers import (
     inflated,
 )
 from ptsf_drake.barriers.scene_distance import SceneQueries, scene_distance_rows
-from ptsf_drake.errors import ConfigurationError
+from ptsf_drake.errors import ConfigurationError, UnsafeInitialStateError
 from ptsf_drake.robot_terms import ControlPoint
 from ptsf_drake.safety_filter import SafetyFilter
 from ptsf_drake.scene import scene_barriers
@@ -351,6 +351,18 @@ def test_bad_distance_rows(scene, obj):
         )
     with pytest.raises(ConfigurationError, match="welded to the world"):
         scene_distance_rows(plant, rows_of(scene_graph, ids, [("oct", "box")]), [0, 0])
+    # An unsafe start names the row: the tip ball inside the octahedron.
+    dut = VelocitySafetyFilter(
+        plant=plant,
+        barriers=rows_of(scene_graph, ids, [("tip", "oct")]),
+        schedule=PrescribedTimeSchedule(T=2.0, c=1.0, mu2_max=4.0),
+        positions_input=True,
+    )
+    sim = Simulator(dut)
+    dut.get_state_input_port().FixValue(sim.get_mutable_context(), [0.456, 1.113])
+    dut.get_nominal_velocity_input_port().FixValue(sim.get_mutable_context(), [0, 0])
+    with pytest.raises(UnsafeInitialStateError, match="oct@tip"):
+        sim.Initialize()
     # A filter on another plant than the scene's.
     _, other, _, _, _ = build(obj)
     with pytest.raises(ConfigurationError, match="not registered"):
