@@ -14,7 +14,7 @@ Convex obstacle between samples.
 import numpy as np
 import pytest
 from conftest import PLANAR_ARM_URDF
-from pydrake.geometry import Box, Convex, HalfSpace, Mesh, Sphere
+from pydrake.geometry import Box, Convex, GeometryFrame, HalfSpace, Mesh, Sphere
 from pydrake.math import RigidTransform, RollPitchYaw
 from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import AddMultibodyPlantSceneGraph, CoulombFriction
@@ -363,6 +363,24 @@ def test_bad_distance_rows(scene, obj):
     dut.get_nominal_velocity_input_port().FixValue(sim.get_mutable_context(), [0, 0])
     with pytest.raises(UnsafeInitialStateError, match="oct@tip"):
         sim.Initialize()
+    # A scene with another geometry source with frames (its poses unset).
+    builder = DiagramBuilder()
+    plant2, sg2 = AddMultibodyPlantSceneGraph(builder, 0.0)
+    Parser(plant2).AddModelsFromString(PLANAR_ARM_URDF, "urdf")
+    tip = plant2.RegisterCollisionGeometry(
+        plant2.GetBodyByName("tip"), RigidTransform(), Sphere(TIP_R), "tip", FRICTION
+    )
+    ball = plant2.RegisterCollisionGeometry(
+        plant2.world_body(), RigidTransform(BALL_C), Sphere(BALL_R), "ball", FRICTION
+    )
+    source = sg2.RegisterSource("other")
+    sg2.RegisterFrame(source, GeometryFrame("moving"))
+    plant2.Finalize()
+    row = SceneDistanceBarrier(scene_graph=sg2, geometry_a=tip, geometry_b=ball)
+    with pytest.raises(
+        ConfigurationError, match=r"other sources with frames \(other\)"
+    ):
+        scene_distance_rows(plant2, [row], [0.0, 0.0])
     # A filter on another plant than the scene's.
     _, other, _, _, _ = build(obj)
     with pytest.raises(ConfigurationError, match="not registered"):

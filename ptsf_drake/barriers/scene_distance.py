@@ -74,6 +74,20 @@ class SceneQueries:
                 "distance rows: give the filter the plant built with that "
                 "scene_graph (AddMultibodyPlantSceneGraph), finalized"
             )
+        world = inspector.world_frame_id()
+        others = [
+            inspector.GetName(source)
+            for source in inspector.GetAllSourceIds()
+            if source != plant.get_source_id()
+            and any(f != world for f in inspector.FramesForSource(source))
+        ]
+        if others:
+            raise ConfigurationError(
+                "the distance rows set only the plant's geometry poses, but the "
+                f"scene_graph has other sources with frames ({', '.join(others)}); "
+                "give the filter a scene of the plant alone (e.g. the "
+                "controller's copy)"
+            )
         self.plant = plant
         self.scene_graph = scene_graph
         self.inspector = inspector
