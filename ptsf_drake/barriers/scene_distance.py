@@ -31,7 +31,7 @@ plant's geometry poses at the filter's own plant context
 query object is its query output port. The filter's plant must be the one
 registered with that SceneGraph (e.g. the controller's copy of the scene,
 built with ``AddMultibodyPlantSceneGraph``), and the scene must have no other
-geometry source with frames (their poses would be unset).
+geometry source with frames (their poses would be unset; refused).
 
 **Relative degree 1 only.** The rows give no ``hddot_drift`` (it needs the
 distance's Hessian): :class:`SceneDistanceRows` has ``second_order = False``
