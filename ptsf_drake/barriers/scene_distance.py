@@ -31,7 +31,7 @@ plant's geometry poses at the filter's own plant context
 query object is its query output port. The filter's plant must be the one
 registered with that SceneGraph (e.g. the controller's copy of the scene,
 built with ``AddMultibodyPlantSceneGraph``), and the scene must have no other
-geometry source with frames (their poses would be unset).
+geometry source with frames (their poses would be unset; refused).
 
 **Relative degree 1 only.** The rows give no ``hddot_drift`` (it needs the
 distance's Hessian): :class:`SceneDistanceRows` has ``second_order = False``
@@ -73,6 +73,20 @@ class SceneQueries:
                 "the filter's plant is not registered with the scene_graph of its "
                 "distance rows: give the filter the plant built with that "
                 "scene_graph (AddMultibodyPlantSceneGraph), finalized"
+            )
+        world = inspector.world_frame_id()
+        others = [
+            inspector.GetName(source)
+            for source in inspector.GetAllSourceIds()
+            if source != plant.get_source_id()
+            and any(f != world for f in inspector.FramesForSource(source))
+        ]
+        if others:
+            raise ConfigurationError(
+                "the distance rows set only the plant's geometry poses, but the "
+                f"scene_graph has other sources with frames ({', '.join(others)}); "
+                "give the filter a scene of the plant alone (e.g. the "
+                "controller's copy)"
             )
         self.plant = plant
         self.scene_graph = scene_graph
