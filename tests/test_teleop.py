@@ -46,7 +46,7 @@ def test_ptsf_keeps_every_pair_out(runs):
     # never failed.
     assert np.abs(run.v_cmd - run.v_nom).max() > 0.05
     assert run.summary["qp_failures"] == 0
-    # The servo followed: the arm within 2 cm rad of q_d all along.
+    # The servo followed: every joint within 0.02 rad of q_d all along.
     assert np.abs(run.q - run.q_d).max() < 0.02
 
 

@@ -26,7 +26,11 @@ IK with Drake's own ``CollisionConstraint`` in its recipe, no filter).
 ``--compare`` runs the four on the same scene and path
 (:func:`compare`, :func:`comparison_markdown`). Obstacles come from the
 scene (``scene_barriers``); with ``--meshcat`` the filter's h bars are drawn
-(:class:`~ptsf_drake.examples.hbars.HBarsVisualizer`).
+(:class:`~ptsf_drake.examples.hbars.HBarsVisualizer`) and the simulation runs
+at real time. The PTSf's T is the end of the scripted path (2.75 s by
+default) in both modes: past T its gain stays at c mu2_max = 50 s^-1 (an ESf
+with rho = 50), which is what a slider session runs on after the first
+seconds.
 """
 
 import contextlib
