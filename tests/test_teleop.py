@@ -86,6 +86,8 @@ def test_bad_arguments_give_clear_errors(capsys):
         (["--duration", "-2"], "--duration=-2.0 must be a number > 0"),
         (["--duration", "nan"], "'nan' is not finite"),
         (["--compare", "--meshcat"], "--compare runs headless"),
+        (["--k-vx", "0"], "--k-vx=0.0 must be a number > 0"),
+        (["--acceleration-limit", "-5"], "--acceleration-limit=-5.0 must be"),
     ):
         with pytest.raises(SystemExit) as exit_info:
             teleop.main(argv)

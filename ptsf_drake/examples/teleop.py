@@ -262,15 +262,18 @@ def MakeTeleopDiagram(
     move_s: float = 2.5,
     period_s: float = PERIOD_S,
     k_vx: float = K_VX,
+    acceleration_limit: float = ACCELERATION_LIMIT,
     meshcat: Meshcat | None = None,
 ) -> TeleopDiagram:
     """The example's diagram (module docstring) for ``robot`` and ``method``
-    (``k_vx``: the IK's pose gain K_VX)."""
+    (``k_vx``: the IK's pose gain K_VX; ``acceleration_limit``: the filter's,
+    rad/s^2)."""
     scene = robot_scene(robot)
     method = _check_method(method)
     move_s = _check_positive(move_s, "move_s")
     period_s = _check_positive(period_s, "period_s")
     k_vx = _check_positive(k_vx, "k_vx")
+    acceleration_limit = _check_positive(acceleration_limit, "acceleration_limit")
 
     builder = DiagramBuilder()
     plant, scene_graph = AddMultibodyPlantSceneGraph(builder, PLANT_STEP_S)
@@ -379,7 +382,7 @@ def MakeTeleopDiagram(
                 period_s=period_s,
                 curvature_bound=_curvature_bounds(plant, barriers),
                 velocity_limits=(-scene.velocity_limit, scene.velocity_limit),
-                acceleration_limit=ACCELERATION_LIMIT,
+                acceleration_limit=acceleration_limit,
                 positions_input=True,
             ),
         )
@@ -481,6 +484,7 @@ def simulate_teleop(
     move_s: float = 2.5,
     period_s: float = PERIOD_S,
     k_vx: float = K_VX,
+    acceleration_limit: float = ACCELERATION_LIMIT,
     meshcat: Meshcat | None = None,
     realtime_rate: float = 0.0,
     tick_samples: int = 200,
@@ -488,7 +492,13 @@ def simulate_teleop(
     """Builds and simulates the example; returns the run with its measures."""
     duration_s = _check_positive(duration_s, "duration_s")
     teleop = MakeTeleopDiagram(
-        robot, method, move_s=move_s, period_s=period_s, k_vx=k_vx, meshcat=meshcat
+        robot,
+        method,
+        move_s=move_s,
+        period_s=period_s,
+        k_vx=k_vx,
+        acceleration_limit=acceleration_limit,
+        meshcat=meshcat,
     )
     plant, diagram = teleop.plant, teleop.diagram
     simulator = Simulator(diagram)
@@ -662,7 +672,8 @@ def _median_max(seconds) -> dict:
 
 def compare(
     robot: str = "baxter", *, duration_s: float = 4.0, move_s: float = 2.5,
-    k_vx: float = K_VX, tick_samples: int = 200,
+    k_vx: float = K_VX, acceleration_limit: float = ACCELERATION_LIMIT,
+    tick_samples: int = 200,
 ) -> list[dict]:  # fmt: skip
     """The four methods (``METHODS``) on the same scene and scripted path:
     each run's :func:`measure` summary and ticks."""
@@ -673,6 +684,7 @@ def compare(
             duration_s=duration_s,
             move_s=move_s,
             k_vx=k_vx,
+            acceleration_limit=acceleration_limit,
             tick_samples=tick_samples,
         ).summary
         for m in METHODS
@@ -731,6 +743,11 @@ def main(argv=None) -> int:
         "--k-vx", type=finite_float, default=K_VX,
         help=f"the IK's pose gain K_VX (default {K_VX})",
     )  # fmt: skip
+    parser.add_argument(
+        "--acceleration-limit", type=finite_float, default=ACCELERATION_LIMIT,
+        help="the filter's |v - v_prev| / dt bound, rad/s^2 "
+        f"(default {ACCELERATION_LIMIT:g})",
+    )  # fmt: skip
     parser.add_argument("--output-dir", type=Path, default=None)
     args = parser.parse_args(argv)
     with exit_on_error(parser):
@@ -742,9 +759,14 @@ def main(argv=None) -> int:
         _check_positive(duration, "--duration")
         _check_positive(args.move, "--move")
         _check_positive(args.k_vx, "--k-vx")
+        _check_positive(args.acceleration_limit, "--acceleration-limit")
         if args.compare:
             rows = compare(
-                args.robot, duration_s=duration, move_s=args.move, k_vx=args.k_vx
+                args.robot,
+                duration_s=duration,
+                move_s=args.move,
+                k_vx=args.k_vx,
+                acceleration_limit=args.acceleration_limit,
             )
             table = comparison_markdown(rows)
             print(table, end="")
@@ -765,6 +787,7 @@ def main(argv=None) -> int:
             duration_s=duration,
             move_s=args.move,
             k_vx=args.k_vx,
+            acceleration_limit=args.acceleration_limit,
             meshcat=meshcat,
             realtime_rate=1.0 if meshcat is not None else 0.0,
         )
