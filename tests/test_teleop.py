@@ -46,7 +46,7 @@ def test_ptsf_keeps_every_pair_out(runs):
     # never failed.
     assert np.abs(run.v_cmd - run.v_nom).max() > 0.05
     assert run.summary["qp_failures"] == 0
-    # The servo followed: the arm within 2 cm rad of q_d all along.
+    # The servo followed: every joint within 0.02 rad of q_d all along.
     assert np.abs(run.q - run.q_d).max() < 0.02
 
 
@@ -86,6 +86,8 @@ def test_bad_arguments_give_clear_errors(capsys):
         (["--duration", "-2"], "--duration=-2.0 must be a number > 0"),
         (["--duration", "nan"], "'nan' is not finite"),
         (["--compare", "--meshcat"], "--compare runs headless"),
+        (["--k-vx", "0"], "--k-vx=0.0 must be a number > 0"),
+        (["--acceleration-limit", "-5"], "--acceleration-limit=-5.0 must be"),
     ):
         with pytest.raises(SystemExit) as exit_info:
             teleop.main(argv)

@@ -26,7 +26,11 @@ IK with Drake's own ``CollisionConstraint`` in its recipe, no filter).
 ``--compare`` runs the four on the same scene and path
 (:func:`compare`, :func:`comparison_markdown`). Obstacles come from the
 scene (``scene_barriers``); with ``--meshcat`` the filter's h bars are drawn
-(:class:`~ptsf_drake.examples.hbars.HBarsVisualizer`).
+(:class:`~ptsf_drake.examples.hbars.HBarsVisualizer`) and the simulation runs
+at real time. The PTSf's T is the end of the scripted path (2.75 s by
+default) in both modes: past T its gain stays at c mu2_max = 50 s^-1 (an ESf
+with rho = 50), which is what a slider session runs on after the first
+seconds.
 """
 
 import contextlib
@@ -258,15 +262,18 @@ def MakeTeleopDiagram(
     move_s: float = 2.5,
     period_s: float = PERIOD_S,
     k_vx: float = K_VX,
+    acceleration_limit: float = ACCELERATION_LIMIT,
     meshcat: Meshcat | None = None,
 ) -> TeleopDiagram:
     """The example's diagram (module docstring) for ``robot`` and ``method``
-    (``k_vx``: the IK's pose gain K_VX)."""
+    (``k_vx``: the IK's pose gain K_VX; ``acceleration_limit``: the filter's,
+    rad/s^2)."""
     scene = robot_scene(robot)
     method = _check_method(method)
     move_s = _check_positive(move_s, "move_s")
     period_s = _check_positive(period_s, "period_s")
     k_vx = _check_positive(k_vx, "k_vx")
+    acceleration_limit = _check_positive(acceleration_limit, "acceleration_limit")
 
     builder = DiagramBuilder()
     plant, scene_graph = AddMultibodyPlantSceneGraph(builder, PLANT_STEP_S)
@@ -375,7 +382,7 @@ def MakeTeleopDiagram(
                 period_s=period_s,
                 curvature_bound=_curvature_bounds(plant, barriers),
                 velocity_limits=(-scene.velocity_limit, scene.velocity_limit),
-                acceleration_limit=ACCELERATION_LIMIT,
+                acceleration_limit=acceleration_limit,
                 positions_input=True,
             ),
         )
@@ -477,6 +484,7 @@ def simulate_teleop(
     move_s: float = 2.5,
     period_s: float = PERIOD_S,
     k_vx: float = K_VX,
+    acceleration_limit: float = ACCELERATION_LIMIT,
     meshcat: Meshcat | None = None,
     realtime_rate: float = 0.0,
     tick_samples: int = 200,
@@ -484,7 +492,13 @@ def simulate_teleop(
     """Builds and simulates the example; returns the run with its measures."""
     duration_s = _check_positive(duration_s, "duration_s")
     teleop = MakeTeleopDiagram(
-        robot, method, move_s=move_s, period_s=period_s, k_vx=k_vx, meshcat=meshcat
+        robot,
+        method,
+        move_s=move_s,
+        period_s=period_s,
+        k_vx=k_vx,
+        acceleration_limit=acceleration_limit,
+        meshcat=meshcat,
     )
     plant, diagram = teleop.plant, teleop.diagram
     simulator = Simulator(diagram)
@@ -658,7 +672,8 @@ def _median_max(seconds) -> dict:
 
 def compare(
     robot: str = "baxter", *, duration_s: float = 4.0, move_s: float = 2.5,
-    k_vx: float = K_VX, tick_samples: int = 200,
+    k_vx: float = K_VX, acceleration_limit: float = ACCELERATION_LIMIT,
+    tick_samples: int = 200,
 ) -> list[dict]:  # fmt: skip
     """The four methods (``METHODS``) on the same scene and scripted path:
     each run's :func:`measure` summary and ticks."""
@@ -669,6 +684,7 @@ def compare(
             duration_s=duration_s,
             move_s=move_s,
             k_vx=k_vx,
+            acceleration_limit=acceleration_limit,
             tick_samples=tick_samples,
         ).summary
         for m in METHODS
@@ -727,6 +743,11 @@ def main(argv=None) -> int:
         "--k-vx", type=finite_float, default=K_VX,
         help=f"the IK's pose gain K_VX (default {K_VX})",
     )  # fmt: skip
+    parser.add_argument(
+        "--acceleration-limit", type=finite_float, default=ACCELERATION_LIMIT,
+        help="the filter's |v - v_prev| / dt bound, rad/s^2 "
+        f"(default {ACCELERATION_LIMIT:g})",
+    )  # fmt: skip
     parser.add_argument("--output-dir", type=Path, default=None)
     args = parser.parse_args(argv)
     with exit_on_error(parser):
@@ -738,9 +759,14 @@ def main(argv=None) -> int:
         _check_positive(duration, "--duration")
         _check_positive(args.move, "--move")
         _check_positive(args.k_vx, "--k-vx")
+        _check_positive(args.acceleration_limit, "--acceleration-limit")
         if args.compare:
             rows = compare(
-                args.robot, duration_s=duration, move_s=args.move, k_vx=args.k_vx
+                args.robot,
+                duration_s=duration,
+                move_s=args.move,
+                k_vx=args.k_vx,
+                acceleration_limit=args.acceleration_limit,
             )
             table = comparison_markdown(rows)
             print(table, end="")
@@ -761,6 +787,7 @@ def main(argv=None) -> int:
             duration_s=duration,
             move_s=args.move,
             k_vx=args.k_vx,
+            acceleration_limit=args.acceleration_limit,
             meshcat=meshcat,
             realtime_rate=1.0 if meshcat is not None else 0.0,
         )
