@@ -44,6 +44,7 @@ _MODULE_OF = {
     "PlaneBarrier": "barriers",
     "PointBarrier": "barriers",
     "PrescribedTimeController": "nominal",
+    "PrescribedTimeVelocityController": "nominal",
     "PrescribedTimeSchedule": "schedules",
     "PtsfError": "errors",
     "RobotTerms": "robot_terms",

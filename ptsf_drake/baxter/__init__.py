@@ -13,7 +13,9 @@ Built on the library (:mod:`ptsf_drake`), never the other way round:
 - :mod:`~ptsf_drake.baxter.compare`, :mod:`~ptsf_drake.baxter.height_study`,
   :mod:`~ptsf_drake.baxter.whole_arm`: the studies;
 - :mod:`~ptsf_drake.baxter.robustness`: the real-arm targets, the
-  experiment preset and the paper's claims about its experiment.
+  experiment preset and the paper's claims about its experiment;
+- :mod:`~ptsf_drake.baxter.velocity_study`: the study on a
+  velocity-commanded arm (``--command velocity``).
 
 Names are imported on first use (PEP 562).
 """
@@ -37,6 +39,7 @@ _MODULE_OF = {
     "MakeBaxterPlant": "model",
     "MakeControllerPlant": "diagram",
     "MakeStudyDiagram": "diagram",
+    "MakeVelocityStudyDiagram": "velocity_study",
     "OBSTACLE_KINDS": "scenario",
     "PlaneSpec": "scenario",
     "Scenario": "scenario",
@@ -47,7 +50,9 @@ _MODULE_OF = {
     "method_label": "scenario",
     "scenario_obstacles": "scenario",
     "simulate": "simulation",
+    "simulate_velocity": "velocity_study",
     "summarize": "metrics",
+    "summarize_velocity": "velocity_study",
 }
 
 __all__ = sorted(_MODULE_OF)
