@@ -1,7 +1,7 @@
 <?xml version="1.0"?>
 <package format="2">
   <name>ptsf_drake</name>
-  <version>0.3.0</version>
+  <version>0.4.0</version>
   <description>
     Models for ptsf_drake: Baxter's right arm (kinematics and inertias of the
     published Baxter description, primitive visual geometry).

@@ -18,7 +18,7 @@ or a command line's ``--help`` does not load Drake.
 import importlib
 import warnings
 
-__version__ = "0.3.0"
+__version__ = "0.4.0"
 
 _MODULE_OF = {
     "AddSafetyFilter": "wiring",
