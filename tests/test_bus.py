@@ -8,6 +8,7 @@ sweep (1.5 s) to keep the file fast.
 """
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -45,8 +46,6 @@ class FakeClock:
 
 @pytest.fixture(scope="module")
 def config():
-    from pathlib import Path
-
     cfg = LoadGuardConfig(Path(__file__).resolve().parent.parent / YAML)
     cfg.safety_filter.period_s = PERIOD
     return cfg
@@ -385,3 +384,35 @@ def test_the_config_names_a_bad_field():
     cfg.stale_status_periods = 0
     with pytest.raises(ConfigurationError, match="stale_status_periods=0"):
         MakeGuardCore(cfg)
+
+
+# ---- the simulated arm's driver behaviour ------------------------------------------
+
+
+def test_the_arm_applies_the_command_until_it_expires_then_damps():
+    arm = SimArm(MakePandaPlant(PERIOD), Q_FAR, kd=PANDA_DRIVER_KD, expire_s=0.01)
+    g = arm.gravity()
+    arm.Step()  # no command yet: the watchdog's g(q) - K_d v (v = 0: g)
+    assert arm.last_watchdog
+    np.testing.assert_allclose(arm.last_torque, g, atol=1e-9)
+    tau = np.array([100.0, -1.0, 0.5, 0.0, 20.0, 0.0, 0.0])  # joints 1, 5 clipped
+    arm.OnCommand(TorqueCommand(arm.utime, tau).encode())
+    sent = arm.utime
+    applied = []
+    while arm.utime - sent <= 10_000:  # 10 ms: the command holds
+        g = arm.gravity()
+        arm.Step()
+        applied.append(not arm.last_watchdog)
+        want = np.clip(tau + g, -arm.effort, arm.effort)
+        np.testing.assert_allclose(arm.last_torque, want, atol=1e-9)
+    assert all(applied) and len(applied) == 11
+    v = arm.v
+    g = arm.gravity()
+    arm.Step()  # expired: gravity compensation and damping
+    assert arm.last_watchdog
+    np.testing.assert_allclose(
+        arm.last_torque, np.clip(g - PANDA_DRIVER_KD * v, -arm.effort, arm.effort)
+    )
+    arm.OnCommand(b"junk")
+    arm.OnCommand(TorqueCommand(arm.utime, np.zeros(6)).encode())
+    assert arm.malformed == 2
