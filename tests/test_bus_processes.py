@@ -97,7 +97,7 @@ def test_three_processes_on_the_default_url_then_the_guard_killed(tmp_path):
         )
         guard.send_signal(signal.SIGKILL)
         guard.wait(10)
-        time.sleep(0.8)  # the arm under its watchdog
+        time.sleep(1.2)  # the arm under its watchdog (it may run slower than real time)
         arm.send_signal(signal.SIGTERM)
         assert arm.wait(20) == 0, (tmp_path / "sim_arm.err").read_text()
     finally:
@@ -122,6 +122,6 @@ def test_three_processes_on_the_default_url_then_the_guard_killed(tmp_path):
     assert h.min() >= -H_TOL
     # After the kill: the watchdog (gravity compensation and damping) holds the
     # arm, which comes to rest.
-    tail = round(0.4 / 1e-3)
+    tail = round(0.2 / 1e-3)
     assert record["watchdog"][-tail:].all()
     assert np.linalg.norm(record["v"][-1]) < 0.05

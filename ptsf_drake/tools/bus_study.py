@@ -6,7 +6,8 @@
 In one process on ``memq://``, in lockstep at the config's period
 (``ptsf_drake.bus.loop``: deterministic, no wall clock), the Panda sweeps
 joint 1 through the box and the ball (``WaypointCommander``, 2 s) behind the
-guard, once per case: no fault; the commands 1, 2 and 5 periods late;
+guard, once per case: no fault; the commands 1, 2, 5, 10, 20 and 40 periods
+late;
 statuses and commands dropped at 1 % and 10 %; all dropped in bursts of 20
 and 100 ms as the hand reaches the box; the commander killed; the guard
 killed; and no guard at all. Per case: the least h over every row along the
@@ -50,6 +51,9 @@ def _cases(period):
         "command 1 period late": dict(command_link=FaultyLink(delay_periods=1)),
         "command 2 periods late": dict(command_link=FaultyLink(delay_periods=2)),
         "command 5 periods late": dict(command_link=FaultyLink(delay_periods=5)),
+        "command 10 periods late": dict(command_link=FaultyLink(delay_periods=10)),
+        "command 20 periods late": dict(command_link=FaultyLink(delay_periods=20)),
+        "command 40 periods late": dict(command_link=FaultyLink(delay_periods=40)),
         "1 % dropped": both(drop=0.01),
         "10 % dropped": both(drop=0.10),
         "20 ms burst dropped": both(bursts=[(burst_at, round(0.02 / period))]),
@@ -89,6 +93,7 @@ def main(argv=None) -> int:
     p.add_argument("--margin", type=float, default=None, help="margin_rad_s2")
     p.add_argument("--duration", type=float, default=2.5)
     p.add_argument("--out", default=None, help="a CSV of the table")
+    p.add_argument("--cases", default="all", help="'all' or names joined by ','")
     args = p.parse_args(argv)
     config = LoadGuardConfig(args.config)
     if args.margin is not None:
@@ -109,7 +114,10 @@ def main(argv=None) -> int:
         "wall_s",
     )
     print(" | ".join(header))
-    for name, faults in _cases(period).items():
+    cases = _cases(period)
+    names = list(cases) if args.cases == "all" else args.cases.split(",")
+    for name in names:
+        faults = cases[name]
         start = time.perf_counter()
         result, h, core = RunCase(config, args.duration, **faults)
         worst = np.unravel_index(np.argmin(h), h.shape)[1]
