@@ -20,7 +20,7 @@ from ptsf_drake.bus.config import LoadGuardConfig, MakeGuardCore
 from ptsf_drake.bus.guard import MODE_FILTER, MODE_HOLD, MODE_SILENT
 from ptsf_drake.bus.log import MemoryLog, ReadTickLog, TickLog
 from ptsf_drake.bus.loop import ArmClock, FaultyLink, RunInProcess
-from ptsf_drake.bus.messages import StatusMessage, TorqueCommand
+from ptsf_drake.bus.messages import StatusMessage, TorqueCommand, VelocityCommand
 from ptsf_drake.bus.node import GuardNode
 from ptsf_drake.bus.panda import PANDA_DRIVER_KD, MakePandaPlant
 from ptsf_drake.bus.sim_arm import SimArm
@@ -455,3 +455,53 @@ def test_the_guard_command_line_runs_and_leaves_a_log(tmp_path, capsys):
     data = ReadTickLog(log)
     assert data.header["rows"][0] == "box@panda_link5" and data.summary is not None
     assert data.summary["ticks"] == 0  # nothing on this bus
+
+
+# ---- velocity mode ------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def velocity_config(config):
+    cfg = LoadGuardConfig(ROOT / YAML)
+    cfg.safety_filter.period_s = PERIOD
+    cfg.mode = "velocity"
+    return cfg
+
+
+def test_velocity_mode_passes_far_nominals_and_holds_at_zero(velocity_config):
+    clock = FakeClock()
+    core = MakeGuardCore(velocity_config, clock=clock)
+    tick = core.OnStatus(_status(0, q=Q_FAR), 0.0)  # no nominal: the hold
+    assert tick.record["mode"] == MODE_HOLD
+    assert tick.command.control_mode_expected == 2  # velocity
+    np.testing.assert_array_equal(tick.command.joint_velocity, np.zeros(7))
+    v_nom = np.array([0.2, -0.1, 0.1, 0.1, 0.0, 0.1, 0.0])
+    core.OnNominal(VelocityCommand(5, v_nom).encode(), 0.0)
+    tick = core.OnStatus(_status(1, q=Q_FAR), 0.0)
+    assert tick.record["mode"] == MODE_FILTER and tick.record["qp_status"] == 0
+    np.testing.assert_allclose(tick.command.joint_velocity, v_nom, atol=1e-12)
+    core.OnNominal(TorqueCommand(6, v_nom).encode(), 0.0)  # the wrong mode
+    assert core.counters.malformed_nominal == 1
+    assert core.OnStatus(_status(2, q=Q_FAR), 0.0).record["mode"] == MODE_HOLD
+
+
+def test_velocity_mode_keeps_a_velocity_servoed_arm_out_of_the_box(velocity_config):
+    # The arm as a perfect velocity servo (q += dt v_cmd), the nominal driving
+    # joint 1 at 1.5 rad/s through the box: unguarded the hand's row goes
+    # negative; guarded every row stays >= 0 (eq. 14 held over the period).
+    def run(guarded):
+        core = MakeGuardCore(velocity_config, clock=FakeClock())
+        q, hs = Q_START.copy(), []
+        v_nom = np.array([1.5, 0, 0, 0, 0, 0, 0])
+        for k in range(500):
+            core.OnNominal(VelocityCommand(k + 1, v_nom).encode(), 0.0)
+            tick = core.OnStatus(_status(k, q=q), 0.0)
+            hs.append(tick.record["h"])
+            v = np.array(tick.command.joint_velocity) if guarded else v_nom
+            q = q + PERIOD * v
+        return np.array(hs)
+
+    assert run(False)[:, :3].min() < -0.005
+    h = run(True)
+    assert h.min() >= -1e-2 * H_TOL
+    assert h[:, :3].min() < 0.01  # it did reach the box

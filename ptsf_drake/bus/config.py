@@ -10,6 +10,7 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 import yaml
 from pydrake.common.yaml import yaml_load_typed
 from pydrake.multibody.parsing import Parser
@@ -18,11 +19,13 @@ from pydrake.systems.framework import DiagramBuilder
 
 from ptsf_drake.bus.guard import GuardCore
 from ptsf_drake.bus.panda import PANDA_DRIVER_KD, AddPanda
+from ptsf_drake.bus.velocity import PANDA_VELOCITY_LIMITS, VelocityEngine
 from ptsf_drake.config import (
     CheckYamlKinds,
     MakeSafetyFilterBarriers,
     MakeSafetyFilterOptions,
     MakeSchedule,
+    MakeSolver,
     SafetyFilterConfig,
     tagged_yaml,
 )
@@ -60,6 +63,8 @@ class GuardConfig:
     driver_adds_gravity: bool = True
     log_file: str = ""
     log_flush_ticks: int = 100
+    mode: str = "torque"
+    velocity_limits: list[float] = field(default_factory=list)
 
 
 def LoadGuardConfig(
@@ -131,14 +136,31 @@ def MakeGuardCore(config: GuardConfig, **kwargs) -> GuardCore:
         raise ConfigurationError(f"config={config!r} must be a GuardConfig")
     sf = config.safety_filter
     plant, sg = MakeRobotPlant(config.robot, scene_graph=sf.scene_barriers is not None)
-    options = MakeSafetyFilterOptions(sf, plant)
-    engine = FilterEngine(
-        plant=plant,
-        barriers=MakeSafetyFilterBarriers(sf, plant, sg),
-        schedule=MakeSchedule(sf.schedule),
-        implicit_damping_step_s=0.0,
-        **options,
-    )
+    barriers = MakeSafetyFilterBarriers(sf, plant, sg)
+    if config.mode == "velocity":
+        limits = config.velocity_limits or (
+            PANDA_VELOCITY_LIMITS.tolist() if config.robot == "panda" else None
+        )
+        engine = VelocityEngine(
+            plant=plant,
+            barriers=barriers,
+            schedule=MakeSchedule(sf.schedule),
+            period_s=sf.period_s,
+            velocity_limits=None
+            if limits is None
+            else (-np.asarray(limits, dtype=float), np.asarray(limits, dtype=float)),
+            solver=MakeSolver(sf.solver),
+        )
+    elif config.mode == "torque":
+        engine = FilterEngine(
+            plant=plant,
+            barriers=barriers,
+            schedule=MakeSchedule(sf.schedule),
+            implicit_damping_step_s=0.0,
+            **MakeSafetyFilterOptions(sf, plant),
+        )
+    else:
+        raise ConfigurationError(f"mode={config.mode!r} must be 'torque' or 'velocity'")
     kd = config.hold_damping or (
         PANDA_DRIVER_KD.tolist() if config.robot == "panda" else None
     )

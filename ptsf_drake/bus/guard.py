@@ -38,6 +38,11 @@ The answer to each fault (docs/hardware.md):
 - **Deadlines**: a tick whose command leaves later than one period after its
   status arrived is a missed deadline; statuses skipped (a utime gap of more
   than 1.5 periods, or superseded in the queue) are counted too.
+- **Velocity mode** (``engine`` a :class:`~ptsf_drake.bus.velocity.
+  VelocityEngine`): nominal and command are velocity commands (``joint_velocity``,
+  ``control_mode_expected = 2``), and the safe hold is the filter applied to
+  zero velocity (drake-franka-driver's velocity mode resets an expired
+  command to zero); the other answers are the same.
 - **The filter raising** (never expected): counted, the safe hold, else
   nothing. The guard never raises on a message.
 """
@@ -53,9 +58,11 @@ from drake import lcmt_panda_command
 from ptsf_drake.bus.messages import (
     DecodeStatus,
     DecodeTorqueCommand,
+    DecodeVelocityCommand,
     MalformedMessageError,
     Status,
     TorqueCommand,
+    VelocityCommand,
 )
 from ptsf_drake.engine import FilterEngine
 from ptsf_drake.errors import ConfigurationError
@@ -101,7 +108,8 @@ class GuardCore:
     """The guard's logic (module docstring).
 
     Args:
-        engine: the filter, on the robot's model ``engine.plant``.
+        engine: the filter, on the robot's model ``engine.plant``: a
+            ``FilterEngine`` (torque mode) or a ``VelocityEngine``.
         period_s: the status period (1 ms for the Panda).
         stale_status_periods: k: no valid status for k periods is stale.
         nominal_timeout_s: a nominal older than this (by receipt) is stale.
@@ -150,6 +158,10 @@ class GuardCore:
                 "numbers >= 0 (N m s/rad)"
             )
         self.engine = engine
+        self.mode = getattr(engine, "mode", "torque")
+        self._decode = (
+            DecodeVelocityCommand if self.mode == "velocity" else DecodeTorqueCommand
+        )
         self.plant = plant
         self._context = plant.CreateDefaultContext()
         self.period_s = float(period_s)
@@ -176,7 +188,7 @@ class GuardCore:
         """A message on the nominal channel (its bytes), received at
         ``received_s`` (on ``clock``)."""
         try:
-            utime, torque = DecodeTorqueCommand(data, self.n)
+            utime, torque = self._decode(data, self.n)
             if self._nominal_utime is not None and utime < self._nominal_utime:
                 raise MalformedMessageError(
                     f"nominal utime={utime} is before the last one's "
@@ -271,9 +283,15 @@ class GuardCore:
 
     def _Tick(self, status: Status, received_s: float, hold: bool) -> GuardTick:
         t = (status.utime - self._utime0) * 1e-6
-        g = self.gravity(status.q)
-        offset = g if self.driver_adds_gravity else np.zeros(self.n)
-        tau_nom = g - self.hold_damping * status.v if hold else self._nominal + offset
+        if self.mode == "velocity":  # the hold: zero velocity, filtered
+            offset = np.zeros(self.n)
+            tau_nom = offset.copy() if hold else self._nominal
+        else:
+            g = self.gravity(status.q)
+            offset = g if self.driver_adds_gravity else np.zeros(self.n)
+            tau_nom = (
+                g - self.hold_damping * status.v if hold else self._nominal + offset
+            )
         try:
             result = self.engine.Solve(t, status.q, status.v, tau_nom)
         except Exception as e:  # never expected; the guard must not die
@@ -290,7 +308,8 @@ class GuardCore:
         if result.status != 0:
             self.counters.qp_not_solved += 1
         tau_msg = result.tau_safe - offset
-        command = TorqueCommand(status.utime, tau_msg)
+        make = VelocityCommand if self.mode == "velocity" else TorqueCommand
+        command = make(status.utime, tau_msg)
         record = self._Record(received_s, status, t, mode)
         record.update(
             nominal=tau_nom.tolist(),

@@ -14,6 +14,7 @@ import numpy as np
 from drake import lcmt_panda_command, lcmt_panda_status
 
 CONTROL_MODE_TORQUE = lcmt_panda_status.CONTROL_MODE_TORQUE  # 4 (PandaControlMode)
+CONTROL_MODE_VELOCITY = lcmt_panda_status.CONTROL_MODE_VELOCITY  # 2
 
 
 class MalformedMessageError(Exception):
@@ -71,6 +72,38 @@ def DecodeTorqueCommand(data: bytes, n: int) -> tuple[int, np.ndarray]:
             f"command num_joint_torque={msg.num_joint_torque}, not {n}"
         )
     return int(msg.utime), _finite(msg.joint_torque, "command joint_torque", n)
+
+
+def DecodeVelocityCommand(data: bytes, n: int) -> tuple[int, np.ndarray]:
+    """``(utime, velocity)`` of a velocity command in ``data``, checked as
+    drake-franka-driver's velocity mode checks it (``DoVelocityControl``:
+    ``control_mode_expected = 2``, no positions or torques) and finite."""
+    try:
+        msg = lcmt_panda_command.decode(data)
+    except Exception as e:
+        raise MalformedMessageError(f"command does not decode: {e}") from None
+    if msg.control_mode_expected != CONTROL_MODE_VELOCITY:
+        raise MalformedMessageError(
+            f"command control_mode_expected={msg.control_mode_expected}, not "
+            f"{CONTROL_MODE_VELOCITY} (velocity)"
+        )
+    if msg.num_joint_position or msg.num_joint_torque:
+        raise MalformedMessageError("a velocity command carries positions or torques")
+    if msg.num_joint_velocity != n:
+        raise MalformedMessageError(
+            f"command num_joint_velocity={msg.num_joint_velocity}, not {n}"
+        )
+    return int(msg.utime), _finite(msg.joint_velocity, "command joint_velocity", n)
+
+
+def VelocityCommand(utime: int, velocity) -> lcmt_panda_command:
+    """A velocity command (``DecodeVelocityCommand``)."""
+    msg = lcmt_panda_command()
+    msg.utime = int(utime)
+    msg.control_mode_expected = CONTROL_MODE_VELOCITY
+    msg.num_joint_velocity = len(velocity)
+    msg.joint_velocity = [float(x) for x in velocity]
+    return msg
 
 
 def TorqueCommand(utime: int, torque) -> lcmt_panda_command:
