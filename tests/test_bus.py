@@ -505,3 +505,33 @@ def test_velocity_mode_keeps_a_velocity_servoed_arm_out_of_the_box(velocity_conf
     h = run(True)
     assert h.min() >= -1e-2 * H_TOL
     assert h[:, :3].min() < 0.01  # it did reach the box
+
+
+def test_velocity_mode_through_the_bus_keeps_every_row_safe(velocity_config):
+    # The arm servoing velocity commands stiffly (SimArm's velocity mode), the
+    # commander's velocity sweep through the box and the ball.
+    def run(guarded):
+        arm = SimArm(
+            MakePandaPlant(PERIOD), Q_START, kd=PANDA_DRIVER_KD, mode="velocity"
+        )
+        commander = WaypointCommander([Q_START, Q_GOAL], [SWEEP_S], mode="velocity")
+        core = MakeGuardCore(velocity_config, clock=ArmClock(arm))
+        result = RunInProcess(arm, commander, core if guarded else None, SWEEP_S + 0.3)
+        return result, core
+
+    unguarded, _ = run(False)
+    torque_engine = MakeGuardCore(LoadGuardConfig(ROOT / YAML)).engine
+
+    def h_along(result):
+        rows = torque_engine.BindRows()
+        return np.array(
+            [
+                torque_engine.CalcRows(0.0, q, np.zeros(7), rows)[2]
+                for q in result.q[::H_EVERY]
+            ]
+        )
+
+    assert h_along(unguarded)[:, 3:6].min() < -0.01  # the ball
+    guarded, core = run(True)
+    assert core.counters.filtered == len(guarded.t)
+    assert h_along(guarded).min() >= -H_TOL

@@ -12,7 +12,12 @@ one period at a time. It mimics drake-franka-driver's torque mode
   no command yet, engages the driver's "gravity compensation and damping
   controller", ``g(q) - K_d v`` (the watchdog: the guard killed, the bus
   cut);
-- a malformed command (not a torque command, wrong joint count, NaN) is
+- with ``mode="velocity"`` it takes velocity commands instead and servoes
+  them stiffly, as the FCI's joint velocity control does (emulated here, an
+  idealization: the torque that reaches ``v_cmd`` in ``VELOCITY_SERVO_STEPS``
+  periods, ``M (v_cmd - v) / (k dt) + C v + g``); an expired command is a
+  zero velocity (the driver's velocity mode resets it to zero);
+- a malformed command (not of the arm's mode, wrong joint count, NaN) is
   counted and ignored here; the real driver throws, ends its control loop and
   runs the robot's automatic error recovery (the arm stops).
 
@@ -25,10 +30,14 @@ from pydrake.systems.analysis import Simulator
 
 from ptsf_drake.bus.messages import (
     DecodeTorqueCommand,
+    DecodeVelocityCommand,
     MalformedMessageError,
     StatusMessage,
 )
 from ptsf_drake.errors import ConfigurationError
+
+VELOCITY_SERVO_STEPS = 2
+"""The velocity servo's time constant, in periods (module docstring)."""
 
 
 class SimArm:
@@ -42,13 +51,28 @@ class SimArm:
         utime0: the arm clock's microseconds at plant time 0.
     """
 
-    def __init__(self, plant, q0, *, kd, expire_s: float = 0.05, utime0: int = 0):
+    def __init__(
+        self,
+        plant,
+        q0,
+        *,
+        kd,
+        expire_s: float = 0.05,
+        utime0: int = 0,
+        mode: str = "torque",
+    ):
         if plant.time_step() <= 0:
             raise ConfigurationError(
                 f"the arm's plant must be discrete (time_step={plant.time_step()})"
             )
         if not expire_s > 0:
             raise ConfigurationError(f"expire_s={expire_s!r} must be > 0 (s)")
+        if mode not in ("torque", "velocity"):
+            raise ConfigurationError(f"mode={mode!r} must be 'torque' or 'velocity'")
+        self.mode = mode
+        self._decode = (
+            DecodeVelocityCommand if mode == "velocity" else DecodeTorqueCommand
+        )
         self.plant = plant
         self.n = plant.num_velocities()
         self.period_s = plant.time_step()
@@ -94,7 +118,7 @@ class SimArm:
     def OnCommand(self, data: bytes) -> None:
         """A message on the command channel (its bytes)."""
         try:
-            self._command = DecodeTorqueCommand(data, self.n)
+            self._command = self._decode(data, self.n)
         except MalformedMessageError:
             self.malformed += 1
 
@@ -111,6 +135,13 @@ class SimArm:
             tau = g - self.kd * self.plant.GetVelocities(q_v)
             self.watchdog_ticks += 1
             self.last_watchdog = True
+        elif self.mode == "velocity":
+            v = self.plant.GetVelocities(q_v)
+            M = self.plant.CalcMassMatrix(q_v)
+            accel = (cmd[1] - v) / (VELOCITY_SERVO_STEPS * self.period_s)
+            tau = M @ accel + self.plant.CalcBiasTerm(q_v) + g
+            self.commanded_ticks += 1
+            self.last_watchdog = False
         else:
             tau = cmd[1] + g
             self.commanded_ticks += 1

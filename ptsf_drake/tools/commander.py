@@ -2,7 +2,8 @@
 
   python -m ptsf_drake.tools.commander [--duration 10] [--lcm-url URL] \\
       [--status-channel PANDA_STATUS] [--nominal-channel PANDA_COMMAND_NOMINAL] \\
-      [--segment-s 2.0] [--waypoints "q1 ... q7; q1 ... q7; ..."]
+      [--segment-s 2.0] [--waypoints "q1 ... q7; q1 ... q7; ..."] \\
+      [--mode torque|velocity]
 
 It answers every status with a gravity-free torque command
 (``WaypointCommander``: a PD along the waypoints; default: the Panda's sweep
@@ -34,6 +35,7 @@ def _parser():
     p.add_argument("--nominal-channel", default="PANDA_COMMAND_NOMINAL")
     p.add_argument("--segment-s", type=float, default=2.0)
     p.add_argument("--waypoints", default=None)
+    p.add_argument("--mode", choices=("torque", "velocity"), default="torque")
     return p
 
 
@@ -46,7 +48,7 @@ def main(argv=None) -> int:
     else:
         waypoints = [PANDA_Q_START, PANDA_Q_GOAL, PANDA_Q_START]
     commander = WaypointCommander(
-        np.array(waypoints), [args.segment_s] * (len(waypoints) - 1)
+        np.array(waypoints), [args.segment_s] * (len(waypoints) - 1), mode=args.mode
     )
     lcm = DrakeLcm(args.lcm_url)
     statuses = []

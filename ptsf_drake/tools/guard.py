@@ -35,6 +35,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--log", default=None, help="the tick log (default: log_file)")
     p.add_argument("--duration", type=float, default=None, help="seconds, then exit")
     p.add_argument("--lcm-url", default=None, help="overrides lcm_url")
+    p.add_argument(
+        "--mode", choices=("torque", "velocity"), default=None, help="overrides mode"
+    )
     return p
 
 
@@ -42,6 +45,8 @@ def main(argv=None) -> int:
     args = _parser().parse_args(argv)
     try:
         config = LoadGuardConfig(args.config)
+        if args.mode is not None:
+            config.mode = args.mode
         core = MakeGuardCore(config)
     except PtsfError as e:
         print(f"guard: {e}", file=sys.stderr)

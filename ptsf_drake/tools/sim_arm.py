@@ -4,7 +4,7 @@
       [--status-channel PANDA_STATUS] [--command-channel PANDA_COMMAND] \\
       [--expire-s 0.05] [--record arm.npz] \\
       [--command-delay-periods 0] [--drop-status 0] [--drop-command 0] \\
-      [--burst FIRST_S:LENGTH_S ...]
+      [--burst FIRST_S:LENGTH_S ...] [--mode torque|velocity]
 
 Every period (1 ms) it publishes ``lcmt_panda_status`` (utime: the wall clock
 at start plus the plant's time, microseconds), applies the last torque
@@ -31,7 +31,11 @@ from pydrake.lcm import DrakeLcm
 
 from ptsf_drake.bus.commander import PANDA_Q_START
 from ptsf_drake.bus.loop import FaultyLink
-from ptsf_drake.bus.messages import DecodeTorqueCommand, MalformedMessageError
+from ptsf_drake.bus.messages import (
+    DecodeTorqueCommand,
+    DecodeVelocityCommand,
+    MalformedMessageError,
+)
 from ptsf_drake.bus.panda import PANDA_DRIVER_KD, MakePandaPlant
 from ptsf_drake.bus.sim_arm import SimArm
 
@@ -52,6 +56,7 @@ def _parser():
     p.add_argument("--drop-command", type=float, default=0.0)
     p.add_argument("--burst", action="append", default=[], help="FIRST_S:LENGTH_S")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--mode", choices=("torque", "velocity"), default="torque")
     return p
 
 
@@ -85,6 +90,7 @@ def main(argv=None) -> int:
         kd=PANDA_DRIVER_KD,
         expire_s=args.expire_s,
         utime0=utime0,
+        mode=args.mode,
     )
     bursts = _bursts(args.burst, args.period)
     status_link = FaultyLink(drop=args.drop_status, bursts=bursts, seed=args.seed)
@@ -120,7 +126,12 @@ def main(argv=None) -> int:
             now = time.monotonic()
             for data in received:
                 try:
-                    utime, _ = DecodeTorqueCommand(data, arm.n)
+                    decode = (
+                        DecodeVelocityCommand
+                        if args.mode == "velocity"
+                        else DecodeTorqueCommand
+                    )
+                    utime, _ = decode(data, arm.n)
                 except MalformedMessageError:
                     utime = None
                 sent = published_at.pop(utime, None)
