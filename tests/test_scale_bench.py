@@ -87,3 +87,19 @@ def test_the_papers_tick_is_measured_beside_the_scale_runs(quick):
     paper = res["paper"]
     assert paper["rows"] == 2
     assert 0 < paper["tick"]["median_us"] <= paper["tick"]["p90_us"]
+
+
+def test_a_baseline_is_drawn_and_a_bad_one_is_refused(quick, tmp_path, capsys):
+    out, res = quick
+    from ptsf_drake.tools.scale_bench import load_baseline, save_plot
+
+    assert load_baseline(str(out / "scale.json"))["runs"] == res["runs"]
+    save_plot(res, tmp_path / "both.png", baseline=res)
+    assert (tmp_path / "both.png").stat().st_size > 1000
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"runs": [{"rows": 21}]}')
+    with pytest.raises(SystemExit) as exit_info:
+        bench.main(["--scale", "--quick", "--baseline", str(bad)])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert "--baseline" in err and "bad.json" in err and "Traceback" not in err

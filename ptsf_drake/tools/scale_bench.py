@@ -521,31 +521,39 @@ def format_table(res: dict) -> str:
     return "\n".join(lines)
 
 
-def save_plot(res: dict, path: Path) -> None:
+def save_plot(res: dict, path: Path, baseline: dict | None = None) -> None:
+    """Tick (median, bar to p90) against rows; with ``baseline`` (an earlier
+    run's figures, e.g. another version's ``scale.json``) its ticks too."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 4))
-    for self_collision, marker, label in (
-        (False, "o", "obstacles and table"),
-        (True, "s", "with self-collision"),
-    ):
-        runs = [r for r in res["runs"] if r["self_collision"] == self_collision]
-        if not runs:
-            continue
-        rows = [r["rows"] for r in runs]
-        med = np.array([r["tick"]["median_us"] for r in runs]) / 1e3
-        p90 = np.array([r["tick"]["p90_us"] for r in runs]) / 1e3
-        ax.errorbar(
-            rows,
-            med,
-            yerr=[np.zeros_like(med), p90 - med],
-            fmt=marker + ("-" if len(runs) > 1 else ""),
-            capsize=3,
-            label=label,
-        )
+    series = [(res, "", "-")]
+    if baseline is not None:
+        series.append((baseline, " (baseline)", ":"))
+    for figures, suffix, line in series:
+        for self_collision, marker, label in (
+            (False, "o", "obstacles and table"),
+            (True, "s", "with self-collision"),
+        ):
+            runs = [r for r in figures["runs"] if r["self_collision"] == self_collision]
+            if not runs:
+                continue
+            rows = [r["rows"] for r in runs]
+            med = np.array([r["tick"]["median_us"] for r in runs]) / 1e3
+            p90 = np.array([r["tick"]["p90_us"] for r in runs]) / 1e3
+            ax.errorbar(
+                rows,
+                med,
+                yerr=[np.zeros_like(med), p90 - med],
+                fmt=marker + (line if len(runs) > 1 else ""),
+                capsize=3,
+                label=label + suffix,
+            )
+    if baseline is not None:
+        ax.set_yscale("log")
     ax.axhline(PERIOD_S * 1e3, color="grey", ls="--", lw=1, label="control period")
     ax.set_xlabel("rows")
     ax.set_ylabel("filter tick (ms): median, bar to p90")
@@ -554,6 +562,21 @@ def save_plot(res: dict, path: Path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def load_baseline(path: str) -> dict:
+    """An earlier run's ``scale.json``, checked for what the plot reads."""
+    try:
+        figures = json.loads(Path(path).read_text())
+        runs = figures["runs"]
+        for r in runs:
+            r["rows"], r["self_collision"], r["tick"]["median_us"], r["tick"]["p90_us"]
+    except (OSError, ValueError, KeyError, TypeError) as error:
+        raise ConfigurationError(
+            f"--baseline {path!r} is not a scale.json of this benchmark "
+            f"(runs with rows, self_collision and tick medians): {error!r}"
+        ) from None
+    return figures
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -585,6 +608,12 @@ def _parser() -> argparse.ArgumentParser:
         default=".",
         help="where scale.json and scale_ticks.png go (default: here)",
     )
+    parser.add_argument(
+        "--baseline",
+        metavar="FILE.json",
+        default=None,
+        help="an earlier run's scale.json (another version's) drawn in the plot too",
+    )
     return parser
 
 
@@ -595,6 +624,7 @@ def main(argv=None) -> int:
     if not duration > 0:
         parser.error(f"--duration {duration!r} must be > 0")
     with exit_on_error(parser):
+        baseline = load_baseline(args.baseline) if args.baseline else None
         res = run_scale(
             QUICK_RUNS if args.quick else RUNS,
             duration_s=duration,
@@ -611,7 +641,7 @@ def main(argv=None) -> int:
         (out_dir / "scale.json").write_text(text)
         if args.json:
             Path(args.json).write_text(text)
-        save_plot(res, out_dir / "scale_ticks.png")
+        save_plot(res, out_dir / "scale_ticks.png", baseline)
         print(f"wrote {out_dir / 'scale.json'} and {out_dir / 'scale_ticks.png'}")
     return 0
 
