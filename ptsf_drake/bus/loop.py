@@ -21,6 +21,7 @@ from ptsf_drake.bus.guard import GuardCore
 from ptsf_drake.bus.log import MemoryLog
 from ptsf_drake.bus.node import GuardNode
 from ptsf_drake.bus.sim_arm import SimArm
+from ptsf_drake.errors import ConfigurationError
 
 
 class FaultyLink:
@@ -28,9 +29,16 @@ class FaultyLink:
     probability ``drop`` (independent, seeded), or in ``bursts`` (a list of
     ``(first_period, periods)``: every message of those periods dropped);
     ``mangle``: a function of (period, bytes) returning the bytes sent (e.g.
-    a malformed message), or None."""
+    a malformed message), or None. ``every`` m > 1: only the messages of
+    every m-th period pass (the others superseded, as a guard computing one
+    status in m: each command then held m periods)."""
 
-    def __init__(self, *, delay_periods=0, drop=0.0, bursts=(), seed=0, mangle=None):
+    def __init__(
+        self, *, delay_periods=0, drop=0.0, bursts=(), seed=0, mangle=None, every=1
+    ):
+        if isinstance(every, bool) or not (isinstance(every, int) and every >= 1):
+            raise ConfigurationError(f"every={every!r} must be an integer >= 1")
+        self.every = every
         self.delay = int(delay_periods)
         self.drop = float(drop)
         self.bursts = list(bursts)
@@ -43,6 +51,8 @@ class FaultyLink:
         """A message of period ``k``."""
         if self.mangle is not None:
             data = self.mangle(k, data)
+        if k % self.every:
+            return
         if any(a <= k < a + n for a, n in self.bursts) or (
             self.drop and self._rng.random() < self.drop
         ):

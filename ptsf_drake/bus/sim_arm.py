@@ -98,6 +98,7 @@ class SimArm:
         self.commanded_ticks = 0
         self.last_torque = np.zeros(self.n)  # the full torque applied
         self.last_watchdog = True
+        self.last_command_age_us = None  # the applied command's age (arm clock)
 
     @property
     def utime(self) -> int:
@@ -146,6 +147,9 @@ class SimArm:
             tau = cmd[1] + g
             self.commanded_ticks += 1
             self.last_watchdog = False
+        self.last_command_age_us = (
+            None if self.last_watchdog else self.utime - self._command[0]
+        )
         tau = np.clip(tau, -self.effort, self.effort)
         self.last_torque = tau
         self._port.FixValue(self.context, tau)

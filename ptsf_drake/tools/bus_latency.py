@@ -1,7 +1,8 @@
 """The three processes on the default LCM URL, timed, under each bus fault.
 
   python -m ptsf_drake.tools.bus_latency [--duration 5] [--cases all] \\
-      [--config models/panda_guard.yaml] [--out docs/bus_latency.csv]
+      [--config models/panda_guard.yaml] [--out docs/bus_latency.csv] \\
+      [--commander-gains inertia|pd]
 
 Per case it starts the guard, the commander and ``sim_arm`` (with the case's
 fault options: commands 1, 2, 5 periods late; 1 % and 10 % of statuses and
@@ -9,7 +10,9 @@ commands dropped; 20 and 100 ms bursts), lets the arm run ``--duration``
 seconds in real time, stops them (SIGTERM) and reports: the status-to-command
 latency the arm saw (median, p99, max; matched by utime), the share of
 statuses the guard computed, its missed deadlines and skipped statuses, the
-arm's watchdog ticks and overruns, and the least h of every row along the
+arm's watchdog ticks and overruns, the age of the command the arm applied
+(its clock minus the command's utime: how old the state behind the torque
+is; median, p99), the arm's top joint speed, and the least h of every row along the
 arm's recorded motion (h < 0: violated).
 """
 
@@ -46,7 +49,9 @@ def _last_json(path):
     return json.loads(lines[-1]) if lines else {}
 
 
-def RunCase(config_path, sim_args, duration_s, folder: Path) -> dict:
+def RunCase(
+    config_path, sim_args, duration_s, folder: Path, gains: str = "inertia"
+) -> dict:
     """One case (module docstring): the summaries of the guard and the arm."""
     py = [sys.executable, "-m"]
 
@@ -61,7 +66,7 @@ def RunCase(config_path, sim_args, duration_s, folder: Path) -> dict:
     guard = start(
         "guard", "--config", str(config_path), "--log", str(folder / "guard.jsonl")
     )
-    commander = start("commander", "--duration", "600")
+    commander = start("commander", "--duration", "600", "--gains", gains)
     ready = lambda n: '"ready"' in (folder / f"{n}.out").read_text()  # noqa: E731
     end = time.monotonic() + 60
     while not (ready("guard") and ready("commander")) and time.monotonic() < end:
@@ -92,6 +97,7 @@ def main(argv=None) -> int:
     p.add_argument("--cases", default="all", help="'all' or names joined by ','")
     p.add_argument("--out", default=None)
     p.add_argument("--keep", default=None, help="a folder: keep each case's files")
+    p.add_argument("--commander-gains", choices=("inertia", "pd"), default="inertia")
     args = p.parse_args(argv)
     names = list(CASES) if args.cases == "all" else args.cases.split(",")
     engine = MakeGuardCore(LoadGuardConfig(args.config)).engine
@@ -107,6 +113,9 @@ def main(argv=None) -> int:
         "stale_status_events",
         "arm_watchdog_ticks",
         "arm_overruns",
+        "age_median_ms",
+        "age_p99_ms",
+        "max_speed_rad_s",
         "min_h",
         "worst_row",
         "safe",
@@ -117,12 +126,22 @@ def main(argv=None) -> int:
         if args.keep:
             folder = Path(args.keep) / name.replace(" ", "_").replace("%", "pc")
             folder.mkdir(parents=True, exist_ok=True)
-            out = RunCase(args.config, CASES[name], args.duration, folder)
+            out = RunCase(
+                args.config, CASES[name], args.duration, folder, args.commander_gains
+            )
         else:
             with tempfile.TemporaryDirectory() as tmp:
-                out = RunCase(args.config, CASES[name], args.duration, Path(tmp))
+                out = RunCase(
+                    args.config,
+                    CASES[name],
+                    args.duration,
+                    Path(tmp),
+                    args.commander_gains,
+                )
         arm, guard, rec = out["arm"], out["guard"], out["record"]
         lat = arm.get("latency", {})
+        # The applied command's age on the arm's clock (ms; watchdog ticks out).
+        age = rec["command_age_us"][rec["command_age_us"] >= 0] * 1e-3
         h = np.array(
             [engine.CalcRows(0.0, q, np.zeros(7), rows_of)[2] for q in rec["q"][::5]]
         )
@@ -137,6 +156,9 @@ def main(argv=None) -> int:
             guard.get("stale_status_events"),
             arm.get("watchdog_ticks"),
             arm.get("overruns"),
+            f"{np.median(age):.1f}" if len(age) else "",
+            f"{np.percentile(age, 99):.1f}" if len(age) else "",
+            f"{np.abs(rec['v']).max():.2f}",
             f"{h.min():.2e}",
             engine.barriers[int(np.argmin(h.min(axis=0)))].label,
             "yes" if h.min() >= -1e-4 else "NO",

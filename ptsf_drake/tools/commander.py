@@ -3,13 +3,16 @@
   python -m ptsf_drake.tools.commander [--duration 10] [--lcm-url URL] \\
       [--status-channel PANDA_STATUS] [--nominal-channel PANDA_COMMAND_NOMINAL] \\
       [--segment-s 2.0] [--waypoints "q1 ... q7; q1 ... q7; ..."] \\
-      [--mode torque|velocity]
+      [--mode torque|velocity] [--gains inertia|pd]
 
 It answers every status with a gravity-free torque command
 (``WaypointCommander``: a PD along the waypoints; default: the Panda's sweep
 of joint 1 from -1.2 to 1.2 rad and back, through the box and the ball of
 models/panda_guard.yaml). It knows nothing of the obstacles; put the guard
-between it and the arm.
+between it and the arm. ``--gains inertia`` (the default): the gains shaped
+by the Panda's mass matrix, whose delay margin (78 ms) covers the bus's
+command age; ``pd``: the diagonal PD (``PANDA_KP``, ``PANDA_KD``), whose
+margin is 1.2 ms (ptsf_drake/bus/commander.py, docs/hardware.md).
 """
 
 import argparse
@@ -22,6 +25,7 @@ import numpy as np
 from pydrake.lcm import DrakeLcm
 
 from ptsf_drake.bus.commander import PANDA_Q_GOAL, PANDA_Q_START, WaypointCommander
+from ptsf_drake.bus.panda import MakePandaPlant
 
 
 def _parser():
@@ -36,6 +40,7 @@ def _parser():
     p.add_argument("--segment-s", type=float, default=2.0)
     p.add_argument("--waypoints", default=None)
     p.add_argument("--mode", choices=("torque", "velocity"), default="torque")
+    p.add_argument("--gains", choices=("inertia", "pd"), default="inertia")
     return p
 
 
@@ -48,7 +53,10 @@ def main(argv=None) -> int:
     else:
         waypoints = [PANDA_Q_START, PANDA_Q_GOAL, PANDA_Q_START]
     commander = WaypointCommander(
-        np.array(waypoints), [args.segment_s] * (len(waypoints) - 1), mode=args.mode
+        np.array(waypoints),
+        [args.segment_s] * (len(waypoints) - 1),
+        mode=args.mode,
+        plant=MakePandaPlant() if args.gains == "inertia" else None,
     )
     lcm = DrakeLcm(args.lcm_url)
     statuses = []

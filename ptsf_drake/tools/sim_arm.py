@@ -104,7 +104,7 @@ def main(argv=None) -> int:
     lcm.Subscribe(args.command_channel, lambda d: received.append(bytes(d)))
     published_at: dict[int, float] = {}
     latencies = []
-    t, q, v, wd = [], [], [], []
+    t, q, v, wd, age, wall = [], [], [], [], [], []
     overruns = 0
     steps = round(args.duration / args.period)
     signal.signal(signal.SIGTERM, signal.default_int_handler)  # as Ctrl-C
@@ -149,6 +149,9 @@ def main(argv=None) -> int:
             q.append(arm.q)
             v.append(arm.v)
             wd.append(arm.last_watchdog)
+            a = arm.last_command_age_us
+            age.append(-1 if a is None else a)
+            wall.append(time.monotonic() - start)
             if time.monotonic() > deadline + args.period:
                 overruns += 1
     except KeyboardInterrupt:
@@ -172,6 +175,8 @@ def main(argv=None) -> int:
             v=np.array(v),
             watchdog=np.array(wd),
             latency_s=np.array(latencies),
+            command_age_us=np.array(age),
+            wall_s=np.array(wall),
         )
     print(json.dumps({"summary": summary}), flush=True)
     return 0
