@@ -25,6 +25,7 @@ from ptsf_drake.bus.commander import (
 from ptsf_drake.bus.config import LoadGuardConfig, MakeGuardCore
 from ptsf_drake.bus.loop import ArmClock, FaultyLink, RunInProcess
 from ptsf_drake.bus.messages import StatusMessage
+from ptsf_drake.bus.messages import TorqueCommand as TorqueCommandMessage
 from ptsf_drake.bus.panda import PANDA_DRIVER_KD, MakePandaPlant
 from ptsf_drake.bus.sim_arm import SimArm
 from ptsf_drake.errors import ConfigurationError
@@ -147,3 +148,23 @@ def test_through_the_bus_at_the_measured_age_the_guard_keeps_every_row_safe(plan
     h = np.array([engine.CalcRows(0.0, q, np.zeros(7), rows)[2] for q in result.q[::5]])
     assert h.min() >= -H_TOL, h.min()
     assert np.abs(result.v).max() < 1.5 * sweep_peak
+
+
+def test_the_link_passes_every_mth_period_late_and_the_arm_records_the_age():
+    link = FaultyLink(delay_periods=5, every=3)
+    due = []
+    for k in range(12):
+        link.Send(k, bytes([k]))
+        due += [(k, d[0]) for d in link.Due(k)]
+    assert due == [(5, 0), (8, 3), (11, 6)]  # sent at k, applied at k + 5
+    with pytest.raises(ConfigurationError, match="every"):
+        FaultyLink(every=0)
+    # The arm's clock minus the applied command's utime (its state's age).
+    arm = SimArm(MakePandaPlant(PERIOD), Q_START, kd=PANDA_DRIVER_KD)
+    utime = arm.utime
+    arm.Step()
+    assert arm.last_command_age_us is None  # the watchdog: no command
+    arm.OnCommand(TorqueCommandMessage(utime, np.zeros(7)).encode())
+    arm.Step()
+    arm.Step()
+    assert arm.last_command_age_us == 2000
