@@ -28,6 +28,11 @@ stale_status_periods: 5
 nominal_timeout_s: 0.02
 # K_d of the safe hold (g(q) - K_d v, filtered); empty: drake-franka-driver's.
 hold_damping: []
+# > 0: the hold is g(q) - rate M(q) v instead, every mode damped at this rate
+# (1/s): a delay margin of pi / (2 rate) = 78 ms, beyond the driver's 50 ms
+# expiry, where the driver's K_d (up to 1600 1/s on the Panda) has 1 ms
+# (docs/hardware.md, "Why the arm went unstable between processes").
+hold_damping_rate_per_s: 20.0
 # The Panda's FCI adds gravity compensation: nominal and command are without it.
 driver_adds_gravity: true
 

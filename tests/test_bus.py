@@ -7,6 +7,7 @@ joint 1; the guard runs at the YAML's filter, at the 1 kHz of the driver, with a
 sweep (1.5 s) to keep the file fast.
 """
 
+import dataclasses
 import math
 from pathlib import Path
 
@@ -95,7 +96,9 @@ def test_a_fresh_nominal_far_from_the_obstacles_passes_gravity_free(config, plan
 
 def test_the_safe_hold_is_gravity_compensation_and_damping_filtered(config, plant):
     clock = FakeClock()
-    core = MakeGuardCore(config, clock=clock)
+    core = MakeGuardCore(
+        dataclasses.replace(config, hold_damping_rate_per_s=0.0), clock=clock
+    )
     # At rest, no nominal yet: the hold is gravity compensation alone, so the
     # gravity-free command is zero.
     tick = core.OnStatus(_status(0, q=Q_FAR), 0.0)
@@ -111,6 +114,17 @@ def test_the_safe_hold_is_gravity_compensation_and_damping_filtered(config, plan
     np.testing.assert_allclose(tick.record["nominal"], g - PANDA_DRIVER_KD * v)
     want = core.engine.Solve(PERIOD, Q_FAR, v, g - PANDA_DRIVER_KD * v).tau_safe
     np.testing.assert_allclose(_torques(tick), want - g, rtol=1e-9, atol=1e-9)
+    # The YAML's hold: every mode damped at the rate a, g - a M(q) v.
+    core = MakeGuardCore(config, clock=clock)
+    assert config.hold_damping_rate_per_s == 20.0
+    core.OnStatus(_status(0, q=Q_FAR), 0.0)
+    tick = core.OnStatus(_status(1, q=Q_FAR, v=v), 0.0)
+    context = plant.CreateDefaultContext()
+    plant.SetPositions(context, Q_FAR)
+    M = plant.CalcMassMatrix(context)
+    np.testing.assert_allclose(
+        tick.record["nominal"], g - 20.0 * M @ v, rtol=1e-9, atol=1e-9
+    )
 
 
 def test_the_safe_hold_brakes_the_arm_on_the_plant(config):

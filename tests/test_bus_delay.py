@@ -168,3 +168,30 @@ def test_the_link_passes_every_mth_period_late_and_the_arm_records_the_age():
     arm.Step()
     arm.Step()
     assert arm.last_command_age_us == 2000
+
+
+def test_at_the_measured_age_the_mass_shaped_hold_stops_the_arm(plant):
+    # The commander dies at 0.6 s: the guard's safe hold, aged as measured.
+    # The driver's K_d (rate up to 1600 1/s) swings the arm; the YAML's
+    # hold, every mode damped at 20 1/s, stops it.
+    config = LoadGuardConfig(ROOT / "models" / "panda_guard.yaml")
+    config.safety_filter.period_s = PERIOD
+    final = {}
+    for rate in (0.0, config.hold_damping_rate_per_s):
+        arm = SimArm(MakePandaPlant(PERIOD), Q_START, kd=PANDA_DRIVER_KD)
+        config.hold_damping_rate_per_s = rate
+        core = MakeGuardCore(config, clock=ArmClock(arm))
+        result = RunInProcess(
+            arm,
+            _sweep(plant, "inertia"),
+            core,
+            1.2,
+            command_link=FaultyLink(**MEASURED_AGE),
+            commander_dies_s=0.6,
+        )
+        final[rate] = np.linalg.norm(result.v[-1])
+        assert core.counters.holds > 500
+    assert final[0.0] > 1.0 and final[20.0] < 0.01, final
+    with pytest.raises(ConfigurationError, match="hold_damping_rate"):
+        config.hold_damping_rate_per_s = -1.0
+        MakeGuardCore(config)

@@ -50,7 +50,9 @@ class GuardConfig:
     SDFormat, MuJoCo XML) whose joints are actuated. ``lcm_url``: empty for
     LCM's default (UDP multicast), ``memq://`` in one process. The period is
     ``safety_filter.period_s`` (the driver's status period). ``hold_damping``
-    empty: the Panda driver's K_d. ``log_file`` empty: no log.
+    empty: the Panda driver's K_d; ``hold_damping_rate_per_s`` > 0: the hold
+    damps every mode at that rate instead (``GuardCore``). ``log_file`` empty:
+    no log.
     """
 
     safety_filter: SafetyFilterConfig = field(default_factory=SafetyFilterConfig)
@@ -60,6 +62,7 @@ class GuardConfig:
     stale_status_periods: int = 5
     nominal_timeout_s: float = 0.02
     hold_damping: list[float] = field(default_factory=list)
+    hold_damping_rate_per_s: float = 0.0
     driver_adds_gravity: bool = True
     log_file: str = ""
     log_flush_ticks: int = 100
@@ -182,6 +185,7 @@ def MakeGuardCore(config: GuardConfig, **kwargs) -> GuardCore:
         stale_status_periods=config.stale_status_periods,
         nominal_timeout_s=config.nominal_timeout_s,
         hold_damping=kd,
+        hold_damping_rate=config.hold_damping_rate_per_s,
         driver_adds_gravity=config.driver_adds_gravity,
         **kwargs,
     )

@@ -20,6 +20,11 @@ The answer to each fault (docs/hardware.md):
   ``tau_hold = g(q) - K_d v`` (gravity compensation and joint damping, with
   drake-franka-driver's gains ``K_d``, the torque its own expiry engages), at
   the current status. It brakes the arm and stays safe: the rows still act.
+  Over a bus the hold reaches the arm late, and the driver's ``K_d`` damps
+  the Panda's light modes at up to 1600 1/s: a delay margin of 1 ms. With
+  ``hold_damping_rate`` a > 0 the hold is ``g(q) - a M(q) v`` instead, every
+  mode damped at a (margin ``pi / (2 a)``; models/panda_guard.yaml: 20 1/s,
+  78 ms, beyond the driver's 50 ms expiry; docs/hardware.md).
 - **Nominal stale or missing** (none yet, or the last valid one received more
   than ``nominal_timeout_s`` ago): the safe hold, said once per episode; the
   last nominal is never replayed past its time-out.
@@ -114,6 +119,8 @@ class GuardCore:
         stale_status_periods: k: no valid status for k periods is stale.
         nominal_timeout_s: a nominal older than this (by receipt) is stale.
         hold_damping: K_d of the safe hold, one per joint (N m s/rad).
+        hold_damping_rate: a > 0: the safe hold damps every mode at the rate
+            a (1/s), ``g(q) - a M(q) v``, instead of ``g(q) - K_d v``.
         driver_adds_gravity: the driver adds g(q) to the command (Panda FCI).
         clock: seconds, monotonic; the times given to On* are on it.
     """
@@ -126,6 +133,7 @@ class GuardCore:
         stale_status_periods: int = 5,
         nominal_timeout_s: float = 0.02,
         hold_damping,
+        hold_damping_rate: float = 0.0,
         driver_adds_gravity: bool = True,
         clock=time.monotonic,
     ):
@@ -157,6 +165,15 @@ class GuardCore:
                 f"hold_damping={list(hold_damping)!r} must be {self.n} finite "
                 "numbers >= 0 (N m s/rad)"
             )
+        if isinstance(hold_damping_rate, bool) or not (
+            isinstance(hold_damping_rate, int | float)
+            and 0 <= hold_damping_rate < math.inf
+        ):
+            raise ConfigurationError(
+                f"hold_damping_rate={hold_damping_rate!r} must be a number >= 0 "
+                "(1/s; 0: hold_damping's K_d)"
+            )
+        self.hold_damping_rate = float(hold_damping_rate)
         self.engine = engine
         self.mode = getattr(engine, "mode", "torque")
         self._decode = (
@@ -289,9 +306,13 @@ class GuardCore:
         else:
             g = self.gravity(status.q)
             offset = g if self.driver_adds_gravity else np.zeros(self.n)
-            tau_nom = (
-                g - self.hold_damping * status.v if hold else self._nominal + offset
-            )
+            if not hold:
+                tau_nom = self._nominal + offset
+            elif self.hold_damping_rate > 0:  # gravity() set the positions
+                M = self.plant.CalcMassMatrix(self._context)
+                tau_nom = g - self.hold_damping_rate * (M @ status.v)
+            else:
+                tau_nom = g - self.hold_damping * status.v
         try:
             result = self.engine.Solve(t, status.q, status.v, tau_nom)
         except Exception as e:  # never expected; the guard must not die
