@@ -250,7 +250,13 @@ def test_a_malformed_status_is_rejected_with_the_hold_at_the_last_state(config, 
     assert any(kind.strip() in f for f in tick.record["faults"])
     # The hold, computed at the last valid status (its utime and state).
     assert tick.record["mode"] == MODE_HOLD and tick.command.utime == 1_000_000
-    np.testing.assert_allclose(_torques(tick), -PANDA_DRIVER_KD * v, atol=1e-9)
+    # The YAML's hold: -a M(q) v without gravity (every row far off).
+    plant = core.plant
+    context = plant.CreateDefaultContext()
+    plant.SetPositions(context, Q_FAR)
+    M = plant.CalcMassMatrix(context)
+    want = -config.hold_damping_rate_per_s * M @ v
+    np.testing.assert_allclose(_torques(tick), want, atol=1e-9)
     # Only malformed statuses past the stale window: nothing is published.
     clock.now = (config.stale_status_periods + 2) * PERIOD
     late = core.OnStatus(_bad_statuses()[kind], clock.now)
