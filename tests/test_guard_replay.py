@@ -53,10 +53,11 @@ def test_a_tiny_log_replays_its_states_among_the_obstacles(tmp_path):
     assert out["modes"] == {"hold": 1, "filter": 2, "silent": 1}
     assert out["min_h"] == pytest.approx(0.002)
     commands = _commands(html_path.read_text(encoding="utf-8"))
-    # The config's obstacles, by name.
+    # The config's obstacles, by name, drawn (set_object, not only placed).
     names = [o.name for o in LoadGuardConfig(YAML).safety_filter.obstacles]
     for name in names:
-        assert any(f"/obstacles/{name}".encode() in c for c in commands), name
+        drawn = [c for c in commands if f"/obstacles/{name}".encode() in c]
+        assert any(b"set_object" in c for c in drawn), name
     # The animation: one key per logged state (the silent tick has none), at
     # the positions forward kinematics gives for the logged q.
     (animation,) = [msgpack.unpackb(c) for c in commands if b"set_animation" in c]
