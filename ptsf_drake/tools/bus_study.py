@@ -64,11 +64,17 @@ def _cases(period):
     }
 
 
-def RunCase(config, duration_s, guarded=True, **faults):
-    """One case: (LoopResult, h along the motion, the guard's core)."""
+def RunCase(config, duration_s, guarded=True, gains="inertia", **faults):
+    """One case: (LoopResult, h along the motion, the guard's core).
+    ``gains``: the commander's, ``"inertia"`` (mass-shaped, the demo's) or
+    ``"pd"`` (the diagonal PD)."""
     period = config.safety_filter.period_s
     arm = SimArm(MakePandaPlant(period), PANDA_Q_START, kd=PANDA_DRIVER_KD)
-    commander = WaypointCommander([PANDA_Q_START, PANDA_Q_GOAL], [2.0])
+    commander = WaypointCommander(
+        [PANDA_Q_START, PANDA_Q_GOAL],
+        [2.0],
+        plant=MakePandaPlant() if gains == "inertia" else None,
+    )
     core = MakeGuardCore(config, clock=ArmClock(arm))
     result = RunInProcess(
         arm, commander, core if guarded else None, duration_s, **faults
@@ -88,12 +94,29 @@ def _delay_error(records, d):
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m ptsf_drake.tools.bus_study")
-    p.add_argument("--config", default=str(_ROOT / "models" / "panda_guard.yaml"))
-    p.add_argument("--margin", type=float, default=None, help="margin_rad_s2")
-    p.add_argument("--duration", type=float, default=2.5)
+    p = argparse.ArgumentParser(
+        prog="python -m ptsf_drake.tools.bus_study",
+        description=__doc__.split("\n\n")[0],
+    )
+    p.add_argument(
+        "--config",
+        default=str(_ROOT / "models" / "panda_guard.yaml"),
+        help="the guard's YAML (default: models/panda_guard.yaml)",
+    )
+    p.add_argument(
+        "--margin", type=float, default=None, help="margin_rad_s2 (default: the YAML's)"
+    )
+    p.add_argument(
+        "--duration", type=float, default=2.5, help="simulated seconds per case"
+    )
     p.add_argument("--out", default=None, help="a CSV of the table")
     p.add_argument("--cases", default="all", help="'all' or names joined by ','")
+    p.add_argument(
+        "--commander-gains",
+        choices=("inertia", "pd"),
+        default="inertia",
+        help="the commander's gains: mass-shaped (default, the demo's) or the PD",
+    )
     args = p.parse_args(argv)
     config = LoadGuardConfig(args.config)
     if args.margin is not None:
@@ -117,9 +140,13 @@ def main(argv=None) -> int:
     cases = _cases(period)
     names = list(cases) if args.cases == "all" else args.cases.split(",")
     for name in names:
-        faults = cases[name]
+        faults = cases.get(name)
         start = time.perf_counter()
-        result, h, core = RunCase(config, args.duration, **faults)
+        if name not in cases:
+            p.error(f"--cases: unknown case {name!r}; the cases: {', '.join(cases)}")
+        result, h, core = RunCase(
+            config, args.duration, gains=args.commander_gains, **faults
+        )
         worst = np.unravel_index(np.argmin(h), h.shape)[1]
         label = getattr(core.engine.barriers[worst], "label", str(worst))
         guarded = faults.get("guarded", True)

@@ -1,0 +1,23 @@
+"""``python -m ptsf_drake.tools.bus_study``: a case runs, a bad one is refused."""
+
+import pytest
+
+from ptsf_drake.bus.config import LoadGuardConfig
+from ptsf_drake.tools import bus_study
+
+
+def test_a_delayed_case_with_the_mass_shaped_commander_stays_safe():
+    config = LoadGuardConfig(str(bus_study._ROOT / "models" / "panda_guard.yaml"))
+    cases = bus_study._cases(config.safety_filter.period_s)
+    _, h, core = bus_study.RunCase(config, 0.8, **cases["command 5 periods late"])
+    assert h.min() >= -1e-4
+    _, h, _ = bus_study.RunCase(config, 0.8, **cases["no guard"])
+    assert h.min() < -1e-4  # the sweep goes into the box without the guard
+
+
+def test_an_unknown_case_is_named(capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        bus_study.main(["--cases", "no such case"])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert "'no such case'" in err and "no fault" in err
