@@ -11,6 +11,7 @@ def test_a_delayed_case_with_the_mass_shaped_commander_stays_safe():
     cases = bus_study._cases(config.safety_filter.period_s)
     _, h, core = bus_study.RunCase(config, 0.8, **cases["command 5 periods late"])
     assert h.min() >= -1e-4
+    assert core.counters.holds == 0  # the delay is no fault the guard holds for
     _, h, _ = bus_study.RunCase(config, 0.8, **cases["no guard"])
     assert h.min() < -1e-4  # the sweep goes into the box without the guard
 
