@@ -77,7 +77,6 @@ from pydrake.solvers import (
     SolverInterface,
 )
 from pydrake.systems.framework import (
-    BasicVector,
     Context,
     DiagramBuilder,
     DiscreteValues,
@@ -95,6 +94,7 @@ from ptsf_drake.errors import (
     NonFiniteSignalError,
     UnsafeInitialStateError,
 )
+from ptsf_drake.obstacle_inputs import ObstacleInputs
 from ptsf_drake.qp import WorkingSetQP
 from ptsf_drake.robot_terms import ControlPoint, RobotTerms, resolve_frame
 from ptsf_drake.schedules import GainSchedule
@@ -222,7 +222,7 @@ def _check_per_joint(value, name: str, n: int, allow_none=True):
     return arr
 
 
-class VelocitySafetyFilter(LeafSystem):
+class VelocitySafetyFilter(ObstacleInputs, LeafSystem):
     """The PTSf / ESf on a joint-velocity command (the module docstring).
 
     .. pydrake_system::
@@ -377,32 +377,11 @@ class VelocitySafetyFilter(LeafSystem):
             ),
             {self.nothing_ticket()},
         )
-        # Obstacle geometry as numeric parameters, as SafetyFilter's.
-        self._parameter_index: dict[int, int] = {}
-        self._built_parameters: dict[int, np.ndarray] = {}
-        for i, item in enumerate(self._barriers):
-            params = getattr(item, "parameters", None)
-            vector = np.asarray(params(), float).reshape(-1) if callable(params) else []
-            if len(vector):
-                self._built_parameters[i] = vector
-                self._parameter_index[i] = self.DeclareNumericParameter(
-                    BasicVector(vector)
-                )
-        self._motion_ports: list[tuple[str, InputPort]] = []
-        for name, size in self._input_sizes.items():
-            if self.HasInputPort(name):
-                raise ConfigurationError(
-                    f"a barrier's input port {name!r} clashes with the filter's "
-                    "own port of that name; rename the obstacle"
-                )
-            self._motion_ports.append((name, self.DeclareVectorInputPort(name, size)))
-        self._rows = self.DeclareCacheEntry(
-            "obstacle_rows",
-            ValueProducer(
-                allocate=lambda: AbstractValue.Make(copy.deepcopy(self._built_rows)),
-                calc=self._CalcObstacleRows,
-            ),
-            {self.all_parameters_ticket()},
+        self._DeclareObstacleInputs(
+            self._barriers,
+            self._built_rows,
+            self._input_sizes,
+            lambda items: RowSet(self._plant, items, self._input_sizes),
         )
         self._slices = _slices(n, m)
         self._at = {k: sl.start for k, sl in self._slices.items()}
@@ -428,17 +407,6 @@ class VelocitySafetyFilter(LeafSystem):
     def get_diagnostics_output_port(self) -> OutputPort:
         return self._diag_port
 
-    def get_motion_input_port(self, name: str) -> InputPort:
-        """The input port of moving obstacle ``name`` (``"<name>_motion"``)."""
-        for port_name, port in self._motion_ports:
-            if name in (port_name, port_name.removesuffix("_motion")):
-                return port
-        names = [p.removesuffix("_motion") for p, _ in self._motion_ports]
-        raise ConfigurationError(
-            f"{name!r} is not a moving obstacle of this filter; its moving "
-            f"obstacles: {', '.join(names) or 'none'}"
-        )
-
     @property
     def barriers(self) -> list:
         return list(self._barriers)
@@ -453,90 +421,6 @@ class VelocitySafetyFilter(LeafSystem):
 
     def diagnostics_slices(self) -> dict[str, slice]:
         return {k: v for k, v in self._slices.items() if not k.startswith("_")}
-
-    # ---- obstacle parameters -------------------------------------------------
-
-    def obstacle_names(self) -> list[str]:
-        out = []
-        for i in self._parameter_index:
-            name = self._barriers[i].barrier.name
-            if name not in out:
-                out.append(name)
-        return out
-
-    def _rows_of_obstacle(self, name: str) -> list[int]:
-        rows = [
-            i
-            for i in self._parameter_index
-            if name in (self._barriers[i].barrier.name, self._barriers[i].label)
-        ]
-        if not rows:
-            raise ConfigurationError(
-                f"{name!r} is not an obstacle with parameters of this filter; "
-                f"its obstacles: {', '.join(self.obstacle_names()) or 'none'}"
-            )
-        return rows
-
-    def GetObstacleParameters(self, context: Context, name: str) -> dict:
-        """``{field: value}`` of obstacle ``name`` in the filter's ``context``."""
-        self.ValidateContext(context)
-        i = self._rows_of_obstacle(name)[0]
-        vector = context.get_numeric_parameter(self._parameter_index[i]).get_value()
-        return self._barriers[i].barrier.geometry(np.array(vector))
-
-    def SetObstacleParameters(self, context: Context, name: str, **geometry) -> None:
-        """Sets fields of obstacle ``name``'s geometry in the filter's ``context``
-        (as :meth:`SafetyFilter.SetObstacleParameters
-        <ptsf_drake.safety_filter.SafetyFilter.SetObstacleParameters>`)."""
-        self.ValidateContext(context)
-        updates = []
-        for i in self._rows_of_obstacle(name):
-            shape = self._barriers[i].barrier
-            index = self._parameter_index[i]
-            current = shape.geometry(
-                np.array(context.get_numeric_parameter(index).get_value())
-            )
-            unknown = [k for k in geometry if k not in current]
-            if unknown:
-                raise ConfigurationError(
-                    f"obstacle {name!r} ({type(shape).__name__}) has no parameter "
-                    f"{', '.join(unknown)}; its parameters: {', '.join(current)}"
-                )
-            vector = shape.parameter_vector({**current, **geometry})
-            shape.with_parameters(vector)  # validates
-            updates.append((index, vector))
-        for index, vector in updates:
-            context.get_mutable_numeric_parameter(index).SetFromVector(vector)
-
-    def _CalcObstacleRows(self, context, value: AbstractValue) -> None:
-        items = list(self._barriers)
-        for i, index in self._parameter_index.items():
-            vector = context.get_numeric_parameter(index).get_value()
-            if not np.array_equal(vector, self._built_parameters[i]):
-                items[i] = self._barriers[i].with_parameters(vector)
-        current = value.get_value()
-        if all(a is b for a, b in zip(current.items, items, strict=True)):
-            return
-        value.set_value(RowSet(self._plant, items, self._input_sizes))
-
-    def _EvalRows(self, context) -> RowSet:
-        rows = self._rows.Eval(context)
-        for name, port in self._motion_ports:
-            if not port.HasValue(context):
-                raise ConfigurationError(
-                    f"VelocitySafetyFilter: input port {name!r} is not connected; "
-                    "connect the obstacle's (c, cdot, cddot)"
-                )
-            value = port.Eval(context)
-            if not math.isfinite(value.sum()):
-                raise NonFiniteSignalError(
-                    f"VelocitySafetyFilter: input port '{name}' holds non-finite "
-                    f"values {value.tolist()} at t={context.get_time():g} s"
-                )
-            rows.inputs[name][:] = value
-        return rows
-
-    # ---- the rows ------------------------------------------------------------
 
     def _box(self, v_prev: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The tick's bounds on v: the limits, and the acceleration bound."""
@@ -573,6 +457,7 @@ class VelocitySafetyFilter(LeafSystem):
             rows = self._built_rows
         else:
             self.ValidateContext(context)
+            self._CheckMotionConnected(context)
             rows = self._EvalRows(context)
         ws = _Workspace(self._plant, self._points, self._n, self._m, self._solver)
         self._fill(ws, rows, t, np.asarray(q, float), self._lo, self._hi)
@@ -594,6 +479,7 @@ class VelocitySafetyFilter(LeafSystem):
         return x[: self._n], v_nom
 
     def _Initialize(self, context, discrete_state: DiscreteValues):
+        self._CheckMotionConnected(context)  # once: connections do not change
         q, _ = self._read(context)
         if self._m:
             ws = self._workspace.Eval(context)
