@@ -503,9 +503,29 @@ def LoadSafetyFilterConfig(
             wrong kind or an unknown tag (the message gives its path, e.g.
             ``obstacles[1].radius_m``).
     """
+    return LoadTypedYaml(
+        SafetyFilterConfig,
+        filename,
+        data,
+        what="safety filter config",
+        needs="at least a schedule (!Ptsf or !Esf)",
+    )
+
+
+def LoadTypedYaml(schema, filename, data, *, what: str, needs: str):
+    """``yaml_load_typed(schema=schema, ...)`` of a file or a string, after
+    checking every key and kind against the schema; every failure a
+    ``ConfigurationError`` naming the file (or ``what``) and the field.
+
+    Args:
+        schema: the dataclass to load.
+        filename, data: one of them: a file, or the YAML text.
+        what: the text's name in messages when ``data`` is given.
+        needs: what an empty file is told it needs.
+    """
     if (filename is None) == (data is None):
         raise ConfigurationError("give a filename or data, not both")
-    where = "safety filter config" if data is not None else f"{str(filename)!r}"
+    where = what if data is not None else f"{str(filename)!r}"
     if data is None:
         path = Path(filename)
         if not path.is_file():
@@ -517,12 +537,10 @@ def LoadSafetyFilterConfig(
         detail = " ".join(str(e).split())
         raise ConfigurationError(f"{where} cannot be read as YAML: {detail}") from None
     if raw is None:
-        raise ConfigurationError(
-            f"{where} is empty; it needs at least a schedule (!Ptsf or !Esf)"
-        )
+        raise ConfigurationError(f"{where} is empty; it needs {needs}")
     try:
-        CheckYamlKinds(raw, SafetyFilterConfig, "")
-        return yaml_load_typed(schema=SafetyFilterConfig, data=data)
+        CheckYamlKinds(raw, schema, "")
+        return yaml_load_typed(schema=schema, data=data)
     except ConfigurationError as e:
         raise ConfigurationError(f"{where}: {e}") from None
     except (RuntimeError, ValueError, TypeError) as e:

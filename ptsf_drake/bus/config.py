@@ -11,8 +11,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import yaml
-from pydrake.common.yaml import yaml_load_typed
 from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import AddMultibodyPlantSceneGraph, MultibodyPlant
 from pydrake.systems.framework import DiagramBuilder
@@ -21,13 +19,12 @@ from ptsf_drake.bus.guard import GuardCore
 from ptsf_drake.bus.panda import PANDA_DRIVER_KD, AddPanda
 from ptsf_drake.bus.velocity import PANDA_VELOCITY_LIMITS, VelocityEngine
 from ptsf_drake.config import (
-    CheckYamlKinds,
+    LoadTypedYaml,
     MakeSafetyFilterBarriers,
     MakeSafetyFilterOptions,
     MakeSchedule,
     MakeSolver,
     SafetyFilterConfig,
-    tagged_yaml,
 )
 from ptsf_drake.engine import FilterEngine
 from ptsf_drake.errors import ConfigurationError
@@ -79,29 +76,9 @@ def LoadGuardConfig(
         ConfigurationError: unreadable YAML, an unknown field, a value of the
             wrong kind (the message gives its path).
     """
-    if (filename is None) == (data is None):
-        raise ConfigurationError("give a filename or data, not both")
-    where = "guard config" if data is not None else f"{str(filename)!r}"
-    if data is None:
-        path = Path(filename)
-        if not path.is_file():
-            raise ConfigurationError(f"{where} does not exist")
-        data = path.read_text(encoding="utf-8")
-    try:
-        raw = tagged_yaml(data)
-    except yaml.YAMLError as e:
-        detail = " ".join(str(e).split())
-        raise ConfigurationError(f"{where} cannot be read as YAML: {detail}") from None
-    if raw is None:
-        raise ConfigurationError(f"{where} is empty; it needs a safety_filter")
-    try:
-        CheckYamlKinds(raw, GuardConfig, "")
-        return yaml_load_typed(schema=GuardConfig, data=data)
-    except ConfigurationError as e:
-        raise ConfigurationError(f"{where}: {e}") from None
-    except (RuntimeError, ValueError, TypeError) as e:
-        detail = " ".join(str(e).split())
-        raise ConfigurationError(f"{where}: {detail}") from None
+    return LoadTypedYaml(
+        GuardConfig, filename, data, what="guard config", needs="a safety_filter"
+    )
 
 
 def MakeRobotPlant(
