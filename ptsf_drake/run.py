@@ -76,8 +76,6 @@ import threading
 import time
 from pathlib import Path
 
-from tqdm import tqdm
-
 from ptsf_drake.baxter import compare, height_study
 from ptsf_drake.baxter.interactive import run_interactive, stop_conditions
 from ptsf_drake.baxter.live import simulate_live
@@ -88,6 +86,7 @@ from ptsf_drake.baxter.outputs import (
     format_summary,
     run_one,
     save_run,
+    simulate_with_progress,
     stamped_dir,
 )
 from ptsf_drake.baxter.robustness import (
@@ -559,20 +558,7 @@ def _main_velocity(parser, args) -> int:
         scenario = check_velocity_scenario(scenario_from_args(args))
         out = args.output_dir or stamped_dir(f"{scenario.filter}-velocity")
         check_output_dir(out, args.overwrite)
-        if args.quiet:
-            log = simulate_velocity(scenario)
-        else:
-            with tqdm(
-                total=scenario.sim_duration_s,
-                unit="s",
-                desc=f"{scenario.filter:>4}",
-                bar_format="{desc} {bar} {n:.2f}/{total:.2f} s sim [{elapsed}]",
-                file=sys.stderr,
-                leave=False,
-            ) as bar:
-                log = simulate_velocity(
-                    scenario, progress=lambda t: bar.update(t - bar.n)
-                )
+        log = simulate_with_progress(simulate_velocity, scenario, quiet=args.quiet)
         summary = summarize_velocity(log)
         save_run(out, log, summary, args.overwrite)
     print(format_summary(summary))

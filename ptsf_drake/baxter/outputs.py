@@ -136,21 +136,24 @@ def run_one(
     ``study``: a diagram of the scenario's structure to run it on (see
     ``simulate``); ``jerk``: as in ``summarize``.
     """
-    if quiet:
-        log = simulate(scenario, study=study)
-    else:
-        with tqdm(
-            total=scenario.sim_duration_s,
-            unit="s",
-            desc=f"{scenario.filter:>4}",
-            bar_format="{desc} {bar} {n:.2f}/{total:.2f} s sim [{elapsed}]",
-            file=sys.stderr,
-            leave=False,
-        ) as bar:
-            log = simulate(
-                scenario, study=study, progress=lambda t: bar.update(t - bar.n)
-            )
+    log = simulate_with_progress(simulate, scenario, quiet=quiet, study=study)
     return log, summarize(log, jerk=jerk)
+
+
+def simulate_with_progress(run, scenario: Scenario, *, quiet: bool = False, **options):
+    """``run(scenario, **options)`` (``simulate`` or ``simulate_velocity``)
+    with a progress bar of simulated seconds on stderr, unless ``quiet``."""
+    if quiet:
+        return run(scenario, **options)
+    with tqdm(
+        total=scenario.sim_duration_s,
+        unit="s",
+        desc=f"{scenario.filter:>4}",
+        bar_format="{desc} {bar} {n:.2f}/{total:.2f} s sim [{elapsed}]",
+        file=sys.stderr,
+        leave=False,
+    ) as bar:
+        return run(scenario, progress=lambda t: bar.update(t - bar.n), **options)
 
 
 def save_run(
