@@ -130,7 +130,7 @@ def test_the_safe_hold_is_gravity_compensation_and_damping_filtered(config, plan
 def test_the_safe_hold_brakes_the_arm_on_the_plant(config):
     # No commander: the guard holds, and the hold takes the energy out.
     arm = SimArm(MakePandaPlant(PERIOD), Q_START, kd=PANDA_DRIVER_KD)
-    arm.plant.SetVelocities(arm.context, np.array([0.4, -0.3, 0.3, 0.3, 0, 0, 0]))
+    arm.plant.SetVelocities(arm.plant_context, np.array([0.4, -0.3, 0.3, 0.3, 0, 0, 0]))
     core = MakeGuardCore(config, clock=ArmClock(arm))
 
     class Silent:  # a commander that never publishes
@@ -442,6 +442,70 @@ def test_the_arm_applies_the_command_until_it_expires_then_damps():
     assert arm.malformed == 2
 
 
+def test_the_arm_is_drakes_command_receiver_and_status_sender():
+    # SimArm's diagram holds pydrake's Panda systems; its status is theirs.
+    arm = SimArm(MakePandaPlant(PERIOD), Q_FAR, kd=PANDA_DRIVER_KD, utime0=5_000_000)
+    kinds = {type(s).__name__ for s in arm.diagram.GetSystems()}
+    assert {"PandaCommandReceiver", "PandaStatusSender"} <= kinds
+    tau = np.array([2.0, -1.0, 0.5, 0.3, 0.2, -0.1, 0.05])
+    arm.OnCommand(TorqueCommand(arm.utime, tau).encode())
+    for _ in range(3):
+        arm.Step()
+    status = arm.Status()
+    assert status.utime == 5_000_000 + 3_000 == arm.utime
+    assert status.control_mode == 4 and status.num_joints == 7
+    np.testing.assert_array_equal(status.joint_position, arm.q)
+    np.testing.assert_array_equal(status.joint_velocity, arm.v)
+    # The torque it reports is the one it will apply at this state.
+    g = arm.gravity()
+    np.testing.assert_allclose(
+        status.joint_torque, np.clip(tau + g, -arm.effort, arm.effort), rtol=1e-12
+    )
+
+
+def test_a_malformed_command_never_reaches_drakes_receiver():
+    # Drake's receiver throws inside the simulator on a wrong joint count; the
+    # arm counts the message, drops it and keeps the last valid command.
+    from pydrake.manipulation import PandaCommandReceiver, PandaControlMode
+    from pydrake.systems.lcm import _Serializer_
+
+    six = TorqueCommand(0, np.zeros(6)).encode()
+    receiver = PandaCommandReceiver(7, PandaControlMode.kTorque)
+    context = receiver.CreateDefaultContext()
+    serializer = _Serializer_[lcmt_panda_command]()
+    value = serializer.CreateDefaultValue()
+    serializer.Deserialize(six, value)
+    receiver.get_input_port(0).FixValue(context, value)
+    receiver.get_input_port(1).FixValue(context, np.zeros(7))
+    with pytest.raises(RuntimeError, match="7 torque joints"):
+        receiver.get_output_port(0).Eval(context)
+
+    arm = SimArm(MakePandaPlant(PERIOD), Q_FAR, kd=PANDA_DRIVER_KD)
+    tau = np.full(7, 0.5)
+    arm.OnCommand(TorqueCommand(arm.utime, tau).encode())
+    arm.Step()
+    for bad in (six, TorqueCommand(arm.utime, [math.nan] + [0.0] * 6).encode()):
+        arm.OnCommand(bad)
+        g = arm.gravity()
+        arm.Step()
+        assert not arm.last_watchdog
+        np.testing.assert_allclose(arm.last_torque, tau + g, rtol=1e-12)
+    assert arm.malformed == 2
+
+
+def test_the_velocity_arm_servoes_the_commanded_velocity():
+    arm = SimArm(MakePandaPlant(PERIOD), Q_FAR, kd=PANDA_DRIVER_KD, mode="velocity")
+    v_cmd = np.array([0.3, -0.2, 0.1, 0.2, -0.3, 0.2, 0.4])
+    for _ in range(20):
+        arm.OnCommand(VelocityCommand(arm.utime, v_cmd).encode())
+        arm.Step()
+    assert not arm.last_watchdog and arm.Status().control_mode == 2
+    # Within 5 % of the command (the servo leaves the joints' damping out).
+    assert np.abs(arm.v - v_cmd).max() < 0.05 * np.abs(v_cmd).max()
+    arm.OnCommand(TorqueCommand(arm.utime, np.zeros(7)).encode())  # not its mode
+    assert arm.malformed == 1
+
+
 # ---- the node and the guard's command line ----------------------------------------
 
 
@@ -486,6 +550,37 @@ def velocity_config(config):
     cfg.safety_filter.period_s = PERIOD
     cfg.mode = "velocity"
     return cfg
+
+
+def test_velocity_mode_options_come_from_the_yaml(velocity_config):
+    # Far from every row: the command is the nominal, within the YAML's
+    # limits and acceleration bound (|v - v_prev| <= a dt, v_prev the last).
+    cfg = dataclasses.replace(velocity_config)
+    cfg.velocity = dataclasses.replace(
+        cfg.velocity, limits_rad_s=[0.5], acceleration_limit_rad_s2=[100.0]
+    )
+    core = MakeGuardCore(cfg, clock=FakeClock())
+    v_nom = np.array([2.0, -2.0, 0.05, 0.0, 0.0, 0.0, 0.0])
+    core.OnNominal(VelocityCommand(1_000_000, v_nom).encode(), 0.0)
+    sent = []
+    for k in range(8):
+        tick = core.OnStatus(_status(k, q=Q_FAR), 0.0)
+        sent.append(lcmt_panda_command.decode(tick.command.encode()).joint_velocity)
+    sent = np.array(sent)
+    step = 100.0 * PERIOD
+    np.testing.assert_allclose(sent[0, :2], [step, -step], rtol=1e-6)
+    np.testing.assert_allclose(sent[-1], [0.5, -0.5, 0.05, 0, 0, 0, 0], atol=1e-6)
+    assert np.abs(np.diff(sent, axis=0)).max() <= step * (1 + 1e-6)
+    for bad, match in (
+        (dict(limits_rad_s=[0.5, 0.5]), "limits_rad_s=\\[0.5, 0.5\\] must be one or 7"),
+        (dict(acceleration_limit_rad_s2=[-1.0]), "acceleration_limit_rad_s2"),
+        (dict(curvature_bound=[math.nan]), "curvature_bound"),
+    ):
+        cfg.velocity = dataclasses.replace(velocity_config.velocity, **bad)
+        with pytest.raises(ConfigurationError, match=match):
+            MakeGuardCore(cfg)
+    with pytest.raises(ConfigurationError, match="velocity_limits is not a field"):
+        LoadGuardConfig(data="velocity_limits: [1.0]\n")
 
 
 def test_velocity_mode_passes_far_nominals_and_holds_at_zero(velocity_config):

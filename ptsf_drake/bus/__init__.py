@@ -8,8 +8,9 @@ Over Drake's LCM with the Panda's messages (``lcmt_panda_status`` in,
 - :mod:`~ptsf_drake.bus.config`: :class:`GuardConfig` from YAML
   (``models/panda_guard.yaml``) and :func:`MakeGuardCore`;
 - :mod:`~ptsf_drake.bus.node`: :class:`GuardNode`, the core on a ``DrakeLcm``;
-- :mod:`~ptsf_drake.bus.sim_arm`: :class:`SimArm`, a plant behaving as the
-  driver (its watchdog included); :mod:`~ptsf_drake.bus.commander`: a
+- :mod:`~ptsf_drake.bus.sim_arm`: :class:`SimArm`, the plant behind pydrake's
+  ``PandaCommandReceiver`` and ``PandaStatusSender``, behaving as the driver
+  (its watchdog included); :mod:`~ptsf_drake.bus.commander`: a
   waypoint commander (a diagonal PD, or gains shaped by the mass matrix
   whose delay margin covers the bus's command age);
 - :mod:`~ptsf_drake.bus.log`: the tick log (JSON lines, crash-readable);

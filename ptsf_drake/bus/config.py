@@ -40,6 +40,23 @@ class ChannelsConfig:
 
 
 @dataclass
+class VelocityModeConfig:
+    """``mode: velocity``'s options (``VelocitySafetyFilter``'s; docs/velocity.md).
+
+    ``limits_rad_s``: one per joint, empty for the Panda's datasheet limits;
+    ``acceleration_limit_rad_s2``: one per joint or one for all, empty for
+    none; ``curvature_bound``: lambda of the held command's margin, one per
+    row or one for all (0: no margin, no guarantee between samples);
+    ``weights``: the cost's diagonal, empty for the identity.
+    """
+
+    limits_rad_s: list[float] = field(default_factory=list)
+    acceleration_limit_rad_s2: list[float] = field(default_factory=list)
+    curvature_bound: list[float] = field(default_factory=list)
+    weights: list[float] = field(default_factory=list)
+
+
+@dataclass
 class GuardConfig:
     """Everything the guard process reads (module docstring).
 
@@ -49,7 +66,7 @@ class GuardConfig:
     ``safety_filter.period_s`` (the driver's status period). ``hold_damping``
     empty: the Panda driver's K_d; ``hold_damping_rate_per_s`` > 0: the hold
     damps every mode at that rate instead (``GuardCore``). ``log_file`` empty:
-    no log.
+    no log. ``mode``: ``torque`` or ``velocity`` (``velocity``'s options).
     """
 
     safety_filter: SafetyFilterConfig = field(default_factory=SafetyFilterConfig)
@@ -64,7 +81,7 @@ class GuardConfig:
     log_file: str = ""
     log_flush_ticks: int = 100
     mode: str = "torque"
-    velocity_limits: list[float] = field(default_factory=list)
+    velocity: VelocityModeConfig = field(default_factory=VelocityModeConfig)
 
 
 def LoadGuardConfig(
@@ -110,6 +127,50 @@ def MakeRobotPlant(
     return plant, sg
 
 
+def _OneOrEach(values, what: str, n: int, *, positive: bool):
+    """None for an empty list, a float for one value, else an array of n."""
+    if not values:
+        return None
+    x = np.asarray(values, dtype=float)
+    ok = np.all(np.isfinite(x)) and (np.all(x > 0) if positive else np.all(x >= 0))
+    if x.size not in (1, n) or not ok:
+        raise ConfigurationError(
+            f"velocity.{what}={list(values)!r} must be one or {n} finite numbers "
+            + ("> 0" if positive else ">= 0")
+        )
+    return float(x[0]) if x.size == 1 else x
+
+
+def _VelocityOptions(config: GuardConfig, plant) -> dict:
+    """``VelocitySafetyFilter``'s keywords from ``config.velocity``."""
+    vc, n = config.velocity, plant.num_velocities()
+    limits = vc.limits_rad_s or (
+        PANDA_VELOCITY_LIMITS.tolist() if config.robot == "panda" else []
+    )
+    out = {}
+    v_max = _OneOrEach(limits, "limits_rad_s", n, positive=True)
+    if v_max is not None:
+        v_max = np.broadcast_to(v_max, (n,)).astype(float)
+        out["velocity_limits"] = (-v_max, v_max)
+    accel = _OneOrEach(
+        vc.acceleration_limit_rad_s2, "acceleration_limit_rad_s2", n, positive=True
+    )
+    if accel is not None:
+        out["acceleration_limit"] = np.broadcast_to(accel, (n,)).astype(float)
+    weights = _OneOrEach(vc.weights, "weights", n, positive=True)
+    if weights is not None:
+        out["weights"] = np.broadcast_to(weights, (n,)).astype(float)
+    if vc.curvature_bound:
+        x = np.asarray(vc.curvature_bound, dtype=float)
+        if not (np.all(np.isfinite(x)) and np.all(x >= 0)):
+            raise ConfigurationError(
+                f"velocity.curvature_bound={list(vc.curvature_bound)!r} must be "
+                "finite numbers >= 0 (one, or one per row)"
+            )
+        out["curvature_bound"] = float(x[0]) if x.size == 1 else x.tolist()
+    return out
+
+
 def MakeGuardCore(config: GuardConfig, **kwargs) -> GuardCore:
     """The :class:`GuardCore` of ``config`` (``kwargs``: e.g. ``clock``)."""
     if not isinstance(config, GuardConfig):
@@ -118,18 +179,13 @@ def MakeGuardCore(config: GuardConfig, **kwargs) -> GuardCore:
     plant, sg = MakeRobotPlant(config.robot, scene_graph=sf.scene_barriers is not None)
     barriers = MakeSafetyFilterBarriers(sf, plant, sg)
     if config.mode == "velocity":
-        limits = config.velocity_limits or (
-            PANDA_VELOCITY_LIMITS.tolist() if config.robot == "panda" else None
-        )
         engine = VelocityEngine(
             plant=plant,
             barriers=barriers,
             schedule=MakeSchedule(sf.schedule),
             period_s=sf.period_s,
-            velocity_limits=None
-            if limits is None
-            else (-np.asarray(limits, dtype=float), np.asarray(limits, dtype=float)),
             solver=MakeSolver(sf.solver),
+            **_VelocityOptions(config, plant),
         )
     elif config.mode == "torque":
         engine = FilterEngine(

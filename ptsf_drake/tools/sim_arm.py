@@ -6,9 +6,10 @@
       [--command-delay-periods 0] [--drop-status 0] [--drop-command 0] \\
       [--burst FIRST_S:LENGTH_S ...] [--mode torque|velocity]
 
-Every period (1 ms) it publishes ``lcmt_panda_status`` (utime: the wall clock
-at start plus the plant's time, microseconds), applies the last torque
-command (``SimArm``: FCI's gravity compensation added; its watchdog's gravity
+Every period (1 ms) it publishes ``lcmt_panda_status`` (``PandaStatusSender``'s;
+utime: the wall clock at start plus the plant's time, microseconds), applies
+the last torque command (``SimArm``: through ``PandaCommandReceiver``, FCI's
+gravity compensation added; its watchdog's gravity
 compensation and damping after ``--expire-s`` without a fresh command) and
 steps the plant, sleeping to keep real time. The fault options act on its
 side of the bus: commands applied N periods late, statuses or commands
