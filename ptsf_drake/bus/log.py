@@ -32,6 +32,14 @@ def _clean(value):
     return value
 
 
+def _dumps(value) -> str:
+    """JSON of ``value``; NaN and inf as None (the scan only when present)."""
+    try:
+        return json.dumps(value, allow_nan=False)
+    except ValueError:
+        return json.dumps(_clean(value))
+
+
 class TickLog:
     """Appends ticks to ``path`` (module docstring)."""
 
@@ -44,7 +52,7 @@ class TickLog:
         self._file.flush()
 
     def Write(self, record: dict) -> None:
-        self._file.write(json.dumps(_clean(record)) + "\n")
+        self._file.write(_dumps(record) + "\n")
         self._pending += 1
         if self._pending >= self._flush_ticks:
             self.Flush()
