@@ -64,6 +64,11 @@ safety_filter:
       name: box
     - !SphereObstacle {center_m: [0.5265, 0.2877, 0.58], radius_m: 0.06, name: ball}
   joint_limits: {margin_rad: 0.1}
+  # The acceleration error the rows absorb (docs/robustness.md, item 3): a
+  # command applied a period or two late is off by about 2 rad/s^2 at the
+  # p99 (docs/hardware.md, "Delay and the margin"); 0 grazes the obstacles
+  # by up to 1 mm between processes.
+  margin_rad_s2: 2.0
   torque_limits: {}                 # the Panda's effort limits
   period_s: 0.001                   # the driver's status period
   solver: daqp

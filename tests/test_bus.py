@@ -84,12 +84,12 @@ def test_a_fresh_nominal_far_from_the_obstacles_passes_gravity_free(config, plan
     core = MakeGuardCore(config, clock=clock)
     tau = np.array([1.0, -2.0, 0.5, 0.3, -0.2, 0.1, 0.05])
     core.OnNominal(TorqueCommand(5, tau).encode(), 0.0)
-    tick = core.OnStatus(_status(0), 0.0)
+    tick = core.OnStatus(_status(0, q=Q_FAR), 0.0)
     assert tick.record["mode"] == MODE_FILTER and tick.record["qp_status"] == 0
     # Every row inactive: the command is the nominal, both without gravity;
     # the filter saw the full torque, nominal + g(q).
     np.testing.assert_allclose(_torques(tick), tau, atol=1e-9)
-    g = _gravity(plant, Q_START)
+    g = _gravity(plant, Q_FAR)
     np.testing.assert_allclose(tick.record["safe"], tau + g, rtol=1e-9, atol=1e-9)
     assert tick.command.utime == 1_000_000  # the status's time, for the driver
 
