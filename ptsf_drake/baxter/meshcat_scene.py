@@ -247,41 +247,61 @@ class StudyScene:
 
     Args:
         meshcat: where to draw.
-        scenario: the run (its obstacles are drawn).
+        scenario: the run (its obstacles are drawn); None: a scene of
+            ``obstacles`` only (no moving spheres, no reference tool path).
         barrier_labels: the filter's barrier labels, in diagnostics order
             (``SafetyFilter.barriers[i].label`` or ``SimulationLog.barrier_names``);
             each maps to the obstacle it guards with :func:`shape_of_barrier`.
         footprint: points the table must extend under (default: the reference
-            tool path).
+            tool path; without a scenario, the origin).
         prefix: the Meshcat path of the scene.
         sign_facing: the point, in the scene's frame, the sign and the h bars
             turn to (default: the default camera's eye).
         bars_above: draw the h bars above the sign (default: left of it).
+        obstacles: the obstacles to draw (``scenario.Obstacle`` s, e.g.
+            :func:`~ptsf_drake.baxter.scenario.config_obstacles`; default: the
+            scenario's).
+        camera: ``(target, eye)`` of the default view, which the sign faces
+            (default: the scenario's, :func:`set_default_view`).
     """
 
     def __init__(
         self,
         *,
         meshcat: Meshcat,
-        scenario: Scenario,
+        scenario: Scenario | None,
         barrier_labels: Sequence[str],
         footprint: np.ndarray | None = None,
         prefix: str = SCENE_PREFIX,
         sign_facing=None,
         bars_above: bool = False,
+        obstacles: Sequence | None = None,
+        camera: tuple | None = None,
     ):
+        if scenario is None and (obstacles is None or camera is None):
+            raise ConfigurationError(
+                "a StudyScene without a scenario needs its obstacles and camera"
+            )
         self.meshcat = meshcat
         self._sign_facing = sign_facing
         self._bars_above = bars_above
         self.scenario = scenario
+        self.camera = tuple(
+            np.asarray(x, dtype=float)
+            for x in (camera if camera is not None else _default_camera(scenario))
+        )
         self.prefix = prefix.rstrip("/")
-        self.obstacles = scenario_obstacles(scenario)
-        self.moving_paths = {
-            name: (moving_sphere_path(spec, scenario.sim_duration_s), spec.radius_m)
-            for spec, name in zip(
-                scenario.moving_spheres, moving_sphere_names(scenario), strict=True
-            )
-        }
+        self.obstacles = list(
+            scenario_obstacles(scenario) if obstacles is None else obstacles
+        )
+        self.moving_paths = {}
+        if scenario is not None:
+            self.moving_paths = {
+                name: (moving_sphere_path(spec, scenario.sim_duration_s), spec.radius_m)
+                for spec, name in zip(
+                    scenario.moving_spheres, moving_sphere_names(scenario), strict=True
+                )
+            }
         self.shapes = [obstacle.name for obstacle in self.obstacles]
         self.shapes += list(self.moving_paths)  # after the static ones
         self.barrier_labels = list(barrier_labels)
@@ -290,7 +310,7 @@ class StudyScene:
             shape = shape_of_barrier(label)
             if shape not in self.shapes:
                 raise ConfigurationError(
-                    f"barrier label {label!r} names no obstacle of the scenario; "
+                    f"barrier label {label!r} names no obstacle of the scene; "
                     f"obstacles: {', '.join(self.shapes) or 'none'}"
                 )
             self._shape_of_row.append(self.shapes.index(shape))
@@ -304,12 +324,13 @@ class StudyScene:
     # ---- static objects ---------------------------------------------------
 
     def Draw(self, reference_path: np.ndarray | None = None) -> None:
-        """Draws the obstacles (idle colour) and the reference tool path."""
+        """Draws the obstacles (idle colour) and the reference tool path
+        (default: the scenario's; none without a scenario)."""
         mc = self.meshcat
-        if reference_path is None:
+        if reference_path is None and self.scenario is not None:
             reference_path = reference_tool_path(self.scenario)
         if self._footprint is None:
-            self._footprint = reference_path
+            self._footprint = self._DefaultFootprint(reference_path)
         for obstacle in self.obstacles:
             shape, X_WG = obstacle.geometry()
             idle, active = OBSTACLE_IDLE_RGBA, OBSTACLE_ACTIVE_RGBA
@@ -328,7 +349,17 @@ class StudyScene:
                 mc.SetObject(self.path(name, state), Sphere(radius_m), rgba)
         self.SetMovingSpheres(0.0)
         self.SetActivity(np.zeros(len(self.shapes), dtype=bool))
-        self.SetPath("reference_path", reference_path, REFERENCE_PATH_RGBA, PATH_DOT_M)
+        if reference_path is not None:
+            self.SetPath(
+                "reference_path", reference_path, REFERENCE_PATH_RGBA, PATH_DOT_M
+            )
+
+    def _DefaultFootprint(self, reference_path=None) -> np.ndarray:
+        if reference_path is not None:
+            return reference_path
+        if self.scenario is not None:
+            return reference_tool_path(self.scenario)
+        return np.zeros((1, 3))
 
     def SetPath(self, name: str, points: np.ndarray, rgba: Rgba, size_m: float):
         """A path through ``points`` (N x 3) at ``/ptsf/<name>``.
@@ -380,9 +411,7 @@ class StudyScene:
         if obstacle.kind.key != "planes":
             raise ConfigurationError(f"obstacle {name!r} is a {obstacle.kind.key}")
         footprint = (
-            self._footprint
-            if self._footprint is not None
-            else reference_tool_path(self.scenario)
+            self._footprint if self._footprint is not None else self._DefaultFootprint()
         )
         X_WT, _ = table_pose(obstacle.spec.normal, offset_m, footprint)
         self.meshcat.SetTransform(self.path(name), X_WT, time_in_recording)
@@ -557,7 +586,7 @@ class StudyScene:
 
     def _sign_pose(self) -> RigidTransform:
         """The sign's pose: above the camera's target, facing the default camera."""
-        target, eye = _default_camera(self.scenario)
+        target, eye = self.camera
         if self._sign_facing is not None:
             eye = np.asarray(self._sign_facing, dtype=float)
         yaw = math.atan2(eye[1] - target[1], eye[0] - target[0]) + math.pi / 2
@@ -775,14 +804,15 @@ def _default_camera(scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
 
 
 def set_default_view(
-    meshcat: Meshcat, scenario: Scenario, *, eye=None, target=None
+    meshcat: Meshcat, scenario: Scenario | None, *, eye=None, target=None
 ) -> None:
-    """The default camera (or one at ``eye`` looking at ``target``), a plain
-    white background and no axes triad (Meshcat's gradient box shows its
-    edges in software renderers)."""
+    """The scenario's default camera (or one at ``eye`` looking at ``target``;
+    both given, ``scenario`` may be None), a plain white background and no
+    axes triad (Meshcat's gradient box shows its edges in software renderers)."""
     meshcat.SetProperty("/Background", "visible", False)
     meshcat.SetProperty("/Axes", "visible", False)
-    default_target, default_eye = _default_camera(scenario)
+    if eye is None or target is None:
+        default_target, default_eye = _default_camera(scenario)
     meshcat.SetCamera(Meshcat.PerspectiveCamera(fov=45.0))
     meshcat.SetCameraPose(
         default_eye if eye is None else np.asarray(eye, dtype=float),

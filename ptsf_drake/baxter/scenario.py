@@ -12,7 +12,8 @@ The obstacle specs (``SphereSpec``, ``PlaneSpec``, ``BoxSpec``, ``CapsuleSpec``,
 ``CylinderSpec``) are plain data; :data:`OBSTACLE_KINDS` is the one table of
 the kinds of obstacle: the ``Scenario`` field of each, its spec, the prefix of
 its names (``sphere0``), its barrier and its Drake geometry.
-:func:`scenario_obstacles` lists a scenario's obstacles in that order.
+:func:`scenario_obstacles` lists a scenario's obstacles in that order,
+:func:`config_obstacles` those of a ``SafetyFilterConfig``.
 
 Moving obstacles (``moving_spheres``, :class:`MovingSphereSpec`) are balls
 whose centre follows a path: a constant-velocity line or a piecewise cubic
@@ -369,11 +370,14 @@ class Obstacle:
     index: int
     """Its index in the scenario's list of that kind."""
     spec: typing.Any
+    given_name: str = ""
+    """A name given in a config (``ball``); empty: the kind's prefix and index."""
 
     @property
     def name(self) -> str:
-        """``sphere0``, ``plane0``, ``box1``, ...: the prefix of barrier labels."""
-        return f"{self.kind.prefix}{self.index}"
+        """``sphere0``, ``plane0``, ``box1``, ... (or :attr:`given_name`): the
+        prefix of barrier labels."""
+        return self.given_name or f"{self.kind.prefix}{self.index}"
 
     @property
     def where(self) -> str:
@@ -919,6 +923,26 @@ _OBSTACLE_CONFIGS = {
     "capsules": CapsuleObstacle,
     "cylinders": CylinderObstacle,
 }
+
+
+def config_obstacles(obstacles: typing.Sequence) -> list[Obstacle]:
+    """The obstacles of a ``SafetyFilterConfig`` (``obstacles:``, its
+    ``SphereObstacle`` s, ``BoxObstacle`` s, ...) as :class:`Obstacle` s, in
+    list order, named as ``MakeObstacleBarriers`` names their barriers."""
+    kinds = {_OBSTACLE_CONFIGS[k.key]: k for k in OBSTACLE_KINDS}
+    counts = dict.fromkeys(kinds.values(), 0)
+    out = []
+    for i, spec in enumerate(obstacles):
+        kind = kinds.get(type(spec))
+        if kind is None:
+            raise ConfigurationError(
+                f"obstacles[{i}]={spec!r} must be one of "
+                f"{', '.join('!' + t.__name__ for t in kinds)}"
+            )
+        fields = {k: v for k, v in dataclasses.asdict(spec).items() if k != "name"}
+        out.append(Obstacle(kind, counts[kind], kind.spec(**fields), spec.name))
+        counts[kind] += 1
+    return out
 
 
 def filter_config(scenario: Scenario) -> SafetyFilterConfig:

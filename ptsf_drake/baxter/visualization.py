@@ -26,6 +26,7 @@ from ptsf_drake.baxter.replay import (
     COMPARISON_SPACING_M,
     RecordComparison,
     RecordReplay,
+    ReplayLog,
     write_comparison_replay,
     write_replay,
 )
@@ -41,6 +42,7 @@ __all__ = [
     "MakeLocalMeshcat",
     "RecordComparison",
     "RecordReplay",
+    "ReplayLog",
     "StudyScene",
     "StudyVisualization",
     "frame_activity",
