@@ -26,10 +26,11 @@ Q_START = np.array([-1.2, 0.2, 0.0, -1.9, 0.0, 2.1, 0.8])
 FPS = 50.0
 ROWS = ["box@panda_link5", "ball@panda_link7", "ball@panda_link8", "panda_joint3:lower"]
 QS = [Q_START + np.array([0.3 * k, 0.1 * k, 0, 0, 0, 0, 0.2 * k]) for k in range(3)]
-# Per tick, h of ROWS: the box's falls to half, the ball's least row (link 8)
-# to below ACTIVE_H at the last tick; the joint limit's gets no bar.
+# Per tick, h of ROWS: the box's falls to half; the ball's least row is link
+# 7's at first, then link 8's, below ACTIVE_H at the last tick; the joint
+# limit's gets no bar.
 H = [
-    [0.2, 0.05, 0.04, 0.3],
+    [0.2, 0.03, 0.04, 0.3],
     [0.15, 0.06, 0.02, 0.3],
     [0.1, 0.07, 0.0005, 0.3],
 ]
@@ -127,8 +128,10 @@ def test_the_h_bars_and_the_colours_follow_the_logged_h(tmp_path):
     _, _, tracks = _replay(tmp_path, log_path)
     h = np.array(H)
     # One bar per obstacle, the least h of its rows over the first tick's:
-    # box 1, 0.75, 0.5; ball (link 8's row) 1, 0.5, 0.0125.
-    want = {"box": h[:, 0] / h[0, 0], "ball": h[:, 2] / h[0, 2]}
+    # box 1, 0.75, 0.5; ball 1, 2/3, 1/60.
+    ball = h[:, 1:3].min(axis=1)
+    np.testing.assert_allclose(ball, [0.03, 0.02, 0.0005])
+    want = {"box": h[:, 0] / h[0, 0], "ball": ball / ball[0]}
     for name, scales in want.items():
         keys = _keys(tracks[f"/ptsf/h_bars/{name}/level/scaled"], ".scale")
         assert [k["time"] for k in keys] == [0, 1, 2]
@@ -136,7 +139,7 @@ def test_the_h_bars_and_the_colours_follow_the_logged_h(tmp_path):
     assert not [p for p in tracks if "panda_joint3" in p]  # no bar, no shape
     # The ball's row binds (h <= ACTIVE_H) at the last tick only: the ball
     # and its bar turn orange then; the box stays idle.
-    assert H[2][2] <= guard_replay.ACTIVE_H < min(H[0][2], H[1][2])
+    assert ball[2] <= guard_replay.ACTIVE_H < ball[:2].min()
     for path in ("/ptsf/ball/active", "/ptsf/h_bars/ball/level/scaled/active"):
         keys = _keys(tracks[path], ".visible")
         assert [k["value"] for k in keys] == [False, False, True], path
