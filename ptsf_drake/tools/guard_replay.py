@@ -35,8 +35,8 @@ from ptsf_drake.errors import ConfigurationError, PtsfError
 _ROOT = Path(__file__).resolve().parents[2]
 ACTIVE_H = 1e-3
 """Without a logged ``active``, a row is drawn binding while h <= this."""
-_EYE_OFFSET_M = np.array([1.7, -0.45, 0.75])
-"""The default camera's eye from its target (the study's)."""
+_EYE_OFFSET_M = np.array([2.2, -0.6, 1.0])
+"""The default camera's eye from its target (the study's, a little farther)."""
 
 
 def _signature(config: GuardConfig) -> str:
