@@ -346,6 +346,20 @@ def test_through_the_bus_the_guard_keeps_every_row_safe(config, unguarded):
     )
     assert logged.min() >= -H_TOL, logged.min()
     assert h.min() >= -H_TOL
+    # A tick with no binding row passes the nominal; one that changes it has
+    # a binding row (the log's ``active``, which the replay colours by).
+    active = np.array([r["active"] for r in result.records])
+    changed = np.array(
+        [
+            np.abs(np.subtract(r["safe"], r["nominal"])).max()
+            > 1e-9 * (1 + np.abs(r["nominal"]).max())
+            for r in result.records
+        ]
+    )
+    assert changed.any() and (~changed).any()
+    assert active[changed].any(axis=1).all()
+    # (a nominal exactly on a row's boundary may count as binding: rare)
+    assert active[~changed].any(axis=1).mean() < 0.01
 
 
 def test_the_guard_killed_leaves_the_arm_to_its_watchdog(config):

@@ -337,6 +337,7 @@ class GuardCore:
             safe=result.tau_safe.tolist(),
             command=tau_msg.tolist(),
             h=result.h.tolist(),
+            active=np.asarray(result.active, dtype=bool).tolist(),
             nu=None if result.nu is None else result.nu.tolist(),
             qp_status=int(result.status),
         )

@@ -3,7 +3,8 @@
 The first line is a header (``{"header": {...}}``: the config's file, the
 rows' names, the period); then one record per tick (``GuardCore``'s: wall
 time, status utime, filter time, mode, q, v, nominal and safe torque, the
-published command, h of every row, the commanded acceleration nu, the QP
+published command, h of every row, which rows bind (``active``), the
+commanded acceleration nu, the QP
 status, the faults, the latency)
 and a last ``{"summary": {...}}`` line on a clean exit. Lines are written
 through a buffer flushed every ``flush_ticks`` records and on close, so a

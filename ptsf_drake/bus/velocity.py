@@ -62,6 +62,7 @@ class VelocityEngine:
         return SimpleNamespace(
             tau_safe=safe,
             h=diag[self._slices["h"]].copy(),
+            active=diag[self._slices["active"]] > 0.5,
             nu=None,
             status=int(diag[self._slices["qp_status"]][0]),
         )
