@@ -2,7 +2,7 @@
 
   python -m ptsf_drake.tools.bus_latency [--duration 5] [--cases all] \\
       [--config models/panda_guard.yaml] [--out docs/bus_latency.csv] \\
-      [--commander-gains inertia|pd]
+      [--commander-gains inertia|pd] [--mode torque|velocity]
 
 Per case it starts the guard, the commander and ``sim_arm`` (with the case's
 fault options: commands 1, 2, 5 periods late; 1 % and 10 % of statuses and
@@ -13,7 +13,8 @@ statuses the guard computed, its missed deadlines and skipped statuses, the
 arm's watchdog ticks and overruns, the age of the command the arm applied
 (its clock minus the command's utime: how old the state behind the torque
 is; median, p99), the arm's top joint speed, and the least h of every row along the
-arm's recorded motion (h < 0: violated).
+arm's recorded motion (h < 0: violated). ``--mode velocity`` runs all three
+in velocity mode (the arm's velocity servo).
 """
 
 import argparse
@@ -50,7 +51,12 @@ def _last_json(path):
 
 
 def RunCase(
-    config_path, sim_args, duration_s, folder: Path, gains: str = "inertia"
+    config_path,
+    sim_args,
+    duration_s,
+    folder: Path,
+    gains: str = "inertia",
+    mode: str = "torque",
 ) -> dict:
     """One case (module docstring): the summaries of the guard and the arm."""
     py = [sys.executable, "-m"]
@@ -64,9 +70,17 @@ def RunCase(
         )
 
     guard = start(
-        "guard", "--config", str(config_path), "--log", str(folder / "guard.jsonl")
+        "guard",
+        "--config",
+        str(config_path),
+        "--log",
+        str(folder / "guard.jsonl"),
+        "--mode",
+        mode,
     )
-    commander = start("commander", "--duration", "600", "--gains", gains)
+    commander = start(
+        "commander", "--duration", "600", "--gains", gains, "--mode", mode
+    )
     ready = lambda n: '"ready"' in (folder / f"{n}.out").read_text()  # noqa: E731
     end = time.monotonic() + 60
     while not (ready("guard") and ready("commander")) and time.monotonic() < end:
@@ -77,6 +91,8 @@ def RunCase(
         str(duration_s),
         "--record",
         str(folder / "arm.npz"),
+        "--mode",
+        mode,
         *sim_args,
     )
     arm.wait()
@@ -98,9 +114,12 @@ def main(argv=None) -> int:
     p.add_argument("--out", default=None)
     p.add_argument("--keep", default=None, help="a folder: keep each case's files")
     p.add_argument("--commander-gains", choices=("inertia", "pd"), default="inertia")
+    p.add_argument("--mode", choices=("torque", "velocity"), default="torque")
     args = p.parse_args(argv)
     names = list(CASES) if args.cases == "all" else args.cases.split(",")
-    engine = MakeGuardCore(LoadGuardConfig(args.config)).engine
+    config = LoadGuardConfig(args.config)
+    config.mode = "torque"  # h of the rows along the motion, either mode
+    engine = MakeGuardCore(config).engine
     rows_of = engine.BindRows()
     header = (
         "case",
@@ -127,7 +146,12 @@ def main(argv=None) -> int:
             folder = Path(args.keep) / name.replace(" ", "_").replace("%", "pc")
             folder.mkdir(parents=True, exist_ok=True)
             out = RunCase(
-                args.config, CASES[name], args.duration, folder, args.commander_gains
+                args.config,
+                CASES[name],
+                args.duration,
+                folder,
+                args.commander_gains,
+                args.mode,
             )
         else:
             with tempfile.TemporaryDirectory() as tmp:
@@ -137,6 +161,7 @@ def main(argv=None) -> int:
                     args.duration,
                     Path(tmp),
                     args.commander_gains,
+                    args.mode,
                 )
         arm, guard, rec = out["arm"], out["guard"], out["record"]
         lat = arm.get("latency", {})

@@ -1,7 +1,8 @@
 """The guard's fault study: each fault injected on the bus, its outcome.
 
   python -m ptsf_drake.tools.bus_study [--config models/panda_guard.yaml] \\
-      [--margin EPS] [--duration 2.5] [--out docs/bus_faults.csv]
+      [--margin EPS] [--duration 2.5] [--out docs/bus_faults.csv] \\
+      [--mode torque|velocity]
 
 In one process on ``memq://``, in lockstep at the config's period
 (``ptsf_drake.bus.loop``: deterministic, no wall clock), the Panda sweeps
@@ -14,6 +15,11 @@ killed; and no guard at all. Per case: the least h over every row along the
 arm's motion (h < 0: a row violated), the guard's holds and skipped
 statuses, the arm's watchdog ticks, the final distance to the goal.
 
+``--mode velocity``: the guard in velocity mode (``VelocityEngine``), the
+commander's velocity sweep and the arm's velocity servo (``SimArm``); h is
+the same rows', and the delay paragraph's error is the safe velocity's,
+``||v_k - v_{k-d}||`` (rad/s).
+
 Delay and the margin: a command d periods late applies the acceleration
 computed d periods ago, off by about ``||nu_k - nu_{k-d}||``; the rows hold
 for an acceleration error up to ``margin_rad_s2`` (docs/robustness.md, item
@@ -23,6 +29,7 @@ the delay the margin covers can be read off.
 
 import argparse
 import csv
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -67,26 +74,34 @@ def _cases(period):
 def RunCase(config, duration_s, guarded=True, gains="inertia", **faults):
     """One case: (LoopResult, h along the motion, the guard's core).
     ``gains``: the commander's, ``"inertia"`` (mass-shaped, the demo's) or
-    ``"pd"`` (the diagonal PD)."""
+    ``"pd"`` (the diagonal PD); ``config.mode`` sets the arm's and the
+    commander's (velocity: the commander's velocity sweep)."""
     period = config.safety_filter.period_s
-    arm = SimArm(MakePandaPlant(period), PANDA_Q_START, kd=PANDA_DRIVER_KD)
+    mode = config.mode
+    arm = SimArm(MakePandaPlant(period), PANDA_Q_START, kd=PANDA_DRIVER_KD, mode=mode)
     commander = WaypointCommander(
         [PANDA_Q_START, PANDA_Q_GOAL],
         [2.0],
-        plant=MakePandaPlant() if gains == "inertia" else None,
+        plant=MakePandaPlant() if gains == "inertia" and mode == "torque" else None,
+        mode=mode,
     )
     core = MakeGuardCore(config, clock=ArmClock(arm))
     result = RunInProcess(
         arm, commander, core if guarded else None, duration_s, **faults
     )
-    engine = core.engine
+    # h of the rows along the motion (a torque engine on the same rows).
+    engine = (
+        core.engine
+        if mode == "torque"
+        else MakeGuardCore(dataclasses.replace(config, mode="torque")).engine
+    )
     rows = engine.BindRows()
     h = np.array([engine.CalcRows(0.0, q, np.zeros(7), rows)[2] for q in result.q[::2]])
     return result, h, core
 
 
-def _delay_error(records, d):
-    nu = np.array([r["nu"] for r in records if r.get("nu") is not None])
+def _delay_error(records, d, key="nu"):
+    nu = np.array([r[key] for r in records if r.get(key) is not None])
     if len(nu) <= d:
         return np.nan, np.nan
     err = np.linalg.norm(nu[d:] - nu[:-d], axis=1)
@@ -117,14 +132,28 @@ def main(argv=None) -> int:
         default="inertia",
         help="the commander's gains: mass-shaped (default, the demo's) or the PD",
     )
+    p.add_argument(
+        "--mode",
+        choices=("torque", "velocity"),
+        default=None,
+        help="the guard's, the arm's and the commander's (default: the YAML's)",
+    )
     args = p.parse_args(argv)
     config = LoadGuardConfig(args.config)
+    if args.mode is not None:
+        config.mode = args.mode
     if args.margin is not None:
         config.safety_filter.margin_rad_s2 = args.margin
     eps = config.safety_filter.margin_rad_s2
     period = config.safety_filter.period_s
     rows = []
-    print(f"margin_rad_s2 = {eps:g}, period = {period * 1e3:g} ms")
+    margin = (
+        f"curvature bound {config.velocity.curvature_bound or [0.0]} (margin_rad_s2 "
+        "is the torque mode's)"
+        if config.mode == "velocity"
+        else f"margin_rad_s2 = {eps:g}"
+    )
+    print(f"mode {config.mode}, {margin}, period = {period * 1e3:g} ms")
     header = (
         "case",
         "min_h",
@@ -164,11 +193,15 @@ def main(argv=None) -> int:
         rows.append(row)
         print(" | ".join(str(x) for x in row), flush=True)
         if name == "no fault":
+            velocity = config.mode == "velocity"
+            what, unit = ("v", "rad/s") if velocity else ("nu", "rad/s^2")
             for d in (1, 2, 5):
-                p99, worst_err = _delay_error(result.records, d)
+                p99, worst_err = _delay_error(
+                    result.records, d, "safe" if velocity else "nu"
+                )
                 print(
-                    f"  ||nu_k - nu_(k-{d})||: p99 {p99:.3g}, max {worst_err:.3g} "
-                    f"rad/s^2 (margin {eps:g})"
+                    f"  ||{what}_k - {what}_(k-{d})||: p99 {p99:.3g}, max "
+                    f"{worst_err:.3g} {unit}"
                 )
     if args.out:
         with open(args.out, "w", newline="") as f:
