@@ -24,8 +24,9 @@ does not do:
 - with ``mode="velocity"`` it takes velocity commands instead and servoes
   them stiffly, as the FCI's joint velocity control does (emulated here, an
   idealization: the torque that reaches ``v_cmd`` in ``VELOCITY_SERVO_STEPS``
-  periods, ``M (v_cmd - v) / (k dt) + C v + g``); an expired command is a
-  zero velocity (the driver's velocity mode resets it to zero).
+  periods, ``M (v_cmd - v) / (k dt) + C v + g``, its acceleration scaled
+  down as a whole where the torque would pass the effort limits); an expired
+  command is a zero velocity (the driver's velocity mode resets it to zero).
 
 A malformed command (does not decode, not of the arm's mode, wrong joint
 count, NaN) is counted and never reaches the receiver, which would throw
@@ -63,6 +64,19 @@ VELOCITY_SERVO_STEPS = 2
 """The velocity servo's time constant, in periods (module docstring)."""
 
 _NO_COMMAND = -np.inf  # the command utime input before any command
+
+
+def _ScaledToFit(m_a, bias, effort) -> float:
+    """The largest s in [0, 1] with ``|s m_a + bias| <= effort``: the servo's
+    acceleration scaled as a whole, its direction kept (a torque clipped
+    joint by joint would couple the joints and spin up the light wrist)."""
+    s = 1.0
+    for m, b, e in zip(m_a, bias, effort, strict=True):
+        if m > 0.0:
+            s = min(s, (e - b) / m)
+        elif m < 0.0:
+            s = min(s, (-e - b) / m)
+    return max(s, 0.0)
 
 
 class DriverController(LeafSystem):
@@ -110,7 +124,9 @@ class DriverController(LeafSystem):
             tau = g - self._kd * v
         elif self._velocity:
             accel = (self._commanded.Eval(context) - v) / self._servo_s
-            tau = plant.CalcMassMatrix(pc) @ accel + plant.CalcBiasTerm(pc) + g
+            m_a = plant.CalcMassMatrix(pc) @ accel
+            bias = plant.CalcBiasTerm(pc) + g
+            tau = _ScaledToFit(m_a, bias, self._effort) * m_a + bias
         else:
             tau = self._commanded.Eval(context) + g
         output.SetFromVector(np.clip(tau, -self._effort, self._effort))
