@@ -10,7 +10,7 @@ mode: torque
 # one value for every joint (or row) or one per joint (row); empty: none.
 velocity:
   limits_rad_s: []                  # empty: the Panda's datasheet limits
-  acceleration_limit_rad_s2: []
+  acceleration_limit_rad_s2: []      # empty: the Panda's datasheet limits
   curvature_bound: []               # lambda of the held-command margin
   weights: []
 

@@ -25,6 +25,7 @@ from ptsf_drake.bus.messages import StatusMessage, TorqueCommand, VelocityComman
 from ptsf_drake.bus.node import GuardNode
 from ptsf_drake.bus.panda import PANDA_DRIVER_KD, MakePandaPlant
 from ptsf_drake.bus.sim_arm import SimArm
+from ptsf_drake.bus.velocity import PANDA_ACCELERATION_LIMITS
 from ptsf_drake.errors import ConfigurationError
 from ptsf_drake.tools import guard as guard_tool
 
@@ -520,6 +521,27 @@ def test_the_velocity_arm_servoes_the_commanded_velocity():
     assert arm.malformed == 1
 
 
+def test_the_velocity_arm_brakes_without_spinning_up_another_joint():
+    # A stop from 2.2 rad/s asks for far more torque than the effort limits:
+    # the servo's acceleration is scaled as a whole, so no joint speeds up
+    # (clipped joint by joint, joint 3 went from 2.2 to 21 rad/s here).
+    arm = SimArm(MakePandaPlant(PERIOD), Q_FAR, kd=PANDA_DRIVER_KD, mode="velocity")
+    v_cmd = np.array([2.17, 0.6, 2.17, -0.4, 0.1, -0.07, 0.0])
+    for k in range(400):
+        v_cmd_k = v_cmd * min(1.0, (k + 1) / 300)  # within the effort limits
+        arm.OnCommand(VelocityCommand(arm.utime, v_cmd_k).encode())
+        arm.Step()
+    np.testing.assert_allclose(arm.v, v_cmd, atol=0.05)
+    speeds = []
+    for _ in range(300):
+        arm.OnCommand(VelocityCommand(arm.utime, np.zeros(7)).encode())
+        arm.Step()
+        speeds.append(np.abs(arm.v))
+    speeds = np.array(speeds)
+    assert np.all(speeds.max(axis=0) <= np.abs(v_cmd) + 0.05), speeds.max(axis=0)
+    assert speeds[-1].max() < 0.05  # stopped
+
+
 # ---- the node and the guard's command line ----------------------------------------
 
 
@@ -608,10 +630,17 @@ def test_velocity_mode_passes_far_nominals_and_holds_at_zero(velocity_config):
     core.OnNominal(VelocityCommand(5, v_nom).encode(), 0.0)
     tick = core.OnStatus(_status(1, q=Q_FAR), 0.0)
     assert tick.record["mode"] == MODE_FILTER and tick.record["qp_status"] == 0
+    # From rest, at the Panda's datasheet acceleration limits (the default).
+    step = PANDA_ACCELERATION_LIMITS * PERIOD
+    np.testing.assert_allclose(
+        tick.command.joint_velocity, np.clip(v_nom, -step, step), rtol=1e-9
+    )
+    for k in range(2, 30):
+        tick = core.OnStatus(_status(k, q=Q_FAR), 0.0)
     np.testing.assert_allclose(tick.command.joint_velocity, v_nom, atol=1e-12)
     core.OnNominal(TorqueCommand(6, v_nom).encode(), 0.0)  # the wrong mode
     assert core.counters.malformed_nominal == 1
-    assert core.OnStatus(_status(2, q=Q_FAR), 0.0).record["mode"] == MODE_HOLD
+    assert core.OnStatus(_status(30, q=Q_FAR), 0.0).record["mode"] == MODE_HOLD
 
 
 def test_velocity_mode_keeps_a_velocity_servoed_arm_out_of_the_box(velocity_config):

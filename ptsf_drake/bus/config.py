@@ -17,7 +17,11 @@ from pydrake.systems.framework import DiagramBuilder
 
 from ptsf_drake.bus.guard import GuardCore
 from ptsf_drake.bus.panda import PANDA_DRIVER_KD, AddPanda
-from ptsf_drake.bus.velocity import PANDA_VELOCITY_LIMITS, VelocityEngine
+from ptsf_drake.bus.velocity import (
+    PANDA_ACCELERATION_LIMITS,
+    PANDA_VELOCITY_LIMITS,
+    VelocityEngine,
+)
 from ptsf_drake.config import (
     LoadTypedYaml,
     MakeSafetyFilterBarriers,
@@ -45,8 +49,9 @@ class VelocityModeConfig:
 
     ``limits_rad_s``: one per joint, empty for the Panda's datasheet limits;
     ``acceleration_limit_rad_s2``: one per joint or one for all, empty for
-    none; ``curvature_bound``: lambda of the held command's margin, one per
-    row or one for all (0: no margin, no guarantee between samples);
+    the Panda's datasheet limits (none for another robot);
+    ``curvature_bound``: lambda of the held command's margin, one per row or
+    one for all (0: no margin, no guarantee between samples);
     ``weights``: the cost's diagonal, empty for the identity.
     """
 
@@ -152,9 +157,10 @@ def _VelocityOptions(config: GuardConfig, plant) -> dict:
     if v_max is not None:
         v_max = np.broadcast_to(v_max, (n,)).astype(float)
         out["velocity_limits"] = (-v_max, v_max)
-    accel = _OneOrEach(
-        vc.acceleration_limit_rad_s2, "acceleration_limit_rad_s2", n, positive=True
+    accels = vc.acceleration_limit_rad_s2 or (
+        PANDA_ACCELERATION_LIMITS.tolist() if config.robot == "panda" else []
     )
+    accel = _OneOrEach(accels, "acceleration_limit_rad_s2", n, positive=True)
     if accel is not None:
         out["acceleration_limit"] = np.broadcast_to(accel, (n,)).astype(float)
     weights = _OneOrEach(vc.weights, "weights", n, positive=True)

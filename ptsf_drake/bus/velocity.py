@@ -17,6 +17,9 @@ from ptsf_drake.velocity_filter import VelocitySafetyFilter
 
 #: The Panda's joint velocity limits (rad/s, franka_ros / the datasheet).
 PANDA_VELOCITY_LIMITS = np.array([2.175, 2.175, 2.175, 2.175, 2.61, 2.61, 2.61])
+#: The Panda's joint acceleration limits (rad/s^2, the datasheet's; the FCI
+#: stops the arm with a reflex on a velocity command that exceeds them).
+PANDA_ACCELERATION_LIMITS = np.array([15.0, 7.5, 10.0, 12.5, 15.0, 20.0, 20.0])
 
 
 class VelocityEngine:
