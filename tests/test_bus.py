@@ -8,6 +8,7 @@ sweep (1.5 s) to keep the file fast.
 """
 
 import dataclasses
+import importlib
 import math
 from pathlib import Path
 
@@ -22,7 +23,7 @@ from ptsf_drake.bus.guard import MODE_FILTER, MODE_HOLD, MODE_SILENT
 from ptsf_drake.bus.log import MemoryLog, ReadTickLog, TickLog
 from ptsf_drake.bus.loop import ArmClock, FaultyLink, RunInProcess
 from ptsf_drake.bus.messages import StatusMessage, TorqueCommand, VelocityCommand
-from ptsf_drake.bus.node import GuardNode
+from ptsf_drake.bus.node import GuardNode, OpenLcm
 from ptsf_drake.bus.panda import PANDA_DRIVER_KD, MakePandaPlant
 from ptsf_drake.bus.sim_arm import SimArm
 from ptsf_drake.bus.velocity import PANDA_ACCELERATION_LIMITS
@@ -575,6 +576,42 @@ def test_the_guard_command_line_runs_and_leaves_a_log(tmp_path, capsys):
     data = ReadTickLog(log)
     assert data.header["rows"][0] == "box@panda_link5" and data.summary is not None
     assert data.summary["ticks"] == 0  # nothing on this bus
+
+
+@pytest.mark.parametrize(
+    "tool, argv, match",
+    [
+        ("sim_arm", ["--burst", "abc"], "'abc' is not FIRST_S:LENGTH_S"),
+        ("sim_arm", ["--burst", "1:0"], "LENGTH_S must be > 0"),
+        ("sim_arm", ["--drop-status", "2"], "--drop-status: '2' must be in [0, 1]"),
+        ("sim_arm", ["--period", "0"], "--period: '0' must be > 0"),
+        ("sim_arm", ["--command-delay-periods", "-2"], "'-2' must be >= 0"),
+        ("sim_arm", ["--lcm-url", "bogus://x"], "lcm_url='bogus://x': LCM has no"),
+        ("commander", ["--waypoints", "abc"], "row 0 'abc' is not numbers"),
+        ("commander", ["--waypoints", "0 0 0 0 0 0 0"], "at least two rows"),
+        ("commander", ["--waypoints", "1; 2"], "must be 7 finite joint positions"),
+        ("commander", ["--duration", "-1"], "--duration: '-1' must be > 0"),
+        ("commander", ["--lcm-url", "x://"], "lcm_url='x://': LCM has no"),
+        ("guard", ["--duration", "nan"], "--duration: 'nan' is not finite"),
+    ],
+)
+def test_a_bad_option_of_the_bus_tools_is_named(tool, argv, match, capsys):
+    module = importlib.import_module(f"ptsf_drake.tools.{tool}")
+    if tool == "guard":
+        argv = ["--config", str(ROOT / YAML), *argv]
+    with pytest.raises(SystemExit) as exit_info:
+        module.main(argv)
+    assert exit_info.value.code == 2
+    assert match in capsys.readouterr().err
+
+
+def test_an_lcm_url_without_a_provider_is_refused_before_the_bus(tmp_path, capsys):
+    config = tmp_path / "guard.yaml"
+    config.write_text((ROOT / YAML).read_text().replace('lcm_url: ""', 'lcm_url: "x"'))
+    assert guard_tool.main(["--config", str(config), "--duration", "0.05"]) == 2
+    assert "lcm_url='x': LCM has no such provider" in capsys.readouterr().err
+    for url in ("", "memq://", "udpm://239.255.76.67:7667?ttl=0"):
+        OpenLcm(url)  # accepted
 
 
 # ---- velocity mode ------------------------------------------------------------

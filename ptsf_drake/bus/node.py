@@ -10,8 +10,30 @@ status stale. Its handlers only copy bytes: they never raise into LCM.
 
 import time
 
+from pydrake.lcm import DrakeLcm
+
 from ptsf_drake.bus.guard import GuardCore
 from ptsf_drake.bus.log import TickLog
+from ptsf_drake.errors import ConfigurationError
+
+#: The URL schemes LCM has providers for ('' is the default, UDP multicast).
+LCM_SCHEMES = ("udpm", "memq", "file", "tcpq")
+
+
+def OpenLcm(url: str) -> DrakeLcm:
+    """A ``DrakeLcm`` on ``url``; an unknown provider is an error naming the
+    URL (Drake's own message goes to stderr and leaves a bus that never
+    delivers)."""
+    if not isinstance(url, str):
+        raise ConfigurationError(f"lcm_url={url!r} must be a string")
+    scheme = url.split("://", 1)[0] if "://" in url else None
+    if url and scheme not in LCM_SCHEMES:
+        allowed = ", ".join(f"{s}://..." for s in LCM_SCHEMES)
+        raise ConfigurationError(
+            f"lcm_url={url!r}: LCM has no such provider; use '' (the default "
+            f"UDP multicast) or {allowed}"
+        )
+    return DrakeLcm(url)
 
 
 class GuardNode:

@@ -30,6 +30,7 @@ Examples:
   python -m ptsf_drake.tools.bench --repeats 5 --json bench.json
   python -m ptsf_drake.tools.bench --scale     # ptsf_drake/tools/scale_bench.py
   python -m ptsf_drake.tools.bench --velocity  # ptsf_drake/tools/velocity_tick.py
+  python -m ptsf_drake.tools.bench --guard     # ptsf_drake/tools/guard_tick.py
 """
 
 import argparse
@@ -74,7 +75,7 @@ from ptsf_drake.nominal import PrescribedTimeController
 from ptsf_drake.reference import ParabolicReference
 from ptsf_drake.safety_filter import SafetyFilter
 from ptsf_drake.testing import FilterHarness, reference_tick
-from ptsf_drake.tools import scale_bench, velocity_tick
+from ptsf_drake.tools import guard_tick, scale_bench, velocity_tick
 
 TARGET_FILTER_TICK_US = 50.0
 TARGET_CLOSED_LOOP_RATIO = 2.0
@@ -846,6 +847,12 @@ def _parser() -> argparse.ArgumentParser:
         "441 rows instead (ptsf_drake.tools.velocity_tick; --velocity --help "
         "for its options)",
     )
+    parser.add_argument(
+        "--guard",
+        action="store_true",
+        help="the bus guard's tick in one process instead (GuardCore.OnStatus "
+        "and the log line, torque and velocity; ptsf_drake.tools.guard_tick)",
+    )
     return parser
 
 
@@ -881,6 +888,8 @@ def main(argv=None) -> int:
         return scale_bench.main([a for a in argv if a != "--scale"])
     if "--velocity" in argv:
         return velocity_tick.main([a for a in argv if a != "--velocity"])
+    if "--guard" in argv:
+        return guard_tick.main([a for a in argv if a != "--guard"])
     args = _parser().parse_args(argv)
     res = run_benchmark(repeats=args.repeats, states=args.states, rss=not args.no_rss)
     print(format_report(res))

@@ -17,15 +17,17 @@ margin is 1.2 ms (ptsf_drake/bus/commander.py, docs/hardware.md).
 
 import argparse
 import json
+import math
 import signal
 import sys
 import time
 
 import numpy as np
-from pydrake.lcm import DrakeLcm
 
 from ptsf_drake.bus.commander import PANDA_Q_GOAL, PANDA_Q_START, WaypointCommander
+from ptsf_drake.bus.node import OpenLcm
 from ptsf_drake.bus.panda import MakePandaPlant
+from ptsf_drake.cli import exit_on_error, positive_float
 
 
 def _parser():
@@ -33,32 +35,62 @@ def _parser():
         prog="python -m ptsf_drake.tools.commander",
         description=__doc__.split("\n")[0],
     )
-    p.add_argument("--duration", type=float, default=10.0)
-    p.add_argument("--lcm-url", default="")
+    p.add_argument(
+        "--duration", type=positive_float, default=10.0, help="seconds (default 10)"
+    )
+    p.add_argument("--lcm-url", default="", help="default: UDP multicast")
     p.add_argument("--status-channel", default="PANDA_STATUS")
     p.add_argument("--nominal-channel", default="PANDA_COMMAND_NOMINAL")
-    p.add_argument("--segment-s", type=float, default=2.0)
-    p.add_argument("--waypoints", default=None)
+    p.add_argument(
+        "--segment-s",
+        type=positive_float,
+        default=2.0,
+        help="seconds from one waypoint to the next (default 2)",
+    )
+    p.add_argument(
+        "--waypoints",
+        default=None,
+        help='"q1 ... q7; q1 ... q7; ..." (rad; default: the sweep of joint 1)',
+    )
     p.add_argument("--mode", choices=("torque", "velocity"), default="torque")
     p.add_argument("--gains", choices=("inertia", "pd"), default="inertia")
     return p
 
 
+def _waypoints(parser, text: str) -> list[list[float]]:
+    """``--waypoints``: at least two rows of 7 finite numbers, or exit 2."""
+    rows = []
+    for i, row in enumerate(text.split(";")):
+        try:
+            q = [float(x) for x in row.split()]
+        except ValueError:
+            parser.error(f"--waypoints: row {i} {row.strip()!r} is not numbers")
+        if len(q) != 7 or not all(math.isfinite(x) for x in q):
+            parser.error(
+                f"--waypoints: row {i} {row.strip()!r} must be 7 finite joint "
+                f"positions (rad), not {len(q)}"
+            )
+        rows.append(q)
+    if len(rows) < 2:
+        parser.error("--waypoints: give at least two rows, separated by ';'")
+    return rows
+
+
 def main(argv=None) -> int:
-    args = _parser().parse_args(argv)
+    parser = _parser()
+    args = parser.parse_args(argv)
     if args.waypoints:
-        waypoints = [
-            [float(x) for x in row.split()] for row in args.waypoints.split(";")
-        ]
+        waypoints = _waypoints(parser, args.waypoints)
     else:
         waypoints = [PANDA_Q_START, PANDA_Q_GOAL, PANDA_Q_START]
-    commander = WaypointCommander(
-        np.array(waypoints),
-        [args.segment_s] * (len(waypoints) - 1),
-        mode=args.mode,
-        plant=MakePandaPlant() if args.gains == "inertia" else None,
-    )
-    lcm = DrakeLcm(args.lcm_url)
+    with exit_on_error(parser):
+        commander = WaypointCommander(
+            np.array(waypoints),
+            [args.segment_s] * (len(waypoints) - 1),
+            mode=args.mode,
+            plant=MakePandaPlant() if args.gains == "inertia" else None,
+        )
+        lcm = OpenLcm(args.lcm_url)
     statuses = []
     lcm.Subscribe(args.status_channel, lambda d: statuses.append(bytes(d)))
     sent = 0

@@ -19,11 +19,10 @@ import signal
 import sys
 import time
 
-from pydrake.lcm import DrakeLcm
-
 from ptsf_drake.bus.config import LoadGuardConfig, MakeGuardCore
 from ptsf_drake.bus.log import TickLog
-from ptsf_drake.bus.node import GuardNode
+from ptsf_drake.bus.node import GuardNode, OpenLcm
+from ptsf_drake.cli import positive_float
 from ptsf_drake.errors import PtsfError
 
 
@@ -33,7 +32,9 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--config", required=True, help="the guard's YAML (GuardConfig)")
     p.add_argument("--log", default=None, help="the tick log (default: log_file)")
-    p.add_argument("--duration", type=float, default=None, help="seconds, then exit")
+    p.add_argument(
+        "--duration", type=positive_float, default=None, help="seconds, then exit"
+    )
     p.add_argument("--lcm-url", default=None, help="overrides lcm_url")
     p.add_argument(
         "--mode", choices=("torque", "velocity"), default=None, help="overrides mode"
@@ -48,11 +49,11 @@ def main(argv=None) -> int:
         if args.mode is not None:
             config.mode = args.mode
         core = MakeGuardCore(config)
+        url = config.lcm_url if args.lcm_url is None else args.lcm_url
+        lcm = OpenLcm(url)
     except PtsfError as e:
         print(f"guard: {e}", file=sys.stderr)
         return 2
-    url = config.lcm_url if args.lcm_url is None else args.lcm_url
-    lcm = DrakeLcm(url)
     log_path = args.log if args.log is not None else config.log_file
     log = None
     if log_path:

@@ -23,12 +23,12 @@ latencies (npz).
 
 import argparse
 import json
+import math
 import signal
 import sys
 import time
 
 import numpy as np
-from pydrake.lcm import DrakeLcm
 
 from ptsf_drake.bus.commander import PANDA_Q_START
 from ptsf_drake.bus.loop import FaultyLink
@@ -37,36 +37,83 @@ from ptsf_drake.bus.messages import (
     DecodeVelocityCommand,
     MalformedMessageError,
 )
+from ptsf_drake.bus.node import OpenLcm
 from ptsf_drake.bus.panda import PANDA_DRIVER_KD, MakePandaPlant
 from ptsf_drake.bus.sim_arm import SimArm
+from ptsf_drake.cli import exit_on_error, nonnegative_int, positive_float, probability
 
 
 def _parser():
     p = argparse.ArgumentParser(
         prog="python -m ptsf_drake.tools.sim_arm", description=__doc__.split("\n")[0]
     )
-    p.add_argument("--duration", type=float, default=10.0)
-    p.add_argument("--period", type=float, default=1e-3)
-    p.add_argument("--lcm-url", default="")
+    p.add_argument(
+        "--duration", type=positive_float, default=10.0, help="seconds (default 10)"
+    )
+    p.add_argument(
+        "--period", type=positive_float, default=1e-3, help="s (default 0.001)"
+    )
+    p.add_argument("--lcm-url", default="", help="default: UDP multicast")
     p.add_argument("--status-channel", default="PANDA_STATUS")
     p.add_argument("--command-channel", default="PANDA_COMMAND")
-    p.add_argument("--expire-s", type=float, default=0.05)
-    p.add_argument("--record", default=None)
-    p.add_argument("--command-delay-periods", type=int, default=0)
-    p.add_argument("--drop-status", type=float, default=0.0)
-    p.add_argument("--drop-command", type=float, default=0.0)
-    p.add_argument("--burst", action="append", default=[], help="FIRST_S:LENGTH_S")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--expire-s",
+        type=positive_float,
+        default=0.05,
+        help="a command older than this engages the watchdog (default 0.05)",
+    )
+    p.add_argument("--record", default=None, help="save t, q, v, ... here (npz)")
+    p.add_argument(
+        "--command-delay-periods",
+        type=nonnegative_int,
+        default=0,
+        help="apply each command this many periods late",
+    )
+    p.add_argument(
+        "--drop-status",
+        type=probability,
+        default=0.0,
+        help="drop each status with this probability",
+    )
+    p.add_argument(
+        "--drop-command",
+        type=probability,
+        default=0.0,
+        help="drop each command with this probability",
+    )
+    p.add_argument(
+        "--burst",
+        type=_burst,
+        action="append",
+        default=[],
+        metavar="FIRST_S:LENGTH_S",
+        help="drop everything from FIRST_S for LENGTH_S (repeatable)",
+    )
+    p.add_argument("--seed", type=int, default=0, help="of the random drops")
     p.add_argument("--mode", choices=("torque", "velocity"), default="torque")
     return p
 
 
+def _burst(text: str) -> tuple[float, float]:
+    """An argparse type: ``FIRST_S:LENGTH_S``, FIRST_S >= 0, LENGTH_S > 0."""
+    try:
+        first, length = (float(x) for x in text.split(":"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"{text!r} is not FIRST_S:LENGTH_S (two numbers, e.g. 1.0:0.02)"
+        ) from None
+    if not (math.isfinite(first) and first >= 0 and math.isfinite(length)):
+        raise argparse.ArgumentTypeError(f"{text!r}: FIRST_S must be >= 0")
+    if not length > 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: LENGTH_S must be > 0")
+    return first, length
+
+
 def _bursts(items, period):
-    out = []
-    for item in items:
-        first, length = (float(x) for x in item.split(":"))
-        out.append((round(first / period), max(1, round(length / period))))
-    return out
+    return [
+        (round(first / period), max(1, round(length / period)))
+        for first, length in items
+    ]
 
 
 def _stats(latencies_s) -> dict:
@@ -82,17 +129,19 @@ def _stats(latencies_s) -> dict:
 
 
 def main(argv=None) -> int:
-    args = _parser().parse_args(argv)
-    lcm = DrakeLcm(args.lcm_url)
-    utime0 = int(time.time() * 1e6)
-    arm = SimArm(
-        MakePandaPlant(args.period),
-        PANDA_Q_START,
-        kd=PANDA_DRIVER_KD,
-        expire_s=args.expire_s,
-        utime0=utime0,
-        mode=args.mode,
-    )
+    parser = _parser()
+    args = parser.parse_args(argv)
+    with exit_on_error(parser):
+        lcm = OpenLcm(args.lcm_url)
+        utime0 = int(time.time() * 1e6)
+        arm = SimArm(
+            MakePandaPlant(args.period),
+            PANDA_Q_START,
+            kd=PANDA_DRIVER_KD,
+            expire_s=args.expire_s,
+            utime0=utime0,
+            mode=args.mode,
+        )
     bursts = _bursts(args.burst, args.period)
     status_link = FaultyLink(drop=args.drop_status, bursts=bursts, seed=args.seed)
     command_link = FaultyLink(
