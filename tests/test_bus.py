@@ -680,6 +680,29 @@ def test_velocity_mode_passes_far_nominals_and_holds_at_zero(velocity_config):
     assert core.OnStatus(_status(30, q=Q_FAR), 0.0).record["mode"] == MODE_HOLD
 
 
+def test_velocity_mode_ramps_from_the_measured_velocity_at_start_and_resume(
+    velocity_config,
+):
+    # The acceleration bound counts from the arm's velocity where the guard
+    # had not commanded: at its first status (the arm moving), and after a
+    # stale stretch (the driver's expiry stopped the arm meanwhile).
+    clock = FakeClock()
+    core = MakeGuardCore(velocity_config, clock=clock)
+    step = PANDA_ACCELERATION_LIMITS * PERIOD
+    v_arm = np.array([0.5, 0, 0, 0, 0, 0, 0])
+    core.OnNominal(VelocityCommand(1, v_arm).encode(), 0.0)
+    tick = core.OnStatus(_status(0, q=Q_FAR, v=v_arm), 0.0)
+    np.testing.assert_allclose(tick.command.joint_velocity, v_arm, atol=1e-9)
+    clock.now = (velocity_config.stale_status_periods + 2) * PERIOD
+    assert core.OnIdle(clock.now).record["mode"] == MODE_SILENT
+    core.OnNominal(VelocityCommand(2, v_arm).encode(), clock.now)
+    tick = core.OnStatus(_status(10, q=Q_FAR), clock.now)  # at rest now
+    assert any("status back" in f for f in tick.record["faults"])
+    np.testing.assert_allclose(
+        tick.command.joint_velocity, np.clip(v_arm, -step, step), rtol=1e-9
+    )
+
+
 def test_velocity_mode_keeps_a_velocity_servoed_arm_out_of_the_box(velocity_config):
     # The arm as a perfect velocity servo (q += dt v_cmd), the nominal driving
     # joint 1 at 1.5 rad/s through the box: unguarded the hand's row goes

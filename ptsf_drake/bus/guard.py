@@ -47,7 +47,9 @@ The answer to each fault (docs/hardware.md):
   VelocityEngine`): nominal and command are velocity commands (``joint_velocity``,
   ``control_mode_expected = 2``), and the safe hold is the filter applied to
   zero velocity (drake-franka-driver's velocity mode resets an expired
-  command to zero); the other answers are the same.
+  command to zero); the acceleration bound starts from the measured velocity
+  at the first status and after a stale stretch (the driver commanded in
+  between); the other answers are the same.
 - **The filter raising** (never expected): counted, the safe hold, else
   nothing. The guard never raises on a message.
 """
@@ -239,11 +241,16 @@ class GuardCore:
             ):
                 return self._Tick(self._status, received_s, hold=True)
             return self._Silent(received_s, None)
+        restart = getattr(self.engine, "Restart", None)  # velocity mode's
         if self._stale:
             self._Say(f"status back at utime={status.utime}: resuming")
             self._stale = False
+            if restart is not None:
+                restart(status.v)
         if self._status is None:
             self._utime0 = status.utime
+            if restart is not None:
+                restart(status.v)
         else:
             gap = (status.utime - self._status.utime) * 1e-6
             if gap > 1.5 * self.period_s:

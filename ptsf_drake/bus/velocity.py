@@ -53,6 +53,14 @@ class VelocityEngine:
     def BindRows(self):
         return self.filter._EvalRows(self.context)
 
+    def Restart(self, v) -> None:
+        """The acceleration bound's last command set to ``v`` (the measured
+        velocity, within the limits): where the guard starts, or resumes
+        after a silence in which the driver, not the filter, commanded."""
+        lo, hi = self.filter.velocity_limits
+        v = np.clip(np.asarray(v, dtype=float), lo, hi)
+        self.context.get_mutable_discrete_state(self.filter._v_index).SetFromVector(v)
+
     def Solve(self, t, q, v, v_nom):
         """The safe velocity at (t, q) for ``v_nom`` (``v`` is not used)."""
         self.context.SetTime(float(t))
