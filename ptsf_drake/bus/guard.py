@@ -241,16 +241,13 @@ class GuardCore:
             ):
                 return self._Tick(self._status, received_s, hold=True)
             return self._Silent(received_s, None)
-        restart = getattr(self.engine, "Restart", None)  # velocity mode's
+        if (self._stale or self._status is None) and hasattr(self.engine, "Restart"):
+            self.engine.Restart(status.v)  # velocity mode: the driver commanded
         if self._stale:
             self._Say(f"status back at utime={status.utime}: resuming")
             self._stale = False
-            if restart is not None:
-                restart(status.v)
         if self._status is None:
             self._utime0 = status.utime
-            if restart is not None:
-                restart(status.v)
         else:
             gap = (status.utime - self._status.utime) * 1e-6
             if gap > 1.5 * self.period_s:

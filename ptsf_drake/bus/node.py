@@ -24,8 +24,6 @@ def OpenLcm(url: str) -> DrakeLcm:
     """A ``DrakeLcm`` on ``url``; an unknown provider is an error naming the
     URL (Drake's own message goes to stderr and leaves a bus that never
     delivers)."""
-    if not isinstance(url, str):
-        raise ConfigurationError(f"lcm_url={url!r} must be a string")
     scheme = url.split("://", 1)[0] if "://" in url else None
     if url and scheme not in LCM_SCHEMES:
         allowed = ", ".join(f"{s}://..." for s in LCM_SCHEMES)

@@ -36,7 +36,6 @@ Examples:
 import argparse
 import contextlib
 import functools
-import json
 import os
 import platform
 import resource
@@ -70,7 +69,7 @@ from ptsf_drake.baxter.diagram import (
 from ptsf_drake.baxter.model import AddBaxterPlantSceneGraph
 from ptsf_drake.baxter.scenario import Scenario
 from ptsf_drake.baxter.simulation import simulate
-from ptsf_drake.cli import make_parser, positive_int
+from ptsf_drake.cli import make_parser, positive_int, write_json
 from ptsf_drake.nominal import PrescribedTimeController
 from ptsf_drake.reference import ParabolicReference
 from ptsf_drake.safety_filter import SafetyFilter
@@ -894,9 +893,7 @@ def main(argv=None) -> int:
     res = run_benchmark(repeats=args.repeats, states=args.states, rss=not args.no_rss)
     print(format_report(res))
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(res, f, indent=2)
-            f.write("\n")
+        write_json(args.json, res)
     return 0
 
 

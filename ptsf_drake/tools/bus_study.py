@@ -71,13 +71,12 @@ def _cases(period):
     }
 
 
-def RunCase(config, duration_s, guarded=True, gains="inertia", **faults):
-    """One case: (LoopResult, h along the motion, the guard's core).
-    ``gains``: the commander's, ``"inertia"`` (mass-shaped, the demo's) or
-    ``"pd"`` (the diagonal PD); ``config.mode`` sets the arm's and the
-    commander's (velocity: the commander's velocity sweep)."""
-    period = config.safety_filter.period_s
+def MakeSweep(config, gains="inertia"):
+    """The demo's sweep in lockstep: (arm, commander, guard core), the arm's
+    and the commander's mode ``config.mode``'s; ``gains`` as in
+    :func:`RunCase`."""
     mode = config.mode
+    period = config.safety_filter.period_s
     arm = SimArm(MakePandaPlant(period), PANDA_Q_START, kd=PANDA_DRIVER_KD, mode=mode)
     commander = WaypointCommander(
         [PANDA_Q_START, PANDA_Q_GOAL],
@@ -85,14 +84,22 @@ def RunCase(config, duration_s, guarded=True, gains="inertia", **faults):
         plant=MakePandaPlant() if gains == "inertia" and mode == "torque" else None,
         mode=mode,
     )
-    core = MakeGuardCore(config, clock=ArmClock(arm))
+    return arm, commander, MakeGuardCore(config, clock=ArmClock(arm))
+
+
+def RunCase(config, duration_s, guarded=True, gains="inertia", **faults):
+    """One case: (LoopResult, h along the motion, the guard's core).
+    ``gains``: the commander's, ``"inertia"`` (mass-shaped, the demo's) or
+    ``"pd"`` (the diagonal PD); ``config.mode`` sets the arm's and the
+    commander's (velocity: the commander's velocity sweep)."""
+    arm, commander, core = MakeSweep(config, gains)
     result = RunInProcess(
         arm, commander, core if guarded else None, duration_s, **faults
     )
     # h of the rows along the motion (a torque engine on the same rows).
     engine = (
         core.engine
-        if mode == "torque"
+        if config.mode == "torque"
         else MakeGuardCore(dataclasses.replace(config, mode="torque")).engine
     )
     rows = engine.BindRows()

@@ -16,7 +16,6 @@ Examples:
 """
 
 import dataclasses
-import json
 import sys
 import tempfile
 import time
@@ -24,13 +23,11 @@ from pathlib import Path
 
 import numpy as np
 
-from ptsf_drake.bus.commander import PANDA_Q_GOAL, PANDA_Q_START, WaypointCommander
-from ptsf_drake.bus.config import LoadGuardConfig, MakeGuardCore
+from ptsf_drake.bus.config import LoadGuardConfig
 from ptsf_drake.bus.log import TickLog
-from ptsf_drake.bus.loop import ArmClock, RunInProcess
-from ptsf_drake.bus.panda import PANDA_DRIVER_KD, MakePandaPlant
-from ptsf_drake.bus.sim_arm import SimArm
-from ptsf_drake.cli import make_parser, positive_int
+from ptsf_drake.bus.loop import RunInProcess
+from ptsf_drake.cli import make_parser, positive_int, write_json
+from ptsf_drake.tools.bus_study import MakeSweep
 
 _ROOT = Path(__file__).resolve().parents[2]
 
@@ -46,16 +43,7 @@ def _stats(ms: np.ndarray) -> dict:
 
 def MeasureMode(config, mode: str, duration_s: float) -> dict:
     """One repeat in ``mode``: the ticks' wall and CPU times (ms), the log's."""
-    config = dataclasses.replace(config, mode=mode)
-    period = config.safety_filter.period_s
-    arm = SimArm(MakePandaPlant(period), PANDA_Q_START, kd=PANDA_DRIVER_KD, mode=mode)
-    commander = WaypointCommander(
-        [PANDA_Q_START, PANDA_Q_GOAL],
-        [2.0],
-        plant=MakePandaPlant() if mode == "torque" else None,
-        mode=mode,
-    )
-    core = MakeGuardCore(config, clock=ArmClock(arm))
+    arm, commander, core = MakeSweep(dataclasses.replace(config, mode=mode))
     wall, cpu = [], []
     on_status = core.OnStatus
 
@@ -132,9 +120,7 @@ def main(argv=None) -> int:
                 f"max {s['max_ms']:.2f}"
             )
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(res, f, indent=2)
-            f.write("\n")
+        write_json(args.json, res)
     return 0
 
 

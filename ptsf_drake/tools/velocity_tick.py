@@ -19,7 +19,6 @@ Examples:
 """
 
 import argparse
-import json
 import os
 import time
 
@@ -28,7 +27,7 @@ import numpy as np
 from ptsf_drake.barriers import PointBarrier, SphereBarrier
 from ptsf_drake.baxter.model import MakeBaxterPlant
 from ptsf_drake.baxter.scenario import Q_APEX, Q_START
-from ptsf_drake.cli import make_parser, positive_int
+from ptsf_drake.cli import make_parser, positive_int, write_json
 from ptsf_drake.robot_terms import ControlPoint
 from ptsf_drake.safety_filter import SafetyFilter
 from ptsf_drake.schedules import PrescribedTimeSchedule
@@ -222,9 +221,7 @@ def main(argv=None) -> int:
     res = run(args.sizes, args.states, args.repeats)
     print(format_report(res))
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(res, f, indent=2)
-            f.write("\n")
+        write_json(args.json, res)
     return 0
 
 
