@@ -670,7 +670,10 @@ def test_velocity_mode_passes_far_nominals_and_holds_at_zero(velocity_config):
     # From rest, at the Panda's datasheet acceleration limits (the default).
     step = PANDA_ACCELERATION_LIMITS * PERIOD
     np.testing.assert_allclose(
-        tick.command.joint_velocity, np.clip(v_nom, -step, step), rtol=1e-9
+        tick.command.joint_velocity,
+        np.clip(v_nom, -step, step),
+        rtol=1e-9,
+        atol=1e-9 * step.max(),  # the joints the nominal leaves at 0
     )
     for k in range(2, 30):
         tick = core.OnStatus(_status(k, q=Q_FAR), 0.0)
@@ -692,14 +695,19 @@ def test_velocity_mode_ramps_from_the_measured_velocity_at_start_and_resume(
     v_arm = np.array([0.5, 0, 0, 0, 0, 0, 0])
     core.OnNominal(VelocityCommand(1, v_arm).encode(), 0.0)
     tick = core.OnStatus(_status(0, q=Q_FAR, v=v_arm), 0.0)
-    np.testing.assert_allclose(tick.command.joint_velocity, v_arm, atol=1e-9)
+    np.testing.assert_allclose(
+        tick.command.joint_velocity, v_arm, atol=1e-9 * np.abs(v_arm).max()
+    )
     clock.now = (velocity_config.stale_status_periods + 2) * PERIOD
     assert core.OnIdle(clock.now).record["mode"] == MODE_SILENT
     core.OnNominal(VelocityCommand(2, v_arm).encode(), clock.now)
     tick = core.OnStatus(_status(10, q=Q_FAR), clock.now)  # at rest now
     assert any("status back" in f for f in tick.record["faults"])
     np.testing.assert_allclose(
-        tick.command.joint_velocity, np.clip(v_arm, -step, step), rtol=1e-9
+        tick.command.joint_velocity,
+        np.clip(v_arm, -step, step),
+        rtol=1e-9,
+        atol=1e-9 * step.max(),  # the joints at rest
     )
 
 
