@@ -95,41 +95,29 @@ row with ``b_i = 0`` (no acceleration changes it: J lost rank along its
 gradient) is not relaxed: eq. 29, which brakes the joints, is kept (status 2).
 """
 
-import copy
 import math
 from collections.abc import Sequence
 
 import numpy as np
-from pydrake.common.value import AbstractValue
 from pydrake.multibody.plant import MultibodyPlant
 from pydrake.solvers import SolverInterface
-from pydrake.systems.framework import (
-    Context,
-    DiscreteValues,
-    EventStatus,
-    LeafSystem,
-    ValueProducer,
-)
+from pydrake.systems.framework import Context, DiscreteValues
 
 from ptsf_drake.barriers import JointLimitBarrier, PointBarrier
 from ptsf_drake.engine import (  # noqa: F401 (the status codes, re-exported)
-    _PHASES,
     QP_FAILED_FEASIBLE_FALLBACK,
     QP_FAILED_UNCERTIFIED_FALLBACK,
     QP_RELAXED,
     QP_SOLVED,
     FilterEngine,
+    TorqueLevel,
 )
-from ptsf_drake.errors import (
-    ConfigurationError,
-    NonFiniteSignalError,
-    UnsafeInitialStateError,
-)
-from ptsf_drake.obstacle_inputs import ObstacleInputs
+from ptsf_drake.errors import ConfigurationError
+from ptsf_drake.filter_system import FilterSystem, read_optional
 from ptsf_drake.schedules import GainSchedule
 
 
-class SafetyFilter(ObstacleInputs, LeafSystem):
+class SafetyFilter(FilterSystem):
     """The PTSf / ESf: minimally modifies a nominal torque to keep h_i >= 0.
 
     .. pydrake_system::
@@ -250,11 +238,11 @@ class SafetyFilter(ObstacleInputs, LeafSystem):
             raise ConfigurationError(
                 f"period_s={period_s!r} must be shorter than T={horizon!r}"
             )
-        # The computation (rows, QP, fallback, relaxation): ptsf_drake/engine.py.
-        self._engine = engine = FilterEngine(
+        engine = FilterEngine(
             plant=plant,
             barriers=barriers,
             schedule=schedule,
+            level=TorqueLevel,
             solver=solver,
             active_tolerance=active_tolerance,
             record_timing=record_timing,
@@ -262,59 +250,15 @@ class SafetyFilter(ObstacleInputs, LeafSystem):
             torque_limits=torque_limits,
             implicit_damping_step_s=implicit_damping_step_s,
         )
-        self._barriers = engine.barriers
-        self._schedule = schedule
-        self.period_s = float(period_s)
-        self._record_timing = engine.record_timing
-        # The rows as built (a context's rows are bound to its parameters, see
-        # _CalcObstacleRows) and the distinct control points they need.
-        self._input_sizes = engine.input_sizes
-        self._built_rows = engine.built_rows
-        self._points = engine.points
-        model = engine.model_workspace
-        n, m = model.terms.nv, engine.num_rows
-        self._n, self._m = n, m
-        self._plant = plant
-
+        n = engine.level.n
         self._state_port = self.DeclareVectorInputPort("state", 2 * n)
         self._tau_nom_port = self.DeclareVectorInputPort("nominal_torque", n)
         self._nu_nom_port = self.DeclareVectorInputPort("nominal_acceleration", n)
         # Robustness inputs (module docstring).
         self._dhat_port = self.DeclareVectorInputPort("disturbance_torque", n)
-        self._workspace = self.DeclareCacheEntry(
-            "workspace",
-            ValueProducer(
-                allocate=lambda: AbstractValue.Make(copy.deepcopy(model)),
-                calc=lambda context, value: None,
-            ),
-            {self.nothing_ticket()},
-        )
-        # ---- obstacles in the context: parameters and motion inputs --------
-        # Per row with a geometry vector, a numeric parameter (its value as
-        # built is the default); per moving obstacle, an input port; the rows
-        # bound to a context's parameters are a cache entry of that context.
-        self._DeclareObstacleInputs(
-            self._barriers, self._built_rows, self._input_sizes, engine.BindRows
-        )
+        self._DeclareFilter(engine, period_s, "safe_torque")
 
-        self._slices = engine._slices
-        self._failures_index = self._slices["qp_failures"].start
-        self._tau_index = self.DeclareDiscreteState(n)
-        self._diag_index = self.DeclareDiscreteState(self._slices["_size"])
-        self.DeclareInitializationDiscreteUpdateEvent(self._Initialize)
-        self.DeclarePeriodicDiscreteUpdateEvent(self.period_s, 0.0, self._Update)
-        self._safe_port = self.DeclareStateOutputPort("safe_torque", self._tau_index)
-        self._diag_port = self.DeclareStateOutputPort("diagnostics", self._diag_index)
-
-    # ---- public helpers -------------------------------------------------
-
-    @property
-    def barriers(self) -> list[PointBarrier | JointLimitBarrier]:
-        return list(self._barriers)
-
-    @property
-    def schedule(self) -> GainSchedule:
-        return self._schedule
+    # ---- ports and properties -------------------------------------------
 
     def get_state_input_port(self):
         return self._state_port
@@ -328,6 +272,9 @@ class SafetyFilter(ObstacleInputs, LeafSystem):
     def get_disturbance_torque_input_port(self):
         return self._dhat_port
 
+    def get_safe_torque_output_port(self):
+        return self._output_port
+
     @property
     def margin_rad_s2(self) -> float:
         return self._engine.margin_rad_s2
@@ -336,53 +283,6 @@ class SafetyFilter(ObstacleInputs, LeafSystem):
     def torque_limits(self) -> tuple[np.ndarray, np.ndarray] | None:
         """``(lower, upper)`` per actuator, or None."""
         return self._engine.torque_limits
-
-    @property
-    def engine(self) -> FilterEngine:
-        """The filter's computation (ptsf_drake/engine.py), callable with no
-        diagram."""
-        return self._engine
-
-    def get_safe_torque_output_port(self):
-        return self._safe_port
-
-    def get_diagnostics_output_port(self):
-        return self._diag_port
-
-    # ---- obstacles in the context ------------------------------------------
-
-    def diagnostics_slices(self) -> dict[str, slice]:
-        """Where each named quantity sits in the ``diagnostics`` vector."""
-        return {k: v for k, v in self._slices.items() if not k.startswith("_")}
-
-    def tick_durations_s(self, context) -> np.ndarray:
-        """Wall-clock duration of every tick computed so far in ``context``.
-
-        Needs ``record_timing=True``; raises ConfigurationError otherwise.
-        Ticks of a filter without barriers are not timed.
-        """
-        return np.array(self._recorded(context).tick_seconds)
-
-    def tick_phases_s(self, context) -> dict[str, np.ndarray]:
-        """Per tick, the seconds spent in each part of the tick.
-
-        Keys: ``robot_terms`` (M, bias, p, J, Jdot v), ``barrier_rows``,
-        ``qp_update`` (nu_nom of eq. 27, the coefficient updates and the rows'
-        slack), ``qp_solve`` (the solver call and reading its result; 0 when
-        nu_nom meets every row) and ``output`` (eq. 28, the fallback of eq.
-        29 and the diagnostics). Per tick they sum to :meth:`tick_durations_s`.
-        Needs ``record_timing=True``; raises ConfigurationError otherwise.
-        """
-        phases = np.array(self._recorded(context).tick_phases).reshape(-1, 5)
-        return {name: phases[:, i] for i, name in enumerate(_PHASES)}
-
-    def _recorded(self, context):
-        if not self._record_timing:
-            raise ConfigurationError(
-                "this SafetyFilter does not record its tick timings; construct "
-                "it with record_timing=True"
-            )
-        return self._workspace.Eval(context)
 
     def CalcRows(
         self, t: float, q: np.ndarray, v: np.ndarray, context: Context | None = None
@@ -395,18 +295,7 @@ class SafetyFilter(ObstacleInputs, LeafSystem):
         tests and analysis, not the tick.
         ``a`` includes the margin ``eps ||b_i||`` of ``margin_rad_s2``.
         """
-        if context is None:
-            if self._motion_ports:
-                raise ConfigurationError(
-                    "CalcRows needs the filter's context for its moving "
-                    "obstacles' motion inputs"
-                )
-            rows = self._built_rows
-        else:
-            self.ValidateContext(context)
-            self._CheckMotionConnected(context)
-            rows = self._EvalRows(context)
-        return self._engine.CalcRows(t, q, v, rows)
+        return self._engine.CalcRows(t, q, v, self._ContextRows(context))
 
     # ---- the tick -------------------------------------------------------
 
@@ -414,24 +303,11 @@ class SafetyFilter(ObstacleInputs, LeafSystem):
         """The state ``x = (q, v)`` and tau_nom; raises if either is not finite."""
         x = self._state_port.Eval(context)
         tau_nom = self._tau_nom_port.Eval(context)
-        # A finite sum is the fast proof (0.5 us) that every entry is finite.
         if not (math.isfinite(x.sum()) and math.isfinite(tau_nom.sum())):
-            for name, value in (("state", x), ("nominal_torque", tau_nom)):
-                if not np.all(np.isfinite(value)):
-                    raise NonFiniteSignalError(
-                        f"SafetyFilter: input port '{name}' holds non-finite "
-                        f"values {np.asarray(value).tolist()} at "
-                        f"t={context.get_time():g} s"
-                    )
+            self._RaiseNonFinite(
+                context, ((self._state_port, x), (self._tau_nom_port, tau_nom))
+            )
         return x, tau_nom
-
-    def _read_nominal_acceleration(self, context):
-        """The optional nu_nom input, or None when it is not connected."""
-        return _read_optional(context, self._nu_nom_port)
-
-    def _read_disturbance(self, context):
-        """The optional dhat input, or None when it is not connected."""
-        return _read_optional(context, self._dhat_port)
 
     def _Initialize(self, context, discrete_state: DiscreteValues):
         x, _ = self._read_inputs(context)
@@ -439,22 +315,14 @@ class SafetyFilter(ObstacleInputs, LeafSystem):
         t = context.get_time()
         if self._m:
             _, _, h, hdot = self.CalcRows(t, q, v, context)
-            unsafe = [
-                f"{self._barriers[i].label} (h={h[i]:.6g})"
-                for i in range(self._m)
-                if not h[i] > 0
-            ]
-            if unsafe:
-                raise UnsafeInitialStateError(
-                    "the initial state is not safe: h_i(0) must be > 0 for every "
-                    "barrier; violated: " + ", ".join(unsafe)
-                )
-            rate = self._schedule.rate(t)
+            self._CheckInitialRows(h)
+            schedule = self._engine.schedule
+            rate = schedule.rate(t)
             y2 = hdot + rate * h  # eq. 12
             if np.any(y2 <= 0):
                 need = float(np.max(-hdot / h))
                 raise ConfigurationError(
-                    f"the initial rate r(0)={rate:g} of {self._schedule!r} violates "
+                    f"the initial rate r(0)={rate:g} of {schedule!r} violates "
                     f"condition (13): it must exceed max_i(-hdot_i(0)/h_i(0)) = "
                     f"{need:g} so that y_i2(0) > 0"
                 )
@@ -463,35 +331,15 @@ class SafetyFilter(ObstacleInputs, LeafSystem):
     def _Update(self, context, discrete_state: DiscreteValues):
         """One tick of the engine (:meth:`FilterEngine.Tick`) into the state."""
         x, tau_nom = self._read_inputs(context)
-        nu_nom = self._read_nominal_acceleration(context)
-        ws = self._workspace.Eval(context)
-        failures = context.get_discrete_state(self._diag_index).GetAtIndex(
-            self._failures_index
-        )
-        self._engine.Tick(
-            ws,
+        nu_nom = read_optional(context, self._nu_nom_port, "SafetyFilter")
+        result = self._engine.Tick(
+            self._workspace.Eval(context),
             lambda: self._EvalRows(context),
             context.get_time(),
             x,
             tau_nom,
             nu_nom,
-            lambda: self._read_disturbance(context),
-            failures,
+            lambda: read_optional(context, self._dhat_port, "SafetyFilter"),
+            self._Failures(context),
         )
-        discrete_state.get_mutable_vector(self._tau_index).SetFromVector(ws.tau)
-        discrete_state.get_mutable_vector(self._diag_index).SetFromVector(ws.diag)
-        return EventStatus.Succeeded()
-
-
-def _read_optional(context, port):
-    """An optional input port's value, or None when it is not connected;
-    raises if it is not finite."""
-    if not port.HasValue(context):
-        return None
-    value = port.Eval(context)
-    if not math.isfinite(value.sum()) and not np.all(np.isfinite(value)):
-        raise NonFiniteSignalError(
-            f"SafetyFilter: input port '{port.get_name()}' holds non-finite "
-            f"values {value.tolist()} at t={context.get_time():g} s"
-        )
-    return value
+        return self._Store(discrete_state, result)

@@ -27,7 +27,7 @@ from ptsf_drake.baxter.model import MakeBaxterPlant
 from ptsf_drake.baxter.outputs import save_run
 from ptsf_drake.baxter.scenario import Scenario
 from ptsf_drake.baxter.simulation import simulate
-from ptsf_drake.engine import _sigma_min
+from ptsf_drake.engine.levels import sigma_min as _sigma_min
 from ptsf_drake.robot_terms import ControlPoint, RobotTerms
 from ptsf_drake.safety_filter import (
     QP_FAILED_FEASIBLE_FALLBACK,

@@ -1,6 +1,8 @@
 """The velocity filter (relative degree 1): rows, the sampled-data margin, the
 held command on Baxter with the paper's sphere and table, errors, options."""
 
+import inspect
+
 import numpy as np
 import pytest
 from pydrake.systems.analysis import Simulator
@@ -29,6 +31,7 @@ from ptsf_drake.errors import (
 from ptsf_drake.robot_terms import ControlPoint, RobotTerms
 from ptsf_drake.schedules import ExponentialSchedule, PrescribedTimeSchedule
 from ptsf_drake.velocity_filter import (
+    FORWARDED_OPTIONS,
     QP_RELAXED,
     QP_SOLVED,
     STOP_CERTIFIED,
@@ -526,9 +529,24 @@ def test_add_forwards_every_option(plant):
     assert dut.period_s == 0.004
     _lo, hi = dut.velocity_limits
     assert np.all(hi == 0.5)
-    assert np.all(dut._lambda == 2.0) and np.all(dut._accel == 3.0)
-    assert np.allclose(dut._sqrt_w, np.sqrt(2.0))
+    assert np.all(dut.curvature_bounds == 2.0)
+    assert np.all(dut.acceleration_limit == 3.0)
+    assert np.all(dut.weights == 2.0)
     builder.Build()
+
+
+def test_every_filter_keyword_is_forwarded_with_its_default():
+    """A new VelocitySafetyFilter keyword must be added to
+    AddVelocitySafetyFilter (keyword-only, same name, same default) and to
+    its FORWARDED_OPTIONS."""
+    own = inspect.signature(VelocitySafetyFilter.__init__).parameters
+    wired = inspect.signature(AddVelocitySafetyFilter).parameters
+    assert set(own) - {"self", "plant", "barriers", "schedule", "period_s"} == set(
+        FORWARDED_OPTIONS
+    )
+    for key in (*FORWARDED_OPTIONS, "period_s"):
+        assert wired[key].kind is inspect.Parameter.KEYWORD_ONLY, key
+        assert wired[key].default == own[key].default, key
 
 
 def test_state_input_reads_the_positions_only(plant):

@@ -1,4 +1,4 @@
-"""The working-set QP (ptsf_drake/qp.py) gives the full QP's answer.
+"""The working-set QP (ptsf_drake/engine/qp.py) gives the full QP's answer.
 
 On random scenes (rows of random directions, a few of them binding, the
 nominal outside some) and sequences of ticks (the active set of one solve
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from pydrake.solvers import DaqpSolver, MathematicalProgram, SolutionResult
 
-from ptsf_drake.qp import WorkingSetQP
+from ptsf_drake.engine.qp import WorkingSetQP
 
 
 def _full_qp(A, lb, nu_nom, torque=None):
@@ -70,7 +70,7 @@ def test_torque_rows_are_always_given_and_infeasible_rows_fail():
         G = rng.normal(size=(n, n)) + 5 * np.eye(n)
         lo, hi = G @ nu_nom - 30.0, G @ nu_nom + 30.0
         want = _full_qp(A, lb, nu_nom, (G, lo, hi))
-        got = qp.Solve(A, lb, nu_nom, torque=(G, lo, hi))
+        got = qp.Solve(A, lb, nu_nom, box=(G, lo, hi))
         if want is None:
             assert got.nu is None
             continue

@@ -1,19 +1,18 @@
 """The velocity filter per message: :class:`VelocityEngine`.
 
-:class:`~ptsf_drake.velocity_filter.VelocitySafetyFilter` is a LeafSystem (a
-command held over each period in discrete state); the guard calls it once
-per status: positions and the nominal velocity fixed on a context of its
-own, the time set to the filter's, its periodic update evaluated
-(``EvalUniquePeriodicDiscreteUpdate``) and kept, the safe velocity and the
-diagnostics read back. ``Solve`` has :class:`~ptsf_drake.engine.
-FilterEngine`'s shape for the guard (``tau_safe`` is the safe velocity).
+The guard calls the engine of :class:`~ptsf_drake.velocity_filter.
+VelocitySafetyFilter` (:class:`~ptsf_drake.engine.FilterEngine` with a
+:class:`~ptsf_drake.engine.VelocityLevel`) once per status, with no diagram:
+the rows as built, its own workspace, and the state a filter's context would
+hold (the last command, which the acceleration bound reads, and the count of
+failed QPs) kept here. ``Solve`` has the torque engine's shape for the guard
+(the result's ``output``, also named ``tau_safe``, is the safe velocity).
 """
-
-from types import SimpleNamespace
 
 import numpy as np
 
-from ptsf_drake.velocity_filter import VelocitySafetyFilter
+from ptsf_drake.engine import EngineResult, FilterEngine, VelocityLevel
+from ptsf_drake.engine.options import curvature_bounds_of
 
 #: The Panda's joint velocity limits (rad/s, franka_ros / the datasheet).
 PANDA_VELOCITY_LIMITS = np.array([2.175, 2.175, 2.175, 2.175, 2.61, 2.61, 2.61])
@@ -24,56 +23,68 @@ PANDA_ACCELERATION_LIMITS = np.array([15.0, 7.5, 10.0, 12.5, 15.0, 20.0, 20.0])
 
 class VelocityEngine:
     """The velocity filter (module docstring); the keywords are
-    ``VelocitySafetyFilter``'s (``positions_input`` is set)."""
+    ``VelocitySafetyFilter``'s (``curvature_bound`` one number or one per
+    row; no ``positions_input``)."""
 
     mode = "velocity"
 
-    def __init__(self, *, plant, barriers, schedule, period_s, **options):
+    def __init__(
+        self, *, plant, barriers, schedule, period_s, curvature_bound=0.0, **options
+    ):
         self.plant = plant
-        self.filter = VelocitySafetyFilter(
+        barriers = list(barriers)
+        self.engine = FilterEngine(
             plant=plant,
             barriers=barriers,
             schedule=schedule,
+            level=VelocityLevel,
             period_s=period_s,
-            positions_input=True,
+            curvature_bounds=curvature_bounds_of(barriers, curvature_bound),
             **options,
         )
-        self.barriers = self.filter.barriers
-        self.context = self.filter.CreateDefaultContext()
-        self._q = self.filter.get_state_input_port()
-        self._v_nom = self.filter.get_nominal_velocity_input_port()
-        self._slices = self.filter.diagnostics_slices()
-        self._diag_port = self.filter.get_diagnostics_output_port()
-        self._safe_port = self.filter.get_safe_velocity_output_port()
+        self.barriers = self.engine.barriers
+        self._workspace = self.engine.CreateWorkspace()
+        self._rows = self.engine.BindRows()
+        self._slices = self.engine.diagnostics_slices()
+        self._previous = np.zeros(self.engine.level.n)  # the last command
+        self._failures = 0.0
 
     @property
     def num_rows(self) -> int:
-        return len(self.barriers)
+        return self.engine.num_rows
 
     def BindRows(self):
-        return self.filter._EvalRows(self.context)
+        return self.engine.BindRows()
+
+    def CalcRows(self, t, q, v, rows):
+        """(A, lb, h, e) at (t, q) (``v`` is not used)."""
+        return self.engine.CalcRows(t, q, None, rows)
 
     def Restart(self, v) -> None:
         """The acceleration bound's last command set to ``v`` (the measured
         velocity, within the limits): where the guard starts, or resumes
         after a silence in which the driver, not the filter, commanded."""
-        lo, hi = self.filter.velocity_limits
-        v = np.clip(np.asarray(v, dtype=float), lo, hi)
-        self.context.get_mutable_discrete_state(self.filter._v_index).SetFromVector(v)
+        lo, hi = self.engine.level.velocity_limits
+        self._previous = np.clip(np.asarray(v, dtype=float), lo, hi)
 
-    def Solve(self, t, q, v, v_nom):
+    def Solve(self, t, q, v, v_nom) -> EngineResult:
         """The safe velocity at (t, q) for ``v_nom`` (``v`` is not used)."""
-        self.context.SetTime(float(t))
-        self._q.FixValue(self.context, np.asarray(q, dtype=float))
-        self._v_nom.FixValue(self.context, np.asarray(v_nom, dtype=float))
-        update = self.filter.EvalUniquePeriodicDiscreteUpdate(self.context)
-        self.context.SetDiscreteState(update)
-        diag = self._diag_port.Eval(self.context)
-        safe = self._safe_port.Eval(self.context).copy()
-        return SimpleNamespace(
-            tau_safe=safe,
-            h=diag[self._slices["h"]].copy(),
-            active=diag[self._slices["active"]] > 0.5,
+        result = self.engine.Tick(
+            self._workspace,
+            self._rows,
+            float(t),
+            np.asarray(q, dtype=float),
+            np.asarray(v_nom, dtype=float),
+            failures=self._failures,
+            previous=self._previous,
+        )
+        self._previous = result.output.copy()
+        diag = result.diagnostics.copy()
+        self._failures = float(diag[self._slices["qp_failures"]][0])
+        return EngineResult(
+            output=self._previous.copy(),
             nu=None,
-            status=int(diag[self._slices["qp_status"]][0]),
+            nu_nom=None,
+            status=int(result.status),
+            diagnostics={k: diag[s] for k, s in self._slices.items()},
         )

@@ -1,7 +1,8 @@
 """The filter's QP (eqs. 25-26) on a working set of its rows, with the exact answer.
 
-``nu_safe = argmin ||w - nu_nom||^2  s.t.  A w >= lb`` (and, optionally, the
-torque rows ``lo <= G w <= hi`` of eq. 28) has hundreds of rows on a whole
+``x_safe = argmin ||w - x_nom||^2  s.t.  A w >= lb`` (and, optionally, the
+level's box ``lo <= G w <= hi``: eq. 28's torque limits, or the velocity
+limits and acceleration bound) has hundreds of rows on a whole
 arm among obstacles, of which a few bind. :class:`WorkingSetQP` gives the
 solver only a working set W of them: the rows active at the last solve plus
 the rows nu_nom violates; it solves, checks every row at the solution, adds
@@ -47,7 +48,7 @@ the rows costs more than that for a W of a third of 441 rows)."""
 
 
 class _Program:
-    """Eqs. 25-26 with k rows (and the torque rows when limited), built once."""
+    """Eqs. 25-26 with k rows (and the box's rows when limited), built once."""
 
     def __init__(self, n: int, k: int, limited: bool):
         self.prog = MathematicalProgram()
@@ -64,7 +65,7 @@ class _Program:
             if k
             else None
         )
-        self.torque = (
+        self.box = (
             self.prog.AddLinearConstraint(
                 np.eye(n), np.full(n, -np.inf), np.full(n, np.inf), self.w
             ).evaluator()
@@ -121,7 +122,10 @@ class WorkingSetQP:
             self.n, self.m, self.solver, self.tolerance, self.active_tolerance
         )
 
-    def _program(self, k: int, limited: bool) -> _Program:
+    def program(self, k: int, limited: bool) -> _Program:
+        """The program of k rows (and the box when ``limited``), built on
+        first use: ``program(m, limited)`` holds every row (the
+        relaxation's stage 2 solves it)."""
         key = (k, limited)
         program = self._programs.get(key)
         if program is None:
@@ -134,23 +138,23 @@ class WorkingSetQP:
         lb: np.ndarray,
         nu_nom: np.ndarray,
         slack_nom: np.ndarray | None = None,
-        torque=None,
+        box=None,
         active_threshold: np.ndarray | None = None,
     ) -> WorkingSetSolution:
-        """``argmin ||w - nu_nom||^2 s.t. A w >= lb`` (and ``torque``).
+        """``argmin ||w - nu_nom||^2 s.t. A w >= lb`` (and ``box``).
 
         Args:
             A, lb: the m rows.
             nu_nom: the nominal acceleration.
             slack_nom: ``A nu_nom - lb`` when already computed.
-            torque: optional ``(G, lo, hi)``: the rows ``lo <= G w <= hi``,
+            box: optional ``(G, lo, hi)``: the rows ``lo <= G w <= hi``,
                 always given to the solver.
             active_threshold: per row, the slack below which it is active
                 (default: ``active_tolerance (1 + |lb_i|)``).
         """
         if slack_nom is None:
             slack_nom = A @ nu_nom - lb
-        limited = torque is not None
+        limited = box is not None
         m = self.m
         # None: every row, one solve, nothing left to check.
         working = None if m <= ALL_ROWS else self.active | (slack_nom < 0.0)
@@ -161,7 +165,7 @@ class WorkingSetQP:
                 k = int(np.count_nonzero(working))
                 if WORKING_SET_SHARE * k > m:  # all the rows cost about as much
                     working, k = None, m
-            program = self._program(k, limited)
+            program = self.program(k, limited)
             program.cost.UpdateCoefficients(-nu_nom)
             if program.rows is not None:
                 if working is None:
@@ -171,7 +175,7 @@ class WorkingSetQP:
                     np.compress(working, lb, out=program.lb)
                     program.rows.UpdateCoefficients(program.A, program.lb, program.ub)
             if limited:
-                program.torque.UpdateCoefficients(*torque)
+                program.box.UpdateCoefficients(*box)
             rounds += 1
             self.solver.Solve(program.prog, None, None, program.result)
             result = program.result
