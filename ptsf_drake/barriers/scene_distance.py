@@ -167,12 +167,16 @@ class SceneDistanceRows(RowBlock):
                     entry[1].append(
                         (k, side, X_FG.rotation().matrix(), X_FG.translation())
                     )
+        # Per moving frame: its rows, the side (0: A, 1: B) and sign of each
+        # member, and the members' geometry poses in the frame, stacked.
         self._frames = [
             (
                 frame,
                 np.array([k for k, _, _, _ in members]),
+                np.array([side for _, side, _, _ in members]),
                 np.array([1.0 if side == 0 else -1.0 for _, side, _, _ in members]),
-                members,
+                np.array([R for _, _, R, _ in members]),
+                np.array([t for _, _, _, t in members]),
             )
             for frame, members in by_frame.values()
         ]
@@ -195,18 +199,19 @@ class SceneDistanceRows(RowBlock):
         plant, ctx, world = self._plant, kin.context, self._world
         query = self._queries.Update(ctx)
         found = [pair_distance(query, a, b) for a, b, _, _ in self._pairs]
+        # The witness points (in each geometry's frame, by side) and normals.
+        witness = np.array([(r[1], r[2]) for r in found])  # (m, 2, 3)
+        nhat = np.array([r[3] for r in found])
         b = self._b
         b[:] = 0.0
-        for frame, rows, signs, members in self._frames:
+        kV = JacobianWrtVariable.kV
+        for frame, rows, sides, signs, R, t in self._frames:
             # The witness points fixed on their body (eq. 19), in its frame.
-            p_F = np.column_stack(
-                [R @ found[k][1 + side] + t for k, side, R, t in members]
-            )
+            p_F = np.einsum("kij,kj->ki", R, witness[rows, sides]) + t
             J = plant.CalcJacobianTranslationalVelocity(
-                ctx, JacobianWrtVariable.kV, frame, p_F, world, world
-            ).reshape(len(members), 3, -1)
-            nhat = np.array([found[k][3] for k in rows.tolist()]) * signs[:, None]
-            np.add.at(b, rows, np.einsum("ki,kin->kn", nhat, J))
+                ctx, kV, frame, p_F.T, world, world
+            ).reshape(len(rows), 3, -1)
+            np.add.at(b, rows, np.einsum("ki,kin->kn", nhat[rows] * signs[:, None], J))
         at = self.rows
         A[at] = b
         h[at] = np.array([r[0] for r in found]) - self._margin

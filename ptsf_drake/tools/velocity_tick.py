@@ -1,7 +1,9 @@
 """The velocity filter's tick beside the torque filter's, on the same rows.
 
-Baxter's arm with n_s spheres on n_p control points (n_s x n_p rows: 3 x 7 =
-21 and 21 x 21 = 441 by default), the states of a straight joint-space motion
+Per family of rows (sphere, box, capsule, cylinder, moving sphere,
+self-collision), Baxter's arm with n_s obstacles on n_p control points (n_s x
+n_p rows: 3 x 7 = 21 and 21 x 21 = 441 by default; self-collision: the pairs
+of 7 and of 30 points, 21 and 435 rows), the states of a straight joint-space motion
 towards the paper's apex (through the sphere), the nominal pushing along it:
 ``v_nom`` for the velocity filter, ``v`` with ``nu_nom = 0`` for the torque
 filter. Each filter's periodic update runs through the framework
@@ -9,13 +11,24 @@ filter. Each filter's periodic update runs through the framework
 tick by tick in turn; the medians over every tick, the
 spread of the per-repeat medians and their ratio are printed, and the same
 in thread CPU time (``time.thread_time``: what the tick itself used, less
-sensitive to a shared machine's load than the wall time).
+sensitive to a shared machine's load than the wall time). The velocity
+filter gets one explicit curvature bound for every row (``curvature_bound =
+0.5``), so that its margin is part of the tick.
+
+Then the Panda among 13 obstacles (spheres and boxes) with the rows a new
+user gets from ``scene_barriers(..., distance_queries=True)`` (one SceneGraph
+signed-distance row per (link geometry, obstacle), 104 rows), the velocity
+filter's tick beside the ``DoDifferentialInverseKinematics`` call it filters,
+timed in the same process on the same states; the tick's phases; the
+SceneGraph pair queries alone (their floor); and the ticks of both filters on
+closed-form rows for the same geometry (a sphere bounding each link
+geometry's oriented bounding box against each obstacle).
 
 Examples:
 
   python -m ptsf_drake.tools.bench --velocity
   python -m ptsf_drake.tools.bench --velocity --repeats 5 --json velocity.json
-  python -m ptsf_drake.tools.velocity_tick --sizes 3x7,21x21
+  python -m ptsf_drake.tools.velocity_tick --sizes 3x7,21x21 --families sphere,box
 """
 
 import argparse
@@ -23,14 +36,33 @@ import os
 import time
 
 import numpy as np
+from pydrake.geometry import Box, Role, Sphere
+from pydrake.math import RigidTransform
+from pydrake.multibody.inverse_kinematics import (
+    DifferentialInverseKinematicsParameters,
+    DoDifferentialInverseKinematics,
+)
+from pydrake.multibody.plant import AddMultibodyPlantSceneGraph, CoulombFriction
+from pydrake.systems.framework import DiagramBuilder
 
-from ptsf_drake.barriers import PointBarrier, SphereBarrier
+from ptsf_drake.barriers import (
+    BoxBarrier,
+    CapsuleBarrier,
+    CylinderBarrier,
+    MovingSphereBarrier,
+    PointBarrier,
+    SelfCollisionBarrier,
+    SphereBarrier,
+)
+from ptsf_drake.barriers.scene_distance import SceneQueries, pair_distance
 from ptsf_drake.baxter.model import MakeBaxterPlant
 from ptsf_drake.baxter.scenario import Q_APEX, Q_START
+from ptsf_drake.bus.panda import AddPanda
 from ptsf_drake.cli import make_parser, positive_int, write_json
 from ptsf_drake.robot_terms import ControlPoint
 from ptsf_drake.safety_filter import SafetyFilter
-from ptsf_drake.schedules import PrescribedTimeSchedule
+from ptsf_drake.scene import scene_barriers
+from ptsf_drake.schedules import ExponentialSchedule, PrescribedTimeSchedule
 from ptsf_drake.velocity_filter import VelocitySafetyFilter
 
 FRAMES = (
@@ -44,9 +76,51 @@ FRAMES = (
 )
 
 
-def scene(n_spheres: int, n_points: int, seed: int = 0):
-    """Spheres around the arm's path (the paper's first), points on its links."""
+FAMILIES = ("sphere", "box", "capsule", "cylinder", "moving", "self")
+"""The families of rows timed (``self``: self-collision pairs)."""
+
+CURVATURE_BOUND = 0.5
+"""The velocity filter's lambda for every row (units of h per rad^2)."""
+
+
+def _shape(family: str, i: int, c: np.ndarray, r: float):
+    half = np.full(3, r)
+    axis = np.array([0.0, 0.0, r])
+    if family == "sphere":
+        return SphereBarrier(center_m=c, radius_m=r, name=f"s{i}")
+    if family == "box":
+        return BoxBarrier(center_m=c, half_extents_m=half, name=f"b{i}")
+    if family == "capsule":
+        return CapsuleBarrier(
+            start_m=c - axis, end_m=c + axis, radius_m=r, name=f"c{i}"
+        )
+    if family == "cylinder":
+        return CylinderBarrier(
+            start_m=c - axis, end_m=c + axis, radius_m=r, name=f"y{i}"
+        )
+    if family == "moving":  # its centre is the motion input's (c, 0, 0)
+        return MovingSphereBarrier(radius_m=r, name=f"m{i}")
+    raise ValueError(f"family={family!r} must be one of {FAMILIES}")
+
+
+def scene(n_spheres: int, n_points: int, seed: int = 0, family: str = "sphere"):
+    """Obstacles of ``family`` around the arm's path (the paper's sphere
+    first), points on its links; for ``self``, every pair of n_points points
+    (n_spheres unused). Returns (barriers, motions by port name)."""
     rng = np.random.default_rng(seed)
+    if family == "self":
+        k = _points_for_pairs(n_points)
+        points = [
+            ControlPoint(FRAMES[j % len(FRAMES)], (0.0, 0.0, 0.03 * (j // len(FRAMES))))
+            for j in range(k)
+        ]
+        barriers = [
+            SelfCollisionBarrier(point_a=a, point_b=b, radius_m=0.01, name=f"{i}|{j}")
+            for i, a in enumerate(points)
+            for j, b in enumerate(points)
+            if i < j
+        ]
+        return barriers, {}
     points = [
         ControlPoint(FRAMES[k % len(FRAMES)], (0.0, 0.0, 0.03 * (k // len(FRAMES))))
         for k in range(n_points)
@@ -54,43 +128,59 @@ def scene(n_spheres: int, n_points: int, seed: int = 0):
     centers = [np.array([0.70, -0.42, 0.23])]
     while len(centers) < n_spheres:
         centers.append(np.array([0.9, -0.4, 0.3]) + rng.uniform(-0.3, 0.3, 3))
-    spheres = [
-        SphereBarrier(center_m=c, radius_m=0.05 if i else 0.15, name=f"s{i}")
-        for i, c in enumerate(centers)
-    ]
-    return [
+    shapes = [_shape(family, i, c, 0.05 if i else 0.15) for i, c in enumerate(centers)]
+    motions = {
+        f"{s.name}_motion": np.r_[c, np.zeros(6)]
+        for s, c in zip(shapes, centers, strict=True)
+        if family == "moving"
+    }
+    barriers = [
         PointBarrier(barrier=s, point=p, name=f"{s.name}@{k}")
-        for s in spheres
+        for s in shapes
         for k, p in enumerate(points)
     ]
+    return barriers, motions
 
 
-def _safe_rows(plant, barriers, q):
+def _points_for_pairs(n_points: int) -> int:
+    """The points whose pairs are about n_points^2 / ... : 7 -> 7 (21
+    pairs), 21 -> 30 (435 pairs), as the obstacle scenes' 21 and 441 rows."""
+    return 7 if n_points <= 7 else 30
+
+
+def _safe_rows(plant, barriers, q, motions):
     """The rows whose h > 0 at q (a start must be safe)."""
     probe = VelocitySafetyFilter(
         plant=plant,
         barriers=barriers,
         schedule=PrescribedTimeSchedule(T=6.0, c=1.2, mu2_max=6.25),
     )
-    h = probe.CalcRows(0.0, q)[2]
+    context = probe.CreateDefaultContext()
+    for name, value in motions.items():
+        probe.get_motion_input_port(name).FixValue(context, value)
+    h = probe.CalcRows(0.0, q, context)[2]
     return [b for b, hi in zip(barriers, h, strict=True) if hi > 1e-3]
 
 
-def measure(n_spheres, n_points, n_states=200, repeats=5) -> dict:
-    """The two ticks on the scene of ``n_spheres`` x ``n_points`` rows (those
-    safe at the start): medians over every tick (us), the min-max of the
-    per-repeat medians, the share of ticks that call the solver and the mean
-    of the rows it gets."""
+def measure(
+    n_spheres, n_points, n_states=200, repeats=5, family: str = "sphere"
+) -> dict:
+    """The two ticks on the scene of ``n_spheres`` x ``n_points`` rows of
+    ``family`` (those safe at the start): medians over every tick (us), the
+    min-max of the per-repeat medians, the share of ticks that call the
+    solver and the mean of the rows it gets."""
     plant = MakeBaxterPlant()
     q0, q1 = np.array(Q_START), np.array(Q_APEX)
-    barriers = _safe_rows(plant, scene(n_spheres, n_points), q0)
+    barriers, motions = scene(n_spheres, n_points, family=family)
+    barriers = _safe_rows(plant, barriers, q0, motions)
     schedule = PrescribedTimeSchedule(T=6.0, c=1.2, mu2_max=6.25)
     torque = SafetyFilter(plant=plant, barriers=barriers, schedule=schedule)
     velocity = VelocitySafetyFilter(
         plant=plant,
         barriers=barriers,
         schedule=schedule,
-        velocity_limits=(-np.full(7, 10.0), np.full(7, 10.0)),
+        curvature_bound=CURVATURE_BOUND,
+        velocity_limits=(-np.full(7, 2.0), np.full(7, 2.0)),
     )
     direction = (q1 - q0) / np.linalg.norm(q1 - q0)
     states = [q0 + s * (q1 - q0) for s in np.linspace(0.0, 0.3, n_states)]
@@ -98,6 +188,9 @@ def measure(n_spheres, n_points, n_states=200, repeats=5) -> dict:
     torque.get_nominal_torque_input_port().FixValue(t_ctx, np.zeros(7))
     torque.get_nominal_acceleration_input_port().FixValue(t_ctx, np.zeros(7))
     velocity.get_nominal_velocity_input_port().FixValue(v_ctx, direction)
+    for name, value in motions.items():
+        torque.get_motion_input_port(name).FixValue(t_ctx, value)
+        velocity.get_motion_input_port(name).FixValue(v_ctx, value)
     x_torque = [np.r_[q, direction] for q in states]
     x_velocity = [np.r_[q, np.zeros(7)] for q in states]
     times = {"torque": [], "velocity": []}
@@ -132,7 +225,12 @@ def measure(n_spheres, n_points, n_states=200, repeats=5) -> dict:
         for name, block in blocks.items():
             times[name] += block
             medians[name].append(1e6 * float(np.median(block)))
-    out = {"rows": len(barriers), "spheres": n_spheres, "points": n_points}
+    out = {
+        "family": family,
+        "rows": len(barriers),
+        "spheres": n_spheres,
+        "points": n_points,
+    }
     for name in times:
         out[f"{name}_median_us"] = 1e6 * float(np.median(times[name]))
         out[f"{name}_median_spread_us"] = [min(medians[name]), max(medians[name])]
@@ -161,10 +259,174 @@ def _sizes(text: str) -> list[tuple[int, int]]:
     return out
 
 
-def run(sizes=((3, 7), (21, 21)), states=200, repeats=5) -> dict:
-    """Every size, in one process; the machine's load beside them."""
+PANDA_Q0 = np.array([0.0, -0.3, 0.0, -2.0, 0.0, 1.8, 0.8])
+PANDA_OBSTACLES = 13
+PANDA_LIMITS = np.full(7, 2.0)
+
+
+def panda_scene(n_obstacles: int = PANDA_OBSTACLES, seed: int = 0):
+    """The Panda (its link meshes, SceneGraph's convex hulls) with spheres and
+    boxes around it: (plant, scene_graph, panda instance)."""
+    builder = DiagramBuilder()
+    plant, scene_graph = AddMultibodyPlantSceneGraph(builder, 0.0)
+    panda = AddPanda(plant)
+    rng = np.random.default_rng(seed)
+    friction = CoulombFriction(0.5, 0.5)
+    for i in range(n_obstacles):
+        c = np.array([0.5, 0.0, 0.4]) + rng.uniform(-0.35, 0.35, 3)
+        shape = Sphere(0.05) if i % 2 else Box(0.1, 0.1, 0.1)
+        plant.RegisterCollisionGeometry(
+            plant.world_body(), RigidTransform(c), shape, f"obstacle{i}", friction
+        )
+    plant.Finalize()
+    return plant, scene_graph, panda
+
+
+def bounding_points(plant, scene_graph, robot):
+    """One control point per robot geometry: the centre of its oriented
+    bounding box, with the radius of the sphere that holds the box."""
+    inspector = scene_graph.model_inspector()
+    points = []
+    for gid in inspector.GetAllGeometryIds(Role.kProximity):
+        body = plant.GetBodyFromFrameId(inspector.GetFrameId(gid))
+        if body.model_instance() != robot:
+            continue
+        obb = inspector.GetObbInGeometryFrame(gid)
+        X_BO = inspector.GetPoseInFrame(gid) @ obb.pose()
+        radius = float(np.linalg.norm(obb.half_width()))
+        points.append(
+            (ControlPoint(body.body_frame().name(), tuple(X_BO.translation())), radius)
+        )
+    return points
+
+
+def measure_panda(n_states=100, repeats=3) -> dict:
+    """The Panda's velocity filter on SceneGraph distance rows beside
+    ``DoDifferentialInverseKinematics`` (module docstring), in one process
+    on the same states; the tick's phases; the pair queries alone; both
+    filters on closed-form rows for the same geometry."""
+    plant, scene_graph, panda = panda_scene(3 * PANDA_OBSTACLES)
+    distance_rows = scene_barriers(
+        plant, scene_graph, robot_instances=[panda], distance_queries=True
+    )
+    closed_rows = scene_barriers(
+        plant,
+        scene_graph,
+        robot_instances=[panda],
+        control_points=bounding_points(plant, scene_graph, panda),
+    )
+    # The first obstacles whose closed-form rows are all safe at the start
+    # (the bounding spheres are larger than the links).
+    safe = {b.label for b in _safe_rows(plant, closed_rows, PANDA_Q0, {})}
+    names = []
+    for b in closed_rows:
+        name = b.label.split("@")[0]
+        if name not in names:
+            names.append(name)
+    kept = [
+        name
+        for name in names
+        if all(b.label in safe for b in closed_rows if b.label.startswith(name + "@"))
+    ][:PANDA_OBSTACLES]
+    distance_rows = [b for b in distance_rows if b.label.split("@")[0] in kept]
+    closed_rows = [b for b in closed_rows if b.label.split("@")[0] in kept]
+    schedule = ExponentialSchedule(rho=4.0)
+    limits = (-PANDA_LIMITS, PANDA_LIMITS)
+
+    def velocity_filter(rows):
+        return VelocitySafetyFilter(
+            plant=plant,
+            barriers=rows,
+            schedule=schedule,
+            curvature_bound=CURVATURE_BOUND,
+            velocity_limits=limits,
+            positions_input=True,
+            record_timing=True,
+        )
+
+    systems = {
+        "velocity_distance": velocity_filter(distance_rows),
+        "velocity_closed_form": velocity_filter(closed_rows),
+        "torque_closed_form": SafetyFilter(
+            plant=plant, barriers=closed_rows, schedule=schedule
+        ),
+    }
+    contexts = {name: system.CreateDefaultContext() for name, system in systems.items()}
+    ik_context = plant.CreateDefaultContext()
+    params = DifferentialInverseKinematicsParameters(7, 7)
+    params.set_time_step(1e-3)
+    params.set_joint_velocity_limits(limits)
+    frame = plant.GetFrameByName("panda_link7")
+    V_WE = np.array([0.0, 0.0, 0.0, 0.1, 0.0, -0.1])
+    states = [PANDA_Q0 + s * np.ones(7) for s in np.linspace(0.0, 0.2, n_states)]
+    queries = SceneQueries(plant, scene_graph)
+    pairs = [(b.geometry_a, b.geometry_b) for b in distance_rows]
+    times = {name: [] for name in (*systems, "diff_ik", "pair_queries")}
+    for _ in range(repeats):
+        v_noms = []
+        for q in states:  # the IK's command at each state: the filters' v_nom
+            plant.SetPositions(ik_context, q)
+            start = time.perf_counter()
+            result = DoDifferentialInverseKinematics(
+                plant, ik_context, V_WE, frame, params
+            )
+            times["diff_ik"].append(time.perf_counter() - start)
+            v = result.joint_velocities
+            v_noms.append(np.zeros(7) if v is None else np.asarray(v).reshape(-1))
+            start = time.perf_counter()
+            query = queries.Update(ik_context)
+            for a, b in pairs:
+                pair_distance(query, a, b)
+            times["pair_queries"].append(time.perf_counter() - start)
+        for name, system in systems.items():
+            ctx = contexts[name]
+            torque = isinstance(system, SafetyFilter)
+            for k, q in enumerate(states):
+                ctx.SetTime(1e-3 * k)
+                if torque:
+                    system.get_state_input_port().FixValue(ctx, np.r_[q, v_noms[k]])
+                    system.get_nominal_torque_input_port().FixValue(ctx, np.zeros(7))
+                    system.get_nominal_acceleration_input_port().FixValue(
+                        ctx, np.zeros(7)
+                    )
+                else:
+                    system.get_state_input_port().FixValue(ctx, q)
+                    system.get_nominal_velocity_input_port().FixValue(ctx, v_noms[k])
+                start = time.perf_counter()
+                system.EvalUniquePeriodicDiscreteUpdate(ctx)
+                times[name].append(time.perf_counter() - start)
+    medians = {name: 1e6 * float(np.median(t)) for name, t in times.items()}
+    dist = systems["velocity_distance"]
+    phases = dist.tick_phases_s(contexts["velocity_distance"])
+    out = {
+        "distance_rows": len(distance_rows),
+        "closed_form_rows": len(closed_rows),
+        "median_us": medians,
+        "distance_tick_phases_median_us": {
+            k: 1e6 * float(np.median(v)) for k, v in phases.items()
+        },
+        "ratio_velocity_distance_to_diff_ik": medians["velocity_distance"]
+        / medians["diff_ik"],
+        "ratio_pair_queries_to_diff_ik": medians["pair_queries"] / medians["diff_ik"],
+        "ratio_velocity_closed_form_to_diff_ik": medians["velocity_closed_form"]
+        / medians["diff_ik"],
+        "ratio_velocity_to_torque_closed_form": medians["velocity_closed_form"]
+        / medians["torque_closed_form"],
+    }
+    return out
+
+
+def run(
+    sizes=((3, 7), (21, 21)), states=200, repeats=5, families=FAMILIES, panda=True
+) -> dict:
+    """Every family and size, then the Panda, in one process; the machine's
+    load beside them."""
     start = time.perf_counter()
-    runs = [measure(n_s, n_p, states, repeats) for n_s, n_p in sizes]
+    runs = [
+        measure(n_s, n_p, states, repeats, family)
+        for family in families
+        for n_s, n_p in sizes
+    ]
     return {
         "command": "python -m ptsf_drake.tools.bench --velocity",
         "states": states,
@@ -172,6 +434,7 @@ def run(sizes=((3, 7), (21, 21)), states=200, repeats=5) -> dict:
         "cpus": os.cpu_count(),
         "load_average_1min": os.getloadavg()[0],
         "runs": runs,
+        "panda": measure_panda(max(states // 2, 1), repeats) if panda else None,
         "bench_seconds": time.perf_counter() - start,
     }
 
@@ -180,24 +443,52 @@ def format_report(res: dict) -> str:
     lines = [
         f"velocity vs torque filter tick ({res['states']} states x "
         f"{res['repeats']} repeats, load {res['load_average_1min']:.1f} on "
-        f"{res['cpus']} cpus)"
+        f"{res['cpus']} cpus; medians in us, [min-max of the repeats' medians])",
+        f"{'family':>9} {'rows':>5} {'torque':>18} {'velocity':>18} {'ratio':>6} "
+        f"{'cpu ratio':>9}  QP share t/v, rows solved t/v",
     ]
     for r in res["runs"]:
         t_lo, t_hi = r["torque_median_spread_us"]
         v_lo, v_hi = r["velocity_median_spread_us"]
         lines.append(
-            f"{r['rows']:4d} rows: torque {r['torque_median_us']:7.1f} us "
-            f"[{t_lo:.0f}-{t_hi:.0f}] (QP in {100 * r['torque_solved_share']:3.0f} % "
-            f"of ticks, {r['torque_rows_solved_mean']:5.1f} rows solved), "
-            f"velocity {r['velocity_median_us']:7.1f} us [{v_lo:.0f}-{v_hi:.0f}] "
-            f"({100 * r['velocity_solved_share']:3.0f} %, "
-            f"{r['velocity_rows_solved_mean']:5.1f} rows), "
-            f"ratio {r['ratio_velocity_to_torque']:.2f}; thread CPU time: torque "
-            f"{r['torque_cpu_median_us']:.1f} us, velocity "
-            f"{r['velocity_cpu_median_us']:.1f} us, ratio "
-            f"{r['cpu_ratio_velocity_to_torque']:.2f}"
+            f"{r['family']:>9} {r['rows']:5d} "
+            f"{r['torque_median_us']:7.1f} [{t_lo:4.0f}-{t_hi:4.0f}] "
+            f"{r['velocity_median_us']:7.1f} [{v_lo:4.0f}-{v_hi:4.0f}] "
+            f"{r['ratio_velocity_to_torque']:6.2f} "
+            f"{r['cpu_ratio_velocity_to_torque']:9.2f}  "
+            f"{100 * r['torque_solved_share']:3.0f}/"
+            f"{100 * r['velocity_solved_share']:3.0f} %, "
+            f"{r['torque_rows_solved_mean']:5.1f}/{r['velocity_rows_solved_mean']:5.1f}"
         )
+    p = res.get("panda")
+    if p:
+        m = p["median_us"]
+        ph = p["distance_tick_phases_median_us"]
+        lines += [
+            f"Panda, {p['distance_rows']} SceneGraph distance rows: velocity tick "
+            f"{m['velocity_distance']:.0f} us = "
+            f"{p['ratio_velocity_distance_to_diff_ik']:.1f}x "
+            f"DoDifferentialInverseKinematics ({m['diff_ik']:.0f} us); the pair "
+            f"queries alone {m['pair_queries']:.0f} us = "
+            f"{p['ratio_pair_queries_to_diff_ik']:.1f}x",
+            "  its phases: " + ", ".join(f"{k} {v:.0f}" for k, v in ph.items()) + " us",
+            f"  closed-form rows for the same geometry ({p['closed_form_rows']}): "
+            f"velocity {m['velocity_closed_form']:.0f} us = "
+            f"{p['ratio_velocity_closed_form_to_diff_ik']:.1f}x the IK, torque "
+            f"{m['torque_closed_form']:.0f} us (velocity/torque "
+            f"{p['ratio_velocity_to_torque_closed_form']:.2f})",
+        ]
     return "\n".join(lines)
+
+
+def _families(text: str) -> list[str]:
+    out = [f.strip() for f in text.split(",") if f.strip()]
+    bad = [f for f in out if f not in FAMILIES]
+    if not out or bad:
+        raise argparse.ArgumentTypeError(
+            f"{text!r} must be families among {','.join(FAMILIES)}"
+        )
+    return out
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -211,6 +502,17 @@ def _parser() -> argparse.ArgumentParser:
         help="spheres x points per scene (default 3x7,21x21: 21 and 441 rows)",
     )
     parser.add_argument(
+        "--families",
+        type=_families,
+        default=list(FAMILIES),
+        help=f"families of rows (default {','.join(FAMILIES)})",
+    )
+    parser.add_argument(
+        "--no-panda",
+        action="store_true",
+        help="skip the Panda's distance rows and DoDifferentialInverseKinematics",
+    )
+    parser.add_argument(
         "--json", metavar="FILE", default=None, help="also write the figures here"
     )
     return parser
@@ -218,7 +520,7 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
-    res = run(args.sizes, args.states, args.repeats)
+    res = run(args.sizes, args.states, args.repeats, args.families, not args.no_panda)
     print(format_report(res))
     if args.json:
         write_json(args.json, res)
