@@ -177,7 +177,7 @@ class SafetyFilter(FilterSystem):
     commanded nu over the rows with ``b_i != 0``, rad/s^2; 0 when the QP was
     solved), ``unreachable_rows`` (violated rows with ``b_i = 0``) and
     ``torque_limits_active`` (actuators at a torque limit), ``rows_solved``
-    (the rows the QP's last solve was given: a working set, ``qp.py``; 0
+    (the rows the QP's last solve was given: a working set, ``engine/qp.py``; 0
     when nu_nom met every row) and ``qp_rounds`` (the solves of the tick).
     Use
     :meth:`diagnostics_slices` to index it.

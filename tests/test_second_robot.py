@@ -101,3 +101,40 @@ def test_rows_of_the_example_are_labelled(filtered):
     assert labels[4:] == [
         f"j{k}:{side}" for k in range(1, 5) for side in ("lower", "upper")
     ]
+
+
+def _velocity_example_code() -> str:
+    """docs/api.md's velocity-filter example (the block that calls
+    AddVelocitySafetyFilter)."""
+    (code,) = [
+        block
+        for block in re.findall(r"```python\n(.*?)```", DOC.read_text(), re.S)
+        if "AddVelocitySafetyFilter(" in block
+    ]
+    return code
+
+
+@pytest.mark.slow
+def test_the_velocity_example_keeps_every_point_out_and_reaches_the_goal():
+    """docs/api.md's velocity filter as written: the straight joint path
+    goes through the ball; with the filter every guarded point stays out of
+    it at every logged state, above the table, and the arm reaches the goal."""
+    run = _run(_velocity_example_code())
+    assert min(run["min_distance_m"].values()) > 0.0
+    q = run["q"]
+    fk = ptsf.RobotTerms(run["plant"], run["points"])
+    z = [
+        p.p[2]
+        for qk in q[::10]
+        for p in fk.Update(qk, np.zeros(4), dynamics=False).points
+    ]
+    assert min(z) > 0.05
+    assert np.abs(q[-1] - run["q_goal"]).max() < 5e-3
+    # Without the filter the same command drives the tool through the ball.
+    tool = ptsf.RobotTerms(run["plant"], [ptsf.ControlPoint(frame="tool")])
+    straight = np.linspace(run["q_start"], run["q_goal"], 200)
+    depth = min(
+        run["ball"].distance(tool.Update(qk, np.zeros(4), dynamics=False).points[0].p)
+        for qk in straight
+    )
+    assert depth < -0.05

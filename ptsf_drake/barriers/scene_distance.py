@@ -35,7 +35,7 @@ geometry source with frames (their poses would be unset; refused).
 
 **Relative degree 1 only.** The rows give no ``hddot_drift`` (it needs the
 distance's Hessian): :class:`SceneDistanceRows` has ``second_order = False``
-and the torque filter (``engine.py``) refuses it with a
+and the torque filter (``engine/levels.py``'s TorqueLevel) refuses it with a
 :class:`~ptsf_drake.errors.ConfigurationError`.
 """
 
