@@ -73,6 +73,8 @@ class Workspace:
         self.output = np.zeros(n)  # the tick's safe torque, or velocity
         self.eye = np.eye(n)
         self.qp = WorkingSetQP(n, m, engine.solver)
+        if m:  # built now (not at the first solve of a run): every row's
+            self.qp.program(m, False)  # program, which the relaxation solves too
         self.relaxation = None  # built at the first relaxed tick
         self.rows_solved = self.rounds = 0  # of the tick's QP
         self.timer = TickTimer(engine.record_timing)
