@@ -153,6 +153,42 @@ def _input_sizes(items) -> dict[str, int]:
     return sizes
 
 
+def _check_rows(barriers, level) -> None:
+    """Every item gives rows (TypeError otherwise), of the relative degree
+    the level needs."""
+    for item in barriers:
+        block = block_type_of(item)  # TypeError for an object with no rows
+        if block is not None and not block.second_order and level.second_order:
+            label = getattr(item, "label", None) or repr(item)
+            raise ConfigurationError(
+                f"{label}: its rows ({block.__name__}) give h and dh/dq only "
+                "(relative degree 1); the torque filter needs hddot (eq. 22, "
+                "the Hessian of h). Use it in a VelocitySafetyFilter, or "
+                "closed-form rows (scene_barriers without distance_queries)"
+            )
+
+
+def _fill_motions(rows: RowSet, motions: dict) -> None:
+    """Each moving obstacle's ``(c, cdot, cddot)`` from ``motions`` (by its
+    port name ``"<name>_motion"`` or its name) into ``rows``."""
+    for name in rows.inputs:
+        given = motions.get(name)
+        if given is None:
+            given = motions.get(name.removesuffix("_motion"))
+        if given is None:
+            raise ConfigurationError(
+                f"Solve needs the motion of moving obstacle {name!r} "
+                f"(motions={{{name!r}: (c, cdot, cddot)}})"
+            )
+        value = np.asarray(given, dtype=float).reshape(-1)
+        if value.shape != rows.inputs[name].shape or not np.all(np.isfinite(value)):
+            raise NonFiniteSignalError(
+                f"motion {name!r}={value.tolist()} must be "
+                f"{rows.inputs[name].size} finite numbers"
+            )
+        rows.inputs[name][:] = value
+
+
 class FilterEngine:
     """The PTSf / ESf tick as plain Python objects (module docstring).
 
@@ -190,16 +226,7 @@ class FilterEngine:
                 "(PrescribedTimeSchedule or ExponentialSchedule)"
             )
         self._barriers = list(barriers)
-        for item in self._barriers:
-            block = block_type_of(item)  # TypeError for an object with no rows
-            if block is not None and not block.second_order and level.second_order:
-                label = getattr(item, "label", None) or repr(item)
-                raise ConfigurationError(
-                    f"{label}: its rows ({block.__name__}) give h and dh/dq only "
-                    "(relative degree 1); the torque filter needs hddot (eq. 22, "
-                    "the Hessian of h). Use it in a VelocitySafetyFilter, or "
-                    "closed-form rows (scene_barriers without distance_queries)"
-                )
+        _check_rows(self._barriers, level)
         self._schedule = schedule
         self._tol = float(active_tolerance)
         self._record_timing = bool(record_timing)
@@ -437,22 +464,7 @@ class FilterEngine:
             ws = self._solve_workspace = self.CreateWorkspace()
             self._solve_rows = self.BindRows()
         rows = self._solve_rows
-        for name in rows.inputs:
-            given = (motions or {}).get(name)
-            if given is None:
-                given = (motions or {}).get(name.removesuffix("_motion"))
-            if given is None:
-                raise ConfigurationError(
-                    f"Solve needs the motion of moving obstacle {name!r} "
-                    f"(motions={{{name!r}: (c, cdot, cddot)}})"
-                )
-            value = np.asarray(given, dtype=float).reshape(-1)
-            if value.shape != rows.inputs[name].shape or not np.all(np.isfinite(value)):
-                raise NonFiniteSignalError(
-                    f"motion {name!r}={value.tolist()} must be "
-                    f"{rows.inputs[name].size} finite numbers"
-                )
-            rows.inputs[name][:] = value
+        _fill_motions(rows, motions or {})
         x = self.level.State(q, v)
         result = self.Tick(
             ws,
