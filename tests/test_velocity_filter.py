@@ -323,10 +323,13 @@ def test_infeasible_rows_stop_the_arm(plant):
     assert diag[sl["qp_failures"]][0] == 1
 
 
-def test_relaxation_beats_the_stop_when_a_ball_approaches(plant):
+@pytest.mark.parametrize("weights", [None, np.arange(1.0, 8.0)])
+def test_relaxation_beats_the_stop_when_a_ball_approaches(plant, weights):
     """A ball coming at the tool faster than the acceleration bound lets the
     arm get away: the QP is infeasible, v = 0 does not meet the row either,
     and the relaxation moves away as far as the box allows (status 3).
+    Weighted, the engine's relaxation works in u = W^(1/2) v, its box scaled
+    alike: the least violation is at the same vertex of the box.
 
     For one row and the box |v_j| <= a dt, the least violation is at the
     box's vertex ``v_j = a dt sign(b_j)``: it violates the row by
@@ -342,6 +345,7 @@ def test_relaxation_beats_the_stop_when_a_ball_approaches(plant):
         schedule=ExponentialSchedule(rho=1.0),
         period_s=dt,
         acceleration_limit=a,
+        weights=weights,
         positions_input=True,
     )
     q = np.array(Q_START)
