@@ -587,3 +587,40 @@ def test_kinematics_without_the_bias_acceleration_are_those_at_v_zero(plant):
         np.testing.assert_array_equal(lean.J, full.J)
         np.testing.assert_array_equal(lean.Jdot_v, 0.0)
         np.testing.assert_allclose(full.Jdot_v, 0.0, atol=1e-12)
+
+
+def test_record_timing_gives_every_ticks_duration_and_phases(plant):
+    """With record_timing, one duration per tick (the initialization's too),
+    each the sum of its five phases; the acceleration bound reads the last
+    command from the context's state, so a cloned context continues it."""
+    dut = VelocitySafetyFilter(
+        plant=plant,
+        barriers=make_barriers(Scenario()),
+        schedule=ExponentialSchedule(rho=4.0),
+        positions_input=True,
+        acceleration_limit=10.0,
+        record_timing=True,
+    )
+    sim = Simulator(dut)
+    ctx = sim.get_mutable_context()
+    dut.get_state_input_port().FixValue(ctx, np.array(Q_START))
+    dut.get_nominal_velocity_input_port().FixValue(ctx, np.full(7, 1.0))
+    sim.AdvanceTo(4.5e-3)  # the initialization tick and 5 periodic ones
+    durations = dut.tick_durations_s(ctx)
+    phases = dut.tick_phases_s(ctx)
+    assert durations.shape == (6,) and np.all(durations > 0)
+    np.testing.assert_allclose(sum(phases.values()), durations, rtol=1e-9)
+    # |v - v_prev| <= a dt per tick from v = 0: after 6 ticks, 6 a dt.
+    v = dut.get_safe_velocity_output_port().Eval(ctx)
+    np.testing.assert_allclose(v, np.full(7, 6 * 10.0 * 1e-3), rtol=1e-9)
+    clone = ctx.Clone()
+    step = dut.EvalUniquePeriodicDiscreteUpdate(clone).get_vector(0).value()
+    np.testing.assert_allclose(step, np.full(7, 7 * 10.0 * 1e-3), rtol=1e-9)
+    quiet = VelocitySafetyFilter(
+        plant=plant,
+        barriers=make_barriers(Scenario()),
+        schedule=ExponentialSchedule(rho=4.0),
+        positions_input=True,
+    )
+    with pytest.raises(ConfigurationError, match="record_timing=True"):
+        quiet.tick_durations_s(quiet.CreateDefaultContext())
