@@ -334,7 +334,7 @@ class SafetyFilter(FilterSystem):
         nu_nom = read_optional(context, self._nu_nom_port, "SafetyFilter")
         result = self._engine.Tick(
             self._workspace.Eval(context),
-            lambda: self._EvalRows(context),
+            self._EvalRows(context),
             context.get_time(),
             x,
             tau_nom,

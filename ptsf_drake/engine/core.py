@@ -335,7 +335,7 @@ class FilterEngine:
 
         Args:
             rows: a :class:`RowSet` (:meth:`BindRows`, its motion inputs
-                filled) or a function returning it.
+                filled).
             x: the state ``(q, v)`` (or q alone at the velocity level).
             nominal: tau_nom, or v_nom.
             given: the torque level's nu_nom when given (else eq. 27).
@@ -352,7 +352,7 @@ class FilterEngine:
         start = clock()
         terms = level.UpdateTerms(ws, x, given is None)
         t_terms = clock()
-        level.FillRows(ws, rows() if callable(rows) else rows, terms, t, x, previous)
+        level.FillRows(ws, rows, terms, t, x, previous)
         t_rows = clock()
         x_nom = level.Nominal(ws, terms, nominal, given, extra)
         x_cmd, out, slack, solve_s, mass_s = self._SolveOrSkip(
