@@ -46,7 +46,6 @@ keys, with ``"command": "velocity"`` and the activation and jerk on the
 velocity command (module constants below).
 """
 
-import itertools
 import time
 from dataclasses import dataclass, field
 
@@ -66,7 +65,7 @@ from pydrake.systems.primitives import (
     Multiplexer,
 )
 
-from ptsf_drake.barriers import PlaneBarrier, SphereBarrier
+from ptsf_drake.barriers.curvature import row_curvature_bounds
 from ptsf_drake.baxter.diagram import (
     AddMeasurementNoise,
     AddMovingObstacles,
@@ -80,13 +79,12 @@ from ptsf_drake.baxter.diagram import (
 )
 from ptsf_drake.baxter.metrics import index_at, summarize
 from ptsf_drake.baxter.model import TOOL_FRAME, AddBaxterPlantSceneGraph
-from ptsf_drake.baxter.scenario import Scenario
+from ptsf_drake.baxter.scenario import Scenario, moving_sphere_path
 from ptsf_drake.baxter.simulation import SimulationLog, tool_positions
 from ptsf_drake.errors import ConfigurationError
 from ptsf_drake.nominal import PrescribedTimeVelocityController
 from ptsf_drake.reference import ParabolicReference
-from ptsf_drake.robot_terms import resolve_frame
-from ptsf_drake.velocity_filter import VelocitySafetyFilter, chain_curvature_bound
+from ptsf_drake.velocity_filter import VelocitySafetyFilter
 
 COMMANDS = ("torque", "velocity")
 """How the study commands the arm: ``--command``."""
@@ -109,74 +107,44 @@ def check_velocity_scenario(scenario: Scenario) -> Scenario:
                 f"{name}=True is for the torque-commanded arm (--command torque); "
                 "the velocity study's servo is on the robot"
             )
-    for key in ("boxes", "capsules", "cylinders", "moving_spheres"):
-        if getattr(scenario, key):
-            raise ConfigurationError(
-                f"{key}: the velocity study bounds the curvature of spheres and "
-                "planes only (curvature_bounds); use --command torque"
-            )
     return scenario
 
 
 # ---- the filter's curvature bound ------------------------------------------------
 
 
-def _reach(plant: MultibodyPlant, point) -> tuple[np.ndarray, float]:
-    """(o, r): the first joint's origin (fixed) and a bound r >= |p - o| of
-    the control point over every q (the sum of the chain's fixed distances)."""
-    frame = resolve_frame(plant, point.frame)
-    context = plant.CreateDefaultContext()
-    world = plant.world_frame()
-    p = plant.CalcPointsPositions(
-        context, frame, np.asarray(point.p_BQ, float).reshape(3, 1), world
-    )[:, 0]
-    origins = []
-    body = frame.body()
-    while body.index() != plant.world_body().index():
-        joint = next(
-            plant.get_joint(j)
-            for j in plant.GetJointIndices()
-            if plant.get_joint(j).child_body().index() == body.index()
-        )
-        if joint.num_velocities() == 1:
-            origins.append(
-                joint.frame_on_child().CalcPoseInWorld(context).translation()
-            )
-        body = joint.parent_body()
-    origins.reverse()
-    chain = [*origins, p]
-    reach = sum(np.linalg.norm(b - a) for a, b in itertools.pairwise(chain))
-    return origins[0], float(reach)
+def moving_region(scenario: Scenario) -> tuple[np.ndarray, float] | None:
+    """(centre, radius) of a ball that holds every moving sphere's centre
+    over the run (``row_curvature_bounds``' ``obstacle_region_m``), or None.
+
+    The paths are sampled every ``span / 2000`` and the ball grown by twice
+    the largest sampled speed times half that step (a path moves at most
+    half a step's travel from the nearest sample)."""
+    points, pad = [], 0.0
+    for spec in scenario.moving_spheres:
+        path = moving_sphere_path(spec, scenario.duration_s)
+        t = np.linspace(path.start_time(), path.end_time(), 2001)
+        points.append(np.array([path.value(x)[:, 0] for x in t]))
+        speed = path.derivative(1)
+        top = max(float(np.linalg.norm(speed.value(x))) for x in t)
+        pad = max(pad, top * (t[1] - t[0]))  # a bound, with the cubic's slack
+    if not points:
+        return None
+    P = np.vstack(points)
+    center = 0.5 * (P.min(axis=0) + P.max(axis=0))
+    return center, float(np.linalg.norm(P - center, axis=1).max() + pad)
 
 
-def curvature_bounds(plant: MultibodyPlant, barriers) -> list[float]:
+def curvature_bounds(
+    plant: MultibodyPlant, barriers, obstacle_region_m=None
+) -> list[float]:
     """lambda_i of each row (``VelocitySafetyFilter``'s ``curvature_bound``):
-    ``kappa max |dh/dp|`` over the arm's reach, kappa the control point's
-    :func:`~ptsf_drake.velocity_filter.chain_curvature_bound`.
-
-    A sphere's ``h = |p - c|^2 - R^2`` has ``|dh/dp| = 2 |p - c| <= 2 (|o -
-    c| + r)`` (:func:`_reach`) and a PSD Hessian; a plane's unit normal has
-    ``|dh/dp| = 1``. Joint-limit rows are linear (the filter sets 0).
-    """
-    out = []
-    for item in barriers:
-        point = getattr(item, "point", None)
-        if point is None:  # a joint limit
-            out.append(0.0)
-            continue
-        kappa = chain_curvature_bound(plant, point)
-        shape = item.barrier
-        if type(shape) is SphereBarrier:
-            origin, reach = _reach(plant, point)
-            out.append(kappa * 2.0 * (np.linalg.norm(origin - shape.center_m) + reach))
-        elif type(shape) is PlaneBarrier:
-            out.append(kappa * float(np.linalg.norm(shape.normal)))
-        else:
-            raise ConfigurationError(
-                f"curvature_bounds: {type(shape).__name__} {item.label!r} has no "
-                "bound here (spheres and planes only)"
-            )
-    return out
+    :func:`~ptsf_drake.barriers.curvature.row_curvature_bounds` (every family:
+    spheres, planes, boxes, capsules, cylinders, moving spheres in
+    ``obstacle_region_m``, self-collision pairs; joint limits 0)."""
+    return row_curvature_bounds(
+        plant, barriers, obstacle_region_m=obstacle_region_m
+    ).tolist()
 
 
 # ---- the servo --------------------------------------------------------------------
@@ -339,7 +307,9 @@ def MakeVelocityStudyDiagram(scenario: Scenario | None = None) -> VelocityStudyD
             barriers=barriers,
             schedule=make_filter_schedule(scenario),
             period_s=period,
-            curvature_bound=curvature_bounds(controller_plant, barriers)
+            curvature_bound=curvature_bounds(
+                controller_plant, barriers, moving_region(scenario)
+            )
             if barriers
             else 0.0,
             acceleration_limit=ACCELERATION_LIMIT_RAD_S2,
