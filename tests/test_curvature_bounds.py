@@ -40,6 +40,7 @@ from ptsf_drake.barriers import (
     SphereBarrier,
 )
 from ptsf_drake.barriers.curvature import (
+    control_point_chain,
     pair_matrix,
     point_chain,
     point_curvature_bound,
@@ -222,8 +223,10 @@ def family_rows(arm: Arm) -> dict:
         "right_w1" if arm.name == "baxter" else "panda_joint6"
     )
     on = lambda shape: PointBarrier(barrier=shape, point=tool)  # noqa: E731
+    # A ball by the shoulder: its gradient's bound is then mostly the reach.
+    shoulder = control_point_chain(arm.plant, tool).base_m + np.array([0.3, 0, 0])
     return {
-        "sphere": on(SphereBarrier(center_m=[0.6, -0.4, 0.1], radius_m=0.1)),
+        "sphere": on(SphereBarrier(center_m=shoulder, radius_m=0.1)),
         "plane": on(PlaneBarrier(normal=[0.2, 0.1, 1.0], offset_m=-0.6)),
         "box": on(
             BoxBarrier(
@@ -623,17 +626,51 @@ def _shifted(item, amount):
     return replace(item, barrier=new)
 
 
-def _h_tolerance(item) -> float:
-    """How far below 0 a held h may read: round-off, or SceneGraph's accuracy."""
-    return 2.0 * _accuracy(item) + 1e-12
+def _h_tolerance(arm, item, q) -> float:
+    """How far below 0 a held h may read: round-off, and for SceneGraph's
+    rows the error of the distance the filter was given (SceneGraph's GJK
+    against the exact distance, at q: up to 9e-5 m for the ellipsoid and
+    the ball), which no margin covers (give ``margin_m``)."""
+    if not isinstance(item, SceneDistanceBarrier):
+        return 1e-12
+    arm.plant.SetPositions(arm.context, q)
+    query = arm.queries.Update(arm.context)
+    sg = pair_distance(query, item.geometry_a, item.geometry_b)[0]
+    return 2.0 * abs(sg - exact_distance(arm, item, q)) + 1e-12
 
 
-def held_minimum(arm, item, lam, w: Worst, dt):
+def _tick(arm, row, lam, dt, accel, q, v, motion):
+    """One tick of the velocity filter on ``row`` at q with v_nom = v_prev =
+    v: (v_safe, h, margin, b' v + e) of its row."""
+    n = arm.lo.size
+    dut = VelocitySafetyFilter(
+        plant=arm.plant,
+        barriers=[row],
+        schedule=ExponentialSchedule(rho=1.0 / dt),  # alpha dt = 1
+        period_s=dt,
+        curvature_bound=[lam],
+        velocity_limits=(-arm.v_hi, arm.v_hi),
+        acceleration_limit=accel,
+    )
+    context = dut.CreateDefaultContext()
+    dut.get_state_input_port().FixValue(context, np.r_[q, np.zeros(n)])
+    dut.get_nominal_velocity_input_port().FixValue(context, v)
+    if motion is not None:
+        dut.get_motion_input_port("mover_motion").FixValue(context, motion)
+    context.get_mutable_discrete_state(0).SetFromVector(v)  # v_prev
+    update = dut.EvalUniquePeriodicDiscreteUpdate(context)
+    diag, at = update.get_vector(1).value(), dut.diagnostics_slices()
+    A, _, h, e = dut.CalcRows(0.0, q, context)
+    rate = float(A[0] @ v + e[0])
+    return update.get_vector(0).value().copy(), h[0], diag[at["margin"]][0], rate
+
+
+def held_minimum(arm, item, lam, w: Worst, dt, step=1e-3):
     """min h over [0, dt] of the filter's command at the worst (q, v) found,
-    the row made to bind: alpha dt = 1, |v - v_prev| <= a dt with v_prev = v."""
-    plant, n = arm.plant, arm.lo.size
-    v = w.v.copy()
-    cdot = w.cdot
+    with alpha dt = 1, ``|v - v_prev| <= a dt`` (v_prev = v, ``a dt =
+    step``), and the obstacle grown until v meets the row with the filter's
+    own margin exactly: what the margin allows, held for the period."""
+    v, cdot = w.v.copy(), w.cdot
 
     def along(t, v, cdot):  # h of the held command (v, and the centre's cdot)
         c = () if w.c is None else (w.c + t * cdot,)
@@ -642,39 +679,17 @@ def held_minimum(arm, item, lam, w: Worst, dt):
     # The sign of v for which the row's rate b'v is <= 0 (phi'' is even in v).
     if along(1e-6, v, cdot) > along(0.0, v, cdot):
         v, cdot = -v, None if cdot is None else -cdot
-    accel = 1.0
-    box_hi = np.minimum(arm.v_hi, np.abs(v) + accel * dt)
-    mu = 0.5 * dt * lam * float(box_hi @ box_hi)  # the sum over the joints
-    args = () if w.c is None else (w.c,)
-    rate = (along(1e-7, v, cdot) - along(0.0, v, cdot)) / 1e-7
-    h_target = max((mu - rate) * dt, 1e-7)  # alpha = 1/dt: the row binds
-    row = _shifted(item, h_of(arm, item, w.q, *args) - h_target)
+    motion = None if w.c is None else np.r_[w.c, cdot, np.zeros(3)]
+    accel = step / dt
+    _, h, margin, rate = _tick(arm, item, lam, dt, accel, w.q, v, motion)
+    # The row ``rate >= -h / dt + margin`` (alpha = 1/dt) holds with equality:
+    row = _shifted(item, h - max((margin - rate) * dt, 1e-9))
     if row is None:
         pytest.skip("this worst case cannot be made to bind")
-    dut = VelocitySafetyFilter(
-        plant=plant,
-        barriers=[row],
-        schedule=ExponentialSchedule(rho=1.0 / dt),
-        period_s=dt,
-        curvature_bound=[lam],
-        velocity_limits=(-arm.v_hi, arm.v_hi),
-        acceleration_limit=accel,
-    )
-    context = dut.CreateDefaultContext()
-    dut.get_state_input_port().FixValue(context, np.r_[w.q, np.zeros(n)])
-    dut.get_nominal_velocity_input_port().FixValue(context, v)
-    if w.c is not None:
-        dut.get_motion_input_port("mover_motion").FixValue(
-            context, np.r_[w.c, cdot, np.zeros(3)]
-        )
-    context.get_mutable_discrete_state(0).SetFromVector(v)  # v_prev
-    v_safe = dut.EvalUniquePeriodicDiscreteUpdate(context).get_vector(0).value()
-    s = np.linspace(0.0, dt, 101)
-    h = [
-        h_of(arm, row, w.q + t * v_safe, *(() if w.c is None else (w.c + t * cdot,)))
-        for t in s
-    ]
-    return min(h), h[0]
+    v_safe, h0, _, _ = _tick(arm, row, lam, dt, accel, w.q, v, motion)
+    h = [along(t, v_safe, cdot) - (h_of(arm, item, w.q) - h_of(arm, row, w.q))
+         for t in np.linspace(0.0, dt, 101)]  # fmt: skip
+    return min(h), h0
 
 
 HELD = ["sphere", "plane", "box", "capsule", "cylinder", "moving", "self",
@@ -687,7 +702,23 @@ def test_a_held_command_keeps_h_nonnegative_between_samples(arm, family, dt):
     row, lam, w = found(arm, family)
     low, h0 = held_minimum(arm, row, lam, w, dt)
     assert h0 > 0
-    assert low >= -_h_tolerance(row)
+    assert low >= -_h_tolerance(arm, row, w.q)
+
+
+TIGHT = 1.5
+"""The tight test's lambda: this times the worst curvature found at (q, v)."""
+
+
+@pytest.mark.parametrize("dt", [1e-3, 5e-3])
+@pytest.mark.parametrize("family", HELD)
+def test_the_margin_counts_every_joint_with_a_tight_bound(arm, family, dt):
+    """The filter's margin ``(dt / 2) lambda v_max^2`` at lambda only 1.5x
+    the curvature of the worst command found: it holds because v_max^2 sums
+    over the joints (the largest joint's alone would not cover |v|^2)."""
+    row, _, w = found(arm, family)
+    low, h0 = held_minimum(arm, row, TIGHT * w.value, w, dt)
+    assert h0 > 0
+    assert low >= -_h_tolerance(arm, row, w.q)
 
 
 def test_joint_limit_rows_are_linear_and_get_zero(arm):
