@@ -47,7 +47,22 @@ from ptsf_drake.barriers.curvature import (
     row_curvature_bounds,
 )
 from ptsf_drake.barriers.scene_distance import SceneQueries, pair_distance
-from ptsf_drake.baxter.model import AddBaxterPlantSceneGraph
+from ptsf_drake.baxter.diagram import make_barriers
+from ptsf_drake.baxter.model import AddBaxterPlantSceneGraph, MakeBaxterPlant
+from ptsf_drake.baxter.scenario import (
+    BoxSpec,
+    CapsuleSpec,
+    CylinderSpec,
+    MovingSphereSpec,
+    Scenario,
+    moving_sphere_path,
+)
+from ptsf_drake.baxter.velocity_study import (
+    check_velocity_scenario,
+    curvature_bounds,
+    moving_region,
+    simulate_velocity,
+)
 from ptsf_drake.errors import ConfigurationError
 from ptsf_drake.robot_terms import ControlPoint
 from ptsf_drake.schedules import ExponentialSchedule
@@ -55,10 +70,12 @@ from ptsf_drake.velocity_filter import VelocitySafetyFilter, chain_curvature_bou
 
 FRICTION = CoulombFriction(0.5, 0.5)
 SAMPLES = 400  # per family and arm (the fast tests)
-LOOSE = {"scene_self": 25.0}
+LOOSE = {"sphere": 16.0, "scene_self": 25.0}
 """The computed bound is at most this times the worst found (12 unless
-named): the thin ellipsoid against a small ball curves much less than its
-sliding term (the ball's own curvature turns the normal with it)."""
+named): the ball by the shoulder takes the largest |p - c| and the largest
+|p''| together, which no q reaches; the thin ellipsoid against a small ball
+curves much less than its sliding term (the ball's own curvature turns the
+normal with it)."""
 
 
 class EllipsoidObstacle(Barrier):
@@ -224,9 +241,9 @@ def family_rows(arm: Arm) -> dict:
     )
     on = lambda shape: PointBarrier(barrier=shape, point=tool)  # noqa: E731
     # A ball by the shoulder: its gradient's bound is then mostly the reach.
-    shoulder = control_point_chain(arm.plant, tool).base_m + np.array([0.3, 0, 0])
+    shoulder = control_point_chain(arm.plant, tool).base_m + np.array([0.05, 0, 0])
     return {
-        "sphere": on(SphereBarrier(center_m=shoulder, radius_m=0.1)),
+        "sphere": on(SphereBarrier(center_m=shoulder, radius_m=0.03)),
         "plane": on(PlaneBarrier(normal=[0.2, 0.1, 1.0], offset_m=-0.6)),
         "box": on(
             BoxBarrier(
@@ -754,3 +771,72 @@ def test_rows_with_no_computed_bound_name_what_to_give(arm):
 
     with pytest.raises(ConfigurationError, match=r"row 0 \(Custom\).*curvature_bound"):
         row_curvature_bounds(arm.plant, [Custom()])
+
+
+# ---- the velocity study -----------------------------------------------------------
+
+
+def test_the_velocity_study_bounds_every_family():
+    """``velocity_study.curvature_bounds`` is ``row_curvature_bounds`` (it used
+    to give a self-collision pair 0, silently), and the study takes boxes,
+    capsules, cylinders and moving spheres."""
+    plant = MakeBaxterPlant()
+    pair = SelfCollisionBarrier(
+        point_a=ControlPoint("right_tool"),
+        point_b=ControlPoint("right_upper_elbow"),
+        radius_m=0.1,
+    )
+    (lam,) = curvature_bounds(plant, [pair])
+    assert lam > 0 and lam == row_curvature_bounds(plant, [pair])[0]
+    scenario = check_velocity_scenario(
+        Scenario(
+            boxes=[BoxSpec()],
+            capsules=[CapsuleSpec()],
+            cylinders=[CylinderSpec()],
+            moving_spheres=[MOVING],
+        )
+    )
+    rows = make_barriers(scenario)
+    region = moving_region(scenario)
+    lams = curvature_bounds(plant, rows, region)
+    assert len(lams) == len(rows) and min(lams) > 0
+    # The region holds the path, sampled far more finely than it was made.
+    path = moving_sphere_path(MOVING, scenario.duration_s)
+    t = np.linspace(path.start_time(), path.end_time(), 20001)
+    c = np.array([path.value(x)[:, 0] for x in t])
+    assert np.linalg.norm(c - region[0], axis=1).max() <= region[1]
+
+
+MOVING = MovingSphereSpec(
+    radius_m=0.05, start_m=[0.9, -0.6, 0.1], velocity_m_s=[-0.05, 0.02, 0.0]
+)
+
+
+@pytest.mark.slow
+def test_a_velocity_run_with_every_static_shape_and_a_moving_ball_is_safe():
+    """The study's velocity loop with a box, a capsule, a cylinder and a
+    moving ball besides the sphere and the table: h >= 0 at every tick."""
+    scenario = Scenario(
+        boxes=[
+            BoxSpec(
+                center_m=[0.85, -0.35, 0.1],
+                half_extents_m=[0.05, 0.05, 0.05],
+                clearance_m=0.02,
+            )
+        ],
+        capsules=[
+            CapsuleSpec(
+                start_m=[0.55, -0.5, -0.05], end_m=[0.55, -0.5, 0.3], radius_m=0.04
+            )
+        ],
+        cylinders=[
+            CylinderSpec(
+                start_m=[0.85, -0.15, 0.0], end_m=[0.85, -0.15, 0.2], radius_m=0.04
+            )
+        ],
+        moving_spheres=[MOVING],
+        sim_duration_s=3.0,
+    )
+    log = simulate_velocity(scenario)
+    scale = np.abs(log.h).max(axis=0)
+    assert np.all(log.h >= -1e-9 * scale), log.h.min(axis=0)
