@@ -144,6 +144,7 @@ def _register(plant, ids, hand, upper):
     # The thin ellipsoid: 0.12 x 0.005 x 0.02 m semi-axes on the last link.
     add("thin", hand, RigidTransform([0.0, 0.0, 0.05]), Ellipsoid(0.12, 0.005, 0.02))
     add("ball", upper, RigidTransform([0.0, 0.0, 0.05]), Sphere(0.05))
+    add("block", hand, RigidTransform([0.0, 0.0, 0.02]), Box(0.04, 0.04, 0.04))
     world = plant.world_body()
     add("crate", world, RigidTransform(RollPitchYaw(0, 0, 0.3), [0.7, -0.4, -0.3]),
         Box(0.3, 0.3, 0.3))  # fmt: skip
@@ -764,6 +765,22 @@ def test_rows_with_no_computed_bound_name_what_to_give(arm):
         row_curvature_bounds(arm.plant, [user], given={"mine": -1})
     with pytest.raises(ConfigurationError, match="kinks="):
         row_curvature_bounds(arm.plant, [user], kinks="ignore")
+
+    block = SceneDistanceBarrier(
+        scene_graph=arm.scene_graph,
+        geometry_a=arm.ids["block"],
+        geometry_b=arm.ids["crate"],
+        name="block",
+    )
+    with pytest.raises(ConfigurationError, match=r"block: a Box on a moving body"):
+        row_curvature_bounds(arm.plant, [block])
+    # Between its kinks: its farthest point's bound (a box has no sliding term).
+    plant, inspector = arm.plant, arm.scene_graph.model_inspector()
+    body = plant.GetBodyFromFrameId(inspector.GetFrameId(arm.ids["block"]))
+    chain = point_chain(plant, body, [0.0, 0.0, 0.02], 0.02 * math.sqrt(3.0))
+    expected = np.linalg.eigvalsh(pair_matrix(plant.num_velocities(), chain))[-1]
+    between = row_curvature_bounds(plant, [block], kinks="between")[0]
+    assert between == pytest.approx(expected, rel=1e-12)
 
     class Custom:
         def bind_row(self, plant, points):  # a row of its own

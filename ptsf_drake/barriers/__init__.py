@@ -9,10 +9,13 @@ for speed, its ``ShapeRows`` beside it (as ``sphere.py`` does); the protocol
 is described in ``ptsf_drake/barriers/base.py``. Rows of relative degree 1
 only (h and dh/dq, no Hessian) come from SceneGraph's signed distance
 (``scene_distance.py``): the velocity filter takes them, the torque filter
-refuses them (their block's ``second_order`` is False).
+refuses them (their block's ``second_order`` is False). The velocity
+filter's curvature bound of every row (lambda of its sampled-data margin):
+:func:`row_curvature_bounds` (``curvature.py``).
 """
 
 from ptsf_drake.barriers.base import Barrier, RowFunction, motion_matrix
+from ptsf_drake.barriers.curvature import row_curvature_bounds
 from ptsf_drake.barriers.joint_limit import JointLimitBarrier, joint_limit_barriers
 from ptsf_drake.barriers.moving import MovingBarrier, MovingSphereBarrier
 from ptsf_drake.barriers.plane import PlaneBarrier
@@ -53,6 +56,7 @@ __all__ = [
     "inflated",
     "joint_limit_barriers",
     "motion_matrix",
+    "row_curvature_bounds",
     "self_collision_rows",
     "smooth_square",
     "whole_arm_barriers",
