@@ -617,6 +617,8 @@ def _shifted(item, amount):
     if isinstance(item, SceneDistanceBarrier):
         margin = item.margin_m + amount
         return None if margin < 0 else replace(item, margin_m=margin)
+    if isinstance(item, JointLimitBarrier):
+        return replace(item, limit=item.limit + item.sign * amount)
     if isinstance(item, SelfCollisionBarrier):
         r2 = item.radius_m**2 + amount
         return None if r2 <= 0 else replace(item, radius_m=math.sqrt(r2))
@@ -710,8 +712,7 @@ def held_minimum(arm, item, lam, w: Worst, dt, step=1e-3):
     return min(h), h0
 
 
-HELD = ["sphere", "plane", "box", "capsule", "cylinder", "moving", "self",
-        "scene_ball", "scene_thin", "scene_self", "user"]  # fmt: skip
+HELD = FAMILIES  # every family (the joint limit: h linear in q)
 
 
 @pytest.mark.parametrize("dt", [1e-3, 5e-3])
