@@ -19,10 +19,11 @@ period dt::
 **The sampled-data margin** mu_i. Along the held command, ``phi(s) = h(q + s
 v)`` has ``phi''(s) = (J v)' H (J v) + dh/dp Jdot(q + s v) v``; with H positive
 semidefinite (a convex obstacle) the first term is >= 0. Given a bound
-``lambda_i >= max(0, -phi''(s)) / |v|^2`` over the step (``curvature_bound``;
-:func:`chain_curvature_bound` bounds ``|v' d2p/dq2 v| / |v|^2`` of a control
-point, then ``lambda = kappa max |dh/dp|``), and ``mu_i = (dt / 2) lambda_i
-v_max^2`` with ``v_max`` the largest ``|v|`` of the tick's box, the row gives
+``lambda_i >= max(0, -phi''(s)) / |v|^2`` over the step (``curvature_bound``:
+by default computed for every row from the plant and the row,
+:func:`~ptsf_drake.barriers.curvature.row_curvature_bounds`), and ``mu_i =
+(dt / 2) lambda_i v_max^2`` with ``v_max`` the largest ``|v|`` of the tick's
+box, the row gives
 
     h(q + s v) >= (1 - alpha s) h + (s / 2)(dt - s) lambda |v|^2 >= 0,   s in [0, dt],
 
@@ -65,13 +66,11 @@ a :class:`~ptsf_drake.engine.VelocityLevel`): the same working-set QP,
 relaxation, diagnostics and timing.
 """
 
-import itertools
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 from pydrake.multibody.plant import MultibodyPlant
-from pydrake.multibody.tree import JointIndex
 from pydrake.solvers import SolverInterface
 from pydrake.systems.framework import (
     Context,
@@ -81,6 +80,7 @@ from pydrake.systems.framework import (
     OutputPort,
 )
 
+from ptsf_drake.barriers.curvature import point_curvature_bound
 from ptsf_drake.engine import (
     QP_RELAXED,
     QP_SOLVED,
@@ -94,62 +94,17 @@ from ptsf_drake.engine.diagnostics import (
     QP_FAILED_UNCERTIFIED_FALLBACK as STOP_UNCERTIFIED,
 )
 from ptsf_drake.engine.options import curvature_bounds_of
-from ptsf_drake.errors import ConfigurationError
 from ptsf_drake.filter_system import FilterSystem
-from ptsf_drake.robot_terms import ControlPoint, resolve_frame
 from ptsf_drake.schedules import GainSchedule
 
 # STOP_CERTIFIED (1): the QP failed; v = 0 keeps every row (static obstacles).
 # STOP_UNCERTIFIED (2): the QP failed; v = 0, but some row is not met.
 
 
-def chain_curvature_bound(plant: MultibodyPlant, point: ControlPoint) -> float:
-    """kappa >= ``|v' (d2p/dq2) v| / |v|^2`` of a control point, for every q.
-
-    For a chain of revolute joints, ``d2p/dq_j dq_i = w_j x (w_i x (p - o_i))``
-    (j before i), of norm at most ``L_i``, the distance from joint i's origin
-    to p along the chain (the sum of the fixed distances between the origins
-    of the joints after it, and to p). So ``|v' d2p/dq2 v| <= |v|' D |v|``
-    with ``D_ij = L_max(i,j)``, and kappa is D's largest eigenvalue. Joints
-    that do not move the point do not count. Prismatic joints are refused.
-    """
-    frame = resolve_frame(plant, point.frame)
-    context = plant.CreateDefaultContext()
-    # The chain of joints from the world to the point's body, base first.
-    body = frame.body()
-    chain = []
-    while body.index() != plant.world_body().index():
-        joint = next(
-            plant.get_joint(JointIndex(i))
-            for i in range(plant.num_joints())
-            if plant.get_joint(JointIndex(i)).child_body().index() == body.index()
-        )
-        if joint.num_velocities() == 1:
-            if "prismatic" in joint.type_name():
-                raise ConfigurationError(
-                    f"chain_curvature_bound: joint {joint.name()!r} is prismatic; "
-                    "only revolute chains are bounded"
-                )
-            chain.append(joint)
-        elif joint.num_velocities() != 0:
-            raise ConfigurationError(
-                f"chain_curvature_bound: joint {joint.name()!r} has "
-                f"{joint.num_velocities()} velocities"
-            )
-        body = joint.parent_body()
-    chain.reverse()
-    world = plant.world_frame()
-    origins = [j.frame_on_child().CalcPoseInWorld(context).translation() for j in chain]
-    origins.append(
-        plant.CalcPointsPositions(
-            context, frame, np.asarray(point.p_BQ, float).reshape(3, 1), world
-        )[:, 0]
-    )
-    steps = [np.linalg.norm(b - a) for a, b in itertools.pairwise(origins)]
-    L = np.cumsum(steps[::-1])[::-1]  # L_i: from joint i's origin to p
-    k = len(chain)
-    D = np.array([[L[max(i, j)] for j in range(k)] for i in range(k)])
-    return float(np.linalg.eigvalsh(D)[-1]) if k else 0.0
+#: kappa >= ``|v' (d2p/dq2) v| / |v|^2`` of a control point, for every q
+#: (:func:`~ptsf_drake.barriers.curvature.point_curvature_bound`, V2 of
+#: docs/velocity.md): the name 0.4 exported.
+chain_curvature_bound = point_curvature_bound
 
 
 class VelocitySafetyFilter(FilterSystem):
@@ -192,9 +147,22 @@ class VelocitySafetyFilter(FilterSystem):
         schedule: ``PrescribedTimeSchedule`` or ``ExponentialSchedule``; its
             ``first_order_gain_max * period_s`` must be <= 1.
         period_s: the period the command is held for.
-        curvature_bound: lambda >= 0 (units of h per rad^2): one for every row
-            not a joint limit, or one per barrier; 0 gives the continuous-time
-            row only (no guarantee between samples).
+        curvature_bound: lambda >= 0 of the margin (units of h per rad^2).
+            None (default): computed for every row from the plant and the
+            row (``row_curvature_bounds``; joint limits 0); a mapping
+            ``{label or row index: lambda}``: those rows', the others
+            computed; one number for every row not a joint limit, or one per
+            barrier: yours. A bound of 0 gives the continuous-time row only:
+            **no guarantee between samples**. A row whose bound cannot be
+            computed raises ConfigurationError here, naming the row and the
+            options that resolve it.
+        obstacle_region_m: ``(center_m, radius_m)``, a ball that holds every
+            moving obstacle's centre at all times; the computed bound of a
+            moving shape other than a plane needs it.
+        kinks: for the computed bound of a SceneGraph row whose robot
+            geometry has edges or flat sides (Box, Capsule, Cylinder,
+            Convex, Mesh): ``"raise"`` (default; no finite bound exists at
+            the kinks) or ``"between"`` (the bound between them).
         velocity_limits: ``(lower, upper)`` per joint (rad/s; lower <= 0 <=
             upper; default: the plant's).
         acceleration_limit: optional a_max > 0 per joint (rad/s^2):
@@ -218,7 +186,9 @@ class VelocitySafetyFilter(FilterSystem):
         barriers: Sequence,
         schedule: GainSchedule,
         period_s: float = 1e-3,
-        curvature_bound: float | Sequence[float] = 0.0,
+        curvature_bound: float | Sequence[float] | Mapping | None = None,
+        obstacle_region_m: tuple[Sequence[float], float] | None = None,
+        kinks: str = "raise",
         velocity_limits=None,
         acceleration_limit=None,
         weights=None,
@@ -240,7 +210,13 @@ class VelocitySafetyFilter(FilterSystem):
             active_tolerance=active_tolerance,
             record_timing=record_timing,
             period_s=period_s,
-            curvature_bounds=curvature_bounds_of(barriers, curvature_bound),
+            curvature_bounds=curvature_bounds_of(
+                plant,
+                barriers,
+                curvature_bound,
+                obstacle_region_m=obstacle_region_m,
+                kinks=kinks,
+            ),
             velocity_limits=velocity_limits,
             acceleration_limit=acceleration_limit,
             weights=weights,
@@ -336,6 +312,8 @@ class VelocitySafetyFilter(FilterSystem):
 #: signature below and here (tests/test_velocity_filter.py checks both).
 FORWARDED_OPTIONS = (
     "curvature_bound",
+    "obstacle_region_m",
+    "kinks",
     "velocity_limits",
     "acceleration_limit",
     "weights",
@@ -358,7 +336,9 @@ def AddVelocitySafetyFilter(
     state: OutputPort | None = None,
     safe_velocity: InputPort | None = None,
     name: str = "velocity_safety_filter",
-    curvature_bound: float | Sequence[float] = 0.0,
+    curvature_bound: float | Sequence[float] | Mapping | None = None,
+    obstacle_region_m: tuple[Sequence[float], float] | None = None,
+    kinks: str = "raise",
     velocity_limits=None,
     acceleration_limit=None,
     weights=None,
@@ -383,9 +363,11 @@ def AddVelocitySafetyFilter(
         safe_velocity: where the safe velocity goes, when given (else left
             for you: integrate it for a position servo).
         name: the filter's name in the diagram.
-        curvature_bound, velocity_limits, acceleration_limit, weights,
-            positions_input, solver, active_tolerance, record_timing: passed
-            to ``VelocitySafetyFilter`` as they are (same defaults).
+        curvature_bound, obstacle_region_m, kinks, velocity_limits,
+            acceleration_limit, weights, positions_input, solver,
+            active_tolerance, record_timing: passed to
+            ``VelocitySafetyFilter`` as they are (same defaults: the curvature
+            bound computed for every row).
 
     Moving obstacles' ports are left to connect.
 

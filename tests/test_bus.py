@@ -17,6 +17,8 @@ import pytest
 from drake import lcmt_panda_command
 from pydrake.lcm import DrakeLcm
 
+from ptsf_drake.barriers import JointLimitBarrier
+from ptsf_drake.barriers.curvature import row_curvature_bounds
 from ptsf_drake.bus.commander import WaypointCommander
 from ptsf_drake.bus.config import LoadGuardConfig, MakeGuardCore
 from ptsf_drake.bus.guard import MODE_FILTER, MODE_HOLD, MODE_SILENT
@@ -623,6 +625,25 @@ def velocity_config(config):
     cfg.safety_filter.period_s = PERIOD
     cfg.mode = "velocity"
     return cfg
+
+
+def test_velocity_mode_computes_the_curvature_bound_by_default(velocity_config):
+    """An empty ``velocity.curvature_bound`` (the YAML's) is the bound computed
+    for every row (row_curvature_bounds), > 0 on the obstacles' rows; ``[0]``
+    is no margin; a bad obstacle_region_m is named."""
+    core = MakeGuardCore(velocity_config, clock=FakeClock())
+    engine = core.engine.engine
+    lam = row_curvature_bounds(core.engine.plant, engine.barriers)
+    obstacles = [not isinstance(b, JointLimitBarrier) for b in engine.barriers]
+    assert np.all(lam[obstacles] > 0) and np.all(lam[~np.array(obstacles)] == 0)
+    np.testing.assert_array_equal(engine.level.curvature_bounds, lam)
+    cfg = dataclasses.replace(velocity_config)
+    cfg.velocity = dataclasses.replace(cfg.velocity, curvature_bound=[0.0])
+    zero = MakeGuardCore(cfg, clock=FakeClock()).engine.engine.level
+    assert zero.curvature_bounds.max() == 0.0
+    cfg.velocity = dataclasses.replace(cfg.velocity, obstacle_region_m=[0, 0, 1])
+    with pytest.raises(ConfigurationError, match=r"obstacle_region_m=\[0, 0, 1\]"):
+        MakeGuardCore(cfg)
 
 
 def test_velocity_mode_options_come_from_the_yaml(velocity_config):

@@ -40,6 +40,7 @@ from ptsf_drake.barriers import (
     SphereBarrier,
 )
 from ptsf_drake.barriers.curvature import (
+    CurvatureBoundError,
     control_point_chain,
     pair_matrix,
     point_chain,
@@ -757,11 +758,17 @@ def test_rows_with_no_computed_bound_name_what_to_give(arm):
         point=arm.tool,
         name="mine",
     )
-    with pytest.raises(ConfigurationError, match=r"mine.*gradient_bound.*given="):
+    with pytest.raises(
+        CurvatureBoundError, match=r"row 0 \(mine\).*gradient_bound.*given="
+    ):
         row_curvature_bounds(arm.plant, [user])
     assert row_curvature_bounds(arm.plant, [user], given={"mine": 0.0})[0] == 0.0
-    with pytest.raises(ConfigurationError, match=r"mover.*obstacle_region_m"):
-        row_curvature_bounds(arm.plant, [rows["moving"]])
+    with pytest.raises(
+        CurvatureBoundError, match=r"row 1 \(mover\).*obstacle_region_m=.*given="
+    ):
+        row_curvature_bounds(arm.plant, [user, rows["moving"]], given={"mine": 1.0})
+    with pytest.raises(ConfigurationError, match=r"obstacle_region_m=.*3 finite"):
+        row_curvature_bounds(arm.plant, [rows["moving"]], obstacle_region_m=(1, 2))
     with pytest.raises(ConfigurationError, match=r"given\['mine'\]=-1"):
         row_curvature_bounds(arm.plant, [user], given={"mine": -1})
     with pytest.raises(ConfigurationError, match="kinks="):
@@ -773,8 +780,13 @@ def test_rows_with_no_computed_bound_name_what_to_give(arm):
         geometry_b=arm.ids["crate"],
         name="block",
     )
-    with pytest.raises(ConfigurationError, match=r"block: a Box on a moving body"):
+    with pytest.raises(
+        CurvatureBoundError,
+        match=r"row 0 \(block\): a Box on a moving body.*"
+        r"kinks='between'.*given=",
+    ) as error:
         row_curvature_bounds(arm.plant, [block])
+    assert (error.value.row, error.value.label) == (0, "block")
     # Between its kinks: its farthest point's bound (a box has no sliding term).
     plant, inspector = arm.plant, arm.scene_graph.model_inspector()
     body = plant.GetBodyFromFrameId(inspector.GetFrameId(arm.ids["block"]))

@@ -30,6 +30,7 @@ from ptsf_drake.barriers import (
     SphereBarrier,
     inflated,
 )
+from ptsf_drake.barriers.curvature import row_curvature_bounds
 from ptsf_drake.barriers.scene_distance import SceneQueries, scene_distance_rows
 from ptsf_drake.errors import ConfigurationError, UnsafeInitialStateError
 from ptsf_drake.robot_terms import ControlPoint
@@ -402,6 +403,41 @@ class Toward(LeafSystem):
 
     def _calc(self, context, out):
         out.SetFromVector(self.K * (self.target - self.get_input_port().Eval(context)))
+
+
+def test_the_velocity_filter_bounds_scene_rows_by_default_or_names_the_kink(scene):
+    """The default curvature bound is row_curvature_bounds' (> 0 on a moving
+    ball's rows); a Convex on the robot has kinks: construction fails, naming
+    the row and the options that resolve it, each of which then works."""
+    _, plant, scene_graph, _, ids = scene
+    kw = dict(
+        plant=plant,
+        schedule=PrescribedTimeSchedule(T=2.0, c=1.0, mu2_max=100.0),
+        period_s=5e-3,
+        velocity_limits=(-np.ones(2), np.ones(2)),
+    )
+    smooth = rows_of(scene_graph, ids, [("tip", "ball"), ("elbow", "box")])
+    lam = row_curvature_bounds(plant, smooth)
+    assert np.all(lam > 0)
+    np.testing.assert_array_equal(
+        VelocitySafetyFilter(barriers=smooth, **kw).curvature_bounds, lam
+    )
+    kinked = rows_of(scene_graph, ids, [("tip", "ball"), ("link_oct", "oct")])
+    with pytest.raises(
+        ConfigurationError,
+        match=r"row 1 \(oct@link_oct\): a Convex on a moving body.*"
+        r"kinks='between'.*curvature_bound=\{label: lambda\}",
+    ):
+        VelocitySafetyFilter(barriers=kinked, **kw)
+    between = VelocitySafetyFilter(barriers=kinked, kinks="between", **kw)
+    np.testing.assert_array_equal(
+        between.curvature_bounds,
+        row_curvature_bounds(plant, kinked, kinks="between"),
+    )
+    given = VelocitySafetyFilter(
+        barriers=kinked, curvature_bound={"oct@link_oct": 0.25}, **kw
+    )
+    np.testing.assert_array_equal(given.curvature_bounds, [lam[0], 0.25])
 
 
 def test_closed_loop_stays_off_a_convex_obstacle_between_samples(obj):

@@ -14,11 +14,13 @@ from pydrake.systems.primitives import (
 )
 
 from ptsf_drake.barriers import (
+    Barrier,
     JointLimitBarrier,
     MovingSphereBarrier,
     PlaneBarrier,
     PointBarrier,
 )
+from ptsf_drake.barriers.curvature import point_curvature_bound, row_curvature_bounds
 from ptsf_drake.barriers.self_collision import SelfCollisionBarrier
 from ptsf_drake.baxter.diagram import make_barriers
 from ptsf_drake.baxter.model import MakeBaxterPlant
@@ -149,14 +151,23 @@ def test_rows_are_dh_dq_and_the_first_order_gain(plant, kind):
 
 
 def test_moving_obstacle_row_has_its_explicit_time_derivative(plant):
-    """e = dh/dt = -dh/dp cdot of a moving ball (finite difference in c)."""
+    """e = dh/dt = -dh/dp cdot of a moving ball (finite difference in c),
+    and the row's margin from the bound computed in the ball's region."""
     ball = MovingSphereBarrier(radius_m=0.1, name="ball")
+    barriers = [PointBarrier(barrier=ball, point=TOOL)]
+    region = ([0.9, -0.5, 0.1], 0.4)
     dut = VelocitySafetyFilter(
         plant=plant,
-        barriers=[PointBarrier(barrier=ball, point=TOOL)],
+        barriers=barriers,
         schedule=ExponentialSchedule(rho=4.0),
+        obstacle_region_m=region,
         positions_input=True,
     )
+    lam = row_curvature_bounds(plant, barriers, obstacle_region_m=region)
+    assert lam[0] > 0
+    np.testing.assert_array_equal(dut.curvature_bounds, lam)
+    lo, hi = dut.velocity_limits
+    mu = 0.5 * dut.period_s * lam[0] * np.sum(np.maximum(lo**2, hi**2))
     ctx = dut.CreateDefaultContext()
     c, cdot = np.array([0.9, -0.5, 0.1]), np.array([0.3, -0.2, 0.5])
     port = dut.get_motion_input_port("ball")
@@ -167,7 +178,7 @@ def test_moving_obstacle_row_has_its_explicit_time_derivative(plant):
     port.FixValue(ctx, np.r_[c + d * cdot, cdot, np.zeros(3)])
     h_plus = dut.CalcRows(0.0, q, ctx)[2]
     assert e[0] == pytest.approx((h_plus[0] - h[0]) / d, rel=1e-5)
-    assert lb[0] == pytest.approx(-4.0 * h[0] - e[0], rel=1e-14)
+    assert lb[0] == pytest.approx(-4.0 * h[0] - e[0] + mu, rel=1e-14)
 
 
 # ---- a held command: safe at and between samples -------------------------------
@@ -344,6 +355,7 @@ def test_relaxation_beats_the_stop_when_a_ball_approaches(plant, weights):
         barriers=[PointBarrier(barrier=ball, point=TOOL)],
         schedule=ExponentialSchedule(rho=1.0),
         period_s=dt,
+        curvature_bound=0.0,  # the rows of CalcRows are the tick's (no margin)
         acceleration_limit=a,
         weights=weights,
         positions_input=True,
@@ -472,6 +484,155 @@ def test_obstacle_parameters_move_the_rows(plant):
         dut.SetObstacleParameters(ctx, "sphere0", radius_m=-1.0)
 
 
+# ---- the default bound: computed for every row ---------------------------------
+
+
+def default_rows(plant):
+    """The study's sphere and table, a self-collision pair, a joint limit."""
+    pair = SelfCollisionBarrier(
+        point_a=TOOL, point_b=ControlPoint("right_upper_shoulder"), radius_m=0.2
+    )
+    joint = JointLimitBarrier(joint="right_e1", side="lower", limit=-1.0)
+    return [*make_barriers(Scenario()), pair, joint]
+
+
+def test_the_default_curvature_bound_is_computed_for_every_row(plant):
+    """No curvature_bound: each row's lambda is row_curvature_bounds' (> 0
+    but for the joint limit), in the filter, in AddVelocitySafetyFilter and
+    in the rows' margin mu = (dt / 2) lambda v_max^2."""
+    rows = default_rows(plant)
+    lam = row_curvature_bounds(plant, rows)
+    assert np.all(lam[:-1] > 0) and lam[-1] == 0.0
+    schedule = ExponentialSchedule(rho=4.0)
+    dut = VelocitySafetyFilter(plant=plant, barriers=rows, schedule=schedule)
+    np.testing.assert_array_equal(dut.curvature_bounds, lam)
+    q = np.array(Q_START)
+    _, lb, h, e = dut.CalcRows(0.0, q)
+    lo, hi = dut.velocity_limits
+    mu = 0.5 * dut.period_s * lam * np.sum(np.maximum(lo**2, hi**2))
+    np.testing.assert_allclose(lb, -4.0 * h - e + mu, rtol=1e-13, atol=1e-15)
+    builder = DiagramBuilder()
+    source = builder.AddSystem(ConstantVectorSource(np.zeros(7)))
+    added = AddVelocitySafetyFilter(
+        builder=builder,
+        plant=plant,
+        nominal_velocity=source.get_output_port(),
+        barriers=rows,
+        schedule=schedule,
+        state=builder.AddSystem(ConstantVectorSource(q)).get_output_port(),
+        positions_input=True,
+    )
+    np.testing.assert_array_equal(added.curvature_bounds, lam)
+    # Given for some rows by label, computed for the others; 0 is allowed.
+    given = VelocitySafetyFilter(
+        plant=plant, barriers=rows, schedule=schedule, curvature_bound={"plane0": 0.0}
+    )
+    np.testing.assert_array_equal(given.curvature_bounds, np.r_[lam[0], 0, lam[2:]])
+    assert (
+        VelocitySafetyFilter(
+            plant=plant, barriers=rows, schedule=schedule, curvature_bound=0.0
+        ).curvature_bounds.max()
+        == 0.0
+    )
+
+
+def test_chain_curvature_bound_is_the_point_bound():
+    """One implementation: the exported name is point_curvature_bound."""
+    assert chain_curvature_bound is point_curvature_bound
+
+
+class Egg(Barrier):
+    """A user's shape, h = |(p - c) / a|^2 - 1, with no gradient_bound."""
+
+    def __init__(self, center_m, semi_axes_m):
+        self.center_m = np.asarray(center_m, float)
+        self.A2 = 1.0 / np.asarray(semi_axes_m, float) ** 2
+        self.name = "egg"
+
+    def value(self, p):
+        d = p - self.center_m
+        return float(d @ (self.A2 * d) - 1.0)
+
+    def gradient(self, p):
+        return 2.0 * self.A2 * (p - self.center_m)
+
+    def hessian(self, p):
+        return np.diag(2.0 * self.A2)
+
+    def distance(self, p):
+        return self.value(p)
+
+
+class Mine:
+    """A row of the user's own, with no curvature_bound(plant)."""
+
+    label = "mine"
+
+    def bind_row(self, plant, points):
+        return None
+
+
+def test_rows_with_no_computed_bound_fail_at_construction_naming_the_fix(plant):
+    """A moving ball without a region, a user's shape without gradient_bound,
+    a row of the user's own: ConfigurationError at construction (the filter
+    and AddVelocitySafetyFilter), naming the row and the filter's options."""
+    schedule = ExponentialSchedule(rho=4.0)
+    table = make_barriers(Scenario())[1]
+    moving = PointBarrier(
+        barrier=MovingSphereBarrier(radius_m=0.05, name="ball"), point=TOOL
+    )
+    user = PointBarrier(barrier=Egg([0.5, 0, 0.3], [0.1, 0.2, 0.3]), point=TOOL)
+    cases = (
+        (moving, r"row 1 \(ball\).*obstacle_region_m=\(center_m, radius_m\)"),
+        (user, r"row 1 \(egg.*\).*Egg.gradient_bound\(center_m"),
+        (Mine(), r"row 1 \(mine\).*Mine.curvature_bound\(plant\)"),
+    )
+    for row, match in cases:
+        match += r".*curvature_bound=\{label: lambda\}"
+        with pytest.raises(ConfigurationError, match=match):
+            VelocitySafetyFilter(plant=plant, barriers=[table, row], schedule=schedule)
+        builder = DiagramBuilder()
+        source = builder.AddSystem(ConstantVectorSource(np.zeros(7)))
+        with pytest.raises(ConfigurationError, match=match):
+            AddVelocitySafetyFilter(
+                builder=builder,
+                plant=plant,
+                nominal_velocity=source.get_output_port(),
+                barriers=[table, row],
+                schedule=schedule,
+            )
+    # Each resolves with the option named.
+    region = VelocitySafetyFilter(
+        plant=plant,
+        barriers=[table, moving],
+        schedule=schedule,
+        obstacle_region_m=([0.9, -0.5, 0.1], 0.5),
+    )
+    assert region.curvature_bounds[1] > 0
+    for row in (user, Mine()):
+        dut = VelocitySafetyFilter(
+            plant=plant,
+            barriers=[table, row],
+            schedule=schedule,
+            curvature_bound={row.label: 3.0},
+        )
+        assert dut.curvature_bounds[1] == 3.0
+    with pytest.raises(ConfigurationError, match=r"given has \['tabel'\]"):
+        VelocitySafetyFilter(
+            plant=plant,
+            barriers=[table],
+            schedule=schedule,
+            curvature_bound={"tabel": 1},
+        )
+    with pytest.raises(ConfigurationError, match=r"velocity_limits=\(lower, upper\)"):
+        VelocitySafetyFilter(
+            plant=plant,
+            barriers=[table],
+            schedule=schedule,
+            velocity_limits=(np.full(7, -np.inf), np.full(7, np.inf)),
+        )
+
+
 # ---- errors ----------------------------------------------------------------------
 
 
@@ -549,8 +710,12 @@ def test_every_filter_keyword_is_forwarded_with_its_default():
         FORWARDED_OPTIONS
     )
     for key in (*FORWARDED_OPTIONS, "period_s"):
+        assert own[key].kind is inspect.Parameter.KEYWORD_ONLY, key
         assert wired[key].kind is inspect.Parameter.KEYWORD_ONLY, key
         assert wired[key].default == own[key].default, key
+    # The bound's default is "computed" (None), with the computation's options.
+    assert own["curvature_bound"].default is None
+    assert {"obstacle_region_m", "kinks"} <= set(FORWARDED_OPTIONS)
 
 
 def test_state_input_reads_the_positions_only(plant):

@@ -26,7 +26,9 @@ non-negative M, and lambda is M's largest eigenvalue:
   ``|omega|^2 <= |v|' G |v|`` (V8).
 
 Joint limits are linear in q: 0. A lambda of 0 means "no guarantee between
-samples": the filter then enforces the continuous-time row only.
+samples": the filter then enforces the continuous-time row only. A row
+with no computed bound raises :class:`CurvatureBoundError`, which names the
+row and the options that resolve it.
 """
 
 import itertools
@@ -50,11 +52,46 @@ from ptsf_drake.errors import ConfigurationError
 from ptsf_drake.robot_terms import ControlPoint, resolve_frame
 
 KINKS = ("raise", "between")
+GIVE = "given={label: lambda}"
+"""How a caller of :func:`row_curvature_bounds` gives a row's bound itself."""
 """What :func:`row_curvature_bounds` does with a SceneGraph row whose robot
 geometry has edges or flat sides (Box, Capsule, Cylinder, Convex, Mesh):
 ``"raise"`` (no finite bound exists where the closest feature switches) or
 ``"between"`` (the bound between those switches, which the margin then
 covers and the switches not)."""
+
+
+class CurvatureBoundError(ConfigurationError):
+    """A row whose curvature bound cannot be computed.
+
+    Attributes:
+        reason: why not.
+        options: the keyword options that resolve it (besides giving the
+            row's bound), as ``name=value`` text.
+        row, label: the row's index and label (None until known).
+    """
+
+    def __init__(self, reason: str, options=(), *, row=None, label=None, give=GIVE):
+        self.reason, self.options = reason, tuple(options)
+        self.row, self.label = row, label
+        super().__init__(self.Describe(give))
+
+    def Describe(self, give: str) -> str:
+        """The message, with ``give`` the caller's way to give a bound."""
+        where = "a row" if self.row is None else f"row {self.row}"
+        if self.label:
+            where += f" ({self.label})"
+        ways = ", or ".join((*self.options, give))
+        return (
+            f"{where}: {self.reason}; resolve it with {ways} "
+            "(a bound of 0 means no guarantee between samples)"
+        )
+
+    def At(self, row: int, label, give: str = GIVE) -> "CurvatureBoundError":
+        """The same error for row ``row`` labelled ``label``."""
+        return CurvatureBoundError(
+            self.reason, self.options, row=row, label=label, give=give
+        )
 
 
 # ---- the kinematic chain of a point ---------------------------------------------
@@ -111,10 +148,11 @@ def point_chain(
         if nv == 1 and joint.type_name() == "revolute":
             joints.append(joint)
         elif nv != 0:
-            raise ConfigurationError(
-                f"{what or body.name()}: joint {joint.name()!r} ({joint.type_name()}, "
-                f"{nv} velocities) is not revolute; the curvature bound is for "
-                "chains of revolute joints (give the row's bound yourself)"
+            raise CurvatureBoundError(
+                f"joint {joint.name()!r} ({joint.type_name()}, {nv} velocities) "
+                "is not revolute; the curvature bound is for chains of revolute "
+                "joints",
+                label=what or body.name(),
             )
         b = joint.parent_body()
     joints.reverse()
@@ -287,7 +325,7 @@ def gradient_bound(shape, center_m, radius_m: float, what: str = "") -> float:
     user's shape through its own ``gradient_bound(center_m, radius_m)``.
 
     Raises:
-        ConfigurationError: a shape with neither (naming what to give).
+        CurvatureBoundError: a shape with neither (naming what to give).
     """
     o = np.asarray(center_m, dtype=float)
     for cls, bound in _GRADIENT_BOUNDS:
@@ -305,11 +343,14 @@ def gradient_bound(shape, center_m, radius_m: float, what: str = "") -> float:
                 "it must be a finite number >= 0"
             )
         return value
-    raise ConfigurationError(
-        f"{what}: {type(shape).__name__} has no computed curvature bound; define "
-        "its gradient_bound(center_m, radius_m) -> max |dh/dp| over that ball "
-        "(its Hessian being PSD, as every Barrier's), or give the row's lambda "
-        "(given={label: lambda}); 0 means no guarantee between samples"
+    raise CurvatureBoundError(
+        f"its shape, a {type(shape).__name__}, has no computed curvature bound "
+        "and no gradient_bound",
+        (
+            f"a method {type(shape).__name__}.gradient_bound(center_m, radius_m) "
+            "-> max |dh/dp| over that ball (h's Hessian PSD, as every Barrier's)",
+        ),
+        label=what or None,
     )
 
 
@@ -328,10 +369,14 @@ def _point_row(plant, item: PointBarrier, obstacle_region_m) -> float:
         shape = shape.shape
         if not isinstance(shape, PlaneBarrier):
             if obstacle_region_m is None:
-                raise ConfigurationError(
-                    f"{what}: a moving obstacle's |dh/dp| grows with |p - c|; give "
-                    "obstacle_region_m=(center_m, radius_m), a ball that holds its "
-                    "centre c(t) at all times, or the row's lambda (given=...)"
+                raise CurvatureBoundError(
+                    "a moving obstacle's |dh/dp| grows with |p - c|, and no "
+                    "region holds its centre",
+                    (
+                        "obstacle_region_m=(center_m, radius_m), a ball that "
+                        "holds its centre c(t) at all times",
+                    ),
+                    label=what,
                 )
             c, rc = obstacle_region_m
             o, r = o - np.asarray(c, float), r + float(rc)
@@ -356,12 +401,15 @@ def _geometry_terms(shape, kinks: str, what: str) -> tuple[np.ndarray, float, fl
         axes = sorted((shape.a(), shape.b(), shape.c()))
         return zero, axes[2], axes[2] ** 2 / axes[0]
     if kinks != "between":
-        raise ConfigurationError(
-            f"{what}: a {type(shape).__name__} on a moving body has edges or flat "
-            "sides, where SceneGraph's distance has concave kinks and no finite "
-            "curvature bound (docs/velocity.md); give the row's lambda "
-            "(given=...), put a Sphere or Ellipsoid on the robot, or pass "
-            "kinks='between' for the bound between the kinks"
+        raise CurvatureBoundError(
+            f"a {type(shape).__name__} on a moving body has edges or flat sides, "
+            "where SceneGraph's distance has concave kinks and no finite "
+            "curvature bound (docs/velocity.md)",
+            (
+                "kinks='between' (the bound between the kinks)",
+                "a Sphere or Ellipsoid as the robot's geometry",
+            ),
+            label=what,
         )
     if isinstance(shape, Box):
         return zero, 0.5 * float(np.linalg.norm(shape.size())), 0.0
@@ -371,9 +419,9 @@ def _geometry_terms(shape, kinks: str, what: str) -> tuple[np.ndarray, float, fl
         return zero, math.hypot(0.5 * shape.length(), shape.radius()), shape.radius()
     if isinstance(shape, Convex | Mesh):
         return zero, None, 0.0  # rho from the hull's vertices
-    raise ConfigurationError(
-        f"{what}: no curvature bound for a {type(shape).__name__} on a moving "
-        "body; give the row's lambda (given=...)"
+    raise CurvatureBoundError(
+        f"no curvature bound for a {type(shape).__name__} on a moving body",
+        label=what,
     )
 
 
@@ -428,48 +476,86 @@ def row_curvature_bounds(
         kinks: ``"raise"`` or ``"between"`` (:data:`KINKS`).
 
     Raises:
-        ConfigurationError: a row with no computed bound (naming it and what
-            to give).
+        CurvatureBoundError: a row with no computed bound (naming it and the
+            options that resolve it).
+        ConfigurationError: a bad ``given``, ``obstacle_region_m`` or
+            ``kinks``.
     """
     if kinks not in KINKS:
         raise ConfigurationError(f"kinks={kinks!r} must be one of {KINKS}")
+    if obstacle_region_m is not None:
+        obstacle_region_m = _region(obstacle_region_m)
     given = dict(given or {})
+    labels = [getattr(item, "label", None) for item in items]
+    unknown = [k for k in given if k not in labels and k not in range(len(items))]
+    if unknown:
+        raise ConfigurationError(
+            f"given has {unknown!r}, which name no row: the keys are row labels "
+            f"({[x for x in labels if x is not None]}) or indices (0 to "
+            f"{len(items) - 1})"
+        )
     out = np.zeros(len(items))
     for i, item in enumerate(items):
         label = getattr(item, "label", None)
-        if i in given or label in given:
-            value = given[i] if i in given else given[label]
-            try:
-                out[i] = float(value)
-            except (TypeError, ValueError):
-                out[i] = math.nan
-            if not (math.isfinite(out[i]) and out[i] >= 0):
-                raise ConfigurationError(
-                    f"given[{label or i!r}]={value!r} must be a finite number >= 0"
-                )
-        elif isinstance(item, JointLimitBarrier):
-            out[i] = 0.0  # linear in q
-        elif isinstance(item, PointBarrier):
-            out[i] = _point_row(plant, item, obstacle_region_m)
-        elif isinstance(item, SelfCollisionBarrier):
-            out[i] = _self_collision_row(plant, item)
-        elif isinstance(item, SceneDistanceBarrier):
-            out[i] = _scene_row(plant, item, kinks)
-        elif callable(getattr(item, "curvature_bound", None)):
-            out[i] = float(item.curvature_bound(plant))
-        else:
-            raise ConfigurationError(
-                f"row {i} ({label or type(item).__name__}): no computed curvature "
-                "bound for this kind of row; give it (given={label or index: "
-                "lambda}) or define its curvature_bound(plant); 0 means no "
-                "guarantee between samples"
-            )
+        try:
+            out[i] = _row(plant, item, i, label, given, obstacle_region_m, kinks)
+        except CurvatureBoundError as e:
+            raise e.At(i, label or type(item).__name__) from None
     return out
 
 
+def _region(obstacle_region_m) -> tuple[np.ndarray, float]:
+    """``(center_m, radius_m)`` checked: 3 finite numbers and one >= 0."""
+    try:
+        c, r = obstacle_region_m
+        c, r = np.asarray(c, dtype=float), float(r)
+    except (TypeError, ValueError):
+        c, r = None, math.nan
+    if c is None or c.shape != (3,) or not np.all(np.isfinite(c)) or not r >= 0:
+        raise ConfigurationError(
+            f"obstacle_region_m={obstacle_region_m!r} must be (center_m, radius_m): "
+            "3 finite numbers and a radius >= 0 (m)"
+        )
+    return c, r
+
+
+def _nonnegative(value, what: str) -> float:
+    try:
+        x = float(value)
+    except (TypeError, ValueError):
+        x = math.nan
+    if not (math.isfinite(x) and x >= 0):
+        raise ConfigurationError(f"{what}={value!r} must be a finite number >= 0")
+    return x
+
+
+def _row(plant, item, i, label, given, obstacle_region_m, kinks) -> float:
+    """lambda of one row (:func:`row_curvature_bounds`)."""
+    if i in given or label in given:
+        value = given[i] if i in given else given[label]
+        return _nonnegative(value, f"given[{label or i!r}]")
+    if isinstance(item, JointLimitBarrier):
+        return 0.0  # linear in q
+    if isinstance(item, PointBarrier):
+        return _point_row(plant, item, obstacle_region_m)
+    if isinstance(item, SelfCollisionBarrier):
+        return _self_collision_row(plant, item)
+    if isinstance(item, SceneDistanceBarrier):
+        return _scene_row(plant, item, kinks)
+    if callable(getattr(item, "curvature_bound", None)):
+        name = f"{type(item).__name__}.curvature_bound(plant)"
+        return _nonnegative(item.curvature_bound(plant), name)
+    raise CurvatureBoundError(
+        f"no computed curvature bound for a {type(item).__name__} row",
+        (f"a method {type(item).__name__}.curvature_bound(plant) -> lambda",),
+    )
+
+
 __all__ = [
+    "GIVE",
     "KINKS",
     "Chain",
+    "CurvatureBoundError",
     "control_point_chain",
     "gradient_bound",
     "pair_matrix",

@@ -51,13 +51,22 @@ class VelocityModeConfig:
     ``acceleration_limit_rad_s2``: one per joint or one for all, empty for
     the Panda's datasheet limits (none for another robot);
     ``curvature_bound``: lambda of the held command's margin, one per row or
-    one for all (0: no margin, no guarantee between samples);
+    one for all; empty (the default): computed for every row from the plant
+    and the row (``row_curvature_bounds``); 0: no margin, no guarantee
+    between samples;
+    ``obstacle_region_m``: empty, or ``[x, y, z, radius]``, a ball holding
+    every moving obstacle's centre (the computed bound of a moving ball needs
+    it);
+    ``kinks``: ``raise`` or ``between``, for a SceneGraph row on a robot
+    geometry with edges (``VelocitySafetyFilter``'s);
     ``weights``: the cost's diagonal, empty for the identity.
     """
 
     limits_rad_s: list[float] = field(default_factory=list)
     acceleration_limit_rad_s2: list[float] = field(default_factory=list)
     curvature_bound: list[float] = field(default_factory=list)
+    obstacle_region_m: list[float] = field(default_factory=list)
+    kinks: str = "raise"
     weights: list[float] = field(default_factory=list)
 
 
@@ -174,6 +183,15 @@ def _VelocityOptions(config: GuardConfig, plant) -> dict:
                 "finite numbers >= 0 (one, or one per row)"
             )
         out["curvature_bound"] = float(x[0]) if x.size == 1 else x.tolist()
+    if vc.obstacle_region_m:
+        region = vc.obstacle_region_m
+        if len(region) != 4:
+            raise ConfigurationError(
+                f"velocity.obstacle_region_m={list(region)!r} must be empty or "
+                "[x, y, z, radius] (m)"
+            )
+        out["obstacle_region_m"] = (list(region[:3]), region[3])
+    out["kinks"] = vc.kinks
     return out
 
 

@@ -23,13 +23,23 @@ PANDA_ACCELERATION_LIMITS = np.array([15.0, 7.5, 10.0, 12.5, 15.0, 20.0, 20.0])
 
 class VelocityEngine:
     """The velocity filter (module docstring); the keywords are
-    ``VelocitySafetyFilter``'s (``curvature_bound`` one number or one per
-    row; no ``positions_input``)."""
+    ``VelocitySafetyFilter``'s (``curvature_bound`` None to compute it for
+    every row, the default; ``obstacle_region_m``, ``kinks``; no
+    ``positions_input``)."""
 
     mode = "velocity"
 
     def __init__(
-        self, *, plant, barriers, schedule, period_s, curvature_bound=0.0, **options
+        self,
+        *,
+        plant,
+        barriers,
+        schedule,
+        period_s,
+        curvature_bound=None,
+        obstacle_region_m=None,
+        kinks="raise",
+        **options,
     ):
         self.plant = plant
         barriers = list(barriers)
@@ -39,7 +49,13 @@ class VelocityEngine:
             schedule=schedule,
             level=VelocityLevel,
             period_s=period_s,
-            curvature_bounds=curvature_bounds_of(barriers, curvature_bound),
+            curvature_bounds=curvature_bounds_of(
+                plant,
+                barriers,
+                curvature_bound,
+                obstacle_region_m=obstacle_region_m,
+                kinks=kinks,
+            ),
             **options,
         )
         self.barriers = self.engine.barriers

@@ -445,8 +445,11 @@ class VelocityLevel:
             np.all(np.isfinite(self._lo)) and np.all(np.isfinite(self._hi))
         ):
             raise ConfigurationError(
-                "curvature_bound > 0 needs finite velocity limits (the margin "
-                f"uses v_max); lower={self._lo.tolist()}, upper={self._hi.tolist()}"
+                "curvature_bound > 0 (the velocity filter's default computes one "
+                "per row) needs finite velocity limits (the margin uses v_max); "
+                f"lower={self._lo.tolist()}, upper={self._hi.tolist()}: give "
+                "velocity_limits=(lower, upper), or curvature_bound=0 (no "
+                "guarantee between samples)"
             )
         self.acceleration_limit = check_per_joint(
             acceleration_limit, "acceleration_limit", n

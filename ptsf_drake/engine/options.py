@@ -1,11 +1,13 @@
 """The levels' options checked: each bad value raises ConfigurationError naming it."""
 
 import math
+from collections.abc import Mapping
 
 import numpy as np
 from pydrake.multibody.plant import MultibodyPlant
 
 from ptsf_drake.barriers import JointLimitBarrier
+from ptsf_drake.barriers.curvature import CurvatureBoundError, row_curvature_bounds
 from ptsf_drake.errors import ConfigurationError
 from ptsf_drake.schedules import GainSchedule
 
@@ -127,12 +129,42 @@ def check_per_joint(value, name: str, n: int):
     return arr
 
 
-def curvature_bounds_of(barriers, curvature_bound) -> np.ndarray:
-    """One lambda per row from ``curvature_bound`` (one number for every
-    row, or one per row), 0 for a joint-limit row (linear in q: phi'' = 0)."""
+def curvature_bounds_of(
+    plant: MultibodyPlant,
+    barriers,
+    curvature_bound=None,
+    *,
+    obstacle_region_m=None,
+    kinks: str = "raise",
+) -> np.ndarray:
+    """One lambda per row from the velocity filter's ``curvature_bound``.
+
+    None (the default): computed for every row,
+    :func:`~ptsf_drake.barriers.curvature.row_curvature_bounds` with
+    ``obstacle_region_m`` and ``kinks``; a mapping ``{label or row index:
+    lambda}``: those rows' given, the others computed; one number for every
+    row, or one per row: the caller's (0 for a joint-limit row, linear in q).
+    A bound of 0 means no guarantee between samples.
+
+    Raises:
+        CurvatureBoundError: a row whose bound cannot be computed; the message
+            names the row and the filter's options that resolve it.
+        ConfigurationError: any other bad value, named.
+    """
     m = len(barriers)
+    if curvature_bound is None or isinstance(curvature_bound, Mapping):
+        try:
+            return row_curvature_bounds(
+                plant,
+                barriers,
+                given=curvature_bound,
+                obstacle_region_m=obstacle_region_m,
+                kinks=kinks,
+            )
+        except CurvatureBoundError as e:
+            raise e.At(e.row, e.label, give=_GIVE) from None
     lam = None
-    if not isinstance(curvature_bound, bool):
+    if not isinstance(curvature_bound, bool | str):
         try:
             lam = np.array(curvature_bound, dtype=float)
         except (TypeError, ValueError):
@@ -146,8 +178,15 @@ def curvature_bounds_of(barriers, curvature_bound) -> np.ndarray:
         or np.any(lam < 0)
     ):
         raise ConfigurationError(
-            f"curvature_bound={curvature_bound!r} must be one finite number "
-            f">= 0, or one per barrier ({m})"
+            f"curvature_bound={curvature_bound!r} must be None (computed for "
+            f"every row), one finite number >= 0, one per barrier ({m}), or "
+            "{label or row index: lambda} (those rows given, the others computed)"
         )
     linear = np.array([isinstance(b, JointLimitBarrier) for b in barriers], bool)
     return np.where(linear, 0.0, lam) if m else lam
+
+
+_GIVE = (
+    "curvature_bound={label: lambda} (that row's bound, the others computed; "
+    "or one number per row)"
+)
