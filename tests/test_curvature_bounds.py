@@ -59,8 +59,8 @@ from ptsf_drake.baxter.scenario import (
     moving_sphere_path,
 )
 from ptsf_drake.baxter.velocity_study import (
+    MakeVelocityStudyDiagram,
     check_velocity_scenario,
-    curvature_bounds,
     moving_region,
     simulate_velocity,
 )
@@ -807,17 +807,18 @@ def test_rows_with_no_computed_bound_name_what_to_give(arm):
 
 
 def test_the_velocity_study_bounds_every_family():
-    """``velocity_study.curvature_bounds`` is ``row_curvature_bounds`` (it used
-    to give a self-collision pair 0, silently), and the study takes boxes,
-    capsules, cylinders and moving spheres."""
+    """The study's filter takes the default bound, ``row_curvature_bounds``
+    (the study's own used to give a self-collision pair 0, silently), with
+    the moving spheres in ``moving_region``; it takes boxes, capsules,
+    cylinders and moving spheres."""
     plant = MakeBaxterPlant()
     pair = SelfCollisionBarrier(
         point_a=ControlPoint("right_tool"),
         point_b=ControlPoint("right_upper_elbow"),
         radius_m=0.1,
     )
-    (lam,) = curvature_bounds(plant, [pair])
-    assert lam > 0 and lam == row_curvature_bounds(plant, [pair])[0]
+    (lam,) = row_curvature_bounds(plant, [pair])
+    assert lam > 0
     scenario = check_velocity_scenario(
         Scenario(
             boxes=[BoxSpec()],
@@ -828,8 +829,15 @@ def test_the_velocity_study_bounds_every_family():
     )
     rows = make_barriers(scenario)
     region = moving_region(scenario)
-    lams = curvature_bounds(plant, rows, region)
+    lams = row_curvature_bounds(plant, rows, obstacle_region_m=region)
     assert len(lams) == len(rows) and min(lams) > 0
+    study = MakeVelocityStudyDiagram(scenario)
+    filtered = study.safety_filter.barriers
+    np.testing.assert_array_equal(
+        study.safety_filter.curvature_bounds,
+        row_curvature_bounds(plant, filtered, obstacle_region_m=region),
+    )
+    assert study.safety_filter.curvature_bounds.max() > 0
     # The region holds the path, sampled far more finely than it was made.
     path = moving_sphere_path(MOVING, scenario.duration_s)
     t = np.linspace(path.start_time(), path.end_time(), 20001)

@@ -16,6 +16,7 @@ from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import MultibodyPlant
 
 import ptsf_drake as ptsf
+from ptsf_drake.barriers.curvature import row_curvature_bounds
 
 DOC = Path(__file__).resolve().parent.parent / "docs" / "api.md"
 
@@ -121,6 +122,10 @@ def test_the_velocity_example_keeps_every_point_out_and_reaches_the_goal():
     it at every logged state, above the table, and the arm reaches the goal."""
     run = _run(_velocity_example_code())
     assert min(run["min_distance_m"].values()) > 0.0
+    # The curvature bound is the default's: computed for every row, > 0.
+    lam = row_curvature_bounds(run["plant"], run["barriers"])
+    assert lam.min() > 0
+    np.testing.assert_array_equal(run["safety_filter"].curvature_bounds, lam)
     q = run["q"]
     fk = ptsf.RobotTerms(run["plant"], run["points"])
     z = [

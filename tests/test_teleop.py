@@ -12,6 +12,7 @@ import json
 import numpy as np
 import pytest
 
+from ptsf_drake.barriers.curvature import row_curvature_bounds
 from ptsf_drake.errors import ConfigurationError
 from ptsf_drake.examples import teleop
 
@@ -94,6 +95,16 @@ def test_bad_arguments_give_clear_errors(capsys):
         assert exit_info.value.code == 2
         err = capsys.readouterr().err
         assert message in err and "Traceback" not in err, err
+
+
+@pytest.mark.parametrize("robot", ["baxter", "panda"])
+def test_the_filter_takes_the_computed_curvature_bound(robot):
+    """The example's filter has the library's default bound, one per row,
+    > 0 on every row (it had its own, which under-bounded the boxes' rows)."""
+    d = teleop.MakeTeleopDiagram(robot, "esf")
+    lam = row_curvature_bounds(d.plant, d.barriers)
+    assert len(lam) == len(d.barriers) and lam.min() > 0
+    np.testing.assert_array_equal(d.filter.curvature_bounds, lam)
 
 
 def test_min_jerk_path_ends_at_the_goal():

@@ -22,9 +22,11 @@ joint limits with ``joint_limits``), with the relative-degree-1 gains of the
 same schedule (PTSf ``c m(t)``, ESf ``rho``), the plant's velocity limits
 (1.5 rad/s on s0-e1, 4 rad/s on w0-w2), an acceleration bound of
 :data:`ACCELERATION_LIMIT_RAD_S2` per joint, and its sampled-data margin
-with the curvature bound :func:`curvature_bounds` (so h >= 0 also between
-samples for the held command). The acceleration bound keeps that margin small:
-it uses the tick's box ``v_prev +- a_max dt``, not the velocity limits.
+with the filter's default curvature bound, computed for every row
+(``row_curvature_bounds``; the moving spheres in :func:`moving_region`), so
+h >= 0 also between samples for the held command. The acceleration bound
+keeps that margin small: it uses the tick's box ``v_prev +- a_max dt``, not
+the velocity limits.
 
 **The servo.** The arm is the torque study's discrete plant with the plant's
 own PD-controlled actuators (``JointActuator.set_controller_gains``): its
@@ -65,7 +67,6 @@ from pydrake.systems.primitives import (
     Multiplexer,
 )
 
-from ptsf_drake.barriers.curvature import row_curvature_bounds
 from ptsf_drake.baxter.diagram import (
     AddMeasurementNoise,
     AddMovingObstacles,
@@ -110,7 +111,7 @@ def check_velocity_scenario(scenario: Scenario) -> Scenario:
     return scenario
 
 
-# ---- the filter's curvature bound ------------------------------------------------
+# ---- the region of the moving obstacles (the curvature bound's) ------------------
 
 
 def moving_region(scenario: Scenario) -> tuple[np.ndarray, float] | None:
@@ -133,18 +134,6 @@ def moving_region(scenario: Scenario) -> tuple[np.ndarray, float] | None:
     P = np.vstack(points)
     center = 0.5 * (P.min(axis=0) + P.max(axis=0))
     return center, float(np.linalg.norm(P - center, axis=1).max() + pad)
-
-
-def curvature_bounds(
-    plant: MultibodyPlant, barriers, obstacle_region_m=None
-) -> list[float]:
-    """lambda_i of each row (``VelocitySafetyFilter``'s ``curvature_bound``):
-    :func:`~ptsf_drake.barriers.curvature.row_curvature_bounds` (every family:
-    spheres, planes, boxes, capsules, cylinders, moving spheres in
-    ``obstacle_region_m``, self-collision pairs; joint limits 0)."""
-    return row_curvature_bounds(
-        plant, barriers, obstacle_region_m=obstacle_region_m
-    ).tolist()
 
 
 # ---- the servo --------------------------------------------------------------------
@@ -307,11 +296,7 @@ def MakeVelocityStudyDiagram(scenario: Scenario | None = None) -> VelocityStudyD
             barriers=barriers,
             schedule=make_filter_schedule(scenario),
             period_s=period,
-            curvature_bound=curvature_bounds(
-                controller_plant, barriers, moving_region(scenario)
-            )
-            if barriers
-            else 0.0,
+            obstacle_region_m=moving_region(scenario),
             acceleration_limit=ACCELERATION_LIMIT_RAD_S2,
         ),
     )

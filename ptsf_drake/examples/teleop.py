@@ -67,7 +67,6 @@ from pydrake.systems.primitives import (
     ZeroOrderHold,
 )
 
-from ptsf_drake.barriers import SphereBarrier
 from ptsf_drake.baxter.meshcat_scene import MakeLocalMeshcat
 from ptsf_drake.cli import exit_on_error, finite_float, make_parser
 from ptsf_drake.errors import ConfigurationError
@@ -82,7 +81,7 @@ from ptsf_drake.examples.teleop_scene import (
 )
 from ptsf_drake.scene import scene_barriers
 from ptsf_drake.schedules import ExponentialSchedule, PrescribedTimeSchedule
-from ptsf_drake.velocity_filter import VelocitySafetyFilter, chain_curvature_bound
+from ptsf_drake.velocity_filter import VelocitySafetyFilter
 
 METHODS = ("ptsf", "esf", "drake", "none")
 METHOD_LABELS = {
@@ -114,10 +113,6 @@ ACCELERATION_LIMIT = 20.0
 """The filter's |v - v_prev| / dt bound (rad/s^2): its sampled-data margin
 then uses the tick's box v_prev +- a dt instead of the velocity limits (a
 margin ~ |v|^2 of the motion, not of the limits)."""
-REACH_M = 1.4
-"""Bounds |p - o| for every control point p and the first joint's origin o
-(Baxter's arm is 1.1 m from its shoulder, the Panda's 1.2 m from link 1): for
-the sphere rows' gradient bound |dh/dp| = 2 |p - c| in the curvature bound."""
 
 
 def _check_method(method: str) -> str:
@@ -213,28 +208,6 @@ class GravityFeedforward(LeafSystem):
         q = self.get_input_port().Eval(context)[: self._n]
         self._plant.SetPositions(self._context, q)
         output.SetFromVector(-self._plant.CalcGravityGeneralizedForces(self._context))
-
-
-def _curvature_bounds(plant, barriers) -> list[float]:
-    """lambda per row (VelocitySafetyFilter's curvature_bound): kappa of the
-    row's control point times the row's gradient bound (1 for a distance-like
-    shape; 2 (|c - o| + REACH_M) for SphereBarrier's |p - c|^2 - r^2)."""
-    kappa = {}
-    context = plant.CreateDefaultContext()
-    first = plant.get_joint(plant.GetJointIndices(plant.GetModelInstanceByName(
-        "baxter_right_arm") if plant.HasModelInstanceNamed("baxter_right_arm")
-        else plant.GetModelInstanceByName("panda"))[0])  # fmt: skip
-    o = first.frame_on_child().CalcPoseInWorld(context).translation()
-    out = []
-    for b in barriers:
-        key = (b.point.frame, tuple(b.point.p_BQ))
-        if key not in kappa:
-            kappa[key] = chain_curvature_bound(plant, b.point)
-        grad = 1.0
-        if isinstance(b.barrier, SphereBarrier):
-            grad = 2.0 * (np.linalg.norm(b.barrier.center_m - o) + REACH_M)
-        out.append(kappa[key] * grad)
-    return out
 
 
 @dataclass
@@ -380,7 +353,6 @@ def MakeTeleopDiagram(
                 barriers=barriers,
                 schedule=schedule,
                 period_s=period_s,
-                curvature_bound=_curvature_bounds(plant, barriers),
                 velocity_limits=(-scene.velocity_limit, scene.velocity_limit),
                 acceleration_limit=acceleration_limit,
                 positions_input=True,
