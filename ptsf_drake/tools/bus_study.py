@@ -155,8 +155,13 @@ def main(argv=None) -> int:
     period = config.safety_filter.period_s
     rows = []
     margin = (
-        f"curvature bound {config.velocity.curvature_bound or [0.0]} (margin_rad_s2 "
-        "is the torque mode's)"
+        "curvature bound "
+        + (
+            f"{config.velocity.curvature_bound}"
+            if config.velocity.curvature_bound
+            else "computed for every row"
+        )
+        + " (margin_rad_s2 is the torque mode's)"
         if config.mode == "velocity"
         else f"margin_rad_s2 = {eps:g}"
     )
