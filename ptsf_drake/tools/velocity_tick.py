@@ -154,6 +154,7 @@ def _safe_rows(plant, barriers, q, motions):
         plant=plant,
         barriers=barriers,
         schedule=PrescribedTimeSchedule(T=6.0, c=1.2, mu2_max=6.25),
+        curvature_bound=0.0,  # h only: no margin needed
     )
     context = probe.CreateDefaultContext()
     for name, value in motions.items():
