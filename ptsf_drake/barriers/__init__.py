@@ -15,7 +15,7 @@ filter's curvature bound of every row (lambda of its sampled-data margin):
 """
 
 from ptsf_drake.barriers.base import Barrier, RowFunction, motion_matrix
-from ptsf_drake.barriers.curvature import row_curvature_bounds
+from ptsf_drake.barriers.curvature import CurvatureBoundError, row_curvature_bounds
 from ptsf_drake.barriers.joint_limit import JointLimitBarrier, joint_limit_barriers
 from ptsf_drake.barriers.moving import MovingBarrier, MovingSphereBarrier
 from ptsf_drake.barriers.plane import PlaneBarrier
@@ -42,6 +42,7 @@ __all__ = [
     "Barrier",
     "BoxBarrier",
     "CapsuleBarrier",
+    "CurvatureBoundError",
     "CylinderBarrier",
     "JointLimitBarrier",
     "MovingBarrier",
