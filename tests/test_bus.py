@@ -250,8 +250,13 @@ def test_a_malformed_status_is_rejected_with_the_hold_at_the_last_state(config, 
     tick = core.OnStatus(_bad_statuses()[kind], clock.now)
     assert core.counters.malformed_status == 1
     assert any(kind.strip() in f for f in tick.record["faults"])
-    # The hold, computed at the last valid status (its utime and state).
-    assert tick.record["mode"] == MODE_HOLD and tick.command.utime == 1_000_000
+    # The hold, computed at the last valid status (its state), its command's
+    # utime one microsecond after the last command's: a driver that drops a
+    # repeated utime takes it.
+    assert tick.record["mode"] == MODE_HOLD and tick.record["utime"] == 1_000_000
+    assert tick.command.utime == 1_000_001 == tick.record["command_utime"]
+    again = core.OnStatus(_bad_statuses()[kind], clock.now)
+    assert again.command.utime == 1_000_002
     # The YAML's hold: -a M(q) v without gravity (every row far off).
     plant = core.plant
     context = plant.CreateDefaultContext()

@@ -81,6 +81,14 @@ MODE_FILTER = "filter"  # the nominal, filtered
 MODE_HOLD = "hold"  # the safe hold, filtered
 MODE_SILENT = "silent"  # nothing published
 
+#: The bound of a nominal entry on a joint without a limit (N m or rad/s):
+#: far beyond any arm, well within what the QP's arithmetic handles.
+NOMINAL_BOUND_UNLIMITED = 1e6
+
+
+class FilterOutputError(Exception):
+    """The filter returned a command its own record contradicts."""
+
 
 @dataclass
 class GuardTick:
@@ -108,7 +116,8 @@ class GuardCounters:
     skipped_status: int = 0
     filter_errors: int = 0
     qp_not_solved: int = 0
-    reasons: dict = field(default_factory=dict)  # malformed: why -> count
+    foreign_commands: int = 0
+    reasons: dict = field(default_factory=dict)  # malformed: kind -> count
 
 
 class GuardCore:
@@ -124,6 +133,15 @@ class GuardCore:
         hold_damping_rate: a > 0: the safe hold damps every mode at the rate
             a (1/s), ``g(q) - a M(q) v``, instead of ``g(q) - K_d v``.
         driver_adds_gravity: the driver adds g(q) to the command (Panda FCI).
+        nominal_bound_factor: k: a nominal entry beyond k times the joint's
+            limit is malformed (``NOMINAL_BOUND_UNLIMITED`` for a joint
+            without one).
+        nominal_limits: the joints' limits of the nominal's quantity; None:
+            the plant's effort limits (N m; torque mode) or velocity limits
+            (rad/s; velocity mode).
+        hold_on_foreign_command: a command on the driver's channel that the
+            guard did not publish is answered by the hold (else only counted
+            and raised).
         clock: seconds, monotonic; the times given to On* are on it.
     """
 
@@ -137,6 +155,9 @@ class GuardCore:
         hold_damping,
         hold_damping_rate: float = 0.0,
         driver_adds_gravity: bool = True,
+        nominal_bound_factor: float = 10.0,
+        nominal_limits=None,
+        hold_on_foreign_command: bool = False,
         clock=time.monotonic,
     ):
         plant = engine.plant
@@ -176,6 +197,14 @@ class GuardCore:
                 "(1/s; 0: hold_damping's K_d)"
             )
         self.hold_damping_rate = float(hold_damping_rate)
+        if isinstance(nominal_bound_factor, bool) or not (
+            isinstance(nominal_bound_factor, int | float)
+            and 1 <= nominal_bound_factor < math.inf
+        ):
+            raise ConfigurationError(
+                f"nominal_bound_factor={nominal_bound_factor!r} must be a number "
+                ">= 1 (times the joint limits)"
+            )
         self.engine = engine
         self.mode = getattr(engine, "mode", "torque")
         self._decode = (
@@ -188,6 +217,23 @@ class GuardCore:
         self.nominal_timeout_s = float(nominal_timeout_s)
         self.hold_damping = kd
         self.driver_adds_gravity = bool(driver_adds_gravity)
+        if nominal_limits is not None:
+            limit = np.abs(np.asarray(nominal_limits, dtype=float).reshape(-1))
+            if limit.shape != (self.n,) or np.any(np.isnan(limit)):
+                raise ConfigurationError(
+                    f"nominal_limits={list(nominal_limits)!r} must be {self.n} "
+                    "numbers (inf: no limit)"
+                )
+        elif self.mode == "velocity":
+            limit = plant.GetVelocityUpperLimits()
+        else:
+            limit = np.maximum(
+                np.abs(plant.GetEffortLowerLimits()), plant.GetEffortUpperLimits()
+            )
+        self.nominal_bound = np.where(
+            np.isfinite(limit), nominal_bound_factor * limit, NOMINAL_BOUND_UNLIMITED
+        )
+        self.hold_on_foreign_command = bool(hold_on_foreign_command)
         self.clock = clock
         self.counters = GuardCounters()
         self._utime0 = None
@@ -200,6 +246,7 @@ class GuardCore:
         self._nominal_stale = True  # no nominal yet: the hold, said once
         self._nominal_said = False
         self._faults: list[str] = []  # for the next record
+        self._command_utime = None  # of the last command returned
 
     # ---- the nominal channel ------------------------------------------------
 
@@ -211,10 +258,20 @@ class GuardCore:
             if self._nominal_utime is not None and utime < self._nominal_utime:
                 raise MalformedMessageError(
                     f"nominal utime={utime} is before the last one's "
-                    f"({self._nominal_utime})"
+                    f"({self._nominal_utime})",
+                    "nominal utime before the last one's",
+                )
+            beyond = np.abs(torque) > self.nominal_bound
+            if beyond.any():
+                raise MalformedMessageError(
+                    f"nominal {torque[beyond].tolist()} on joints "
+                    f"{np.flatnonzero(beyond).tolist()} beyond the bound "
+                    f"{self.nominal_bound[beyond].tolist()} (nominal_bound_factor "
+                    "times the joint limits)",
+                    "nominal beyond the bound",
                 )
         except MalformedMessageError as e:
-            self._Reject("nominal", str(e))
+            self._Reject("nominal", e)
             self._nominal = None  # the safe hold until a valid one
             return
         self._nominal = torque
@@ -232,15 +289,12 @@ class GuardCore:
             if last is not None and status.utime <= last.utime:
                 raise MalformedMessageError(
                     f"status utime={status.utime} is not after the last one's "
-                    f"({last.utime})"
+                    f"({last.utime})",
+                    "status utime not after the last one's",
                 )
         except MalformedMessageError as e:
-            self._Reject("status", str(e))
-            if self._status is not None and (
-                received_s - self._status_received <= self.stale_s
-            ):
-                return self._Tick(self._status, received_s, hold=True)
-            return self._Silent(received_s, None)
+            self._Reject("status", e)
+            return self._HoldAtLastStatus(received_s)
         if (self._stale or self._status is None) and hasattr(self.engine, "Restart"):
             self.engine.Restart(status.v)  # velocity mode: the driver commanded
         if self._stale:
@@ -273,6 +327,40 @@ class GuardCore:
                 "the safe hold"
             )
         return self._Tick(status, received_s, hold=self._nominal_stale)
+
+    def _HoldAtLastStatus(self, received_s: float) -> GuardTick:
+        """The hold at the last valid status if it is fresh, else nothing; its
+        command's utime is one microsecond after the last command's (a
+        driver that drops a repeated utime takes it; its expiry counts from
+        the state's time)."""
+        if self._status is not None and (
+            received_s - self._status_received <= self.stale_s
+        ):
+            return self._Tick(self._status, received_s, hold=True)
+        return self._Silent(received_s, None)
+
+    def OnForeignCommand(self, data: bytes, received_s: float) -> GuardTick | None:
+        """A message on the driver's command channel that the guard did not
+        publish (``GuardNode`` tells): another publisher reaches the arm past
+        the guard. Counted, raised (an error in the log, said once per
+        episode of foreign commands, in every record's faults) and, with
+        ``hold_on_foreign_command``, answered by the hold at the last valid
+        status (if fresh; returned), else None."""
+        self.counters.foreign_commands += 1
+        why = "a command on the driver's channel that the guard did not publish"
+        try:
+            utime, _ = self._decode(data, self.n)
+            why += f" (utime={utime})"
+        except MalformedMessageError as e:
+            why += f" ({e})"
+        self._faults.append(f"ALARM: {why}")
+        if self.counters.foreign_commands == 1:
+            _log.error("ALARM: %s; counted (foreign_commands)", why)
+        if not self.hold_on_foreign_command or self._status is None:
+            return None
+        if received_s - self._status_received > self.stale_s:
+            return None
+        return self._Tick(self._status, received_s, hold=True)
 
     def NoteSuperseded(self, count: int) -> None:
         """``count`` statuses arrived while the guard was busy and were not
@@ -319,6 +407,8 @@ class GuardCore:
                 tau_nom = g - self.hold_damping * status.v
         try:
             result = self.engine.Solve(t, status.q, status.v, tau_nom)
+            tau_msg = result.tau_safe - offset
+            self._CheckResult(result, tau_nom, tau_msg)
         except Exception as e:  # never expected; the guard must not die
             self.counters.filter_errors += 1
             self._faults.append(f"filter raised {type(e).__name__}: {e}")
@@ -332,11 +422,15 @@ class GuardCore:
             self.counters.filtered += 1
         if result.status != 0:
             self.counters.qp_not_solved += 1
-        tau_msg = result.tau_safe - offset
+        utime = status.utime
+        if self._command_utime is not None and utime <= self._command_utime:
+            utime = self._command_utime + 1  # a hold at the same state
+        self._command_utime = utime
         make = VelocityCommand if self.mode == "velocity" else TorqueCommand
-        command = make(status.utime, tau_msg)
+        command = make(utime, tau_msg)
         record = self._Record(received_s, status, t, mode)
         record.update(
+            command_utime=utime,
             nominal=tau_nom.tolist(),
             safe=result.tau_safe.tolist(),
             command=tau_msg.tolist(),
@@ -352,6 +446,29 @@ class GuardCore:
             record["faults"].append(f"deadline missed: {1e3 * latency:.2f} ms")
         return GuardTick(command, record)
 
+    def _CheckResult(self, result, tau_nom, tau_msg) -> None:
+        """Raises FilterOutputError unless the command is finite, within the
+        nominal bound, and (torque mode) the safe torque is eq. 28 of the
+        logged accelerations, ``tau_safe - tau_nom = M (nu - nu_nom)``: a
+        command never contradicts its tick's record."""
+        if not np.all(np.isfinite(tau_msg)) or np.any(
+            np.abs(tau_msg) > self.nominal_bound
+        ):
+            raise FilterOutputError(f"the command {tau_msg.tolist()} is out of bounds")
+        if self.mode == "velocity" or result.nu is None or result.nu_nom is None:
+            return
+        # gravity() set the positions of the tick's state.
+        M = self.plant.CalcMassMatrix(self._context)
+        dnu = result.nu - result.nu_nom
+        want = M @ dnu
+        got = result.tau_safe - tau_nom
+        scale = 1.0 + np.abs(M).max() * np.abs(dnu).max() + np.abs(got).max()
+        if not (np.all(np.isfinite(want)) and np.abs(got - want).max() <= 1e-6 * scale):
+            raise FilterOutputError(
+                f"the safe torque is not eq. 28 of nu={result.nu.tolist()} "
+                f"(qp_status {result.status}): off by {np.abs(got - want).max():.3g} N m"
+            )
+
     def _Silent(self, now_s, status) -> GuardTick:
         self.counters.silent += 1
         t = None if status is None else (status.utime - self._utime0) * 1e-6
@@ -360,7 +477,7 @@ class GuardCore:
     def _Record(self, received_s, status, t, mode) -> dict:
         faults, self._faults = self._faults, []
         return dict(
-            wall_s=float(received_s),
+            received_s=float(received_s),
             utime=None if status is None else status.utime,
             t=t,
             mode=mode,
@@ -369,17 +486,19 @@ class GuardCore:
             faults=faults,
         )
 
-    def _Reject(self, channel: str, why: str) -> None:
+    def _Reject(self, channel: str, error: MalformedMessageError) -> None:
         if channel == "status":
             self.counters.malformed_status += 1
         else:
             self.counters.malformed_nominal += 1
-        key = f"{channel}: {why.split(':')[0]}"
+        key = f"{channel}: {error.kind}"
         reasons = self.counters.reasons
         reasons[key] = reasons.get(key, 0) + 1
-        self._faults.append(f"{channel} rejected: {why}")
+        self._faults.append(f"{channel} rejected: {error}")
         if reasons[key] == 1:
-            _log.warning("%s rejected: %s (counted; said once per kind)", channel, why)
+            _log.warning(
+                "%s rejected: %s (counted by kind; said once per kind)", channel, error
+            )
 
     def _Say(self, what: str) -> None:
         self._faults.append(what)

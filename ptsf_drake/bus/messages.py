@@ -18,7 +18,12 @@ CONTROL_MODE_VELOCITY = lcmt_panda_status.CONTROL_MODE_VELOCITY  # 2
 
 
 class MalformedMessageError(Exception):
-    """A message the guard rejects; ``str(e)`` says why (one line)."""
+    """A message the guard rejects; ``str(e)`` says why (one line), ``kind``
+    what is wrong without the values (the key of the guard's counts)."""
+
+    def __init__(self, why: str, kind: str | None = None):
+        super().__init__(why)
+        self.kind = why if kind is None else kind
 
 
 @dataclass
@@ -33,9 +38,13 @@ class Status:
 def _finite(values, what: str, n: int) -> np.ndarray:
     x = np.asarray(values, dtype=float)
     if x.shape != (n,):
-        raise MalformedMessageError(f"{what} has {x.size} entries, not {n}")
+        raise MalformedMessageError(
+            f"{what} has {x.size} entries, not {n}", f"{what} count"
+        )
     if not math.isfinite(float(x.sum())):
-        raise MalformedMessageError(f"{what} is not finite: {x.tolist()}")
+        raise MalformedMessageError(
+            f"{what} is not finite: {x.tolist()}", f"{what} not finite"
+        )
     return x
 
 
@@ -45,9 +54,13 @@ def DecodeStatus(data: bytes, n: int) -> Status:
     try:
         msg = lcmt_panda_status.decode(data)
     except Exception as e:  # LCM raises ValueError / struct.error
-        raise MalformedMessageError(f"status does not decode: {e}") from None
+        raise MalformedMessageError(
+            f"status does not decode: {e}", "status does not decode"
+        ) from None
     if msg.num_joints != n:
-        raise MalformedMessageError(f"status num_joints={msg.num_joints}, not {n}")
+        raise MalformedMessageError(
+            f"status num_joints={msg.num_joints}, not {n}", "status num_joints"
+        )
     q = _finite(msg.joint_position, "status joint_position", n)
     v = _finite(msg.joint_velocity, "status joint_velocity", n)
     return Status(int(msg.utime), q, v)
@@ -59,17 +72,21 @@ def DecodeTorqueCommand(data: bytes, n: int) -> tuple[int, np.ndarray]:
     try:
         msg = lcmt_panda_command.decode(data)
     except Exception as e:
-        raise MalformedMessageError(f"command does not decode: {e}") from None
+        raise MalformedMessageError(
+            f"command does not decode: {e}", "command does not decode"
+        ) from None
     if msg.control_mode_expected != CONTROL_MODE_TORQUE:
         raise MalformedMessageError(
             f"command control_mode_expected={msg.control_mode_expected}, not "
-            f"{CONTROL_MODE_TORQUE} (torque)"
+            f"{CONTROL_MODE_TORQUE} (torque)",
+            "command control_mode_expected",
         )
     if msg.num_joint_position or msg.num_joint_velocity:
         raise MalformedMessageError("a torque command carries positions or velocities")
     if msg.num_joint_torque != n:
         raise MalformedMessageError(
-            f"command num_joint_torque={msg.num_joint_torque}, not {n}"
+            f"command num_joint_torque={msg.num_joint_torque}, not {n}",
+            "command num_joint_torque",
         )
     return int(msg.utime), _finite(msg.joint_torque, "command joint_torque", n)
 
@@ -81,17 +98,21 @@ def DecodeVelocityCommand(data: bytes, n: int) -> tuple[int, np.ndarray]:
     try:
         msg = lcmt_panda_command.decode(data)
     except Exception as e:
-        raise MalformedMessageError(f"command does not decode: {e}") from None
+        raise MalformedMessageError(
+            f"command does not decode: {e}", "command does not decode"
+        ) from None
     if msg.control_mode_expected != CONTROL_MODE_VELOCITY:
         raise MalformedMessageError(
             f"command control_mode_expected={msg.control_mode_expected}, not "
-            f"{CONTROL_MODE_VELOCITY} (velocity)"
+            f"{CONTROL_MODE_VELOCITY} (velocity)",
+            "command control_mode_expected",
         )
     if msg.num_joint_position or msg.num_joint_torque:
         raise MalformedMessageError("a velocity command carries positions or torques")
     if msg.num_joint_velocity != n:
         raise MalformedMessageError(
-            f"command num_joint_velocity={msg.num_joint_velocity}, not {n}"
+            f"command num_joint_velocity={msg.num_joint_velocity}, not {n}",
+            "command num_joint_velocity",
         )
     return int(msg.utime), _finite(msg.joint_velocity, "command joint_velocity", n)
 

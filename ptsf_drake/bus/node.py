@@ -6,8 +6,23 @@ computes only the newest status (older ones queued behind it are counted as
 skipped: a late tick must not be followed by a later one), publishes the
 command, logs the tick and, when no status came, lets the core declare the
 status stale. Its handlers only copy bytes: they never raise into LCM.
+
+The newest status. Drake's LCM subscription queues one message and drops
+the ones that arrive while it is full (it keeps the oldest); it is emptied
+only when the guard handles subscriptions, and the guard is single-threaded
+(``HandleSubscriptions`` holds Python's lock). So the node also drains the
+bus between publishing and logging (the log line is the slowest step after
+the filter), and keeps the newest status drained: the status computed is
+the newest the bus delivered since the last tick (docs/hardware.md
+measures what is left: statuses sent while the filter runs).
+
+Its own channel. The node listens on the driver's command channel too:
+every message there that is not one it published (LCM delivers a
+process's own messages back to it) is a foreign command, another publisher
+reaching the arm past the guard (``GuardCore.OnForeignCommand``).
 """
 
+import collections
 import time
 
 from pydrake.lcm import DrakeLcm
@@ -52,9 +67,13 @@ class GuardNode:
         self.command_channel = command_channel
         self.log = log
         self._statuses: list[tuple[bytes, float]] = []
+        self._own: collections.deque[bytes] = collections.deque(maxlen=256)
+        self._answers = []  # the core's answers to foreign commands
         self.published = 0
         lcm.Subscribe(status_channel, self._OnStatus)
         lcm.Subscribe(nominal_channel, self._OnNominal)
+        if command_channel not in (status_channel, nominal_channel):
+            lcm.Subscribe(command_channel, self._OnCommand)
 
     def _OnStatus(self, data: bytes) -> None:
         self._statuses.append((bytes(data), self.core.clock()))
@@ -62,11 +81,36 @@ class GuardNode:
     def _OnNominal(self, data: bytes) -> None:
         self.core.OnNominal(bytes(data), self.core.clock())
 
-    def Spin(self, timeout_ms: int = 0) -> int:
-        """One round (module docstring); returns the messages handled."""
+    def _OnCommand(self, data: bytes) -> None:
+        data = bytes(data)
+        try:
+            self._own.remove(data)  # one of ours, back from the bus
+        except ValueError:
+            answer = self.core.OnForeignCommand(data, self.core.clock())
+            if answer is not None:
+                self._answers.append(answer)
+
+    def _Drain(self, timeout_ms: int = 0) -> int:
         handled = self.lcm.HandleSubscriptions(timeout_ms)
         while more := self.lcm.HandleSubscriptions(0):
             handled += more
+        return handled
+
+    def _Emit(self, tick) -> None:
+        """Publishes the tick's command, drains the bus, logs the tick: a
+        command published is in the log before anything else is done."""
+        if tick.command is not None:
+            data = tick.command.encode()
+            self._own.append(data)
+            self.lcm.Publish(self.command_channel, data)
+            self.published += 1
+        self._Drain()
+        if self.log is not None:
+            self.log.Write(tick.record)
+
+    def Spin(self, timeout_ms: int = 0) -> int:
+        """One round (module docstring); returns the messages handled."""
+        handled = self._Drain(timeout_ms)
         if self._statuses:
             statuses, self._statuses = self._statuses, []
             if len(statuses) > 1:
@@ -76,11 +120,9 @@ class GuardNode:
         else:
             tick = self.core.OnIdle(self.core.clock())
         if tick is not None:
-            if tick.command is not None:
-                self.lcm.Publish(self.command_channel, tick.command.encode())
-                self.published += 1
-            if self.log is not None:
-                self.log.Write(tick.record)
+            self._Emit(tick)
+        while self._answers:
+            self._Emit(self._answers.pop(0))
         return handled
 
     def SpinFor(self, seconds: float, timeout_ms: int = 1) -> None:
