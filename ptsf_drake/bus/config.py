@@ -72,6 +72,11 @@ class GuardConfig:
     empty: the Panda driver's K_d; ``hold_damping_rate_per_s`` > 0: the hold
     damps every mode at that rate instead (``GuardCore``). ``log_file`` empty:
     no log. ``mode``: ``torque`` or ``velocity`` (``velocity``'s options).
+    ``nominal_bound_factor``: a nominal entry beyond this many times the
+    joint's limit (effort limit; velocity limit in velocity mode) is
+    malformed. ``hold_on_foreign_command``: a command on the driver's channel
+    that the guard did not publish is answered by the hold (it is always
+    counted and raised; docs/hardware.md, Who can reach the arm).
     """
 
     safety_filter: SafetyFilterConfig = field(default_factory=SafetyFilterConfig)
@@ -87,6 +92,8 @@ class GuardConfig:
     log_flush_ticks: int = 100
     mode: str = "torque"
     velocity: VelocityModeConfig = field(default_factory=VelocityModeConfig)
+    nominal_bound_factor: float = 10.0
+    hold_on_foreign_command: bool = False
 
 
 def LoadGuardConfig(
@@ -184,14 +191,18 @@ def MakeGuardCore(config: GuardConfig, **kwargs) -> GuardCore:
     sf = config.safety_filter
     plant, sg = MakeRobotPlant(config.robot, scene_graph=sf.scene_barriers is not None)
     barriers = MakeSafetyFilterBarriers(sf, plant, sg)
+    nominal_limits = None
     if config.mode == "velocity":
+        options = _VelocityOptions(config, plant)
+        if "velocity_limits" in options:
+            nominal_limits = options["velocity_limits"][1]
         engine = VelocityEngine(
             plant=plant,
             barriers=barriers,
             schedule=MakeSchedule(sf.schedule),
             period_s=sf.period_s,
             solver=MakeSolver(sf.solver),
-            **_VelocityOptions(config, plant),
+            **options,
         )
     elif config.mode == "torque":
         engine = FilterEngine(
@@ -226,5 +237,8 @@ def MakeGuardCore(config: GuardConfig, **kwargs) -> GuardCore:
         hold_damping=kd,
         hold_damping_rate=config.hold_damping_rate_per_s,
         driver_adds_gravity=config.driver_adds_gravity,
+        nominal_bound_factor=config.nominal_bound_factor,
+        nominal_limits=nominal_limits,
+        hold_on_foreign_command=config.hold_on_foreign_command,
         **kwargs,
     )

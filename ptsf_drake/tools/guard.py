@@ -1,7 +1,8 @@
 """The guard process: the safety filter between a commander and the driver.
 
   python -m ptsf_drake.tools.guard --config models/panda_guard.yaml \\
-      [--log guard.jsonl] [--duration 10] [--lcm-url URL]
+      [--log guard.jsonl] [--duration 10] [--lcm-url URL] \\
+      [--status-channel C] [--nominal-channel C] [--command-channel C]
 
 It subscribes to the status and nominal channels of the config
 (``GuardConfig``, ptsf_drake/bus/config.py), runs the filter once per status
@@ -9,8 +10,11 @@ It subscribes to the status and nominal channels of the config
 ``HandleSubscriptions(1 ms)`` loop; the faults' answers are in
 ptsf_drake/bus/guard.py and docs/hardware.md. Every tick goes to the log
 (JSON lines, flushed every ``log_flush_ticks``); on Ctrl-C, SIGTERM or
-``--duration`` it writes the summary (counts: ticks, holds, malformed, stale,
-missed deadlines) to the log and to stdout as one JSON line.
+``--duration`` it finishes the tick under way (a command published is
+always in the log: the signals only ask the loop to stop), then writes the
+summary (counts: ticks, holds, malformed by kind, stale, missed deadlines,
+foreign commands) to the log and to stdout as one JSON line. The URL and
+the channels on the command line override the YAML's.
 """
 
 import argparse
@@ -36,6 +40,10 @@ def _parser() -> argparse.ArgumentParser:
         "--duration", type=positive_float, default=None, help="seconds, then exit"
     )
     p.add_argument("--lcm-url", default=None, help="overrides lcm_url")
+    for name in ("status", "nominal", "command"):
+        p.add_argument(
+            f"--{name}-channel", default=None, help=f"overrides channels.{name}"
+        )
     p.add_argument(
         "--mode", choices=("torque", "velocity"), default=None, help="overrides mode"
     )
@@ -48,9 +56,16 @@ def main(argv=None) -> int:
         config = LoadGuardConfig(args.config)
         if args.mode is not None:
             config.mode = args.mode
+        for name in ("status", "nominal", "command"):
+            value = getattr(args, f"{name}_channel")
+            if value is not None:
+                if not value:
+                    raise PtsfError(f"--{name}-channel={value!r} must not be empty")
+                setattr(config.channels, name, value)
+        if args.lcm_url is not None:
+            config.lcm_url = args.lcm_url
         core = MakeGuardCore(config)
-        url = config.lcm_url if args.lcm_url is None else args.lcm_url
-        lcm = OpenLcm(url)
+        lcm = OpenLcm(config.lcm_url)
     except PtsfError as e:
         print(f"guard: {e}", file=sys.stderr)
         return 2
@@ -66,6 +81,10 @@ def main(argv=None) -> int:
                 for i, b in enumerate(core.engine.barriers)
             ],
             channels=vars(config.channels),
+            lcm_url=config.lcm_url,
+            clocks=dict(  # received_s is on the monotonic clock
+                monotonic_s=time.monotonic(), wall_s=time.time()
+            ),
         )
         log = TickLog(log_path, header, flush_ticks=config.log_flush_ticks)
     ch = config.channels
@@ -77,24 +96,45 @@ def main(argv=None) -> int:
         command_channel=ch.command,
         log=log,
     )
-    signal.signal(signal.SIGTERM, signal.default_int_handler)  # as Ctrl-C
+    stop = StopOnSignals()
     print(
         json.dumps({"ready": True, "status": ch.status, "command": ch.command}),
         flush=True,
     )
-    end = time.monotonic() + args.duration if args.duration else float("inf")
+    summary = Serve(node, log, args.duration, stop)
+    print(json.dumps({"summary": summary}), flush=True)
+    return 0
+
+
+class StopOnSignals:
+    """SIGTERM and SIGINT set ``requested`` (truthy) instead of raising: the
+    loop stops between ticks, never between a publish and its log line."""
+
+    def __init__(self):
+        self.requested = 0
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, self._On)
+
+    def _On(self, signum, frame) -> None:
+        self.requested = signum
+
+    def __bool__(self) -> bool:
+        return bool(self.requested)
+
+
+def Serve(node: GuardNode, log, duration_s, stop) -> dict:
+    """Spins ``node`` until ``stop`` (or ``duration_s``), then closes the log
+    with the summary and returns it."""
+    end = time.monotonic() + duration_s if duration_s else float("inf")
     try:
-        while time.monotonic() < end:
+        while not stop and time.monotonic() < end:
             node.Spin(1)
-    except KeyboardInterrupt:
-        pass
     finally:
-        summary = core.Summary()
+        summary = node.core.Summary()
         summary["published"] = node.published
         if log is not None:
             log.Close(summary)
-        print(json.dumps({"summary": summary}), flush=True)
-    return 0
+    return summary
 
 
 if __name__ == "__main__":
