@@ -339,13 +339,13 @@ class GuardCore:
             return self._Tick(self._status, received_s, hold=True)
         return self._Silent(received_s, None)
 
-    def OnForeignCommand(self, data: bytes, received_s: float) -> GuardTick | None:
+    def OnForeignCommand(self, data: bytes, received_s: float) -> bool:
         """A message on the driver's command channel that the guard did not
         publish (``GuardNode`` tells): another publisher reaches the arm past
-        the guard. Counted, raised (an error in the log, said once per
-        episode of foreign commands, in every record's faults) and, with
-        ``hold_on_foreign_command``, answered by the hold at the last valid
-        status (if fresh; returned), else None."""
+        the guard. Counted and raised (an error in the log the first time,
+        an ALARM in the next record's faults every time); returns whether to
+        answer it (``hold_on_foreign_command``: :meth:`AnswerForeignCommand`,
+        once however many came)."""
         self.counters.foreign_commands += 1
         why = "a command on the driver's channel that the guard did not publish"
         try:
@@ -356,9 +356,12 @@ class GuardCore:
         self._faults.append(f"ALARM: {why}")
         if self.counters.foreign_commands == 1:
             _log.error("ALARM: %s; counted (foreign_commands)", why)
-        if not self.hold_on_foreign_command or self._status is None:
-            return None
-        if received_s - self._status_received > self.stale_s:
+        return self.hold_on_foreign_command
+
+    def AnswerForeignCommand(self, received_s: float) -> GuardTick | None:
+        """The hold at the last valid status if it is fresh (its utime after
+        the last command's, so that it replaces the foreign one), else None."""
+        if self._status is None or received_s - self._status_received > self.stale_s:
             return None
         return self._Tick(self._status, received_s, hold=True)
 

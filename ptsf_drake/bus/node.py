@@ -68,7 +68,7 @@ class GuardNode:
         self.log = log
         self._statuses: list[tuple[bytes, float]] = []
         self._own: collections.deque[bytes] = collections.deque(maxlen=256)
-        self._answers = []  # the core's answers to foreign commands
+        self._foreign_at = None  # the receipt of a foreign command to answer
         self.published = 0
         lcm.Subscribe(status_channel, self._OnStatus)
         lcm.Subscribe(nominal_channel, self._OnNominal)
@@ -86,9 +86,9 @@ class GuardNode:
         try:
             self._own.remove(data)  # one of ours, back from the bus
         except ValueError:
-            answer = self.core.OnForeignCommand(data, self.core.clock())
-            if answer is not None:
-                self._answers.append(answer)
+            received = self.core.clock()
+            if self.core.OnForeignCommand(data, received):
+                self._foreign_at = received
 
     def _Drain(self, timeout_ms: int = 0) -> int:
         handled = self.lcm.HandleSubscriptions(timeout_ms)
@@ -121,8 +121,11 @@ class GuardNode:
             tick = self.core.OnIdle(self.core.clock())
         if tick is not None:
             self._Emit(tick)
-        while self._answers:
-            self._Emit(self._answers.pop(0))
+        if self._foreign_at is not None:  # one hold a round, however many
+            answer = self.core.AnswerForeignCommand(self._foreign_at)
+            self._foreign_at = None
+            if answer is not None:
+                self._Emit(answer)
         return handled
 
     def SpinFor(self, seconds: float, timeout_ms: int = 1) -> None:
