@@ -52,7 +52,11 @@ def _reference_nu(plant, barriers, schedule, t, q, v, tau_nom, motions):
     return h, hdot, result.GetSolution(w), A, a
 
 
-ORDERS = [("drone", "table", "ball"), ("table", "drone", "ball"), ("ball", "table", "drone")]
+ORDERS = [
+    ("drone", "table", "ball"),
+    ("table", "drone", "ball"),
+    ("ball", "table", "drone"),
+]
 
 
 @pytest.mark.parametrize("order", ORDERS, ids="-".join)
@@ -70,7 +74,9 @@ def test_the_rows_and_nu_are_the_references_in_any_order(plant, order):
         q, v = rng.uniform(lo, hi), rng.normal(scale=0.5, size=7)
         # The drone above the tool, falling at 1 m/s, decelerating.
         p_tool = plant.CalcPointsPositions(
-            _context(plant, q), plant.GetFrameByName(TOOL_FRAME), np.zeros(3),
+            _context(plant, q),
+            plant.GetFrameByName(TOOL_FRAME),
+            np.zeros(3),
             plant.world_frame(),
         )[:, 0]
         motion = np.r_[p_tool + [0.0, 0.0, 0.15], [0.0, 0.0, -1.0], [0, 0, 2.0]]
