@@ -51,8 +51,11 @@ def test_the_working_set_solution_is_the_full_qps(m):
             assert got.nu is not None and want is not None
             scale = 1.0 + np.abs(want).max()
             assert np.abs(got.nu - want).max() <= 1e-6 * scale
+            # Feasible row by row, each to its own scale (a row with a small
+            # bound is not excused by a large one elsewhere).
             slack = A @ got.nu - lb
-            assert slack.min() >= -1e-9 * (1.0 + np.abs(lb)).max()
+            row_scale = 1.0 + np.abs(lb) + np.abs(A).sum(axis=1) * np.abs(got.nu).max()
+            assert np.all(slack >= -1e-9 * row_scale), (slack / row_scale).min()
             assert got.rows_solved <= m
             several_rounds += got.rounds > 1
             partial += got.rows_solved < m
