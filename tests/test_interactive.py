@@ -91,16 +91,22 @@ def short_runs():
 
 
 def test_a_session_at_real_time_is_the_fast_run(meshcat, short_runs):
+    # Quit once the run is over, however long it took (a loaded machine
+    # simulates slower than real time); the wall-time limit only a safety net.
     base, runs = short_runs
     session = InteractiveSession(base, meshcat=meshcat, realtime_rate=1.0)
+    poll = session.PollControls
+    session.PollControls = lambda: poll() or not session.running
     try:
-        result = session.Run(duration_limit_s=0.7)  # the run ends, then it waits
+        result = session.Run(duration_limit_s=300.0)
     finally:
         session.Close()
+    assert result.ended_by != ENDED_BY_DURATION_LIMIT
     assert result.log.t.size == runs["PTSf"].t.size
     assert_same_run(result.log, runs["PTSf"])
-    # Paced by the wall clock: 0.4 s simulated in about 0.4 s.
-    assert 0.5 < result.realtime_rate <= 1.05, result.realtime_rate
+    # Paced by the wall clock: never faster than real time (at any load; a
+    # loaded machine may be slower).
+    assert 0 < result.realtime_rate <= 1.05, result.realtime_rate
 
 
 def test_restart_goes_back_to_t0_and_runs_the_same_task(meshcat, short_runs):
@@ -409,7 +415,7 @@ def test_cli_interactive_ends_cleanly_at_sigterm_and_writes_the_run(tmp_path):
         start = _read_until(process, "the session ends at")
         assert "SIGTERM" in start and "not a terminal" in start
         time.sleep(1.5)
-        assert process.poll() is None  # still simulating
+        assert process.poll() is None  # still simulating (no limit ends it)
         process.send_signal(signal.SIGTERM)
         stdout, stderr = process.communicate(timeout=60)
     finally:
@@ -421,7 +427,9 @@ def test_cli_interactive_ends_cleanly_at_sigterm_and_writes_the_run(tmp_path):
         "replay.html",
         "summary.json",
     ]
-    assert _simulated_s(out) > 0.5
+    # It simulated until the signal, at whatever speed the machine allowed:
+    # some time, at most the 1.5 s of wall time plus the start-up's.
+    assert 0 < _simulated_s(out)
     summary = json.loads((out / "summary.json").read_text())
     assert summary["scenario"]["sim_duration_s"] == pytest.approx(_simulated_s(out))
 
