@@ -66,12 +66,13 @@ the filter is the paper's, bit for bit):
 A discrete plant (``implicit_damping_step_s``, default the filter's plant's
 ``time_step()``). Drake's discrete ``MultibodyPlant`` integrates the joint
 damping D implicitly: over a step h, ``(M + h D) v+ = M v + h (B tau - C v -
-G - D v)``, the damping evaluated at v+ (its ``D v+ = D v + h D (v+ - v)/h``).
-The acceleration the plant realises, ``(v+ - v) / h``, is then ``(M + h D)^-1
-(B tau - C v - G - F)``, and eqs. 27-28 use ``M + h D`` in place of M: ``nu_nom
-= (M + h D)^-1 (B tau_nom - C v - G - F)``, ``tau_safe = tau_nom + B^-1 (M +
-h D) (nu_safe - nu_nom)``. On Baxter's wrist w2, ``h D / m`` is 1.2 at h = 1
-ms: with M alone the plant realises less than half the acceleration the rows
+G)``, the damping evaluated at v+ (``M (v+ - v) / h = B tau - C v - G - D
+v+``). The acceleration the plant realises, ``(v+ - v) / h``, is then ``(M +
+h D)^-1 (B tau - C v - G - F)`` with ``F = D v`` (the damping at v), and
+eqs. 27-28 use ``M + h D`` in place of M: ``nu_nom = (M + h D)^-1 (B tau_nom
+- C v - G - F)``, ``tau_safe = tau_nom + B^-1 (M + h D) (nu_safe -
+nu_nom)``. On Baxter's wrist w2, ``h D / m`` is 1.2 at h = 1 ms: with M
+alone the plant realises less than half the acceleration the rows
 ask for. h = 0 (a continuous plant, the paper's) gives M.
 
 Least-violation relaxation (status 3), when the QP fails and eq. 29 does not

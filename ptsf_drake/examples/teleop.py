@@ -114,10 +114,14 @@ ACCELERATION_LIMIT = 20.0
 """The filter's |v - v_prev| / dt bound (rad/s^2): its sampled-data margin
 then uses the tick's box v_prev +- a dt instead of the velocity limits (a
 margin ~ |v|^2 of the motion, not of the limits)."""
-REACH_M = 1.4
+REACH_M = 1.75
 """Bounds |p - o| for every control point p and the first joint's origin o
-(Baxter's arm is 1.1 m from its shoulder, the Panda's 1.2 m from link 1): for
-the sphere rows' gradient bound |dh/dp| = 2 |p - c| in the curvature bound."""
+(the base weld, at the world origin): for the sphere rows' gradient bound
+|dh/dp| = 2 |p - c| in the curvature bound. Baxter's right_tool is within
+1.73 m of its base weld by the triangle inequality along the chain of
+models/baxter_right_arm.urdf (the joints' offsets summed), 1.65 m at the
+farthest of 20000 random q within the limits; the Panda's reach from its
+base is 1.2 m."""
 
 
 def _check_method(method: str) -> str:
