@@ -79,7 +79,8 @@ def test_the_rows_and_nu_are_the_references_in_any_order(plant, order):
             np.zeros(3),
             plant.world_frame(),
         )[:, 0]
-        motion = np.r_[p_tool + [0.0, 0.0, 0.15], [0.0, 0.0, -1.0], [0, 0, 2.0]]
+        above = p_tool + np.array([0.0, 0.0, 0.15])
+        motion = np.r_[above, [0.0, 0.0, -1.0], [0.0, 0.0, 2.0]]
         tau_nom = RobotTerms(plant).Update(q, v).bias + rng.normal(scale=20, size=7)
         t = 0.1 * k
         got = engine.Solve(t, q, v, tau_nom, motions={"drone": motion})

@@ -427,9 +427,8 @@ def test_cli_interactive_ends_cleanly_at_sigterm_and_writes_the_run(tmp_path):
         "replay.html",
         "summary.json",
     ]
-    # It simulated until the signal, at whatever speed the machine allowed:
-    # some time, at most the 1.5 s of wall time plus the start-up's.
-    assert 0 < _simulated_s(out)
+    # It simulated until the signal, at whatever speed the machine allowed.
+    assert _simulated_s(out) > 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["scenario"]["sim_duration_s"] == pytest.approx(_simulated_s(out))
 

@@ -74,7 +74,7 @@ def test_the_margin_counts_every_joint_of_the_ticks_box(plant):
             diag[sl["margin"]], 0.5 * DT * lam * v_max2, rtol=1e-12
         )
         # The command meets each row with its margin (eqs. 12, 14 + mu).
-        A, lb0, h, e = dut.CalcRows(0.0, q, ctx)
+        A, _, h, e = dut.CalcRows(0.0, q, ctx)
         alpha = dut.schedule.first_order_gain(0.0)
         lb = -alpha * h - e + diag[sl["margin"]]
         assert np.all(A @ v - lb >= -1e-9 * (1 + np.abs(lb)))

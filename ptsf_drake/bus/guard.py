@@ -28,12 +28,24 @@ The answer to each fault (docs/hardware.md):
 - **Nominal stale or missing** (none yet, or the last valid one received more
   than ``nominal_timeout_s`` ago): the safe hold, said once per episode; the
   last nominal is never replayed past its time-out.
-- **Malformed nominal** (does not decode, not a torque command, wrong joint
-  count, NaN, utime going backwards): rejected, counted, logged; the last
-  nominal is dropped, so the safe hold until a valid one comes.
+- **Malformed nominal** (does not decode, not a torque command, positions or
+  velocities in it, wrong joint count, NaN, utime going backwards, an entry
+  beyond ``nominal_bound_factor`` times the joint's limit): rejected,
+  counted by kind (``reasons``: what is wrong, never the values), logged,
+  said once per kind; the last nominal is dropped, so the safe hold until a
+  valid one comes.
 - **Malformed status** (does not decode, wrong joint count, NaN, utime not
-  increasing): rejected, counted, logged; the safe hold computed at the last
-  valid status if it is fresh (within the stale window), else nothing.
+  increasing): rejected, counted by kind, logged; the safe hold computed at
+  the last valid status if it is fresh (within the stale window), else
+  nothing. Its command's utime is one microsecond after the last command's
+  (a driver that drops a repeated utime takes it).
+- **A result that contradicts its record** (the safe torque not eq. 28 of
+  the logged nu, not finite, or beyond the bound): never published; as the
+  filter raising (below). So a failed solve publishes only the documented
+  fallback: eq. 29 or the relaxation, or the hold.
+- **A foreign command** (on the driver's channel, not published by the
+  guard: ``GuardNode`` tells): counted, raised (ALARM), and with
+  ``hold_on_foreign_command`` answered by the safe hold.
 - **Stale status** (no valid status for ``stale_status_periods`` periods):
   the guard stops publishing (it has no state to compute a torque from) and
   says so once. The safe stop is then the driver's: drake-franka-driver
@@ -467,9 +479,10 @@ class GuardCore:
         got = result.tau_safe - tau_nom
         scale = 1.0 + np.abs(M).max() * np.abs(dnu).max() + np.abs(got).max()
         if not (np.all(np.isfinite(want)) and np.abs(got - want).max() <= 1e-6 * scale):
+            off = np.abs(got - want).max()
             raise FilterOutputError(
                 f"the safe torque is not eq. 28 of nu={result.nu.tolist()} "
-                f"(qp_status {result.status}): off by {np.abs(got - want).max():.3g} N m"
+                f"(qp_status {result.status}): off by {off:.3g} N m"
             )
 
     def _Silent(self, now_s, status) -> GuardTick:
