@@ -184,14 +184,11 @@ def test_a_signal_between_publish_and_log_loses_no_command(config, tmp_path, sig
     lcm.Subscribe("C", lambda d: received.append(bytes(d)))
     lcm.Publish("N", TorqueCommand(5, np.full(7, 0.5)).encode())
     lcm.Publish("S", _status(0))
-    saved = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT)}
-    try:
-        stop = guard_tool.StopOnSignals()
+    before = signal.getsignal(signum)
+    with guard_tool.StopOnSignals() as stop:
         summary = guard_tool.Serve(node, log, 30.0, stop)
-    finally:
-        for s, handler in saved.items():
-            signal.signal(s, handler)
     assert stop.requested == signum
+    assert signal.getsignal(signum) is before  # restored
     lcm.HandleSubscriptions(0)
     data = ReadTickLog(tmp_path / "guard.jsonl")
     logged = [r["command"] for r in data.records if r.get("command") is not None]
@@ -379,3 +376,17 @@ def test_a_torque_command_carrying_positions_is_refused_by_guard_and_arm(config)
     assert core.counters.reasons == {
         "nominal: a torque command carries positions or velocities": 2
     }
+
+
+def test_the_url_and_the_channels_come_from_the_command_line(tmp_path, capsys):
+    log = tmp_path / "guard.jsonl"
+    argv = ["--config", str(YAML), "--log", str(log), "--duration", "0.05"]
+    argv += ["--lcm-url", "memq://", "--status-channel", "S1"]
+    argv += ["--nominal-channel", "N1", "--command-channel", "C1"]
+    assert guard_tool.main(argv) == 0
+    header = ReadTickLog(log).header
+    assert header["channels"] == {"status": "S1", "nominal": "N1", "command": "C1"}
+    assert header["lcm_url"] == "memq://"
+    assert '"command": "C1"' in capsys.readouterr().out
+    assert guard_tool.main([*argv, "--command-channel", ""]) == 2
+    assert "--command-channel='' must not be empty" in capsys.readouterr().err

@@ -96,24 +96,35 @@ def main(argv=None) -> int:
         command_channel=ch.command,
         log=log,
     )
-    stop = StopOnSignals()
-    print(
-        json.dumps({"ready": True, "status": ch.status, "command": ch.command}),
-        flush=True,
-    )
-    summary = Serve(node, log, args.duration, stop)
+    with StopOnSignals() as stop:
+        print(
+            json.dumps({"ready": True, "status": ch.status, "command": ch.command}),
+            flush=True,
+        )
+        summary = Serve(node, log, args.duration, stop)
     print(json.dumps({"summary": summary}), flush=True)
     return 0
 
 
 class StopOnSignals:
-    """SIGTERM and SIGINT set ``requested`` (truthy) instead of raising: the
-    loop stops between ticks, never between a publish and its log line."""
+    """Within ``with``, SIGTERM and SIGINT set ``requested`` (truthy) instead
+    of raising: the loop stops between ticks, never between a publish and
+    its log line. The handlers before are restored on exit."""
+
+    _SIGNALS = (signal.SIGTERM, signal.SIGINT)
 
     def __init__(self):
         self.requested = 0
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            signal.signal(sig, self._On)
+        self._saved = {}
+
+    def __enter__(self):
+        for sig in self._SIGNALS:
+            self._saved[sig] = signal.signal(sig, self._On)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for sig, handler in self._saved.items():
+            signal.signal(sig, handler)
 
     def _On(self, signum, frame) -> None:
         self.requested = signum
