@@ -40,6 +40,12 @@ hold_damping: []
 hold_damping_rate_per_s: 20.0
 # The Panda's FCI adds gravity compensation: nominal and command are without it.
 driver_adds_gravity: true
+# A nominal entry beyond this many times the joint's limit (effort limit, or
+# velocity limit in velocity mode) is malformed: the safe hold.
+nominal_bound_factor: 10.0
+# A command on the driver's channel that the guard did not publish is always
+# counted and raised (ALARM); true: also answered by the safe hold.
+hold_on_foreign_command: false
 
 # Every tick, one JSON line, flushed every log_flush_ticks ticks (empty: none).
 log_file: ""
