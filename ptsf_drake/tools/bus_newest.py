@@ -1,7 +1,7 @@
 """How often the guard process computes a status that already had a newer one.
 
   python -m ptsf_drake.tools.bus_newest [--duration 3] [--runs 1] \\
-      [--config models/panda_guard.yaml] [--port 7695] [--root DIR]
+      [--config YAML] [--port 7695] [--root DIR]
 
 Starts the guard process (``ptsf_drake.tools.guard``, from ``--root``: a
 checkout, default this one) on its own multicast port, publishes a status
@@ -106,16 +106,19 @@ def main(argv=None) -> int:
     )
     p.add_argument("--duration", type=positive_float, default=3.0)
     p.add_argument("--runs", type=int, default=1)
-    p.add_argument("--config", default=str(_ROOT / "models" / "panda_guard.yaml"))
+    p.add_argument(
+        "--config", default=None, help="default: the root's models/panda_guard.yaml"
+    )
     p.add_argument("--port", type=int, default=7695, help="the multicast port")
     p.add_argument("--root", default=str(_ROOT), help="the checkout to run")
     args = p.parse_args(argv)
     if args.runs < 1 or not 1024 <= args.port <= 65535:
         p.error(f"--runs={args.runs} must be >= 1, --port={args.port} in 1024-65535")
+    config = args.config or str(Path(args.root) / "models" / "panda_guard.yaml")
     for _ in range(args.runs):
         with tempfile.TemporaryDirectory() as tmp:
             figures = RunOnce(
-                Path(args.root), args.config, args.port, args.duration, Path(tmp)
+                Path(args.root), config, args.port, args.duration, Path(tmp)
             )
         print(json.dumps(figures), flush=True)
     return 0
