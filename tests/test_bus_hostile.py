@@ -11,6 +11,7 @@ import logging
 import math
 import os
 import signal
+import time
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +26,7 @@ from ptsf_drake.bus.messages import StatusMessage, TorqueCommand, VelocityComman
 from ptsf_drake.bus.node import GuardNode
 from ptsf_drake.bus.panda import PANDA_DRIVER_KD, MakePandaPlant
 from ptsf_drake.bus.sim_arm import SimArm
+from ptsf_drake.bus.udpm import UdpmReader
 from ptsf_drake.bus.velocity import PANDA_ACCELERATION_LIMITS
 from ptsf_drake.tools import guard as guard_tool
 
@@ -390,3 +392,54 @@ def test_the_url_and_the_channels_come_from_the_command_line(tmp_path, capsys):
     assert '"command": "C1"' in capsys.readouterr().out
     assert guard_tool.main([*argv, "--command-channel", ""]) == 2
     assert "--command-channel='' must not be empty" in capsys.readouterr().err
+
+
+# ---- the newest status on a UDP multicast bus ----------------------------------------
+
+URL = "udpm://239.255.76.67:7713?ttl=0"  # a port of this test's own
+
+
+def _multicast_works(url) -> bool:
+    lcm_a, lcm_b, got = DrakeLcm(url), DrakeLcm(url), []
+    lcm_b.Subscribe("PTSF_PROBE", got.append)
+    for _ in range(5):
+        lcm_a.Publish("PTSF_PROBE", b"probe")
+        lcm_b.HandleSubscriptions(100)
+    return len(got) > 0
+
+
+def test_the_guard_computes_the_newest_status_the_bus_delivered(config):
+    # Five statuses arrive while the guard is busy. Drake's subscription
+    # keeps the oldest of them; the node's own socket (UdpmReader) gives all
+    # five, in order, and the node computes the newest.
+    if not _multicast_works(URL):
+        pytest.skip("UDP multicast does not work on this machine")
+    commander = DrakeLcm(URL)  # another process's bus
+
+    def five(lcm_or_reader_node):
+        commander.Publish("N", TorqueCommand(5, np.full(7, 0.5)).encode())
+        for k in range(5):
+            commander.Publish("S", _status(k))
+        time.sleep(0.05)  # all five arrived before the guard looks
+        lcm_or_reader_node.Spin(0)
+        return [r for r in lcm_or_reader_node.log.records if r["mode"] != MODE_SILENT]
+
+    core = MakeGuardCore(config, clock=FakeClock())
+    drake_only = GuardNode(
+        core, DrakeLcm(URL), status_channel="S", nominal_channel="N",
+        command_channel="C", log=MemoryLog(),
+    )  # fmt: skip
+    (tick,) = five(drake_only)
+    assert tick["utime"] == 1_000_000  # the oldest: the other four dropped
+    core = MakeGuardCore(config, clock=FakeClock())
+    reader = UdpmReader(URL, ["S", "N"], clock=core.clock)
+    try:
+        node = GuardNode(
+            core, DrakeLcm(URL), status_channel="S", nominal_channel="N",
+            command_channel="C", log=MemoryLog(), reader=reader,
+        )  # fmt: skip
+        (tick,) = five(node)
+    finally:
+        reader.Close()
+    assert tick["utime"] == 1_004_000 and tick["mode"] == MODE_FILTER
+    assert core.counters.skipped_status == 4

@@ -10,11 +10,13 @@ status stale. Its handlers only copy bytes: they never raise into LCM.
 The newest status. Drake's LCM subscription queues one message and drops
 the ones that arrive while it is full (it keeps the oldest); it is emptied
 only when the guard handles subscriptions, and the guard is single-threaded
-(``HandleSubscriptions`` holds Python's lock). So the node also drains the
-bus between publishing and logging (the log line is the slowest step after
-the filter), and keeps the newest status drained: the status computed is
-the newest the bus delivered since the last tick (docs/hardware.md
-measures what is left: statuses sent while the filter runs).
+(``HandleSubscriptions`` holds Python's lock). On a UDP multicast bus the
+node therefore reads the status and nominal channels from a socket of its
+own (``reader``, :class:`~ptsf_drake.bus.udpm.UdpmReader`), whose kernel
+buffer keeps every message: the status computed is the newest the bus
+delivered. Without a reader (``memq://``, in one process) it drains the
+bus before the filter and between publishing and logging, and keeps the
+newest status drained.
 
 Its own channel. The node listens on the driver's command channel too:
 every message there that is not one it published (LCM delivers a
@@ -61,6 +63,7 @@ class GuardNode:
         nominal_channel: str,
         command_channel: str,
         log: TickLog | None = None,
+        reader=None,
     ):
         self.core = core
         self.lcm = lcm
@@ -70,16 +73,22 @@ class GuardNode:
         self._own: collections.deque[bytes] = collections.deque(maxlen=256)
         self._foreign_at = None  # the receipt of a foreign command to answer
         self.published = 0
-        lcm.Subscribe(status_channel, self._OnStatus)
-        lcm.Subscribe(nominal_channel, self._OnNominal)
+        self.reader = reader
+        self._from_reader = {status_channel: self._OnStatus}
+        self._from_reader[nominal_channel] = self._OnNominal
+        if reader is None:
+            lcm.Subscribe(status_channel, self._OnStatus)
+            lcm.Subscribe(nominal_channel, self._OnNominal)
         if command_channel not in (status_channel, nominal_channel):
             lcm.Subscribe(command_channel, self._OnCommand)
 
-    def _OnStatus(self, data: bytes) -> None:
-        self._statuses.append((bytes(data), self.core.clock()))
+    def _OnStatus(self, data: bytes, received_s: float | None = None) -> None:
+        received = self.core.clock() if received_s is None else received_s
+        self._statuses.append((bytes(data), received))
 
-    def _OnNominal(self, data: bytes) -> None:
-        self.core.OnNominal(bytes(data), self.core.clock())
+    def _OnNominal(self, data: bytes, received_s: float | None = None) -> None:
+        received = self.core.clock() if received_s is None else received_s
+        self.core.OnNominal(bytes(data), received)
 
     def _OnCommand(self, data: bytes) -> None:
         data = bytes(data)
@@ -91,9 +100,18 @@ class GuardNode:
                 self._foreign_at = received
 
     def _Drain(self, timeout_ms: int = 0) -> int:
+        if self.reader is not None:
+            if timeout_ms:
+                self.reader.Wait(1e-3 * timeout_ms)
+            timeout_ms = 0
         handled = self.lcm.HandleSubscriptions(timeout_ms)
         while more := self.lcm.HandleSubscriptions(0):
             handled += more
+        if self.reader is not None:
+            messages = self.reader.Drain()
+            for channel, data, received in messages:
+                self._from_reader[channel](data, received)
+            handled += len(messages)
         return handled
 
     def _Emit(self, tick) -> None:

@@ -26,6 +26,7 @@ import time
 from ptsf_drake.bus.config import LoadGuardConfig, MakeGuardCore
 from ptsf_drake.bus.log import TickLog
 from ptsf_drake.bus.node import GuardNode, OpenLcm
+from ptsf_drake.bus.udpm import UdpmAddress, UdpmReader
 from ptsf_drake.cli import positive_float
 from ptsf_drake.errors import PtsfError
 
@@ -66,6 +67,7 @@ def main(argv=None) -> int:
             config.lcm_url = args.lcm_url
         core = MakeGuardCore(config)
         lcm = OpenLcm(config.lcm_url)
+        udpm = UdpmAddress(config.lcm_url) is not None
     except PtsfError as e:
         print(f"guard: {e}", file=sys.stderr)
         return 2
@@ -88,6 +90,9 @@ def main(argv=None) -> int:
         )
         log = TickLog(log_path, header, flush_ticks=config.log_flush_ticks)
     ch = config.channels
+    reader = None
+    if udpm:  # the newest status (ptsf_drake/bus/node.py)
+        reader = UdpmReader(config.lcm_url, [ch.status, ch.nominal], clock=core.clock)
     node = GuardNode(
         core,
         lcm,
@@ -95,6 +100,7 @@ def main(argv=None) -> int:
         nominal_channel=ch.nominal,
         command_channel=ch.command,
         log=log,
+        reader=reader,
     )
     with StopOnSignals() as stop:
         print(
