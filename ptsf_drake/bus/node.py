@@ -128,7 +128,8 @@ class GuardNode:
 
     def Spin(self, timeout_ms: int = 0) -> int:
         """One round (module docstring); returns the messages handled."""
-        handled = self._Drain(timeout_ms)
+        # No wait when the last round's drain already holds a status.
+        handled = self._Drain(0 if self._statuses else timeout_ms)
         if self._statuses:
             statuses, self._statuses = self._statuses, []
             if len(statuses) > 1:

@@ -7,7 +7,9 @@
 It subscribes to the status and nominal channels of the config
 (``GuardConfig``, ptsf_drake/bus/config.py), runs the filter once per status
 (``GuardCore``) and publishes the safe command on the driver's channel, in a
-``HandleSubscriptions(1 ms)`` loop; the faults' answers are in
+loop that waits at most 1 ms for a message (on a UDP multicast URL the
+status and nominal channels are read from the guard's own socket,
+``UdpmReader``: the newest status); the faults' answers are in
 ptsf_drake/bus/guard.py and docs/hardware.md. Every tick goes to the log
 (JSON lines, flushed every ``log_flush_ticks``); on Ctrl-C, SIGTERM or
 ``--duration`` it finishes the tick under way (a command published is
