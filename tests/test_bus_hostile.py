@@ -443,3 +443,16 @@ def test_the_guard_computes_the_newest_status_the_bus_delivered(config):
         reader.Close()
     assert tick["utime"] == 1_004_000 and tick["mode"] == MODE_FILTER
     assert core.counters.skipped_status == 4
+
+
+def test_a_skipped_status_is_counted_once(config):
+    # Superseded in the queue (NoteSuperseded) and then inside the utime gap
+    # at the next status: counted once. Lost on the way: counted by the gap.
+    core = MakeGuardCore(config, clock=FakeClock())
+    core.OnNominal(TorqueCommand(1, np.zeros(7)).encode(), 0.0)
+    core.OnStatus(_status(0), 0.0)
+    core.NoteSuperseded(3)  # statuses 1-3 behind status 4
+    core.OnStatus(_status(4), 0.0)
+    assert core.counters.skipped_status == 3
+    core.OnStatus(_status(7), 0.0)  # 5 and 6 never came
+    assert core.counters.skipped_status == 5

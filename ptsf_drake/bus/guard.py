@@ -259,6 +259,7 @@ class GuardCore:
         self._nominal_said = False
         self._faults: list[str] = []  # for the next record
         self._command_utime = None  # of the last command returned
+        self._superseded = 0  # statuses superseded since the last valid one
 
     # ---- the nominal channel ------------------------------------------------
 
@@ -316,8 +317,10 @@ class GuardCore:
             self._utime0 = status.utime
         else:
             gap = (status.utime - self._status.utime) * 1e-6
-            if gap > 1.5 * self.period_s:
-                self.counters.skipped_status += round(gap / self.period_s) - 1
+            if gap > 1.5 * self.period_s:  # those superseded are counted
+                missing = round(gap / self.period_s) - 1 - self._superseded
+                self.counters.skipped_status += max(missing, 0)
+        self._superseded = 0
         self._status, self._status_received = status, float(received_s)
         fresh = (
             self._nominal is not None
@@ -379,8 +382,10 @@ class GuardCore:
 
     def NoteSuperseded(self, count: int) -> None:
         """``count`` statuses arrived while the guard was busy and were not
-        computed (only the newest is)."""
+        computed (only the newest is): skipped, counted once (the utime gap
+        at the next status leaves them out)."""
         self.counters.skipped_status += int(count)
+        self._superseded += int(count)
 
     def OnIdle(self, now_s: float) -> GuardTick | None:
         """No status handled: declares the status stale once (module
