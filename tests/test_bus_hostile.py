@@ -432,7 +432,7 @@ def test_the_guard_computes_the_newest_status_the_bus_delivered(config):
     (tick,) = five(drake_only)
     assert tick["utime"] == 1_000_000  # the oldest: the other four dropped
     core = MakeGuardCore(config, clock=FakeClock())
-    reader = UdpmReader(URL, ["S", "N"], clock=core.clock)
+    reader = UdpmReader(URL, ["S", "N", "C"], clock=core.clock)
     try:
         node = GuardNode(
             core, DrakeLcm(URL), status_channel="S", nominal_channel="N",

@@ -12,11 +12,13 @@ the ones that arrive while it is full (it keeps the oldest); it is emptied
 only when the guard handles subscriptions, and the guard is single-threaded
 (``HandleSubscriptions`` holds Python's lock). On a UDP multicast bus the
 node therefore reads the status and nominal channels from a socket of its
-own (``reader``, :class:`~ptsf_drake.bus.udpm.UdpmReader`), whose kernel
-buffer keeps every message: the status computed is the newest the bus
-delivered. Without a reader (``memq://``, in one process) it drains the
-bus before the filter and between publishing and logging, and keeps the
-newest status drained.
+own (``reader``, :class:`~ptsf_drake.bus.udpm.UdpmReader`, the command
+channel too), whose kernel buffer keeps every message: the status computed
+is the newest the bus delivered. Drake's LCM then only publishes (no
+subscription: no receive thread beside the filter; a publish cost 1-2 ms
+inside the guard process with one, under load). Without a reader
+(``memq://``, in one process) it drains the bus before the filter and
+between publishing and logging, and keeps the newest status drained.
 
 Its own channel. The node listens on the driver's command channel too:
 every message there that is not one it published (LCM delivers a
@@ -74,13 +76,13 @@ class GuardNode:
         self._foreign_at = None  # the receipt of a foreign command to answer
         self.published = 0
         self.reader = reader
-        self._from_reader = {status_channel: self._OnStatus}
-        self._from_reader[nominal_channel] = self._OnNominal
+        handlers = {status_channel: self._OnStatus, nominal_channel: self._OnNominal}
+        if command_channel not in handlers:
+            handlers[command_channel] = self._OnCommand
+        self._from_reader = handlers
         if reader is None:
-            lcm.Subscribe(status_channel, self._OnStatus)
-            lcm.Subscribe(nominal_channel, self._OnNominal)
-        if command_channel not in (status_channel, nominal_channel):
-            lcm.Subscribe(command_channel, self._OnCommand)
+            for channel, handler in handlers.items():
+                lcm.Subscribe(channel, handler)
 
     def _OnStatus(self, data: bytes, received_s: float | None = None) -> None:
         received = self.core.clock() if received_s is None else received_s
@@ -90,12 +92,12 @@ class GuardNode:
         received = self.core.clock() if received_s is None else received_s
         self.core.OnNominal(bytes(data), received)
 
-    def _OnCommand(self, data: bytes) -> None:
+    def _OnCommand(self, data: bytes, received_s: float | None = None) -> None:
         data = bytes(data)
         try:
             self._own.remove(data)  # one of ours, back from the bus
         except ValueError:
-            received = self.core.clock()
+            received = self.core.clock() if received_s is None else received_s
             if self.core.OnForeignCommand(data, received):
                 self._foreign_at = received
 

@@ -94,7 +94,8 @@ def main(argv=None) -> int:
     ch = config.channels
     reader = None
     if udpm:  # the newest status (ptsf_drake/bus/node.py)
-        reader = UdpmReader(config.lcm_url, [ch.status, ch.nominal], clock=core.clock)
+        channels = [ch.status, ch.nominal, ch.command]
+        reader = UdpmReader(config.lcm_url, channels, clock=core.clock)
     node = GuardNode(
         core,
         lcm,
