@@ -112,6 +112,9 @@ def test_three_processes_on_the_default_url_then_the_guard_killed(tmp_path):
     # The killed guard's log: every flushed tick readable, no summary.
     data = ReadTickLog(log)
     assert len(data.records) >= 200 and data.torn_lines <= 1 and data.summary is None
+    # The guard's own commands came back through its socket and were told
+    # from a second publisher's: no alarm.
+    assert not any("ALARM" in f for r in data.records for f in r["faults"])
     logged_h = np.array([r["h"] for r in data.records if r.get("h") is not None])
     assert logged_h.min() >= -H_TOL
     # Safe along the arm's whole motion (every 5th state).
