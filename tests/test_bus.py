@@ -598,6 +598,8 @@ def test_the_guard_command_line_runs_and_leaves_a_log(tmp_path, capsys):
         ("commander", ["--duration", "-1"], "--duration: '-1' must be > 0"),
         ("commander", ["--lcm-url", "x://"], "lcm_url='x://': LCM has no"),
         ("guard", ["--duration", "nan"], "--duration: 'nan' is not finite"),
+        ("bus_newest", ["--runs", "0"], "--runs=0 must be >= 1"),
+        ("bus_newest", ["--port", "80"], "--port=80 in 1024-65535"),
     ],
 )
 def test_a_bad_option_of_the_bus_tools_is_named(tool, argv, match, capsys):
