@@ -28,12 +28,24 @@ The answer to each fault (docs/hardware.md):
 - **Nominal stale or missing** (none yet, or the last valid one received more
   than ``nominal_timeout_s`` ago): the safe hold, said once per episode; the
   last nominal is never replayed past its time-out.
-- **Malformed nominal** (does not decode, not a torque command, wrong joint
-  count, NaN, utime going backwards): rejected, counted, logged; the last
-  nominal is dropped, so the safe hold until a valid one comes.
+- **Malformed nominal** (does not decode, not a torque command, positions or
+  velocities in it, wrong joint count, NaN, utime going backwards, an entry
+  beyond ``nominal_bound_factor`` times the joint's limit): rejected,
+  counted by kind (``reasons``: what is wrong, never the values), logged,
+  said once per kind; the last nominal is dropped, so the safe hold until a
+  valid one comes.
 - **Malformed status** (does not decode, wrong joint count, NaN, utime not
-  increasing): rejected, counted, logged; the safe hold computed at the last
-  valid status if it is fresh (within the stale window), else nothing.
+  increasing): rejected, counted by kind, logged; the safe hold computed at
+  the last valid status if it is fresh (within the stale window), else
+  nothing. Its command's utime is one microsecond after the last command's
+  (a driver that drops a repeated utime takes it).
+- **A result that contradicts its record** (the safe torque not eq. 28 of
+  the logged nu, not finite, or beyond the bound): never published; as the
+  filter raising (below). So a failed solve publishes only the documented
+  fallback: eq. 29 or the relaxation, or the hold.
+- **A foreign command** (on the driver's channel, not published by the
+  guard: ``GuardNode`` tells): counted, raised (ALARM), and with
+  ``hold_on_foreign_command`` answered by the safe hold.
 - **Stale status** (no valid status for ``stale_status_periods`` periods):
   the guard stops publishing (it has no state to compute a torque from) and
   says so once. The safe stop is then the driver's: drake-franka-driver
@@ -81,6 +93,14 @@ MODE_FILTER = "filter"  # the nominal, filtered
 MODE_HOLD = "hold"  # the safe hold, filtered
 MODE_SILENT = "silent"  # nothing published
 
+#: The bound of a nominal entry on a joint without a limit (N m or rad/s):
+#: far beyond any arm, well within what the QP's arithmetic handles.
+NOMINAL_BOUND_UNLIMITED = 1e6
+
+
+class FilterOutputError(Exception):
+    """The filter returned a command its own record contradicts."""
+
 
 @dataclass
 class GuardTick:
@@ -108,7 +128,8 @@ class GuardCounters:
     skipped_status: int = 0
     filter_errors: int = 0
     qp_not_solved: int = 0
-    reasons: dict = field(default_factory=dict)  # malformed: why -> count
+    foreign_commands: int = 0
+    reasons: dict = field(default_factory=dict)  # malformed: kind -> count
 
 
 class GuardCore:
@@ -124,6 +145,15 @@ class GuardCore:
         hold_damping_rate: a > 0: the safe hold damps every mode at the rate
             a (1/s), ``g(q) - a M(q) v``, instead of ``g(q) - K_d v``.
         driver_adds_gravity: the driver adds g(q) to the command (Panda FCI).
+        nominal_bound_factor: k: a nominal entry beyond k times the joint's
+            limit is malformed (``NOMINAL_BOUND_UNLIMITED`` for a joint
+            without one).
+        nominal_limits: the joints' limits of the nominal's quantity; None:
+            the plant's effort limits (N m; torque mode) or velocity limits
+            (rad/s; velocity mode).
+        hold_on_foreign_command: a command on the driver's channel that the
+            guard did not publish is answered by the hold (else only counted
+            and raised).
         clock: seconds, monotonic; the times given to On* are on it.
     """
 
@@ -137,6 +167,9 @@ class GuardCore:
         hold_damping,
         hold_damping_rate: float = 0.0,
         driver_adds_gravity: bool = True,
+        nominal_bound_factor: float = 10.0,
+        nominal_limits=None,
+        hold_on_foreign_command: bool = False,
         clock=time.monotonic,
     ):
         plant = engine.plant
@@ -176,6 +209,14 @@ class GuardCore:
                 "(1/s; 0: hold_damping's K_d)"
             )
         self.hold_damping_rate = float(hold_damping_rate)
+        if isinstance(nominal_bound_factor, bool) or not (
+            isinstance(nominal_bound_factor, int | float)
+            and 1 <= nominal_bound_factor < math.inf
+        ):
+            raise ConfigurationError(
+                f"nominal_bound_factor={nominal_bound_factor!r} must be a number "
+                ">= 1 (times the joint limits)"
+            )
         self.engine = engine
         self.mode = getattr(engine, "mode", "torque")
         self._decode = (
@@ -188,6 +229,23 @@ class GuardCore:
         self.nominal_timeout_s = float(nominal_timeout_s)
         self.hold_damping = kd
         self.driver_adds_gravity = bool(driver_adds_gravity)
+        if nominal_limits is not None:
+            limit = np.abs(np.asarray(nominal_limits, dtype=float).reshape(-1))
+            if limit.shape != (self.n,) or np.any(np.isnan(limit)):
+                raise ConfigurationError(
+                    f"nominal_limits={list(nominal_limits)!r} must be {self.n} "
+                    "numbers (inf: no limit)"
+                )
+        elif self.mode == "velocity":
+            limit = plant.GetVelocityUpperLimits()
+        else:
+            limit = np.maximum(
+                np.abs(plant.GetEffortLowerLimits()), plant.GetEffortUpperLimits()
+            )
+        self.nominal_bound = np.where(
+            np.isfinite(limit), nominal_bound_factor * limit, NOMINAL_BOUND_UNLIMITED
+        )
+        self.hold_on_foreign_command = bool(hold_on_foreign_command)
         self.clock = clock
         self.counters = GuardCounters()
         self._utime0 = None
@@ -200,6 +258,8 @@ class GuardCore:
         self._nominal_stale = True  # no nominal yet: the hold, said once
         self._nominal_said = False
         self._faults: list[str] = []  # for the next record
+        self._command_utime = None  # of the last command returned
+        self._superseded = 0  # statuses superseded since the last valid one
 
     # ---- the nominal channel ------------------------------------------------
 
@@ -211,10 +271,20 @@ class GuardCore:
             if self._nominal_utime is not None and utime < self._nominal_utime:
                 raise MalformedMessageError(
                     f"nominal utime={utime} is before the last one's "
-                    f"({self._nominal_utime})"
+                    f"({self._nominal_utime})",
+                    "nominal utime before the last one's",
+                )
+            beyond = np.abs(torque) > self.nominal_bound
+            if beyond.any():
+                raise MalformedMessageError(
+                    f"nominal {torque[beyond].tolist()} on joints "
+                    f"{np.flatnonzero(beyond).tolist()} beyond the bound "
+                    f"{self.nominal_bound[beyond].tolist()} (nominal_bound_factor "
+                    "times the joint limits)",
+                    "nominal beyond the bound",
                 )
         except MalformedMessageError as e:
-            self._Reject("nominal", str(e))
+            self._Reject("nominal", e)
             self._nominal = None  # the safe hold until a valid one
             return
         self._nominal = torque
@@ -232,15 +302,12 @@ class GuardCore:
             if last is not None and status.utime <= last.utime:
                 raise MalformedMessageError(
                     f"status utime={status.utime} is not after the last one's "
-                    f"({last.utime})"
+                    f"({last.utime})",
+                    "status utime not after the last one's",
                 )
         except MalformedMessageError as e:
-            self._Reject("status", str(e))
-            if self._status is not None and (
-                received_s - self._status_received <= self.stale_s
-            ):
-                return self._Tick(self._status, received_s, hold=True)
-            return self._Silent(received_s, None)
+            self._Reject("status", e)
+            return self._HoldAtLastStatus(received_s)
         if (self._stale or self._status is None) and hasattr(self.engine, "Restart"):
             self.engine.Restart(status.v)  # velocity mode: the driver commanded
         if self._stale:
@@ -250,8 +317,10 @@ class GuardCore:
             self._utime0 = status.utime
         else:
             gap = (status.utime - self._status.utime) * 1e-6
-            if gap > 1.5 * self.period_s:
-                self.counters.skipped_status += round(gap / self.period_s) - 1
+            if gap > 1.5 * self.period_s:  # those superseded are counted
+                missing = round(gap / self.period_s) - 1 - self._superseded
+                self.counters.skipped_status += max(missing, 0)
+        self._superseded = 0
         self._status, self._status_received = status, float(received_s)
         fresh = (
             self._nominal is not None
@@ -274,10 +343,49 @@ class GuardCore:
             )
         return self._Tick(status, received_s, hold=self._nominal_stale)
 
+    def _HoldAtLastStatus(self, received_s: float) -> GuardTick:
+        """The hold at the last valid status if it is fresh, else nothing; its
+        command's utime is one microsecond after the last command's (a
+        driver that drops a repeated utime takes it; its expiry counts from
+        the state's time)."""
+        if self._status is not None and (
+            received_s - self._status_received <= self.stale_s
+        ):
+            return self._Tick(self._status, received_s, hold=True)
+        return self._Silent(received_s, None)
+
+    def OnForeignCommand(self, data: bytes, received_s: float) -> bool:
+        """A message on the driver's command channel that the guard did not
+        publish (``GuardNode`` tells): another publisher reaches the arm past
+        the guard. Counted and raised (an error in the log the first time,
+        an ALARM in the next record's faults every time); returns whether to
+        answer it (``hold_on_foreign_command``: :meth:`AnswerForeignCommand`,
+        once however many came)."""
+        self.counters.foreign_commands += 1
+        why = "a command on the driver's channel that the guard did not publish"
+        try:
+            utime, _ = self._decode(data, self.n)
+            why += f" (utime={utime})"
+        except MalformedMessageError as e:
+            why += f" ({e})"
+        self._faults.append(f"ALARM: {why}")
+        if self.counters.foreign_commands == 1:
+            _log.error("ALARM: %s; counted (foreign_commands)", why)
+        return self.hold_on_foreign_command
+
+    def AnswerForeignCommand(self, received_s: float) -> GuardTick | None:
+        """The hold at the last valid status if it is fresh (its utime after
+        the last command's, so that it replaces the foreign one), else None."""
+        if self._status is None or received_s - self._status_received > self.stale_s:
+            return None
+        return self._Tick(self._status, received_s, hold=True)
+
     def NoteSuperseded(self, count: int) -> None:
         """``count`` statuses arrived while the guard was busy and were not
-        computed (only the newest is)."""
+        computed (only the newest is): skipped, counted once (the utime gap
+        at the next status leaves them out)."""
         self.counters.skipped_status += int(count)
+        self._superseded += int(count)
 
     def OnIdle(self, now_s: float) -> GuardTick | None:
         """No status handled: declares the status stale once (module
@@ -319,6 +427,8 @@ class GuardCore:
                 tau_nom = g - self.hold_damping * status.v
         try:
             result = self.engine.Solve(t, status.q, status.v, tau_nom)
+            tau_msg = result.tau_safe - offset
+            self._CheckResult(result, tau_nom, tau_msg)
         except Exception as e:  # never expected; the guard must not die
             self.counters.filter_errors += 1
             self._faults.append(f"filter raised {type(e).__name__}: {e}")
@@ -332,11 +442,15 @@ class GuardCore:
             self.counters.filtered += 1
         if result.status != 0:
             self.counters.qp_not_solved += 1
-        tau_msg = result.tau_safe - offset
+        utime = status.utime
+        if self._command_utime is not None and utime <= self._command_utime:
+            utime = self._command_utime + 1  # a hold at the same state
+        self._command_utime = utime
         make = VelocityCommand if self.mode == "velocity" else TorqueCommand
-        command = make(status.utime, tau_msg)
+        command = make(utime, tau_msg)
         record = self._Record(received_s, status, t, mode)
         record.update(
+            command_utime=utime,
             nominal=tau_nom.tolist(),
             safe=result.tau_safe.tolist(),
             command=tau_msg.tolist(),
@@ -352,6 +466,30 @@ class GuardCore:
             record["faults"].append(f"deadline missed: {1e3 * latency:.2f} ms")
         return GuardTick(command, record)
 
+    def _CheckResult(self, result, tau_nom, tau_msg) -> None:
+        """Raises FilterOutputError unless the command is finite, within the
+        nominal bound, and (torque mode) the safe torque is eq. 28 of the
+        logged accelerations, ``tau_safe - tau_nom = M (nu - nu_nom)``: a
+        command never contradicts its tick's record."""
+        if not np.all(np.isfinite(tau_msg)) or np.any(
+            np.abs(tau_msg) > self.nominal_bound
+        ):
+            raise FilterOutputError(f"the command {tau_msg.tolist()} is out of bounds")
+        if self.mode == "velocity" or result.nu is None or result.nu_nom is None:
+            return
+        # gravity() set the positions of the tick's state.
+        M = self.plant.CalcMassMatrix(self._context)
+        dnu = result.nu - result.nu_nom
+        want = M @ dnu
+        got = result.tau_safe - tau_nom
+        scale = 1.0 + np.abs(M).max() * np.abs(dnu).max() + np.abs(got).max()
+        if not (np.all(np.isfinite(want)) and np.abs(got - want).max() <= 1e-6 * scale):
+            off = np.abs(got - want).max()
+            raise FilterOutputError(
+                f"the safe torque is not eq. 28 of nu={result.nu.tolist()} "
+                f"(qp_status {result.status}): off by {off:.3g} N m"
+            )
+
     def _Silent(self, now_s, status) -> GuardTick:
         self.counters.silent += 1
         t = None if status is None else (status.utime - self._utime0) * 1e-6
@@ -360,7 +498,7 @@ class GuardCore:
     def _Record(self, received_s, status, t, mode) -> dict:
         faults, self._faults = self._faults, []
         return dict(
-            wall_s=float(received_s),
+            received_s=float(received_s),
             utime=None if status is None else status.utime,
             t=t,
             mode=mode,
@@ -369,17 +507,19 @@ class GuardCore:
             faults=faults,
         )
 
-    def _Reject(self, channel: str, why: str) -> None:
+    def _Reject(self, channel: str, error: MalformedMessageError) -> None:
         if channel == "status":
             self.counters.malformed_status += 1
         else:
             self.counters.malformed_nominal += 1
-        key = f"{channel}: {why.split(':')[0]}"
+        key = f"{channel}: {error.kind}"
         reasons = self.counters.reasons
         reasons[key] = reasons.get(key, 0) + 1
-        self._faults.append(f"{channel} rejected: {why}")
+        self._faults.append(f"{channel} rejected: {error}")
         if reasons[key] == 1:
-            _log.warning("%s rejected: %s (counted; said once per kind)", channel, why)
+            _log.warning(
+                "%s rejected: %s (counted by kind; said once per kind)", channel, error
+            )
 
     def _Say(self, what: str) -> None:
         self._faults.append(what)

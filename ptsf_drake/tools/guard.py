@@ -1,16 +1,22 @@
 """The guard process: the safety filter between a commander and the driver.
 
   python -m ptsf_drake.tools.guard --config models/panda_guard.yaml \\
-      [--log guard.jsonl] [--duration 10] [--lcm-url URL]
+      [--log guard.jsonl] [--duration 10] [--lcm-url URL] \\
+      [--status-channel C] [--nominal-channel C] [--command-channel C]
 
 It subscribes to the status and nominal channels of the config
 (``GuardConfig``, ptsf_drake/bus/config.py), runs the filter once per status
 (``GuardCore``) and publishes the safe command on the driver's channel, in a
-``HandleSubscriptions(1 ms)`` loop; the faults' answers are in
+loop that waits at most 1 ms for a message (on a UDP multicast URL the
+status and nominal channels are read from the guard's own socket,
+``UdpmReader``: the newest status); the faults' answers are in
 ptsf_drake/bus/guard.py and docs/hardware.md. Every tick goes to the log
 (JSON lines, flushed every ``log_flush_ticks``); on Ctrl-C, SIGTERM or
-``--duration`` it writes the summary (counts: ticks, holds, malformed, stale,
-missed deadlines) to the log and to stdout as one JSON line.
+``--duration`` it finishes the tick under way (a command published is
+always in the log: the signals only ask the loop to stop), then writes the
+summary (counts: ticks, holds, malformed by kind, stale, missed deadlines,
+foreign commands) to the log and to stdout as one JSON line. The URL and
+the channels on the command line override the YAML's.
 """
 
 import argparse
@@ -22,6 +28,7 @@ import time
 from ptsf_drake.bus.config import LoadGuardConfig, MakeGuardCore
 from ptsf_drake.bus.log import TickLog
 from ptsf_drake.bus.node import GuardNode, OpenLcm
+from ptsf_drake.bus.udpm import UdpmAddress, UdpmReader
 from ptsf_drake.cli import positive_float
 from ptsf_drake.errors import PtsfError
 
@@ -36,6 +43,10 @@ def _parser() -> argparse.ArgumentParser:
         "--duration", type=positive_float, default=None, help="seconds, then exit"
     )
     p.add_argument("--lcm-url", default=None, help="overrides lcm_url")
+    for name in ("status", "nominal", "command"):
+        p.add_argument(
+            f"--{name}-channel", default=None, help=f"overrides channels.{name}"
+        )
     p.add_argument(
         "--mode", choices=("torque", "velocity"), default=None, help="overrides mode"
     )
@@ -48,9 +59,17 @@ def main(argv=None) -> int:
         config = LoadGuardConfig(args.config)
         if args.mode is not None:
             config.mode = args.mode
+        for name in ("status", "nominal", "command"):
+            value = getattr(args, f"{name}_channel")
+            if value is not None:
+                if not value:
+                    raise PtsfError(f"--{name}-channel={value!r} must not be empty")
+                setattr(config.channels, name, value)
+        if args.lcm_url is not None:
+            config.lcm_url = args.lcm_url
         core = MakeGuardCore(config)
-        url = config.lcm_url if args.lcm_url is None else args.lcm_url
-        lcm = OpenLcm(url)
+        lcm = OpenLcm(config.lcm_url)
+        udpm = UdpmAddress(config.lcm_url) is not None
     except PtsfError as e:
         print(f"guard: {e}", file=sys.stderr)
         return 2
@@ -66,9 +85,17 @@ def main(argv=None) -> int:
                 for i, b in enumerate(core.engine.barriers)
             ],
             channels=vars(config.channels),
+            lcm_url=config.lcm_url,
+            clocks=dict(  # received_s is on the monotonic clock
+                monotonic_s=time.monotonic(), wall_s=time.time()
+            ),
         )
         log = TickLog(log_path, header, flush_ticks=config.log_flush_ticks)
     ch = config.channels
+    reader = None
+    if udpm:  # the newest status (ptsf_drake/bus/node.py)
+        channels = [ch.status, ch.nominal, ch.command]
+        reader = UdpmReader(config.lcm_url, channels, clock=core.clock)
     node = GuardNode(
         core,
         lcm,
@@ -76,25 +103,58 @@ def main(argv=None) -> int:
         nominal_channel=ch.nominal,
         command_channel=ch.command,
         log=log,
+        reader=reader,
     )
-    signal.signal(signal.SIGTERM, signal.default_int_handler)  # as Ctrl-C
-    print(
-        json.dumps({"ready": True, "status": ch.status, "command": ch.command}),
-        flush=True,
-    )
-    end = time.monotonic() + args.duration if args.duration else float("inf")
+    with StopOnSignals() as stop:
+        print(
+            json.dumps({"ready": True, "status": ch.status, "command": ch.command}),
+            flush=True,
+        )
+        summary = Serve(node, log, args.duration, stop)
+    print(json.dumps({"summary": summary}), flush=True)
+    return 0
+
+
+class StopOnSignals:
+    """Within ``with``, SIGTERM and SIGINT set ``requested`` (truthy) instead
+    of raising: the loop stops between ticks, never between a publish and
+    its log line. The handlers before are restored on exit."""
+
+    _SIGNALS = (signal.SIGTERM, signal.SIGINT)
+
+    def __init__(self):
+        self.requested = 0
+        self._saved = {}
+
+    def __enter__(self):
+        for sig in self._SIGNALS:
+            self._saved[sig] = signal.signal(sig, self._On)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for sig, handler in self._saved.items():
+            signal.signal(sig, handler)
+
+    def _On(self, signum, frame) -> None:
+        self.requested = signum
+
+    def __bool__(self) -> bool:
+        return bool(self.requested)
+
+
+def Serve(node: GuardNode, log, duration_s, stop) -> dict:
+    """Spins ``node`` until ``stop`` (or ``duration_s``), then closes the log
+    with the summary and returns it."""
+    end = time.monotonic() + duration_s if duration_s else float("inf")
     try:
-        while time.monotonic() < end:
+        while not stop and time.monotonic() < end:
             node.Spin(1)
-    except KeyboardInterrupt:
-        pass
     finally:
-        summary = core.Summary()
+        summary = node.core.Summary()
         summary["published"] = node.published
         if log is not None:
             log.Close(summary)
-        print(json.dumps({"summary": summary}), flush=True)
-    return 0
+    return summary
 
 
 if __name__ == "__main__":
