@@ -427,7 +427,7 @@ class GuardCore:
                 tau_nom = g - self.hold_damping * status.v
         try:
             result = self.engine.Solve(t, status.q, status.v, tau_nom)
-            tau_msg = result.tau_safe - offset
+            tau_msg = result.output - offset
             self._CheckResult(result, tau_nom, tau_msg)
         except Exception as e:  # never expected; the guard must not die
             self.counters.filter_errors += 1
@@ -452,7 +452,7 @@ class GuardCore:
         record.update(
             command_utime=utime,
             nominal=tau_nom.tolist(),
-            safe=result.tau_safe.tolist(),
+            safe=result.output.tolist(),
             command=tau_msg.tolist(),
             h=result.h.tolist(),
             active=np.asarray(result.active, dtype=bool).tolist(),
@@ -481,7 +481,7 @@ class GuardCore:
         M = self.plant.CalcMassMatrix(self._context)
         dnu = result.nu - result.nu_nom
         want = M @ dnu
-        got = result.tau_safe - tau_nom
+        got = result.output - tau_nom
         scale = 1.0 + np.abs(M).max() * np.abs(dnu).max() + np.abs(got).max()
         if not (np.all(np.isfinite(want)) and np.abs(got - want).max() <= 1e-6 * scale):
             off = np.abs(got - want).max()
