@@ -168,12 +168,8 @@ class FilterSystem(ObstacleInputs, LeafSystem):
         )
 
     def _Store(self, discrete_state: DiscreteValues, result) -> EventStatus:
-        discrete_state.get_mutable_vector(self._output_index).SetFromVector(
-            result.output
-        )
-        discrete_state.get_mutable_vector(self._diag_index).SetFromVector(
-            result.diagnostics
-        )
+        discrete_state.set_value(self._output_index, result.output)
+        discrete_state.set_value(self._diag_index, result.diagnostics)
         return EventStatus.Succeeded()
 
 

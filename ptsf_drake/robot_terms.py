@@ -119,13 +119,18 @@ class RobotTerms:
         self._single = n_points == 1
         if self._single:  # views of the one point's J and J v
             self._J0, self._Jv0 = self.J[0], self.Jv[0]
+        # Per frame: (frame, p_BQ, index, count, origin), origin the views
+        # (P[k], J[k], Jdot_v[k]) of a lone point at the frame's origin (its
+        # pose's translation; views made once), else None.
         self._groups = [
             (
                 self._frames[members[0]],
                 np.hstack([self._offsets[i] for i in members]),
                 _members_index(members),
                 len(members),
-                len(members) == 1 and not self._offsets[members[0]].any(),
+                (self.P[members[0]], self.J[members[0]], self.Jdot_v[members[0]])
+                if len(members) == 1 and not self._offsets[members[0]].any()
+                else None,
             )
             for members in groups.values()
         ]
@@ -232,11 +237,12 @@ class RobotTerms:
                     Jdot_v = plant.CalcBiasTranslationalAcceleration(
                         ctx, kV, frame, p_BQ, world, world
                     )
-                if origin:  # one point, the frame's origin: its pose's translation
-                    self.P[at] = frame.CalcPoseInWorld(ctx).translation()
-                    self.J[at] = J
+                if origin is not None:  # one point, the frame's origin
+                    p_k, J_k, Jdot_v_k = origin
+                    p_k[:] = frame.CalcPoseInWorld(ctx).translation()
+                    J_k[:] = J
                     if bias_acceleration:
-                        self.Jdot_v[at] = Jdot_v[:, 0]
+                        Jdot_v_k[:] = Jdot_v[:, 0]
                     continue
                 self.P[at] = plant.CalcPointsPositions(ctx, frame, p_BQ, world).T
                 self.J[at] = J.reshape(count, 3, -1)
