@@ -117,6 +117,7 @@ def test_the_relaxation_least_violation_is_over_the_ticks_box(plant, v_prev):
         velocity_limits=LIMITS,
         acceleration_limit=ACCEL,
         positions_input=True,
+        curvature_bound=0.0,  # the relaxation under test, not the margin
     )
     sl = dut.diagnostics_slices()
     q = np.array(Q_START)
