@@ -43,8 +43,8 @@ BAD_SCENARIOS = [
     ({"c": -1.2}, r"c=-1.2 must be"),
     ({"mu2_max": 0.5}, r"mu2_max=0.5 must be >= 1"),
     ({"mu2_blend": 20.0}, r"mu2_blend=20.0 must be .*in \[0, 2 \(mu2_max - 1\)\]"),
-    ({"rho": 0.0}, r"rho=0.0 must be > 0"),
-    ({"rho": math.inf}, r"rho=inf must be a finite number"),
+    ({"filter": "esf", "rho": 0.0}, r"rho=0.0 must be > 0"),
+    ({"filter": "esf", "rho": math.inf}, r"rho=inf must be a finite number"),
     ({"c": math.nan}, r"c=nan must be a finite number"),
     ({"nominal_k": True}, r"nominal_k=True must be a finite number"),
     ({"c": "1.2"}, r"c='1.2' must be a finite number"),
@@ -98,6 +98,18 @@ def test_bad_scenario_is_refused_naming_the_value(changes, message):
         Scenario(**changes).validate()
     with pytest.raises(ValueError, match=message):  # also from the builder
         MakeStudyDiagram(Scenario(**changes))
+
+
+@pytest.mark.parametrize(
+    "changes",
+    [
+        {"filter": "ptsf", "rho": -1.0},
+        {"filter": "esf", "c": -1.0},
+        {"filter": "none", "rho": 0.0, "c": 0.0},
+    ],
+)
+def test_a_gain_the_filter_does_not_use_is_not_checked(changes):
+    assert Scenario(**changes).validate().filter == changes["filter"]
 
 
 def test_the_default_scenario_is_valid():
@@ -265,7 +277,7 @@ BAD_FILES = [
         "boxes:\n  - {center_m: [0.7, -0.4, 0.2], colour: red}\n",
         r"boxes\[0\] has unknown keys colour \(allowed: center_m, half_extents_m",
     ),
-    ("rho: -4\n", r"rho=-4.0 must be > 0"),
+    ("filter: esf\nrho: -4\n", r"rho=-4.0 must be > 0"),
     ("", r"must hold a mapping of scenario fields; it holds NoneType"),
     ("- c: 1.2\n", r"it holds list"),
 ]
@@ -382,7 +394,7 @@ def _write(tmp_path, text: str):
 
 CLI_BAD = [
     (["--filter", "cbf"], r"invalid choice: 'cbf'"),
-    (["--rho", "0"], r"rho=0.0 must be > 0"),
+    (["--filter", "esf", "--rho", "0"], r"rho=0.0 must be > 0"),
     (["--rho", "nan"], r"'nan' is not finite"),
     (["--c", "-1"], r"c=-1.0 must be"),
     (["--c", "abc"], r"'abc' is not a number"),

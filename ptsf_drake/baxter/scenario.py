@@ -531,14 +531,18 @@ class Scenario:
         return dataclasses.replace(copy_scenario(self), **changes)
 
 
+# The gain each filter reads: a gain the chosen filter does not use is not
+# checked (``--filter ptsf --rho -1`` runs the PTSf).
+_FILTER_GAINS = {"ptsf": ("c",), "esf": ("rho",), "none": ()}
+
+
 def _check_timing_and_gains(sc: Scenario) -> None:
     for name in (
         "duration_s",
         "sim_duration_s",
         "time_step_s",
         "control_period_s",
-        "c",
-        "rho",
+        *_FILTER_GAINS[sc.filter],
         "nominal_k",
         "mu2_max",
     ):
