@@ -142,3 +142,19 @@ def test_mu2_blend_0_is_the_papers_hard_clip_at_0_6_T():
         )
         assert smooth.t_saturation == pytest.approx(6 * (1 - 1 / 7.5**0.5))
         assert smooth.t_saturation == pytest.approx(3.809, abs=1e-3)
+
+
+def test_sigma_min_is_reported_only_with_a_filter():
+    """Assumption 1's sigma_min(J) is the filter's: a run without one prints
+    n/a, not the zeros its log holds."""
+    from ptsf_drake.baxter import outputs
+    from ptsf_drake.baxter.scenario import Scenario
+
+    lines = {}
+    for name in ("ptsf", "none"):
+        sc = Scenario(filter=name, sim_duration_s=0.05)
+        text = outputs.format_summary(outputs.run_one(sc, quiet=True)[1])
+        (line,) = [x for x in text.splitlines() if "sigma_min" in x]
+        lines[name] = line.split()[-1]
+    assert lines["none"] == "n/a"
+    assert float(lines["ptsf"]) > 0.1  # the tool's Jacobian is far from singular

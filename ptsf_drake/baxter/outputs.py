@@ -94,7 +94,14 @@ def format_summary(summary: dict) -> str:
         ("safety margin", mm(summary["safety_margin_m"])),
         ("QP failures", f"{summary['qp_failures']:8d}"),
         *_real_arm_rows(summary),
-        ("min sigma_min(J)", _optional(summary["min_sigma_min_J"], "8.4f")),
+        (
+            "min sigma_min(J)",
+            # Assumption 1's sigma_min is the filter's; with no filter the log
+            # holds zeros, not a measure.
+            "n/a"
+            if summary["filter"] == "none"
+            else _optional(summary["min_sigma_min_J"], "8.4f"),
+        ),
         ("wall time", f"{summary['wall_time_s']:8.2f} s"),
     ]
     if summary["filter_tick_median_us"] is not None:
