@@ -302,7 +302,7 @@ def _control_points(points, where: str) -> list[tuple[ControlPoint, float]]:
         radius = _number(cp.radius_m, f"{label}.radius_m")
         if radius < 0:
             raise ConfigurationError(f"{label}.radius_m={radius!r} must be >= 0")
-        out.append((ControlPoint(frame=cp.frame, p_BQ=tuple(cp.p_BQ_m)), radius))
+        out.append((ControlPoint(frame=cp.frame, p_BQ_m=tuple(cp.p_BQ_m)), radius))
     return out
 
 

@@ -20,6 +20,7 @@ equals ``C v - tau_g + D v`` to round-off); points on one frame share one call
 each for positions, Jacobians and bias accelerations.
 """
 
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -34,12 +35,38 @@ from pydrake.multibody.tree import (
 from ptsf_drake.errors import ConfigurationError
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, init=False)
 class ControlPoint:
-    """A point Q fixed on a frame B of the plant: ``p_BQ`` in metres, in B."""
+    """A point Q fixed on a frame B of the plant: ``p_BQ_m`` in metres, in B.
+
+    ``ControlPoint(frame, p_BQ=...)`` and ``point.p_BQ``, the 0.4 spellings,
+    still work; the keyword warns (``DeprecationWarning``).
+    """
 
     frame: str
-    p_BQ: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    p_BQ_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    def __init__(
+        self,
+        frame: str,
+        p_BQ_m: tuple[float, float, float] = (0.0, 0.0, 0.0),
+        *,
+        p_BQ: tuple[float, float, float] | None = None,
+    ):
+        if p_BQ is not None:
+            warnings.warn(
+                "ControlPoint(p_BQ=...) is deprecated; pass p_BQ_m (metres)",
+                DeprecationWarning,
+                stacklevel=2,
+            )
+            p_BQ_m = p_BQ
+        object.__setattr__(self, "frame", frame)
+        object.__setattr__(self, "p_BQ_m", p_BQ_m)
+
+    @property
+    def p_BQ(self) -> tuple[float, float, float]:
+        """Deprecated: ``p_BQ_m``."""
+        return self.p_BQ_m
 
 
 def resolve_frame(plant: MultibodyPlant, frame: str | Frame) -> Frame:
@@ -100,7 +127,7 @@ class RobotTerms:
         self._world = plant.world_frame()
         self._frames = [resolve_frame(plant, cp.frame) for cp in points]
         self._offsets = [
-            np.asarray(cp.p_BQ, dtype=float).reshape(3, 1) for cp in points
+            np.asarray(cp.p_BQ_m, dtype=float).reshape(3, 1) for cp in points
         ]
         # The stacked kinematics: the motion matrices K (each K[k] a Fortran-
         # ordered 3 x (n + 2) block, so that its products match a single

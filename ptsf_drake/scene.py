@@ -77,7 +77,7 @@ from ptsf_drake.robot_terms import ControlPoint
 
 _FIX_ROBOT = (
     "add collision spheres (or capsules, cylinders) to the robot's model, or "
-    "pass control_points=[(ControlPoint(frame=..., p_BQ=...), radius_m), ...]"
+    "pass control_points=[(ControlPoint(frame=..., p_BQ_m=...), radius_m), ...]"
 )
 
 

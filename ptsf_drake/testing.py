@@ -193,7 +193,7 @@ def reference_tick(
     kinematics = []
     for item in barriers:
         frame = plant.GetFrameByName(item.point.frame)
-        p_BQ = np.asarray(item.point.p_BQ, dtype=float).reshape(3, 1)
+        p_BQ = np.asarray(item.point.p_BQ_m, dtype=float).reshape(3, 1)
         kinematics.append(
             _Kinematics(
                 p=plant.CalcPointsPositions(context, frame, p_BQ, world)[:, 0],
@@ -263,7 +263,7 @@ def _point_kinematics(plant, context, point, v) -> tuple[np.ndarray, np.ndarray]
     """(p, K = [J, Jdot v, J v]) of one control point, by its own plant calls."""
     world, kV = plant.world_frame(), JacobianWrtVariable.kV
     frame = plant.GetFrameByName(point.frame)
-    p_BQ = np.asarray(point.p_BQ, dtype=float).reshape(3, 1)
+    p_BQ = np.asarray(point.p_BQ_m, dtype=float).reshape(3, 1)
     p = plant.CalcPointsPositions(context, frame, p_BQ, world)[:, 0]
     J = plant.CalcJacobianTranslationalVelocity(context, kV, frame, p_BQ, world, world)
     Jdot_v = plant.CalcBiasTranslationalAcceleration(

@@ -204,7 +204,7 @@ def test_the_clipped_fallback_reports_the_real_accelerations_violation(arm):
     acceleration): the commanded torque is within the limits, and the
     reported violation and active rows are those of the acceleration that
     clipped torque really gives."""
-    point = ControlPoint(frame="l1", p_BQ=(0.0, 0.0, 0.3))
+    point = ControlPoint(frame="l1", p_BQ_m=(0.0, 0.0, 0.3))
     q, v = np.array([0.3, -0.4, 0.5]), np.array([3.0, 2.0, -2.5])
     kin = RobotTerms(arm, [point]).Update(q, v, dynamics=False).points[0]
     outward = -kin.Jdot_v / np.linalg.norm(kin.Jdot_v)

@@ -34,10 +34,10 @@ from ptsf_drake.testing import reference_rows
 
 POINTS = [
     ControlPoint(frame=TOOL_FRAME),
-    ControlPoint(frame="right_hand", p_BQ=(0.0, 0.02, 0.05)),
+    ControlPoint(frame="right_hand", p_BQ_m=(0.0, 0.02, 0.05)),
     ControlPoint(frame="right_lower_forearm"),
-    ControlPoint(frame="right_lower_forearm", p_BQ=(0.05, 0.0, 0.1)),
-    ControlPoint(frame="right_upper_forearm", p_BQ=(0.0, 0.0, 0.135)),
+    ControlPoint(frame="right_lower_forearm", p_BQ_m=(0.05, 0.0, 0.1)),
+    ControlPoint(frame="right_upper_forearm", p_BQ_m=(0.0, 0.0, 0.135)),
 ]
 
 

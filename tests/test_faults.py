@@ -164,7 +164,7 @@ def test_rank_loss_makes_the_qp_infeasible_and_is_reported(plant):
     (0.1 m/s^2) points at a plane 1 cm behind it, and no torque can push the
     point radially: the QP is infeasible (b = 0, a > 0), and eq. 29 cannot
     hold the row. The filter reports status 2 and sigma_min(J) = 0."""
-    point = ControlPoint(frame="right_upper_shoulder", p_BQ=(0.1, 0.0, 0.0))
+    point = ControlPoint(frame="right_upper_shoulder", p_BQ_m=(0.1, 0.0, 0.0))
     q = np.zeros(7)
     v = np.zeros(7)
     v[0] = 1.0
@@ -243,7 +243,7 @@ def test_sigma_min_is_the_stacked_jacobians_smallest_singular_value():
     of the stacked J; three (9 rows): 0, J J' being singular."""
     plant = MakeBaxterPlant()
     frames = ["right_tool", "right_lower_forearm", "right_upper_elbow"]
-    points = [ControlPoint(frame=f, p_BQ=(0.05, 0.04, 0.1)) for f in frames]
+    points = [ControlPoint(frame=f, p_BQ_m=(0.05, 0.04, 0.1)) for f in frames]
     x = np.concatenate([np.full(7, 0.3), np.full(7, 0.1)])
     for k, expected_zero in ((2, False), (3, True)):
         terms = RobotTerms(plant, points[:k]).UpdateFromState(x)

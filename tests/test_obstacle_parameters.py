@@ -21,7 +21,7 @@ from ptsf_drake.safety_filter import SafetyFilter
 from ptsf_drake.schedules import PrescribedTimeSchedule
 from ptsf_drake.testing import FilterHarness
 
-POINTS = [ControlPoint(frame="tip"), ControlPoint(frame="link2", p_BQ=(0, 0, 0.2))]
+POINTS = [ControlPoint(frame="tip"), ControlPoint(frame="link2", p_BQ_m=(0, 0, 0.2))]
 RADII = [0.0, 0.05]
 SCHEDULE = PrescribedTimeSchedule(T=6.0, c=1.2, mu2_max=6.25, blend=2.5)
 

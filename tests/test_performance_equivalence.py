@@ -112,8 +112,8 @@ def test_many_points_and_esf_tick_matches_fresh_program(states):
     its methods, the ESf's gains."""
     plant = MakeBaxterPlant()
     tool = ControlPoint(frame="right_tool")
-    tool_side = ControlPoint(frame="right_tool", p_BQ=(0.0, 0.04, -0.02))
-    forearm = ControlPoint(frame="right_lower_forearm", p_BQ=(0.0, 0.0, 0.05))
+    tool_side = ControlPoint(frame="right_tool", p_BQ_m=(0.0, 0.04, -0.02))
+    forearm = ControlPoint(frame="right_lower_forearm", p_BQ_m=(0.0, 0.0, 0.05))
     sphere = SphereBarrier(center_m=(0.70, -0.42, 0.23), radius_m=0.15)
     table = PlaneBarrier(normal=(0.0, 0.0, 1.0), offset_m=-0.05)
     wall = PlaneBarrier(normal=(0.0, 1.0, 0.2), offset_m=-1.2)
@@ -142,8 +142,8 @@ def test_robot_terms_match_separate_plant_calls():
     plant = MakeBaxterPlant()
     points = [
         ControlPoint(frame="right_tool"),
-        ControlPoint(frame="right_hand", p_BQ=(0.1, 0.0, 0.05)),
-        ControlPoint(frame="right_tool", p_BQ=(0.0, 0.02, -0.03)),
+        ControlPoint(frame="right_hand", p_BQ_m=(0.1, 0.0, 0.05)),
+        ControlPoint(frame="right_tool", p_BQ_m=(0.0, 0.02, -0.03)),
     ]
     terms = RobotTerms(plant, points)
     context = plant.CreateDefaultContext()
@@ -172,7 +172,7 @@ def test_robot_terms_match_separate_plant_calls():
         np.testing.assert_allclose(tau, terms.M @ vdot + bias, atol=1e-10)
         for cp, kin in zip(points, terms.points, strict=True):
             frame = plant.GetFrameByName(cp.frame)
-            p_BQ = np.reshape(cp.p_BQ, (3, 1))
+            p_BQ = np.reshape(cp.p_BQ_m, (3, 1))
             np.testing.assert_allclose(
                 kin.p,
                 plant.CalcPointsPositions(context, frame, p_BQ, world)[:, 0],

@@ -433,7 +433,7 @@ def test_relaxation_of_a_feasible_qp_is_the_qps_solution(baxter):
 def test_rank_loss_keeps_eq29_and_reports_the_unreachable_row(baxter):
     """A violated row with b = 0 (test_faults.py's rank loss) cannot be
     relaxed: eq. 29 is kept (status 2) and the row is reported."""
-    point = ControlPoint(frame="right_upper_shoulder", p_BQ=(0.1, 0.0, 0.0))
+    point = ControlPoint(frame="right_upper_shoulder", p_BQ_m=(0.1, 0.0, 0.0))
     q, v = np.zeros(7), np.zeros(7)
     v[0] = 1.0
     kin = RobotTerms(baxter, [point]).Update(q, v, dynamics=False).points[0]

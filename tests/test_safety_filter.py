@@ -359,7 +359,16 @@ def test_a_control_point_names_its_frame():
     """The library has no default frame: a control point says where it is."""
     with pytest.raises(TypeError, match="frame"):
         ControlPoint()
-    assert ControlPoint(frame=TOOL_FRAME).p_BQ == (0.0, 0.0, 0.0)
+    assert ControlPoint(frame=TOOL_FRAME).p_BQ_m == (0.0, 0.0, 0.0)
+
+
+def test_a_control_point_offset_is_p_BQ_m_and_the_old_keyword_warns():
+    point = ControlPoint(frame=TOOL_FRAME, p_BQ_m=(0.0, 0.0, 0.1))
+    with pytest.warns(DeprecationWarning, match="p_BQ_m"):
+        old = ControlPoint(frame=TOOL_FRAME, p_BQ=(0.0, 0.0, 0.1))
+    assert old == point and hash(old) == hash(point)
+    assert ControlPoint(TOOL_FRAME, (0.0, 0.0, 0.1)) == point  # positional
+    assert point.p_BQ == point.p_BQ_m == (0.0, 0.0, 0.1)  # the old attribute
 
 
 def test_controller_clock_runs_one_period_behind_the_state(ptsf_log):

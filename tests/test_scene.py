@@ -226,7 +226,7 @@ def _world_points(plant, context, barriers):
     for b in barriers:
         frame = plant.GetFrameByName(b.point.frame)
         p = plant.CalcPointsPositions(
-            context, frame, np.reshape(b.point.p_BQ, (3, 1)), plant.world_frame()
+            context, frame, np.reshape(b.point.p_BQ_m, (3, 1)), plant.world_frame()
         )
         out.append(p[:, 0])
     return out

@@ -97,7 +97,7 @@ def _h(plant, context, barrier, q):
     world = plant.world_frame()
     p = [
         plant.CalcPointsPositions(
-            context, plant.GetFrameByName(c.frame), np.reshape(c.p_BQ, (3, 1)), world
+            context, plant.GetFrameByName(c.frame), np.reshape(c.p_BQ_m, (3, 1)), world
         )[:, 0]
         for c in (barrier.point_a, barrier.point_b)
     ]

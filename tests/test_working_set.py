@@ -101,7 +101,7 @@ def test_a_whole_arm_filter_on_a_working_set_gives_the_full_qps_torque():
     plant = MakeBaxterPlant()
     frames = ["right_upper_elbow", "right_lower_forearm", "right_hand"]
     points = [
-        ControlPoint(frame=f, p_BQ=(0, 0, z)) for f in frames for z in (0, 0.06, 0.12)
+        ControlPoint(frame=f, p_BQ_m=(0, 0, z)) for f in frames for z in (0, 0.06, 0.12)
     ]
     q0 = np.array(Q_START)
     qg = q0 + np.array([0.6, 0.5, -0.4, -0.6, 0.5, 0.4, -0.3])

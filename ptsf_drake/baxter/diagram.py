@@ -147,7 +147,7 @@ def make_barriers(scenario: Scenario) -> list[PointBarrier]:
     shapes = MakeObstacleBarriers(filter_config(scenario).obstacles)
     shapes += moving_sphere_barriers(scenario)
     points = [
-        ControlPoint(frame=cp.frame, p_BQ=tuple(cp.p_BQ_m))
+        ControlPoint(frame=cp.frame, p_BQ_m=tuple(cp.p_BQ_m))
         for cp in scenario.control_points
     ]
     many = len(points) > 1

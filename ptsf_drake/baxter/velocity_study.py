@@ -128,7 +128,7 @@ def _reach(plant: MultibodyPlant, point) -> tuple[np.ndarray, float]:
     context = plant.CreateDefaultContext()
     world = plant.world_frame()
     p = plant.CalcPointsPositions(
-        context, frame, np.asarray(point.p_BQ, float).reshape(3, 1), world
+        context, frame, np.asarray(point.p_BQ_m, float).reshape(3, 1), world
     )[:, 0]
     origins = []
     body = frame.body()

@@ -227,7 +227,7 @@ def _curvature_bounds(plant, barriers) -> list[float]:
     o = first.frame_on_child().CalcPoseInWorld(context).translation()
     out = []
     for b in barriers:
-        key = (b.point.frame, tuple(b.point.p_BQ))
+        key = (b.point.frame, tuple(b.point.p_BQ_m))
         if key not in kappa:
             kappa[key] = chain_curvature_bound(plant, b.point)
         grad = 1.0

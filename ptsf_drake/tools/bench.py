@@ -299,7 +299,7 @@ def measure_calls(scenario: Scenario, log, n_states: int) -> dict:
     plant = study.controller_plant
     ctx = plant.CreateDefaultContext()
     frame = plant.GetFrameByName(sf.barriers[0].point.frame)
-    p_BQ = np.asarray(sf.barriers[0].point.p_BQ, dtype=float).reshape(3, 1)
+    p_BQ = np.asarray(sf.barriers[0].point.p_BQ_m, dtype=float).reshape(3, 1)
     world, kV = plant.world_frame(), JacobianWrtVariable.kV
     forces = MultibodyForces(plant)
     n, m = plant.num_velocities(), len(sf.barriers)
