@@ -41,6 +41,7 @@ from pydrake.multibody.tree import ModelInstanceIndex
 from ptsf_drake.barriers import CapsuleBarrier
 from ptsf_drake.baxter.model import AddBaxterRightArm
 from ptsf_drake.bus.panda import PandaModelText
+from ptsf_drake.drake_warnings import PANDA_MJCF, expected_warnings
 from ptsf_drake.errors import ConfigurationError
 from ptsf_drake.robot_terms import ControlPoint
 from ptsf_drake.scene import sphere_cover
@@ -152,7 +153,8 @@ def AddTeleopScene(plant: MultibodyPlant, scene: RobotScene) -> ModelInstanceInd
                 FRICTION,
             )
     else:
-        (robot,) = Parser(plant).AddModelsFromString(PandaModelText(), "xml")
+        with expected_warnings(*PANDA_MJCF):
+            (robot,) = Parser(plant).AddModelsFromString(PandaModelText(), "xml")
         for index in plant.GetJointIndices(robot):
             joint = plant.get_joint(index)
             if joint.num_velocities() == 1:

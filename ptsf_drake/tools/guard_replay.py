@@ -30,6 +30,7 @@ from ptsf_drake.bus.config import GuardConfig, LoadGuardConfig, MakeRobotPlant
 from ptsf_drake.bus.guard import MODE_FILTER, MODE_HOLD
 from ptsf_drake.bus.log import GuardLogData, ReadTickLog
 from ptsf_drake.config import Esf
+from ptsf_drake.drake_warnings import PANDA_MISSING_MTL, PANDA_MJCF, expected_warnings
 from ptsf_drake.errors import ConfigurationError, PtsfError
 
 _ROOT = Path(__file__).resolve().parents[2]
@@ -151,14 +152,15 @@ def WriteGuardReplay(log_path, config_path, html_path, *, fps: float = 50.0) -> 
     data = ReadTickLog(log_path)
     config = LoadGuardConfig(config_path)
     log = GuardReplayLog(data, config, where=f"guard log {str(log_path)!r}")
-    write_replay(
-        log,
-        html_path,
-        frames_per_second=fps,
-        add_robot=lambda builder: MakeRobotPlant(
-            config.robot, scene_graph=True, builder=builder
-        ),
-    )
+    with expected_warnings(*PANDA_MJCF, *PANDA_MISSING_MTL):
+        write_replay(
+            log,
+            html_path,
+            frames_per_second=fps,
+            add_robot=lambda builder: MakeRobotPlant(
+                config.robot, scene_graph=True, builder=builder
+            ),
+        )
     h = data.Array("h")
     return dict(
         ticks=len(data.records),
