@@ -115,3 +115,26 @@ def test_meshcat_run_draws_the_h_bars_and_the_sliders_hold_the_target():
     # The sliders start at the start pose: the target does not move.
     assert meshcat.GetSliderValue("target dx (m)") == 0.0
     assert np.abs(run.q_d - run.q_d[0]).max() < 1e-3
+
+
+def test_the_qp_failures_note_says_what_the_filter_did():
+    assert teleop.qp_failures_note(np.zeros(0), np.zeros(0)).startswith("none")
+    note = teleop.qp_failures_note(np.array([3.43]), np.array([1.0]))
+    assert "1 tick(s)" in note and "3.430" in note
+    assert "1 stopped (v = 0, certified" in note and note.endswith("exactly")
+    mixed = teleop.qp_failures_note(np.array([1.0, 2.0]), np.array([1.0, 3.0]))
+    assert "1 relaxed" in mixed and "not every fallback is certified" in mixed
+
+
+def test_a_run_reports_the_note_with_its_count(runs):
+    s = runs["ptsf"].summary
+    assert s["qp_failures"] == 0 and s["qp_failures_note"].startswith("none")
+    assert "qp_failures_note" not in runs["none"].summary  # no filter, no QP
+
+
+def test_the_default_duration_covers_every_method_s_arrival():
+    """docs/velocity.md's slowest arrival (the ESf on the Panda, 4.42 s)
+    fits in the default run, with the CLI's default the library's."""
+    assert teleop.DURATION_S >= 4.42 + 1.0
+    for function in (teleop.simulate_teleop, teleop.compare):
+        assert function.__kwdefaults__["duration_s"] == teleop.DURATION_S

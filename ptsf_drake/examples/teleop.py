@@ -94,6 +94,9 @@ METHOD_LABELS = {
 PERIOD_S = 2e-3
 """The IK's and the filter's period (both run at 500 Hz)."""
 PLANT_STEP_S = 1e-3
+DURATION_S = 6.0
+"""Simulated seconds of a headless run: every method arrives within them on
+both robots (the latest, the ESf on the Panda, at 4.42 s; docs/velocity.md)."""
 HOLD_S = 0.25
 """The scripted path waits this long at the start pose."""
 NEAR_CONTACT_M = 0.05
@@ -480,7 +483,7 @@ def simulate_teleop(
     robot: str = "baxter",
     method: str = "ptsf",
     *,
-    duration_s: float = 4.0,
+    duration_s: float = DURATION_S,
     move_s: float = 2.5,
     period_s: float = PERIOD_S,
     k_vx: float = K_VX,
@@ -542,7 +545,46 @@ def simulate_teleop(
         # filter's initialization tick
         run.summary["h_min"] = float(diag[sl["h"]].min())
         run.summary["qp_failures"] = int(diag[sl["qp_failures"]].max())
+        status = diag[sl["qp_status"]][0]
+        failed = np.flatnonzero(status != 0)
+        run.summary["qp_failures_note"] = qp_failures_note(
+            logs["diagnostics"].sample_times()[1:][failed], status[failed]
+        )
     return run
+
+
+# What the filter commanded on a tick whose QP had no solution (the
+# VelocitySafetyFilter's qp_status; its module docstring).
+_FALLBACKS = {
+    1: "stopped (v = 0, certified: every h unchanged over the tick)",
+    2: "stopped (v = 0, not certified: a moving obstacle approaches)",
+    3: "relaxed (the least violation of the rows)",
+}
+
+
+def qp_failures_note(t: np.ndarray, status: np.ndarray) -> str:
+    """What ``qp_failures`` means for a run: the ticks (times ``t``, statuses
+    ``status`` != 0) whose QP had no solution (the rows, the velocity limits
+    and the acceleration bound could not all hold) and what the filter did.
+    A certified stop is safe; a few are expected where the acceleration
+    bound meets a binding row; uncertified stops or relaxations are not."""
+    if not len(t):
+        return "none: every tick's QP had a solution"
+    kinds = ", ".join(
+        f"{int(np.sum(status == s))} {what}"
+        for s, what in _FALLBACKS.items()
+        if np.any(status == s)
+    )
+    when = ", ".join(f"{x:.3f}" for x in t[:5]) + (" ..." if len(t) > 5 else "")
+    verdict = (
+        "safe: a certified stop keeps every static row exactly"
+        if np.all(status == 1)
+        else "check the run: not every fallback is certified"
+    )
+    return (
+        f"{len(t)} tick(s) whose QP had no solution (the rows with the velocity "
+        f"and acceleration bounds), at t = {when} s: {kinds}; {verdict}"
+    )
 
 
 def _distances(teleop: TeleopDiagram, Q: np.ndarray):
@@ -671,24 +713,36 @@ def _median_max(seconds) -> dict:
 
 
 def compare(
-    robot: str = "baxter", *, duration_s: float = 4.0, move_s: float = 2.5,
+    robot: str = "baxter", *, duration_s: float = DURATION_S, move_s: float = 2.5,
     k_vx: float = K_VX, acceleration_limit: float = ACCELERATION_LIMIT,
-    tick_samples: int = 200,
+    tick_samples: int = 200, progress: bool = False,
 ) -> list[dict]:  # fmt: skip
     """The four methods (``METHODS``) on the same scene and scripted path:
-    each run's :func:`measure` summary and ticks."""
-    return [
-        simulate_teleop(
-            robot,
-            m,
-            duration_s=duration_s,
-            move_s=move_s,
-            k_vx=k_vx,
-            acceleration_limit=acceleration_limit,
-            tick_samples=tick_samples,
-        ).summary
-        for m in METHODS
-    ]
+    each run's :func:`measure` summary and ticks. ``progress``: a line on
+    stderr as each method starts and ends."""
+    rows = []
+    start = time.perf_counter()
+    for k, m in enumerate(METHODS, 1):
+        if progress:
+            print(f"[{k}/{len(METHODS)}] {METHOD_LABELS[m]} ...", file=sys.stderr)
+        rows.append(
+            simulate_teleop(
+                robot,
+                m,
+                duration_s=duration_s,
+                move_s=move_s,
+                k_vx=k_vx,
+                acceleration_limit=acceleration_limit,
+                tick_samples=tick_samples,
+            ).summary
+        )
+        if progress:
+            print(
+                f"[{k}/{len(METHODS)}] done, {time.perf_counter() - start:.0f} s "
+                "elapsed",
+                file=sys.stderr,
+            )
+    return rows
 
 
 def _fmt(x, digits=1):
@@ -733,7 +787,8 @@ def main(argv=None) -> int:
     parser.add_argument("--meshcat", action="store_true", help="sliders, h bars")
     parser.add_argument(
         "--duration", type=finite_float, default=None,
-        help="simulated seconds (default 4; 60 with --meshcat)",
+        help=f"simulated seconds (default {DURATION_S:g}: every method arrives; "
+        "60 with --meshcat)",
     )  # fmt: skip
     parser.add_argument(
         "--move", type=finite_float, default=2.5,
@@ -755,7 +810,7 @@ def main(argv=None) -> int:
             raise ConfigurationError("--compare runs headless: drop --meshcat")
         duration = args.duration
         if duration is None:
-            duration = 60.0 if args.meshcat else 4.0
+            duration = 60.0 if args.meshcat else DURATION_S
         _check_positive(duration, "--duration")
         _check_positive(args.move, "--move")
         _check_positive(args.k_vx, "--k-vx")
@@ -767,6 +822,7 @@ def main(argv=None) -> int:
                 move_s=args.move,
                 k_vx=args.k_vx,
                 acceleration_limit=args.acceleration_limit,
+                progress=True,
             )
             table = comparison_markdown(rows)
             print(table, end="")
