@@ -14,7 +14,7 @@ import math
 import pytest
 
 from ptsf_drake.baxter.model import MakeBaxterPlant
-from ptsf_drake.tools import bench
+from ptsf_drake.tools import bench, scale_bench
 from ptsf_drake.tools.scale_bench import ARM_SPHERES, NEAR_JOINT_PAIRS, QUICK_RUNS
 
 
@@ -103,3 +103,17 @@ def test_a_baseline_is_drawn_and_a_bad_one_is_refused(quick, tmp_path, capsys):
     assert exit_info.value.code == 2
     err = capsys.readouterr().err
     assert "--baseline" in err and "bad.json" in err and "Traceback" not in err
+
+
+def test_without_output_dir_it_writes_a_new_stamped_dir_under_out(
+    quick, tmp_path, monkeypatch
+):
+    """Like python -m ptsf_drake.run: out/scale-<stamp>/, never the cwd."""
+    _, res = quick
+    monkeypatch.setattr(scale_bench, "run_scale", lambda *a, **k: dict(res))
+    monkeypatch.chdir(tmp_path)
+    assert bench.main(["--scale", "--quick"]) == 0
+    assert [p.name for p in tmp_path.iterdir()] == ["out"]
+    (out,) = (tmp_path / "out").iterdir()
+    assert out.name.startswith("scale-")
+    assert sorted(p.name for p in out.iterdir()) == ["scale.json", "scale_ticks.png"]

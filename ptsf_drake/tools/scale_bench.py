@@ -61,6 +61,7 @@ from pydrake.systems.framework import Diagram, DiagramBuilder
 from pydrake.systems.primitives import ConstantVectorSource, LogVectorOutput
 
 from ptsf_drake.baxter.model import AddBaxterPlantSceneGraph, AddBaxterRightArm
+from ptsf_drake.baxter.outputs import stamped_dir
 from ptsf_drake.baxter.scenario import Q_GOAL, Q_START, Scenario
 from ptsf_drake.baxter.simulation import simulate
 from ptsf_drake.cli import exit_on_error, make_parser, positive_int
@@ -605,8 +606,9 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--output-dir",
         metavar="DIR",
-        default=".",
-        help="where scale.json and scale_ticks.png go (default: here)",
+        default=None,
+        help="where scale.json and scale_ticks.png go (default: a new "
+        "out/scale-YYYYmmdd-HHMMSS, as python -m ptsf_drake.run writes)",
     )
     parser.add_argument(
         "--baseline",
@@ -635,7 +637,7 @@ def main(argv=None) -> int:
             argv if argv is not None else sys.argv[1:]
         )
         print(format_table(res))
-        out_dir = Path(args.output_dir)
+        out_dir = Path(args.output_dir) if args.output_dir else stamped_dir("scale")
         out_dir.mkdir(parents=True, exist_ok=True)
         text = json.dumps(res, indent=2) + "\n"
         (out_dir / "scale.json").write_text(text)
