@@ -262,7 +262,7 @@ def test_non_finite_input_port_is_refused(plant, port, value):
 BAD_FILES = [
     ("c: [1.2\n", r"cannot be read as YAML: while parsing a flow sequence"),
     ("c: 1.2\nc: 2.0\n", r"duplicate key 'c'"),
-    ("colour: red\n", r"\['colour'\] were unknown"),
+    ("colour: red\n", r"unknown scenario field\(s\) colour; allowed: filter"),
     (
         "spheres:\n  - center_m: [0.7, -0.4, 0.2]\n    radius: 0.1\n",
         r"spheres\[0\] has unknown keys radius \(allowed: center_m, radius_m\)",
@@ -278,6 +278,8 @@ BAD_FILES = [
         r"boxes\[0\] has unknown keys colour \(allowed: center_m, half_extents_m",
     ),
     ("filter: esf\nrho: -4\n", r"rho=-4.0 must be > 0"),
+    ("radius: 0.1\n", r"unknown scenario field\(s\) radius; allowed: filter, dura"),
+    ("duraton_s: 3\n", r"duraton_s \(did you mean duration_s\?\); allowed: .*rho"),
     ("", r"must hold a mapping of scenario fields; it holds NoneType"),
     ("- c: 1.2\n", r"it holds list"),
 ]

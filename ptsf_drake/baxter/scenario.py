@@ -25,6 +25,7 @@ obstacles' geometry (the filter's parameters) and the initial state.
 """
 
 import dataclasses
+import difflib
 import itertools
 import math
 import typing
@@ -830,6 +831,15 @@ def _entry_schemas() -> list[tuple[str, type, bool]]:
 def _check_entries(raw: dict, where: str) -> None:
     """Scalar types by name, and list entries without unknown keys (and
     naming all of their fields, where every field is needed)."""
+    fields = [f.name for f in dataclasses.fields(Scenario)]
+    unknown = [str(name) for name in raw if name not in fields]
+    if unknown:
+        close = difflib.get_close_matches(unknown[0], fields, n=1)
+        raise ConfigurationError(
+            f"{where}: unknown scenario field(s) {', '.join(unknown)}"
+            + (f" (did you mean {close[0]}?)" if close else "")
+            + f"; allowed: {', '.join(fields)}, safety_filter"
+        )
     _check_scalars(raw, Scenario, where, "")
     for key, schema, complete in _entry_schemas():
         entries = raw.get(key)
