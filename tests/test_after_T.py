@@ -82,6 +82,7 @@ def test_after_T_the_tool_rests_on_the_table_at_the_goal(past_T):
     assert np.abs(log.tau_safe[after]).max() <= 1.5 * np.abs(log.tau_safe[:k_T]).max()
 
 
+@pytest.mark.slow  # a 6-s run past T through the CLI (5 s)
 def test_cli_runs_past_T(tmp_path, capsys):
     out = tmp_path / "run"
     assert (

@@ -336,6 +336,7 @@ def test_without_the_guard_the_commander_drives_into_the_obstacles(unguarded):
     assert np.abs(result.q[-1] - Q_GOAL).max() < 1e-2
 
 
+@pytest.mark.slow  # a closed loop over LCM (3-4 s)
 def test_through_the_bus_the_guard_keeps_every_row_safe(config, unguarded):
     result, h, core = _loop(config)
     assert core.counters.filtered == len(result.t) and core.counters.qp_not_solved == 0
@@ -733,6 +734,7 @@ def test_velocity_mode_keeps_a_velocity_servoed_arm_out_of_the_box(velocity_conf
     assert h[:, :3].min() < 0.01  # it did reach the box
 
 
+@pytest.mark.slow  # a closed loop over LCM (3 s)
 def test_velocity_mode_through_the_bus_keeps_every_row_safe(velocity_config):
     # The arm servoing velocity commands stiffly (SimArm's velocity mode), the
     # commander's velocity sweep through the box and the ball.

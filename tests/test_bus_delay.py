@@ -136,6 +136,7 @@ def test_at_the_measured_age_the_pd_goes_unstable_and_the_inertia_gains_track(pl
     assert peak["inertia"] < 1.1 * sweep_peak, peak
 
 
+@pytest.mark.slow  # a closed loop over LCM (8 s)
 def test_through_the_bus_at_the_measured_age_the_guard_keeps_every_row_safe(plant):
     # The cross-process failure, in one process: the guard behind the PD
     # commander at the measured age swings the arm (tens of rad/s there).

@@ -6,6 +6,7 @@ from ptsf_drake.bus.config import LoadGuardConfig
 from ptsf_drake.tools import bus_study
 
 
+@pytest.mark.slow  # a lockstep bus case (3-4 s)
 def test_a_delayed_case_with_the_mass_shaped_commander_stays_safe():
     config = LoadGuardConfig(str(bus_study._ROOT / "models" / "panda_guard.yaml"))
     cases = bus_study._cases(config.safety_filter.period_s)
@@ -16,6 +17,7 @@ def test_a_delayed_case_with_the_mass_shaped_commander_stays_safe():
     assert h.min() < -1e-4  # the sweep goes into the box without the guard
 
 
+@pytest.mark.slow  # a lockstep bus case (4 s)
 def test_the_velocity_mode_case_servoes_the_arm_behind_the_guard(capsys):
     config = LoadGuardConfig(str(bus_study._ROOT / "models" / "panda_guard.yaml"))
     config.mode = "velocity"

@@ -257,6 +257,7 @@ def _series():
     return out
 
 
+@pytest.mark.slow  # every figure of four runs (2-3 s each)
 @pytest.mark.parametrize(
     "make",
     [

@@ -113,6 +113,7 @@ def test_free_joint_decelerates_at_friction_over_inertia():
     assert np.all(np.abs(v[t > t_stop + 0.02]) < v_s)
 
 
+@pytest.mark.slow  # a long friction run (4 s)
 def test_energy_lost_is_the_work_of_friction_and_damping():
     plant = MultibodyPlant(time_step=0.0)
     add_planar_arm(plant)

@@ -236,6 +236,7 @@ def test_sliders_change_the_filters_rows_within_one_control_period(meshcat):
         session.Close()
 
 
+@pytest.mark.slow  # real time (6 s)
 def test_the_arm_stays_safe_when_the_sphere_is_pushed_into_its_path(meshcat):
     """The sphere starts out of the way; at 0.8 s a slider pushes it onto the
     reference path. The PTSf dodges it; the nominal alone goes through it."""
@@ -382,6 +383,7 @@ def _simulated_s(out) -> float:
     return float(np.load(out / "log.npz")["t"][-1])
 
 
+@pytest.mark.slow  # real time (10 s)
 def test_cli_interactive_on_dev_null_runs_until_the_duration_limit(tmp_path):
     """Standard input at its end (``< /dev/null``) is not a quit: the session
     simulates until --duration-limit, says so at start, and writes the run."""
@@ -400,6 +402,7 @@ def test_cli_interactive_on_dev_null_runs_until_the_duration_limit(tmp_path):
     assert 0.5 < _simulated_s(out) <= 2.0 + 0.05
 
 
+@pytest.mark.slow  # real time (8 s)
 def test_cli_interactive_ends_cleanly_at_sigterm_and_writes_the_run(tmp_path):
     """No terminal and no limit: the session runs until SIGTERM, which ends it
     like Quit (exit status 0, the run written)."""
@@ -426,6 +429,7 @@ def test_cli_interactive_ends_cleanly_at_sigterm_and_writes_the_run(tmp_path):
     assert summary["scenario"]["sim_duration_s"] == pytest.approx(_simulated_s(out))
 
 
+@pytest.mark.slow  # real time (4 s)
 def test_cli_interactive_on_a_terminal_quits_at_enter(tmp_path):
     """On a terminal (a pseudo-terminal here) Enter ends the session."""
     controller, terminal = pty.openpty()
@@ -508,6 +512,7 @@ def test_sigterm_ends_a_session_and_restores_the_handler(meshcat):
     assert signal.getsignal(signal.SIGTERM) is previous
 
 
+@pytest.mark.slow  # real time (19 s)
 def test_cli_meshcat_keeps_serving_without_a_terminal_until_sigterm(tmp_path):
     """``--meshcat`` serves after the run: without a terminal not until the
     end of /dev/null (at once) but until SIGTERM, or --duration-limit."""

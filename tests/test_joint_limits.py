@@ -144,6 +144,7 @@ def test_without_the_filter_the_joint_passes_its_bound():
     assert q[:, 2].max() > 2.4
 
 
+@pytest.mark.slow  # a full closed loop per filter (3 s)
 @pytest.mark.parametrize("name", sorted(SCHEDULES))
 def test_the_filter_holds_the_bound_and_the_other_joints_converge(name):
     q, q_goal = _closed_loop(SCHEDULES[name])

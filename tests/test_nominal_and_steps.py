@@ -24,6 +24,7 @@ def test_nominal_controller_converges_by_T_from_an_initial_error():
     assert not (log.delta_tau_norm > 0).any()  # no filter in the loop
 
 
+@pytest.mark.slow  # two 6-s runs at 0.5 ms (16-17 s)
 @pytest.mark.parametrize("filter_name, rho", [("ptsf", 4.0), ("esf", 1.5)])
 def test_halving_the_step_changes_the_figures_less_than_their_tolerance(
     filter_name, rho

@@ -104,6 +104,7 @@ def test_cases_cover_the_intended_situations():
     assert 10 <= [c.filter for c in cases].count("esf") <= 25
 
 
+@pytest.mark.slow  # a 6-s random scenario (2-21 s each)
 @pytest.mark.parametrize("i", range(N_CASES))
 def test_random_case_is_rejected_or_safe(i):
     scenario = draw_case(i)
