@@ -22,6 +22,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+pytestmark = pytest.mark.slow  # a headless browser on full runs (20-50 s each)
+
 CHROMIUM_FLAGS = [
     "--headless",
     "--no-sandbox",

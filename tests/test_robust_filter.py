@@ -352,6 +352,7 @@ def test_relaxation_of_joint_and_cartesian_rows_minimises_the_violation():
     assert np.linalg.norm(tau - tau_nom) > 1.0
 
 
+@pytest.mark.slow  # a brute-force search (6 s)
 def test_relaxation_with_torque_limits_too_small_matches_a_brute_force_search():
     """The tip heading for a wall faster than 1 N m per joint can stop it."""
     plant = make_planar_arm()
@@ -595,6 +596,7 @@ def _kkt_residual(nu, nu_nom, A, a, G=None, lo=None, hi=None):
     return nnls(C[active].T, nu - nu_nom)[1] if active.any() else 0.0
 
 
+@pytest.mark.slow  # many random QPs (5 s)
 def test_relaxation_of_feasible_qps_on_random_baxter_states(baxter):
     """Random states, joint-limit rows mixed with ten Cartesian rows, the
     solver failing every time: wherever the QP is feasible (decided by a
