@@ -11,10 +11,19 @@ ptsf_drake/bus/guard.py and docs/hardware.md. Every tick goes to the log
 (JSON lines, flushed every ``log_flush_ticks``); on Ctrl-C, SIGTERM or
 ``--duration`` it writes the summary (counts: ticks, holds, malformed, stale,
 missed deadlines) to the log and to stdout as one JSON line.
+
+A fault's line (status stale, status back, nominal stale, nominal back) is
+printed the first ``SHOWN`` times of its kind; later ones are counted, not
+printed, and the summary's ``stale_status_note`` says how many there were
+and what they mean: on a loaded machine the statuses arrive late in
+stretches (the arm's process falls behind its period), the guard stops
+publishing and the driver's command expiry holds the arm, each time.
 """
 
 import argparse
+import collections
 import json
+import logging
 import signal
 import sys
 import time
@@ -24,6 +33,40 @@ from ptsf_drake.bus.log import TickLog
 from ptsf_drake.bus.node import GuardNode, OpenLcm
 from ptsf_drake.cli import positive_float
 from ptsf_drake.errors import PtsfError
+
+SHOWN = 3
+"""Lines printed per kind of fault; the rest are counted (module docstring)."""
+
+
+class _FirstFew(logging.Filter):
+    """Passes the first ``SHOWN`` records of each kind (the message's first
+    two words), marks the last one shown, drops the rest."""
+
+    def __init__(self):
+        super().__init__()
+        self.counts = collections.Counter()
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        kind = " ".join(record.getMessage().split()[:2])
+        self.counts[kind] += 1
+        if self.counts[kind] == SHOWN:
+            record.msg = f"{record.getMessage()} (further '{kind}' lines not printed)"
+            record.args = ()
+        return self.counts[kind] <= SHOWN
+
+
+def stale_status_note(events: int, period_s: float) -> str:
+    """What the summary's ``stale_status_events`` means."""
+    if not events:
+        return "none: a status arrived every period"
+    return (
+        f"{events} stretch(es) with no status for longer than the stale window "
+        f"(a few periods of {period_s * 1e3:g} ms): the arm's process fell behind "
+        "(a busy machine does this), the guard published nothing and the "
+        "driver's command expiry held the arm; each resumed on the next status. "
+        "Not a safety fault; alarming on a quiet machine or a real arm, where "
+        "statuses must not stop"
+    )
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -78,6 +121,8 @@ def main(argv=None) -> int:
         log=log,
     )
     signal.signal(signal.SIGTERM, signal.default_int_handler)  # as Ctrl-C
+    first_few = _FirstFew()
+    logging.getLogger("ptsf_drake.bus").addFilter(first_few)
     print(
         json.dumps({"ready": True, "status": ch.status, "command": ch.command}),
         flush=True,
@@ -91,9 +136,13 @@ def main(argv=None) -> int:
     finally:
         summary = core.Summary()
         summary["published"] = node.published
+        summary["stale_status_note"] = stale_status_note(
+            core.counters.stale_status_events, core.period_s
+        )
         if log is not None:
             log.Close(summary)
         print(json.dumps({"summary": summary}), flush=True)
+        logging.getLogger("ptsf_drake.bus").removeFilter(first_few)
     return 0
 
 

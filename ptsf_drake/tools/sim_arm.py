@@ -14,7 +14,8 @@ compensation and damping after ``--expire-s`` without a fresh command) and
 steps the plant, sleeping to keep real time. The fault options act on its
 side of the bus: commands applied N periods late, statuses or commands
 dropped at random (seeded), all dropped in bursts. At exit it prints one
-JSON line: ticks, the watchdog's ticks, overruns (periods it ran late),
+JSON line: ticks, the watchdog's ticks, overruns (periods it ran late, with
+``real_time_factor`` and ``overruns_note`` saying what they mean),
 dropped messages and the status-to-command latency (median, p99, max, in
 ms: from a status's publication to the arrival of the command answering it,
 matched by utime); ``--record`` saves t, q, v, the watchdog flags and the
@@ -128,6 +129,21 @@ def _stats(latencies_s) -> dict:
     }
 
 
+def overruns_note(overruns: int, ticks: int) -> str:
+    """What the summary's ``overruns`` (periods that ended more than a period
+    after their deadline) means."""
+    if not overruns:
+        return "none: every period on time"
+    return (
+        f"{overruns} of {ticks} periods ended more than a period late: the "
+        "simulation ran slower than real time (the machine is busy; once behind, "
+        "every later period counts, as the deadlines are the wall clock's). The "
+        "arm's physics is the same; its statuses come slower, so the latency "
+        "figures read against a slower arm. Not a safety fault; on a quiet "
+        "machine expect 0"
+    )
+
+
 def main(argv=None) -> int:
     parser = _parser()
     args = parser.parse_args(argv)
@@ -206,13 +222,16 @@ def main(argv=None) -> int:
                 overruns += 1
     except KeyboardInterrupt:
         pass
+    wall_s = time.monotonic() - start
     summary = dict(
         ticks=len(t),
-        wall_s=time.monotonic() - start,
+        wall_s=wall_s,
         watchdog_ticks=arm.watchdog_ticks,
         commanded_ticks=arm.commanded_ticks,
         malformed_commands=arm.malformed,
         overruns=overruns,
+        real_time_factor=(t[-1] - t[0]) / wall_s if len(t) > 1 else None,
+        overruns_note=overruns_note(overruns, len(t)),
         dropped_status=status_link.dropped,
         dropped_command=command_link.dropped,
         latency=_stats(latencies),
