@@ -14,6 +14,7 @@ import contextlib
 import os
 import re
 import shutil
+import shlex
 import signal
 import subprocess
 from pathlib import Path
@@ -93,7 +94,7 @@ def as_run(line: str) -> str:
         return line
     for pattern, reason in SKIP:
         if re.search(pattern, line.strip()):
-            return f": skipped, {reason}: {command!r}"
+            return ": " + shlex.quote(f"skipped ({reason}): {command}")
     background = command.endswith("&") and not command.endswith("&&")
     if background:
         command = command[:-1].rstrip()

@@ -71,6 +71,7 @@ def test_velocity_noise_block_is_seeded_white_and_held_per_tick():
     assert not np.allclose(other.Sample(12), dut.Sample(12))
 
 
+@pytest.mark.slow  # two noisy runs (3 s)
 def test_noisy_run_is_reproducible():
     short = Scenario(velocity_noise_std_rad_s=0.02, noise_seed=3, sim_duration_s=1.0)
     a, b = simulate(short), simulate(short)
@@ -85,6 +86,7 @@ def noisy(request):
     return simulate(Scenario(velocity_noise_std_rad_s=0.02, noise_seed=request.param))
 
 
+@pytest.mark.slow  # noisy 6-s runs (10-12 s)
 def test_safe_under_velocity_noise(noisy, baseline):
     # The noise reaches the controller and the filter (the torques differ).
     assert np.abs(noisy.tau_safe - baseline.tau_safe).max() > 0.1
@@ -104,6 +106,7 @@ def unknown_payload():
     return {m: simulate(Scenario(payload_kg=m)) for m in (0.05, 0.1)}
 
 
+@pytest.mark.slow  # three 6-s payload runs (12 s)
 def test_unknown_payload_penetration_is_bounded_and_linear(unknown_payload):
     """The controller's model lacks the payload: the arm sags and the table row
     (stiffness k0 = c^2 mu2_max^2 at the end) yields in proportion."""
@@ -116,12 +119,14 @@ def test_unknown_payload_penetration_is_bounded_and_linear(unknown_payload):
         assert log.qp_failures == 0 and np.all(np.isfinite(log.tau_safe))
 
 
+@pytest.mark.slow  # two 6-s runs (9 s)
 def test_known_payload_is_exact_again():
     """With the payload in the controller's model the guarantee is back."""
     log = simulate(Scenario(payload_kg=0.1, controller_payload_kg=0.1))
     assert _margin(log) >= -TOLERANCE_M
 
 
+@pytest.mark.slow  # a 6-s run (5 s)
 def test_underestimated_damping_penetration_is_bounded():
     log = simulate(Scenario(controller_damping_scale=0.9))
     assert -3e-3 <= _margin(log) < 0  # a guarantee lost, by millimetres
@@ -151,12 +156,14 @@ def test_saturation_clamps_the_applied_torque_at_the_limits():
         np.testing.assert_allclose(applied, expected)
 
 
+@pytest.mark.slow  # a 6-s run (5 s)
 def test_saturation_does_nothing_below_the_limits(baseline):
     assert np.all(np.abs(baseline.tau_safe) < EFFORT_LIMITS_NM)
     log = simulate(Scenario(torque_saturation=True))
     np.testing.assert_array_equal(log.q, baseline.q)
 
 
+@pytest.mark.slow  # a 6-s saturated run (12 s)
 def test_saturation_binding_with_a_heavy_payload_stays_safe():
     heavy = Scenario(payload_kg=1.5, controller_payload_kg=1.5)
     free = simulate(heavy)
@@ -198,6 +205,7 @@ def test_cli_robustness_options_set_the_scenario():
     assert scenario_from_args(_parser().parse_args([])) == Scenario()
 
 
+@pytest.mark.slow  # a 6-s run through the CLI (5 s)
 def test_cli_noisy_run_reports_the_margin(tmp_path):
     out = tmp_path / "noisy"
     argv = "--velocity-noise 0.02 --noise-seed 1 --sim-duration 2 --quiet"

@@ -47,6 +47,7 @@ def test_the_full_plan_runs_each_scenario_once_and_fills_every_place():
     assert len(plan.cases) < 150  # under 10 minutes on 2 cores
 
 
+@pytest.mark.slow  # a small study and its direct runs (13 s)
 def test_a_small_study_gives_the_rows_of_direct_runs(tmp_path):
     base = Scenario(sim_duration_s=0.6)
     plan = robustness.plan_study(
