@@ -13,8 +13,8 @@ check (every Panda command names ``--extra panda``) is not slow.
 import contextlib
 import os
 import re
-import shutil
 import shlex
+import shutil
 import signal
 import subprocess
 from pathlib import Path

@@ -61,9 +61,15 @@ def test_summary_has_every_field_and_is_json(runs):
     assert runs["none"].summary["filter_tick_us"] is None
 
 
-def test_comparison_runs_the_four_methods_with_every_field():
-    rows = teleop.compare("baxter", duration_s=0.4, move_s=0.3, tick_samples=2)
+def test_comparison_runs_the_four_methods_with_every_field(capsys):
+    rows = teleop.compare(
+        "baxter", duration_s=0.4, move_s=0.3, tick_samples=2, progress=True
+    )
     assert [r["method"] for r in rows] == list(teleop.METHODS)
+    progress = capsys.readouterr().err.splitlines()  # a line as each starts, ends
+    assert [x.split("]")[0] for x in progress if x.startswith("[")] == [
+        f"[{k}/4" for k in (1, 1, 2, 2, 3, 3, 4, 4)
+    ]
     for r in rows:
         assert set(teleop.SUMMARY_FIELDS) <= set(r)
     table = teleop.comparison_markdown(rows).splitlines()

@@ -141,7 +141,8 @@ def main(argv=None) -> int:
     )
     print(" | ".join(header), flush=True)
     table = []
-    for name in names:
+    for k, name in enumerate(names, 1):
+        print(f"[{k}/{len(names)}] {name} ...", file=sys.stderr, flush=True)
         if args.keep:
             folder = Path(args.keep) / name.replace(" ", "_").replace("%", "pc")
             folder.mkdir(parents=True, exist_ok=True)

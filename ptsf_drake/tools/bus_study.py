@@ -172,14 +172,15 @@ def main(argv=None) -> int:
         "goal_error_rad",
         "wall_s",
     )
-    print(" | ".join(header))
+    print(" | ".join(header), flush=True)
     cases = _cases(period)
     names = list(cases) if args.cases == "all" else args.cases.split(",")
-    for name in names:
+    for k, name in enumerate(names, 1):
         faults = cases.get(name)
         start = time.perf_counter()
         if name not in cases:
             p.error(f"--cases: unknown case {name!r}; the cases: {', '.join(cases)}")
+        print(f"[{k}/{len(names)}] {name} ...", file=sys.stderr, flush=True)
         result, h, core = RunCase(
             config, args.duration, gains=args.commander_gains, **faults
         )
