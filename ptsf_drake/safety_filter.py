@@ -112,6 +112,7 @@ from pydrake.systems.framework import (
 )
 
 from ptsf_drake.barriers import JointLimitBarrier, PointBarrier
+from ptsf_drake.barriers.base import format_h
 from ptsf_drake.engine import (  # noqa: F401 (the status codes, re-exported)
     _PHASES,
     QP_FAILED_FEASIBLE_FALLBACK,
@@ -440,7 +441,7 @@ class SafetyFilter(ObstacleInputs, LeafSystem):
         if self._m:
             _, _, h, hdot = self.CalcRows(t, q, v, context)
             unsafe = [
-                f"{self._barriers[i].label} (h={h[i]:.6g})"
+                f"{self._barriers[i].label} (h={format_h(self._barriers[i], h[i])})"
                 for i in range(self._m)
                 if not h[i] > 0
             ]

@@ -88,6 +88,7 @@ from pydrake.systems.framework import (
 )
 
 from ptsf_drake.barriers import JointLimitBarrier
+from ptsf_drake.barriers.base import format_h
 from ptsf_drake.barriers.blocks import RowSet, block_type_of, build_row_set
 from ptsf_drake.errors import (
     ConfigurationError,
@@ -487,7 +488,7 @@ class VelocitySafetyFilter(ObstacleInputs, LeafSystem):
                 ws, self._EvalRows(context), context.get_time(), q, self._lo, self._hi
             )
             unsafe = [
-                f"{self._barriers[i].label} (h={ws.h[i]:.6g})"
+                f"{self._barriers[i].label} (h={format_h(self._barriers[i], ws.h[i])})"
                 for i in range(self._m)
                 if not ws.h[i] > 0
             ]

@@ -206,11 +206,13 @@ def test_unsafe_initial_state_raises_through_initialize():
     scenario = Scenario(
         spheres=[SphereSpec(center_m=[0.62, -0.70, 0.0], radius_m=0.05)]
     )
-    with pytest.raises(UnsafeInitialStateError, match=r"violated: sphere0 \(h=-0.002"):
+    with pytest.raises(
+        UnsafeInitialStateError, match=r"violated: sphere0 \(h=-0.002\d* m\^2\)"
+    ):
         _initialize(scenario)
     # The start below the table (z = 0 < 0.01): the table barrier is named.
     scenario = Scenario(planes=[PlaneSpec(offset_m=0.01)])
-    with pytest.raises(UnsafeInitialStateError, match=r"plane0 \(h=-0.0099"):
+    with pytest.raises(UnsafeInitialStateError, match=r"plane0 \(h=-0.0099\d* m\)"):
         _initialize(scenario)
 
 
@@ -464,3 +466,28 @@ def test_cli_subprocess_malformed_yaml_has_no_traceback(tmp_path):
     assert result.stdout == ""
     assert result.stderr.count("\n") == 1 and "Traceback" not in result.stderr
     assert "cannot be read as YAML" in result.stderr
+
+
+def test_h_is_named_with_its_unit():
+    from ptsf_drake.barriers import (
+        JointLimitBarrier,
+        MovingBarrier,
+        PlaneBarrier,
+        SphereBarrier,
+    )
+    from ptsf_drake.barriers.base import format_h
+
+    ball = SphereBarrier(center_m=[0, 0, 0], radius_m=0.1)
+    assert format_h(ball, -0.0025) == "-0.0025 m^2"
+    assert format_h(PlaneBarrier(offset_m=0.0), -0.01) == "-0.01 m"
+    assert format_h(PointBarrier(ball, ControlPoint("tool")), 0.5) == "0.5 m^2"
+    assert format_h(MovingBarrier(shape=ball), 1.0) == "1 m^2"
+    assert format_h(JointLimitBarrier("j", "lower", 0.0), 0.1).endswith(
+        "rad (m: prismatic)"
+    )
+
+    class Squared(SphereBarrier):  # a new h: the sphere's unit is not its
+        def value(self, p):
+            return super().value(p) ** 2
+
+    assert format_h(Squared(center_m=[0, 0, 0], radius_m=0.1), 2.0) == "2"

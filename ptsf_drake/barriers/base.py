@@ -97,6 +97,11 @@ class Barrier(ABC):
 
     name: str = "barrier"
 
+    h_unit: str | None = None
+    """The unit of h (``"m^2"`` for the sphere's |p - c|^2 - r^2, ``"m"`` for
+    the plane's distance), named with h in error messages; None: unknown (a
+    user's shape that does not say; a subclass that redefines h)."""
+
     parameter_fields: tuple[tuple[str, tuple[int, ...]], ...] = ()
     """The obstacle's geometry: (constructor keyword, array shape) pairs, in
     the order of :meth:`parameters`. Empty: the geometry is fixed when the
@@ -122,6 +127,8 @@ class Barrier(ABC):
             cls.fill_row = Barrier.fill_row  # a new h: the generic row
         if "block_type" not in own and redefines_h:
             cls.block_type = GenericShapeRows  # a new h: the generic rows
+        if "h_unit" not in own and redefines_h:
+            cls.h_unit = None  # a new h: the parent's unit may not be its
         if "parameter_fields" not in own and (redefines_h or "__init__" in own):
             # A new h or constructor: the parent's fields may not describe it.
             cls.parameter_fields = ()
@@ -348,3 +355,12 @@ class GenericShapeRows(ShapeRows):
 
 
 Barrier.block_type = GenericShapeRows
+
+
+def format_h(row, h: float) -> str:
+    """``h`` of a filter row with its unit where the row knows it (the
+    shape's ``h_unit``: ``"0.0123 m^2"``), for error messages."""
+    unit = getattr(row, "h_unit", None)
+    if unit is None and hasattr(row, "barrier"):
+        unit = getattr(row.barrier, "h_unit", None)
+    return f"{h:.6g} {unit}" if unit else f"{h:.6g}"

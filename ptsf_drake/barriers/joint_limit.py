@@ -127,6 +127,7 @@ class JointLimitBarrier:
         return joint.velocity_start()
 
     block_type = JointLimitRows
+    h_unit = "rad (m: prismatic)"
     """Its rows are a :class:`JointLimitRows` block (``barriers/blocks.py``)."""
 
 

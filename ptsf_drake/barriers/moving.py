@@ -66,6 +66,10 @@ class MovingBarrier(Barrier):
     def inflation_m(self) -> float:
         return self.shape.inflation_m
 
+    @property
+    def h_unit(self) -> str | None:
+        return self.shape.h_unit
+
     def value(self, p):
         return self.shape.value(p)
 

@@ -35,6 +35,7 @@ class PlaneBarrier(Barrier):
     parameter_fields = (("normal", (3,)), ("offset_m", (1,)))
     inflated_field = "offset_m"
     block_type = PlaneRows
+    h_unit = "m"
 
     def __init__(self, *, normal=(0.0, 0.0, 1.0), offset_m: float, name="plane"):
         n = as_vector3(normal, "normal")

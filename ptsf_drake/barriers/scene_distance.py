@@ -239,6 +239,7 @@ class SceneDistanceBarrier:
     name: str = ""
 
     block_type = SceneDistanceRows
+    h_unit = "m"
 
     def __post_init__(self):
         if not isinstance(self.scene_graph, SceneGraph):

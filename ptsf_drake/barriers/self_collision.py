@@ -103,6 +103,7 @@ class SelfCollisionBarrier:
         return self.name or f"{self.point_a.frame}|{self.point_b.frame}"
 
     block_type = SelfCollisionRows
+    h_unit = "m^2"
     """The filter computes these rows together (:class:`SelfCollisionRows`)."""
 
     def bind_row(

@@ -132,6 +132,7 @@ class BoxBarrier(Barrier):
     )
     inflated_field = "clearance_m"
     block_type = BoxRows
+    h_unit = "m^2"
 
     def __init__(
         self,
@@ -350,6 +351,7 @@ class CapsuleBarrier(_SegmentShape):
     parameter_fields = (("start_m", (3,)), ("end_m", (3,)), ("radius_m", (1,)))
     inflated_field = "radius_m"
     block_type = CapsuleRows
+    h_unit = "m^2"
 
     def __init__(
         self,
@@ -461,6 +463,7 @@ class CylinderBarrier(_SegmentShape):
     )
     inflated_field = "clearance_m"
     block_type = CylinderRows
+    h_unit = "m^2"
 
     def __init__(
         self,

@@ -36,6 +36,7 @@ class SphereBarrier(Barrier):
     parameter_fields = (("center_m", (3,)), ("radius_m", (1,)))
     inflated_field = "radius_m"
     block_type = SphereRows
+    h_unit = "m^2"
 
     def __init__(self, *, center_m, radius_m: float, name: str = "sphere"):
         self.center_m = as_vector3(center_m, "center_m")
