@@ -25,6 +25,7 @@ def ptsf_run(tmp_path_factory):
     return out, result
 
 
+@pytest.mark.slow  # the paper's 6-s run in a subprocess (10-24 s)
 def test_paper_run_meets_the_reproduction_figures(ptsf_run):
     out, result = ptsf_run
     summary = json.loads((out / "summary.json").read_text())
@@ -44,6 +45,7 @@ def test_paper_run_meets_the_reproduction_figures(ptsf_run):
     assert "table gap at T" in result.stdout
 
 
+@pytest.mark.slow  # the paper's 6-s run in a subprocess
 def test_log_arrays(ptsf_run):
     out, _ = ptsf_run
     log = np.load(out / "log.npz")
@@ -67,6 +69,7 @@ def test_log_arrays(ptsf_run):
     assert log["h"][-1, 1] == pytest.approx(summary["final_table_gap_m"], abs=1e-9)
 
 
+@pytest.mark.slow  # two 6-s runs in subprocesses (20 s)
 def test_sphere_dz_and_esf_options(tmp_path):
     out = tmp_path / "esf"
     result = _run(
@@ -90,6 +93,7 @@ def test_sphere_dz_and_esf_options(tmp_path):
     assert summary["final_table_gap_m"] > 5e-3  # the low-gain ESf stays above
 
 
+@pytest.mark.slow  # a subprocess each (6-11 s)
 @pytest.mark.parametrize(
     "args, needle",
     [
@@ -110,6 +114,7 @@ def test_bad_arguments_exit_2_with_one_line(tmp_path, args, needle):
     assert not (tmp_path / "o").exists()
 
 
+@pytest.mark.slow  # a subprocess (7 s)
 def test_malformed_scenario_file(tmp_path):
     bad = tmp_path / "bad.yaml"
     bad.write_text("filter: ptsf\nno_such_key: 3\n")
@@ -118,6 +123,7 @@ def test_malformed_scenario_file(tmp_path):
     assert "no_such_key" in result.stderr and "Traceback" not in result.stderr
 
 
+@pytest.mark.slow  # the paper's 6-s run in a subprocess, twice
 def test_refuses_to_overwrite_an_earlier_run(ptsf_run):
     out, _ = ptsf_run
     before = (out / "summary.json").read_text()

@@ -69,10 +69,12 @@ def test_arm4_kinematics_match_its_drawing():
     np.testing.assert_allclose(p, [0.4 + 0.35 + 0.12, 0, 0.3], atol=1e-12)
 
 
+@pytest.mark.slow  # docs/api.md's 4-s example run (10 s)
 def test_without_the_filter_the_tool_goes_through_the_ball(unfiltered):
     assert unfiltered["min_distance_m"]["tool"] < -0.05
 
 
+@pytest.mark.slow  # docs/api.md's 4-s example run (10 s)
 def test_with_the_filter_every_point_stays_out_and_the_goal_is_reached(filtered):
     assert min(filtered["min_distance_m"].values()) >= -5e-4
     q = filtered["q"]
@@ -90,6 +92,7 @@ def test_with_the_filter_every_point_stays_out_and_the_goal_is_reached(filtered)
     assert np.all(q >= lo - 1e-3) and np.all(q <= hi + 1e-3)
 
 
+@pytest.mark.slow  # docs/api.md's 4-s example run
 def test_rows_of_the_example_are_labelled(filtered):
     labels = [b.label for b in filtered["safety_filter"].barriers]
     assert labels[:4] == [

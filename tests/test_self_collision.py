@@ -373,6 +373,7 @@ def _fold_run(filtered):
     return closest, q
 
 
+@pytest.mark.slow  # a closed loop with self-collision rows (6 s)
 def test_filter_keeps_a_folding_arm_off_itself():
     unfiltered, _ = _fold_run(False)
     filtered, q = _fold_run(True)

@@ -93,6 +93,7 @@ def _closed_loop(plane, v0, schedule, duration_s=3.0):
     return np.array(h)
 
 
+@pytest.mark.slow  # a 6-s run (5 s)
 def test_esf_accepts_a_safe_start_the_ptsf_factorisation_refused():
     # hdot(0) = -1.5 rho h(0): hdot + rho h < 0 but hdot + 2 rho h > 0.
     _, plane, v0 = _plane_and_start(-1.5 * RHO)
