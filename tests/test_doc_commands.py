@@ -1,13 +1,14 @@
 """Every shell command of README.md and docs/*.md runs as written.
 
 Each fenced ``bash`` block is run, in the order of the page, as one bash
-script (``set -eo pipefail``) in a scratch copy of the project, so outputs
-and ``cp ... docs/`` land there; its ``.venv`` is the one this test runs in,
-and ``UV_NO_SYNC=1`` says the README's set-up is done (``uv run`` leaves the
-environment as it is). A long command gets a short-duration option appended
-(``SHORTER``: argparse keeps an option's last value); a line that cannot run
-unattended is replaced by ``:`` (``SKIP``, with the reason). The static
-check (every Panda command names ``--extra panda``) is not slow.
+script (``set -eo pipefail``, job control on) in a scratch copy of the
+project, so outputs and ``cp ... docs/`` land there; its ``.venv`` is the one
+this test runs in, and ``UV_NO_SYNC=1`` says the README's set-up is done
+(``uv run`` leaves the environment as it is). A long command gets a
+short-duration option appended (``SHORTER``: argparse keeps an option's last
+value); a line that cannot run unattended is replaced by ``:`` (``SKIP``,
+with the reason). The static check (every Panda command names
+``--extra panda``) is not slow.
 """
 
 import contextlib
@@ -50,6 +51,14 @@ SHORTER = [
     (r"ptsf_drake\.tools\.robustness\b", " --quick"),
     (r"ptsf_drake\.tools\.sim_arm\b", " --duration 2"),
 ]
+# Job control on (``set -m``), as in a terminal: a background job is its
+# own process group and takes Ctrl-C (``kill -INT %1``; without it bash
+# starts background jobs with SIGINT ignored). At exit, the jobs a block
+# left running are stopped.
+HEADER = (
+    "set -eo pipefail\nset -m\n"
+    "trap 'for p in $(jobs -p); do kill -TERM -- -$p 2>/dev/null; done' EXIT\n"
+)
 # Files the pages' commands name as the user's own.
 USER_FILES = {
     "short.yaml": "sim_duration_s: 0.3\n",
@@ -166,7 +175,7 @@ def test_every_command_of_the_page_runs_as_written(page, scratch):
     env = dict(os.environ, UV_NO_SYNC="1", MPLBACKEND="Agg")
     env.pop("CI", None)
     for start, lines in bash_blocks(page):
-        script = "set -eo pipefail\n" + "\n".join(as_run(x) for x in lines) + "\n"
+        script = HEADER + "\n".join(as_run(x) for x in lines) + "\n"
         process = subprocess.Popen(
             ["bash", "-c", script],
             cwd=scratch,
@@ -177,7 +186,7 @@ def test_every_command_of_the_page_runs_as_written(page, scratch):
             start_new_session=True,
         )
         try:
-            out, _ = process.communicate(timeout=900)
+            out, _ = process.communicate(timeout=600)
         finally:  # background commands the block left running
             with contextlib.suppress(ProcessLookupError):
                 os.killpg(process.pid, signal.SIGTERM)
