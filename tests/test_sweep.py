@@ -112,6 +112,7 @@ def test_csv_round_trip(serial_rows, tmp_path):
             )
 
 
+@pytest.mark.slow  # a process pool (8 s)
 def test_process_pool_gives_the_serial_results(serial_rows):
     variants, rows = serial_rows
     pooled = run_sweep(variants[:3], base=SHORT, max_workers=2, progress=False)
@@ -120,6 +121,7 @@ def test_process_pool_gives_the_serial_results(serial_rows):
     assert len({r["worker"] for r in pooled} - {rows[0]["worker"]}) >= 1
 
 
+@pytest.mark.slow  # a local Dask cluster (4 s)
 def test_dask_local_cluster_gives_the_serial_results(serial_rows):
     distributed = pytest.importorskip("distributed")
     variants, rows = serial_rows
@@ -150,6 +152,7 @@ def _cli(*args, cwd):
     )
 
 
+@pytest.mark.slow  # a sweep through the CLI (7 s)
 def test_cli_writes_the_table_figure_and_summary(tmp_path):
     out = tmp_path / "sweep"
     r = _cli(
@@ -245,6 +248,7 @@ def test_runs_guarding_several_points_report_every_points_distance():
     assert row["outcome"] == "collided"
 
 
+@pytest.mark.slow  # a Dask cluster of two processes (22 s)
 def test_cli_on_a_two_process_dask_cluster_on_loopback(serial_rows, tmp_path):
     pytest.importorskip("distributed")
     out = tmp_path / "dask"

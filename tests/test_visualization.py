@@ -375,6 +375,7 @@ def _cli(tmp_path, *args, name):
     return out, result.stdout
 
 
+@pytest.mark.slow  # a Meshcat run through the CLI (4 s)
 @pytest.mark.parametrize("fast", [False, True], ids=["live", "fast"])
 def test_cli_meshcat_records_the_run_and_stops_serving_at_the_limit(tmp_path, fast):
     scenario = tmp_path / "short.yaml"

@@ -85,6 +85,7 @@ def test_torque_rows_are_always_given_and_infeasible_rows_fail():
     assert qp.Solve(A, lb, np.zeros(n)).nu is None
 
 
+@pytest.mark.slow  # a whole-arm closed loop (3 s)
 def test_a_whole_arm_filter_on_a_working_set_gives_the_full_qps_torque():
     """Closed loop of a 9-point arm among 20 spheres and a table (189 rows):
     every tick's tau_safe equals the tick computed with one program of all
