@@ -139,10 +139,13 @@ def test_the_runner_shortens_and_skips_as_listed():
     )
     guard = "uv run python -m ptsf_drake.tools.sim_arm --duration 10 &"
     assert as_run(guard).endswith("--duration 10 --duration 2 &")
-    assert as_run("sudo apt-get install chromium").startswith(": skipped")
+    assert as_run("sudo apt-get install chromium").startswith(": 'skipped (")
     assert as_run(SETUP_PREFIX + "uv run --locked --extra dev pytest").startswith(
-        ": skipped"
+        ": 'skipped (the test suite itself)"
     )
+    # The skip line is one quoted word for bash, whatever the reason holds.
+    skipped = as_run("uv run --extra dev pytest -m 'slow or not slow'")
+    assert subprocess.run(["bash", "-n", "-c", skipped]).returncode == 0
     assert as_run(SETUP_PREFIX + "uv run x").startswith("uv run x")
     assert [n for n, _ in bash_blocks(ROOT / "README.md")]  # it found blocks
 
