@@ -25,6 +25,7 @@ from pydrake.systems.framework import (
     ValueProducer,
 )
 
+from ptsf_drake.barriers.base import format_h
 from ptsf_drake.engine import FilterEngine
 from ptsf_drake.errors import (
     ConfigurationError,
@@ -152,7 +153,7 @@ class FilterSystem(ObstacleInputs, LeafSystem):
 
     def _CheckInitialRows(self, h) -> None:
         unsafe = [
-            f"{self._barriers[i].label} (h={h[i]:.6g})"
+            f"{self._barriers[i].label} (h={format_h(self._barriers[i], h[i])})"
             for i in range(self._m)
             if not h[i] > 0
         ]

@@ -97,7 +97,7 @@ def _h(plant, context, barrier, q):
     world = plant.world_frame()
     p = [
         plant.CalcPointsPositions(
-            context, plant.GetFrameByName(c.frame), np.reshape(c.p_BQ, (3, 1)), world
+            context, plant.GetFrameByName(c.frame), np.reshape(c.p_BQ_m, (3, 1)), world
         )[:, 0]
         for c in (barrier.point_a, barrier.point_b)
     ]
@@ -373,6 +373,7 @@ def _fold_run(filtered):
     return closest, q
 
 
+@pytest.mark.slow  # a closed loop with self-collision rows (6 s)
 def test_filter_keeps_a_folding_arm_off_itself():
     unfiltered, _ = _fold_run(False)
     filtered, q = _fold_run(True)

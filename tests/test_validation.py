@@ -43,8 +43,8 @@ BAD_SCENARIOS = [
     ({"c": -1.2}, r"c=-1.2 must be"),
     ({"mu2_max": 0.5}, r"mu2_max=0.5 must be >= 1"),
     ({"mu2_blend": 20.0}, r"mu2_blend=20.0 must be .*in \[0, 2 \(mu2_max - 1\)\]"),
-    ({"rho": 0.0}, r"rho=0.0 must be > 0"),
-    ({"rho": math.inf}, r"rho=inf must be a finite number"),
+    ({"filter": "esf", "rho": 0.0}, r"rho=0.0 must be > 0"),
+    ({"filter": "esf", "rho": math.inf}, r"rho=inf must be a finite number"),
     ({"c": math.nan}, r"c=nan must be a finite number"),
     ({"nominal_k": True}, r"nominal_k=True must be a finite number"),
     ({"c": "1.2"}, r"c='1.2' must be a finite number"),
@@ -98,6 +98,18 @@ def test_bad_scenario_is_refused_naming_the_value(changes, message):
         Scenario(**changes).validate()
     with pytest.raises(ValueError, match=message):  # also from the builder
         MakeStudyDiagram(Scenario(**changes))
+
+
+@pytest.mark.parametrize(
+    "changes",
+    [
+        {"filter": "ptsf", "rho": -1.0},
+        {"filter": "esf", "c": -1.0},
+        {"filter": "none", "rho": 0.0, "c": 0.0},
+    ],
+)
+def test_a_gain_the_filter_does_not_use_is_not_checked(changes):
+    assert Scenario(**changes).validate().filter == changes["filter"]
 
 
 def test_the_default_scenario_is_valid():
@@ -194,11 +206,13 @@ def test_unsafe_initial_state_raises_through_initialize():
     scenario = Scenario(
         spheres=[SphereSpec(center_m=[0.62, -0.70, 0.0], radius_m=0.05)]
     )
-    with pytest.raises(UnsafeInitialStateError, match=r"violated: sphere0 \(h=-0.002"):
+    with pytest.raises(
+        UnsafeInitialStateError, match=r"violated: sphere0 \(h=-0.002\d* m\^2\)"
+    ):
         _initialize(scenario)
     # The start below the table (z = 0 < 0.01): the table barrier is named.
     scenario = Scenario(planes=[PlaneSpec(offset_m=0.01)])
-    with pytest.raises(UnsafeInitialStateError, match=r"plane0 \(h=-0.0099"):
+    with pytest.raises(UnsafeInitialStateError, match=r"plane0 \(h=-0.0099\d* m\)"):
         _initialize(scenario)
 
 
@@ -250,7 +264,7 @@ def test_non_finite_input_port_is_refused(plant, port, value):
 BAD_FILES = [
     ("c: [1.2\n", r"cannot be read as YAML: while parsing a flow sequence"),
     ("c: 1.2\nc: 2.0\n", r"duplicate key 'c'"),
-    ("colour: red\n", r"\['colour'\] were unknown"),
+    ("colour: red\n", r"unknown scenario field\(s\) colour; allowed: filter"),
     (
         "spheres:\n  - center_m: [0.7, -0.4, 0.2]\n    radius: 0.1\n",
         r"spheres\[0\] has unknown keys radius \(allowed: center_m, radius_m\)",
@@ -265,7 +279,9 @@ BAD_FILES = [
         "boxes:\n  - {center_m: [0.7, -0.4, 0.2], colour: red}\n",
         r"boxes\[0\] has unknown keys colour \(allowed: center_m, half_extents_m",
     ),
-    ("rho: -4\n", r"rho=-4.0 must be > 0"),
+    ("filter: esf\nrho: -4\n", r"rho=-4.0 must be > 0"),
+    ("radius: 0.1\n", r"unknown scenario field\(s\) radius; allowed: filter, dura"),
+    ("duraton_s: 3\n", r"duraton_s \(did you mean duration_s\?\); allowed: .*rho"),
     ("", r"must hold a mapping of scenario fields; it holds NoneType"),
     ("- c: 1.2\n", r"it holds list"),
 ]
@@ -382,7 +398,7 @@ def _write(tmp_path, text: str):
 
 CLI_BAD = [
     (["--filter", "cbf"], r"invalid choice: 'cbf'"),
-    (["--rho", "0"], r"rho=0.0 must be > 0"),
+    (["--filter", "esf", "--rho", "0"], r"rho=0.0 must be > 0"),
     (["--rho", "nan"], r"'nan' is not finite"),
     (["--c", "-1"], r"c=-1.0 must be"),
     (["--c", "abc"], r"'abc' is not a number"),
@@ -450,3 +466,28 @@ def test_cli_subprocess_malformed_yaml_has_no_traceback(tmp_path):
     assert result.stdout == ""
     assert result.stderr.count("\n") == 1 and "Traceback" not in result.stderr
     assert "cannot be read as YAML" in result.stderr
+
+
+def test_h_is_named_with_its_unit():
+    from ptsf_drake.barriers import (
+        JointLimitBarrier,
+        MovingBarrier,
+        PlaneBarrier,
+        SphereBarrier,
+    )
+    from ptsf_drake.barriers.base import format_h
+
+    ball = SphereBarrier(center_m=[0, 0, 0], radius_m=0.1)
+    assert format_h(ball, -0.0025) == "-0.0025 m^2"
+    assert format_h(PlaneBarrier(offset_m=0.0), -0.01) == "-0.01 m"
+    assert format_h(PointBarrier(ball, ControlPoint("tool")), 0.5) == "0.5 m^2"
+    assert format_h(MovingBarrier(shape=ball), 1.0) == "1 m^2"
+    assert format_h(JointLimitBarrier("j", "lower", 0.0), 0.1).endswith(
+        "rad (m: prismatic)"
+    )
+
+    class Squared(SphereBarrier):  # a new h: the sphere's unit is not its
+        def value(self, p):
+            return super().value(p) ** 2
+
+    assert format_h(Squared(center_m=[0, 0, 0], radius_m=0.1), 2.0) == "2"
