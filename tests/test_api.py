@@ -35,3 +35,13 @@ def test_importing_the_package_does_not_load_drake():
     code = "import sys, ptsf_drake, ptsf_drake.errors; print('pydrake' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert out.stdout.strip() == "False", out.stderr
+
+
+def test_no_exported_name_is_also_a_submodule():
+    # Importing ptsf_drake.X sets the package attribute X to the module, which
+    # then hides a lazily exported function of the same name (it happened to
+    # ptsf.safety_summary once ptsf_drake.safety_summary had been imported).
+    import pkgutil
+
+    modules = {m.name for m in pkgutil.iter_modules(ptsf.__path__)}
+    assert not modules & set(ptsf.__all__), sorted(modules & set(ptsf.__all__))
