@@ -8,13 +8,13 @@ Panda's datasheet torque limits as effort limits.
 """
 
 import importlib.metadata
-import logging
 from pathlib import Path
 
 import numpy as np
 from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import MultibodyPlant
 
+from ptsf_drake.drake_warnings import PANDA_MJCF, expected_warnings
 from ptsf_drake.errors import ConfigurationError
 
 PANDA_NUM_JOINTS = 7
@@ -51,13 +51,8 @@ def PandaModelText() -> str:
 def AddPanda(plant: MultibodyPlant):
     """Adds the Panda (welded to the world by its model) and its actuators;
     returns the model instance. ``plant`` is not finalized."""
-    drake_log = logging.getLogger("drake")
-    level = drake_log.level
-    drake_log.setLevel(logging.ERROR)  # MuJoCo tags Drake ignores (sites, ...)
-    try:
+    with expected_warnings(*PANDA_MJCF):  # MuJoCo tags Drake ignores (sites, ...)
         (panda,) = Parser(plant).AddModelsFromString(PandaModelText(), "xml")
-    finally:
-        drake_log.setLevel(level)
     k = 0
     for index in plant.GetJointIndices(panda):
         joint = plant.get_joint(index)
