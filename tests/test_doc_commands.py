@@ -44,7 +44,14 @@ SHORTER = [
     (r"ptsf_drake\.run\b(?!.*--interactive)", " --sim-duration 0.3"),
     (r"ptsf_drake\.run\b.*(--meshcat|--interactive)", " --duration-limit 1"),
     (r"ptsf_drake\.examples\.teleop\b", " --duration 0.4 --move 0.3"),
-    (r"ptsf_drake\.tools\.bench\b(?!.*--scale)", " --repeats 1 --states 20 --no-rss"),
+    (
+        r"ptsf_drake\.tools\.bench\b(?!.*(--scale|--velocity|--guard))",
+        " --repeats 1 --states 20 --no-rss",
+    ),
+    (
+        r"ptsf_drake\.tools\.bench\b.*--velocity",
+        " --repeats 1 --states 5 --sizes 3x7 --families sphere",
+    ),
     (r"ptsf_drake\.tools\.bench\b.*--scale", " --quick --duration 0.05"),
     (r"ptsf_drake\.tools\.sweep\b", " --scenario short.yaml"),
     (r"ptsf_drake\.tools\.sweep\b.*--random", " --random 2"),
