@@ -107,6 +107,39 @@ from ptsf_drake.schedules import GainSchedule
 chain_curvature_bound = point_curvature_bound
 
 
+def MakeVelocityEngine(
+    *,
+    plant: MultibodyPlant,
+    barriers: Sequence,
+    schedule: GainSchedule,
+    period_s: float,
+    curvature_bound=None,
+    obstacle_region_m=None,
+    kinks: str = "raise",
+    **options,
+) -> FilterEngine:
+    """The velocity level's engine (no diagram): ``curvature_bound`` resolved
+    to one lambda per row as :class:`VelocitySafetyFilter` does (None: computed
+    by ``row_curvature_bounds``), the other keywords ``VelocityLevel``'s and
+    ``FilterEngine``'s."""
+    barriers = list(barriers)
+    return FilterEngine(
+        plant=plant,
+        barriers=barriers,
+        schedule=schedule,
+        level=VelocityLevel,
+        period_s=period_s,
+        curvature_bounds=curvature_bounds_of(
+            plant,
+            barriers,
+            curvature_bound,
+            obstacle_region_m=obstacle_region_m,
+            kinks=kinks,
+        ),
+        **options,
+    )
+
+
 class VelocitySafetyFilter(FilterSystem):
     """The PTSf / ESf on a joint-velocity command (the module docstring).
 
@@ -201,22 +234,17 @@ class VelocitySafetyFilter(FilterSystem):
         if not isinstance(schedule, GainSchedule):
             raise TypeError(f"schedule={schedule!r} must be a GainSchedule")
         barriers = list(barriers)
-        engine = FilterEngine(
+        engine = MakeVelocityEngine(
             plant=plant,
             barriers=barriers,
             schedule=schedule,
-            level=VelocityLevel,
+            period_s=period_s,
+            curvature_bound=curvature_bound,
+            obstacle_region_m=obstacle_region_m,
+            kinks=kinks,
             solver=solver,
             active_tolerance=active_tolerance,
             record_timing=record_timing,
-            period_s=period_s,
-            curvature_bounds=curvature_bounds_of(
-                plant,
-                barriers,
-                curvature_bound,
-                obstacle_region_m=obstacle_region_m,
-                kinks=kinks,
-            ),
             velocity_limits=velocity_limits,
             acceleration_limit=acceleration_limit,
             weights=weights,
@@ -401,6 +429,7 @@ __all__ = [
     "STOP_CERTIFIED",
     "STOP_UNCERTIFIED",
     "AddVelocitySafetyFilter",
+    "MakeVelocityEngine",
     "VelocitySafetyFilter",
     "chain_curvature_bound",
 ]

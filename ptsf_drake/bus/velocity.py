@@ -11,8 +11,8 @@ failed QPs) kept here. ``Solve`` has the torque engine's shape for the guard
 
 import numpy as np
 
-from ptsf_drake.engine import EngineResult, FilterEngine, VelocityLevel
-from ptsf_drake.engine.options import curvature_bounds_of
+from ptsf_drake.engine import EngineResult
+from ptsf_drake.velocity_filter import MakeVelocityEngine
 
 #: The Panda's joint velocity limits (rad/s, franka_ros / the datasheet).
 PANDA_VELOCITY_LIMITS = np.array([2.175, 2.175, 2.175, 2.175, 2.61, 2.61, 2.61])
@@ -43,19 +43,14 @@ class VelocityEngine:
     ):
         self.plant = plant
         barriers = list(barriers)
-        self.engine = FilterEngine(
+        self.engine = MakeVelocityEngine(
             plant=plant,
             barriers=barriers,
             schedule=schedule,
-            level=VelocityLevel,
             period_s=period_s,
-            curvature_bounds=curvature_bounds_of(
-                plant,
-                barriers,
-                curvature_bound,
-                obstacle_region_m=obstacle_region_m,
-                kinks=kinks,
-            ),
+            curvature_bound=curvature_bound,
+            obstacle_region_m=obstacle_region_m,
+            kinks=kinks,
             **options,
         )
         self.barriers = self.engine.barriers
