@@ -543,7 +543,7 @@ def test_relaxation_does_not_depend_on_the_units_of_h(speed):
 def _baxter_rows_near(plant, q, v, gaps):
     """The sphere and a table on five arm points, and one limit per joint
     ``gaps`` ahead of q in the direction of v."""
-    points = [ControlPoint(frame=p.frame, p_BQ=tuple(p.p_BQ_m)) for p in ARM_POINTS]
+    points = [ControlPoint(frame=p.frame, p_BQ_m=tuple(p.p_BQ_m)) for p in ARM_POINTS]
     shapes = (
         SphereBarrier(center_m=[0.7, -0.45, 0.5], radius_m=0.12, name="ball"),
         PlaneBarrier(offset_m=-0.3, name="table"),
