@@ -55,6 +55,7 @@ _MODULE_OF = {
     "SelfCollisionBarrier": "barriers",
     "SphereCover": "scene",
     "SphereBarrier": "barriers",
+    "TaskSpaceObjective": "velocity_filter",
     "UnsafeInitialStateError": "errors",
     "AddVelocitySafetyFilter": "velocity_filter",
     "VelocitySafetyFilter": "velocity_filter",

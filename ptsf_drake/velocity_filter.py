@@ -93,6 +93,7 @@ from ptsf_drake.engine.diagnostics import (
 from ptsf_drake.engine.diagnostics import (
     QP_FAILED_UNCERTIFIED_FALLBACK as STOP_UNCERTIFIED,
 )
+from ptsf_drake.engine.objective import TaskSpaceObjective
 from ptsf_drake.engine.options import curvature_bounds_of
 from ptsf_drake.filter_system import FilterSystem
 from ptsf_drake.schedules import GainSchedule
@@ -202,6 +203,12 @@ class VelocitySafetyFilter(FilterSystem):
             ``|v - v_prev| <= a_max dt``, v_prev the last command.
         weights: optional W > 0 per joint (diagonal): the cost
             ``(v - v_nom)' W (v - v_nom)``.
+        objective: optional :class:`~ptsf_drake.engine.objective.TaskSpaceObjective`
+            (not with ``weights``): the cost ``|J_E (v - v_nom)|^2 + eps |v -
+            v_nom|^2``, J_E the end effector's Jacobian at the filter's q.
+            Use it when v_nom comes from a differential IK: the hand keeps
+            its commanded motion along an obstacle (docs/velocity.md,
+            "Arriving"). None: the joint-space cost.
         positions_input: read a ``positions`` port (n) instead of ``state``
             (2n; its velocities are not used).
         solver: the QP solver (default DAQP).
@@ -225,6 +232,7 @@ class VelocitySafetyFilter(FilterSystem):
         velocity_limits=None,
         acceleration_limit=None,
         weights=None,
+        objective: TaskSpaceObjective | None = None,
         positions_input: bool = False,
         solver: SolverInterface | None = None,
         active_tolerance: float = 1e-6,
@@ -248,6 +256,7 @@ class VelocitySafetyFilter(FilterSystem):
             velocity_limits=velocity_limits,
             acceleration_limit=acceleration_limit,
             weights=weights,
+            objective=objective,
         )
         self._level = level = engine.level
         n = level.n
@@ -289,6 +298,10 @@ class VelocitySafetyFilter(FilterSystem):
     def weights(self) -> np.ndarray | None:
         w = self._level.weights
         return None if w is None else w.copy()
+
+    @property
+    def objective(self) -> TaskSpaceObjective | None:
+        return self._level.objective
 
     def CalcRows(self, t: float, q: np.ndarray, context: Context | None = None):
         """(A, lb, h, e) at (t, q): the rows ``A v >= lb``, h and e = dh/dt
@@ -345,6 +358,7 @@ FORWARDED_OPTIONS = (
     "velocity_limits",
     "acceleration_limit",
     "weights",
+    "objective",
     "positions_input",
     "solver",
     "active_tolerance",
@@ -370,6 +384,7 @@ def AddVelocitySafetyFilter(
     velocity_limits=None,
     acceleration_limit=None,
     weights=None,
+    objective: TaskSpaceObjective | None = None,
     positions_input: bool = False,
     solver: SolverInterface | None = None,
     active_tolerance: float = 1e-6,
@@ -392,7 +407,7 @@ def AddVelocitySafetyFilter(
             for you: integrate it for a position servo).
         name: the filter's name in the diagram.
         curvature_bound, obstacle_region_m, kinks, velocity_limits,
-            acceleration_limit, weights, positions_input, solver,
+            acceleration_limit, weights, objective, positions_input, solver,
             active_tolerance, record_timing: passed to
             ``VelocitySafetyFilter`` as they are (same defaults: the curvature
             bound computed for every row).
@@ -430,6 +445,7 @@ __all__ = [
     "STOP_UNCERTIFIED",
     "AddVelocitySafetyFilter",
     "MakeVelocityEngine",
+    "TaskSpaceObjective",
     "VelocitySafetyFilter",
     "chain_curvature_bound",
 ]

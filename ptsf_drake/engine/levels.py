@@ -34,6 +34,7 @@ from pydrake.multibody.plant import MultibodyPlant
 from scipy.linalg import lapack
 
 from ptsf_drake.engine.diagnostics import QP_SOLVED, violations
+from ptsf_drake.engine.objective import TaskSpaceObjective
 from ptsf_drake.engine.options import (
     check_damping_step,
     check_margin,
@@ -394,6 +395,9 @@ class VelocityLevel:
             default the plant's).
         acceleration_limit: optional a_max > 0 per joint.
         weights: optional W > 0 per joint.
+        objective: optional :class:`~ptsf_drake.engine.objective.TaskSpaceObjective`:
+            the cost ``|J_E (v - v_nom)|^2 + eps |v - v_nom|^2`` (x = L' v,
+            ``L L'`` its metric at the tick's q); not with ``weights``.
     """
 
     second_order = False
@@ -425,6 +429,7 @@ class VelocityLevel:
         velocity_limits=None,
         acceleration_limit=None,
         weights=None,
+        objective=None,
     ):
         self.n = n = plant.num_velocities()
         m = len(barriers)
@@ -457,6 +462,20 @@ class VelocityLevel:
         w = check_per_joint(weights, "weights", n)
         self.weights = w
         self._sqrt_w = None if w is None else np.sqrt(w)
+        self.objective = objective
+        self._metric = None
+        if objective is not None:
+            if not isinstance(objective, TaskSpaceObjective):
+                raise ConfigurationError(
+                    f"objective={objective!r} must be None (|v - v_nom|^2, or "
+                    "weighted) or a TaskSpaceObjective"
+                )
+            if w is not None:
+                raise ConfigurationError(
+                    f"weights={weights!r} and objective={objective!r}: give one "
+                    "(the objective's metric replaces the diagonal weights)"
+                )
+            self._metric = objective.Bind(plant)
         self._static_box = self._BoxOf(self._lo, self._hi)
 
     @property
@@ -492,7 +511,10 @@ class VelocityLevel:
 
     def Allocate(self, ws, sl) -> None:
         m = ws.lb.size
-        ws.A_qp = ws.A if self._sqrt_w is None else np.zeros_like(ws.A, order="F")
+        plain = self._sqrt_w is None and self._metric is None
+        ws.A_qp = ws.A if plain else np.zeros_like(ws.A, order="F")
+        # The task metric is per workspace (its factor changes every tick).
+        ws.metric = None if self._metric is None else self._metric.Copy()
         ws.zero = np.zeros(self.n)
         ws.e = np.zeros(m)  # dh/dt of each row
         ws.margin = ws.diag[sl["margin"]]
@@ -528,6 +550,9 @@ class VelocityLevel:
             lb += ws.margin
         if self._sqrt_w is not None:  # x = W^(1/2) v
             np.divide(ws.A, self._sqrt_w, out=ws.A_qp)
+        elif ws.metric is not None:  # x = L' v, Q = L L' at q
+            ws.metric.Update(terms.plant, terms.context)
+            ws.metric.RowsToX(ws.A, ws.A_qp)
         np.multiply(self._tol, 1.0 + np.abs(lb), out=ws.active_threshold)
 
     def RowsAt(self, ws, rows, t, q, v, previous):
@@ -540,6 +565,8 @@ class VelocityLevel:
 
     def Nominal(self, ws, terms, v_nom, given, extra):
         ws.nominal[:] = v_nom
+        if ws.metric is not None:
+            return ws.metric.ToX(v_nom)
         return v_nom if self._sqrt_w is None else self._sqrt_w * v_nom
 
     def NominalInBox(self, ws, v_nom) -> bool:
@@ -549,11 +576,18 @@ class VelocityLevel:
         return 0.0
 
     def InBox(self, ws, terms, x, v_nom, x_nom):
-        v = x if self._sqrt_w is None else x / self._sqrt_w
-        return _inside(v, ws.box[2]), None
+        return _inside(self._V(ws, x), ws.box[2]), None
 
     def Box(self, ws, terms, v_nom, x_nom) -> Box:
+        if ws.metric is not None:  # lo <= L^-T x <= hi
+            return Box(ws.metric.BoxMap(), ws.box[0], ws.box[1])
         return ws.box[5]
+
+    def _V(self, ws, x):
+        """v of the QP's x."""
+        if ws.metric is not None:
+            return ws.metric.ToV(x)
+        return x if self._sqrt_w is None else x / self._sqrt_w
 
     # ---- the fallback and the output -------------------------------------
 
@@ -570,12 +604,7 @@ class VelocityLevel:
     def Output(self, ws, terms, v_nom, x, x_nom, out, slack, status, failures):
         """v, and the diagnostics."""
         diag, at = ws.diag, self._at
-        if x is x_nom:
-            v = v_nom
-        elif self._sqrt_w is None:
-            v = x
-        else:
-            v = x / self._sqrt_w
+        v = v_nom if x is x_nom else self._V(ws, x)
         ws.output[:] = v
         np.less_equal(slack, ws.active_threshold, out=ws.active)
         np.add(slack, ws.lb, out=ws.hdot)

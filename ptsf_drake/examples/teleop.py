@@ -81,7 +81,7 @@ from ptsf_drake.examples.teleop_scene import (
 )
 from ptsf_drake.scene import scene_barriers
 from ptsf_drake.schedules import ExponentialSchedule, PrescribedTimeSchedule
-from ptsf_drake.velocity_filter import VelocitySafetyFilter
+from ptsf_drake.velocity_filter import TaskSpaceObjective, VelocitySafetyFilter
 
 METHODS = ("ptsf", "esf", "drake", "none")
 METHOD_LABELS = {
@@ -112,6 +112,13 @@ front of an obstacle on that line. A proportional pull slides around."""
 PTSF_C = 2.0
 PTSF_MU2_MAX = 25.0
 ESF_RHO = 4.0
+OBJECTIVES = ("task", "joint")
+"""The filter's cost: ``task`` (default), ``|J_E (v - v_nom)|^2 + eps |v -
+v_nom|^2`` at the end effector (:class:`TaskSpaceObjective`, the IK's frame:
+the hand keeps its commanded motion along an obstacle), or ``joint``, ``|v -
+v_nom|^2``."""
+OBJECTIVE_EPS_M2 = 1e-3
+"""The task-space objective's eps (m^2): the joints' own weight."""
 ACCELERATION_LIMIT = 20.0
 """The filter's |v - v_prev| / dt bound (rad/s^2): its sampled-data margin
 then uses the tick's box v_prev +- a dt instead of the velocity limits (a
@@ -239,17 +246,22 @@ def MakeTeleopDiagram(
     period_s: float = PERIOD_S,
     k_vx: float = K_VX,
     acceleration_limit: float = ACCELERATION_LIMIT,
+    objective: str = "task",
     meshcat: Meshcat | None = None,
 ) -> TeleopDiagram:
     """The example's diagram (module docstring) for ``robot`` and ``method``
     (``k_vx``: the IK's pose gain K_VX; ``acceleration_limit``: the filter's,
-    rad/s^2)."""
+    rad/s^2; ``objective``: the filter's cost, one of ``OBJECTIVES``)."""
     scene = robot_scene(robot)
     method = _check_method(method)
     move_s = _check_positive(move_s, "move_s")
     period_s = _check_positive(period_s, "period_s")
     k_vx = _check_positive(k_vx, "k_vx")
     acceleration_limit = _check_positive(acceleration_limit, "acceleration_limit")
+    if objective not in OBJECTIVES:
+        raise ConfigurationError(
+            f"objective={objective!r} is not one of {', '.join(OBJECTIVES)}"
+        )
 
     builder = DiagramBuilder()
     plant, scene_graph = AddMultibodyPlantSceneGraph(builder, PLANT_STEP_S)
@@ -358,6 +370,11 @@ def MakeTeleopDiagram(
                 period_s=period_s,
                 velocity_limits=(-scene.velocity_limit, scene.velocity_limit),
                 acceleration_limit=acceleration_limit,
+                objective=(
+                    TaskSpaceObjective(scene.end_effector, eps_m2=OBJECTIVE_EPS_M2)
+                    if objective == "task"
+                    else None
+                ),
                 positions_input=True,
             ),
         )
@@ -460,6 +477,7 @@ def simulate_teleop(
     period_s: float = PERIOD_S,
     k_vx: float = K_VX,
     acceleration_limit: float = ACCELERATION_LIMIT,
+    objective: str = "task",
     meshcat: Meshcat | None = None,
     realtime_rate: float = 0.0,
     tick_samples: int = 200,
@@ -473,6 +491,7 @@ def simulate_teleop(
         period_s=period_s,
         k_vx=k_vx,
         acceleration_limit=acceleration_limit,
+        objective=objective,
         meshcat=meshcat,
     )
     plant, diagram = teleop.plant, teleop.diagram
@@ -687,7 +706,7 @@ def _median_max(seconds) -> dict:
 def compare(
     robot: str = "baxter", *, duration_s: float = DURATION_S, move_s: float = 2.5,
     k_vx: float = K_VX, acceleration_limit: float = ACCELERATION_LIMIT,
-    tick_samples: int = 200, progress: bool = False,
+    objective: str = "task", tick_samples: int = 200, progress: bool = False,
 ) -> list[dict]:  # fmt: skip
     """The four methods (``METHODS``) on the same scene and scripted path:
     each run's :func:`measure` summary and ticks. ``progress``: a line on
@@ -705,6 +724,7 @@ def compare(
                 move_s=move_s,
                 k_vx=k_vx,
                 acceleration_limit=acceleration_limit,
+                objective=objective,
                 tick_samples=tick_samples,
             ).summary
         )
@@ -775,6 +795,11 @@ def main(argv=None) -> int:
         help="the filter's |v - v_prev| / dt bound, rad/s^2 "
         f"(default {ACCELERATION_LIMIT:g})",
     )  # fmt: skip
+    parser.add_argument(
+        "--objective", choices=OBJECTIVES, default="task",
+        help="the filter's cost: task (|J_E dv|^2 + eps |dv|^2 at the end "
+        "effector, default) or joint (|dv|^2)",
+    )  # fmt: skip
     parser.add_argument("--output-dir", type=Path, default=None)
     args = parser.parse_args(argv)
     with exit_on_error(parser):
@@ -794,6 +819,7 @@ def main(argv=None) -> int:
                 move_s=args.move,
                 k_vx=args.k_vx,
                 acceleration_limit=args.acceleration_limit,
+                objective=args.objective,
                 progress=True,
             )
             table = comparison_markdown(rows)
@@ -816,6 +842,7 @@ def main(argv=None) -> int:
             move_s=args.move,
             k_vx=args.k_vx,
             acceleration_limit=args.acceleration_limit,
+            objective=args.objective,
             meshcat=meshcat,
             realtime_rate=1.0 if meshcat is not None else 0.0,
         )
