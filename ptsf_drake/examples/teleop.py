@@ -351,8 +351,13 @@ def MakeTeleopDiagram(
     if method in ("ptsf", "esf"):
         if scene.name == "panda":
             points = panda_control_points(plant, scene_graph, instance)
+            # The octahedron (Convex) guarded by its oriented bounding box.
             barriers = scene_barriers(
-                plant, scene_graph, robot_instances=[instance], control_points=points
+                plant,
+                scene_graph,
+                robot_instances=[instance],
+                control_points=points,
+                bound_meshes=True,
             )
         else:
             barriers = scene_barriers(plant, scene_graph, robot_instances=[instance])
@@ -409,6 +414,14 @@ def MakeTeleopDiagram(
         sink = builder.AddNamedSystem(f"log_{name}", VectorLogSink(size, period_s))
         builder.Connect(port, sink.get_input_port())
         logs[name] = sink
+    # The arm and q_d at every plant step (the closest distances' samples).
+    for name, port, size in (
+        ("state_step", plant.get_state_output_port(), 2 * n),
+        ("q_d_step", q_d, n),
+    ):
+        sink = builder.AddNamedSystem(f"log_{name}", VectorLogSink(size, PLANT_STEP_S))
+        builder.Connect(port, sink.get_input_port())
+        logs[name] = sink
     if dut is not None:
         size = dut.get_diagnostics_output_port().size()
         sink = builder.AddNamedSystem("log_diagnostics", VectorLogSink(size, period_s))
@@ -449,8 +462,8 @@ def MakeTeleopDiagram(
 
 @dataclass
 class TeleopRun:
-    """A simulated run: its logs (every ``period_s``) and :func:`measure`'s
-    summary."""
+    """A simulated run: its logs (every ``period_s``; the arm and q_d also
+    at every plant step, ``PLANT_STEP_S``) and :func:`measure`'s summary."""
 
     robot: str
     method: str
@@ -461,11 +474,21 @@ class TeleopRun:
     v_cmd: np.ndarray
     v_nom: np.ndarray
     distance_m: np.ndarray
-    """Closest SceneGraph signed distance robot-obstacle, measured arm."""
+    """Closest SceneGraph signed distance robot-obstacle, measured arm (at
+    ``t``)."""
     distance_commanded_m: np.ndarray
     """The same at the commanded position q_d."""
     p_ee: np.ndarray
     summary: dict
+    t_step: np.ndarray = field(default_factory=lambda: np.empty(0))
+    """Every plant step's time."""
+    q_step: np.ndarray = field(default_factory=lambda: np.empty((0, 0)))
+    q_d_step: np.ndarray = field(default_factory=lambda: np.empty((0, 0)))
+    distance_step_m: np.ndarray = field(default_factory=lambda: np.empty(0))
+    """The measured arm's closest distance at every plant step."""
+    distance_commanded_step_m: np.ndarray = field(default_factory=lambda: np.empty(0))
+    """q_d's at every plant step."""
+    p_ee_step: np.ndarray = field(default_factory=lambda: np.empty((0, 3)))
 
 
 def simulate_teleop(
@@ -525,8 +548,23 @@ def simulate_teleop(
         p_ee=np.empty((0, 3)),
         summary={},
     )
-    run.distance_m, run.p_ee = _distances(teleop, run.q)
-    run.distance_commanded_m, _ = _distances(teleop, run.q_d)
+    run.t_step = logs["state_step"].sample_times()
+    k = min(len(run.t_step), logs["q_d_step"].data().shape[1])
+    run.t_step = run.t_step[:k]
+    run.q_step = logs["state_step"].data().T[:k, :n]
+    run.q_d_step = logs["q_d_step"].data().T[:k]
+    run.distance_step_m, run.p_ee_step = _distances(teleop, run.q_step)
+    run.distance_commanded_step_m, _ = _distances(teleop, run.q_d_step)
+    # The 2 ms samples are plant steps: their distances are the steps'.
+    at = np.minimum(np.searchsorted(run.t_step, run.t - 1e-9), k - 1)
+    if np.allclose(run.t_step[at], run.t, atol=1e-9, rtol=0) and np.allclose(
+        run.q_step[at], run.q, atol=1e-12, rtol=0
+    ):
+        run.distance_m, run.p_ee = run.distance_step_m[at], run.p_ee_step[at]
+        run.distance_commanded_m = run.distance_commanded_step_m[at]
+    else:  # a period that is no multiple of the plant step
+        run.distance_m, run.p_ee = _distances(teleop, run.q)
+        run.distance_commanded_m, _ = _distances(teleop, run.q_d)
     run.summary = measure(teleop, run, period_s)
     with _quiet_stdout():
         run.summary.update(_ticks(teleop, run, tick_samples))
@@ -618,15 +656,15 @@ def measure(teleop: TeleopDiagram, run: TeleopRun, period_s: float) -> dict:
     """The comparison's measures of a run.
 
     - ``closest_distance_mm``: the least robot-obstacle signed distance of the
-      measured arm (SceneGraph; < 0: in contact); ``closest_distance_commanded_mm``
-      the same at q_d.
+      measured arm (SceneGraph; < 0: in contact) over every plant step
+      (``PLANT_STEP_S``); ``closest_distance_commanded_mm`` the same at q_d.
     - ``peak_accel_near_contact``, ``peak_jerk_near_contact``: max over joints
       and over the samples "near contact" (closest distance < ``NEAR_CONTACT_M``
       = 5 cm) of |a_j| and |j_j|, from finite differences of the measured joint
       velocities sampled every ``period_s`` (rad/s^2, rad/s^3); None if the
       run never comes near.
-    - ``time_to_goal_s``: the first time the end effector is within
-      ``GOAL_TOLERANCE_M`` = 1 cm of the goal position (None: never).
+    - ``time_to_goal_s``: the first plant step at which the end effector is
+      within ``GOAL_TOLERANCE_M`` = 1 cm of the goal position (None: never).
     - ``final_goal_error_mm``: at the end of the run.
     """
     t, d = run.t, run.distance_m
@@ -635,13 +673,17 @@ def measure(teleop: TeleopDiagram, run: TeleopRun, period_s: float) -> dict:
     near = d < NEAR_CONTACT_M
     near_a = near[1:] | near[:-1]
     near_j = near[2:] | near[1:-1] | near[:-2]
-    err = np.linalg.norm(run.p_ee - teleop.scene.p_goal_W, axis=1)
+    fine = len(run.t_step) > 0
+    t_goal, p_ee = (run.t_step, run.p_ee_step) if fine else (t, run.p_ee)
+    err = np.linalg.norm(p_ee - teleop.scene.p_goal_W, axis=1)
     reached = np.flatnonzero(err <= GOAL_TOLERANCE_M)
+    d_arm = run.distance_step_m if fine else d
+    d_cmd = run.distance_commanded_step_m if fine else run.distance_commanded_m
     return {
         "robot": run.robot,
         "method": run.method,
-        "closest_distance_mm": float(d.min() * 1e3),
-        "closest_distance_commanded_mm": float(run.distance_commanded_m.min() * 1e3),
+        "closest_distance_mm": float(d_arm.min() * 1e3),
+        "closest_distance_commanded_mm": float(d_cmd.min() * 1e3),
         "time_near_contact_s": float(near.sum() * period_s),
         "peak_accel_near_contact": float(np.abs(a[near_a]).max())
         if near_a.any()
@@ -649,7 +691,7 @@ def measure(teleop: TeleopDiagram, run: TeleopRun, period_s: float) -> dict:
         "peak_jerk_near_contact": float(np.abs(j[near_j]).max())
         if near_j.any()
         else None,
-        "time_to_goal_s": float(t[reached[0]]) if reached.size else None,
+        "time_to_goal_s": float(t_goal[reached[0]]) if reached.size else None,
         "final_goal_error_mm": float(err[-1] * 1e3),
     }
 
@@ -744,7 +786,8 @@ def _fmt(x, digits=1):
 def comparison_markdown(rows: list[dict]) -> str:
     """The comparison as a markdown table."""
     lines = [
-        "| robot | method | closest distance, arm (mm) | at q_d (mm) "
+        "| robot | method | closest distance, arm, every 1 ms step (mm) "
+        "| at q_d (mm) "
         "| peak accel. near contact (rad/s²) | peak jerk near contact (rad/s³) "
         "| time to goal (s) | IK tick (µs, median/max) "
         "| filter tick (µs, median/max) | rows |",

@@ -1,4 +1,4 @@
-"""The teleop example's scenes: an arm, its collision spheres and two obstacles.
+"""The teleop example's scenes: an arm, its collision spheres and the obstacles.
 
 Two robots, each with a scripted end-effector path that runs through an
 obstacle:
@@ -13,7 +13,10 @@ obstacle:
   geometry is the link meshes (SceneGraph uses their convex hulls): Drake's
   ``CollisionChecker`` uses them as they are, the filter guards each link's
   hull by a capsule that contains it, covered by ``sphere_cover``'s chain
-  (:func:`panda_control_points`).
+  (:func:`panda_control_points`). Its obstacles: a ball and a box as before,
+  a Convex octahedron (:func:`octahedron`, an in-memory OBJ) beside the path
+  and a floor under the robot (a box whose top is z = 0; the robot's base,
+  welded to the world on it, is excluded from it).
 
 :func:`AddTeleopScene` adds a robot and its obstacles to a plant (called
 once for the simulated plant and once for the ``RobotDiagram`` of Drake's
@@ -24,11 +27,14 @@ robot's self-collision pairs (the example guards the obstacles only).
 from dataclasses import dataclass, field
 
 import numpy as np
+from pydrake.common import MemoryFile
 from pydrake.geometry import (
     Box,
     Capsule,
     CollisionFilterDeclaration,
+    Convex,
     GeometrySet,
+    InMemoryMesh,
     Role,
     SceneGraph,
     Sphere,
@@ -59,6 +65,21 @@ BAXTER_SPHERES = (
 )
 
 PANDA_LINKS = tuple(f"panda_link{i}" for i in range(3, 8))  # elbow to flange
+
+
+def octahedron(radius_m: float) -> Convex:
+    """A regular octahedron (vertices at +-radius_m on each axis) as a
+    Convex shape from an in-memory OBJ (no file)."""
+    r = float(radius_m)
+    vertices = "".join(
+        f"v {x:.17g} {y:.17g} {z:.17g}\n"
+        for x, y, z in (
+            (r, 0, 0), (-r, 0, 0), (0, r, 0), (0, -r, 0), (0, 0, r), (0, 0, -r)
+        )
+    )  # fmt: skip
+    faces = "f 1 3 5\nf 3 2 5\nf 2 4 5\nf 4 1 5\nf 3 1 6\nf 2 3 6\nf 4 2 6\nf 1 4 6\n"
+    obj = MemoryFile(vertices + faces, ".obj", "octahedron.obj")
+    return Convex(InMemoryMesh(mesh_file=obj))
 
 
 @dataclass(frozen=True)
@@ -121,6 +142,8 @@ PANDA = RobotScene(
     obstacles=(
         Obstacle("ball", Sphere(0.05), RigidTransform([0.50, 0.0, 0.32])),
         Obstacle("box", Box(0.15, 0.15, 0.25), RigidTransform([0.46, 0.15, 0.125])),
+        Obstacle("octahedron", octahedron(0.06), RigidTransform([0.50, -0.08, 0.26])),
+        Obstacle("floor", Box(2.0, 2.0, 0.1), RigidTransform([0.0, 0.0, -0.05])),
     ),
     velocity_limit=np.full(7, 2.0),
     kp=np.array([600.0, 600.0, 500.0, 500.0, 200.0, 200.0, 100.0]),
@@ -183,9 +206,22 @@ def FinalizeTeleopScene(
         for g in inspector.GetAllGeometryIds(Role.kProximity)
         if plant.GetBodyFromFrameId(inspector.GetFrameId(g)).model_instance() == robot
     ]
-    scene_graph.collision_filter_manager().Apply(
-        CollisionFilterDeclaration().ExcludeWithin(GeometrySet(own))
-    )
+    # The robot's bodies welded to the world (its base, on the floor) never
+    # move: no pair with an obstacle.
+    welded = set(plant.GetBodiesWeldedTo(plant.world_body()))
+    base = [
+        g for g in own if plant.GetBodyFromFrameId(inspector.GetFrameId(g)) in welded
+    ]
+    obstacles = [
+        g
+        for g in inspector.GetAllGeometryIds(Role.kProximity)
+        if plant.GetBodyFromFrameId(inspector.GetFrameId(g)).index()
+        == plant.world_body().index()
+    ]
+    declaration = CollisionFilterDeclaration().ExcludeWithin(GeometrySet(own))
+    if base and obstacles:
+        declaration.ExcludeBetween(GeometrySet(base), GeometrySet(obstacles))
+    scene_graph.collision_filter_manager().Apply(declaration)
 
 
 def _name(plant: MultibodyPlant, robot: ModelInstanceIndex) -> str:
@@ -245,6 +281,7 @@ __all__ = [
     "AddTeleopScene",
     "FinalizeTeleopScene",
     "RobotScene",
+    "octahedron",
     "panda_control_points",
     "robot_scene",
 ]
