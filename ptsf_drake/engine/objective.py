@@ -124,6 +124,8 @@ class TaskMetric:
         self._w = float(objective.angular_weight_m)
         self.L = np.eye(n)
         """The tick's Cholesky factor (lower) of Q."""
+        self._Linv = np.eye(n)
+        self._LinvT = self._Linv.T
 
     def Copy(self) -> "TaskMetric":
         """A metric of its own (a workspace's: its factor changes every
@@ -131,6 +133,8 @@ class TaskMetric:
         copy = object.__new__(TaskMetric)
         copy.__dict__.update(self.__dict__)
         copy.L = np.eye(self.n)
+        copy._Linv = np.eye(self.n)
+        copy._LinvT = copy._Linv.T
         return copy
 
     def Jacobian(self, plant: MultibodyPlant, context) -> np.ndarray:
@@ -162,19 +166,28 @@ class TaskMetric:
         return J.T @ J + self._eps_eye
 
     def Update(self, plant: MultibodyPlant, context) -> np.ndarray:
-        """Q at ``context`` factored into :attr:`L`; returns L."""
+        """Q at ``context`` factored into :attr:`L` (and ``L^-T``); returns L."""
         L, info = lapack.dpotrf(self.Metric(plant, context), lower=1, clean=1)
         if info != 0:  # eps > 0: only for a non-finite Jacobian
             raise ConfigurationError(
                 f"the task-space metric is not positive definite (dpotrf info={info})"
             )
         self.L = L
+        # L^-1 by forward substitution, row by row: n small numpy steps. (A
+        # LAPACK triangular solve, dtrtrs, took up to 30 ms a call on a
+        # loaded machine: the BLAS's threads.)
+        Linv = self._Linv
+        Linv[:] = 0.0
+        for i in range(self.n):
+            Linv[i, i] = 1.0 / L[i, i]
+            if i:
+                Linv[i, :i] = -(L[i, :i] @ Linv[:i, :i]) / L[i, i]
+        self._LinvT = Linv.T
         return L
 
     def RowsToX(self, A: np.ndarray, out: np.ndarray) -> np.ndarray:
         """``A L^-T`` (rows ``b' v`` as ``(L^-1 b)' x``) into ``out``."""
-        # (A L^-T)' = L^-1 A': a lower triangular solve on A'.
-        out[:] = lapack.dtrtrs(self.L, A.T, lower=1)[0].T
+        np.matmul(A, self._LinvT, out=out)
         return out
 
     def ToX(self, v: np.ndarray) -> np.ndarray:
@@ -183,11 +196,11 @@ class TaskMetric:
 
     def ToV(self, x: np.ndarray) -> np.ndarray:
         """``v = L^-T x``."""
-        return lapack.dtrtrs(self.L, x, lower=1, trans=1)[0]
+        return self._LinvT @ x
 
     def BoxMap(self) -> np.ndarray:
         """``L^-T``: the box ``lo <= v <= hi`` as ``lo <= L^-T x <= hi``."""
-        return lapack.dtrtrs(self.L, np.eye(self.n), lower=1, trans=1)[0]
+        return self._LinvT
 
 
 __all__ = ["TaskMetric", "TaskSpaceObjective"]
