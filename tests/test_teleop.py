@@ -155,3 +155,66 @@ def test_the_default_duration_covers_every_method_s_arrival():
     assert teleop.DURATION_S >= 4.42 + 1.0
     for function in (teleop.simulate_teleop, teleop.compare):
         assert function.__kwdefaults__["duration_s"] == teleop.DURATION_S
+
+
+def test_the_closest_distances_are_measured_at_every_plant_step(runs):
+    """Every 1 ms plant step is measured (not only the 2 ms log), and the
+    summary's closest distances are the minima over them."""
+    for run in runs.values():
+        steps = np.diff(run.t_step)
+        np.testing.assert_allclose(steps, teleop.PLANT_STEP_S, rtol=1e-9)
+        assert run.t_step[-1] == pytest.approx(SHORT["duration_s"])
+        assert len(run.distance_step_m) == len(run.t_step)
+        s = run.summary
+        assert s["closest_distance_mm"] == 1e3 * run.distance_step_m.min()
+        assert s["closest_distance_commanded_mm"] == (
+            1e3 * run.distance_commanded_step_m.min()
+        )
+        # The 2 ms samples are among the steps.
+        assert set(np.round(run.t / teleop.PLANT_STEP_S).astype(int)) <= set(
+            np.round(run.t_step / teleop.PLANT_STEP_S).astype(int)
+        )
+
+
+def test_the_panda_scene_has_a_convex_octahedron_and_a_floor():
+    from pydrake.geometry import Box, Convex
+
+    from ptsf_drake.examples.teleop_scene import PANDA
+
+    shapes = {ob.name: ob.shape for ob in PANDA.obstacles}
+    assert isinstance(shapes["octahedron"], Convex)
+    assert shapes["octahedron"].GetConvexHull().num_vertices() == 6
+    assert isinstance(shapes["floor"], Box)
+    d = teleop.MakeTeleopDiagram("panda", "ptsf")
+    labels = [b.label for b in d.barriers]
+    for name in ("ball", "box", "octahedron", "floor"):
+        assert any(label.startswith(f"{name}@") for label in labels), name
+    # The filter's objective is the task-space one, on the IK's frame.
+    assert d.filter.objective.frame == PANDA.end_effector
+
+
+@pytest.mark.slow
+def test_the_dead_beat_ik_arrives_with_the_task_space_objective():
+    """K_VX = 1 on Baxter: the joint-space objective stalls the PTSf in front
+    of the ball; the task-space objective arrives within 10 % of Drake's
+    CollisionConstraint on the same path, with q_d clear."""
+    runs = {
+        objective: teleop.simulate_teleop(
+            "baxter",
+            "ptsf",
+            k_vx=1.0,
+            objective=objective,
+            duration_s=4.0,
+            tick_samples=2,
+        )
+        for objective in ("task", "joint")
+    }
+    drake = teleop.simulate_teleop(
+        "baxter", "drake", k_vx=1.0, duration_s=4.0, tick_samples=2
+    )
+    t_drake = drake.summary["time_to_goal_s"]
+    assert runs["joint"].summary["time_to_goal_s"] is None
+    task = runs["task"]
+    assert task.summary["time_to_goal_s"] <= 1.1 * t_drake
+    assert task.distance_commanded_step_m.min() >= -EXACT_M
+    assert task.distance_step_m.min() >= -SERVO_LAG_M
