@@ -239,3 +239,42 @@ def test_the_spatial_metric_weighs_the_rotation(plant):
     expected += EPS_M2 * (dv @ dv)
     dx = metric.ToX(dv)
     assert dx @ dx == pytest.approx(expected, rel=1e-7)
+
+
+def test_the_relaxation_works_in_the_metric(plant):
+    """A ball coming at the tool faster than the acceleration bound lets it
+    get away (tests/test_velocity_filter.py's case, with the objective): the
+    QP is infeasible and the relaxation (in x = R^-1 v, the box as general
+    rows) commands the box's vertex that violates the one row least, within
+    the box, less violated than the stop."""
+    from ptsf_drake.barriers import MovingSphereBarrier
+    from ptsf_drake.engine import QP_RELAXED
+
+    ball = MovingSphereBarrier(radius_m=0.05, name="ball")
+    dt, a = 1e-3, 2.0
+    dut = engine(
+        plant,
+        [PointBarrier(barrier=ball, point=TOOL)],
+        TaskSpaceObjective("right_tool", EPS_M2),
+        acceleration_limit=a,
+    )
+    q = np.array(Q_START)
+    p = tool_position(plant, q)
+    c = p + np.array([0.2, 0.0, 0.0])
+    motion = {"ball": np.r_[c, [-5.0, 0.0, 0.0], np.zeros(3)]}
+    v_nom = np.zeros(7)
+    v_nom[6] = 0.5 * a * dt
+    result = dut.Solve(0.0, q, None, v_nom, motions=motion, previous=np.zeros(7))
+    assert result.status == QP_RELAXED
+    rows = dut.BindRows()
+    rows.inputs["ball_motion"][:] = motion["ball"]
+    A, lb, _, _ = dut.CalcRows(0.0, q, None, rows)
+    b, step = A[0], a * dt
+    v = result.v_safe
+    assert np.all(np.abs(v) <= step * (1 + 1e-6))
+    # b' v at its largest over the box (the vertex sign(b) step), to the
+    # relaxation's and DAQP's tolerances in x (1e-9 there; the box rows R =
+    # L^-T have entries up to 1 / sqrt(eps) ~ 30: 1e-5 of b' v here).
+    assert step * np.abs(b).sum() - b @ v <= 1e-5 * step * np.abs(b).sum()
+    assert step * np.abs(b).sum() - b @ v >= -1e-9 * step * np.abs(b).sum()
+    assert lb[0] - b @ v < lb[0]  # less violated than the stop
