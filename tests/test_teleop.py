@@ -83,6 +83,8 @@ def test_bad_arguments_give_clear_errors(capsys):
         teleop.MakeTeleopDiagram("ur5")
     with pytest.raises(ConfigurationError, match=r"filter='cbf'.*ptsf, esf"):
         teleop.MakeTeleopDiagram("baxter", "cbf")
+    with pytest.raises(ConfigurationError, match=r"objective='w'.*task, joint"):
+        teleop.MakeTeleopDiagram("baxter", objective="w")
     with pytest.raises(ConfigurationError, match=r"move_s=0.*> 0"):
         teleop.MakeTeleopDiagram("baxter", move_s=0)
     with pytest.raises(ConfigurationError, match=r"duration_s=-1.*> 0"):
@@ -95,6 +97,7 @@ def test_bad_arguments_give_clear_errors(capsys):
         (["--compare", "--meshcat"], "--compare runs headless"),
         (["--k-vx", "0"], "--k-vx=0.0 must be a number > 0"),
         (["--acceleration-limit", "-5"], "--acceleration-limit=-5.0 must be"),
+        (["--objective", "cartesian"], "invalid choice: 'cartesian'"),
     ):
         with pytest.raises(SystemExit) as exit_info:
             teleop.main(argv)

@@ -24,7 +24,12 @@ follows q_d through its servo, with a lag.
 path), ``esf`` (ExponentialSchedule), ``none`` (the IK alone), ``drake`` (the
 IK with Drake's own ``CollisionConstraint`` in its recipe, no filter).
 ``--compare`` runs the four on the same scene and path
-(:func:`compare`, :func:`comparison_markdown`). Obstacles come from the
+(:func:`compare`, :func:`comparison_markdown`), measuring the closest
+distances of the arm and of q_d and the time to goal at every plant step
+(1 ms). The filter's cost is the task-space one by default (``--objective
+task``: ``|J_E (v - v_nom)|^2 + eps |v - v_nom|^2`` at the IK's end
+effector, :class:`~ptsf_drake.engine.objective.TaskSpaceObjective`), or
+``--objective joint`` (``|v - v_nom|^2``). Obstacles come from the
 scene (``scene_barriers``); with ``--meshcat`` the filter's h bars are drawn
 (:class:`~ptsf_drake.examples.hbars.HBarsVisualizer`) and the simulation runs
 at real time. The PTSf's T is the end of the scripted path (2.75 s by
@@ -95,7 +100,8 @@ PERIOD_S = 2e-3
 PLANT_STEP_S = 1e-3
 DURATION_S = 6.0
 """Simulated seconds of a headless run: every method arrives within them on
-both robots (the latest, the ESf on the Panda, at 4.42 s; docs/velocity.md)."""
+both robots (the latest, the ESf on the Panda, at 2.90 s, and 3.68 s with
+``--k-vx 1``; docs/velocity.md)."""
 HOLD_S = 0.25
 """The scripted path waits this long at the start pose."""
 NEAR_CONTACT_M = 0.05
