@@ -15,3 +15,8 @@ class UnsafeInitialStateError(ConfigurationError):
 
 class NonFiniteSignalError(PtsfError, ValueError):
     """A system's input port holds NaN or infinite values."""
+
+
+class StaleSignalError(PtsfError, ValueError):
+    """An input is older than the time-out its consumer was given (e.g. a
+    point cloud whose capture time lags the filter's clock)."""

@@ -3,7 +3,9 @@
 :class:`ObstacleInputs` is a mixin of ``SafetyFilter`` and
 ``VelocitySafetyFilter``: each obstacle's geometry as a numeric parameter of
 the context (read and written by name), each moving obstacle's
-``"<name>_motion"`` input port, and the cache entry ``obstacle_rows`` that
+``"<name>_motion"`` input port, each point cloud's ``"<name>_point_cloud"``
+and ``"<name>_cloud_time"`` input ports and ``"<name>_cloud_status"`` output
+(``barriers/point_cloud.py``), and the cache entry ``obstacle_rows`` that
 binds the rows to a context's parameters (rebuilt only when they changed).
 """
 
@@ -13,9 +15,21 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 from pydrake.common.value import AbstractValue
-from pydrake.systems.framework import BasicVector, Context, InputPort, ValueProducer
+from pydrake.perception import PointCloud
+from pydrake.systems.framework import (
+    BasicVector,
+    Context,
+    InputPort,
+    OutputPort,
+    ValueProducer,
+)
 
 from ptsf_drake.barriers.blocks import RowSet
+from ptsf_drake.barriers.point_cloud import (
+    CloudRows,
+    CloudStatus,
+    PointCloudObstacle,
+)
 from ptsf_drake.errors import ConfigurationError, NonFiniteSignalError
 
 
@@ -60,6 +74,7 @@ class ObstacleInputs:
                     "own port of that name; rename the obstacle"
                 )
             self._motion_ports.append((name, self.DeclareVectorInputPort(name, size)))
+        self._DeclareCloudPorts()
         self._rows = self.DeclareCacheEntry(
             "obstacle_rows",
             ValueProducer(
@@ -68,6 +83,80 @@ class ObstacleInputs:
             ),
             {self.all_parameters_ticket()},
         )
+
+    def _DeclareCloudPorts(self) -> None:
+        """Per point cloud: its cloud and time input ports, its status output."""
+        clouds: dict[str, PointCloudObstacle] = {}
+        for item in self._obstacle_rows:
+            cloud = getattr(item, "cloud", None)
+            if (
+                isinstance(cloud, PointCloudObstacle)
+                and clouds.setdefault(cloud.name, cloud) != cloud
+            ):
+                raise ConfigurationError(
+                    f"two point clouds are named {cloud.name!r}; name each "
+                    "PointCloudObstacle differently"
+                )
+        self._cloud_ports: dict[str, tuple[InputPort, InputPort, OutputPort]] = {}
+        size = len(CloudStatus().as_vector())
+        for name, cloud in clouds.items():
+            for port in (cloud.cloud_port, cloud.time_port):
+                if self.HasInputPort(port):
+                    raise ConfigurationError(
+                        f"a point cloud's input port {port!r} clashes with "
+                        "another port of that name; rename the cloud"
+                    )
+            self._cloud_ports[name] = (
+                self.DeclareAbstractInputPort(
+                    cloud.cloud_port, AbstractValue.Make(PointCloud(0))
+                ),
+                self.DeclareVectorInputPort(cloud.time_port, 1),
+                self.DeclareVectorOutputPort(
+                    f"{name}_cloud_status",
+                    size,
+                    lambda context, out, name=name: out.SetFromVector(
+                        self.GetCloudStatus(context, name).as_vector()
+                    ),
+                    {self.all_state_ticket()},
+                ),
+            )
+
+    def get_point_cloud_input_port(self, name: str) -> InputPort:
+        """The ``PointCloud`` input of point cloud ``name``."""
+        return self._cloud(name)[0]
+
+    def get_cloud_time_input_port(self, name: str) -> InputPort:
+        """The capture time (1) of cloud ``name`` (optional: without it a
+        cloud is new when its points change, and never stale)."""
+        return self._cloud(name)[1]
+
+    def get_cloud_status_output_port(self, name: str) -> OutputPort:
+        """:class:`~ptsf_drake.barriers.point_cloud.CloudStatus` of cloud
+        ``name`` as a vector (its fields in order), after the last tick."""
+        return self._cloud(name)[2]
+
+    def GetCloudStatus(self, context: Context, name: str) -> CloudStatus:
+        """What the last tick did with cloud ``name`` (a copy)."""
+        self._cloud(name)
+        block = self._CloudBlocks(self._rows.Eval(context))[name]
+        return copy.copy(block.status)
+
+    def _cloud(self, name):
+        if name not in self._cloud_ports:
+            raise ConfigurationError(
+                f"{name!r} is not a point cloud of this filter; its clouds: "
+                f"{', '.join(self._cloud_ports) or 'none'}"
+            )
+        return self._cloud_ports[name]
+
+    @staticmethod
+    def _CloudBlocks(rows: RowSet) -> dict[str, CloudRows]:
+        found = getattr(rows, "_cloud_blocks", None)
+        if found is None:
+            found = rows._cloud_blocks = {
+                b.cloud.name: b for b in rows.blocks if isinstance(b, CloudRows)
+            }
+        return found
 
     def get_motion_input_port(self, name: str) -> InputPort:
         """The input port of moving obstacle ``name`` (``"<name>_motion"``; the
@@ -161,7 +250,15 @@ class ObstacleInputs:
         return np.array(context.get_numeric_parameter(index).get_value())
 
     def _CheckMotionConnected(self, context) -> None:
-        """Raises naming the first moving obstacle's input left unconnected."""
+        """Raises naming the first moving obstacle's (or cloud's) input left
+        unconnected."""
+        for name, (port, _, _) in self._cloud_ports.items():
+            if not port.HasValue(context):
+                raise ConfigurationError(
+                    f"{type(self).__name__}: input port {port.get_name()!r} is "
+                    f"not connected; connect cloud {name!r}'s PointCloud, e.g. "
+                    "DepthImageToPointCloud's point_cloud output"
+                )
         for name, port in self._motion_ports:
             if not port.HasValue(context):
                 raise ConfigurationError(
@@ -182,6 +279,25 @@ class ObstacleInputs:
                     f"values {value.tolist()} at t={context.get_time():g} s"
                 )
             rows.inputs[name][:] = value
+        if self._cloud_ports:
+            blocks = self._CloudBlocks(rows)
+            now = context.get_time()
+            for name, (port, time_port, _) in self._cloud_ports.items():
+                cloud = port.Eval(context)
+                if not cloud.has_xyzs():
+                    raise ConfigurationError(
+                        f"{type(self).__name__}: input port {port.get_name()!r} "
+                        "holds a PointCloud without xyz fields"
+                    )
+                stamp = None
+                if time_port.HasValue(context):
+                    stamp = float(time_port.Eval(context)[0])
+                    if not math.isfinite(stamp):
+                        raise NonFiniteSignalError(
+                            f"{type(self).__name__}: input port "
+                            f"'{time_port.get_name()}' holds {stamp} at t={now:g} s"
+                        )
+                blocks[name].Offer(cloud.xyzs(), stamp, now)
         return rows
 
     def _CalcObstacleRows(self, context, value: AbstractValue) -> None:

@@ -11,7 +11,8 @@ only (h and dh/dq, no Hessian) come from SceneGraph's signed distance
 (``scene_distance.py``): the velocity filter takes them, the torque filter
 refuses them (their block's ``second_order`` is False). The velocity
 filter's curvature bound of every row (lambda of its sampled-data margin):
-:func:`row_curvature_bounds` (``curvature.py``).
+:func:`row_curvature_bounds` (``curvature.py``). Obstacles from a depth camera's point
+cloud: sphere rows of its voxels, refilled every tick (``point_cloud.py``).
 """
 
 from ptsf_drake.barriers.base import Barrier, RowFunction, motion_matrix
@@ -23,6 +24,10 @@ from ptsf_drake.barriers.point import (
     PointBarrier,
     inflated,
     whole_arm_barriers,
+)
+from ptsf_drake.barriers.point_cloud import (
+    PointCloudObstacle,
+    point_cloud_barriers,
 )
 from ptsf_drake.barriers.scene_distance import SceneDistanceBarrier
 from ptsf_drake.barriers.self_collision import (
@@ -49,6 +54,7 @@ __all__ = [
     "MovingSphereBarrier",
     "PlaneBarrier",
     "PointBarrier",
+    "PointCloudObstacle",
     "RowFunction",
     "SceneDistanceBarrier",
     "SelfCollisionBarrier",
@@ -57,6 +63,7 @@ __all__ = [
     "inflated",
     "joint_limit_barriers",
     "motion_matrix",
+    "point_cloud_barriers",
     "row_curvature_bounds",
     "self_collision_rows",
     "smooth_square",
