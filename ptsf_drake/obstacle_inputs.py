@@ -141,6 +141,12 @@ class ObstacleInputs:
         block = self._CloudBlocks(self._rows.Eval(context))[name]
         return copy.copy(block.status)
 
+    def GetCloudRowPoints(self, context: Context, name: str) -> np.ndarray:
+        """The centres (M, 3, world frame) of cloud ``name`` in rows at the
+        last tick (a point in rows of several control points repeats)."""
+        self._cloud(name)
+        return self._CloudBlocks(self._rows.Eval(context))[name].row_centres.copy()
+
     def _cloud(self, name):
         if name not in self._cloud_ports:
             raise ConfigurationError(

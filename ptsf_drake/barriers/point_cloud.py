@@ -175,23 +175,39 @@ class CloudFrame:
 
 def voxel_centres(p_W: np.ndarray, voxel_m: float) -> np.ndarray:
     """The centres of the occupied voxels of a world grid (cells ``[i s, (i +
-    1) s)``), (M, 3), of finite points ``p_W`` (N, 3)."""
-    if p_W.shape[0] == 0:
+    1) s)``), (M, 3) float64, of finite points ``p_W`` (N, 3)."""
+    p_W = np.asarray(p_W)
+    return _voxel_centres(p_W[:, 0], p_W[:, 1], p_W[:, 2], voxel_m)
+
+
+def _voxel_centres(x, y, z, voxel_m: float) -> np.ndarray:
+    """:func:`voxel_centres` of the coordinates' arrays: one sort of the
+    cells' keys."""
+    if x.size == 0:
         return np.zeros((0, 3))
-    cells = np.floor(p_W * (1.0 / voxel_m)).astype(np.int64)
-    low = cells.min(axis=0)
-    span = cells.max(axis=0) - low + 1
-    cells -= low
-    key = (cells[:, 0] * span[1] + cells[:, 1]) * span[2] + cells[:, 2]
+    inv = x.dtype.type(1.0 / voxel_m)
+    cells = []
+    for u in (x, y, z):
+        c = np.floor(u * inv).astype(np.int64)
+        low = int(c.min())
+        c -= low
+        cells.append((c, low, int(c.max()) + 1))
+    (i, li, _), (j, lj, sj), (k, lk, sk) = cells
+    key = i * (sj * sk)
+    key += j * sk
+    key += k
     key.sort()
     first = np.empty(key.size, dtype=bool)
     first[0] = True
     np.not_equal(key[1:], key[:-1], out=first[1:])
     key = key[first]
-    k2 = key % span[2]
-    rest = key // span[2]
-    ijk = np.column_stack([rest // span[1], rest % span[1], k2]) + low
-    return (ijk + 0.5) * voxel_m
+    out = np.empty((key.size, 3))
+    out[:, 0] = key // (sj * sk) + li
+    out[:, 1] = (key // sk) % sj + lj
+    out[:, 2] = key % sk + lk
+    out += 0.5
+    out *= voxel_m
+    return out
 
 
 def process_cloud(
@@ -204,7 +220,10 @@ def process_cloud(
     """Steps 1-5 of the module docstring on one cloud.
 
     Args:
-        xyz_C: the points (3, N) in the camera frame C (``PointCloud.xyzs()``).
+        xyz_C: the points (3, N) in the camera frame C (``PointCloud.xyzs()``,
+            float32); transformed in float32 (a point within 1e-6 m of a
+            voxel's face may fall in its neighbour: covered by ``rho`` to
+            that round-off).
         X_WC: the camera's pose in the world at this tick.
         cloud: the obstacle's settings.
         robot_centres_m: the control points' positions (M, 3), world frame.
@@ -212,23 +231,41 @@ def process_cloud(
     """
     xyz = np.asarray(xyz_C)
     received = xyz.shape[1]
-    finite = np.isfinite(xyz).all(axis=0)
-    kept = xyz[:, finite] if not finite.all() else xyz
     R = X_WC.rotation().matrix()
-    p_W = kept.T.astype(float) @ R.T + X_WC.translation()
-    centres = voxel_centres(p_W, cloud.voxel_m)
+    t = X_WC.translation()
+    f = xyz.dtype.type
+    x, y, z = xyz[0], xyz[1], xyz[2]
+    # p_W = R p_C + t coordinate by coordinate (no BLAS call for 3 x 3).
+    with np.errstate(invalid="ignore"):  # inf * 0 of an invalid pixel: NaN
+        p = [
+            x * f(R[i, 0]) + y * f(R[i, 1]) + z * f(R[i, 2]) + f(t[i]) for i in range(3)
+        ]
+        finite = np.isfinite(p[0] + p[1] + p[2])  # a non-finite coordinate: out
+    count = int(np.count_nonzero(finite))
+    if count < received:
+        p = [u[finite] for u in p]
+    centres = _voxel_centres(*p, cloud.voxel_m)
     voxels = centres.shape[0]
     if voxels and len(robot_radii_m):
+        tree = cKDTree(centres)
         reach = np.asarray(robot_radii_m) + cloud.rho_m + cloud.self_padding_m
-        d2 = np.sum((centres[:, None, :] - robot_centres_m[None, :, :]) ** 2, axis=2)
-        mine = (d2 < reach[None, :] ** 2).any(axis=1)
-        centres = centres[~mine]
-    tree = cKDTree(centres) if centres.shape[0] else None
+        # Strictly within: query_ball_point's bound is inclusive.
+        hits = tree.query_ball_point(
+            np.asarray(robot_centres_m), np.nextafter(reach, 0.0)
+        )
+        mine = np.zeros(voxels, dtype=bool)
+        for h in hits:
+            mine[h] = True
+        if mine.any():
+            centres = centres[~mine]
+            tree = cKDTree(centres) if centres.shape[0] else None
+    else:
+        tree = cKDTree(centres) if voxels else None
     return CloudFrame(
         centres=centres,
         tree=tree,
         received=received,
-        non_finite=int(received - np.count_nonzero(finite)),
+        non_finite=received - count,
         voxels=voxels,
         self_removed=voxels - centres.shape[0],
     )
@@ -378,6 +415,8 @@ class CloudRows(RowBlock):
         self.status = CloudStatus()
         self._pending = None
         self._last_key = None
+        self.row_centres = np.zeros((0, 3))
+        """The centres in rows at the last tick (world frame)."""
 
     # ---- the cloud -------------------------------------------------------
 
@@ -444,6 +483,7 @@ class CloudRows(RowBlock):
         drift[rows] = 0.0
         frame, status = self.frame, self.status
         status.rows = status.cut = 0
+        self.row_centres = np.zeros((0, 3))
         if frame is None or frame.tree is None:
             return
         cloud = self.cloud
@@ -469,7 +509,7 @@ class CloudRows(RowBlock):
                     for i in np.nonzero(near[:, K])[0]
                 )
             )
-        c = frame.centres[index[point_of, slot_of]]
+        c = self.row_centres = frame.centres[index[point_of, slot_of]]
         at = self._slots[point_of, slot_of]
         k = self._k[point_of]
         p = kin.P[k]
