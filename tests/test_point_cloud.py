@@ -87,7 +87,7 @@ def _rows(dut, level, context, t=1.0, q=Q):
 @pytest.mark.parametrize("per_point", [4, 40], ids=["K cut", "all in range"])
 def test_rows_equal_sphere_rows_of_the_same_points(planar_arm, rng, level, per_point):
     """Slot s of control point k is the sphere row (eq. 56) of radius r_k +
-    rho at k's s-th nearest centre within r_k + rho + influence: A, the
+    rho + padding at k's s-th nearest centre within that + influence: A, the
     bound with the gains, h and hdot equal the SphereBarrier filter's."""
     cloud = PointCloudObstacle(
         voxel_m=VOXEL, influence_m=0.08, max_rows_per_point=per_point
@@ -98,7 +98,7 @@ def test_rows_equal_sphere_rows_of_the_same_points(planar_arm, rng, level, per_p
     dut.get_point_cloud_input_port("cloud").FixValue(context, _cloud_of(centres))
     A, a, h, hdot = _rows(dut, level, context)
     spheres = [
-        SphereBarrier(center_m=c, radius_m=cloud.rho_m, name=f"s{j}")
+        SphereBarrier(center_m=c, radius_m=cloud.grow_m, name=f"s{j}")
         for j, c in enumerate(centres)
     ]
     ref = _filter(level, whole_arm_barriers(spheres, POINTS, radii_m=RADII), planar_arm)
@@ -108,7 +108,7 @@ def test_rows_equal_sphere_rows_of_the_same_points(planar_arm, rng, level, per_p
     for k in range(len(POINTS)):
         dist = np.linalg.norm(centres - P[k], axis=1)
         order = np.argsort(dist, kind="stable")
-        near = order[dist[order] <= RADII[k] + cloud.rho_m + cloud.influence_m]
+        near = order[dist[order] <= RADII[k] + cloud.grow_m + cloud.influence_m]
         for s in range(per_point):
             i = k * per_point + s
             if s >= near.size:
@@ -127,7 +127,7 @@ def test_rows_equal_sphere_rows_of_the_same_points(planar_arm, rng, level, per_p
     in_range = sum(
         np.count_nonzero(
             np.linalg.norm(centres - P[k], axis=1)
-            <= RADII[k] + cloud.rho_m + cloud.influence_m
+            <= RADII[k] + cloud.grow_m + cloud.influence_m
         )
         for k in range(len(POINTS))
     )
@@ -333,7 +333,7 @@ def test_a_speed_bound_grows_each_sphere_by_the_distance_a_point_covers(
         h.append(dut.CalcRows(1.0, Q, V, context)[2])
     filled = h[0] < VACANT_H
     assert np.count_nonzero(filled) >= 6
-    R = np.repeat(RADII, 8)[filled] + 0.5 * math.sqrt(3) * VOXEL
+    R = np.repeat(RADII, 8)[filled] + 0.5 * math.sqrt(3) * VOXEL + 0.02
     d2 = h[0][filled] + R**2  # |p - c|^2
     np.testing.assert_allclose(h[1][filled], d2 - (R + 0.5 * 0.04) ** 2, rtol=1e-12)
 

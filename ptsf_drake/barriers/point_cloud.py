@@ -24,8 +24,10 @@ arrives):
 5. a k-d tree of the centres (``scipy.spatial.cKDTree``).
 
 **Each tick** (:class:`CloudRows`): control point k gets the rows of its
-``max_rows_per_point`` nearest centres c within ``r_k + rho +
-influence_m``, each the sphere of eq. 56 with radius ``R_k = r_k + rho``:
+``max_rows_per_point`` nearest centres c within ``R_k + influence_m``, each
+the sphere of eq. 56 with radius ``R_k = r_k + rho + self_padding_m``: the
+robot's removal radius, so that the rows keep every obstacle centre outside
+it, and a later cloud never removes a seen obstacle as the robot's own:
 
 .. math:: h = \|p_k - c\|^2 - R_k^2, \quad b = 2 (p_k - c)^T J_k,
           \quad \ddot h_{drift} = 2 (p_k - c)^T \dot J_k v + 2 |J_k v|^2,
@@ -36,7 +38,8 @@ equal to a :class:`~ptsf_drake.barriers.SphereBarrier` row at c
 
 **What holds** (``docs/perception.md``): for a cloud's points that are static
 until the next cloud, h >= 0 of their rows keeps each control sphere
-``rho`` from every point seen, i.e. outside every occupied voxel. A point
+``rho + self_padding_m`` from every centre kept, i.e. at least
+``self_padding_m`` outside every occupied voxel. A point
 enters the rows at clearance ``influence_m``, which no control point crosses
 in one tick at a sane speed (1 m/s at 1 kHz: 1 mm), so a row never appears
 violated. Only the nearest ``max_rows_per_point`` are rows: a point beyond
@@ -53,6 +56,7 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+from pydrake.geometry import Role
 from pydrake.math import RigidTransform
 from pydrake.multibody.plant import MultibodyPlant
 from pydrake.multibody.tree import BodyIndex
@@ -97,19 +101,26 @@ class PointCloudObstacle:
             F itself). A fixed camera in the world: ``frame="world",
             X_FC=X_WC``.
         voxel_m: the voxel's edge; each row's sphere is grown by its half
-            diagonal ``rho = (sqrt 3 / 2) voxel_m``.
+            diagonal ``rho = (sqrt 3 / 2) voxel_m`` and the padding.
         influence_m: a centre farther than this from a control sphere's
             grown surface gives no row.
         max_rows_per_point: the rows of each control point (its nearest
             centres).
         self_padding_m: a centre within ``r_k + rho + self_padding_m`` of
-            control point k is the robot's own and is removed.
+            control point k is the robot's own and is removed; the rows keep
+            centres that far (:attr:`grow_m`). It covers the robot's
+            geometry outside its control spheres and its motion between the
+            cloud's capture and its processing.
         timeout_s: a cloud older than this (by its ``cloud_time`` input) is
             stale (None: never).
         on_stale: ``"hold"`` or ``"raise"`` (:data:`ON_STALE`).
         speed_bound_m_s: a bound on the speed of the points between clouds
-            (optional); each sphere is grown by it times the cloud's age
-            (plus one tick), so that points moving that fast stay covered.
+            (optional); each sphere is grown by it times the cloud's age, so
+            that points moving that fast stay covered.
+        self_spheres: more of the robot's spheres, ``(ControlPoint,
+            radius_m)`` pairs, whose points are removed too (the robot's
+            parts that carry no control point, e.g. its base links:
+            :func:`robot_geometry_spheres`).
     """
 
     name: str = "cloud"
@@ -122,6 +133,7 @@ class PointCloudObstacle:
     timeout_s: float | None = None
     on_stale: str = "hold"
     speed_bound_m_s: float = 0.0
+    self_spheres: tuple = ()
 
     def __post_init__(self):
         _positive(self.voxel_m, "voxel_m")
@@ -137,6 +149,15 @@ class PointCloudObstacle:
             raise ConfigurationError(
                 f"on_stale={self.on_stale!r} must be one of {', '.join(ON_STALE)}"
             )
+        spheres = tuple(self.self_spheres)
+        for item in spheres:
+            ok = isinstance(item, tuple) and len(item) == 2
+            if not (ok and isinstance(item[0], ControlPoint)):
+                raise ConfigurationError(
+                    f"self_spheres entry {item!r} must be (ControlPoint, radius_m)"
+                )
+            as_nonnegative(item[1], "self_spheres radius_m")
+        object.__setattr__(self, "self_spheres", spheres)
         if not isinstance(self.X_FC, RigidTransform):
             raise ConfigurationError(f"X_FC={self.X_FC!r} must be a RigidTransform")
 
@@ -145,6 +166,14 @@ class PointCloudObstacle:
         """The voxel's half diagonal: every point seen is this close to a
         kept centre."""
         return 0.5 * math.sqrt(3.0) * self.voxel_m
+
+    @property
+    def grow_m(self) -> float:
+        """How far each row's sphere reaches beyond the control sphere:
+        ``rho + self_padding_m``. A row then keeps every centre it holds
+        outside the robot's removal radius ``r_k + rho + self_padding_m``,
+        so a centre seen once is never taken for the robot's own later."""
+        return self.rho_m + self.self_padding_m
 
     @property
     def cloud_port(self) -> str:
@@ -329,7 +358,7 @@ class CloudRow:
         kappa times ``|dh/dp| = 2 |p - c|`` bounded by ``2 * 2 D`` over the
         held period, D = ``r + rho + influence_m`` the farthest centre of a
         row (sound while the point moves less than D in one period)."""
-        reach = self.radius_m + self.cloud.rho_m + self.cloud.influence_m
+        reach = self.radius_m + self.cloud.grow_m + self.cloud.influence_m
         return point_curvature_bound(plant, self.point) * 4.0 * reach
 
 
@@ -394,6 +423,15 @@ class CloudRows(RowBlock):
         self._plant = plant
         self._frame = None if frame == "world" else plant.GetFrameByName(frame)
         self._plant_context = None
+        self._extra = []
+        for point, _ in self.cloud.self_spheres:
+            if not plant.HasFrameNamed(point.frame):
+                raise ConfigurationError(
+                    f"cloud {self.cloud.name!r}: self_spheres frame "
+                    f"{point.frame!r} is not a frame of the plant"
+                )
+            self._extra.append((plant.GetFrameByName(point.frame), point.p_BQ_m))
+        self._extra_radii = np.array([r for _, r in self.cloud.self_spheres])
         # Control points of the block (distinct), their radii, each row's.
         keys = list(dict.fromkeys((item.point, item.radius_m) for item in items))
         self._k = np.array([points.index(p) for p, _ in keys], dtype=int)
@@ -449,20 +487,32 @@ class CloudRows(RowBlock):
                     "rows and flags it)"
                 )
 
+    def _Context(self, q):
+        """The block's own plant context at q (made on first use)."""
+        if self._plant_context is None:
+            self._plant_context = self._plant.CreateDefaultContext()
+        self._plant.SetPositions(self._plant_context, q)
+        return self._plant_context
+
     def X_WC(self, q) -> RigidTransform:
         """The camera's pose in the world at q."""
         if self._frame is None:
             return self.cloud.X_FC
-        if self._plant_context is None:
-            self._plant_context = self._plant.CreateDefaultContext()
-        self._plant.SetPositions(self._plant_context, q)
-        X_WF = self._frame.CalcPoseInWorld(self._plant_context)
-        return X_WF @ self.cloud.X_FC
+        return self._frame.CalcPoseInWorld(self._Context(q)) @ self.cloud.X_FC
 
     def _Process(self, kin, q) -> None:
         start = time.perf_counter()
+        centres, radii = kin.P[self._k], self._radii
+        if self._extra:
+            context = self._Context(q)
+            extra = [
+                frame.CalcPoseInWorld(context) @ np.asarray(p_BQ)
+                for frame, p_BQ in self._extra
+            ]
+            centres = np.vstack([centres, extra])
+            radii = np.concatenate([radii, self._extra_radii])
         self.frame = process_cloud(
-            self._pending, self.X_WC(q), self.cloud, kin.P[self._k], self._radii
+            self._pending, self.X_WC(q), self.cloud, centres, radii
         )
         self._pending = None
         s, f = self.status, self.frame
@@ -488,7 +538,7 @@ class CloudRows(RowBlock):
             return
         cloud = self.cloud
         K = cloud.max_rows_per_point
-        grow = cloud.rho_m
+        grow = cloud.grow_m
         if cloud.speed_bound_m_s and math.isfinite(status.age_s):
             grow += cloud.speed_bound_m_s * max(status.age_s, 0.0)
         R = self._radii + grow
@@ -525,6 +575,43 @@ class CloudRows(RowBlock):
         A[at] = b
 
 
+def robot_geometry_spheres(
+    plant: MultibodyPlant,
+    scene_graph,
+    robot_instances,
+    *,
+    role=Role.kPerception,
+    exclude_bodies=(),
+):
+    """A sphere around each geometry of the robot with ``role`` (default:
+    what a camera renders): its oriented bounding box's centre, radius its
+    half diagonal (it contains the geometry), as ``self_spheres`` for
+    :class:`PointCloudObstacle`; none for the bodies named in
+    ``exclude_bodies`` (those the control spheres cover: a coarse sphere
+    also hides the obstacles next to its body)."""
+    instances = set(
+        [robot_instances]
+        if not isinstance(robot_instances, list | tuple)
+        else robot_instances
+    )
+    inspector = scene_graph.model_inspector()
+    out = []
+    for gid in inspector.GetAllGeometryIds(role):
+        body = plant.GetBodyFromFrameId(inspector.GetFrameId(gid))
+        if body is None or body.model_instance() not in instances:
+            continue
+        if body.name() in exclude_bodies:
+            continue
+        obb = inspector.GetObbInGeometryFrame(gid)
+        if obb is None:  # a sphere, capsule, ...: its bounding box instead
+            continue
+        X_BG = inspector.GetPoseInFrame(gid)
+        centre = X_BG @ obb.pose().translation()
+        radius = float(np.linalg.norm(obb.half_width()))
+        out.append((ControlPoint(body.body_frame().name(), tuple(centre)), radius))
+    return out
+
+
 def _body_frames(plant: MultibodyPlant) -> list[str]:
     """The names of the plant's body frames."""
     return [plant.get_body(i).body_frame().name() for i in _body_indices(plant)]
@@ -544,5 +631,6 @@ __all__ = [
     "PointCloudObstacle",
     "point_cloud_barriers",
     "process_cloud",
+    "robot_geometry_spheres",
     "voxel_centres",
 ]

@@ -55,7 +55,11 @@ from pydrake.systems.framework import DiagramBuilder, LeafSystem
 from pydrake.systems.primitives import Integrator, Multiplexer, VectorLogSink
 from pydrake.systems.sensors import CameraInfo, ImageDepth32F, PixelType, RgbdSensor
 
-from ptsf_drake.barriers.point_cloud import PointCloudObstacle, point_cloud_barriers
+from ptsf_drake.barriers.point_cloud import (
+    PointCloudObstacle,
+    point_cloud_barriers,
+    robot_geometry_spheres,
+)
 from ptsf_drake.baxter.meshcat_scene import MakeLocalMeshcat
 from ptsf_drake.cli import exit_on_error, make_parser
 from ptsf_drake.errors import ConfigurationError
@@ -85,6 +89,9 @@ FOV_Y = math.pi / 3
 VOXEL_M = 0.02
 """The cloud's voxel edge: each point's sphere is grown by its half diagonal
 (17.3 mm)."""
+SELF_PADDING_M = 0.01
+"""The robot's own points: within its control spheres plus rho plus this
+(the hand moves about 1 cm in a camera frame)."""
 TIMEOUT_S = 0.1
 """A cloud older than this (3 frames) is flagged stale (its rows held)."""
 HOLD_S = 0.25
@@ -104,7 +111,7 @@ EXTRA_OBSTACLES = {
         # The table, its top 1 cm under the base, and a carton on it that
         # the nominal's forearm runs 4 cm into.
         ("table", Box(1.2, 1.4, 0.04), RigidTransform([0.45, 0.0, -0.03])),
-        ("carton", Box(0.08, 0.08, 0.5), RigidTransform([0.25, 0.0, 0.25])),
+        ("carton", Box(0.08, 0.08, 0.42), RigidTransform([0.38, 0.0, 0.21])),
     ),
     "baxter": (),  # the scene's own table and ball
 }
@@ -289,6 +296,7 @@ def MakeDepthCameraDiagram(
     meshcat: Meshcat | None = None,
     record_timing: bool = True,
     voxel_m: float = VOXEL_M,
+    self_padding_m: float = SELF_PADDING_M,
 ) -> DepthCameraDiagram:
     """The example's diagram (module docstring)."""
     scene = robot_scene(robot)
@@ -333,7 +341,16 @@ def MakeDepthCameraDiagram(
             frame="world",
             X_FC=X_WC,
             voxel_m=voxel_m,
+            self_padding_m=self_padding_m,
             timeout_s=TIMEOUT_S,
+            # The robot's parts without control spheres (the Panda's base
+            # links) are removed by their bounding spheres.
+            self_spheres=robot_geometry_spheres(
+                plant,
+                scene_graph,
+                [instance],
+                exclude_bodies=guarded_bodies(scene) if scene.name == "panda" else (),
+            ),
         )
         barriers = point_cloud_barriers(
             cloud, [p for p, _ in spheres], radii_m=[r for _, r in spheres]
@@ -521,11 +538,17 @@ def simulate(
     duration_s: float = DURATION_S,
     meshcat: Meshcat | None = None,
     voxel_m: float = VOXEL_M,
+    self_padding_m: float = SELF_PADDING_M,
 ) -> DepthCameraRun:
     """One run of the example and its measures (closest distance at every
     plant step, time to goal, the filter's tick: median and max)."""
     setup = MakeDepthCameraDiagram(
-        robot, obstacles, velocity=velocity, meshcat=meshcat, voxel_m=voxel_m
+        robot,
+        obstacles,
+        velocity=velocity,
+        meshcat=meshcat,
+        voxel_m=voxel_m,
+        self_padding_m=self_padding_m,
     )
     simulator = Simulator(setup.diagram)
     root = simulator.get_mutable_context()
