@@ -391,3 +391,48 @@ def test_the_filter_is_continuous_across_a_new_cloud_of_the_same_scene(
     assert status.clouds == 3 and status.points == seen.points + 1
     assert status.cut == 0 and status.rows == seen.rows + 1  # the far point's row
     np.testing.assert_allclose(second, first, rtol=1e-9, atol=1e-12)
+
+
+def test_a_centre_its_rows_allow_is_never_taken_for_the_robot(planar_arm, rng):
+    """The rows' radius is the removal radius: a centre survives the
+    self-filter exactly when its row's h >= 0 (rows of radius r + rho alone
+    would let the arm come where the next cloud hides the obstacle)."""
+    cloud = PointCloudObstacle(voxel_m=VOXEL, self_padding_m=0.02)
+    P = _positions(planar_arm, Q)
+    u = rng.normal(size=(400, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    points = P[0] + u * (RADII[0] + rng.uniform(0.0, 2 * cloud.grow_m, (400, 1)))
+    centres = voxel_centres(points, VOXEL)
+    gap = np.linalg.norm(centres[:, None] - P[None], axis=2) - RADII
+    centres = centres[np.all(gap[:, 1:] > cloud.grow_m, axis=1)]  # the tip's only
+    frame = process_cloud(centres.T, RigidTransform(), cloud, P, np.array(RADII))
+    survived = {tuple(c) for c in frame.centres}
+    R = RADII[0] + cloud.grow_m
+    h = np.sum((centres - P[0]) ** 2, axis=1) - R**2
+    kept = np.array([tuple(c) in survived for c in centres])
+    assert 20 < kept.sum() < len(centres) - 20
+    np.testing.assert_array_equal(kept, h >= 0)
+
+
+def test_self_spheres_remove_the_points_of_parts_without_control_points(planar_arm):
+    shoulder = ControlPoint("link1", (0.0, 0.0, 0.25))
+    P = _positions(planar_arm, Q)
+    plant_context = planar_arm.CreateDefaultContext()
+    planar_arm.SetPositions(plant_context, Q)
+    X_WL = planar_arm.GetFrameByName("link1").CalcPoseInWorld(plant_context)
+    c = X_WL @ np.array([0.0, 0.0, 0.25])
+    around = c + np.array([[0.05, 0, 0], [0, 0.05, 0], [0, 0, -0.05]])
+    for spheres, left in (((), 3), (((shoulder, 0.06),), 0)):
+        cloud = PointCloudObstacle(voxel_m=1e-3, self_spheres=spheres)
+        dut = _filter(
+            "torque",
+            point_cloud_barriers(cloud, POINTS[:1], radii_m=RADII[:1]),
+            planar_arm,
+        )
+        context = dut.CreateDefaultContext()
+        dut.get_point_cloud_input_port("cloud").FixValue(context, _cloud_of(around))
+        dut.CalcRows(0.0, Q, V, context)
+        assert dut.GetCloudStatus(context, "cloud").points == left
+    assert np.min(np.linalg.norm(around - P[0], axis=1)) > 0.1
+    with pytest.raises(ConfigurationError, match="self_spheres entry"):
+        PointCloudObstacle(self_spheres=((shoulder,),))
