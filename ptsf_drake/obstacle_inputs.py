@@ -303,7 +303,7 @@ class ObstacleInputs:
                             f"{type(self).__name__}: input port "
                             f"'{time_port.get_name()}' holds {stamp} at t={now:g} s"
                         )
-                blocks[name].Offer(cloud.xyzs(), stamp, now)
+                blocks[name].Offer(cloud, stamp, now)
         return rows
 
     def _CalcObstacleRows(self, context, value: AbstractValue) -> None:

@@ -124,14 +124,15 @@ def test_rows_equal_sphere_rows_of_the_same_points(planar_arm, rng, level, per_p
     assert filled >= 6  # the scene puts several centres in range
     status = dut.GetCloudStatus(context, "cloud")
     assert status.rows == filled and status.points == len(centres)
-    in_range = sum(
+    cut = sum(
         np.count_nonzero(
             np.linalg.norm(centres - P[k], axis=1)
             <= RADII[k] + cloud.grow_m + cloud.influence_m
         )
+        > per_point
         for k in range(len(POINTS))
     )
-    assert status.cut == in_range - filled
+    assert status.cut == cut and (cut > 0) == (per_point == 4)
 
 
 def test_voxel_centres_hold_every_point_within_the_half_diagonal(rng):

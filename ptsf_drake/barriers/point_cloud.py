@@ -63,7 +63,7 @@ from pydrake.multibody.tree import BodyIndex
 from scipy.spatial import cKDTree
 
 from ptsf_drake.barriers.base import row_dots, row_products
-from ptsf_drake.barriers.blocks import RowBlock
+from ptsf_drake.barriers.blocks import RowBlock, _index
 from ptsf_drake.barriers.curvature import point_curvature_bound
 from ptsf_drake.checks import as_nonnegative
 from ptsf_drake.errors import ConfigurationError, StaleSignalError
@@ -72,6 +72,8 @@ from ptsf_drake.robot_terms import ControlPoint
 VACANT_H = 1.0e6
 """h (m^2) of a row slot that holds no point: its row ``0 >= -k0 h`` (or
 ``0 >= -alpha h + mu``) holds for every command."""
+
+_NO_CENTRES = np.zeros((0, 3))
 
 ON_STALE = ("hold", "raise")
 """What the filter does with a cloud older than ``timeout_s``: ``"hold"``
@@ -321,8 +323,8 @@ class CloudStatus:
     rows: int = 0
     """Rows filled at the tick (the others vacant)."""
     cut: int = 0
-    """Centres within the influence distance of a control point that its
-    ``max_rows_per_point`` rows left out."""
+    """Control points whose ``max_rows_per_point`` rows left out a centre
+    within their influence distance."""
     process_s: float = 0.0
     """Seconds spent processing the last new cloud."""
 
@@ -446,9 +448,9 @@ class CloudRows(RowBlock):
                 f"cloud {self.cloud.name!r}: each control point needs all "
                 f"{K} slots (point_cloud_barriers)"
             )
-        self._rows_flat = self._slots.reshape(-1)
-        self._n = plant.num_velocities()
-        self._b = np.zeros((self._rows_flat.size, self._n))
+        self._at = _index(self._slots.reshape(-1))
+        self._R = self._radii + self.cloud.grow_m
+        self._reach = self._R + self.cloud.influence_m
         self.frame: CloudFrame | None = None
         self.status = CloudStatus()
         self._pending = None
@@ -458,34 +460,35 @@ class CloudRows(RowBlock):
 
     # ---- the cloud -------------------------------------------------------
 
-    def Offer(self, xyz_C: np.ndarray, time_s: float | None, now_s: float) -> None:
-        """The cloud read at this tick: a new one (by its time, or by its
-        points when it has no time) is processed at the next fill; checks
-        its age against ``timeout_s``."""
+    def Offer(self, cloud, time_s: float | None, now_s: float) -> None:
+        """The cloud read at this tick (a ``PointCloud``, or its xyz (3, N)):
+        a new one (by its time, or by its points when it has no time) is
+        processed at the next fill; checks its age against ``timeout_s``."""
         status = self.status
         if time_s is None:
+            xyz = _xyz(cloud)
             new = self._last_key is None or not (
-                self._last_key.shape == xyz_C.shape
-                and np.array_equal(self._last_key, xyz_C)
+                self._last_key.shape == xyz.shape
+                and np.array_equal(self._last_key, xyz)
             )
             if new:
-                self._pending = np.array(xyz_C)
+                self._pending = np.array(xyz)
                 self._last_key = self._pending
-        else:
-            if self._last_key is None or time_s != self._last_key:
-                self._pending = np.array(xyz_C)
-                self._last_key = time_s
-            status.time_s = time_s
-            status.age_s = now_s - time_s
-            timeout = self.cloud.timeout_s
-            status.stale = timeout is not None and status.age_s > timeout
-            if status.stale and self.cloud.on_stale == "raise":
-                raise StaleSignalError(
-                    f"cloud {self.cloud.name!r}: the cloud of t={time_s:g} s is "
-                    f"{status.age_s:g} s old at t={now_s:g} s, older than "
-                    f"timeout_s={timeout:g} (on_stale='raise'; 'hold' keeps its "
-                    "rows and flags it)"
-                )
+            return
+        if self._last_key is None or time_s != self._last_key:
+            self._pending = np.array(_xyz(cloud))
+            self._last_key = time_s
+        status.time_s = time_s
+        status.age_s = now_s - time_s
+        timeout = self.cloud.timeout_s
+        status.stale = timeout is not None and status.age_s > timeout
+        if status.stale and self.cloud.on_stale == "raise":
+            raise StaleSignalError(
+                f"cloud {self.cloud.name!r}: the cloud of t={time_s:g} s is "
+                f"{status.age_s:g} s old at t={now_s:g} s, older than "
+                f"timeout_s={timeout:g} (on_stale='raise'; 'hold' keeps its "
+                "rows and flags it)"
+            )
 
     def _Context(self, q):
         """The block's own plant context at q (made on first use)."""
@@ -526,53 +529,45 @@ class CloudRows(RowBlock):
     def fill(self, kin, q, v, A, h, hdot, drift):
         if self._pending is not None:
             self._Process(kin, q)
-        rows = self._rows_flat
-        A[rows] = 0.0
-        h[rows] = VACANT_H
-        hdot[rows] = 0.0
-        drift[rows] = 0.0
+        at_all = self._at
+        A[at_all] = 0.0
+        h[at_all] = VACANT_H
+        hdot[at_all] = 0.0
+        drift[at_all] = 0.0
         frame, status = self.frame, self.status
         status.rows = status.cut = 0
-        self.row_centres = np.zeros((0, 3))
+        self.row_centres = _NO_CENTRES
         if frame is None or frame.tree is None:
             return
         cloud = self.cloud
         K = cloud.max_rows_per_point
-        grow = cloud.grow_m
+        R, reach = self._R, self._reach
         if cloud.speed_bound_m_s and math.isfinite(status.age_s):
-            grow += cloud.speed_bound_m_s * max(status.age_s, 0.0)
-        R = self._radii + grow
+            grow = cloud.speed_bound_m_s * max(status.age_s, 0.0)
+            R, reach = R + grow, reach + grow
         P = kin.P[self._k]
-        reach = R + cloud.influence_m
         dist, index = frame.tree.query(P, k=K + 1, distance_upper_bound=reach.max())
         near = dist <= reach[:, None]  # (points, K + 1), nearest first
         status.cut = int(np.count_nonzero(near[:, K]))
-        use = near[:, :K]
-        point_of, slot_of = np.nonzero(use)
+        point_of, slot_of = np.nonzero(near[:, :K])
         status.rows = point_of.size
         if not point_of.size:
             return
-        if status.cut:  # the whole count beyond K, for the status
-            status.cut = int(
-                sum(
-                    len(frame.tree.query_ball_point(P[i], reach[i])) - K
-                    for i in np.nonzero(near[:, K])[0]
-                )
-            )
         c = self.row_centres = frame.centres[index[point_of, slot_of]]
         at = self._slots[point_of, slot_of]
         k = self._k[point_of]
-        p = kin.P[k]
-        Kmat = np.take(kin.K.transpose(0, 2, 1), k, axis=0).transpose(0, 2, 1)
-        d = p - c
+        Kmat = kin.K[k]
+        d = P[point_of] - c
         row = row_products(d, Kmat)  # (p - c)' [J, Jdot v, J v]   (eq. 56)
-        b = self._b[: at.size]
-        np.multiply(row[:, :-2], 2.0, out=b)  # eq. 24
+        A[at] = 2.0 * row[:, :-2]  # eq. 24
         jv = Kmat[:, :, -1]
         h[at] = row_dots(d, d) - R[point_of] ** 2
         hdot[at] = 2.0 * row[:, -1]
         drift[at] = 2.0 * row[:, -2] + 2.0 * row_dots(jv, jv)
-        A[at] = b
+
+
+def _xyz(cloud) -> np.ndarray:
+    return cloud.xyzs() if hasattr(cloud, "xyzs") else np.asarray(cloud)
 
 
 def robot_geometry_spheres(
