@@ -15,8 +15,8 @@ background's pixels invalid) and the arm's state there are then used for:
   nearest centres), (b) every centre in any row on every control point (all
   pairs, as a scene of spheres gives); alternated A/B, per-repeat medians.
 
-  python -m ptsf_drake.tools.cloud_bench
-  python -m ptsf_drake.tools.cloud_bench --repeats 7 --ticks 300
+  python -m ptsf_drake.examples.depth_camera_bench
+  python -m ptsf_drake.examples.depth_camera_bench --repeats 7 --ticks 300
 """
 
 import argparse
@@ -101,7 +101,7 @@ def _ticks(dut, context, ticks):
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(
-        prog="python -m ptsf_drake.tools.cloud_bench", description=__doc__
+        prog="python -m ptsf_drake.examples.depth_camera_bench", description=__doc__
     )
     parser.add_argument("--at", type=float, default=1.5)
     parser.add_argument("--repeats", type=int, default=5)
