@@ -25,7 +25,7 @@ import matplotlib
 matplotlib.use("Agg")"""
 
 
-def test_the_six_notebooks_are_there():
+def test_the_seven_notebooks_are_there():
     assert [p.stem for p in NOTEBOOKS] == [
         "01_quickstart",
         "02_reproduce_paper",
@@ -33,6 +33,7 @@ def test_the_six_notebooks_are_there():
         "04_real_robot_conditions",
         "05_interactive",
         "06_velocity_filter",
+        "07_point_cloud",
     ]
 
 

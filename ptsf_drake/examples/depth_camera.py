@@ -249,7 +249,10 @@ class DepthSampler(LeafSystem):
         image = AbstractValue.Make(ImageDepth32F(WIDTH, HEIGHT))
         self._image_in = self.DeclareAbstractInputPort("depth_image", image)
         self._image = self.DeclareAbstractState(image)
-        self._time = self.DeclareDiscreteState(1)
+        # Before the first sample: a time no frame has (the filter then takes
+        # the first frame, of t = 0, for a new one).
+        self._time = self.DeclareDiscreteState([-1.0])
+        self.DeclareInitializationUnrestrictedUpdateEvent(self._Sample)
         self.DeclarePeriodicUnrestrictedUpdateEvent(period_s, 0.0, self._Sample)
         self.DeclareStateOutputPort("depth_image_32f", self._image)
         self.DeclareStateOutputPort("image_time", self._time)
