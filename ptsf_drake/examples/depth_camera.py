@@ -52,7 +52,12 @@ from pydrake.multibody.tree import JacobianWrtVariable, PdControllerGains
 from pydrake.perception import DepthImageToPointCloud, PointCloud
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder, LeafSystem
-from pydrake.systems.primitives import Integrator, Multiplexer, VectorLogSink
+from pydrake.systems.primitives import (
+    ConstantVectorSource,
+    Integrator,
+    Multiplexer,
+    VectorLogSink,
+)
 from pydrake.systems.sensors import CameraInfo, ImageDepth32F, PixelType, RgbdSensor
 
 from ptsf_drake.barriers.point_cloud import (
@@ -368,7 +373,6 @@ def MakeDepthCameraDiagram(
     dut = None
     if velocity:
         integrator = builder.AddNamedSystem("integrator", Integrator(n))
-        plant_context = plant.CreateDefaultContext()
         q_d = integrator.get_output_port()
         state_d = builder.AddSystem(Multiplexer([n, n]))
         if barriers:
@@ -390,10 +394,15 @@ def MakeDepthCameraDiagram(
             v_cmd = dut.get_safe_velocity_output_port()
         else:
             v_cmd = nominal.get_output_port()
-        # The nominal reads the set point (q_d, v_cmd), as the filter does.
+        # The nominal reads the set point q_d, as the filter does (its
+        # velocity input unused at this level: zero, no algebraic loop).
+        nominal_state = builder.AddSystem(Multiplexer([n, n]))
+        zero = builder.AddSystem(ConstantVectorSource(np.zeros(n)))
+        builder.Connect(q_d, nominal_state.get_input_port(0))
+        builder.Connect(zero.get_output_port(), nominal_state.get_input_port(1))
+        builder.Connect(nominal_state.get_output_port(), nominal.get_input_port())
         builder.Connect(q_d, state_d.get_input_port(0))
         builder.Connect(v_cmd, state_d.get_input_port(1))
-        builder.Connect(state_d.get_output_port(), nominal.get_input_port())
         builder.Connect(v_cmd, integrator.get_input_port())
         builder.Connect(
             state_d.get_output_port(), plant.get_desired_state_input_port(instance)
@@ -401,7 +410,6 @@ def MakeDepthCameraDiagram(
         gravity = builder.AddNamedSystem("gravity", GravityCompensation(plant))
         builder.Connect(plant.get_state_output_port(), gravity.get_input_port())
         builder.Connect(gravity.get_output_port(), plant.get_actuation_input_port())
-        del plant_context
     else:
         builder.Connect(plant.get_state_output_port(), nominal.get_input_port())
         if barriers:
