@@ -219,13 +219,16 @@ def _voxel_centres(x, y, z, voxel_m: float) -> np.ndarray:
     inv = x.dtype.type(1.0 / voxel_m)
     cells = []
     for u in (x, y, z):
-        c = np.floor(u * inv).astype(np.int64)
+        c = np.floor(u * inv).astype(np.int32)
         low = int(c.min())
         c -= low
         cells.append((c, low, int(c.max()) + 1))
-    (i, li, _), (j, lj, sj), (k, lk, sk) = cells
-    key = i * (sj * sk)
-    key += j * sk
+    (i, li, si), (j, lj, sj), (k, lk, sk) = cells
+    # One key per cell: int32 while the cells' box fits (a 2 cm grid over
+    # 25 m a side), else int64.
+    dtype = np.int32 if si * sj * sk < 2**31 else np.int64
+    key = i.astype(dtype) * dtype(sj * sk)
+    key += j * dtype(sk)
     key += k
     key.sort()
     first = np.empty(key.size, dtype=bool)
@@ -278,20 +281,24 @@ def process_cloud(
     centres = _voxel_centres(*p, cloud.voxel_m)
     voxels = centres.shape[0]
     if voxels and len(robot_radii_m):
-        tree = cKDTree(centres)
-        reach = np.asarray(robot_radii_m) + cloud.rho_m + cloud.self_padding_m
-        # Strictly within: query_ball_point's bound is inclusive.
-        hits = tree.query_ball_point(
-            np.asarray(robot_centres_m), np.nextafter(reach, 0.0)
+        # Each centre against its nearest robot spheres (a tree of the few
+        # spheres): removed when strictly within one's reach.
+        spheres = np.asarray(robot_centres_m, dtype=float).reshape(-1, 3)
+        reach = np.asarray(robot_radii_m, dtype=float) + cloud.grow_m
+        k = min(len(spheres), 8)
+        dist, index = cKDTree(spheres).query(
+            centres, k=k, distance_upper_bound=float(reach.max())
         )
-        mine = np.zeros(voxels, dtype=bool)
-        for h in hits:
-            mine[h] = True
-        if mine.any():
-            centres = centres[~mine]
-            tree = cKDTree(centres) if centres.shape[0] else None
-    else:
-        tree = cKDTree(centres) if voxels else None
+        dist, index = dist.reshape(voxels, k), index.reshape(voxels, k)
+        found = index < len(spheres)
+        mine = (found & (dist < reach[np.minimum(index, len(spheres) - 1)])).any(axis=1)
+        if k < len(spheres):  # more spheres than looked at: the rest exactly
+            unsure = ~mine & found.all(axis=1)
+            if unsure.any():
+                d2 = np.sum((centres[unsure, None] - spheres[None]) ** 2, axis=2)
+                mine[unsure] = (d2 < reach[None] ** 2).any(axis=1)
+        centres = centres[~mine]
+    tree = cKDTree(centres) if centres.shape[0] else None
     return CloudFrame(
         centres=centres,
         tree=tree,
