@@ -67,19 +67,21 @@ def _process_times(setup, xyz, x, repeats, frames):
     P = terms.P[block._k]
     cloud = PointCloud(xyz.shape[1])
     cloud.mutable_xyzs()[:] = xyz
-    ours, drakes = [], []
+    ours, drakes, cpu = [], [], []
     for _ in range(repeats):
-        a, b = [], []
+        a, b, c = [], [], []
         for _ in range(frames):
-            start = time.perf_counter()
+            start, start_cpu = time.perf_counter(), time.thread_time()
             frame = process_cloud(xyz, setup.X_WC, setup.cloud, P, block._radii)
             a.append(time.perf_counter() - start)
+            c.append(time.thread_time() - start_cpu)
             start = time.perf_counter()
             cloud.VoxelizedDownSample(setup.cloud.voxel_m, parallelize=False)
             b.append(time.perf_counter() - start)
         ours.append(np.median(a))
         drakes.append(np.median(b))
-    return ours, drakes, frame
+        cpu.append(np.median(c))
+    return ours, drakes, cpu, frame
 
 
 def _filter(plant, barriers):
@@ -92,11 +94,16 @@ def _filter(plant, barriers):
 
 
 def _ticks(dut, context, ticks):
-    start = time.perf_counter()
+    """Wall time per tick (thread CPU time in ``_CPU``, the last call's)."""
+    start, start_cpu = time.perf_counter(), time.thread_time()
     for k in range(ticks):
         context.SetTime(1.0 + k * 1e-3)
         dut.EvalUniquePeriodicDiscreteUpdate(context)
+    _CPU[0] = (time.thread_time() - start_cpu) / ticks
     return (time.perf_counter() - start) / ticks
+
+
+_CPU = [0.0]
 
 
 def main(argv=None) -> int:
@@ -110,7 +117,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     setup, xyz, x, tau, dut = _scene(args.at)
     finite = int(np.isfinite(xyz).all(axis=0).sum())
-    ours, drakes, frame = _process_times(setup, xyz, x, args.repeats, args.frames)
+    ours, drakes, cpu, frame = _process_times(setup, xyz, x, args.repeats, args.frames)
     print(
         f"frame: {xyz.shape[1]} points, {finite} finite, {frame.voxels} voxels, "
         f"{len(frame.centres)} kept"
@@ -120,6 +127,14 @@ def main(argv=None) -> int:
         f"process_cloud: median {m * 1e3:.2f} ms "
         f"(repeats {lo * 1e3:.2f}-{hi * 1e3:.2f})"
     )
+    m, lo, hi = _median_spread(cpu)
+    print(
+        f"process_cloud, thread CPU time: median {m * 1e3:.2f} ms "
+        f"(repeats {lo * 1e3:.2f}-{hi * 1e3:.2f})"
+    )
+    ratios = np.array(ours) / np.array(drakes)
+    m, lo, hi = _median_spread(ratios)
+    print(f"ratio process_cloud / VoxelizedDownSample: {m:.2f} ({lo:.2f}-{hi:.2f})")
     m, lo, hi = _median_spread(drakes)
     print(
         f"Drake VoxelizedDownSample alone: median {m * 1e3:.2f} ms "
@@ -175,10 +190,13 @@ def main(argv=None) -> int:
         f"{len(points)} points)"
     )
     times = {"cloud": [], **{name: [] for name in others}}
+    cpu = {name: [] for name in times}
     for _ in range(args.repeats):
         times["cloud"].append(_ticks(cloud_filter, context, args.ticks))
+        cpu["cloud"].append(_CPU[0])
         for name, (other, c) in others.items():
             times[name].append(_ticks(other, c, args.ticks))
+            cpu[name].append(_CPU[0])
     for name, samples in times.items():
         m, lo, hi = _median_spread(samples)
         print(f"tick, {name}: median {m * 1e6:.0f} us ({lo * 1e6:.0f}-{hi * 1e6:.0f})")
@@ -186,6 +204,9 @@ def main(argv=None) -> int:
         ratios = np.array(times["cloud"]) / np.array(times[name])
         m, lo, hi = _median_spread(ratios)
         print(f"ratio cloud / {name}: {m:.2f} (repeats {lo:.2f}-{hi:.2f})")
+        ratios = np.array(cpu["cloud"]) / np.array(cpu[name])
+        m, lo, hi = _median_spread(ratios)
+        print(f"  in thread CPU time: {m:.2f} (repeats {lo:.2f}-{hi:.2f})")
     return 0
 
 
