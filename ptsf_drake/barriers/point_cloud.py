@@ -5,7 +5,8 @@ port ``"<name>_point_cloud"`` (a Drake ``PointCloud``, e.g. from
 ``DepthImageToPointCloud``), the frame its points are expressed in (the
 world, or a frame of the plant, e.g. a camera on a link) with the camera's
 pose ``X_FC`` in it, and an optional ``"<name>_cloud_time"`` port (the
-capture time, e.g. ``RgbdSensor.image_time_output_port()``).
+capture time, e.g. ``RgbdSensor.image_time_output_port()``, or the time of
+the sample that holds the image).
 
 **Each new cloud** (:func:`process_cloud`, once per cloud, at the tick it
 arrives):
@@ -18,9 +19,10 @@ arrives):
    every point seen lies within ``rho = (sqrt 3 / 2) voxel_m`` (the half
    diagonal) of a kept centre, and a static scene seen twice gives the same
    centres (the rows do not jitter between clouds);
-4. the robot's own points removed: a centre within ``r_k + rho +
+4. the robot's own points removed: a centre strictly within ``r_k + rho +
    self_padding_m`` of control point k (the filter's sphere of radius r_k
-   around it) is the robot's (or too close to it to be told apart);
+   around it), or of a ``self_spheres`` entry, is the robot's (or too close
+   to it to be told apart);
 5. a k-d tree of the centres (``scipy.spatial.cKDTree``).
 
 **Each tick** (:class:`CloudRows`): control point k gets the rows of its
@@ -43,10 +45,11 @@ until the next cloud, h >= 0 of their rows keeps each control sphere
 enters the rows at clearance ``influence_m``, which no control point crosses
 in one tick at a sane speed (1 m/s at 1 kHz: 1 mm), so a row never appears
 violated. Only the nearest ``max_rows_per_point`` are rows: a point beyond
-them (counted as ``cut``) is at least as far as the last row's, and becomes a
-row as soon as it is among the nearest, within one tick's travel of it.
-A point moving between clouds at most ``speed_bound_m_s`` is covered by
-growing every sphere by ``speed_bound_m_s * (age + timeout)`` (optional).
+them (``cut`` counts the control points where that happened) is at least as
+far as the last row's, and becomes a row as soon as it is among the nearest,
+within one tick's travel of it. A point moving between clouds at most
+``speed_bound_m_s`` is covered by growing every sphere by ``speed_bound_m_s
+* age``, the cloud's age at the tick (optional; needs the time input).
 Space the camera does not see is not covered.
 """
 
@@ -322,6 +325,7 @@ class CloudStatus:
     clouds: int = 0
     """Clouds processed so far."""
     received: int = 0
+    """Points in the last cloud, as received (the others likewise)."""
     non_finite: int = 0
     voxels: int = 0
     self_removed: int = 0
