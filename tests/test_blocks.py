@@ -204,6 +204,45 @@ def test_shape_blocks_equal_each_shapes_row_in_its_smoothing_band():
             _close(np.concatenate([b[i], [h[i], hdot[i], drift[i]]]), np.r_[bi, want])
 
 
+def test_the_box_blocks_paths_are_bit_for_bit_the_same_rows():
+    """A box block evaluates few rows on Python floats, many with arrays
+    (only the outer branch when no coordinate is within delta of a face):
+    the same rows bit for bit, for aligned and rotated boxes, and each the
+    box's own row to round-off."""
+    rng = np.random.default_rng(9)
+    n = 7
+    for R in (None, _rotation(rng)):
+        box = BoxBarrier(
+            center_m=[0.5, -0.2, 0.1],
+            half_extents_m=[0.2, 0.1, 0.3],
+            R_WB=R,
+            clearance_m=0.03,
+            smoothing_m=0.02,
+        )
+        # Every coordinate at least 2 delta from a face (the outer branch),
+        # then one point within delta of one (the middle one).
+        x = rng.uniform(0.05, 0.5, size=(40, 3)) * rng.choice([-1, 1], (40, 3))
+        x = np.where(np.abs(np.abs(x) - box.half_extents_m) < 0.04, 0.6, x)
+        band = box.half_extents_m + np.array([0.005, -0.6, 0.3])
+        p = box.center_m + np.vstack([x, band]) @ box.R_WB.T
+        K = np.asfortranarray(rng.normal(size=(41, 3, n + 2)))
+        outs = []
+        for N in (10, 40, 41):  # Python floats, outer branch, every branch
+            b = np.zeros((N, n))
+            h, hdot, drift = BoxBarrier.block_type([box] * N).evaluate(p[:N], K[:N], b)
+            outs.append(np.column_stack([b, h, hdot, drift])[:10])
+        assert np.array_equal(outs[0], outs[1]) and np.array_equal(outs[0], outs[2])
+        for i in range(10):
+            bi = np.zeros(n)
+            want = box.fill_row(bi, p[i], np.asfortranarray(K[i]))
+            _close(outs[0][i], np.r_[bi, want])
+        b = np.zeros((1, n))
+        h, _, _ = BoxBarrier.block_type([box]).evaluate(p[40:], K[40:], b)
+        bi = np.zeros(n)
+        want = box.fill_row(bi, p[40], np.asfortranarray(K[40]))
+        _close(np.r_[b[0], h], np.r_[bi, want[0]])
+
+
 def test_the_papers_shapes_rows_are_bit_for_bit_a_single_rows():
     """The sphere and plane blocks compute each row exactly as the shape's
     ``fill_row`` does (the paper's runs stay identical)."""

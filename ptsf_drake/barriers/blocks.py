@@ -76,7 +76,9 @@ _BY_ROW = 4
 """A static block of at most this many rows is filled row by row with each
 shape's :meth:`~ptsf_drake.barriers.Barrier.fill_row` (equal to its kernel's
 rows bit for bit for the sphere and the plane, ``tests/test_blocks.py``):
-fewer numpy calls than the array operations on so few rows."""
+fewer numpy calls than the array operations on so few rows; unless its
+kernel's ``row_by_row`` is False (the box's: its kernel costs less than
+its rows one by one, from one row on)."""
 
 
 def _gather(K: np.ndarray, k: np.ndarray) -> np.ndarray:
@@ -135,7 +137,9 @@ class PointRows(RowBlock):
         self._b = np.zeros((self.rows.size, plant.num_velocities()))
         self._by_row = (
             list(zip(self.rows.tolist(), self._k.tolist(), shapes, strict=True))
-            if self._motions is None and self.rows.size <= _BY_ROW
+            if self._motions is None
+            and self.rows.size <= _BY_ROW
+            and getattr(self.kernel, "row_by_row", True)
             else None
         )
         self._views = None

@@ -71,8 +71,49 @@ def _sums(x: np.ndarray) -> np.ndarray:
     return x.sum(axis=-1)
 
 
+_SCALAR_ROWS = 12
+"""Up to this many rows a box block evaluates ``psi`` on Python floats, one
+branch per entry (:func:`_smooth_rows`): fewer numpy calls than
+:func:`smooth_square_array` on so few, with the same formulas (bit for bit,
+``tests/test_blocks.py``)."""
+
+
+def _smooth_rows(x: np.ndarray, half: list, consts: list):
+    """``sign(x) psi'(|x| - a)`` and ``psi''(|x| - a)`` per entry of the
+    (N, 3) ``x`` and ``sum_k psi(|x_k| - a_k)`` per row: :func:`smooth_square`
+    of every entry, as :func:`smooth_square_array` computes it (``consts``:
+    per row, delta and the denominators ``delta^2 / 3``, ``6 delta``, ``2
+    delta``)."""
+    g, d2, total = [], [], []
+    for x_i, a_i, (d, dd3, d6, d2x) in zip(x.tolist(), half, consts, strict=True):
+        g_i, c_i, psi_sum = [], [], 0.0
+        for x_k, a_k in zip(x_i, a_i, strict=True):
+            s = abs(x_k) - a_k
+            if s >= d:
+                psi, d1, c = s * s + dd3, 2.0 * s, 2.0
+            elif s <= -d:
+                psi = d1 = c = 0.0
+            else:  # |s| < delta (or NaN, which the array form keeps too)
+                u = s + d
+                psi, d1, c = u**3 / d6, u * u / d2x, u / d
+            g_i.append(d1 if x_k >= 0 else -d1)
+            c_i.append(c)
+            psi_sum += psi
+        g.append(g_i)
+        d2.append(c_i)
+        total.append(psi_sum)
+    return np.array(g), np.array(d2), np.array(total)
+
+
 class BoxRows(ShapeRows):
-    """The box's rows on many points (:meth:`BoxBarrier.fill_row` per row)."""
+    """The box's rows on many points (:meth:`BoxBarrier.fill_row` per row).
+
+    Axis-aligned boxes (``R_WB`` the identity) skip the rotations (exact:
+    a product with the identity only adds zeros)."""
+
+    row_by_row = False
+    """Even a block of one row is evaluated here, not with ``fill_row``
+    (``barriers/blocks.py``): fewer numpy calls."""
 
     def __init__(self, shapes):
         super().__init__(shapes)
@@ -81,16 +122,43 @@ class BoxRows(ShapeRows):
         self.R = np.array([s.R_WB for s in self.shapes]).reshape(-1, 3, 3)
         self.delta = np.array([s.smoothing_m for s in self.shapes])[:, None]
         self.offset = np.array([s._offset for s in self.shapes])
+        self._aligned = bool((self.R - np.eye(3) == 0.0).all())
+        self._half = self.half.tolist()
+        self._consts = [
+            (d, d * d / 3.0, 6.0 * d, 2.0 * d) for d in self.delta[:, 0].tolist()
+        ]
+        self._dd3 = self.delta * self.delta / 3.0
+
+    def _smooth_arrays(self, x):
+        """:func:`_smooth_rows` with array operations; when no entry is
+        within delta of a face (the usual case), only the outer branch's
+        (the same values: ``psi`` and its derivatives vanish below)."""
+        s = np.abs(x) - self.half
+        above = s >= self.delta
+        if not (above | (s <= -self.delta)).all():
+            sign = np.where(x >= 0, 1.0, -1.0)
+            psi, d1, d2 = smooth_square_array(s, self.delta)
+            return sign * d1, d2, _sums(psi)
+        d1 = np.where(above, 2.0 * s, 0.0)
+        psi = np.where(above, s * s + self._dd3, 0.0)
+        return np.where(x >= 0, d1, -d1), np.where(above, 2.0, 0.0), _sums(psi)
 
     def evaluate(self, p, K, b):
-        x = np.einsum("nji,nj->ni", self.R, p - self.center)  # R' (p - c)
-        sign = np.where(x >= 0, 1.0, -1.0)
-        psi, d1, d2 = smooth_square_array(np.abs(x) - self.half, self.delta)
-        grad = np.einsum("nij,nj->ni", self.R, sign * d1)
+        aligned = self._aligned
+        x = p - self.center
+        if not aligned:
+            x = np.einsum("nji,nj->ni", self.R, x)  # R' (p - c)
+        if len(x) <= _SCALAR_ROWS:
+            g, d2, psi_sum = _smooth_rows(x, self._half, self._consts)
+        else:
+            g, d2, psi_sum = self._smooth_arrays(x)
+        grad = g if aligned else np.einsum("nij,nj->ni", self.R, g)
         row = row_products(grad, K)  # dh/dp [J, Jdot v, J v]
         b[:] = row[:, :-2]
-        u = np.einsum("ni,nij->nj", K[:, :, -1], self.R)  # R' J v
-        h = _sums(psi) - self.offset
+        u = K[:, :, -1]
+        if not aligned:
+            u = np.einsum("ni,nij->nj", u, self.R)  # R' J v
+        h = psi_sum - self.offset
         return h, row[:, -1].copy(), row[:, -2] + _sums(d2 * u * u)
 
 
