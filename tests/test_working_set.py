@@ -156,3 +156,28 @@ def test_a_whole_arm_filter_on_a_working_set_gives_the_full_qps_torque():
         v = v + 1e-3 * np.linalg.solve(model.M, tau - model.bias)
         q = q + 1e-3 * v
     assert partial > 0
+
+
+def test_a_bounding_box_after_a_general_one_gets_the_identity_back():
+    """The box ``(None, lo, hi)`` (the velocity level's) changes only its
+    bounds from solve to solve; after a box with a matrix G on the same
+    program, the identity is restored: every solve equals the full QP's
+    with the box ``I w`` in ``[lo, hi]``."""
+    rng = np.random.default_rng(8)
+    m, n = 6, 7  # every row given: one program for the boxes below
+    qp = WorkingSetQP(n, m, DaqpSolver())
+    for k in range(12):
+        A, lb, x0 = _scene(rng, m)
+        nu_nom = x0 + rng.normal(scale=3.0, size=n)
+        if k % 3 == 1:
+            G = rng.normal(size=(n, n)) + 5 * np.eye(n)
+            box = (G, G @ x0 - 1.0, G @ x0 + 1.0)
+        else:
+            box = (None, x0 - rng.uniform(0.1, 1.0, n), x0 + rng.uniform(0.1, 1.0, n))
+        G = np.eye(n) if box[0] is None else box[0]
+        want = _full_qp(A, lb, nu_nom, (G, box[1], box[2]))
+        got = qp.Solve(A, lb, nu_nom, box=box)
+        assert want is not None and got.nu is not None
+        assert np.abs(got.nu - want).max() <= 1e-6 * (1.0 + np.abs(want).max())
+        z = G @ got.nu
+        assert np.all(z >= box[1] - 1e-9) and np.all(z <= box[2] + 1e-9)

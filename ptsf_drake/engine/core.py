@@ -71,7 +71,6 @@ class Workspace:
         self.hdot = self.diag[sl["hdot"]]
         self.active = self.diag[sl["active"]]
         self.output = np.zeros(n)  # the tick's safe torque, or velocity
-        self.eye = np.eye(n)
         self.qp = WorkingSetQP(n, m, engine.solver)
         if m:  # built now (not at the first solve of a run): every row's
             self.qp.program(m, False)  # program, which the relaxation solves too
@@ -410,7 +409,7 @@ class FilterEngine:
                     A,
                     a,
                     x_nom,
-                    box=box.rows(ws.eye),
+                    box=(box.G, box.lo, box.hi),
                     active_threshold=ws.active_threshold,
                 )
                 ws.rows_solved = solution.rows_solved

@@ -72,7 +72,21 @@ class _Program:
             if limited
             else None
         )
+        self._box_identity = True  # the box's coefficients are the identity
         self.result = MathematicalProgramResult()
+
+    def SetBox(self, G: np.ndarray | None, lo: np.ndarray, hi: np.ndarray) -> None:
+        """The box's rows ``lo <= G w <= hi`` (G None: the identity, whose
+        bounds alone change from tick to tick: cheaper than new
+        coefficients, and the same constraint)."""
+        if G is not None:
+            self.box.UpdateCoefficients(G, lo, hi)
+            self._box_identity = False
+        elif self._box_identity:
+            self.box.set_bounds(lo, hi)
+        else:
+            self.box.UpdateCoefficients(np.eye(lo.size), lo, hi)
+            self._box_identity = True
 
 
 @dataclass(slots=True)
@@ -147,8 +161,8 @@ class WorkingSetQP:
             A, lb: the m rows.
             nu_nom: the nominal acceleration.
             slack_nom: ``A nu_nom - lb`` when already computed.
-            box: optional ``(G, lo, hi)``: the rows ``lo <= G w <= hi``,
-                always given to the solver.
+            box: optional ``(G, lo, hi)``: the rows ``lo <= G w <= hi``
+                (G None: the identity), always given to the solver.
             active_threshold: per row, the slack below which it is active
                 (default: ``active_tolerance (1 + |lb_i|)``).
         """
@@ -175,7 +189,7 @@ class WorkingSetQP:
                     np.compress(working, lb, out=program.lb)
                     program.rows.UpdateCoefficients(program.A, program.lb, program.ub)
             if limited:
-                program.box.UpdateCoefficients(*box)
+                program.SetBox(*box)
             rounds += 1
             self.solver.Solve(program.prog, None, None, program.result)
             result = program.result

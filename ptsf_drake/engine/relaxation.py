@@ -160,8 +160,8 @@ def least_violation(
     program = work.qp.program(m, box is not None)
     program.cost.UpdateCoefficients(-x_nom)
     program.rows.UpdateCoefficients(A_hat, lb_hat - t1 - tol, program.ub)
-    if box_rows is not None:
-        program.box.UpdateCoefficients(*box_rows)
+    if box is not None:
+        program.SetBox(box.G, box.lo, box.hi)
     x = x1
     work.stage2_solver.Solve(
         program.prog, None, work.stage2_options, work.stage2_result
