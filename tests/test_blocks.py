@@ -24,7 +24,7 @@ from ptsf_drake.barriers import (
     inflated,
 )
 from ptsf_drake.barriers.base import Barrier, GenericShapeRows
-from ptsf_drake.barriers.blocks import BoundRows, PointRows, build_row_set
+from ptsf_drake.barriers.blocks import _BY_ROW, BoundRows, PointRows, build_row_set
 from ptsf_drake.barriers.self_collision import SelfCollisionBarrier, SelfCollisionRows
 from ptsf_drake.baxter.model import TOOL_FRAME, MakeBaxterPlant
 from ptsf_drake.robot_terms import ControlPoint, RobotTerms
@@ -267,6 +267,33 @@ def test_the_papers_shapes_rows_are_bit_for_bit_a_single_rows():
             b = np.zeros(7)
             assert np.array_equal(shape.fill_row(b, p.copy(), K), out[:, i])
             assert np.array_equal(b, A[i])
+
+
+def test_the_papers_shapes_kernels_are_bit_for_bit_each_rows():
+    """Blocks of more rows than ``_BY_ROW`` (the kernel's array operations)
+    compute each sphere and plane row exactly as ``fill_row`` does, so the
+    row-by-row threshold can move without changing a run."""
+    plant = MakeBaxterPlant()
+    rng = np.random.default_rng(6)
+    shapes = [
+        SphereBarrier(center_m=[0.7, -0.4, 0.2], radius_m=0.15),
+        PlaneBarrier(normal=[0, 0, 1], offset_m=-0.2),
+    ]
+    points = POINTS[: _BY_ROW + 1]
+    barriers = [PointBarrier(barrier=s, point=p) for s in shapes for p in points]
+    rows = build_row_set(plant, barriers)
+    assert all(block._by_row is None for block in rows.blocks)
+    terms = RobotTerms(plant, rows.points)
+    m = len(barriers)
+    for q, v in _states(plant, rng, 30):
+        A, out = np.zeros((m, 7)), np.zeros((3, m))
+        terms.Update(q, v, dynamics=False)
+        rows.fill(terms, q, v, A, *out)
+        for i, barrier in enumerate(barriers):
+            k = rows.points.index(barrier.point)
+            b = np.zeros(7)
+            row = barrier.barrier.fill_row(b, terms.P[k].copy(), terms.K[k])
+            assert np.array_equal(row, out[:, i]) and np.array_equal(b, A[i])
 
 
 def test_a_subclass_redefining_h_gets_the_generic_block():

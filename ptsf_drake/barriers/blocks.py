@@ -72,7 +72,7 @@ class RowBlock(ABC):
         ``drift[rows]`` (hddot at nu = 0, eq. 22) at the state (q, v)."""
 
 
-_BY_ROW = 4
+_BY_ROW = 2
 """A static block of at most this many rows is filled row by row with each
 shape's :meth:`~ptsf_drake.barriers.Barrier.fill_row` (equal to its kernel's
 rows bit for bit for the sphere and the plane, ``tests/test_blocks.py``):
