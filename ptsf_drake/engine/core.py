@@ -385,15 +385,20 @@ class FilterEngine:
         )
         if not finite:
             return None, None, slack, 0.0, 0.0
-        if slack.min() >= 0.0 and level.NominalInBox(ws, nominal):
+        rows_met = slack.min() >= 0.0
+        nominal_in_box = level.NominalInBox(ws, nominal)
+        if rows_met and nominal_in_box:
             # x_nom meets every row: it is the QP's solution (the cost's
             # unconstrained minimiser is feasible).
             return x_nom, nominal, slack, 0.0, 0.0
         clock = time.perf_counter
         prepare_s = level.PrepareSolve(ws, terms)
         t_solve = clock()
+        # x_nom outside the box: the box binds at once (one solve with its
+        # rows, not the rows' solve first that would leave it as well).
+        box_first = level.boxed and not nominal_in_box
         x, out, x_slack = x_nom, None, slack
-        if slack.min() < 0.0:  # eqs. 25-26, on a working set of the rows
+        if not rows_met and not box_first:  # eqs. 25-26, on a working set
             solution = ws.qp.Solve(
                 A, a, x_nom, slack, active_threshold=ws.active_threshold
             )
@@ -402,13 +407,16 @@ class FilterEngine:
         if x is not None and level.boxed:
             # The box's rows too, if that solution (or x_nom) leaves it (the
             # solution of fewer rows, inside the box, is the full one's).
-            inside, out = level.InBox(ws, terms, x, nominal, x_nom)
+            inside = False
+            if not box_first:
+                inside, out = level.InBox(ws, terms, x, nominal, x_nom)
             if not inside:
                 box = level.Box(ws, terms, nominal, x_nom)
                 solution = ws.qp.Solve(
                     A,
                     a,
                     x_nom,
+                    slack,
                     box=(box.G, box.lo, box.hi),
                     active_threshold=ws.active_threshold,
                 )
