@@ -26,6 +26,7 @@ from ptsf_drake.barriers import (
 from ptsf_drake.barriers.base import Barrier, GenericShapeRows
 from ptsf_drake.barriers.blocks import _BY_ROW, BoundRows, PointRows, build_row_set
 from ptsf_drake.barriers.self_collision import SelfCollisionBarrier, SelfCollisionRows
+from ptsf_drake.barriers.smooth import _SCALAR_ROWS
 from ptsf_drake.baxter.model import TOOL_FRAME, MakeBaxterPlant
 from ptsf_drake.robot_terms import ControlPoint, RobotTerms
 from ptsf_drake.safety_filter import SafetyFilter
@@ -226,13 +227,13 @@ def test_the_box_blocks_paths_are_bit_for_bit_the_same_rows():
         band = box.half_extents_m + np.array([0.005, -0.6, 0.3])
         p = box.center_m + np.vstack([x, band]) @ box.R_WB.T
         K = np.asfortranarray(rng.normal(size=(41, 3, n + 2)))
-        outs = []
-        for N in (10, 40, 41):  # Python floats, outer branch, every branch
+        outs, few = [], _SCALAR_ROWS
+        for N in (few, 40, 41):  # Python floats, outer branch, every branch
             b = np.zeros((N, n))
             h, hdot, drift = BoxBarrier.block_type([box] * N).evaluate(p[:N], K[:N], b)
-            outs.append(np.column_stack([b, h, hdot, drift])[:10])
+            outs.append(np.column_stack([b, h, hdot, drift])[:few])
         assert np.array_equal(outs[0], outs[1]) and np.array_equal(outs[0], outs[2])
-        for i in range(10):
+        for i in range(few):
             bi = np.zeros(n)
             want = box.fill_row(bi, p[i], np.asfortranarray(K[i]))
             _close(outs[0][i], np.r_[bi, want])

@@ -71,7 +71,7 @@ def _sums(x: np.ndarray) -> np.ndarray:
     return x.sum(axis=-1)
 
 
-_SCALAR_ROWS = 12
+_SCALAR_ROWS = 8
 """Up to this many rows a box block evaluates ``psi`` on Python floats, one
 branch per entry (:func:`_smooth_rows`): fewer numpy calls than
 :func:`smooth_square_array` on so few, with the same formulas (bit for bit,
@@ -128,6 +128,7 @@ class BoxRows(ShapeRows):
             (d, d * d / 3.0, 6.0 * d, 2.0 * d) for d in self.delta[:, 0].tolist()
         ]
         self._dd3 = self.delta * self.delta / 3.0
+        self._minus_delta = -self.delta
 
     def _smooth_arrays(self, x):
         """:func:`_smooth_rows` with array operations; when no entry is
@@ -135,7 +136,7 @@ class BoxRows(ShapeRows):
         (the same values: ``psi`` and its derivatives vanish below)."""
         s = np.abs(x) - self.half
         above = s >= self.delta
-        if not (above | (s <= -self.delta)).all():
+        if not (above | (s <= self._minus_delta)).all():
             sign = np.where(x >= 0, 1.0, -1.0)
             psi, d1, d2 = smooth_square_array(s, self.delta)
             return sign * d1, d2, _sums(psi)
