@@ -131,18 +131,23 @@ class BoxRows(ShapeRows):
         self._minus_delta = -self.delta
 
     def _smooth_arrays(self, x):
-        """:func:`_smooth_rows` with array operations; when no entry is
-        within delta of a face (the usual case), only the outer branch's
-        (the same values: ``psi`` and its derivatives vanish below)."""
+        """:func:`_smooth_rows` with array operations: the outer branch
+        everywhere (psi and its derivatives vanish below it), then the
+        entries within delta of a face, usually none, recomputed (the
+        formulas of :func:`smooth_square_array`, entry by entry)."""
         s = np.abs(x) - self.half
         above = s >= self.delta
-        if not (above | (s <= self._minus_delta)).all():
-            sign = np.where(x >= 0, 1.0, -1.0)
-            psi, d1, d2 = smooth_square_array(s, self.delta)
-            return sign * d1, d2, _sums(psi)
         d1 = np.where(above, 2.0 * s, 0.0)
         psi = np.where(above, s * s + self._dd3, 0.0)
-        return np.where(x >= 0, d1, -d1), np.where(above, 2.0, 0.0), _sums(psi)
+        d2 = np.where(above, 2.0, 0.0)
+        band = ~(above | (s <= self._minus_delta))  # NaN too, as the array form
+        if band.any():
+            delta = np.broadcast_to(self.delta, s.shape)[band]
+            u = s[band] + delta
+            psi[band] = u**3 / (6.0 * delta)
+            d1[band] = u * u / (2.0 * delta)
+            d2[band] = u / delta
+        return np.where(x >= 0, d1, -d1), d2, _sums(psi)
 
     def evaluate(self, p, K, b):
         aligned = self._aligned
