@@ -84,26 +84,28 @@ def _smooth_rows(x: np.ndarray, half: list, consts: list):
     (N, 3) ``x`` and ``sum_k psi(|x_k| - a_k)`` per row: :func:`smooth_square`
     of every entry, as :func:`smooth_square_array` computes it (``consts``:
     per row, delta and the denominators ``delta^2 / 3``, ``6 delta``, ``2
-    delta``)."""
-    g, d2, total = [], [], []
+    delta``; psi = 0 below adds nothing to the sum)."""
+    g, c, total = [], [], []
     for x_i, a_i, (d, dd3, d6, d2x) in zip(x.tolist(), half, consts, strict=True):
-        g_i, c_i, psi_sum = [], [], 0.0
+        psi_sum = 0.0
         for x_k, a_k in zip(x_i, a_i, strict=True):
             s = abs(x_k) - a_k
             if s >= d:
-                psi, d1, c = s * s + dd3, 2.0 * s, 2.0
+                psi_sum += s * s + dd3
+                g.append(2.0 * s if x_k >= 0 else -(2.0 * s))
+                c.append(2.0)
             elif s <= -d:
-                psi = d1 = c = 0.0
+                g.append(0.0 if x_k >= 0 else -0.0)
+                c.append(0.0)
             else:  # |s| < delta (or NaN, which the array form keeps too)
                 u = s + d
-                psi, d1, c = u**3 / d6, u * u / d2x, u / d
-            g_i.append(d1 if x_k >= 0 else -d1)
-            c_i.append(c)
-            psi_sum += psi
-        g.append(g_i)
-        d2.append(c_i)
+                psi_sum += u**3 / d6
+                d1 = u * u / d2x
+                g.append(d1 if x_k >= 0 else -d1)
+                c.append(u / d)
         total.append(psi_sum)
-    return np.array(g), np.array(d2), np.array(total)
+    n = len(total)
+    return np.array(g).reshape(n, 3), np.array(c).reshape(n, 3), np.array(total)
 
 
 class BoxRows(ShapeRows):
