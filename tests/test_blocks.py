@@ -24,8 +24,9 @@ from ptsf_drake.barriers import (
     inflated,
 )
 from ptsf_drake.barriers.base import Barrier, GenericShapeRows
-from ptsf_drake.barriers.blocks import BoundRows, PointRows, build_row_set
+from ptsf_drake.barriers.blocks import _BY_ROW, BoundRows, PointRows, build_row_set
 from ptsf_drake.barriers.self_collision import SelfCollisionBarrier, SelfCollisionRows
+from ptsf_drake.barriers.smooth import _SCALAR_ROWS
 from ptsf_drake.baxter.model import TOOL_FRAME, MakeBaxterPlant
 from ptsf_drake.robot_terms import ControlPoint, RobotTerms
 from ptsf_drake.safety_filter import SafetyFilter
@@ -204,6 +205,45 @@ def test_shape_blocks_equal_each_shapes_row_in_its_smoothing_band():
             _close(np.concatenate([b[i], [h[i], hdot[i], drift[i]]]), np.r_[bi, want])
 
 
+def test_the_box_blocks_paths_are_bit_for_bit_the_same_rows():
+    """A box block evaluates few rows on Python floats, many with arrays
+    (only the outer branch when no coordinate is within delta of a face):
+    the same rows bit for bit, for aligned and rotated boxes, and each the
+    box's own row to round-off."""
+    rng = np.random.default_rng(9)
+    n = 7
+    for R in (None, _rotation(rng)):
+        box = BoxBarrier(
+            center_m=[0.5, -0.2, 0.1],
+            half_extents_m=[0.2, 0.1, 0.3],
+            R_WB=R,
+            clearance_m=0.03,
+            smoothing_m=0.02,
+        )
+        # Every coordinate at least 2 delta from a face (the outer branch),
+        # then one point within delta of one (the middle one).
+        x = rng.uniform(0.05, 0.5, size=(40, 3)) * rng.choice([-1, 1], (40, 3))
+        x = np.where(np.abs(np.abs(x) - box.half_extents_m) < 0.04, 0.6, x)
+        band = box.half_extents_m + np.array([0.005, -0.6, 0.3])
+        p = box.center_m + np.vstack([x, band]) @ box.R_WB.T
+        K = np.asfortranarray(rng.normal(size=(41, 3, n + 2)))
+        outs, few = [], _SCALAR_ROWS
+        for N in (few, 40, 41):  # Python floats, outer branch, every branch
+            b = np.zeros((N, n))
+            h, hdot, drift = BoxBarrier.block_type([box] * N).evaluate(p[:N], K[:N], b)
+            outs.append(np.column_stack([b, h, hdot, drift])[:few])
+        assert np.array_equal(outs[0], outs[1]) and np.array_equal(outs[0], outs[2])
+        for i in range(few):
+            bi = np.zeros(n)
+            want = box.fill_row(bi, p[i], np.asfortranarray(K[i]))
+            _close(outs[0][i], np.r_[bi, want])
+        b = np.zeros((1, n))
+        h, _, _ = BoxBarrier.block_type([box]).evaluate(p[40:], K[40:], b)
+        bi = np.zeros(n)
+        want = box.fill_row(bi, p[40], np.asfortranarray(K[40]))
+        _close(np.r_[b[0], h], np.r_[bi, want[0]])
+
+
 def test_the_papers_shapes_rows_are_bit_for_bit_a_single_rows():
     """The sphere and plane blocks compute each row exactly as the shape's
     ``fill_row`` does (the paper's runs stay identical)."""
@@ -228,6 +268,33 @@ def test_the_papers_shapes_rows_are_bit_for_bit_a_single_rows():
             b = np.zeros(7)
             assert np.array_equal(shape.fill_row(b, p.copy(), K), out[:, i])
             assert np.array_equal(b, A[i])
+
+
+def test_the_papers_shapes_kernels_are_bit_for_bit_each_rows():
+    """Blocks of more rows than ``_BY_ROW`` (the kernel's array operations)
+    compute each sphere and plane row exactly as ``fill_row`` does, so the
+    row-by-row threshold can move without changing a run."""
+    plant = MakeBaxterPlant()
+    rng = np.random.default_rng(6)
+    shapes = [
+        SphereBarrier(center_m=[0.7, -0.4, 0.2], radius_m=0.15),
+        PlaneBarrier(normal=[0, 0, 1], offset_m=-0.2),
+    ]
+    points = POINTS[: _BY_ROW + 1]
+    barriers = [PointBarrier(barrier=s, point=p) for s in shapes for p in points]
+    rows = build_row_set(plant, barriers)
+    assert all(block._by_row is None for block in rows.blocks)
+    terms = RobotTerms(plant, rows.points)
+    m = len(barriers)
+    for q, v in _states(plant, rng, 30):
+        A, out = np.zeros((m, 7)), np.zeros((3, m))
+        terms.Update(q, v, dynamics=False)
+        rows.fill(terms, q, v, A, *out)
+        for i, barrier in enumerate(barriers):
+            k = rows.points.index(barrier.point)
+            b = np.zeros(7)
+            row = barrier.barrier.fill_row(b, terms.P[k].copy(), terms.K[k])
+            assert np.array_equal(row, out[:, i]) and np.array_equal(b, A[i])
 
 
 def test_a_subclass_redefining_h_gets_the_generic_block():
