@@ -42,9 +42,11 @@ import numpy as np
 from pydrake.geometry import (
     Box,
     Capsule,
+    Convex,
     Cylinder,
     GeometryId,
     HalfSpace,
+    Mesh,
     Role,
     SceneGraph,
     SceneGraphInspector,
@@ -66,6 +68,7 @@ from ptsf_drake.barriers import (
     SphereBarrier,
     inflated,
 )
+from ptsf_drake.barriers.polytope import ConvexPolytope, PolytopeBarrier
 from ptsf_drake.barriers.scene_distance import (
     SceneDistanceBarrier,
     SceneQueries,
@@ -190,9 +193,18 @@ def _labels(inspector: SceneGraphInspector, ids) -> dict:
 
 
 def _obstacle_barrier(
-    shape: Shape, X_WG: RigidTransform, name: str, smoothing_m: float
+    shape: Shape,
+    X_WG: RigidTransform,
+    name: str,
+    smoothing_m: float,
+    inspector: SceneGraphInspector,
+    gid: GeometryId,
 ) -> Barrier | None:
     """The barrier of one obstacle in the world, or None if the shape has none."""
+    if isinstance(shape, Convex | Mesh):
+        # The exact distance to its convex hull (barriers/polytope.py).
+        polytope = ConvexPolytope.FromShape(shape, X_WG, inspector.GetConvexHull(gid))
+        return PolytopeBarrier(polytope, name=name)
     p_WG = X_WG.translation()
     R_WG = X_WG.rotation().matrix()
     if isinstance(shape, Sphere):
@@ -480,14 +492,14 @@ def scene_barriers(
             continue
         name = label[gid]
         if distance_queries:
-            obstacles.append((gid, name))
+            obstacles.append((gid, name, X_WG))
             continue
         shape = inspector.GetShape(gid)
-        barrier = _obstacle_barrier(shape, X_WG, name, smoothing)
+        barrier = _obstacle_barrier(shape, X_WG, name, smoothing, inspector, gid)
         if barrier is None and bound_meshes and not isinstance(shape, HalfSpace):
             barrier = _bounding_box(inspector, gid, X_WG, name, smoothing)
         if barrier is None:
-            allowed = "Sphere, Box, Capsule, Cylinder, HalfSpace"
+            allowed = "Sphere, Box, Capsule, Cylinder, HalfSpace, Convex, Mesh"
             unsupported(
                 gid,
                 f"an obstacle must be one of {allowed}"
@@ -572,6 +584,12 @@ def _warn_skipped(skipped):
     )
 
 
+_POLYTOPES = (Box, Convex, Mesh)
+_ITERATIVE = (Convex, Mesh, Capsule)
+"""SceneGraph's pair query of a robot Capsule against these is iterative and
+measured to overestimate (docs/velocity.md, "Accuracy")."""
+
+
 def _distance_rows(
     plant,
     scene_graph,
@@ -584,16 +602,18 @@ def _distance_rows(
     exclude,
     unsupported,
 ):
-    """The SceneDistanceBarrier rows (``distance_queries=True``): every
-    (obstacle, moving robot geometry) pair, then the self-collision pairs;
-    each pair checked to be one SceneGraph measures."""
+    """The rows of ``distance_queries=True``: every (obstacle, moving robot
+    geometry) pair, then the self-collision pairs. A robot Sphere against a
+    Convex or Mesh gets the exact polytope row (a PointBarrier); a pair of
+    polytopes is refused; the others are SceneGraph's pair query, each
+    checked to be one SceneGraph measures."""
     inspector = scene_graph.model_inspector()
     query = SceneQueries(plant, scene_graph).Update(plant.CreateDefaultContext())
     moving = [(g, b) for g, b in robot_geometry if int(b.index()) not in welded]
     pairs = [
-        (rid, oid, f"{name}@{label[rid]}")
-        for oid, name in obstacles
-        for rid, _ in moving
+        (rid, oid, f"{name}@{label[rid]}", X_WO, body)
+        for oid, name, X_WO in obstacles
+        for rid, body in moving
         if not inspector.CollisionFiltered(oid, rid)
     ]
     if self_collision:
@@ -604,16 +624,54 @@ def _distance_rows(
                     continue
                 if inspector.CollisionFiltered(ga, gb):
                     continue
-                pairs.append((ga, gb, f"{label[ga]}|{label[gb]}"))
-    rows = []
-    for ga, gb, name in pairs:
+                pairs.append((ga, gb, f"{label[ga]}|{label[gb]}", None, ba))
+    rows, inexact = [], []
+    for ga, gb, name, X_WO, body in pairs:
+        shape_a, shape_b = inspector.GetShape(ga), inspector.GetShape(gb)
+        kinds = f"a {type(shape_a).__name__} and a {type(shape_b).__name__}"
+        if (
+            isinstance(shape_a, Sphere)
+            and isinstance(shape_b, Convex | Mesh)
+            and X_WO is not None
+        ):  # a robot ball and an obstacle polytope: the exact row
+            frame = _unique_frame_name(plant, body.body_frame().name())
+            p_BQ = inspector.GetPoseInFrame(ga).translation()
+            polytope = ConvexPolytope.FromShape(
+                shape_b, X_WO, inspector.GetConvexHull(gb)
+            )
+            rows.append(
+                PointBarrier(
+                    barrier=PolytopeBarrier(
+                        polytope, shape_a.radius() + margin, name=label[gb]
+                    ),
+                    point=ControlPoint(frame, tuple(float(x) for x in p_BQ)),
+                    name=name,
+                )
+            )
+            continue
+        if isinstance(shape_a, _POLYTOPES) and isinstance(shape_b, _POLYTOPES):
+            unsupported(
+                gb,
+                f"row {name!r} is a pair of polytopes ({kinds}), whose closest "
+                "features switch within a period by more than the sampled-data "
+                "margin covers (the shortfall is first order in the period: "
+                "docs/velocity.md); cover the robot geometry by spheres "
+                "(distance_queries=False: its spheres, or control_points from "
+                "ptsf_drake.scene.sphere_cover) for exact rows",
+            )
+            continue
+        if any(
+            (isinstance(x, Capsule) and isinstance(y, _ITERATIVE))
+            or (isinstance(x, Sphere) and isinstance(y, Convex | Mesh))
+            for x, y in ((shape_a, shape_b), (shape_b, shape_a))
+        ):
+            inexact.append(f"{name!r} ({kinds})")
         try:
             pair_distance(query, ga, gb)
         except RuntimeError:
-            kinds = (type(inspector.GetShape(g)).__name__ for g in (ga, gb))
             unsupported(
                 gb,
-                f"SceneGraph has no signed distance between a {' and a '.join(kinds)}"
+                f"SceneGraph has no signed distance between {kinds}"
                 f" (row {name!r}); a HalfSpace is measured only against a Sphere",
             )
             continue
@@ -625,6 +683,16 @@ def _distance_rows(
                 margin_m=margin,
                 name=name,
             )
+        )
+    if inexact:
+        warnings.warn(
+            "SceneGraph solves these pairs iteratively and overestimates their "
+            "distance (by up to 2 mm at 1 mm; docs/velocity.md, Accuracy): "
+            + ", ".join(inexact)
+            + "; add margin_m for it, or use distance_queries=False (a capsule's "
+            "sphere cover, with exact rows against a Convex or Mesh)",
+            UserWarning,
+            stacklevel=3,
         )
     return rows
 
