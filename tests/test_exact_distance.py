@@ -213,12 +213,8 @@ def test_the_block_equals_each_row_for_polytopes_of_different_sizes(hull14, rng)
         PolytopeBarrier(polytope_of(hull14), 0.05),
     ] * 3
     n = 4
-    p = (
-        rng.normal(size=(len(shapes), 3)) * 0.15
-        + np.repeat([[0, 0, 0], [0, 0, 0], hull14.mean(axis=0)], 3, axis=0).reshape(
-            -1, 3
-        )[np.arange(len(shapes)) % 3 * 0 + np.arange(len(shapes))]
-    )
+    centers = np.array([s.polytope.center_m for s in shapes])
+    p = centers + rng.normal(size=(len(shapes), 3)) * 0.1  # in and out
     K = rng.normal(size=(len(shapes), 3, n + 2))
     b = np.zeros((len(shapes), n))
     h, hdot, drift = PolytopeRows(shapes).evaluate(p, K, b)
@@ -317,7 +313,7 @@ def test_rows_b_is_dh_dq_by_central_differences(obj14, rng):
     eps = 1e-6
     for _ in range(40):
         q = rng.uniform(-1.5, 1.5, size=2)
-        A, h, _, _ = reference_rows(plant, rows, q, np.zeros(2))
+        A, _, _, _ = reference_rows(plant, rows, q, np.zeros(2))
         fd = np.array(
             [
                 (
@@ -343,6 +339,7 @@ def taylor_shortfall(plant, row, q, v, steps):
     return worst
 
 
+@pytest.mark.slow
 def test_the_curvature_bound_covers_the_worst_shortfall_found(obj14, rng):
     """lambda = the point's chain bound times |dh/dp| = 1 (V2, V9) is at least
     the Taylor shortfall of h along sampled held commands, near and in the
@@ -361,6 +358,7 @@ def test_the_curvature_bound_covers_the_worst_shortfall_found(obj14, rng):
         for i, row in enumerate(rows):
             worst[i] = max(worst[i], taylor_shortfall(plant, row, q, v, steps))
     assert np.all(worst <= lam * (1 + 1e-9))
+    print(f"worst shortfall / lambda: {worst / lam}")
     assert np.all(worst >= 0.3 * lam), (worst, lam)
 
 
