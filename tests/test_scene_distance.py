@@ -283,9 +283,11 @@ def test_the_torque_filter_refuses_distance_rows(scene):
 
 def test_scene_barriers_distance_queries(obj):
     """One row per (obstacle, robot geometry) pair, the self pairs, the
-    half space only against the robot's balls, explicit points refused."""
+    half space only against the robot's balls, a pair of polytopes refused,
+    a ball against a Convex or Mesh the exact row (tests/test_exact_distance.py),
+    explicit points refused."""
     _, plant, scene_graph, arm, _ = build(obj, ground=True)
-    with pytest.warns(UserWarning, match="HalfSpace is measured only against a Sphere"):
+    with pytest.warns(UserWarning) as caught:
         rows = scene_barriers(
             plant,
             scene_graph,
@@ -295,13 +297,17 @@ def test_scene_barriers_distance_queries(obj):
             skip_unsupported=True,
             margin_m=0.01,
         )
+    text = " ".join(str(w.message) for w in caught)
+    assert "HalfSpace is measured only against a Sphere" in text
+    assert "'box@planar_arm::link_oct' is a pair of polytopes" in text
     labels = [r.label for r in rows]
     robot = ("elbow", "link_oct", "tip", "upper_box")
+    polytopes = ("link_oct", "upper_box")
     expected = [
         f"{o}@planar_arm::{r}"
         for o in ("oct", "mesh", "box", "ball", "ground")
         for r in robot
-        if not (o == "ground" and r in ("link_oct", "upper_box"))
+        if not (o != "ball" and r in polytopes)
     ]
     # link1 -- link2 and link2 -- tip are joined (filtered): the self pairs
     # are link1's geometry against the tip's.
@@ -310,20 +316,25 @@ def test_scene_barriers_distance_queries(obj):
         "planar_arm::tip|planar_arm::upper_box",
     ]
     assert labels == expected
-    assert all(r.margin_m == 0.01 for r in rows)
-    # Every row's h is the SceneGraph distance minus the margin.
+    exact = [r for r in rows if isinstance(r, PointBarrier)]
+    assert [r.label.split("@")[0] for r in exact] == ["oct"] * 2 + ["mesh"] * 2
+    scene = [r for r in rows if not isinstance(r, PointBarrier)]
+    assert all(r.margin_m == 0.01 for r in scene)
+    # Every SceneGraph row's h is the SceneGraph distance minus the margin.
     q = np.array([0.3, -0.4])
-    h, _ = scene_distance_rows(plant, rows, q)
+    h, _ = scene_distance_rows(plant, scene, q)
     queries = SceneQueries(plant, scene_graph)
     context = plant.CreateDefaultContext()
     plant.SetPositions(context, q)
     query = queries.Update(context)
-    for row, hi in zip(rows, h, strict=True):
+    for row, hi in zip(scene, h, strict=True):
         phi = query.ComputeSignedDistancePairClosestPoints(
             row.geometry_a, row.geometry_b
         ).distance
         assert hi == pytest.approx(phi - 0.01, abs=1e-12)
-    with pytest.raises(ConfigurationError, match="HalfSpace"):
+    with pytest.raises(
+        ConfigurationError, match="'oct@planar_arm::link_oct' is a pair"
+    ):
         scene_barriers(plant, scene_graph, robot_instances=[arm], distance_queries=True)
     with pytest.raises(
         ConfigurationError, match="control_points with distance_queries"
