@@ -66,7 +66,7 @@ def qp_distance(V, x):
     for _ in range(100):
         c = lam @ W[S]
         j = int(np.argmin(W @ c))
-        if c @ c - W[j] @ c <= 1e-15 * scale or j in S:
+        if c @ c - W[j] @ c <= 1e-13 * scale or j in S:
             return float(np.linalg.norm(c))
         S, lam = [*S, j], np.append(lam, 0.0)
         while True:

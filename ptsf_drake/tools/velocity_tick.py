@@ -54,7 +54,11 @@ from ptsf_drake.barriers import (
     SelfCollisionBarrier,
     SphereBarrier,
 )
-from ptsf_drake.barriers.scene_distance import SceneQueries, pair_distance
+from ptsf_drake.barriers.scene_distance import (
+    SceneDistanceBarrier,
+    SceneQueries,
+    pair_distance,
+)
 from ptsf_drake.baxter.model import MakeBaxterPlant
 from ptsf_drake.baxter.scenario import Q_APEX, Q_START
 from ptsf_drake.bus.panda import AddPanda
@@ -301,15 +305,42 @@ def bounding_points(plant, scene_graph, robot):
     return points
 
 
+def scene_graph_rows(plant, scene_graph, robot) -> list[SceneDistanceBarrier]:
+    """A SceneGraph pair-query row for every (robot geometry, obstacle) pair
+    the collision filters keep: the rows this benchmark times (built
+    directly: ``scene_barriers(distance_queries=True)`` refuses a link's
+    hull against a Box, a pair of polytopes)."""
+    inspector = scene_graph.model_inspector()
+    ids = inspector.GetAllGeometryIds(Role.kProximity)
+
+    def ours(g):
+        return plant.GetBodyFromFrameId(inspector.GetFrameId(g)).model_instance()
+
+    def name(g):  # a link's geometry names repeat across links
+        return f"{inspector.GetName(inspector.GetFrameId(g))}/{inspector.GetName(g)}"
+
+    robot_ids = [g for g in ids if ours(g) == robot]
+    return [
+        SceneDistanceBarrier(
+            scene_graph=scene_graph,
+            geometry_a=a,
+            geometry_b=b,
+            name=f"{inspector.GetName(b)}@{name(a)}",
+        )
+        for b in ids
+        if ours(b) != robot
+        for a in robot_ids
+        if not inspector.CollisionFiltered(a, b)
+    ]
+
+
 def measure_panda(n_states=100, repeats=3) -> dict:
     """The Panda's velocity filter on SceneGraph distance rows beside
     ``DoDifferentialInverseKinematics`` (module docstring), in one process
     on the same states; the tick's phases; the pair queries alone; both
     filters on closed-form rows for the same geometry."""
     plant, scene_graph, panda = panda_scene(3 * PANDA_OBSTACLES)
-    distance_rows = scene_barriers(
-        plant, scene_graph, robot_instances=[panda], distance_queries=True
-    )
+    distance_rows = scene_graph_rows(plant, scene_graph, panda)
     closed_rows = scene_barriers(
         plant,
         scene_graph,
