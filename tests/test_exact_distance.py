@@ -30,7 +30,11 @@ from ptsf_drake.barriers.polytope import (
     PolytopeBarrier,
     PolytopeRows,
 )
-from ptsf_drake.barriers.scene_distance import SceneQueries
+from ptsf_drake.barriers.scene_distance import (
+    SceneDistanceBarrier,
+    SceneDistanceRows,
+    SceneQueries,
+)
 from ptsf_drake.errors import ConfigurationError
 from ptsf_drake.robot_terms import RobotTerms
 from ptsf_drake.scene import scene_barriers
@@ -403,3 +407,77 @@ def test_a_capsule_against_a_convex_is_warned_about(obj14):
         rows = scene_barriers(plant, scene_graph, robot_instances=arm)
     assert all(isinstance(r.barrier, PolytopeBarrier) for r in rows)
     assert any("cap#" in r.label for r in rows)
+
+
+# ---- the broadphase of SceneGraph rows ----------------------------------------
+
+
+def _scene_rows(scene_graph, plant, influence):
+    inspector = scene_graph.model_inspector()
+    ids = {inspector.GetName(g): g for g in inspector.GetAllGeometryIds()}
+    return [
+        SceneDistanceBarrier(
+            scene_graph=scene_graph,
+            geometry_a=ids[f"planar_arm::{a}"] if f"planar_arm::{a}" in ids else ids[a],
+            geometry_b=ids["hull"],
+            name=a,
+            influence_distance_m=influence,
+        )
+        for a in ("elbow", "tip", "lc")
+    ]
+
+
+class _Block:
+    """A SceneDistanceRows block kept across ticks (its broadphase state)."""
+
+    def __init__(self, plant, rows):
+        self.plant, self.terms = plant, RobotTerms(plant)
+        self.block = SceneDistanceRows(rows, np.arange(len(rows)), plant, [], {})
+        self.m, self.n = len(rows), plant.num_velocities()
+
+    def __call__(self, q):
+        self.terms.SetState(q, np.zeros(self.n))
+        A, h = np.zeros((self.m, self.n)), np.zeros(self.m)
+        self.block.fill(self.terms, q, np.zeros(self.n), A, h, h.copy(), h.copy())
+        return h, A
+
+
+def test_the_lipschitz_bound_of_a_scene_row_holds(obj14, rng):
+    """|h(q') - h(q)| <= sum_j L_j |q'_j - q_j| for the ball and link rows,
+    near each other and far; and it is not loose by orders of magnitude."""
+    _, plant, scene_graph, _ = build(obj14[0], robot_convex=True)
+    rows = _scene_rows(scene_graph, plant, 0.05)
+    L = _Block(plant, rows).block._L
+    full = _Block(plant, _scene_rows(scene_graph, plant, np.inf))
+    ratio = np.zeros(len(rows))
+    for _ in range(300):
+        q = rng.uniform(-2, 2, size=2)
+        dq = rng.normal(size=2) * 10.0 ** rng.uniform(-3, 0)
+        h0, h1 = full(q)[0], full(q + dq)[0]
+        ratio = np.maximum(ratio, np.abs(h1 - h0) / (L @ np.abs(dq)))
+    assert np.all(ratio <= 1 + 1e-9), ratio
+    print(f"largest |dh| / (L |dq|): {ratio}")
+    assert np.all(ratio > 0.2), ratio
+
+
+def test_the_broadphase_gives_a_lower_bound_and_measures_the_near_rows(obj14, rng):
+    """Along a random walk: a skipped row's h is <= its true h and its b is
+    0; a measured row is the full block's; rows are skipped, then measured
+    again as the arm comes near."""
+    _, plant, scene_graph, _ = build(obj14[0], robot_convex=True)
+    culled = _Block(plant, _scene_rows(scene_graph, plant, 0.05))
+    full = _Block(plant, _scene_rows(scene_graph, plant, np.inf))
+    q = np.array([-1.5, 0.3])
+    skipped = measured_near = 0
+    for _ in range(400):
+        q = q + np.array([0.01, 0.004]) + rng.normal(size=2) * 0.005
+        h, A = culled(q)
+        h_true, A_true = full(q)
+        near = culled.block.evaluated
+        np.testing.assert_array_equal(h[near], h_true[near])
+        np.testing.assert_array_equal(A[near], A_true[near])
+        assert np.all(h[~near] <= h_true[~near] + 1e-12)
+        assert np.all(h[~near] > 0.05) and not A[~near].any()
+        skipped += int((~near).sum())
+        measured_near += int((near & (h_true < 0.05)).sum())
+    assert skipped > 300 and measured_near > 20

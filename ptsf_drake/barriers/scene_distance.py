@@ -33,6 +33,29 @@ registered with that SceneGraph (e.g. the controller's copy of the scene,
 built with ``AddMultibodyPlantSceneGraph``), and the scene must have no other
 geometry source with frames (their poses would be unset; refused).
 
+**The broadphase** (``influence_distance_m``, default inf: off). A pair query
+per row per tick is the rows' cost. For revolute chains every point of a
+moving geometry moves by at most ``sum_j L_j |dq_j|`` between two
+configurations (L_j the distance from joint j's origin to the geometry's
+farthest point, bounded along the chain), and a distance changes by at most
+the largest displacement of either geometry (it is 1-Lipschitz), so
+
+.. math:: h(q) \ge \underline h(q) = h(q_k) - \sum_j L_j |q_j - q_{k,j}|
+
+with q_k where the row was last measured. Each tick computes this bound for
+every row (one product); a row whose bound exceeds its influence distance D
+is not measured: its h is the bound (a certified lower bound of the true
+h) and its b is 0, so it constrains nothing; the other rows are measured
+and their bound reset. **Why it is sound**: the true h of a skipped row is
+> D at every tick it is skipped, and it re-enters the QP at the first tick
+its bound reaches D, with h >= D - s_max dt (s_max = sum_j L_j |v_j|max,
+the most it can lose in one period). Choose D >= s_max dt + the stopping
+distance (``s_max^2 / (2 a)`` with an acceleration bound a of the point)
+and h stays > 0 while a row is skipped, and the row can still brake after;
+with ``D >= (s_max + mu) / alpha(D)`` (alpha the schedule's gain: the ESf's
+rho) the skipped row would be inactive at every command in the box, so the
+QP and its command are the same as with every row measured.
+
 **Relative degree 1 only.** The rows give no ``hddot_drift`` (it needs the
 distance's Hessian): :class:`SceneDistanceRows` has ``second_order = False``
 and the torque filter (``engine/levels.py``'s TorqueLevel) refuses it with a
@@ -44,7 +67,18 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from pydrake.geometry import GeometryId, Role, SceneGraph
+from pydrake.geometry import (
+    Box,
+    Capsule,
+    Convex,
+    Cylinder,
+    Ellipsoid,
+    GeometryId,
+    Mesh,
+    Role,
+    SceneGraph,
+    Sphere,
+)
 from pydrake.multibody.plant import MultibodyPlant
 from pydrake.multibody.tree import JacobianWrtVariable
 
@@ -182,6 +216,17 @@ class SceneDistanceRows(RowBlock):
         ]
         self._b = np.zeros((len(self._pairs), plant.num_velocities()))
         self._margin = np.array([item.margin_m for item in self.items])
+        # The broadphase (module docstring): per row its influence distance,
+        # the bound L (m, nv) of |dh/dq_j|, and h and q where last measured.
+        self._influence = np.array([item.influence_distance_m for item in items])
+        self._cull = bool(np.isfinite(self._influence).any())
+        if self._cull:
+            self._L = np.array(
+                [_lipschitz_row(plant, inspector, item, welded) for item in items]
+            )
+            self._h_last = np.full(len(items), -np.inf)
+            self._q_last = np.zeros((len(items), plant.num_positions()))
+            self.evaluated = np.zeros(len(items), dtype=bool)
         self._world = plant.world_frame()
         self._plant = plant
         # Every pair must be one SceneGraph can measure (its table).
@@ -198,7 +243,24 @@ class SceneDistanceRows(RowBlock):
     def fill(self, kin, q, v, A, h, hdot, drift):
         plant, ctx, world = self._plant, kin.context, self._world
         query = self._queries.Update(ctx)
-        found = [pair_distance(query, a, b) for a, b, _, _ in self._pairs]
+        if self._cull:
+            # h >= h_last - L |q - q_last| (the rows' Lipschitz bound): a row
+            # whose bound is beyond its influence distance is not measured.
+            bound = self._h_last - np.einsum(
+                "kj,kj->k", self._L, np.abs(np.asarray(q) - self._q_last)
+            )
+            near = bound <= self._influence
+            self.evaluated = near
+        else:
+            near = None
+        if near is None or near.all():
+            found = [pair_distance(query, a, b) for a, b, _, _ in self._pairs]
+        else:
+            far = (math.nan, np.zeros(3), np.zeros(3), np.zeros(3))
+            found = [
+                pair_distance(query, a, b) if near[k] else far
+                for k, (a, b, _, _) in enumerate(self._pairs)
+            ]
         # The witness points (in each geometry's frame, by side) and normals.
         witness = np.array([(r[1], r[2]) for r in found])  # (m, 2, 3)
         nhat = np.array([r[3] for r in found])
@@ -206,6 +268,11 @@ class SceneDistanceRows(RowBlock):
         b[:] = 0.0
         kV = JacobianWrtVariable.kV
         for frame, rows, sides, signs, R, t in self._frames:
+            if near is not None:
+                keep = near[rows]
+                if not keep.any():
+                    continue
+                rows, sides, signs, R, t = (x[keep] for x in (rows, sides, signs, R, t))
             # The witness points fixed on their body (eq. 19), in its frame.
             p_F = np.einsum("kij,kj->ki", R, witness[rows, sides]) + t
             J = plant.CalcJacobianTranslationalVelocity(
@@ -214,9 +281,57 @@ class SceneDistanceRows(RowBlock):
             np.add.at(b, rows, np.einsum("ki,kin->kn", nhat[rows] * signs[:, None], J))
         at = self.rows
         A[at] = b
-        h[at] = np.array([r[0] for r in found]) - self._margin
+        values = np.array([r[0] for r in found]) - self._margin
+        if near is not None:
+            self._h_last[near] = values[near]
+            self._q_last[near] = q
+            values[~near] = bound[~near]  # a lower bound; b = 0 (inactive)
+        h[at] = values
         hdot[at] = b @ v
         drift[at] = math.nan
+
+
+def _bounding_radius(inspector, gid) -> float:
+    """A bound on |p_G| over the geometry's points in its own frame G
+    (inf for a shape without one, e.g. a HalfSpace)."""
+    shape = inspector.GetShape(gid)
+    if isinstance(shape, Sphere):
+        return shape.radius()
+    if isinstance(shape, Box):
+        return 0.5 * float(np.linalg.norm(shape.size()))
+    if isinstance(shape, Capsule):
+        return 0.5 * shape.length() + shape.radius()
+    if isinstance(shape, Cylinder):
+        return math.hypot(0.5 * shape.length(), shape.radius())
+    if isinstance(shape, Ellipsoid):
+        return max(shape.a(), shape.b(), shape.c())
+    if isinstance(shape, Convex | Mesh):
+        hull = inspector.GetConvexHull(gid)
+        V = np.array([hull.vertex(i) for i in range(hull.num_vertices())])
+        return float(np.linalg.norm(V, axis=1).max())
+    return math.inf
+
+
+def _lipschitz_row(plant, inspector, item, welded) -> np.ndarray:
+    """L (nv,): ``|h(q') - h(q)| <= sum_j L_j |q'_j - q_j|``. Each point of a
+    moving geometry moves at most ``L_i |dq_i|`` per revolute joint i (L_i
+    the chain's length from joint i's origin to the geometry's farthest
+    point, ``curvature.point_chain``), and a distance changes by at most the
+    largest displacement of either geometry's points (1-Lipschitz)."""
+    from ptsf_drake.barriers.curvature import point_chain  # (it imports us)
+
+    L = np.zeros(plant.num_velocities())
+    for gid in (item.geometry_a, item.geometry_b):
+        body = plant.GetBodyFromFrameId(inspector.GetFrameId(gid))
+        if int(body.index()) in welded:
+            continue
+        X_BG = inspector.GetPoseInFrame(gid)
+        rho = _bounding_radius(inspector, gid)
+        if not math.isfinite(rho):
+            return np.full(plant.num_velocities(), math.inf)
+        chain = point_chain(plant, body, X_BG.translation(), rho, item.label)
+        L[list(chain.velocities)] += chain.lengths_m
+    return L
 
 
 @dataclass(frozen=True, eq=False)
@@ -235,6 +350,9 @@ class SceneDistanceBarrier:
             geometry on another body of the robot.
         margin_m: the least distance allowed (>= 0).
         name: a label for logs (default ``"<A>@<B>"`` from the scene's names).
+        influence_distance_m: the broadphase (module docstring): while a
+            certified lower bound of h exceeds it, the row is not measured
+            (h is that bound, b = 0). Default inf: measured every tick.
     """
 
     scene_graph: SceneGraph
@@ -242,6 +360,7 @@ class SceneDistanceBarrier:
     geometry_b: GeometryId
     margin_m: float = 0.0
     name: str = ""
+    influence_distance_m: float = math.inf
 
     block_type = SceneDistanceRows
     h_unit = "m"
@@ -265,6 +384,16 @@ class SceneDistanceBarrier:
         if margin < 0:
             raise ConfigurationError(f"margin_m={self.margin_m!r} must be >= 0")
         object.__setattr__(self, "margin_m", margin)
+        try:
+            influence = float(self.influence_distance_m)
+        except (TypeError, ValueError):
+            influence = math.nan
+        if not influence > 0:
+            raise ConfigurationError(
+                f"influence_distance_m={self.influence_distance_m!r} must be a "
+                "number > 0 (m), or inf (the default: every tick)"
+            )
+        object.__setattr__(self, "influence_distance_m", influence)
 
     @property
     def label(self) -> str:
