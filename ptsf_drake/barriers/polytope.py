@@ -166,80 +166,82 @@ class PolytopeStack:
             return np.array([np.resize(x, (size, *x.shape[1:])) for x in arrays])
 
         tri = padded([P.vertices_m[P.triangles] for P in self.polytopes])  # (M,T,3,3)
-        self.a = tri[:, :, 0]
-        self.ab = tri[:, :, 1] - tri[:, :, 0]
-        self.ac = tri[:, :, 2] - tri[:, :, 0]
-        self.tri_n = padded([P.normals for P in self.polytopes])  # (M,T,3)
-        seg = padded([P.vertices_m[P.edges] for P in self.polytopes])  # (M,E,2,3)
-        self.e0 = seg[:, :, 0]
-        self.e = seg[:, :, 1] - seg[:, :, 0]
-        self.ee = np.einsum("mek,mek->me", self.e, self.e)
-        self.plane_n = self.tri_n
+        n = padded([P.normals for P in self.polytopes])  # (M,T,3)
+        M, T = n.shape[:2]
+        # A point projects inside triangle (a0, a1, a2) iff it is on the inner
+        # side of its three edges: m_k . x >= m_k . a_k, m_k = n x (a_k+1 - a_k).
+        m = np.cross(n[:, :, None, :], np.roll(tri, -1, axis=2) - tri)
+        # One matrix per row: the T face normals, then the 3 T edge normals.
+        self.planes = np.ascontiguousarray(
+            np.concatenate([n, m.reshape(M, 3 * T, 3)], axis=1)
+        )  # (M, 4T, 3)
         self.plane_o = padded([P.offsets_m for P in self.polytopes])  # (M,T)
+        self.planes_o = np.concatenate(
+            [self.plane_o, np.einsum("mtkj,mtkj->mtk", m, tri).reshape(M, 3 * T)],
+            axis=1,
+        )
+        self.T = T
+        seg = padded([P.vertices_m[P.edges] for P in self.polytopes])  # (M,E,2,3)
+        self.e0 = np.ascontiguousarray(seg[:, :, 0])
+        self.e = np.ascontiguousarray(seg[:, :, 1] - seg[:, :, 0])
+        self.ee = np.einsum("mek,mek->me", self.e, self.e)
+        self.e_over_ee = self.e / self.ee[..., None]
+
+    def plane_n_at(self, rows, faces):
+        """The outward normals of faces ``faces[i]`` of rows ``rows[i]``."""
+        return self.planes[rows, faces]
 
 
-def signed_distances(stack: PolytopeStack, x: np.ndarray):
+def signed_distances(stack: PolytopeStack, x: np.ndarray, hessian: bool = True):
     """Signed distance, unit gradient and Hessian of points ``x`` (M, 3) to
     the stack's polytopes (row i: ``x[i]`` and polytope i), all exact.
 
     Returns:
-        (d (M,), n (M, 3), H (M, 3, 3)).
+        (d (M,), n (M, 3), H (M, 3, 3)); H is None unless ``hessian``.
     """
     x = np.asarray(x, dtype=float)
-    M = len(x)
-    # Inside: the deepest face plane (H-side).
-    s = np.einsum("mtk,mk->mt", stack.plane_n, x) - stack.plane_o
+    rows = np.arange(len(x))
+    T = stack.T
+    # Every face plane and every triangle's edge planes, in one product: the
+    # depth inside (H-side), the height and the inside-a-face test outside.
+    w = (stack.planes @ x[:, :, None])[:, :, 0] - stack.planes_o
+    s = w[:, :T]
     f = np.argmax(s, axis=1)
-    rows = np.arange(M)
     d = s[rows, f]
-    n = stack.plane_n[rows, f].copy()
-    H = np.zeros((M, 3, 3))
+    n = stack.plane_n_at(rows, f)
     out = d > 0
     if not out.any():
-        return d, n, H
+        return d, n, (np.zeros((len(x), 3, 3)) if hessian else None)
     # Outside: the nearest face interior or edge point (V-side).
-    xo = x[out][:, None, :]
-    ax = xo - stack.a[out]
-    tn = stack.tri_n[out]
-    height = np.einsum("mtk,mtk->mt", ax, tn)
-    proj = ax - height[..., None] * tn  # in the plane, from vertex a
-    ab, ac = stack.ab[out], stack.ac[out]
-    # Inside the triangle: the three edge functions, normal-signed.
-    w_c = np.einsum("mtk,mtk->mt", np.cross(ab, proj), tn)
-    w_b = np.einsum("mtk,mtk->mt", np.cross(proj, ac), tn)
-    w_a = np.einsum("mtk,mtk->mt", np.cross(ac - ab, proj - ab), tn)
-    inside = (w_a >= 0) & (w_b >= 0) & (w_c >= 0)
-    face = np.where(inside, np.abs(height), np.inf)
-    ex = xo - stack.e0[out]
-    e, ee = stack.e[out], stack.ee[out]
-    t = np.clip(np.einsum("mek,mek->me", ex, e) / ee, 0.0, 1.0)
-    gap = ex - t[..., None] * e
-    edge = np.sqrt(np.einsum("mek,mek->me", gap, gap))
+    inside = (w[:, T:].reshape(len(x), T, 3) >= 0).all(axis=2)
+    face = np.where(inside, np.abs(s), np.inf)
+    ex = x[:, None, :] - stack.e0
+    t = np.minimum(np.maximum((ex * stack.e_over_ee).sum(axis=2), 0.0), 1.0)
+    gap = ex - t[..., None] * stack.e
+    edge = np.sqrt((gap * gap).sum(axis=2))
     kf, ke = np.argmin(face, axis=1), np.argmin(edge, axis=1)
-    r = np.arange(len(xo))
-    df, de = face[r, kf], edge[r, ke]
+    df, de = face[rows, kf], edge[rows, ke]
     on_face = df <= de
     dist = np.where(on_face, df, de)
+    safe = np.maximum(dist, _TINY_M)
     # The gradient: the face's normal, or from the edge point.
-    g_face = tn[r, kf]
-    g_edge = gap[r, ke] / np.maximum(de, _TINY_M)[:, None]
-    g = np.where(on_face[:, None], g_face, g_edge)
-    tiny = dist < _TINY_M
-    g[tiny] = n[out][tiny]
-    # The Hessian: 0 on a face, (I - g g' [- u u']) / d at a vertex [an edge].
-    I3 = np.eye(3)
-    Hout = (I3 - g[:, :, None] * g[:, None, :]) / np.maximum(dist, _TINY_M)[
-        :, None, None
-    ]
-    te = t[r, ke]
-    interior = (te > 0) & (te < 1)
-    u = e[r, ke] / np.sqrt(ee[r, ke])[:, None]
-    Hout -= (
-        np.where(interior[:, None, None], u[:, :, None] * u[:, None, :], 0.0)
-        / (np.maximum(dist, _TINY_M)[:, None, None])
+    g = np.where(
+        on_face[:, None], stack.plane_n_at(rows, kf), gap[rows, ke] / safe[:, None]
     )
-    Hout[on_face | tiny] = 0.0
-    d[out], n[out], H[out] = dist, g, Hout
+    tiny = dist < _TINY_M
+    g[tiny] = n[tiny]
+    d = np.where(out, dist, d)
+    n = np.where(out[:, None], g, n)
+    if not hessian:
+        return d, n, None
+    # The Hessian: 0 on a face, (I - g g' [- u u']) / d at a vertex [an edge].
+    H = np.eye(3) - g[:, :, None] * g[:, None, :]
+    te = t[rows, ke]
+    interior = ((te > 0) & (te < 1)) / np.sqrt(stack.ee[rows, ke])
+    u = stack.e[rows, ke] * interior[:, None]  # the unit edge, or 0 at a vertex
+    H -= u[:, :, None] * u[:, None, :]
+    H /= safe[:, None, None]
+    H[on_face | tiny | ~out] = 0.0
     return d, n, H
 
 
@@ -321,11 +323,14 @@ class PolytopeRows(ShapeRows):
         self._clearance = np.array([s.clearance_m for s in self.shapes])
 
     def evaluate(self, p, K, b):
-        d, n, H = signed_distances(self._stack, p)
+        jv = K[:, :, -1]
+        moving = bool(jv.any())  # at v = 0 (the velocity filter) no Hessian
+        d, n, H = signed_distances(self._stack, p, hessian=moving)
         out = row_products(n, K)
         b[:] = out[:, :-2]
-        jv = K[:, :, -1]
-        drift = out[:, -2] + np.einsum("mi,mij,mj->m", jv, H, jv)
+        drift = out[:, -2]
+        if moving:
+            drift = drift + np.einsum("mi,mij,mj->m", jv, H, jv)
         return d - self._clearance, out[:, -1], drift
 
 
