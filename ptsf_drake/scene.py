@@ -321,11 +321,13 @@ def scene_barriers(
     Cylinder and HalfSpace are supported (as ``SphereBarrier``,
     ``BoxBarrier``, ``CapsuleBarrier``, ``CylinderBarrier`` and
     ``PlaneBarrier``; the half space's boundary is the z = 0 plane of its
-    frame, its outside +z). With ``bound_meshes=True``, a Mesh, Convex or
-    Ellipsoid is guarded by its oriented bounding box
-    (``GetObbInGeometryFrame``), which contains it. The geometry must sit on
-    the world or on a body welded to it; geometry on a moving body (a free
-    body, another robot) is not supported: put its model instance in
+    frame, its outside +z); a Convex or a Mesh as a ``PolytopeBarrier``, the
+    exact signed distance to its convex hull (``barriers/polytope.py``).
+    With ``bound_meshes=True``, an Ellipsoid is guarded by its oriented
+    bounding box (``GetObbInGeometryFrame``), which contains it. The
+    geometry must sit on the world or on a body welded to it; geometry on a
+    moving body (a free body, another robot) is not supported: put its
+    model instance in
     ``robot_instances`` or ``ignore_instances``.
 
     **Control points** (unless ``control_points`` is given): every sphere on
@@ -362,8 +364,8 @@ def scene_barriers(
             reduced where a shape is thinner (half its smallest half-extent,
             half its length, ...).
         cover_tolerance_m: the reach allowed for a robot capsule's chain.
-        bound_meshes: guard Mesh, Convex and Ellipsoid obstacles by their
-            oriented bounding boxes (otherwise they are unsupported).
+        bound_meshes: guard Ellipsoid obstacles by their oriented bounding
+            boxes (otherwise they are unsupported).
         skip_unsupported: skip unsupported geometry (with one
             ``UserWarning`` naming each skipped geometry, its frame and why)
             instead of raising :class:`ConfigurationError`.
@@ -385,9 +387,17 @@ def scene_barriers(
     Box, Capsule, Convex, Cylinder, Ellipsoid, Mesh (as its convex hull) and
     Sphere, and any of these on the robot's moving bodies; a HalfSpace only
     against a robot Sphere (SceneGraph's table), other pairs are
-    unsupported (``skip_unsupported``). With ``self_collision``, one row per
-    pair of robot geometries on two moving bodies, the collision filters and
-    ``self_collision_exclude`` applied as above. ``control_points``,
+    unsupported (``skip_unsupported``). For accuracy: a robot Sphere against
+    a Convex or Mesh obstacle is the exact row instead (a ``PointBarrier``
+    on the sphere's centre with a ``PolytopeBarrier``, not SceneGraph's
+    iterative pair query); a pair of polytopes (Box, Convex or Mesh on both
+    sides) is unsupported (the closest features switch within a period by
+    more than the margin covers; cover the robot by spheres); a robot Capsule
+    against a Convex, Mesh or Capsule, or a Sphere against a robot Convex or
+    Mesh, warns (SceneGraph overestimates those distances). With
+    ``self_collision``, one row per pair of robot geometries on two moving
+    bodies, the collision filters and ``self_collision_exclude`` applied as
+    above. ``control_points``,
     ``smoothing_m``, ``cover_tolerance_m`` and ``bound_meshes`` do not apply
     (explicit points are refused). Labels: ``"<obstacle>@<robot
     geometry>"`` and ``"<robot geometry a>|<robot geometry b>"``. The filter

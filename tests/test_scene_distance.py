@@ -31,12 +31,14 @@ from ptsf_drake.barriers import (
     inflated,
 )
 from ptsf_drake.barriers.curvature import row_curvature_bounds
+from ptsf_drake.barriers.polytope import ConvexPolytope, PolytopeBarrier
 from ptsf_drake.barriers.scene_distance import SceneQueries, scene_distance_rows
 from ptsf_drake.errors import ConfigurationError, UnsafeInitialStateError
 from ptsf_drake.robot_terms import ControlPoint
 from ptsf_drake.safety_filter import SafetyFilter
 from ptsf_drake.scene import scene_barriers
 from ptsf_drake.schedules import PrescribedTimeSchedule
+from ptsf_drake.testing import reference_rows
 from ptsf_drake.velocity_filter import (
     AddVelocitySafetyFilter,
     VelocitySafetyFilter,
@@ -217,13 +219,23 @@ def test_a_mesh_is_its_convex_hull_and_a_convex_row_matches_the_point_query(
     scene, obj, rng
 ):
     """The Mesh obstacle's row is the Convex row of the same file at the same
-    pose (SceneGraph measures a Mesh's hull); and the tip ball against the
-    Convex octahedron (GJK, about 3e-6 m in SceneGraph's table) equals the
-    exact point query's distance to the octahedron minus the ball's radius,
-    its row that query's gradient times the tip's Jacobian."""
+    pose (SceneGraph measures a Mesh's hull); and the tip ball's exact row
+    against the Convex octahedron (``PolytopeBarrier``, what scene_barriers
+    gives that pair) is SceneGraph's point query minus the ball's radius,
+    its b that query's gradient times the tip's Jacobian. (SceneGraph's pair
+    query for that pair is iterative and not this exact: its normal was
+    seen 1 % off, depending on the queries made before it;
+    docs/velocity.md, Accuracy.)"""
     _, plant, scene_graph, _, ids = scene
     # The same mesh file as a Convex, in a second scene, at the Mesh's pose.
-    rows_mesh = rows_of(scene_graph, ids, [("link_oct", "mesh"), ("tip", "oct")])
+    rows_mesh = rows_of(scene_graph, ids, [("link_oct", "mesh")])
+    inspector = scene_graph.model_inspector()
+    polytope = ConvexPolytope.FromShape(
+        inspector.GetShape(ids["oct"]), OCT_X, inspector.GetConvexHull(ids["oct"])
+    )
+    tip_row = PointBarrier(
+        barrier=PolytopeBarrier(polytope, TIP_R), point=ControlPoint("tip")
+    )
     builder = DiagramBuilder()
     plant3, sg3 = AddMultibodyPlantSceneGraph(builder, 0.0)
     Parser(plant3).AddModelsFromString(PLANAR_ARM_URDF, "urdf")
@@ -262,10 +274,9 @@ def test_a_mesh_is_its_convex_hull_and_a_convex_row_matches_the_point_query(
         J = plant.CalcJacobianTranslationalVelocity(
             context, JacobianWrtVariable.kV, tip, np.zeros(3), world, world
         )
-        np.testing.assert_allclose(h[1], point.distance - TIP_R, rtol=0, atol=1e-5)
-        np.testing.assert_allclose(
-            A[1], point.grad_W @ J, rtol=0, atol=1e-3 * (1 + np.abs(A[1]).max())
-        )
+        A1, h1, _, _ = reference_rows(plant, [tip_row], q, np.zeros(2))
+        np.testing.assert_allclose(h1[0], point.distance - TIP_R, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(A1[0], point.grad_W @ J, rtol=0, atol=1e-12)
 
 
 def test_the_torque_filter_refuses_distance_rows(scene):

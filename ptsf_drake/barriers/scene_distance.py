@@ -83,6 +83,7 @@ from pydrake.multibody.plant import MultibodyPlant
 from pydrake.multibody.tree import JacobianWrtVariable
 
 from ptsf_drake.barriers.blocks import RowBlock
+from ptsf_drake.barriers.chain import point_chain
 from ptsf_drake.checks import as_finite
 from ptsf_drake.errors import ConfigurationError
 from ptsf_drake.robot_terms import RobotTerms
@@ -318,8 +319,6 @@ def _lipschitz_row(plant, inspector, item, welded) -> np.ndarray:
     the chain's length from joint i's origin to the geometry's farthest
     point, ``curvature.point_chain``), and a distance changes by at most the
     largest displacement of either geometry's points (1-Lipschitz)."""
-    from ptsf_drake.barriers.curvature import point_chain  # (it imports us)
-
     L = np.zeros(plant.num_velocities())
     for gid in (item.geometry_a, item.geometry_b):
         body = plant.GetBodyFromFrameId(inspector.GetFrameId(gid))
