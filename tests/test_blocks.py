@@ -10,6 +10,8 @@ parameters changed in a context.
 
 import numpy as np
 import pytest
+from pydrake.geometry import Box
+from pydrake.math import RigidTransform, RotationMatrix
 
 from ptsf_drake.barriers import (
     BoxBarrier,
@@ -25,6 +27,7 @@ from ptsf_drake.barriers import (
 )
 from ptsf_drake.barriers.base import Barrier, GenericShapeRows
 from ptsf_drake.barriers.blocks import BoundRows, PointRows, build_row_set
+from ptsf_drake.barriers.polytope import ConvexPolytope, PolytopeBarrier
 from ptsf_drake.barriers.self_collision import SelfCollisionBarrier, SelfCollisionRows
 from ptsf_drake.baxter.model import TOOL_FRAME, MakeBaxterPlant
 from ptsf_drake.robot_terms import ControlPoint, RobotTerms
@@ -110,6 +113,21 @@ def _shapes(rng):
             start_m=c(), end_m=c(), radius_m=0.07, clearance_m=0.02, name="cyl"
         ),
         _Ellipsoid(c(), [4.0, 9.0, 16.0]),
+        # Two exact polytopes of different sizes (one block, padded).
+        PolytopeBarrier(
+            ConvexPolytope.FromShape(
+                Box(0.2, 0.3, 0.25), RigidTransform(RotationMatrix(_rotation(rng)), c())
+            ),
+            0.05,
+            name="hull_box",
+        ),
+        PolytopeBarrier(
+            ConvexPolytope(
+                c() + rng.normal(size=(4, 3)) * 0.1,
+                [[0, 1, 2], [0, 1, 3], [0, 2, 3], [1, 2, 3]],
+            ),
+            name="tetra",
+        ),
         MovingSphereBarrier(radius_m=0.1, name="ball"),
         MovingBarrier(
             shape=BoxBarrier(center_m=np.zeros(3), half_extents_m=[0.1, 0.1, 0.1]),
@@ -162,10 +180,10 @@ def test_every_block_equals_the_reference_rows_on_random_states(plant):
     rows = build_row_set(plant, barriers)
     families = {type(b) for b in rows.blocks}
     # sphere (two obstacles), plane, box, capsule, cylinder, the user shape, the
-    # moving sphere and the moving box; the joint limits; the self-collision
-    # rows; the bind_row-only pair rows.
+    # polytopes, the moving sphere and the moving box; the joint limits; the
+    # self-collision rows; the bind_row-only pair rows.
     assert families >= {PointRows, BoundRows, SelfCollisionRows}
-    assert len(rows.blocks) == 11
+    assert len(rows.blocks) == 12
     terms = RobotTerms(plant, rows.points)
     m, n = len(barriers), plant.num_velocities()
     for q, v in _states(plant, rng, 20):
@@ -250,7 +268,8 @@ def test_a_context_with_changed_obstacles_and_a_margin_gives_the_reference_rows(
     and the margin ``eps ||b_i||``."""
     rng = np.random.default_rng(23)
     shapes = _shapes(rng)
-    statics = [s for s in shapes if not isinstance(s, MovingBarrier | _Ellipsoid)]
+    fixed = MovingBarrier | _Ellipsoid | PolytopeBarrier  # no parameters
+    statics = [s for s in shapes if not isinstance(s, fixed)]
     barriers = [PointBarrier(barrier=s, point=cp) for s in statics for cp in POINTS]
     schedule = PrescribedTimeSchedule(T=2.0, c=1.5, mu2_max=1e3)
     eps = 0.3
