@@ -12,6 +12,8 @@ differences in q, the curvature bound against the worst Taylor shortfall
 found by sampling, and the refusal of polytope pairs.
 """
 
+import subprocess
+import sys
 import warnings
 
 import numpy as np
@@ -481,3 +483,42 @@ def test_the_broadphase_gives_a_lower_bound_and_measures_the_near_rows(obj14, rn
         skipped += int((~near).sum())
         measured_near += int((near & (h_true < 0.05)).sum())
     assert skipped > 300 and measured_near > 20
+
+
+# ---- the tools ---------------------------------------------------------------
+
+
+@pytest.mark.slow
+def test_the_accuracy_tool_prints_exact_rows_within_1e_6():
+    out = subprocess.run(
+        [sys.executable, "-m", "ptsf_drake.tools.distance_accuracy", "--samples", "4"],
+        capture_output=True,
+        text=True,
+        check=True,
+        timeout=600,
+    ).stdout
+    rows = [line.split("|")[1:-1] for line in out.splitlines()[2:]]
+    exact = [r for r in rows if r[1].strip() == "exact row"]
+    assert len(exact) == 6  # three balls' pairs, outside and inside
+    assert all(float(r[3]) <= 1e-6 and float(r[6]) <= 1e-9 for r in exact)
+    assert any(r[1].strip() == "SceneGraph pair" for r in rows)
+
+
+@pytest.mark.slow
+def test_the_tick_tool_runs():
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "ptsf_drake.tools.distance_tick",
+            "--states",
+            "5",
+            "--repeats",
+            "1",
+        ],
+        capture_output=True,
+        text=True,
+        check=True,
+        timeout=600,
+    ).stdout
+    assert "scene+broadphase / scene" in out and "exact" in out
