@@ -23,7 +23,9 @@ from pydrake.geometry import Box, Capsule, Convex, Sphere
 from pydrake.math import RigidTransform, RollPitchYaw
 from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import AddMultibodyPlantSceneGraph, CoulombFriction
-from pydrake.systems.framework import DiagramBuilder
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import DiagramBuilder, LeafSystem
+from pydrake.systems.primitives import Integrator, LogVectorOutput
 from scipy.spatial import ConvexHull
 
 from ptsf_drake.barriers.curvature import row_curvature_bounds
@@ -40,7 +42,9 @@ from ptsf_drake.barriers.scene_distance import (
 from ptsf_drake.errors import ConfigurationError
 from ptsf_drake.robot_terms import RobotTerms
 from ptsf_drake.scene import scene_barriers
+from ptsf_drake.schedules import ExponentialSchedule
 from ptsf_drake.testing import reference_rows
+from ptsf_drake.velocity_filter import AddVelocitySafetyFilter
 
 FRICTION = CoulombFriction(0.5, 0.5)
 SIZE_M = 0.1  # the hulls' size: tolerances are scaled to it
@@ -522,3 +526,100 @@ def test_the_tick_tool_runs():
         timeout=600,
     ).stdout
     assert "scene+broadphase / scene" in out and "exact" in out
+
+
+# ---- a closed loop ---------------------------------------------------------------
+
+
+class _Toward(LeafSystem):
+    """v_nom = k (target - q), saturated at 1 rad/s."""
+
+    def __init__(self, target):
+        super().__init__()
+        self._target = np.asarray(target, float)
+        self._q = self.DeclareVectorInputPort("q", 2)
+        self.DeclareVectorOutputPort("v", 2, self._calc)
+
+    def _calc(self, context, output):
+        v = 10.0 * (self._target - self._q.Eval(context))
+        output.SetFromVector(2.0 * v / max(1.0, np.abs(v).max()))
+
+
+@pytest.mark.slow
+def test_closed_loop_keeps_the_balls_off_the_hull_between_samples(obj14):
+    """The nominal drives the tip into the 14-vertex hull; the velocity
+    filter on the exact rows, with their computed curvature bounds (V9), the
+    ESf at alpha dt = 1 and a command held 10 ms at up to 2 rad/s, keeps
+    both balls off it at every 0.25 ms, measured by SceneGraph's point
+    query (exact, independent of the rows), and the tip comes within 5 mm.
+    With lambda = 0 (no margin) the tip goes into the hull."""
+    obj, _ = obj14
+    builder = DiagramBuilder()
+    plant, scene_graph = AddMultibodyPlantSceneGraph(builder, 0.0)
+    Parser(plant).AddModelsFromString(PLANAR_ARM_URDF, "urdf")
+    body, add = plant.GetBodyByName, plant.RegisterCollisionGeometry
+    add(body("link1"), RigidTransform([0, 0, 0.25]), Sphere(ELBOW_R), "elbow", FRICTION)
+    add(body("tip"), RigidTransform(), Sphere(TIP_R), "tip", FRICTION)
+    add(plant.world_body(), OBSTACLE_X, Convex(obj), "hull", FRICTION)
+    plant.Finalize()
+    rows = scene_barriers(
+        plant, scene_graph, robot_instances=plant.GetModelInstanceByName("planar_arm")
+    )
+    # A target that puts the tip well inside the hull.
+    grid = [
+        np.array([a, b])
+        for a in np.linspace(-1.5, 1.5, 61)
+        for b in np.linspace(-2, 2, 81)
+    ]
+    h_grid = [reference_rows(plant, rows, q, np.zeros(2))[1][1] for q in grid]
+    target = grid[int(np.argmin(h_grid))]
+    q0 = np.zeros(2)
+    assert (
+        min(h_grid) < -0.04
+        and reference_rows(plant, rows, q0, np.zeros(2))[1].min() > 0.05
+    )
+    dt = 1e-2
+    arm = builder.AddSystem(Integrator(2))
+    nominal = builder.AddSystem(_Toward(target))
+    AddVelocitySafetyFilter(
+        builder=builder,
+        plant=plant,
+        nominal_velocity=nominal.get_output_port(),
+        barriers=rows,
+        schedule=ExponentialSchedule(rho=1.0 / dt),  # alpha dt = 1: no slack
+        period_s=dt,
+        state=arm.get_output_port(),
+        safe_velocity=arm.get_input_port(),
+        velocity_limits=(-2 * np.ones(2), 2 * np.ones(2)),
+        positions_input=True,
+    )
+    builder.Connect(arm.get_output_port(), nominal.get_input_port())
+    q_log = LogVectorOutput(arm.get_output_port(), builder, publish_period=2.5e-4)
+    diagram = builder.Build()
+    sim = Simulator(diagram)
+    ctx = sim.get_mutable_context()
+    arm.set_integral_value(arm.GetMyMutableContextFromRoot(ctx), q0)
+    sim.AdvanceTo(2.0)
+    queries, context = SceneQueries(plant, scene_graph), plant.CreateDefaultContext()
+    inspector = scene_graph.model_inspector()
+    frames = [plant.GetFrameByName("link1"), plant.GetFrameByName("tip")]
+    offsets = [np.array([0, 0, 0.25]), np.zeros(3)]
+    clearance = []
+    for q in q_log.FindLog(ctx).data().T:
+        plant.SetPositions(context, q)
+        query = queries.Update(context)
+        row = []
+        for frame, offset, radius in zip(
+            frames, offsets, (ELBOW_R, TIP_R), strict=True
+        ):
+            p = frame.CalcPoseInWorld(context) @ offset
+            (hit,) = [
+                r
+                for r in query.ComputeSignedDistanceToPoint(p, 10.0)
+                if inspector.GetName(r.id_G) == "hull"
+            ]
+            row.append(hit.distance - radius)
+        clearance.append(row)
+    clearance = np.array(clearance)
+    assert clearance.min() >= -1e-12, clearance.min(axis=0)
+    assert clearance[:, 1].min() < 5e-3
