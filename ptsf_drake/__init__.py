@@ -43,6 +43,8 @@ _MODULE_OF = {
     "ParabolicReference": "reference",
     "PlaneBarrier": "barriers",
     "PointBarrier": "barriers",
+    "PolytopeBarrier": "barriers",
+    "ConvexPolytope": "barriers",
     "PrescribedTimeController": "nominal",
     "PrescribedTimeVelocityController": "nominal",
     "PrescribedTimeSchedule": "schedules",

@@ -9,7 +9,9 @@ for speed, its ``ShapeRows`` beside it (as ``sphere.py`` does); the protocol
 is described in ``ptsf_drake/barriers/base.py``. Rows of relative degree 1
 only (h and dh/dq, no Hessian) come from SceneGraph's signed distance
 (``scene_distance.py``): the velocity filter takes them, the torque filter
-refuses them (their block's ``second_order`` is False). The velocity
+refuses them (their block's ``second_order`` is False). The exact distance
+to a convex polytope (a Convex's or Mesh's hull, a Box) on a control point:
+``polytope.py``. The velocity
 filter's curvature bound of every row (lambda of its sampled-data margin):
 :func:`row_curvature_bounds` (``curvature.py``).
 """
@@ -24,6 +26,7 @@ from ptsf_drake.barriers.point import (
     inflated,
     whole_arm_barriers,
 )
+from ptsf_drake.barriers.polytope import ConvexPolytope, PolytopeBarrier
 from ptsf_drake.barriers.scene_distance import SceneDistanceBarrier
 from ptsf_drake.barriers.self_collision import (
     SelfCollisionBarrier,
@@ -42,6 +45,7 @@ __all__ = [
     "Barrier",
     "BoxBarrier",
     "CapsuleBarrier",
+    "ConvexPolytope",
     "CurvatureBoundError",
     "CylinderBarrier",
     "JointLimitBarrier",
@@ -49,6 +53,7 @@ __all__ = [
     "MovingSphereBarrier",
     "PlaneBarrier",
     "PointBarrier",
+    "PolytopeBarrier",
     "RowFunction",
     "SceneDistanceBarrier",
     "SelfCollisionBarrier",
