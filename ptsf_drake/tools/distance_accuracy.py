@@ -137,11 +137,21 @@ def feature_distance(A, B: ConvexPolytope) -> float:
     return min(f(0.0), f(1.0), f(0.5 * (lo + hi)))
 
 
+def outward(V):
+    """qhull's triangles of V's hull, each ordered counter-clockwise seen
+    from outside (a Mesh is read with its winding: qhull's is arbitrary)."""
+    T = ConvexHull(V).simplices.copy()
+    a, b, c = V[T[:, 0]], V[T[:, 1]], V[T[:, 2]]
+    inward = np.einsum("ij,ij->i", np.cross(b - a, c - a), a - V.mean(axis=0)) < 0
+    T[inward] = T[inward][:, [0, 2, 1]]
+    return T
+
+
 def _hull_obj(folder: Path, rng) -> tuple[str, np.ndarray]:
     u = rng.normal(size=(14, 3))
     V = u / np.linalg.norm(u, axis=1, keepdims=True) * np.array(HULL_AXES_M)
     lines = [f"v {x:.17g} {y:.17g} {z:.17g}" for x, y, z in V]
-    lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in ConvexHull(V).simplices]
+    lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in outward(V)]
     path = folder / "hull14.obj"
     path.write_text("\n".join(lines) + "\n")
     return str(path), V

@@ -50,9 +50,19 @@ OCTAHEDRON = np.array(
 ) * np.array([0.06, 0.06, 0.06])
 
 
+def outward(V):
+    """qhull's triangles of V's hull, each ordered counter-clockwise seen
+    from outside (a Mesh is read with its winding: qhull's is arbitrary)."""
+    T = ConvexHull(V).simplices.copy()
+    a, b, c = V[T[:, 0]], V[T[:, 1]], V[T[:, 2]]
+    inward = np.einsum("ij,ij->i", np.cross(b - a, c - a), a - V.mean(axis=0)) < 0
+    T[inward] = T[inward][:, [0, 2, 1]]
+    return T
+
+
 def _obj(folder: Path, name: str, V) -> str:
     lines = [f"v {x:.17g} {y:.17g} {z:.17g}" for x, y, z in V]
-    lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in ConvexHull(V).simplices]
+    lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in outward(V)]
     path = folder / f"{name}.obj"
     path.write_text("\n".join(lines) + "\n")
     return str(path)
