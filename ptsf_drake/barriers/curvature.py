@@ -8,7 +8,7 @@ between samples if
           \quad\text{for every } q, v            (V1)
 
 (``docs/velocity.md``, "The curvature bound of each family", where each
-bound below is derived; the equation numbers V1-V8 are that section's).
+bound below is derived; the equation numbers V1-V9 are that section's).
 :func:`row_curvature_bounds` gives one lambda per row from the plant and the
 row. Every bound is a quadratic form ``|v|' M |v|`` of the joint speeds with a
 non-negative M, and lambda is M's largest eigenvalue:
@@ -19,6 +19,9 @@ non-negative M, and lambda is M's largest eigenvalue:
   self-collision pair, a robot-robot distance) D of their difference (V5);
 - a shape h(p) with a PSD Hessian (V3): ``-phi'' <= max|dh/dp| |p''|``, the
   gradient's bound over the ball the point can reach (V4);
+- the exact distance to a convex polytope (``polytope.py``, V9): convex and
+  1-Lipschitz, so ``lambda = kappa`` (its ``gradient_bound`` is 1) everywhere,
+  across every switch of the closest feature and inside too;
 - a distance from SceneGraph (V6-V7): 1 times the material witness points'
   acceleration (each geometry's farthest point), plus the witness point
   sliding over a curved robot geometry: ``R_max |omega|^2``, R_max its
