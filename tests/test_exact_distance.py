@@ -623,3 +623,22 @@ def test_closed_loop_keeps_the_balls_off_the_hull_between_samples(obj14):
     clearance = np.array(clearance)
     assert clearance.min() >= -1e-12, clearance.min(axis=0)
     assert clearance[:, 1].min() < 5e-3
+
+
+def test_bad_polytopes_and_influence_distances_are_refused(obj14):
+    cube = ConvexPolytope.FromShape(Box(1, 1, 1), RigidTransform())
+    with pytest.raises(ConfigurationError, match=r"vertices_m of shape \(3, 3\)"):
+        ConvexPolytope(np.eye(3), [[0, 1, 2]])
+    with pytest.raises(ConfigurationError, match="indices into the 8 vertices"):
+        ConvexPolytope(cube.vertices_m, [[0, 1, 8]])
+    dent = cube.vertices_m.copy()
+    dent[0] *= 0.5  # a corner pushed in: not convex
+    with pytest.raises(ConfigurationError, match="not convex"):
+        ConvexPolytope(dent, cube.triangles)
+    with pytest.raises(ConfigurationError, match="no area"):
+        ConvexPolytope(cube.vertices_m, [[0, 0, 1], *cube.triangles])
+    with pytest.raises(ConfigurationError, match="must be a ConvexPolytope"):
+        PolytopeBarrier("hull")
+    _, plant, scene_graph, _ = build(obj14[0])
+    with pytest.raises(ConfigurationError, match=r"influence_distance_m=-0.1"):
+        _scene_rows(scene_graph, plant, -0.1)
