@@ -530,6 +530,7 @@ def scene_barriers(
             self_collision,
             exclude,
             unsupported,
+            cover_tolerance_m,
         )
         if skipped:
             _warn_skipped(skipped)
@@ -594,9 +595,36 @@ def _warn_skipped(skipped):
     )
 
 
+def _exact_rows(plant, inspector, ga, gb, body, X_WO, name, margin, cover=None):
+    """The exact rows of robot geometry ``ga`` (a Sphere, or the balls of a
+    capsule's ``cover``, labelled ``#k``) against the polytope ``gb`` at
+    ``X_WO``: PointBarriers with a PolytopeBarrier."""
+    frame = _unique_frame_name(plant, body.body_frame().name())
+    X_BG = inspector.GetPoseInFrame(ga)
+    polytope = ConvexPolytope.FromShape(
+        inspector.GetShape(gb), X_WO, inspector.GetConvexHull(gb)
+    )
+    if cover is None:
+        balls = [(X_BG.translation(), inspector.GetShape(ga).radius(), name)]
+    else:
+        balls = [
+            (X_BG @ c, cover.radius_m, f"{name}#{k}")
+            for k, c in enumerate(cover.centers_G)
+        ]
+    shape_name = name.split("@")[0]
+    return [
+        PointBarrier(
+            barrier=PolytopeBarrier(polytope, radius + margin, name=shape_name),
+            point=ControlPoint(frame, tuple(float(x) for x in p_BQ)),
+            name=label,
+        )
+        for p_BQ, radius, label in balls
+    ]
+
+
 _POLYTOPES = (Box, Convex, Mesh)
 _ITERATIVE = (Convex, Mesh, Capsule)
-"""SceneGraph's pair query of a robot Capsule against these is iterative and
+"""SceneGraph's pair query of a Capsule against these is iterative and
 measured to overestimate (docs/velocity.md, "Accuracy")."""
 
 
@@ -611,6 +639,7 @@ def _distance_rows(
     self_collision,
     exclude,
     unsupported,
+    cover_tolerance_m,
 ):
     """The rows of ``distance_queries=True``: every (obstacle, moving robot
     geometry) pair, then the self-collision pairs. A robot Sphere against a
@@ -644,19 +673,16 @@ def _distance_rows(
             and isinstance(shape_b, Convex | Mesh)
             and X_WO is not None
         ):  # a robot ball and an obstacle polytope: the exact row
-            frame = _unique_frame_name(plant, body.body_frame().name())
-            p_BQ = inspector.GetPoseInFrame(ga).translation()
-            polytope = ConvexPolytope.FromShape(
-                shape_b, X_WO, inspector.GetConvexHull(gb)
-            )
-            rows.append(
-                PointBarrier(
-                    barrier=PolytopeBarrier(
-                        polytope, shape_a.radius() + margin, name=label[gb]
-                    ),
-                    point=ControlPoint(frame, tuple(float(x) for x in p_BQ)),
-                    name=name,
-                )
+            rows += _exact_rows(plant, inspector, ga, gb, body, X_WO, name, margin)
+            continue
+        if (
+            isinstance(shape_a, Capsule)
+            and isinstance(shape_b, Convex | Mesh)
+            and X_WO is not None
+        ):  # a robot capsule: its sphere cover's exact rows
+            cover = sphere_cover(shape_a, tolerance_m=cover_tolerance_m)
+            rows += _exact_rows(
+                plant, inspector, ga, gb, body, X_WO, name, margin, cover
             )
             continue
         if isinstance(shape_a, _POLYTOPES) and isinstance(shape_b, _POLYTOPES):

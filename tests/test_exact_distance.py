@@ -247,7 +247,7 @@ TIP_R, ELBOW_R = 0.03, 0.05
 OBSTACLE_X = RigidTransform(RollPitchYaw(0.5, 0.2, 0.1), [0.45, 0.0, 0.55])
 
 
-def build(obj, *, robot_convex=False, capsule=False):
+def build(obj, *, robot_convex=False, capsule=False, capsule_obstacle=False):
     builder = DiagramBuilder()
     plant, scene_graph = AddMultibodyPlantSceneGraph(builder, 0.0)
     (arm,) = Parser(plant).AddModelsFromString(PLANAR_ARM_URDF, "urdf")
@@ -268,6 +268,9 @@ def build(obj, *, robot_convex=False, capsule=False):
             FRICTION,
         )
     add(plant.world_body(), OBSTACLE_X, Convex(obj), "hull", FRICTION)
+    if capsule_obstacle:
+        X = RigidTransform([-0.5, 0.0, 0.5])
+        add(plant.world_body(), X, Capsule(0.03, 0.3), "bar", FRICTION)
     plant.Finalize()
     return builder.Build(), plant, scene_graph, arm
 
@@ -394,25 +397,45 @@ def test_polytope_pairs_are_refused_naming_the_pair_and_the_alternative(obj14):
     assert [r.label for r in rows] == ["hull@planar_arm::elbow", "hull@planar_arm::tip"]
 
 
-def test_a_capsule_against_a_convex_is_warned_about(obj14):
-    _, plant, scene_graph, arm = build(obj14[0], capsule=True)
+def test_a_capsule_gets_its_sphere_covers_exact_rows_and_a_capsule_pair_warns(obj14):
+    """With distance queries a robot Capsule against a Convex is its sphere
+    cover's exact rows (no SceneGraph pair, no warning), each ball's h the
+    exact distance of its centre minus its radius; against a Capsule
+    obstacle it stays a SceneGraph row, with a warning naming the pair."""
+    obj, V = obj14
+    _, plant, scene_graph, arm = build(obj, capsule=True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        rows = scene_barriers(
+            plant, scene_graph, robot_instances=arm, distance_queries=True
+        )
+    cover = [r for r in rows if "cap#" in r.label]
+    assert len(cover) >= 2 and all(
+        isinstance(r.barrier, PolytopeBarrier) for r in cover
+    )
+    assert len(rows) == len(cover) + 2  # the two balls' exact rows
+    q = np.array([0.4, -0.3])
+    _, h, _, _ = reference_rows(plant, cover, q, np.zeros(2))
+    context = plant.CreateDefaultContext()
+    plant.SetPositions(context, q)
+    V_W = np.array([OBSTACLE_X @ v for v in V])
+    for row, hi in zip(cover, h, strict=True):
+        p = plant.GetFrameByName(row.point.frame).CalcPoseInWorld(context) @ np.asarray(
+            row.point.p_BQ
+        )
+        assert hi == pytest.approx(
+            exact_distance(V_W, p) - row.barrier.clearance_m, abs=EXACT_TOL_M
+        )
+    _, plant, scene_graph, arm = build(obj, capsule=True, capsule_obstacle=True)
     with pytest.warns(
         UserWarning,
-        match=r"iteratively.*'hull@planar_arm::cap' "
-        r"\(a Capsule and a Convex\).*sphere cover",
+        match=r"iteratively.*'bar@planar_arm::cap' \(a Capsule and a Capsule\)",
     ):
         rows = scene_barriers(
             plant, scene_graph, robot_instances=arm, distance_queries=True
         )
     kinds = {r.label: type(r).__name__ for r in rows}
-    assert kinds["hull@planar_arm::cap"] == "SceneDistanceBarrier"
-    assert kinds["hull@planar_arm::tip"] == "PointBarrier"  # the exact row
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        # Without distance queries the capsule is a chain of exact rows.
-        rows = scene_barriers(plant, scene_graph, robot_instances=arm)
-    assert all(isinstance(r.barrier, PolytopeBarrier) for r in rows)
-    assert any("cap#" in r.label for r in rows)
+    assert kinds["bar@planar_arm::cap"] == "SceneDistanceBarrier"
 
 
 # ---- the broadphase of SceneGraph rows ----------------------------------------
