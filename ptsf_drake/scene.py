@@ -392,13 +392,15 @@ def scene_barriers(
     on the sphere's centre with a ``PolytopeBarrier``, not SceneGraph's
     iterative pair query); a pair of polytopes (Box, Convex or Mesh on both
     sides) is unsupported (the closest features switch within a period by
-    more than the margin covers; cover the robot by spheres); a robot Capsule
-    against a Convex, Mesh or Capsule, or a Sphere against a robot Convex or
-    Mesh, warns (SceneGraph overestimates those distances). With
+    more than the margin covers; cover the robot by spheres); a robot
+    Capsule against a Convex or Mesh obstacle is its :func:`sphere_cover`
+    (``cover_tolerance_m``), each ball an exact row labelled ``#k``; a
+    Capsule against a Capsule, or a Sphere or Capsule against a robot Convex
+    or Mesh, warns (SceneGraph overestimates those distances). With
     ``self_collision``, one row per pair of robot geometries on two moving
     bodies, the collision filters and ``self_collision_exclude`` applied as
-    above. ``control_points``,
-    ``smoothing_m``, ``cover_tolerance_m`` and ``bound_meshes`` do not apply
+    above. ``control_points``, ``smoothing_m`` and ``bound_meshes`` do not
+    apply
     (explicit points are refused). Labels: ``"<obstacle>@<robot
     geometry>"`` and ``"<robot geometry a>|<robot geometry b>"``. The filter
     must be built on this ``plant`` (the rows query this ``scene_graph``,
