@@ -171,14 +171,15 @@ class PolytopeStack:
         # A point projects inside triangle (a0, a1, a2) iff it is on the inner
         # side of its three edges: m_k . x >= m_k . a_k, m_k = n x (a_k+1 - a_k).
         m = np.cross(n[:, :, None, :], np.roll(tri, -1, axis=2) - tri)
-        # One matrix per row: the T face normals, then the 3 T edge normals.
+        # One matrix per row: the T face normals, then the T normals of each
+        # triangle's first, second and third edge (edge-major).
+        m_o = np.einsum("mtkj,mtkj->mtk", m, tri)
         self.planes = np.ascontiguousarray(
-            np.concatenate([n, m.reshape(M, 3 * T, 3)], axis=1)
+            np.concatenate([n, m.transpose(0, 2, 1, 3).reshape(M, 3 * T, 3)], axis=1)
         )  # (M, 4T, 3)
         self.plane_o = padded([P.offsets_m for P in self.polytopes])  # (M,T)
         self.planes_o = np.concatenate(
-            [self.plane_o, np.einsum("mtkj,mtkj->mtk", m, tri).reshape(M, 3 * T)],
-            axis=1,
+            [self.plane_o, m_o.transpose(0, 2, 1).reshape(M, 3 * T)], axis=1
         )
         self.T = T
         seg = padded([P.vertices_m[P.edges] for P in self.polytopes])  # (M,E,2,3)
@@ -213,16 +214,17 @@ def signed_distances(stack: PolytopeStack, x: np.ndarray, hessian: bool = True):
     if not out.any():
         return d, n, (np.zeros((len(x), 3, 3)) if hessian else None)
     # Outside: the nearest face interior or edge point (V-side).
-    inside = (w[:, T:].reshape(len(x), T, 3) >= 0).all(axis=2)
-    face = np.where(inside, np.abs(s), np.inf)
+    inside = np.minimum(np.minimum(w[:, T : 2 * T], w[:, 2 * T : 3 * T]), w[:, 3 * T :])
+    face = np.where(inside >= 0, s * s, np.inf)  # squared distances from here
     ex = x[:, None, :] - stack.e0
-    t = np.minimum(np.maximum((ex * stack.e_over_ee).sum(axis=2), 0.0), 1.0)
+    t = np.einsum("mek,mek->me", ex, stack.e_over_ee)
+    t = np.minimum(np.maximum(t, 0.0), 1.0)
     gap = ex - t[..., None] * stack.e
-    edge = np.sqrt((gap * gap).sum(axis=2))
+    edge = np.einsum("mek,mek->me", gap, gap)
     kf, ke = np.argmin(face, axis=1), np.argmin(edge, axis=1)
     df, de = face[rows, kf], edge[rows, ke]
     on_face = df <= de
-    dist = np.where(on_face, df, de)
+    dist = np.sqrt(np.where(on_face, df, de))
     safe = np.maximum(dist, _TINY_M)
     # The gradient: the face's normal, or from the edge point.
     g = np.where(
