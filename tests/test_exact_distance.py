@@ -12,6 +12,7 @@ differences in q, the curvature bound against the worst Taylor shortfall
 found by sampling, and the refusal of polytope pairs.
 """
 
+import dataclasses
 import subprocess
 import sys
 import warnings
@@ -19,7 +20,7 @@ import warnings
 import numpy as np
 import pytest
 from conftest import PLANAR_ARM_URDF
-from pydrake.geometry import Box, Capsule, Convex, Sphere
+from pydrake.geometry import Box, Capsule, Convex, HalfSpace, Sphere
 from pydrake.math import RigidTransform, RollPitchYaw
 from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import AddMultibodyPlantSceneGraph, CoulombFriction
@@ -665,3 +666,34 @@ def test_bad_polytopes_and_influence_distances_are_refused(obj14):
     _, plant, scene_graph, _ = build(obj14[0])
     with pytest.raises(ConfigurationError, match=r"influence_distance_m=-0.1"):
         _scene_rows(scene_graph, plant, -0.1)
+
+
+def test_a_row_with_no_lipschitz_bound_is_always_measured(obj14, rng):
+    """A ball against a half space on a moving link has no bound on the
+    plane's side (L = inf): with an influence distance it is still measured
+    every tick (not given a NaN bound)."""
+    builder = DiagramBuilder()
+    plant, scene_graph = AddMultibodyPlantSceneGraph(builder, 0.0)
+    Parser(plant).AddModelsFromString(PLANAR_ARM_URDF, "urdf")
+    tip = plant.RegisterCollisionGeometry(
+        plant.GetBodyByName("tip"), RigidTransform(), Sphere(TIP_R), "tip", FRICTION
+    )
+    floor = plant.RegisterCollisionGeometry(
+        plant.GetBodyByName("link1"),
+        RigidTransform([0, 0, -0.3]),
+        HalfSpace(),
+        "floor",
+        FRICTION,
+    )
+    plant.Finalize()
+    row = SceneDistanceBarrier(
+        scene_graph=scene_graph,
+        geometry_a=tip,
+        geometry_b=floor,
+        influence_distance_m=0.01,
+    )
+    block = _Block(plant, [row])
+    full = _Block(plant, [dataclasses.replace(row, influence_distance_m=np.inf)])
+    for q in rng.uniform(-1, 1, size=(5, 2)):
+        h, _ = block(q)
+        assert block.block.evaluated.all() and h == full(q)[0]

@@ -250,7 +250,7 @@ class SceneDistanceRows(RowBlock):
             bound = self._h_last - np.einsum(
                 "kj,kj->k", self._L, np.abs(np.asarray(q) - self._q_last)
             )
-            near = bound <= self._influence
+            near = ~(bound > self._influence)  # NaN (an unbounded row): near
             self.evaluated = near
         else:
             near = None
