@@ -694,6 +694,6 @@ def test_a_row_with_no_lipschitz_bound_is_always_measured(obj14, rng):
     )
     block = _Block(plant, [row])
     full = _Block(plant, [dataclasses.replace(row, influence_distance_m=np.inf)])
-    for q in rng.uniform(-1, 1, size=(5, 2)):
+    for q in np.repeat(rng.uniform(-1, 1, size=(3, 2)), 2, axis=0):  # still, too
         h, _ = block(q)
         assert block.block.evaluated.all() and h == full(q)[0]
