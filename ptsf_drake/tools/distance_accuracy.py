@@ -308,7 +308,7 @@ def _main():
         over = max(float(e.max()), 0.0)
         print(
             f"| {kind} | {method} | {len(e)} | {np.abs(e).max():.1e} | "
-            f"{over:.1e} | {100 * np.mean(np.abs(e) > 1e-6):.0f} % | {agree:.0e} |"
+            f"{over:.1e} | {100 * np.mean(np.abs(e) > 1e-6):.1f} % | {agree:.0e} |"
         )
 
 
