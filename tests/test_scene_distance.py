@@ -224,7 +224,7 @@ def test_a_mesh_is_its_convex_hull_and_a_convex_row_matches_the_point_query(
     gives that pair) is SceneGraph's point query minus the ball's radius,
     its b that query's gradient times the tip's Jacobian. (SceneGraph's pair
     query for that pair is iterative and not this exact: its normal was
-    seen 1 % off, depending on the queries made before it;
+    seen 1 % off, only after other test files had run;
     docs/velocity.md, Accuracy.)"""
     _, plant, scene_graph, _, ids = scene
     # The same mesh file as a Convex, in a second scene, at the Mesh's pose.
