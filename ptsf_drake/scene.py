@@ -308,6 +308,7 @@ def scene_barriers(
     self_collision: bool = False,
     self_collision_exclude: Sequence[tuple] = (),
     distance_queries: bool = False,
+    influence_distance_m: float = math.inf,
 ) -> list[PointBarrier | SelfCollisionBarrier | SceneDistanceBarrier]:
     """The filter's rows for every (obstacle, robot sphere) pair of a scene.
 
@@ -377,6 +378,10 @@ def scene_barriers(
             the robot's own collision geometry and each obstacle
             (:class:`~ptsf_drake.barriers.scene_distance.SceneDistanceBarrier`,
             for the velocity filter only; below).
+        influence_distance_m: the broadphase of those SceneGraph rows
+            (``SceneDistanceBarrier.influence_distance_m``: a row whose
+            certified lower bound of h exceeds it is not measured); default
+            inf, every row every tick. Only with ``distance_queries``.
 
     **With** ``distance_queries=True`` (relative degree 1: the
     :class:`~ptsf_drake.velocity_filter.VelocitySafetyFilter`; the torque
@@ -453,6 +458,11 @@ def scene_barriers(
     if not isinstance(distance_queries, bool):
         raise ConfigurationError(
             f"distance_queries={distance_queries!r} must be True or False"
+        )
+    if influence_distance_m != math.inf and not distance_queries:
+        raise ConfigurationError(
+            f"influence_distance_m={influence_distance_m!r} is for the SceneGraph "
+            "rows of distance_queries=True; pass distance_queries=True"
         )
     if distance_queries and control_points is not None:
         raise ConfigurationError(
@@ -533,6 +543,7 @@ def scene_barriers(
             exclude,
             unsupported,
             cover_tolerance_m,
+            influence_distance_m,
         )
         if skipped:
             _warn_skipped(skipped)
@@ -642,6 +653,7 @@ def _distance_rows(
     exclude,
     unsupported,
     cover_tolerance_m,
+    influence_distance_m,
 ):
     """The rows of ``distance_queries=True``: every (obstacle, moving robot
     geometry) pair, then the self-collision pairs. A robot Sphere against a
@@ -720,6 +732,7 @@ def _distance_rows(
                 geometry_b=gb,
                 margin_m=margin,
                 name=name,
+                influence_distance_m=influence_distance_m,
             )
         )
     if inexact:

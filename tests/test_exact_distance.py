@@ -697,3 +697,21 @@ def test_a_row_with_no_lipschitz_bound_is_always_measured(obj14, rng):
     for q in np.repeat(rng.uniform(-1, 1, size=(3, 2)), 2, axis=0):  # still, too
         h, _ = block(q)
         assert block.block.evaluated.all() and h == full(q)[0]
+
+
+def test_scene_barriers_passes_the_influence_distance(obj14):
+    _, plant, scene_graph, arm = build(obj14[0], capsule=True, capsule_obstacle=True)
+    with pytest.warns(UserWarning, match="iteratively"):
+        rows = scene_barriers(
+            plant,
+            scene_graph,
+            robot_instances=arm,
+            distance_queries=True,
+            influence_distance_m=0.2,
+        )
+    scene = [r for r in rows if isinstance(r, SceneDistanceBarrier)]
+    assert scene and all(r.influence_distance_m == 0.2 for r in scene)
+    with pytest.raises(ConfigurationError, match=r"influence_distance_m=0\.2 is for"):
+        scene_barriers(
+            plant, scene_graph, robot_instances=arm, influence_distance_m=0.2
+        )
