@@ -44,6 +44,8 @@ _MODULE_OF = {
     "PlaneBarrier": "barriers",
     "PointBarrier": "barriers",
     "PointCloudObstacle": "barriers",
+    "PolytopeBarrier": "barriers",
+    "ConvexPolytope": "barriers",
     "PrescribedTimeController": "nominal",
     "PrescribedTimeVelocityController": "nominal",
     "PrescribedTimeSchedule": "schedules",

@@ -42,9 +42,11 @@ import numpy as np
 from pydrake.geometry import (
     Box,
     Capsule,
+    Convex,
     Cylinder,
     GeometryId,
     HalfSpace,
+    Mesh,
     Role,
     SceneGraph,
     SceneGraphInspector,
@@ -66,6 +68,7 @@ from ptsf_drake.barriers import (
     SphereBarrier,
     inflated,
 )
+from ptsf_drake.barriers.polytope import ConvexPolytope, PolytopeBarrier
 from ptsf_drake.barriers.scene_distance import (
     SceneDistanceBarrier,
     SceneQueries,
@@ -190,9 +193,18 @@ def _labels(inspector: SceneGraphInspector, ids) -> dict:
 
 
 def _obstacle_barrier(
-    shape: Shape, X_WG: RigidTransform, name: str, smoothing_m: float
+    shape: Shape,
+    X_WG: RigidTransform,
+    name: str,
+    smoothing_m: float,
+    inspector: SceneGraphInspector,
+    gid: GeometryId,
 ) -> Barrier | None:
     """The barrier of one obstacle in the world, or None if the shape has none."""
+    if isinstance(shape, Convex | Mesh):
+        # The exact distance to its convex hull (barriers/polytope.py).
+        polytope = ConvexPolytope.FromShape(shape, X_WG, inspector.GetConvexHull(gid))
+        return PolytopeBarrier(polytope, name=name)
     p_WG = X_WG.translation()
     R_WG = X_WG.rotation().matrix()
     if isinstance(shape, Sphere):
@@ -296,6 +308,7 @@ def scene_barriers(
     self_collision: bool = False,
     self_collision_exclude: Sequence[tuple] = (),
     distance_queries: bool = False,
+    influence_distance_m: float = math.inf,
 ) -> list[PointBarrier | SelfCollisionBarrier | SceneDistanceBarrier]:
     """The filter's rows for every (obstacle, robot sphere) pair of a scene.
 
@@ -309,11 +322,13 @@ def scene_barriers(
     Cylinder and HalfSpace are supported (as ``SphereBarrier``,
     ``BoxBarrier``, ``CapsuleBarrier``, ``CylinderBarrier`` and
     ``PlaneBarrier``; the half space's boundary is the z = 0 plane of its
-    frame, its outside +z). With ``bound_meshes=True``, a Mesh, Convex or
-    Ellipsoid is guarded by its oriented bounding box
-    (``GetObbInGeometryFrame``), which contains it. The geometry must sit on
-    the world or on a body welded to it; geometry on a moving body (a free
-    body, another robot) is not supported: put its model instance in
+    frame, its outside +z); a Convex or a Mesh as a ``PolytopeBarrier``, the
+    exact signed distance to its convex hull (``barriers/polytope.py``).
+    With ``bound_meshes=True``, an Ellipsoid is guarded by its oriented
+    bounding box (``GetObbInGeometryFrame``), which contains it. The
+    geometry must sit on the world or on a body welded to it; geometry on a
+    moving body (a free body, another robot) is not supported: put its
+    model instance in
     ``robot_instances`` or ``ignore_instances``.
 
     **Control points** (unless ``control_points`` is given): every sphere on
@@ -350,8 +365,8 @@ def scene_barriers(
             reduced where a shape is thinner (half its smallest half-extent,
             half its length, ...).
         cover_tolerance_m: the reach allowed for a robot capsule's chain.
-        bound_meshes: guard Mesh, Convex and Ellipsoid obstacles by their
-            oriented bounding boxes (otherwise they are unsupported).
+        bound_meshes: guard Ellipsoid obstacles by their oriented bounding
+            boxes (otherwise they are unsupported).
         skip_unsupported: skip unsupported geometry (with one
             ``UserWarning`` naming each skipped geometry, its frame and why)
             instead of raising :class:`ConfigurationError`.
@@ -363,6 +378,10 @@ def scene_barriers(
             the robot's own collision geometry and each obstacle
             (:class:`~ptsf_drake.barriers.scene_distance.SceneDistanceBarrier`,
             for the velocity filter only; below).
+        influence_distance_m: the broadphase of those SceneGraph rows
+            (``SceneDistanceBarrier.influence_distance_m``: a row whose
+            certified lower bound of h exceeds it is not measured); default
+            inf, every row every tick. Only with ``distance_queries``.
 
     **With** ``distance_queries=True`` (relative degree 1: the
     :class:`~ptsf_drake.velocity_filter.VelocitySafetyFilter`; the torque
@@ -373,10 +392,20 @@ def scene_barriers(
     Box, Capsule, Convex, Cylinder, Ellipsoid, Mesh (as its convex hull) and
     Sphere, and any of these on the robot's moving bodies; a HalfSpace only
     against a robot Sphere (SceneGraph's table), other pairs are
-    unsupported (``skip_unsupported``). With ``self_collision``, one row per
-    pair of robot geometries on two moving bodies, the collision filters and
-    ``self_collision_exclude`` applied as above. ``control_points``,
-    ``smoothing_m``, ``cover_tolerance_m`` and ``bound_meshes`` do not apply
+    unsupported (``skip_unsupported``). For accuracy: a robot Sphere against
+    a Convex or Mesh obstacle is the exact row instead (a ``PointBarrier``
+    on the sphere's centre with a ``PolytopeBarrier``, not SceneGraph's
+    iterative pair query); a pair of polytopes (Box, Convex or Mesh on both
+    sides) is unsupported (the closest features switch within a period by
+    more than the margin covers; cover the robot by spheres); a robot
+    Capsule against a Convex or Mesh obstacle is its :func:`sphere_cover`
+    (``cover_tolerance_m``), each ball an exact row labelled ``#k``; a
+    Capsule against a Capsule, or a Sphere or Capsule against a robot Convex
+    or Mesh, warns (SceneGraph overestimates those distances). With
+    ``self_collision``, one row per pair of robot geometries on two moving
+    bodies, the collision filters and ``self_collision_exclude`` applied as
+    above. ``control_points``, ``smoothing_m`` and ``bound_meshes`` do not
+    apply
     (explicit points are refused). Labels: ``"<obstacle>@<robot
     geometry>"`` and ``"<robot geometry a>|<robot geometry b>"``. The filter
     must be built on this ``plant`` (the rows query this ``scene_graph``,
@@ -430,6 +459,11 @@ def scene_barriers(
         raise ConfigurationError(
             f"distance_queries={distance_queries!r} must be True or False"
         )
+    if influence_distance_m != math.inf and not distance_queries:
+        raise ConfigurationError(
+            f"influence_distance_m={influence_distance_m!r} is for the SceneGraph "
+            "rows of distance_queries=True; pass distance_queries=True"
+        )
     if distance_queries and control_points is not None:
         raise ConfigurationError(
             "control_points with distance_queries=True: the distance rows are "
@@ -480,14 +514,14 @@ def scene_barriers(
             continue
         name = label[gid]
         if distance_queries:
-            obstacles.append((gid, name))
+            obstacles.append((gid, name, X_WG))
             continue
         shape = inspector.GetShape(gid)
-        barrier = _obstacle_barrier(shape, X_WG, name, smoothing)
+        barrier = _obstacle_barrier(shape, X_WG, name, smoothing, inspector, gid)
         if barrier is None and bound_meshes and not isinstance(shape, HalfSpace):
             barrier = _bounding_box(inspector, gid, X_WG, name, smoothing)
         if barrier is None:
-            allowed = "Sphere, Box, Capsule, Cylinder, HalfSpace"
+            allowed = "Sphere, Box, Capsule, Cylinder, HalfSpace, Convex, Mesh"
             unsupported(
                 gid,
                 f"an obstacle must be one of {allowed}"
@@ -508,6 +542,8 @@ def scene_barriers(
             self_collision,
             exclude,
             unsupported,
+            cover_tolerance_m,
+            influence_distance_m,
         )
         if skipped:
             _warn_skipped(skipped)
@@ -572,6 +608,39 @@ def _warn_skipped(skipped):
     )
 
 
+def _exact_rows(plant, inspector, ga, gb, body, X_WO, name, margin, cover=None):
+    """The exact rows of robot geometry ``ga`` (a Sphere, or the balls of a
+    capsule's ``cover``, labelled ``#k``) against the polytope ``gb`` at
+    ``X_WO``: PointBarriers with a PolytopeBarrier."""
+    frame = _unique_frame_name(plant, body.body_frame().name())
+    X_BG = inspector.GetPoseInFrame(ga)
+    polytope = ConvexPolytope.FromShape(
+        inspector.GetShape(gb), X_WO, inspector.GetConvexHull(gb)
+    )
+    if cover is None:
+        balls = [(X_BG.translation(), inspector.GetShape(ga).radius(), name)]
+    else:
+        balls = [
+            (X_BG @ c, cover.radius_m, f"{name}#{k}")
+            for k, c in enumerate(cover.centers_G)
+        ]
+    shape_name = name.split("@")[0]
+    return [
+        PointBarrier(
+            barrier=PolytopeBarrier(polytope, radius + margin, name=shape_name),
+            point=ControlPoint(frame, tuple(float(x) for x in p_BQ)),
+            name=label,
+        )
+        for p_BQ, radius, label in balls
+    ]
+
+
+_POLYTOPES = (Box, Convex, Mesh)
+_ITERATIVE = (Convex, Mesh, Capsule)
+"""SceneGraph's pair query of a Capsule against these is iterative and
+measured to overestimate (docs/velocity.md, "Accuracy")."""
+
+
 def _distance_rows(
     plant,
     scene_graph,
@@ -583,17 +652,21 @@ def _distance_rows(
     self_collision,
     exclude,
     unsupported,
+    cover_tolerance_m,
+    influence_distance_m,
 ):
-    """The SceneDistanceBarrier rows (``distance_queries=True``): every
-    (obstacle, moving robot geometry) pair, then the self-collision pairs;
-    each pair checked to be one SceneGraph measures."""
+    """The rows of ``distance_queries=True``: every (obstacle, moving robot
+    geometry) pair, then the self-collision pairs. A robot Sphere against a
+    Convex or Mesh gets the exact polytope row (a PointBarrier); a pair of
+    polytopes is refused; the others are SceneGraph's pair query, each
+    checked to be one SceneGraph measures."""
     inspector = scene_graph.model_inspector()
     query = SceneQueries(plant, scene_graph).Update(plant.CreateDefaultContext())
     moving = [(g, b) for g, b in robot_geometry if int(b.index()) not in welded]
     pairs = [
-        (rid, oid, f"{name}@{label[rid]}")
-        for oid, name in obstacles
-        for rid, _ in moving
+        (rid, oid, f"{name}@{label[rid]}", X_WO, body)
+        for oid, name, X_WO in obstacles
+        for rid, body in moving
         if not inspector.CollisionFiltered(oid, rid)
     ]
     if self_collision:
@@ -604,16 +677,51 @@ def _distance_rows(
                     continue
                 if inspector.CollisionFiltered(ga, gb):
                     continue
-                pairs.append((ga, gb, f"{label[ga]}|{label[gb]}"))
-    rows = []
-    for ga, gb, name in pairs:
+                pairs.append((ga, gb, f"{label[ga]}|{label[gb]}", None, ba))
+    rows, inexact = [], []
+    for ga, gb, name, X_WO, body in pairs:
+        shape_a, shape_b = inspector.GetShape(ga), inspector.GetShape(gb)
+        kinds = f"a {type(shape_a).__name__} and a {type(shape_b).__name__}"
+        if (
+            isinstance(shape_a, Sphere)
+            and isinstance(shape_b, Convex | Mesh)
+            and X_WO is not None
+        ):  # a robot ball and an obstacle polytope: the exact row
+            rows += _exact_rows(plant, inspector, ga, gb, body, X_WO, name, margin)
+            continue
+        if (
+            isinstance(shape_a, Capsule)
+            and isinstance(shape_b, Convex | Mesh)
+            and X_WO is not None
+        ):  # a robot capsule: its sphere cover's exact rows
+            cover = sphere_cover(shape_a, tolerance_m=cover_tolerance_m)
+            rows += _exact_rows(
+                plant, inspector, ga, gb, body, X_WO, name, margin, cover
+            )
+            continue
+        if isinstance(shape_a, _POLYTOPES) and isinstance(shape_b, _POLYTOPES):
+            unsupported(
+                gb,
+                f"row {name!r} is a pair of polytopes ({kinds}), whose closest "
+                "features switch within a period by more than the sampled-data "
+                "margin covers (the shortfall is first order in the period: "
+                "docs/velocity.md); cover the robot geometry by spheres "
+                "(distance_queries=False: its spheres, or control_points from "
+                "ptsf_drake.scene.sphere_cover) for exact rows",
+            )
+            continue
+        if any(
+            (isinstance(x, Capsule) and isinstance(y, _ITERATIVE))
+            or (isinstance(x, Sphere) and isinstance(y, Convex | Mesh))
+            for x, y in ((shape_a, shape_b), (shape_b, shape_a))
+        ):
+            inexact.append(f"{name!r} ({kinds})")
         try:
             pair_distance(query, ga, gb)
         except RuntimeError:
-            kinds = (type(inspector.GetShape(g)).__name__ for g in (ga, gb))
             unsupported(
                 gb,
-                f"SceneGraph has no signed distance between a {' and a '.join(kinds)}"
+                f"SceneGraph has no signed distance between {kinds}"
                 f" (row {name!r}); a HalfSpace is measured only against a Sphere",
             )
             continue
@@ -624,7 +732,18 @@ def _distance_rows(
                 geometry_b=gb,
                 margin_m=margin,
                 name=name,
+                influence_distance_m=influence_distance_m,
             )
+        )
+    if inexact:
+        warnings.warn(
+            "SceneGraph solves these pairs iteratively and overestimates their "
+            "distance (by up to 2 mm at 1 mm; docs/velocity.md, Accuracy): "
+            + ", ".join(inexact)
+            + "; add margin_m for it, or use distance_queries=False (a capsule's "
+            "sphere cover, with exact rows against a Convex or Mesh)",
+            UserWarning,
+            stacklevel=3,
         )
     return rows
 

@@ -31,12 +31,14 @@ from ptsf_drake.barriers import (
     inflated,
 )
 from ptsf_drake.barriers.curvature import row_curvature_bounds
+from ptsf_drake.barriers.polytope import ConvexPolytope, PolytopeBarrier
 from ptsf_drake.barriers.scene_distance import SceneQueries, scene_distance_rows
 from ptsf_drake.errors import ConfigurationError, UnsafeInitialStateError
 from ptsf_drake.robot_terms import ControlPoint
 from ptsf_drake.safety_filter import SafetyFilter
 from ptsf_drake.scene import scene_barriers
 from ptsf_drake.schedules import PrescribedTimeSchedule
+from ptsf_drake.testing import reference_rows
 from ptsf_drake.velocity_filter import (
     AddVelocitySafetyFilter,
     VelocitySafetyFilter,
@@ -217,13 +219,23 @@ def test_a_mesh_is_its_convex_hull_and_a_convex_row_matches_the_point_query(
     scene, obj, rng
 ):
     """The Mesh obstacle's row is the Convex row of the same file at the same
-    pose (SceneGraph measures a Mesh's hull); and the tip ball against the
-    Convex octahedron (GJK, about 3e-6 m in SceneGraph's table) equals the
-    exact point query's distance to the octahedron minus the ball's radius,
-    its row that query's gradient times the tip's Jacobian."""
+    pose (SceneGraph measures a Mesh's hull); and the tip ball's exact row
+    against the Convex octahedron (``PolytopeBarrier``, what scene_barriers
+    gives that pair) is SceneGraph's point query minus the ball's radius,
+    its b that query's gradient times the tip's Jacobian. (SceneGraph's pair
+    query for that pair is iterative and not this exact: its normal was
+    seen 1 % off, only after other test files had run;
+    docs/velocity.md, Accuracy.)"""
     _, plant, scene_graph, _, ids = scene
     # The same mesh file as a Convex, in a second scene, at the Mesh's pose.
-    rows_mesh = rows_of(scene_graph, ids, [("link_oct", "mesh"), ("tip", "oct")])
+    rows_mesh = rows_of(scene_graph, ids, [("link_oct", "mesh")])
+    inspector = scene_graph.model_inspector()
+    polytope = ConvexPolytope.FromShape(
+        inspector.GetShape(ids["oct"]), OCT_X, inspector.GetConvexHull(ids["oct"])
+    )
+    tip_row = PointBarrier(
+        barrier=PolytopeBarrier(polytope, TIP_R), point=ControlPoint("tip")
+    )
     builder = DiagramBuilder()
     plant3, sg3 = AddMultibodyPlantSceneGraph(builder, 0.0)
     Parser(plant3).AddModelsFromString(PLANAR_ARM_URDF, "urdf")
@@ -262,10 +274,9 @@ def test_a_mesh_is_its_convex_hull_and_a_convex_row_matches_the_point_query(
         J = plant.CalcJacobianTranslationalVelocity(
             context, JacobianWrtVariable.kV, tip, np.zeros(3), world, world
         )
-        np.testing.assert_allclose(h[1], point.distance - TIP_R, rtol=0, atol=1e-5)
-        np.testing.assert_allclose(
-            A[1], point.grad_W @ J, rtol=0, atol=1e-3 * (1 + np.abs(A[1]).max())
-        )
+        A1, h1, _, _ = reference_rows(plant, [tip_row], q, np.zeros(2))
+        np.testing.assert_allclose(h1[0], point.distance - TIP_R, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(A1[0], point.grad_W @ J, rtol=0, atol=1e-12)
 
 
 def test_the_torque_filter_refuses_distance_rows(scene):
@@ -283,9 +294,11 @@ def test_the_torque_filter_refuses_distance_rows(scene):
 
 def test_scene_barriers_distance_queries(obj):
     """One row per (obstacle, robot geometry) pair, the self pairs, the
-    half space only against the robot's balls, explicit points refused."""
+    half space only against the robot's balls, a pair of polytopes refused,
+    a ball against a Convex or Mesh the exact row (tests/test_exact_distance.py),
+    explicit points refused."""
     _, plant, scene_graph, arm, _ = build(obj, ground=True)
-    with pytest.warns(UserWarning, match="HalfSpace is measured only against a Sphere"):
+    with pytest.warns(UserWarning) as caught:
         rows = scene_barriers(
             plant,
             scene_graph,
@@ -295,13 +308,17 @@ def test_scene_barriers_distance_queries(obj):
             skip_unsupported=True,
             margin_m=0.01,
         )
+    text = " ".join(str(w.message) for w in caught)
+    assert "HalfSpace is measured only against a Sphere" in text
+    assert "'box@planar_arm::link_oct' is a pair of polytopes" in text
     labels = [r.label for r in rows]
     robot = ("elbow", "link_oct", "tip", "upper_box")
+    polytopes = ("link_oct", "upper_box")
     expected = [
         f"{o}@planar_arm::{r}"
         for o in ("oct", "mesh", "box", "ball", "ground")
         for r in robot
-        if not (o == "ground" and r in ("link_oct", "upper_box"))
+        if not (o != "ball" and r in polytopes)
     ]
     # link1 -- link2 and link2 -- tip are joined (filtered): the self pairs
     # are link1's geometry against the tip's.
@@ -310,20 +327,25 @@ def test_scene_barriers_distance_queries(obj):
         "planar_arm::tip|planar_arm::upper_box",
     ]
     assert labels == expected
-    assert all(r.margin_m == 0.01 for r in rows)
-    # Every row's h is the SceneGraph distance minus the margin.
+    exact = [r for r in rows if isinstance(r, PointBarrier)]
+    assert [r.label.split("@")[0] for r in exact] == ["oct"] * 2 + ["mesh"] * 2
+    scene = [r for r in rows if not isinstance(r, PointBarrier)]
+    assert all(r.margin_m == 0.01 for r in scene)
+    # Every SceneGraph row's h is the SceneGraph distance minus the margin.
     q = np.array([0.3, -0.4])
-    h, _ = scene_distance_rows(plant, rows, q)
+    h, _ = scene_distance_rows(plant, scene, q)
     queries = SceneQueries(plant, scene_graph)
     context = plant.CreateDefaultContext()
     plant.SetPositions(context, q)
     query = queries.Update(context)
-    for row, hi in zip(rows, h, strict=True):
+    for row, hi in zip(scene, h, strict=True):
         phi = query.ComputeSignedDistancePairClosestPoints(
             row.geometry_a, row.geometry_b
         ).distance
         assert hi == pytest.approx(phi - 0.01, abs=1e-12)
-    with pytest.raises(ConfigurationError, match="HalfSpace"):
+    with pytest.raises(
+        ConfigurationError, match="'oct@planar_arm::link_oct' is a pair"
+    ):
         scene_barriers(plant, scene_graph, robot_instances=[arm], distance_queries=True)
     with pytest.raises(
         ConfigurationError, match="control_points with distance_queries"
