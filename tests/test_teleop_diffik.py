@@ -104,7 +104,6 @@ def run_panda(objective):
         scene_graph,
         robot_instances=[robot],
         control_points=panda_control_points(plant, scene_graph, robot),
-        bound_meshes=True,
     )
     dut = AddVelocitySafetyFilter(
         builder=builder,

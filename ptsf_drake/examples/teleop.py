@@ -357,13 +357,9 @@ def MakeTeleopDiagram(
     if method in ("ptsf", "esf"):
         if scene.name == "panda":
             points = panda_control_points(plant, scene_graph, instance)
-            # The octahedron (Convex) guarded by its oriented bounding box.
+            # The octahedron (Convex): exact point-to-polytope rows.
             barriers = scene_barriers(
-                plant,
-                scene_graph,
-                robot_instances=[instance],
-                control_points=points,
-                bound_meshes=True,
+                plant, scene_graph, robot_instances=[instance], control_points=points
             )
         else:
             barriers = scene_barriers(plant, scene_graph, robot_instances=[instance])
