@@ -67,6 +67,7 @@ relaxation, diagnostics and timing.
 """
 
 import math
+import warnings
 from collections.abc import Mapping, Sequence
 
 import numpy as np
@@ -79,11 +80,14 @@ from pydrake.systems.framework import (
     InputPort,
     OutputPort,
 )
+from pydrake.systems.primitives import Integrator, Multiplexer
 
 from ptsf_drake.barriers.curvature import point_curvature_bound
+from ptsf_drake.barriers.lipschitz import row_lipschitz_bounds
 from ptsf_drake.engine import (
     QP_RELAXED,
     QP_SOLVED,
+    QP_SOLVED_MEASURED_VIOLATION,
     FilterEngine,
     VelocityLevel,
 )
@@ -94,6 +98,7 @@ from ptsf_drake.engine.diagnostics import (
     QP_FAILED_UNCERTIFIED_FALLBACK as STOP_UNCERTIFIED,
 )
 from ptsf_drake.engine.options import curvature_bounds_of
+from ptsf_drake.errors import ConfigurationError
 from ptsf_drake.filter_system import FilterSystem
 from ptsf_drake.schedules import GainSchedule
 
@@ -116,13 +121,30 @@ def MakeVelocityEngine(
     curvature_bound=None,
     obstacle_region_m=None,
     kinks: str = "raise",
+    tracking_error_rad=None,
+    lipschitz_bound=None,
     **options,
 ) -> FilterEngine:
     """The velocity level's engine (no diagram): ``curvature_bound`` resolved
     to one lambda per row as :class:`VelocitySafetyFilter` does (None: computed
-    by ``row_curvature_bounds``), the other keywords ``VelocityLevel``'s and
+    by ``row_curvature_bounds``); with ``tracking_error_rad``, the rows'
+    Lipschitz bounds (``row_lipschitz_bounds``, ``lipschitz_bound`` the rows
+    given) and the tracking margin; the other keywords ``VelocityLevel``'s and
     ``FilterEngine``'s."""
     barriers = list(barriers)
+    if tracking_error_rad is not None:
+        options["lipschitz_bounds"] = row_lipschitz_bounds(
+            plant,
+            barriers,
+            given=lipschitz_bound,
+            obstacle_region_m=obstacle_region_m,
+        )
+        options["tracking_error_rad"] = tracking_error_rad
+    elif lipschitz_bound is not None:
+        raise ConfigurationError(
+            f"lipschitz_bound={lipschitz_bound!r} is used by the tracking "
+            "margin only: give tracking_error_rad too (or leave it None)"
+        )
     return FilterEngine(
         plant=plant,
         barriers=barriers,
@@ -226,6 +248,9 @@ class VelocitySafetyFilter(FilterSystem):
         acceleration_limit=None,
         weights=None,
         positions_input: bool = False,
+        set_point_input: bool = False,
+        tracking_error_rad: float | Sequence[float] | None = None,
+        lipschitz_bound: Mapping | None = None,
         solver: SolverInterface | None = None,
         active_tolerance: float = 1e-6,
         record_timing: bool = False,
@@ -242,6 +267,8 @@ class VelocitySafetyFilter(FilterSystem):
             curvature_bound=curvature_bound,
             obstacle_region_m=obstacle_region_m,
             kinks=kinks,
+            tracking_error_rad=tracking_error_rad,
+            lipschitz_bound=lipschitz_bound,
             solver=solver,
             active_tolerance=active_tolerance,
             record_timing=record_timing,
@@ -256,6 +283,16 @@ class VelocitySafetyFilter(FilterSystem):
             self._q_port = self.DeclareVectorInputPort("positions", n)
         else:
             self._q_port = self.DeclareVectorInputPort("state", 2 * n)
+        self._set_point_port = None
+        if set_point_input:
+            self._set_point_port = self.DeclareVectorInputPort("set_point", n)
+        elif tracking_error_rad is not None:
+            raise ConfigurationError(
+                f"tracking_error_rad={tracking_error_rad!r} bounds |q - q_d| of a "
+                "servo following a set point q_d: give set_point_input=True "
+                "(the filter then reads q_d on 'set_point' and the measured "
+                "arm on its state port)"
+            )
         self._v_nom_port = self.DeclareVectorInputPort("nominal_velocity", n)
         self._DeclareFilter(engine, level.period_s, "safe_velocity")
 
@@ -267,6 +304,32 @@ class VelocitySafetyFilter(FilterSystem):
 
     def get_nominal_velocity_input_port(self) -> InputPort:
         return self._v_nom_port
+
+    def get_set_point_input_port(self) -> InputPort:
+        """The ``set_point`` port (q_d; with ``set_point_input``)."""
+        if self._set_point_port is None:
+            raise ConfigurationError(
+                "this VelocitySafetyFilter has no set_point port; construct it "
+                "with set_point_input=True"
+            )
+        return self._set_point_port
+
+    @property
+    def tracking_error_rad(self) -> np.ndarray | None:
+        """e_bar per joint (rad), or None."""
+        e = self._level.tracking_error_rad
+        return None if e is None else e.copy()
+
+    @property
+    def lipschitz_bounds(self) -> np.ndarray | None:
+        """c_i per row and joint (S1; with ``tracking_error_rad``), or None."""
+        c = self._level.lipschitz_bounds
+        return None if c is None else c.copy()
+
+    @property
+    def tracking_margins(self) -> np.ndarray:
+        """delta_i = c_i . e_bar per row (S3; units of h; 0 without)."""
+        return self._level.tracking_margins.copy()
 
     def get_safe_velocity_output_port(self) -> OutputPort:
         return self._output_port
@@ -299,28 +362,42 @@ class VelocitySafetyFilter(FilterSystem):
     # ---- the tick --------------------------------------------------------------
 
     def _read(self, context):
+        """(the rows' q: q_d or the state port's, the measured state or None,
+        v_nom)."""
         x = self._q_port.Eval(context)
         v_nom = self._v_nom_port.Eval(context)
-        if not (math.isfinite(x.sum()) and math.isfinite(v_nom.sum())):
+        if self._set_point_port is None:
+            if not (math.isfinite(x.sum()) and math.isfinite(v_nom.sum())):
+                self._RaiseNonFinite(
+                    context, ((self._q_port, x), (self._v_nom_port, v_nom))
+                )
+            return x, None, v_nom
+        q_d = self._set_point_port.Eval(context)
+        if not math.isfinite(x.sum() + v_nom.sum() + q_d.sum()):
             self._RaiseNonFinite(
-                context, ((self._q_port, x), (self._v_nom_port, v_nom))
+                context,
+                (
+                    (self._q_port, x),
+                    (self._set_point_port, q_d),
+                    (self._v_nom_port, v_nom),
+                ),
             )
-        return x, v_nom
+        return q_d, x, v_nom
 
     def _Initialize(self, context, discrete_state: DiscreteValues):
         self._CheckMotionConnected(context)  # once: connections do not change
-        x, _ = self._read(context)
+        x, _, _ = self._read(context)
         if self._m:
             _, _, h, _ = self._engine.CalcRows(
                 context.get_time(), x[: self._n], None, self._EvalRows(context)
             )
-            self._CheckInitialRows(h)
+            self._CheckInitialRows(h - self._level.tracking_margins)
         return self._Update(context, discrete_state)
 
     def _Update(self, context, discrete_state: DiscreteValues):
         """One tick of the engine (:meth:`FilterEngine.Tick`) into the state;
         the last command (the output's state) bounds the acceleration."""
-        x, v_nom = self._read(context)
+        x, measured, v_nom = self._read(context)
         result = self._engine.Tick(
             self._workspace.Eval(context),
             self._EvalRows(context),
@@ -329,6 +406,7 @@ class VelocitySafetyFilter(FilterSystem):
             v_nom,
             failures=self._Failures(context),
             previous=context.get_discrete_state(self._output_index).get_value(),
+            measured=measured,
         )
         return self._Store(discrete_state, result)
 
@@ -346,10 +424,21 @@ FORWARDED_OPTIONS = (
     "acceleration_limit",
     "weights",
     "positions_input",
+    "tracking_error_rad",
+    "lipschitz_bound",
     "solver",
     "active_tolerance",
     "record_timing",
 )
+
+#: The keywords of ``VelocitySafetyFilter.__init__`` that
+#: ``AddVelocitySafetyFilter`` sets from its own wiring: ``set_point_input``
+#: (from ``set_point``).
+WIRED_OPTIONS = ("set_point_input",)
+
+SET_POINT_INTEGRATED = "integrate"
+"""``AddVelocitySafetyFilter(set_point=...)``: integrate the safe velocity
+into q_d here (an ``Integrator`` named ``"<name>_set_point"``)."""
 
 
 def AddVelocitySafetyFilter(
@@ -363,6 +452,8 @@ def AddVelocitySafetyFilter(
     controller_plant: MultibodyPlant | None = None,
     state: OutputPort | None = None,
     safe_velocity: InputPort | None = None,
+    set_point: OutputPort | str | None = None,
+    desired_state: InputPort | None = None,
     name: str = "velocity_safety_filter",
     curvature_bound: float | Sequence[float] | Mapping | None = None,
     obstacle_region_m: tuple[Sequence[float], float] | None = None,
@@ -371,6 +462,8 @@ def AddVelocitySafetyFilter(
     acceleration_limit=None,
     weights=None,
     positions_input: bool = False,
+    tracking_error_rad: float | Sequence[float] | None = None,
+    lipschitz_bound: Mapping | None = None,
     solver: SolverInterface | None = None,
     active_tolerance: float = 1e-6,
     record_timing: bool = False,
@@ -389,13 +482,33 @@ def AddVelocitySafetyFilter(
             ``plant.get_state_output_port()``; a ``positions`` port with
             ``positions_input=True``).
         safe_velocity: where the safe velocity goes, when given (else left
-            for you: integrate it for a position servo).
+            for you, or integrated here with ``set_point="integrate"``).
+        set_point: a position servo's set point q_d (docs/velocity.md, "Safe
+            where the arm is"): the filter certifies q_d with the tracking
+            margin and reads the measured arm on ``state``.
+            ``"integrate"``: the safe velocity integrated here into q_d (an
+            ``Integrator`` named ``"<name>_set_point"``, its default value
+            the plant's default positions); an output port: your q_d (the
+            integral of the safe velocity); None (default): no servo, the
+            filter's command moves ``state`` itself.
+        desired_state: with ``set_point``, a PD servo's ``desired_state``
+            port (``plant.get_desired_state_input_port(model)``): connected
+            to ``(q_d, v_safe)``.
         name: the filter's name in the diagram.
         curvature_bound, obstacle_region_m, kinks, velocity_limits,
-            acceleration_limit, weights, positions_input, solver,
-            active_tolerance, record_timing: passed to
-            ``VelocitySafetyFilter`` as they are (same defaults: the curvature
-            bound computed for every row).
+            acceleration_limit, weights, positions_input,
+            tracking_error_rad, lipschitz_bound, solver, active_tolerance,
+            record_timing: passed to ``VelocitySafetyFilter`` as they are
+            (same defaults: the curvature bound computed for every row).
+            ``set_point`` needs ``tracking_error_rad`` (e_bar per joint, rad;
+            ``ptsf_drake.servo.pd_tracking_bound`` estimates one from the
+            PD gains).
+
+    Refused (ConfigurationError, with the reason): a command integrated
+    into a set point that the filter does not read (``safe_velocity`` an
+    ``Integrator``'s input, no ``set_point``): it would certify a state its
+    command does not move; and the reverse, a ``set_point`` that is not the
+    integral of its command, or is the port ``state`` reads too.
 
     Moving obstacles' ports are left to connect.
 
@@ -403,6 +516,10 @@ def AddVelocitySafetyFilter(
         The filter, already added and connected.
     """
     options = locals()
+    state = state if state is not None else plant.get_state_output_port()
+    _check_wiring(
+        plant, state, safe_velocity, set_point, desired_state, tracking_error_rad
+    )
     dut = builder.AddNamedSystem(
         name,
         VelocitySafetyFilter(
@@ -410,26 +527,141 @@ def AddVelocitySafetyFilter(
             barriers=barriers,
             schedule=schedule,
             period_s=period_s,
+            set_point_input=set_point is not None,
             **{key: options[key] for key in FORWARDED_OPTIONS},
         ),
     )
-    builder.Connect(
-        state if state is not None else plant.get_state_output_port(),
-        dut.get_state_input_port(),
-    )
+    builder.Connect(state, dut.get_state_input_port())
     builder.Connect(nominal_velocity, dut.get_nominal_velocity_input_port())
+    v_safe = dut.get_safe_velocity_output_port()
+    n = v_safe.size()
+    if isinstance(set_point, str):
+        integrator = builder.AddNamedSystem(f"{name}_set_point", Integrator(n))
+        integrator.set_default_integral_value(dut.engine.plant.GetDefaultPositions())
+        builder.Connect(v_safe, integrator.get_input_port())
+        set_point = integrator.get_output_port()
+    if set_point is not None:
+        builder.Connect(set_point, dut.get_set_point_input_port())
+    if desired_state is not None:
+        mux = builder.AddNamedSystem(f"{name}_desired_state", Multiplexer([n, n]))
+        builder.Connect(set_point, mux.get_input_port(0))
+        builder.Connect(v_safe, mux.get_input_port(1))
+        builder.Connect(mux.get_output_port(), desired_state)
     if safe_velocity is not None:
-        builder.Connect(dut.get_safe_velocity_output_port(), safe_velocity)
+        builder.Connect(v_safe, safe_velocity)
     return dut
+
+
+def _same_port(a, b) -> bool:
+    return a.get_system() is b.get_system() and a.get_index() == b.get_index()
+
+
+class ServoWiringWarning(UserWarning):
+    """A velocity filter that certifies a servo's set point, not the arm."""
+
+
+def _check_wiring(
+    plant, state, safe_velocity, set_point, desired_state, tracking
+) -> None:
+    """Refuses a filter whose command does not move the q it certifies
+    (:func:`AddVelocitySafetyFilter`)."""
+    servoed = any(
+        plant.get_joint_actuator(i).has_controller()
+        for i in plant.GetJointActuatorIndices()
+    )
+    integrated = safe_velocity is not None and isinstance(
+        safe_velocity.get_system(), Integrator
+    )
+    if isinstance(set_point, str):
+        if set_point != SET_POINT_INTEGRATED:
+            raise ConfigurationError(
+                f"set_point={set_point!r} must be {SET_POINT_INTEGRATED!r}, an "
+                "output port (your q_d) or None"
+            )
+        if integrated:
+            raise ConfigurationError(
+                "set_point='integrate' integrates the safe velocity here, and "
+                "safe_velocity is an Integrator's input too: the command would "
+                "be integrated twice; pass set_point=<that integrator's output "
+                "port> instead"
+            )
+    elif set_point is None:
+        if integrated:
+            q_d = safe_velocity.get_system().get_output_port()
+            reads_q_d = _same_port(state, q_d)
+            if reads_q_d and not servoed:
+                return  # the integrator is the arm (q' = v): it reads q itself
+            if reads_q_d:
+                warnings.warn(
+                    "the filter reads q_d, the integral of its command, and the "
+                    "plant's joints are PD-servoed: it certifies the set point "
+                    "q_d, not the arm, which trails q_d through its servo; pass "
+                    "set_point=<the integrator's output port>, "
+                    "tracking_error_rad and state=<the measured state> for a "
+                    "guarantee at the arm",
+                    ServoWiringWarning,
+                    stacklevel=3,
+                )
+                return
+            raise ConfigurationError(
+                "safe_velocity is an Integrator's input, so the command moves "
+                "its output q_d (a servo's set point), and the filter reads "
+                + (
+                    "q_d only: it certifies the set point, not the arm, which "
+                    "trails q_d through its servo"
+                    if reads_q_d
+                    else "a state the command does not move directly (the arm "
+                    "follows q_d with the servo's lag, and h at the arm is "
+                    "not what the command changes)"
+                )
+                + "; pass set_point=<the integrator's output port> (or "
+                "set_point='integrate' and desired_state=...) with "
+                "tracking_error_rad, and state=<the measured state>"
+            )
+        if desired_state is not None:
+            raise ConfigurationError(
+                "desired_state is a servo's set point port: give set_point too"
+            )
+    else:
+        if _same_port(set_point, state):
+            raise ConfigurationError(
+                "set_point and state are the same port: the filter needs the "
+                "measured arm on state (e.g. plant.get_state_output_port()) "
+                "and q_d on set_point"
+            )
+        if safe_velocity is not None:
+            source = set_point.get_system()
+            if not (
+                integrated
+                and isinstance(source, Integrator)
+                and source is safe_velocity.get_system()
+            ):
+                raise ConfigurationError(
+                    "set_point is not the integral of the filter's command: "
+                    "safe_velocity must be the input of the Integrator whose "
+                    "output is set_point (else the filter certifies a q_d its "
+                    "command does not move)"
+                )
+    if set_point is not None and tracking is None:
+        raise ConfigurationError(
+            "set_point needs tracking_error_rad: a bound on |q_j - q_d,j| per "
+            "joint (rad) of the servo, from a calibration run (the "
+            "tracking_error_ratio diagnostic) with a safety factor, or "
+            "ptsf_drake.servo.pd_tracking_bound(plant, ...) from the PD gains"
+        )
 
 
 __all__ = [
     "QP_RELAXED",
     "QP_SOLVED",
+    "QP_SOLVED_MEASURED_VIOLATION",
+    "SET_POINT_INTEGRATED",
     "STOP_CERTIFIED",
     "STOP_UNCERTIFIED",
+    "WIRED_OPTIONS",
     "AddVelocitySafetyFilter",
     "MakeVelocityEngine",
+    "ServoWiringWarning",
     "VelocitySafetyFilter",
     "chain_curvature_bound",
 ]

@@ -38,6 +38,7 @@ from ptsf_drake.velocity_filter import (
     QP_SOLVED,
     STOP_CERTIFIED,
     STOP_UNCERTIFIED,
+    WIRED_OPTIONS,
     AddVelocitySafetyFilter,
     VelocitySafetyFilter,
     chain_curvature_bound,
@@ -703,12 +704,14 @@ def test_add_forwards_every_option(plant):
 def test_every_filter_keyword_is_forwarded_with_its_default():
     """A new VelocitySafetyFilter keyword must be added to
     AddVelocitySafetyFilter (keyword-only, same name, same default) and to
-    its FORWARDED_OPTIONS."""
+    its FORWARDED_OPTIONS (or, set from its wiring, WIRED_OPTIONS)."""
     own = inspect.signature(VelocitySafetyFilter.__init__).parameters
     wired = inspect.signature(AddVelocitySafetyFilter).parameters
     assert set(own) - {"self", "plant", "barriers", "schedule", "period_s"} == set(
         FORWARDED_OPTIONS
-    )
+    ) | set(WIRED_OPTIONS)
+    assert not set(FORWARDED_OPTIONS) & set(WIRED_OPTIONS)
+    assert not set(WIRED_OPTIONS) & set(wired)  # set by set_point, not given
     for key in (*FORWARDED_OPTIONS, "period_s"):
         assert own[key].kind is inspect.Parameter.KEYWORD_ONLY, key
         assert wired[key].kind is inspect.Parameter.KEYWORD_ONLY, key

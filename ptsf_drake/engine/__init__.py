@@ -14,6 +14,7 @@ from ptsf_drake.engine.diagnostics import (
     QP_FAILED_UNCERTIFIED_FALLBACK,
     QP_RELAXED,
     QP_SOLVED,
+    QP_SOLVED_MEASURED_VIOLATION,
 )
 from ptsf_drake.engine.levels import TorqueLevel, VelocityLevel
 
@@ -23,6 +24,7 @@ __all__ = [
     "QP_FAILED_UNCERTIFIED_FALLBACK",
     "QP_RELAXED",
     "QP_SOLVED",
+    "QP_SOLVED_MEASURED_VIOLATION",
     "EngineResult",
     "FilterEngine",
     "TickResult",

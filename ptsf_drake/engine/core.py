@@ -330,6 +330,7 @@ class FilterEngine:
         extra=None,
         failures: float = 0.0,
         previous: np.ndarray | None = None,
+        measured: np.ndarray | None = None,
     ) -> TickResult:
         """One tick into ``ws`` (a :meth:`CreateWorkspace`).
 
@@ -343,6 +344,8 @@ class FilterEngine:
             failures: the count of failed QPs before this tick.
             previous: the velocity level's last command (its acceleration
                 bound).
+            measured: the velocity level's measured q, when ``x`` is the
+                set point q_d (``h_measured``); None: x is measured.
         """
         level = self.level
         if self._m == 0:
@@ -350,6 +353,8 @@ class FilterEngine:
             return TickResult(ws.output, ws.diag, None, None, QP_SOLVED)
         clock = time.perf_counter
         start = clock()
+        if measured is not None:
+            level.Measure(ws, rows, t, measured, x)
         terms = level.UpdateTerms(ws, x, given is None)
         t_terms = clock()
         level.FillRows(ws, rows, terms, t, x, previous)
@@ -366,6 +371,7 @@ class FilterEngine:
         command = level.Output(
             ws, terms, nominal, x_cmd, x_nom, out, slack, status, failures
         )
+        status = level.Flag(ws, status)
         ws.timer.Record(start, t_terms, t_rows, t_qp, solve_s, mass_s)
         return TickResult(ws.output, ws.diag, command, x_nom, status)
 
@@ -448,13 +454,15 @@ class FilterEngine:
         motions: dict[str, np.ndarray] | None = None,
         failures: float = 0.0,
         previous: np.ndarray | None = None,
+        measured_positions: np.ndarray | None = None,
     ) -> EngineResult:
         """One tick at (t, q, v, nominal) with no diagram: the obstacles as
         built, the motion ``(c, cdot, cddot)`` of each moving obstacle in
         ``motions`` (by its port name ``"<name>_motion"`` or its name).
         ``nominal`` is tau_nom (torque level) or v_nom (velocity level, which
         reads q only; ``previous``: the last command, for its acceleration
-        bound).
+        bound; ``measured_positions``: the arm's measured q when q is its
+        set point q_d, for ``h_measured``).
 
         Successive calls share one workspace: the QP's working set starts from
         the rows active at the previous call, as in a run.
@@ -476,6 +484,9 @@ class FilterEngine:
             disturbance_torque,
             failures,
             previous,
+            None
+            if measured_positions is None
+            else np.asarray(measured_positions, dtype=float),
         )
         diag = result.diagnostics.copy()
         sl = self.diagnostics_slices()

@@ -8,7 +8,10 @@ Both levels report one ``qp_status`` per tick:
 - ``QP_FAILED_UNCERTIFIED_FALLBACK`` (2): the fallback, but some row is not
   met (no guarantee for this tick);
 - ``QP_RELAXED`` (3): the least-violation relaxation (``relaxation.py``);
-  ``max_violation`` says by how much.
+  ``max_violation`` says by how much;
+- ``QP_SOLVED_MEASURED_VIOLATION`` (4, velocity level): the QP solved, but
+  some row's h is < 0 at the measured state (``h_measured``,
+  ``measured_violation``): the arm is already in a row's unsafe set.
 """
 
 import math
@@ -22,6 +25,7 @@ QP_SOLVED = 0
 QP_FAILED_FEASIBLE_FALLBACK = 1
 QP_FAILED_UNCERTIFIED_FALLBACK = 2
 QP_RELAXED = 3
+QP_SOLVED_MEASURED_VIOLATION = 4
 
 UNREACHABLE_ROW = 1e-9
 """``||b_i||`` below this: no command changes the row."""

@@ -33,7 +33,11 @@ import numpy as np
 from pydrake.multibody.plant import MultibodyPlant
 from scipy.linalg import lapack
 
-from ptsf_drake.engine.diagnostics import QP_SOLVED, violations
+from ptsf_drake.engine.diagnostics import (
+    QP_SOLVED,
+    QP_SOLVED_MEASURED_VIOLATION,
+    violations,
+)
 from ptsf_drake.engine.options import (
     check_damping_step,
     check_margin,
@@ -367,6 +371,10 @@ class TorqueLevel:
         diag[at["qp_rounds"]] = ws.rounds
         return nu
 
+    def Flag(self, ws, status) -> int:
+        """The tick's status (the torque level reads the measured state)."""
+        return status
+
     def Hold(self, ws, tau_nom, failures, previous) -> None:
         """No rows: tau_safe = tau_nom (clipped to the torque limits)."""
         diag, at = ws.diag, self._at
@@ -410,6 +418,10 @@ class VelocityLevel:
         ("rows_solved", 1),
         ("qp_rounds", 1),
         ("max_violation", 1),
+        ("h_measured", "m"),
+        ("measured_violation", 1),
+        ("tracking_margin", "m"),
+        ("tracking_error_ratio", 1),
     )
     boxed = True
 
@@ -425,6 +437,8 @@ class VelocityLevel:
         velocity_limits=None,
         acceleration_limit=None,
         weights=None,
+        lipschitz_bounds=None,
+        tracking_error_rad=None,
     ):
         self.n = n = plant.num_velocities()
         m = len(barriers)
@@ -458,6 +472,34 @@ class VelocityLevel:
         self.weights = w
         self._sqrt_w = None if w is None else np.sqrt(w)
         self._static_box = self._BoxOf(self._lo, self._hi)
+        self._SetTracking(m, lipschitz_bounds, tracking_error_rad)
+
+    def _SetTracking(self, m, lipschitz_bounds, tracking_error_rad) -> None:
+        """delta_i = c_i . e_bar (S3): the tracking margin of every row, in
+        units of h; None without a tracking bound."""
+        n = self.n
+        self.tracking_error_rad = None
+        self.lipschitz_bounds = None
+        self.tracking_margins = np.zeros(m)
+        if tracking_error_rad is None:
+            return
+        e_bar = np.broadcast_to(
+            np.asarray(tracking_error_rad, dtype=float), (n,)
+        ).copy()
+        if not (np.all(np.isfinite(e_bar)) and np.all(e_bar > 0)):
+            raise ConfigurationError(
+                f"tracking_error_rad={tracking_error_rad!r} must be one finite "
+                f"number > 0 or {n} of them (rad, |q_j - q_d,j| per joint)"
+            )
+        c = np.asarray(lipschitz_bounds, dtype=float)
+        if c.shape != (m, n) or not np.all(np.isfinite(c)) or np.any(c < 0):
+            raise ConfigurationError(
+                f"lipschitz_bounds must be an ({m}, {n}) array of finite numbers "
+                f">= 0 (one per row and joint); got shape {c.shape}"
+            )
+        self.tracking_error_rad = e_bar
+        self.lipschitz_bounds = c
+        self.tracking_margins = c @ e_bar  # S3
 
     @property
     def velocity_limits(self) -> tuple[np.ndarray, np.ndarray]:
@@ -499,6 +541,12 @@ class VelocityLevel:
         ws.nominal = ws.diag[sl["nominal_velocity"]]
         ws.alpha = 0.0
         ws.box = self._static_box
+        ws.h_measured = ws.diag[sl["h_measured"]]
+        ws.h_margin = ws.h  # h - delta (S3): ws.h itself without tracking
+        ws.e_measured = np.zeros(m)
+        ws.measured = False  # the tick's measured h computed (Measure)
+        ws.diag[sl["tracking_margin"]] = self.tracking_margins
+        ws.error_ratio = 0.0
 
     @staticmethod
     def State(q, v) -> np.ndarray:
@@ -521,6 +569,9 @@ class VelocityLevel:
         lb = ws.lb
         np.multiply(ws.h, -alpha, out=lb)  # eqs. 12, 14 (the first stage)
         lb -= ws.e
+        if self.tracking_error_rad is not None:  # S4: h - delta >= 0 at q_d
+            ws.h_margin = ws.h - self.tracking_margins
+            lb += alpha * self.tracking_margins
         if self._has_margin:  # mu_i = (dt / 2) lambda_i v_max^2
             np.multiply(
                 0.5 * self.period_s * box[4], self.curvature_bounds, out=ws.margin
@@ -561,7 +612,7 @@ class VelocityLevel:
         """The stop v = 0: h is unchanged over the period for every static
         obstacle, exactly; it meets every row when ``alpha h_i + e_i >= 0``
         (the row without its margin). (0, slack, that, 0 in the box)."""
-        exact = ws.alpha * ws.h + ws.e
+        exact = ws.alpha * ws.h_margin + ws.e
         certified = bool(np.all(exact >= -1e-12 * (1.0 + np.abs(ws.lb))))
         lo, hi = ws.box[0], ws.box[1]
         in_box = bool(np.all(lo <= 0.0) and np.all(hi >= 0.0))
@@ -595,6 +646,40 @@ class VelocityLevel:
         diag[at["velocity_limits_active"]] = _count_at_bounds(v, ws.box[3])
         diag[at["rows_solved"]] = ws.rows_solved
         diag[at["qp_rounds"]] = ws.rounds
+
+    # ---- the measured state ----------------------------------------------
+
+    def Measure(self, ws, rows, t, q_measured, q_set) -> None:
+        """h of every row at the measured q (``rows`` at v = 0, into
+        ``h_measured``), and ``max_j |q_j - q_d,j| / e_bar_j``; before the
+        tick's rows at q_d (which then overwrite A)."""
+        n = self.n
+        q = np.asarray(q_measured, dtype=float)[:n]
+        terms = ws.terms.Update(q, ws.zero, dynamics=False, bias_acceleration=False)
+        rows.fill(terms, q, ws.zero, ws.A, ws.h_measured, ws.e_measured, ws.drift)
+        ws.measured = True
+        e_bar = self.tracking_error_rad
+        if e_bar is not None:
+            ws.error_ratio = float(np.max(np.abs(q - q_set[:n]) / e_bar))
+
+    def Flag(self, ws, status) -> int:
+        """``measured_violation`` (rows with h < 0 at the measured state) and
+        the tick's status: ``QP_SOLVED_MEASURED_VIOLATION`` for a solved QP
+        with a violated row there."""
+        diag, at = ws.diag, self._at
+        if not ws.measured:  # the rows' own q is the measured one
+            ws.h_measured[:] = ws.h
+        ws.measured = False
+        count = 0
+        for h_i in ws.h_measured.tolist():
+            if not h_i >= 0.0:
+                count += 1
+        diag[at["measured_violation"]] = count
+        diag[at["tracking_error_ratio"]] = ws.error_ratio
+        if count and status == QP_SOLVED:
+            status = QP_SOLVED_MEASURED_VIOLATION
+            diag[at["qp_status"]] = status
+        return status
 
     def Hold(self, ws, v_nom, failures, previous) -> None:
         """No rows: v_nom clipped to the tick's box."""

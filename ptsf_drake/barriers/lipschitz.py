@@ -1,0 +1,198 @@
+r"""The Lipschitz bound of every family of rows in q: the servo's tracking margin.
+
+A position-servoed arm is at q, its set point at q_d, and the filter
+certifies q_d. Each row's h then holds at the arm too if (``docs/velocity.md``,
+"Safe where the arm is"; equation numbers S1-S4 are that section's)
+
+.. math:: |h(q) - h(q_d)| \le \sum_j c_j |q_j - q_{d,j}|
+          \quad\text{for every } q, q_d                          (S1)
+
+:func:`row_lipschitz_bounds` gives the coefficients ``c`` (one per joint) of
+every row from the plant and the row, with the chain machinery of
+``curvature.py``: a point moves by ``|dp| <= sum_j L_j |dq_j|`` (S2), L_j the
+bound on the distance from joint j's axis to the point over every q
+(``Chain.lengths_m``), along the straight segment from q_d to q.
+
+- a point row h(p(q)): ``c_j = G L_j``, G = max |dh/dp| over the ball the point
+  can reach (``gradient_bound``, the curvature bound's V4);
+- a self-collision pair, h = |d|^2 - r^2: ``c_j = 2 |d|_max (L_j^a + L_j^b)``
+  over the two chains without their common joints (V5);
+- a SceneGraph distance: ``|d phi| <=`` the largest displacement of a point
+  of either geometry (the signed distance is 1-Lipschitz in each set's
+  Hausdorff distance): ``c_j = L_j^a + L_j^b``, each L_j with the geometry's
+  radius around its chain point (as V6);
+- a joint limit, h = sigma (q_j - limit): ``c = e_j``.
+
+A row of another kind gives its own through ``lipschitz_bound(plant)`` (n
+numbers), or the caller gives it (``given``).
+"""
+
+import math
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+from pydrake.multibody.plant import MultibodyPlant
+
+from ptsf_drake.barriers.curvature import (
+    Chain,
+    _geometry_terms,
+    _pair_distance_bound,
+    _region,
+    control_point_chain,
+    gradient_bound,
+    point_chain,
+    relative_chains,
+)
+from ptsf_drake.barriers.joint_limit import JointLimitBarrier
+from ptsf_drake.barriers.moving import MovingBarrier
+from ptsf_drake.barriers.plane import PlaneBarrier
+from ptsf_drake.barriers.point import PointBarrier
+from ptsf_drake.barriers.scene_distance import SceneDistanceBarrier
+from ptsf_drake.barriers.self_collision import SelfCollisionBarrier
+from ptsf_drake.errors import ConfigurationError
+
+GIVE = "lipschitz_bound={label: c}"
+"""How a caller of :func:`row_lipschitz_bounds` gives a row's bound itself."""
+
+
+class LipschitzBoundError(ConfigurationError):
+    """A row whose Lipschitz bound in q cannot be computed (naming the row
+    and how to give it)."""
+
+
+def _lengths(nv: int, chain: Chain) -> np.ndarray:
+    """L_j per joint velocity (0 for a joint that does not move the point)."""
+    out = np.zeros(nv)
+    out[list(chain.velocities)] = chain.lengths_m
+    return out
+
+
+def _point_row(plant, item: PointBarrier, obstacle_region_m) -> np.ndarray:
+    nv = plant.num_velocities()
+    chain = control_point_chain(plant, item.point, item.label)
+    if not chain.joints:
+        return np.zeros(nv)
+    shape, o, r = item.barrier, chain.base_m, chain.reach_m
+    if isinstance(shape, MovingBarrier):
+        shape = shape.shape
+        if not isinstance(shape, PlaneBarrier):
+            if obstacle_region_m is None:
+                raise LipschitzBoundError(
+                    f"{item.label}: a moving obstacle's |dh/dp| grows with "
+                    "|p - c| and no region holds its centre; give "
+                    "obstacle_region_m=(center_m, radius_m) or "
+                    f"{GIVE}"
+                )
+            c, rc = _region(obstacle_region_m)
+            o, r = o - c, r + rc
+    return gradient_bound(shape, o, r, item.label) * _lengths(nv, chain)  # S2
+
+
+def _self_collision_row(plant, item: SelfCollisionBarrier) -> np.ndarray:
+    nv = plant.num_velocities()
+    a = control_point_chain(plant, item.point_a, item.label)
+    b = control_point_chain(plant, item.point_b, item.label)
+    ta, tb = relative_chains(a, b)
+    return 2.0 * _pair_distance_bound(a, b) * (_lengths(nv, ta) + _lengths(nv, tb))
+
+
+def _scene_row(plant, item: SceneDistanceBarrier) -> np.ndarray:
+    nv = plant.num_velocities()
+    inspector = item.scene_graph.model_inspector()
+    welded = {int(b.index()) for b in plant.GetBodiesWeldedTo(plant.world_body())}
+    chains = []
+    for gid in (item.geometry_a, item.geometry_b):
+        body = plant.GetBodyFromFrameId(inspector.GetFrameId(gid))
+        if body is None or int(body.index()) in welded:
+            continue  # a static side does not move
+        center, rho, _ = _geometry_terms(inspector.GetShape(gid), "between", "")
+        if rho is None:
+            hull = inspector.GetConvexHull(gid)
+            V = np.array([hull.vertex(i) for i in range(hull.num_vertices())])
+            rho = float(np.linalg.norm(V, axis=1).max())
+        X_BG = inspector.GetPoseInFrame(gid)
+        chains.append(point_chain(plant, body, X_BG @ center, rho, item.label))
+    if len(chains) == 2:
+        chains = list(relative_chains(*chains))
+    return sum((_lengths(nv, c) for c in chains), np.zeros(nv))
+
+
+def _row(plant, item, nv, obstacle_region_m) -> np.ndarray:
+    if isinstance(item, JointLimitBarrier):
+        c = np.zeros(nv)
+        c[item.resolve(plant)] = 1.0
+        return c
+    if isinstance(item, PointBarrier):
+        return _point_row(plant, item, obstacle_region_m)
+    if isinstance(item, SelfCollisionBarrier):
+        return _self_collision_row(plant, item)
+    if isinstance(item, SceneDistanceBarrier):
+        return _scene_row(plant, item)
+    own = getattr(item, "lipschitz_bound", None)
+    if callable(own):
+        return _check(own(plant), nv, f"{type(item).__name__}.lipschitz_bound(plant)")
+    raise LipschitzBoundError(
+        f"no computed Lipschitz bound for a {type(item).__name__} row; give "
+        f"a method {type(item).__name__}.lipschitz_bound(plant) -> c (one "
+        f"number >= 0 per joint), or {GIVE}"
+    )
+
+
+def _check(value, nv: int, what: str) -> np.ndarray:
+    try:
+        c = np.broadcast_to(np.asarray(value, dtype=float), (nv,)).copy()
+    except (TypeError, ValueError):
+        c = np.full(nv, math.nan)
+    if not (np.all(np.isfinite(c)) and np.all(c >= 0)):
+        raise ConfigurationError(
+            f"{what}={value!r} must be one finite number >= 0 or {nv} of them "
+            "(one per joint)"
+        )
+    return c
+
+
+def row_lipschitz_bounds(
+    plant: MultibodyPlant,
+    items: Sequence,
+    *,
+    given: Mapping | None = None,
+    obstacle_region_m=None,
+) -> np.ndarray:
+    """c of every row (S1): an (m, n) array, ``|h_i(q) - h_i(q')| <= c_i .
+    |q - q'|`` (per joint, absolute values) for every q, q'.
+
+    Args:
+        plant: the filter's plant (finalized).
+        items: the filter's barriers.
+        given: optional ``{label or row index: c}`` (one number or one per
+            joint): rows whose bound you give.
+        obstacle_region_m: ``(center_m, radius_m)``, a ball that holds every
+            moving obstacle's centre (a moving shape other than a plane).
+
+    Raises:
+        LipschitzBoundError: a row with no computed bound (naming it).
+    """
+    nv = plant.num_velocities()
+    given = dict(given or {})
+    labels = [getattr(item, "label", None) for item in items]
+    unknown = [k for k in given if k not in labels and k not in range(len(items))]
+    if unknown:
+        raise ConfigurationError(
+            f"lipschitz_bound has {unknown!r}, which name no row: the keys are "
+            f"row labels ({[x for x in labels if x is not None]}) or indices "
+            f"(0 to {len(items) - 1})"
+        )
+    out = np.zeros((len(items), nv))
+    for i, (item, label) in enumerate(zip(items, labels, strict=True)):
+        if i in given or label in given:
+            value = given[i] if i in given else given[label]
+            out[i] = _check(value, nv, f"lipschitz_bound[{label or i!r}]")
+        else:
+            try:
+                out[i] = _row(plant, item, nv, obstacle_region_m)
+            except LipschitzBoundError as e:
+                raise LipschitzBoundError(f"row {i} ({label}): {e}") from None
+    return out
+
+
+__all__ = ["GIVE", "LipschitzBoundError", "row_lipschitz_bounds"]
