@@ -2,7 +2,7 @@ r"""A position servo's tracking bound: how far the arm q trails its set point q_
 
 The velocity filter's tracking margin (``docs/velocity.md``, "Safe where the
 arm is") needs e_bar with ``|q_j(t) - q_d,j(t)| <= e_bar_j`` at all times.
-:func:`pd_tracking_bound` estimates it from a plant's PD gains
+:func:`pd_tracking_estimate` estimates it from a plant's PD gains
 (``JointActuator.get_controller_gains``) for a set point that the filter's
 command moves: q_d integrates v, a velocity held over each period, with
 ``|v_j| <= v_max,j`` and optionally ``|v_k - v_(k-1)| <= a_max,j dt``.
@@ -89,7 +89,7 @@ def _response(m: float, kp: float, kd: float) -> tuple[float, float, float]:
     )
 
 
-def pd_tracking_bound(
+def pd_tracking_estimate(
     plant: MultibodyPlant,
     *,
     period_s: float,
@@ -153,4 +153,4 @@ def pd_tracking_bound(
     return out
 
 
-__all__ = ["joint_inertia_bound", "pd_tracking_bound"]
+__all__ = ["joint_inertia_bound", "pd_tracking_estimate"]

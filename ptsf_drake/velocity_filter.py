@@ -501,7 +501,7 @@ def AddVelocitySafetyFilter(
             record_timing: passed to ``VelocitySafetyFilter`` as they are
             (same defaults: the curvature bound computed for every row).
             ``set_point`` needs ``tracking_error_rad`` (e_bar per joint, rad;
-            ``ptsf_drake.servo.pd_tracking_bound`` estimates one from the
+            ``ptsf_drake.servo.pd_tracking_estimate`` estimates one from the
             PD gains).
 
     Refused (ConfigurationError, with the reason): a command integrated
@@ -647,7 +647,7 @@ def _check_wiring(
             "set_point needs tracking_error_rad: a bound on |q_j - q_d,j| per "
             "joint (rad) of the servo, from a calibration run (the "
             "tracking_error_ratio diagnostic) with a safety factor, or "
-            "ptsf_drake.servo.pd_tracking_bound(plant, ...) from the PD gains"
+            "ptsf_drake.servo.pd_tracking_estimate(plant, ...) from the PD gains"
         )
 
 
