@@ -20,7 +20,12 @@ from pydrake.systems.primitives import (
     Multiplexer,
 )
 
-from ptsf_drake.barriers import JointLimitBarrier, PlaneBarrier, PointBarrier
+from ptsf_drake.barriers import (
+    JointLimitBarrier,
+    PlaneBarrier,
+    PointBarrier,
+    SphereBarrier,
+)
 from ptsf_drake.barriers.lipschitz import LipschitzBoundError, row_lipschitz_bounds
 from ptsf_drake.baxter.diagram import make_barriers
 from ptsf_drake.baxter.model import MakeBaxterPlant
@@ -247,14 +252,16 @@ def test_lipschitz_bound_covers_finite_differences_baxter():
     than the chain's worst case."""
     plant = MakeBaxterPlant()
     barriers = [*make_barriers(Scenario())]
+    far = SphereBarrier(center_m=(3.0, 0.0, 0.5), radius_m=0.1, name="far")
     barriers += [
+        PointBarrier(far, ControlPoint("right_tool")),  # |dh/dp| ~ 6
         JointLimitBarrier("right_s0", "lower", -1.0),
         JointLimitBarrier("right_e1", "upper", 2.0),
     ]
     _, worst = _check_lipschitz(plant, barriers, seed=1)
     assert np.all(worst <= 1.0 + 1e-9), worst
     assert worst[-1] == pytest.approx(1.0) and worst[-2] == pytest.approx(1.0)
-    assert np.all(worst[:2] > 0.05)  # the bound is not vacuous
+    assert np.all(worst[:3] > 0.05)  # the bound is not vacuous
 
 
 @pytest.mark.slow
