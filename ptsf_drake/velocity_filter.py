@@ -83,7 +83,7 @@ from pydrake.systems.framework import (
 from pydrake.systems.primitives import Integrator, Multiplexer
 
 from ptsf_drake.barriers.curvature import point_curvature_bound
-from ptsf_drake.barriers.lipschitz import row_lipschitz_bounds
+from ptsf_drake.barriers.lipschitz import row_tracking_margins
 from ptsf_drake.engine import (
     QP_RELAXED,
     QP_SOLVED,
@@ -128,14 +128,15 @@ def MakeVelocityEngine(
     """The velocity level's engine (no diagram): ``curvature_bound`` resolved
     to one lambda per row as :class:`VelocitySafetyFilter` does (None: computed
     by ``row_curvature_bounds``); with ``tracking_error_rad``, the rows'
-    Lipschitz bounds (``row_lipschitz_bounds``, ``lipschitz_bound`` the rows
-    given) and the tracking margin; the other keywords ``VelocityLevel``'s and
+    tracking margins (``row_tracking_margins``, ``lipschitz_bound`` the
+    Lipschitz bounds of rows given); the other keywords ``VelocityLevel``'s and
     ``FilterEngine``'s."""
     barriers = list(barriers)
     if tracking_error_rad is not None:
-        options["lipschitz_bounds"] = row_lipschitz_bounds(
+        options["tracking_margins"] = row_tracking_margins(
             plant,
             barriers,
+            tracking_error_rad,
             given=lipschitz_bound,
             obstacle_region_m=obstacle_region_m,
         )
@@ -321,14 +322,9 @@ class VelocitySafetyFilter(FilterSystem):
         return None if e is None else e.copy()
 
     @property
-    def lipschitz_bounds(self) -> np.ndarray | None:
-        """c_i per row and joint (S1; with ``tracking_error_rad``), or None."""
-        c = self._level.lipschitz_bounds
-        return None if c is None else c.copy()
-
-    @property
     def tracking_margins(self) -> np.ndarray:
-        """delta_i = c_i . e_bar per row (S3; units of h; 0 without)."""
+        """delta_i per row (S3, units of h; 0 without ``tracking_error_rad``):
+        ``h_i(q_d) >= delta_i`` keeps ``h_i(q) >= 0``."""
         return self._level.tracking_margins.copy()
 
     def get_safe_velocity_output_port(self) -> OutputPort:

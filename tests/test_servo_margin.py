@@ -4,6 +4,7 @@ h at the measured state and its flag, the servo's wiring and its refusals.
 
 ``python tests/test_servo_margin.py`` prints the servoed run's figures."""
 
+import itertools
 import math
 import warnings
 
@@ -26,7 +27,11 @@ from ptsf_drake.barriers import (
     PointBarrier,
     SphereBarrier,
 )
-from ptsf_drake.barriers.lipschitz import LipschitzBoundError, row_lipschitz_bounds
+from ptsf_drake.barriers.lipschitz import (
+    LipschitzBoundError,
+    row_lipschitz_bounds,
+    row_tracking_margins,
+)
 from ptsf_drake.baxter.diagram import make_barriers
 from ptsf_drake.baxter.model import MakeBaxterPlant
 from ptsf_drake.baxter.scenario import Q_START, Scenario
@@ -187,9 +192,12 @@ def test_measured_arm_stays_clear_with_the_margin(floor_runs):
     sl = safe["slices"]
     assert safe["diag"][sl["tracking_error_ratio"]].max() <= 1.0  # premise held
     assert np.all(safe["error"] <= e_bar)
-    # The margin is what kept it: delta = c . e_bar, and h at q_d >= delta.
-    delta = safe["dut"].tracking_margins[0]
-    assert delta == pytest.approx(safe["dut"].lipschitz_bounds[0] @ e_bar)
+    # The margin is what kept it: delta = c . e_bar (a plane: |dh/dp| = 1),
+    # and h at q_d >= delta.
+    dut = safe["dut"]
+    delta = dut.tracking_margins[0]
+    c = row_lipschitz_bounds(dut.engine.plant, dut.barriers)[0]
+    assert delta == pytest.approx(c @ e_bar)
     assert safe["h_d"].min() >= delta * (1 - 1e-6)
     assert safe["h"].min() < 0.9 * delta  # the arm did use it (it came close)
 
@@ -290,6 +298,39 @@ def test_lipschitz_bound_covers_finite_differences_panda_scene():
     assert np.all(worst > 0.01), worst
 
 
+def test_ball_margin_keeps_the_arm_out_of_the_ball():
+    """S3 for a ball row: h(q_d) = delta and |q_j - q_d,j| <= e_bar_j give
+    h(q) >= 0, over random q_d, ball directions and errors (corners of the
+    error box: the largest displacements); and it is tight within 10x."""
+    plant = MakeBaxterPlant()
+    context = plant.CreateDefaultContext()
+    frame = plant.GetFrameByName("right_tool")
+    e_bar = np.full(7, 0.01)
+    radius = 0.1
+    ball = SphereBarrier(center_m=(0.0, 0.0, 0.0), radius_m=radius)
+    (delta,) = row_tracking_margins(
+        plant, [PointBarrier(ball, ControlPoint("right_tool"))], e_bar
+    )
+    rng = np.random.default_rng(4)
+    lo, hi = plant.GetPositionLowerLimits(), plant.GetPositionUpperLimits()
+
+    def tool(q):
+        plant.SetPositions(context, q)
+        return frame.CalcPoseInWorld(context).translation()
+
+    worst = np.inf
+    for q_d in rng.uniform(lo, hi, (30, 7)):
+        p_d = tool(q_d)
+        for _ in range(3):
+            u = rng.normal(size=3)
+            c = p_d + u / np.linalg.norm(u) * math.sqrt(radius**2 + delta)
+            for sign in rng.choice([-1.0, 1.0], (20, 7)):
+                d = tool(q_d + sign * e_bar) - c
+                worst = min(worst, d @ d - radius**2)
+    assert worst >= 0.0
+    assert worst <= 0.9 * delta
+
+
 def test_lipschitz_bound_of_an_unknown_row_names_it():
     plant = MakeBaxterPlant()
 
@@ -320,15 +361,31 @@ def _baxter_engine(**options):
 
 def test_tracking_margin_tightens_each_row_by_alpha_delta():
     """S4: b' v >= -alpha (h - delta) - e + mu: the bound moves by alpha
-    delta_i, delta_i = c_i . e_bar, and b, h stay as they are."""
+    delta_i, and b, h stay as they are. delta (S3): the ball's 2 r rho +
+    rho^2, rho = sum_j L_j e_bar_j the tool's displacement bound (L_j from
+    the joints' origins, recomputed here); the table's rho (|dh/dp| = 1)."""
     e_bar = np.array([1, 2, 3, 4, 5, 6, 7]) * 1e-3
     plain, tracked = _baxter_engine(), _baxter_engine(tracking_error_rad=e_bar)
     q = np.array(Q_START)
     A0, lb0, h0, _ = plain.CalcRows(0.0, q, None, plain.built_rows)
     A1, lb1, h1, _ = tracked.CalcRows(0.0, q, None, tracked.built_rows)
     delta = tracked.level.tracking_margins
-    c = row_lipschitz_bounds(plain.plant, plain.barriers)
-    np.testing.assert_allclose(delta, c @ e_bar)
+    plant = plain.plant
+    context = plant.CreateDefaultContext()
+    tool = plant.GetFrameByName("right_tool").CalcPoseInWorld(context).translation()
+    joints = [plant.get_joint(i) for i in plant.GetJointIndices()]
+    joints = [j for j in joints if j.num_velocities() == 1]
+    origins = [
+        j.frame_on_child().CalcPoseInWorld(context).translation() for j in joints
+    ]
+    path = [*origins, tool]
+    steps = [np.linalg.norm(b - a) for a, b in itertools.pairwise(path)]
+    L = np.cumsum(steps[::-1])[::-1]  # along the chain: joint j's origin to the tool
+    rho = L @ e_bar
+    ball = plain.barriers[0].barrier
+    np.testing.assert_allclose(
+        delta, [2 * ball.radius_m * rho + rho**2, rho], rtol=1e-9
+    )
     np.testing.assert_array_equal(A0, A1)
     np.testing.assert_array_equal(h0, h1)
     np.testing.assert_allclose(lb1 - lb0, 4.0 * delta, rtol=1e-12)

@@ -49,6 +49,7 @@ from ptsf_drake.barriers.plane import PlaneBarrier
 from ptsf_drake.barriers.point import PointBarrier
 from ptsf_drake.barriers.scene_distance import SceneDistanceBarrier
 from ptsf_drake.barriers.self_collision import SelfCollisionBarrier
+from ptsf_drake.barriers.sphere import SphereBarrier
 from ptsf_drake.errors import ConfigurationError
 
 GIVE = "lipschitz_bound={label: c}"
@@ -151,6 +152,19 @@ def _check(value, nv: int, what: str) -> np.ndarray:
     return c
 
 
+def _check_given(items, given) -> dict:
+    given = dict(given or {})
+    labels = [getattr(item, "label", None) for item in items]
+    unknown = [k for k in given if k not in labels and k not in range(len(items))]
+    if unknown:
+        raise ConfigurationError(
+            f"lipschitz_bound has {unknown!r}, which name no row: the keys are "
+            f"row labels ({[x for x in labels if x is not None]}) or indices "
+            f"(0 to {len(items) - 1})"
+        )
+    return given
+
+
 def row_lipschitz_bounds(
     plant: MultibodyPlant,
     items: Sequence,
@@ -173,15 +187,8 @@ def row_lipschitz_bounds(
         LipschitzBoundError: a row with no computed bound (naming it).
     """
     nv = plant.num_velocities()
-    given = dict(given or {})
+    given = _check_given(items, given)
     labels = [getattr(item, "label", None) for item in items]
-    unknown = [k for k in given if k not in labels and k not in range(len(items))]
-    if unknown:
-        raise ConfigurationError(
-            f"lipschitz_bound has {unknown!r}, which name no row: the keys are "
-            f"row labels ({[x for x in labels if x is not None]}) or indices "
-            f"(0 to {len(items) - 1})"
-        )
     out = np.zeros((len(items), nv))
     for i, (item, label) in enumerate(zip(items, labels, strict=True)):
         if i in given or label in given:
@@ -195,4 +202,86 @@ def row_lipschitz_bounds(
     return out
 
 
-__all__ = ["GIVE", "LipschitzBoundError", "row_lipschitz_bounds"]
+def _is_ball(shape) -> bool:
+    """A SphereBarrier's h (a subclass that keeps it counts)."""
+    return all(
+        getattr(type(shape), m) is getattr(SphereBarrier, m)
+        for m in ("value", "gradient", "hessian")
+    )
+
+
+def _ball_margin(radius_m: float, rho_m: float) -> float:
+    """S3: h = |d|^2 - r^2 with |d(q) - d(q_d)| <= rho: h(q) < 0 gives
+    |d(q_d)| < r + rho, so h(q_d) >= 2 r rho + rho^2 keeps h(q) >= 0."""
+    return 2.0 * radius_m * rho_m + rho_m * rho_m
+
+
+def row_tracking_margins(
+    plant: MultibodyPlant,
+    items: Sequence,
+    tracking_error_rad,
+    *,
+    given: Mapping | None = None,
+    obstacle_region_m=None,
+) -> np.ndarray:
+    """delta_i of every row (S3): ``h_i(q_d) >= delta_i`` and ``|q_j - q_d,j|
+    <= e_bar_j`` give ``h_i(q) >= 0``.
+
+    A ball row (a ``SphereBarrier`` on a point, moving or not; a
+    self-collision pair), ``h = |d|^2 - r^2``: ``2 r rho + rho^2`` with rho =
+    ``L . e_bar`` the point's (or the pair's) displacement bound (S2); any
+    other row: ``c_i . e_bar`` (S1, :func:`row_lipschitz_bounds`; ``given``
+    and ``obstacle_region_m`` as there).
+    """
+    nv = plant.num_velocities()
+    e_bar = np.broadcast_to(np.asarray(tracking_error_rad, dtype=float), (nv,))
+    given = _check_given(items, given)
+    out = np.empty(len(items))
+    for i, item in enumerate(items):
+        label = getattr(item, "label", None)
+        if i not in given and label not in given:
+            if isinstance(item, PointBarrier):
+                shape = item.barrier
+                if isinstance(shape, MovingBarrier):
+                    shape = shape.shape
+                if _is_ball(shape):
+                    chain = control_point_chain(plant, item.point, label)
+                    rho = float(_lengths(nv, chain) @ e_bar)
+                    out[i] = _ball_margin(shape.radius_m, rho)
+                    continue
+            if isinstance(item, SelfCollisionBarrier):
+                a = control_point_chain(plant, item.point_a, label)
+                b = control_point_chain(plant, item.point_b, label)
+                ta, tb = relative_chains(a, b)
+                rho = float((_lengths(nv, ta) + _lengths(nv, tb)) @ e_bar)
+                out[i] = _ball_margin(item.radius_m, rho)
+                continue
+        try:
+            c = row_lipschitz_bounds(
+                plant,
+                [item],
+                given=_one(given, i, label),
+                obstacle_region_m=obstacle_region_m,
+            )[0]
+        except LipschitzBoundError as e:
+            message = str(e).removeprefix(f"row 0 ({label}): ")
+            raise LipschitzBoundError(f"row {i} ({label}): {message}") from None
+        out[i] = c @ e_bar
+    return out
+
+
+def _one(given: dict, i: int, label) -> dict:
+    """``given``'s entry for row i, keyed 0 (a one-row call)."""
+    if i in given:
+        return {0: given[i]}
+    if label in given:
+        return {0: given[label]}
+    return {}
+
+
+__all__ = [
+    "GIVE",
+    "LipschitzBoundError",
+    "row_lipschitz_bounds",
+    "row_tracking_margins",
+]

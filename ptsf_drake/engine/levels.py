@@ -437,7 +437,7 @@ class VelocityLevel:
         velocity_limits=None,
         acceleration_limit=None,
         weights=None,
-        lipschitz_bounds=None,
+        tracking_margins=None,
         tracking_error_rad=None,
     ):
         self.n = n = plant.num_velocities()
@@ -472,14 +472,13 @@ class VelocityLevel:
         self.weights = w
         self._sqrt_w = None if w is None else np.sqrt(w)
         self._static_box = self._BoxOf(self._lo, self._hi)
-        self._SetTracking(m, lipschitz_bounds, tracking_error_rad)
+        self._SetTracking(m, tracking_margins, tracking_error_rad)
 
-    def _SetTracking(self, m, lipschitz_bounds, tracking_error_rad) -> None:
-        """delta_i = c_i . e_bar (S3): the tracking margin of every row, in
-        units of h; None without a tracking bound."""
+    def _SetTracking(self, m, tracking_margins, tracking_error_rad) -> None:
+        """delta_i (S3, units of h) of every row and e_bar (rad per joint),
+        or 0 and None without a tracking bound."""
         n = self.n
         self.tracking_error_rad = None
-        self.lipschitz_bounds = None
         self.tracking_margins = np.zeros(m)
         if tracking_error_rad is None:
             return
@@ -491,15 +490,14 @@ class VelocityLevel:
                 f"tracking_error_rad={tracking_error_rad!r} must be one finite "
                 f"number > 0 or {n} of them (rad, |q_j - q_d,j| per joint)"
             )
-        c = np.asarray(lipschitz_bounds, dtype=float)
-        if c.shape != (m, n) or not np.all(np.isfinite(c)) or np.any(c < 0):
+        delta = np.asarray(tracking_margins, dtype=float).reshape(-1)
+        if delta.shape != (m,) or not np.all(np.isfinite(delta)) or np.any(delta < 0):
             raise ConfigurationError(
-                f"lipschitz_bounds must be an ({m}, {n}) array of finite numbers "
-                f">= 0 (one per row and joint); got shape {c.shape}"
+                f"tracking_margins={tracking_margins!r} must be {m} finite "
+                "numbers >= 0 (one per row)"
             )
         self.tracking_error_rad = e_bar
-        self.lipschitz_bounds = c
-        self.tracking_margins = c @ e_bar  # S3
+        self.tracking_margins = delta
 
     @property
     def velocity_limits(self) -> tuple[np.ndarray, np.ndarray]:
