@@ -22,6 +22,7 @@ from pydrake.systems.primitives import (
 )
 
 from ptsf_drake.barriers import (
+    BoxBarrier,
     JointLimitBarrier,
     PlaneBarrier,
     PointBarrier,
@@ -327,6 +328,41 @@ def test_ball_margin_keeps_the_arm_out_of_the_ball():
             for sign in rng.choice([-1.0, 1.0], (20, 7)):
                 d = tool(q_d + sign * e_bar) - c
                 worst = min(worst, d @ d - radius**2)
+    assert worst >= 0.0
+    assert worst <= 0.9 * delta
+
+
+def test_box_margin_keeps_the_arm_out_of_the_box():
+    """S3 for a box row: the tool at q_d right above the top face with h(q_d)
+    = delta, the corners of the error box: h(q) >= 0."""
+    plant = MakeBaxterPlant()
+    context = plant.CreateDefaultContext()
+    frame = plant.GetFrameByName("right_tool")
+    e_bar = np.full(7, 0.01)
+    a, r, smoothing = np.array([0.3, 0.3, 0.1]), 0.02, 0.01
+    shape = BoxBarrier(center_m=(0, 0, 0), half_extents_m=a, clearance_m=r,
+                       smoothing_m=smoothing)  # fmt: skip
+    (delta,) = row_tracking_margins(
+        plant, [PointBarrier(shape, ControlPoint("right_tool"))], e_bar
+    )
+    # On the top face (far from edges): h = s^2 + d^2/3 - d^2 - r^2.
+    height = math.sqrt(delta + r**2 + 2 * smoothing**2 / 3)
+    rng = np.random.default_rng(5)
+    lo, hi = plant.GetPositionLowerLimits(), plant.GetPositionUpperLimits()
+
+    def tool(q):
+        plant.SetPositions(context, q)
+        return frame.CalcPoseInWorld(context).translation()
+
+    worst = np.inf
+    for q_d in rng.uniform(lo, hi, (30, 7)):
+        center = tool(q_d) - np.array([0.0, 0.0, a[2] + height])
+        box = BoxBarrier(
+            center_m=center, half_extents_m=a, clearance_m=r, smoothing_m=smoothing
+        )
+        assert box.value(tool(q_d)) == pytest.approx(delta, rel=1e-9)
+        for sign in rng.choice([-1.0, 1.0], (40, 7)):
+            worst = min(worst, box.value(tool(q_d + sign * e_bar)))
     assert worst >= 0.0
     assert worst <= 0.9 * delta
 

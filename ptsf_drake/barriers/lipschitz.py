@@ -49,6 +49,7 @@ from ptsf_drake.barriers.plane import PlaneBarrier
 from ptsf_drake.barriers.point import PointBarrier
 from ptsf_drake.barriers.scene_distance import SceneDistanceBarrier
 from ptsf_drake.barriers.self_collision import SelfCollisionBarrier
+from ptsf_drake.barriers.smooth import BoxBarrier
 from ptsf_drake.barriers.sphere import SphereBarrier
 from ptsf_drake.errors import ConfigurationError
 
@@ -216,6 +217,22 @@ def _ball_margin(radius_m: float, rho_m: float) -> float:
     return 2.0 * radius_m * rho_m + rho_m * rho_m
 
 
+def _is_box(shape) -> bool:
+    return all(
+        getattr(type(shape), m) is getattr(BoxBarrier, m)
+        for m in ("value", "gradient", "hessian")
+    )
+
+
+def _box_margin(shape: BoxBarrier, rho_m: float) -> float:
+    """S3 for a box row: h(q) < 0 puts p(q) within R = sqrt(r^2 + delta^2)
+    of the box, so the path to p(q_d) stays within R + rho of it, where
+    ``|dh/dp| <= 2 (R + rho) + sqrt(3) delta / 2`` (smooth.py's spline)."""
+    R = math.hypot(shape.clearance_m, shape.smoothing_m)
+    G = 2.0 * (R + rho_m) + math.sqrt(3.0) * shape.smoothing_m / 2.0
+    return G * rho_m
+
+
 def row_tracking_margins(
     plant: MultibodyPlant,
     items: Sequence,
@@ -229,7 +246,9 @@ def row_tracking_margins(
 
     A ball row (a ``SphereBarrier`` on a point, moving or not; a
     self-collision pair), ``h = |d|^2 - r^2``: ``2 r rho + rho^2`` with rho =
-    ``L . e_bar`` the point's (or the pair's) displacement bound (S2); any
+    ``L . e_bar`` the point's (or the pair's) displacement bound (S2); a
+    box row (``BoxBarrier``), ``(2 (R + rho) + sqrt(3) delta / 2) rho`` with R
+    = ``sqrt(r^2 + delta^2)`` (its zero set's farthest distance); any
     other row: ``c_i . e_bar`` (S1, :func:`row_lipschitz_bounds`; ``given``
     and ``obstacle_region_m`` as there).
     """
@@ -244,10 +263,14 @@ def row_tracking_margins(
                 shape = item.barrier
                 if isinstance(shape, MovingBarrier):
                     shape = shape.shape
-                if _is_ball(shape):
+                if _is_ball(shape) or _is_box(shape):
                     chain = control_point_chain(plant, item.point, label)
                     rho = float(_lengths(nv, chain) @ e_bar)
-                    out[i] = _ball_margin(shape.radius_m, rho)
+                    out[i] = (
+                        _ball_margin(shape.radius_m, rho)
+                        if _is_ball(shape)
+                        else _box_margin(shape, rho)
+                    )
                     continue
             if isinstance(item, SelfCollisionBarrier):
                 a = control_point_chain(plant, item.point_a, label)
