@@ -59,6 +59,17 @@ m/s for a distance) is never worse than the stop's on any row when the box
 holds v = 0. If a violated row has ``b_i = 0`` or a stage fails, the stop is
 kept (``qp_status`` 2: no guarantee for the tick).
 
+**A position servo** (``docs/velocity.md``, "Safe where the arm is"). With
+``set_point_input``, the filter reads a servo's set point q_d (the integral
+of its command) on ``set_point`` and the measured arm on its state port; with
+``tracking_error_rad`` = e_bar (``|q_j - q_d,j| <= e_bar_j``, the servo's
+tracking bound, assumed), each row is enforced on q_d for ``h_i - delta_i``
+(``b_i' v >= -alpha (h_i - delta_i) - e_i + mu_i``), delta_i the row's
+tracking margin (``barriers/lipschitz.py``), so that h_i >= 0 at the measured
+arm. The diagnostics report h at the measured state (``h_measured``), the
+rows violated there (``measured_violation``; ``qp_status`` 4 when the QP
+solved) and ``max_j |q_j - q_d,j| / e_bar_j``.
+
 Rows come from the same barriers and blocks as the torque filter's
 (``barriers/blocks.py``, at ``v = 0``: ``A = b``, h and e), and the tick is
 the same engine's (``engine/``: :class:`~ptsf_drake.engine.FilterEngine` with
@@ -171,6 +182,7 @@ class VelocitySafetyFilter(FilterSystem):
         name: VelocitySafetyFilter
         input_ports:
         - state (or positions)
+        - set_point (with set_point_input)
         - nominal_velocity
         - <obstacle>_motion (one per moving obstacle)
         output_ports:
@@ -189,7 +201,10 @@ class VelocitySafetyFilter(FilterSystem):
     ``velocity_limits_active`` (joints at a bound of the box),
     ``rows_solved`` and ``qp_rounds`` (the working-set QP's, 0 when v_nom met
     every row), ``max_violation`` (``max_i max(0, lb_i - b_i' v) / ||b_i||``
-    of the command when the QP failed; 0 when it solved).
+    of the command when the QP failed; 0 when it solved), ``h_measured`` (m:
+    h at the state port's q), ``measured_violation`` (rows with
+    ``h_measured < 0``; ``qp_status`` 4 when the QP solved),
+    ``tracking_margin`` (m: delta_i) and ``tracking_error_ratio``.
 
     Obstacles: the same barriers as :class:`~ptsf_drake.safety_filter.SafetyFilter`
     (``PointBarrier``, ``JointLimitBarrier``, moving obstacles with their
@@ -227,6 +242,15 @@ class VelocitySafetyFilter(FilterSystem):
             ``(v - v_nom)' W (v - v_nom)``.
         positions_input: read a ``positions`` port (n) instead of ``state``
             (2n; its velocities are not used).
+        set_point_input: also read ``set_point`` (n), a position servo's
+            q_d: the rows are enforced there; the state port is the
+            measured arm (``h_measured``).
+        tracking_error_rad: e_bar > 0 (one, or one per joint; rad), the
+            servo's bound on ``|q_j - q_d,j|``; needs ``set_point_input``.
+            None: no tracking margin (no guarantee at the measured arm).
+        lipschitz_bound: ``{label or row index: c}``, the Lipschitz bound in
+            q (one number or one per joint) of rows whose margin is not
+            computed (``row_lipschitz_bounds``).
         solver: the QP solver (default DAQP).
         active_tolerance: a row is active when its slack is below this times
             ``1 + |lb_i|``.
