@@ -109,7 +109,7 @@ from ptsf_drake.engine.diagnostics import (
     QP_FAILED_UNCERTIFIED_FALLBACK as STOP_UNCERTIFIED,
 )
 from ptsf_drake.engine.options import curvature_bounds_of
-from ptsf_drake.errors import ConfigurationError
+from ptsf_drake.errors import ConfigurationError, UnsafeInitialStateError
 from ptsf_drake.filter_system import FilterSystem
 from ptsf_drake.schedules import GainSchedule
 
@@ -411,7 +411,17 @@ class VelocitySafetyFilter(FilterSystem):
             _, _, h, _ = self._engine.CalcRows(
                 context.get_time(), x[: self._n], None, self._EvalRows(context)
             )
-            self._CheckInitialRows(h - self._level.tracking_margins)
+            delta = self._level.tracking_margins
+            try:
+                self._CheckInitialRows(h - delta)
+            except UnsafeInitialStateError as e:
+                if not delta.any():
+                    raise
+                raise UnsafeInitialStateError(
+                    f"{e} (h here is h(q_d) minus the row's tracking margin "
+                    "delta: the set point must start farther than the margin; "
+                    "a smaller tracking_error_rad shrinks it)"
+                ) from None
         return self._Update(context, discrete_state)
 
     def _Update(self, context, discrete_state: DiscreteValues):

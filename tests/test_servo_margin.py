@@ -37,7 +37,7 @@ from ptsf_drake.baxter.diagram import make_barriers
 from ptsf_drake.baxter.model import MakeBaxterPlant
 from ptsf_drake.baxter.scenario import Q_START, Scenario
 from ptsf_drake.engine import QP_SOLVED, QP_SOLVED_MEASURED_VIOLATION
-from ptsf_drake.errors import ConfigurationError
+from ptsf_drake.errors import ConfigurationError, UnsafeInitialStateError
 from ptsf_drake.examples.teleop import GravityFeedforward
 from ptsf_drake.examples.teleop_scene import (
     AddTeleopScene,
@@ -473,7 +473,7 @@ def test_initial_set_point_inside_the_margin_is_refused():
     dut.get_state_input_port().FixValue(context, np.r_[Q_START, np.zeros(7)])
     dut.get_nominal_velocity_input_port().FixValue(context, np.zeros(7))
     simulator = Simulator(dut, context)
-    with pytest.raises(Exception, match="not safe"):
+    with pytest.raises(UnsafeInitialStateError, match="tracking margin"):
         simulator.Initialize()
 
 

@@ -354,6 +354,11 @@ class FilterEngine:
         clock = time.perf_counter
         start = clock()
         if measured is not None:
+            if level.second_order:
+                raise ConfigurationError(
+                    "measured= is the velocity level's (a servo's set point "
+                    "in x); the torque level reads the measured state itself"
+                )
             level.Measure(ws, rows, t, measured, x)
         terms = level.UpdateTerms(ws, x, given is None)
         t_terms = clock()

@@ -668,10 +668,8 @@ class VelocityLevel:
         if not ws.measured:  # the rows' own q is the measured one
             ws.h_measured[:] = ws.h
         ws.measured = False
-        count = 0
-        for h_i in ws.h_measured.tolist():
-            if not h_i >= 0.0:
-                count += 1
+        h = ws.h_measured
+        count = 0 if h.min() >= 0.0 else int(np.count_nonzero(~(h >= 0.0)))
         diag[at["measured_violation"]] = count
         diag[at["tracking_error_ratio"]] = ws.error_ratio
         if count and status == QP_SOLVED:
