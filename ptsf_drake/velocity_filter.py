@@ -94,7 +94,7 @@ from pydrake.systems.framework import (
 from pydrake.systems.primitives import Integrator, Multiplexer
 
 from ptsf_drake.barriers.curvature import point_curvature_bound
-from ptsf_drake.barriers.lipschitz import row_tracking_margins
+from ptsf_drake.barriers.lipschitz import row_hessian_terms, row_tracking_margins
 from ptsf_drake.engine import (
     QP_RELAXED,
     QP_SOLVED,
@@ -123,6 +123,12 @@ from ptsf_drake.schedules import GainSchedule
 chain_curvature_bound = point_curvature_bound
 
 
+TRACKING_MARGINS = ("local", "global")
+"""The tracking margin's forms: ``"local"``, beta_i(q_d) from the row's
+gradient at q_d (S8-S10; rows without a Hessian bound keep the global form),
+and ``"global"``, the constant delta_i (S3)."""
+
+
 def MakeVelocityEngine(
     *,
     plant: MultibodyPlant,
@@ -134,16 +140,25 @@ def MakeVelocityEngine(
     kinks: str = "raise",
     tracking_error_rad=None,
     lipschitz_bound=None,
+    tracking_margin: str = "local",
     **options,
 ) -> FilterEngine:
     """The velocity level's engine (no diagram): ``curvature_bound`` resolved
     to one lambda per row as :class:`VelocitySafetyFilter` does (None: computed
     by ``row_curvature_bounds``); with ``tracking_error_rad``, the rows'
     tracking margins (``row_tracking_margins``, ``lipschitz_bound`` the
-    Lipschitz bounds of rows given); the other keywords ``VelocityLevel``'s and
-    ``FilterEngine``'s."""
+    Lipschitz bounds of rows given) and, with ``tracking_margin="local"``,
+    their Hessian bounds (``row_hessian_terms``); the other keywords
+    ``VelocityLevel``'s and ``FilterEngine``'s."""
     barriers = list(barriers)
+    if tracking_margin not in TRACKING_MARGINS:
+        raise ConfigurationError(
+            f"tracking_margin={tracking_margin!r} must be one of "
+            f"{TRACKING_MARGINS} (docs/velocity.md, 'Safe where the arm is')"
+        )
     if tracking_error_rad is not None:
+        if tracking_margin == "local":
+            options["tracking_hessian"] = row_hessian_terms(plant, barriers)
         options["tracking_margins"] = row_tracking_margins(
             plant,
             barriers,
@@ -251,6 +266,12 @@ class VelocitySafetyFilter(FilterSystem):
         lipschitz_bound: ``{label or row index: c}``, the Lipschitz bound in
             q (one number or one per joint) of rows whose margin is not
             computed (``row_lipschitz_bounds``).
+        tracking_margin: ``"local"`` (default): beta_i(q_d) = |b_i(q_d)| .
+            e_bar + Lambda_i |e_bar|^2 / 2 and its rate over the tick
+            (S8-S10), on the rows with a Hessian bound Lambda_i
+            (``row_hessian_terms``), the global delta_i on the others;
+            ``"global"``: delta_i on every row (S3). The diagnostic
+            ``tracking_margin`` holds the margin in force.
         solver: the QP solver (default DAQP).
         active_tolerance: a row is active when its slack is below this times
             ``1 + |lb_i|``.
@@ -276,6 +297,7 @@ class VelocitySafetyFilter(FilterSystem):
         set_point_input: bool = False,
         tracking_error_rad: float | Sequence[float] | None = None,
         lipschitz_bound: Mapping | None = None,
+        tracking_margin: str = "local",
         solver: SolverInterface | None = None,
         active_tolerance: float = 1e-6,
         record_timing: bool = False,
@@ -294,6 +316,7 @@ class VelocitySafetyFilter(FilterSystem):
             kinks=kinks,
             tracking_error_rad=tracking_error_rad,
             lipschitz_bound=lipschitz_bound,
+            tracking_margin=tracking_margin,
             solver=solver,
             active_tolerance=active_tolerance,
             record_timing=record_timing,
@@ -348,8 +371,15 @@ class VelocitySafetyFilter(FilterSystem):
     @property
     def tracking_margins(self) -> np.ndarray:
         """delta_i per row (S3, units of h; 0 without ``tracking_error_rad``):
-        ``h_i(q_d) >= delta_i`` keeps ``h_i(q) >= 0``."""
+        ``h_i(q_d) >= delta_i`` keeps ``h_i(q) >= 0``, the global form (the
+        local margin at q_d: the ``tracking_margin`` diagnostic)."""
         return self._level.tracking_margins.copy()
+
+    @property
+    def local_tracking_rows(self) -> np.ndarray:
+        """Which rows are on the local tracking margin (S8; bool per row)."""
+        local = self._level._local
+        return np.zeros(self._m, bool) if local is None else local.copy()
 
     def get_safe_velocity_output_port(self) -> OutputPort:
         return self._output_port
@@ -408,10 +438,10 @@ class VelocitySafetyFilter(FilterSystem):
         self._CheckMotionConnected(context)  # once: connections do not change
         x, _, _ = self._read(context)
         if self._m:
-            _, _, h, _ = self._engine.CalcRows(
+            A, _, h, _ = self._engine.CalcRows(
                 context.get_time(), x[: self._n], None, self._EvalRows(context)
             )
-            delta = self._level.tracking_margins
+            delta = self._level.TrackingMargins(A, h)
             try:
                 self._CheckInitialRows(h - delta)
             except UnsafeInitialStateError as e:
@@ -456,6 +486,7 @@ FORWARDED_OPTIONS = (
     "positions_input",
     "tracking_error_rad",
     "lipschitz_bound",
+    "tracking_margin",
     "solver",
     "active_tolerance",
     "record_timing",
@@ -494,6 +525,7 @@ def AddVelocitySafetyFilter(
     positions_input: bool = False,
     tracking_error_rad: float | Sequence[float] | None = None,
     lipschitz_bound: Mapping | None = None,
+    tracking_margin: str = "local",
     solver: SolverInterface | None = None,
     active_tolerance: float = 1e-6,
     record_timing: bool = False,
@@ -527,7 +559,8 @@ def AddVelocitySafetyFilter(
         name: the filter's name in the diagram.
         curvature_bound, obstacle_region_m, kinks, velocity_limits,
             acceleration_limit, weights, positions_input,
-            tracking_error_rad, lipschitz_bound, solver, active_tolerance,
+            tracking_error_rad, lipschitz_bound, tracking_margin, solver,
+            active_tolerance,
             record_timing: passed to ``VelocitySafetyFilter`` as they are
             (same defaults: the curvature bound computed for every row).
             ``set_point`` needs ``tracking_error_rad`` (e_bar per joint, rad;

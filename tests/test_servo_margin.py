@@ -30,6 +30,7 @@ from ptsf_drake.barriers import (
 )
 from ptsf_drake.barriers.lipschitz import (
     LipschitzBoundError,
+    row_hessian_bounds,
     row_lipschitz_bounds,
     row_tracking_margins,
 )
@@ -85,7 +86,7 @@ def hand_height(plant, context, q):
 
 
 def run_floor(tracking_error_rad=None, *, rho=20.0, speed=0.5, drop_m=0.1,
-              duration_s=1.2):  # fmt: skip
+              duration_s=1.2, tracking_margin="local"):  # fmt: skip
     """The hand driven down at ``speed`` m/s (a constant joint-velocity
     nominal) onto a floor ``drop_m`` below it; the ESf's q_d brakes on it and
     the servoed arm follows. With ``tracking_error_rad``:
@@ -124,6 +125,7 @@ def run_floor(tracking_error_rad=None, *, rho=20.0, speed=0.5, drop_m=0.1,
             set_point="integrate",
             desired_state=plant.get_desired_state_input_port(robot),
             tracking_error_rad=tracking_error_rad,
+            tracking_margin=tracking_margin,
             **options,
         )
         q_d = builder.GetSubsystemByName(
@@ -174,10 +176,17 @@ def run_floor(tracking_error_rad=None, *, rho=20.0, speed=0.5, drop_m=0.1,
 @pytest.fixture(scope="module")
 def floor_runs():
     """The run without the margin, then with e_bar = 1.5 times its worst
-    |q_j - q_d,j| per joint (a calibration with a safety factor)."""
+    |q_j - q_d,j| per joint (a calibration with a safety factor), with the
+    global margin."""
     bare = run_floor()
     e_bar = np.maximum(1.5 * bare["error"].max(axis=0), 1e-4)
-    return bare, run_floor(e_bar), e_bar
+    return bare, run_floor(e_bar, tracking_margin="global"), e_bar
+
+
+@pytest.fixture(scope="module")
+def local_floor_run(floor_runs):
+    """The same run with the local margin (the default)."""
+    return run_floor(floor_runs[2])
 
 
 @pytest.mark.slow
@@ -201,6 +210,31 @@ def test_measured_arm_stays_clear_with_the_margin(floor_runs):
     assert delta == pytest.approx(c @ e_bar)
     assert safe["h_d"].min() >= delta * (1 - 1e-6)
     assert safe["h"].min() < 0.9 * delta  # the arm did use it (it came close)
+
+
+@pytest.mark.slow
+def test_local_margin_keeps_the_arm_clear_and_lets_q_d_closer(
+    floor_runs, local_floor_run
+):
+    """S8-S11 on the servoed floor run: h >= 0 at the measured hand at every
+    1-ms step, h(q_d) >= the margin in force at every tick, that margin never
+    above the global delta and on the floor well below it, so q_d (and the
+    hand) come closer than with the global margin."""
+    _, safe, e_bar = floor_runs
+    run = local_floor_run
+    assert run["h"].min() >= 0.0
+    assert np.all(run["error"] <= e_bar)  # the premise held
+    sl, diag = run["slices"], run["diag"]
+    margin = diag[sl["tracking_margin"]][0]
+    delta = safe["dut"].tracking_margins[0]
+    assert np.all(margin <= delta * (1 + 1e-12))
+    ticks = np.arange(margin.size) * round(PERIOD_S / PLANT_STEP_S)
+    ticks = ticks[ticks < run["h_d"].size]
+    assert np.all(run["h_d"][ticks] >= margin[: ticks.size] * (1 - 1e-6))
+    closest = run["h_d"].argmin() // round(PERIOD_S / PLANT_STEP_S)
+    assert margin[min(closest, margin.size - 1)] < 0.9 * delta
+    assert run["h_d"].min() < 0.9 * safe["h_d"].min()
+    assert run["h"].min() < safe["h"].min()
 
 
 @pytest.mark.slow
@@ -401,7 +435,8 @@ def test_tracking_margin_tightens_each_row_by_alpha_delta():
     rho^2, rho = sum_j L_j e_bar_j the tool's displacement bound (L_j from
     the joints' origins, recomputed here); the table's rho (|dh/dp| = 1)."""
     e_bar = np.array([1, 2, 3, 4, 5, 6, 7]) * 1e-3
-    plain, tracked = _baxter_engine(), _baxter_engine(tracking_error_rad=e_bar)
+    plain = _baxter_engine()
+    tracked = _baxter_engine(tracking_error_rad=e_bar, tracking_margin="global")
     q = np.array(Q_START)
     A0, lb0, h0, _ = plain.CalcRows(0.0, q, None, plain.built_rows)
     A1, lb1, h1, _ = tracked.CalcRows(0.0, q, None, tracked.built_rows)
@@ -425,6 +460,156 @@ def test_tracking_margin_tightens_each_row_by_alpha_delta():
     np.testing.assert_array_equal(A0, A1)
     np.testing.assert_array_equal(h0, h1)
     np.testing.assert_allclose(lb1 - lb0, 4.0 * delta, rtol=1e-12)
+
+
+# ---- the local margin (S7-S11) -------------------------------------------------
+
+
+def _panda_scene_engine(**options):
+    """The teleop Panda scene's rows (balls and boxes on 10 spheres)."""
+    builder = DiagramBuilder()
+    plant, scene_graph = AddMultibodyPlantSceneGraph(builder, 1e-3)
+    robot = AddTeleopScene(plant, PANDA)
+    FinalizeTeleopScene(plant, scene_graph, robot)
+    points = panda_control_points(plant, scene_graph, robot)
+    barriers = scene_barriers(
+        plant, scene_graph, robot_instances=[robot], control_points=points
+    )
+    return MakeVelocityEngine(
+        plant=plant,
+        barriers=barriers,
+        schedule=ExponentialSchedule(rho=20.0),
+        period_s=PERIOD_S,
+        velocity_limits=(-PANDA.velocity_limit, PANDA.velocity_limit),
+        acceleration_limit=20.0,
+        **options,
+    )
+
+
+def _near_contact(engine, q0, rng, count):
+    """Configurations around q0 with some row close to its zero set: a
+    step along -b until the lowest row's h is small."""
+    out = []
+    for _ in range(count):
+        q = q0 + rng.normal(size=q0.size) * 0.3
+        for _ in range(20):
+            A, _, h, _ = engine.CalcRows(0.0, q, None, engine.built_rows)
+            i = int(np.argmin(h))
+            if h[i] < 2e-3:
+                break
+            q = q - 0.5 * h[i] * A[i] / (A[i] @ A[i])
+        out.append(q)
+    return out
+
+
+def _worst_drop(engine, q_d, e_bar, rng, samples=300):
+    """max over sampled |e_j| <= e_bar_j (the box's corners and inside) of
+    h(q_d) - h(q_d + e), per row."""
+    n = q_d.size
+    corners = np.array(list(itertools.product((-1.0, 1.0), repeat=n)))
+    E = np.vstack([corners, rng.uniform(-1, 1, (samples, n))]) * e_bar
+    h0 = engine.CalcRows(0.0, q_d, None, engine.built_rows)[2]
+    return (h0 - _rows_h(engine, q_d + E)).max(axis=0)
+
+
+@pytest.mark.parametrize("scene", ["baxter", "panda"])
+def test_local_margin_is_sound_and_below_the_global(scene):
+    """S8: beta(q_d) >= the worst h(q_d) - h(q) over sampled |q - q_d| <=
+    e_bar (box corners included), on configurations near contact; and below
+    the global delta there (the reason for it), by 2x on some row."""
+    rng = np.random.default_rng(3)
+    e_bar = np.full(7, 0.01)
+    if scene == "baxter":
+        engine = _baxter_engine(tracking_error_rad=e_bar)
+        Q = _near_contact(engine, np.array(Q_START), rng, 4)
+    else:
+        engine = _panda_scene_engine(tracking_error_rad=e_bar)
+        Q = _near_contact(engine, np.array(PANDA.q_start), rng, 3)
+    level, delta = engine.level, engine.level.tracking_margins
+    assert level._local.all()
+    ratios = []
+    for q_d in Q:
+        A, _, h, _ = engine.CalcRows(0.0, q_d, None, engine.built_rows)
+        beta = level.LocalMargins(A, h)[0]
+        worst = _worst_drop(engine, q_d, e_bar, rng)
+        scale = 1e-9 * (1.0 + np.abs(h))
+        assert np.all(beta >= worst - scale), (beta - worst).min()
+        near = h < 3.0 * delta  # where the margin decides
+        ratios.extend((beta / delta)[near])
+        np.testing.assert_array_less(0.0, beta)
+    ratios = np.array(ratios)
+    assert ratios.size and np.all(ratios < 1.0)
+    assert ratios.min() < 0.5
+
+
+def test_local_margin_is_b_at_q_d_and_its_rate_is_in_the_row():
+    """S9-S10 in the rows: with the measured arm elsewhere, the margin in
+    force is |b(q_d)| . e_bar + G e' D e / 2 with b by finite differences of h
+    at q_d (not at q), and lb = the plain row's + alpha beta + the rate term
+    (positive, and zero for a box that only holds v = 0)."""
+    e_bar = np.full(7, 2e-3)
+    plain = _baxter_engine(acceleration_limit=20.0)
+    local = _baxter_engine(tracking_error_rad=e_bar, acceleration_limit=20.0)
+    q_d = np.array(Q_START)
+    q = q_d + 0.02  # the measured arm, away from q_d
+    h = lambda x: plain.CalcRows(0.0, x, None, plain.built_rows)[2]  # noqa: E731
+    eps = 1e-6
+    b = np.array([(h(q_d + eps * u) - h(q_d - eps * u)) / (2 * eps) for u in np.eye(7)])
+    level = local.level
+    G = level.LocalMargins(plain.CalcRows(0.0, q_d, None, plain.built_rows)[0], h(q_d))[
+        1
+    ]
+    D = level._hessian.D
+    expected = np.abs(b.T) @ e_bar + 0.5 * G * np.einsum("j,ijk,k->i", e_bar, D, e_bar)
+    previous = np.zeros(7)  # a box of |v_j| <= a_max dt
+    result = local.Solve(0.0, q_d, None, np.zeros(7), measured_positions=q,
+                         previous=previous)  # fmt: skip
+    margin = result.diagnostics["tracking_margin"]
+    np.testing.assert_allclose(margin, expected, rtol=1e-6)
+    assert np.all(margin < level.tracking_margins)
+    _, lb0, _, _ = plain.CalcRows(0.0, q_d, None, plain.built_rows, previous)
+    _, lb1, _, _ = local.CalcRows(0.0, q_d, None, local.built_rows, previous)
+    rate = lb1 - lb0 - 4.0 * margin
+    assert np.all(rate > 1e-3 * np.abs(lb0).max() * 1e-3)
+    # The rate is e' |Hess h| |v| bounded over the tick's box: recompute it.
+    v_abs = np.minimum(np.abs(previous) + 20.0 * 1e-3, 1.0)
+    L = level._hessian.lengths
+    expected_rate = (
+        2.0 * (L @ e_bar) * (L @ v_abs) * np.array([1.0, 0.0])
+        + G * np.einsum("j,ijk,k->i", e_bar, D, v_abs)
+        + np.einsum("j,ijk,k->i", e_bar, D, e_bar) * (L @ v_abs) * [1.0, 0.0]
+    )
+    np.testing.assert_allclose(rate, expected_rate, rtol=1e-6)
+
+
+def test_hessian_bound_covers_second_differences():
+    """S7 two-sided: |d^2 h / ds^2| <= Lambda |w|^2 along random lines, by
+    central second differences, on Baxter's rows and the Panda scene's."""
+    rng = np.random.default_rng(5)
+    for engine in (_baxter_engine(), _panda_scene_engine()):
+        plant, barriers = engine.plant, engine.barriers
+        Lambda = row_hessian_bounds(plant, barriers)
+        lo, hi = plant.GetPositionLowerLimits(), plant.GetPositionUpperLimits()
+        worst = np.zeros(len(barriers))
+        for q in rng.uniform(lo, hi, (30, 7)):
+            w = rng.normal(size=7)
+            w /= np.linalg.norm(w)
+            s = 1e-3
+            d2 = (
+                _rows_h(engine, [q + s * w])[0]
+                - 2 * _rows_h(engine, [q])[0]
+                + _rows_h(engine, [q - s * w])[0]
+            ) / s**2
+            worst = np.maximum(worst, np.abs(d2) / Lambda)
+        assert np.all(worst <= 1.0 + 1e-3), worst.max()
+        assert worst.max() > 0.05  # not vacuous
+
+
+def test_tracking_margin_option_is_checked():
+    with pytest.raises(ConfigurationError, match=r"tracking_margin='loc'.*local"):
+        _baxter_engine(tracking_error_rad=1e-3, tracking_margin="loc")
+    engine = _baxter_engine(tracking_error_rad=1e-3, tracking_margin="global")
+    assert engine.level._local is None
 
 
 def test_flag_when_the_measured_state_violates_a_row():
@@ -642,20 +827,26 @@ def test_pd_tracking_estimate_against_the_servoed_run(floor_runs):
 
 
 def _figures():
-    """The servoed floor run with and without the margin (the note's figures)."""
+    """The servoed floor run without a margin, with the global margin and with
+    the local one (the note's figures)."""
     bare = run_floor()
     e_bar = np.maximum(1.5 * bare["error"].max(axis=0), 1e-4)
-    safe = run_floor(e_bar)
-    for name, run in (("no margin", bare), ("ISS margin", safe)):
+    runs = (
+        ("no margin", bare),
+        ("global margin", run_floor(e_bar, tracking_margin="global")),
+        ("local margin", run_floor(e_bar)),
+    )
+    for name, run in runs:
         sl = run["slices"]
+        margin = run["diag"][sl["tracking_margin"]][0]
         print(
             f"{name}: measured hand min h {1e3 * run['h'].min():.2f} mm, "
-            f"q_d min {1e3 * run['h_d'].min():.2f} mm, worst |q - q_d| "
-            f"{np.round(1e3 * run['error'].max(axis=0), 2).tolist()} mrad, "
-            f"violation ticks {int(run['diag'][sl['measured_violation']].sum())}"
+            f"q_d min {1e3 * run['h_d'].min():.2f} mm, margin at the end "
+            f"{1e3 * margin[-1]:.2f} mm (min {1e3 * margin.min():.2f}), worst "
+            f"|q - q_d| {np.round(1e3 * run['error'].max(axis=0), 2).tolist()} "
+            f"mrad, violation ticks {int(run['diag'][sl['measured_violation']].sum())}"
         )
-    print(f"e_bar {np.round(1e3 * e_bar, 2).tolist()} mrad, margin "
-          f"{1e3 * safe['dut'].tracking_margins[0]:.2f} mm")  # fmt: skip
+    print(f"e_bar {np.round(1e3 * e_bar, 2).tolist()} mrad")
 
 
 if __name__ == "__main__":

@@ -29,6 +29,7 @@ numbers), or the caller gives it (``given``).
 
 import math
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 
 import numpy as np
 from pydrake.multibody.plant import MultibodyPlant
@@ -36,10 +37,12 @@ from pydrake.multibody.plant import MultibodyPlant
 from ptsf_drake.barriers.curvature import (
     Chain,
     _geometry_terms,
+    _largest_eigenvalue,
     _pair_distance_bound,
     _region,
     control_point_chain,
     gradient_bound,
+    pair_matrix,
     point_chain,
     relative_chains,
 )
@@ -293,6 +296,121 @@ def row_tracking_margins(
     return out
 
 
+def _is_plane(shape) -> bool:
+    return all(
+        getattr(type(shape), m) is getattr(PlaneBarrier, m)
+        for m in ("value", "gradient", "hessian")
+    )
+
+
+@dataclass(frozen=True)
+class HessianTerms:
+    """Each row's second-order terms near q_d (S7). Along a straight line
+    q(s) = q_d + s w whose points stay within ``rho`` of q_d's,
+
+        phi''(s) = p'' H_p p'' + dh/dp . p''[w, w],
+        |d^2 q h|_jk <= hessian_p L_j L_k + G D_jk,   -phi'' <= G |w|' D |w|,
+
+    with L_j the chain lengths (S2: |dp/dq_j| <= L_j), D the points'
+    acceleration matrix (V2, V5: |d2p/dq_j dq_k| <= D_jk), ``hessian_p`` a
+    bound on |H_p| (2 for a ball, a box, a pair; 0 for a plane) and G a bound
+    on |dh/dp| there: ``min(2 (sqrt(h + offset) + rho) + extra,
+    gradient_max)``, or the constant ``gradient`` where it is finite (a
+    plane). ``local`` False: no terms (the row keeps the global margin)."""
+
+    local: np.ndarray  # (m,) bool
+    D: np.ndarray  # (m, n, n)
+    lengths: np.ndarray  # (m, n)
+    hessian_p: np.ndarray  # (m,)
+    offset: np.ndarray  # (m,) |d|^2 <= h + offset
+    extra: np.ndarray  # (m,) |dh/dp| <= 2 |d| + extra
+    gradient: np.ndarray  # (m,) a constant |dh/dp| bound, or NaN
+    gradient_max: np.ndarray  # (m,) |dh/dp| over every reachable point (V4)
+
+    def gradient_near(self, h, rho) -> np.ndarray:
+        """G per row at h(q_d), its points within rho of q_d's."""
+        d = np.sqrt(np.maximum(h + self.offset, 0.0))
+        G = np.minimum(2.0 * (d + rho) + self.extra, self.gradient_max)
+        return np.where(np.isnan(self.gradient), G, self.gradient)
+
+
+def row_hessian_terms(plant: MultibodyPlant, items: Sequence) -> HessianTerms:
+    """:class:`HessianTerms` of every row (S7):
+
+    - a static point row on a plane, h = n . p - o: H_p = 0, G = |n|;
+    - a static ball row, h = |p - c|^2 - r^2: H_p = 2 I, |dh/dp| = 2 |d| with
+      |d|^2 = h + r^2;
+    - a static box row: H_p = R diag(psi''(s_k)) R' with psi'' in [0, 2]
+      (``smooth_square``), |dh/dp| <= 2 |d| + sqrt(3) delta / 2 with |d|^2 <=
+      h + r^2 + delta^2 (|d| the distance to the box; |psi'| <= 2 sqrt(psi),
+      so sqrt(h + r^2 + delta^2) is 1-Lipschitz in p);
+    - a self-collision pair, h = |d|^2 - r^2, d = p_a - p_b: as the ball's,
+      with the pair's chains without their common joints;
+    - a joint limit (linear): 0.
+
+    Moving obstacles (b also moves with t), SceneGraph distances (their
+    Hessian grows as 1/distance) and other rows: not local.
+    """
+    nv, m = plant.num_velocities(), len(items)
+    local = np.zeros(m, bool)
+    D, lengths = np.zeros((m, nv, nv)), np.zeros((m, nv))
+    hessian_p, offset, extra = np.zeros(m), np.zeros(m), np.zeros(m)
+    gradient, gradient_max = np.full(m, math.nan), np.full(m, math.inf)
+    for i, item in enumerate(items):
+        if isinstance(item, JointLimitBarrier):
+            local[i], gradient[i] = True, 0.0
+        elif isinstance(item, PointBarrier):
+            shape = item.barrier
+            if not (_is_ball(shape) or _is_box(shape) or _is_plane(shape)):
+                continue
+            local[i] = True
+            chain = control_point_chain(plant, item.point, item.label)
+            if not chain.joints:
+                gradient[i] = 0.0
+                continue
+            lengths[i] = _lengths(nv, chain)
+            D[i] = pair_matrix(nv, chain)  # V2
+            gradient_max[i] = gradient_bound(
+                shape, chain.base_m, chain.reach_m, item.label
+            )  # V4
+            if _is_plane(shape):
+                gradient[i] = float(np.linalg.norm(shape.normal))
+                continue
+            hessian_p[i] = 2.0
+            if _is_ball(shape):
+                offset[i] = shape.radius_m**2
+            else:
+                offset[i] = shape.clearance_m**2 + shape.smoothing_m**2
+                extra[i] = math.sqrt(3.0) * shape.smoothing_m / 2.0
+        elif isinstance(item, SelfCollisionBarrier):
+            a = control_point_chain(plant, item.point_a, item.label)
+            b = control_point_chain(plant, item.point_b, item.label)
+            ta, tb = relative_chains(a, b)
+            local[i] = True
+            lengths[i] = _lengths(nv, ta) + _lengths(nv, tb)
+            D[i] = pair_matrix(nv, ta, tb)  # V5
+            hessian_p[i] = 2.0
+            offset[i] = item.radius_m**2
+            gradient_max[i] = 2.0 * _pair_distance_bound(a, b)
+    return HessianTerms(
+        local, D, lengths, hessian_p, offset, extra, gradient, gradient_max
+    )
+
+
+def row_hessian_bounds(plant: MultibodyPlant, items: Sequence) -> np.ndarray:
+    """Lambda_i >= |d^2 h_i / ds^2| / |v|^2 of every row over every q (the
+    largest eigenvalue of S7's elementwise bound, with the reachable ball's
+    gradient bound); NaN for a row without one."""
+    t = row_hessian_terms(plant, items)
+    G = np.where(np.isnan(t.gradient), t.gradient_max, t.gradient)
+    out = np.full(len(items), math.nan)
+    for i in np.flatnonzero(t.local):
+        L = t.lengths[i]
+        M = t.hessian_p[i] * np.outer(L, L) + G[i] * t.D[i]
+        out[i] = _largest_eigenvalue(M) if M.any() else 0.0
+    return out
+
+
 def _one(given: dict, i: int, label) -> dict:
     """``given``'s entry for row i, keyed 0 (a one-row call)."""
     if i in given:
@@ -304,7 +422,10 @@ def _one(given: dict, i: int, label) -> dict:
 
 __all__ = [
     "GIVE",
+    "HessianTerms",
     "LipschitzBoundError",
+    "row_hessian_bounds",
+    "row_hessian_terms",
     "row_lipschitz_bounds",
     "row_tracking_margins",
 ]

@@ -439,6 +439,7 @@ class VelocityLevel:
         weights=None,
         tracking_margins=None,
         tracking_error_rad=None,
+        tracking_hessian=None,
     ):
         self.n = n = plant.num_velocities()
         m = len(barriers)
@@ -472,15 +473,23 @@ class VelocityLevel:
         self.weights = w
         self._sqrt_w = None if w is None else np.sqrt(w)
         self._static_box = self._BoxOf(self._lo, self._hi)
-        self._SetTracking(m, tracking_margins, tracking_error_rad)
+        self._SetTracking(m, tracking_margins, tracking_error_rad, tracking_hessian)
 
-    def _SetTracking(self, m, tracking_margins, tracking_error_rad) -> None:
+    def _SetTracking(self, m, tracking_margins, tracking_error_rad, terms) -> None:
         """delta_i (S3, units of h) of every row and e_bar (rad per joint),
-        or 0 and None without a tracking bound."""
+        or 0 and None without a tracking bound; with ``terms`` (the rows'
+        ``HessianTerms``, S7; NaN kappa: a row on the global delta_i), the
+        local margin (S8-S11)."""
         n = self.n
         self.tracking_error_rad = None
         self.tracking_margins = np.zeros(m)
+        self._local = None  # rows on the local margin (S8), or None
         if tracking_error_rad is None:
+            if terms is not None:
+                raise ConfigurationError(
+                    "tracking_hessian is the local tracking margin's: give "
+                    "tracking_error_rad too (or leave it None)"
+                )
             return
         e_bar = np.broadcast_to(
             np.asarray(tracking_error_rad, dtype=float), (n,)
@@ -498,6 +507,46 @@ class VelocityLevel:
             )
         self.tracking_error_rad = e_bar
         self.tracking_margins = delta
+        if terms is None:
+            return
+        if np.shape(terms.local) != (m,) or np.shape(terms.lengths) != (m, n):
+            raise ConfigurationError(
+                f"tracking_hessian has {np.shape(terms.local)} rows and lengths "
+                f"{np.shape(terms.lengths)}: it must be {m} rows of {n} joints"
+            )
+        local = np.asarray(terms.local, bool)
+        if not local.any():
+            return
+        self._local = local
+        self._hessian = terms
+        self._abs_e_bar = np.where(local[:, None], e_bar[None, :], 0.0)
+        # S7: the points stay within rho of q_d's, for |q - q_d| <= e_bar and
+        # over a tick at the velocity limits (a constant, so beta is one
+        # function of q_d).
+        v_lim = np.nan_to_num(np.maximum(np.abs(self._lo), np.abs(self._hi)))
+        self._reach = terms.lengths @ (e_bar + v_lim * self.period_s)
+        self._eDe = np.einsum("j,ijk,k->i", e_bar, terms.D, e_bar)  # e' D e
+        self._eD = np.einsum("j,ijk->ik", e_bar, terms.D)  # e' D
+        self._hLe = terms.hessian_p * (terms.lengths @ e_bar)  # |H_p| L . e
+        # d|d|/ds <= L . |v| where G follows |d| (S10); none for a constant G
+        self._moves = np.where(np.isnan(terms.gradient), self._eDe, 0.0)
+
+    def LocalMargins(self, A, h):
+        """(beta, G): beta_i(q_d) = |b_i(q_d)| . e_bar + G_i e_bar' D_i e_bar / 2
+        (S8) from the rows' gradients A (m x n) and h at q_d, G_i their
+        gradient bound near q_d (S7); inf on a row without one."""
+        G = self._hessian.gradient_near(h, self._reach)
+        beta = np.einsum("ij,ij->i", np.abs(A), self._abs_e_bar)
+        beta += 0.5 * G * self._eDe
+        return np.where(self._local, beta, math.inf), G
+
+    def TrackingMargins(self, A, h) -> np.ndarray:
+        """min(beta_i(q_d), delta_i) (S11) from the rows' A and h at q_d:
+        h_i(q_d) above it keeps h_i >= 0 at the measured arm (delta_i alone
+        without a local margin)."""
+        if self._local is None:
+            return self.tracking_margins
+        return np.minimum(self.LocalMargins(A, h)[0], self.tracking_margins)
 
     @property
     def velocity_limits(self) -> tuple[np.ndarray, np.ndarray]:
@@ -543,7 +592,8 @@ class VelocityLevel:
         ws.h_margin = ws.h  # h - delta (S3): ws.h itself without tracking
         ws.e_measured = np.zeros(m)
         ws.measured = False  # the tick's measured h computed (Measure)
-        ws.diag[sl["tracking_margin"]] = self.tracking_margins
+        ws.tracking = ws.diag[sl["tracking_margin"]]
+        ws.tracking[:] = self.tracking_margins
         ws.error_ratio = 0.0
 
     @staticmethod
@@ -567,7 +617,28 @@ class VelocityLevel:
         lb = ws.lb
         np.multiply(ws.h, -alpha, out=lb)  # eqs. 12, 14 (the first stage)
         lb -= ws.e
-        if self.tracking_error_rad is not None:  # S4: h - delta >= 0 at q_d
+        if self._local is not None:  # S9: h - beta(q_d) >= 0, beta's rate
+            h, delta = ws.h, self.tracking_margins
+            v_abs = np.maximum(np.abs(box[0]), np.abs(box[1]))
+            beta, G = self.LocalMargins(ws.A, h)
+            # S10: beta's rate over the tick, |v_j| <= v_abs_j (the box):
+            # e' |d2h/dq2| |v| <= |H_p| (L . e)(L . |v|) + G e' D |v|, and G's
+            # own, e' D e (L . |v|)
+            Lv = self._hessian.lengths @ v_abs
+            rate = (self._hLe + self._moves) * Lv + G * (self._eD @ v_abs)
+            # S11: either form's h - margin >= 0 keeps the arm clear; take the
+            # cheaper row among those >= 0, else the larger h - margin.
+            use = np.where(
+                (h >= beta) & (h >= delta),
+                alpha * beta + rate < alpha * delta,
+                beta < delta,
+            )
+            margin = np.where(use, beta, delta)
+            ws.tracking[:] = margin
+            ws.h_margin = h - margin
+            lb += alpha * margin
+            lb += np.where(use, rate, 0.0)
+        elif self.tracking_error_rad is not None:  # S4: h - delta >= 0 at q_d
             ws.h_margin = ws.h - self.tracking_margins
             lb += alpha * self.tracking_margins
         if self._has_margin:  # mu_i = (dt / 2) lambda_i v_max^2
