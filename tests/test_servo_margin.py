@@ -583,26 +583,41 @@ def test_local_margin_is_b_at_q_d_and_its_rate_is_in_the_row():
 
 
 def test_hessian_bound_covers_second_differences():
-    """S7 two-sided: |d^2 h / ds^2| <= Lambda |w|^2 along random lines, by
-    central second differences, on Baxter's rows and the Panda scene's."""
+    """S7 two-sided, near contact (where G is small and H_p's term counts):
+    |d^2 h / ds^2| <= |w|' (|H_p| L L' + G D) |w| along random lines, by
+    central second differences; and the global Lambda over random q."""
     rng = np.random.default_rng(5)
-    for engine in (_baxter_engine(), _panda_scene_engine()):
-        plant, barriers = engine.plant, engine.barriers
-        Lambda = row_hessian_bounds(plant, barriers)
+    e_bar = np.full(7, 1e-3)
+    for engine, q0 in (
+        (_baxter_engine(tracking_error_rad=e_bar), np.array(Q_START)),
+        (_panda_scene_engine(tracking_error_rad=e_bar), np.array(PANDA.q_start)),
+    ):
+        level, plant = engine.level, engine.plant
+        terms = level._hessian
+        worst = np.zeros(len(engine.barriers))
+        s = 1e-3
+        for q in _near_contact(engine, q0, rng, 4):
+            A, _, h, _ = engine.CalcRows(0.0, q, None, engine.built_rows)
+            G = level.LocalMargins(A, h)[1]
+            for _ in range(5):
+                w = rng.normal(size=7)
+                w /= np.linalg.norm(w)
+                H = _rows_h(engine, [q + s * w, q, q - s * w])
+                d2 = (H[0] - 2 * H[1] + H[2]) / s**2
+                Lw = terms.lengths @ np.abs(w)
+                bound = terms.hessian_p * Lw**2 + G * np.einsum(
+                    "j,ijk,k->i", np.abs(w), terms.D, np.abs(w)
+                )
+                worst = np.maximum(worst, np.abs(d2) / bound)
+        assert np.all(worst <= 1.0 + 1e-3), worst.max()
+        assert worst.max() > 0.1  # not vacuous
+        Lambda = row_hessian_bounds(plant, engine.barriers)
         lo, hi = plant.GetPositionLowerLimits(), plant.GetPositionUpperLimits()
-        worst = np.zeros(len(barriers))
-        for q in rng.uniform(lo, hi, (30, 7)):
+        for q in rng.uniform(lo, hi, (10, 7)):
             w = rng.normal(size=7)
             w /= np.linalg.norm(w)
-            s = 1e-3
-            d2 = (
-                _rows_h(engine, [q + s * w])[0]
-                - 2 * _rows_h(engine, [q])[0]
-                + _rows_h(engine, [q - s * w])[0]
-            ) / s**2
-            worst = np.maximum(worst, np.abs(d2) / Lambda)
-        assert np.all(worst <= 1.0 + 1e-3), worst.max()
-        assert worst.max() > 0.05  # not vacuous
+            H = _rows_h(engine, [q + s * w, q, q - s * w])
+            assert np.all(np.abs(H[0] - 2 * H[1] + H[2]) / s**2 <= Lambda * (1 + 1e-3))
 
 
 def test_tracking_margin_option_is_checked():
