@@ -153,4 +153,29 @@ def pd_tracking_estimate(
     return out
 
 
-__all__ = ["joint_inertia_bound", "pd_tracking_estimate"]
+def calibrate_tracking_error(
+    positions, set_points, *, factor: float = 1.5, floor_rad: float = 1e-4
+) -> np.ndarray:
+    """e_bar from a calibration run: ``max(factor * max_t |q_j - q_d,j|,
+    floor_rad)`` per joint, from the logged measured positions and set points
+    (T x n each, the same samples). A measurement, not a bound: run the filter
+    and ``tracking_margin`` that will be used, on representative paths, and
+    check ``tracking_error_ratio`` <= 1 in later runs (``docs/velocity.md``,
+    "Choosing e_bar")."""
+    q = np.atleast_2d(np.asarray(positions, dtype=float))
+    q_d = np.atleast_2d(np.asarray(set_points, dtype=float))
+    if q.shape != q_d.shape or q.size == 0:
+        raise ConfigurationError(
+            f"positions {q.shape} and set_points {q_d.shape} must be the same "
+            "non-empty T x n samples"
+        )
+    if not (np.all(np.isfinite(q)) and np.all(np.isfinite(q_d))):
+        raise ConfigurationError("positions and set_points must be finite")
+    if not (math.isfinite(factor) and factor >= 1.0):
+        raise ConfigurationError(f"factor={factor!r} must be a finite number >= 1")
+    if not (math.isfinite(floor_rad) and floor_rad > 0.0):
+        raise ConfigurationError(f"floor_rad={floor_rad!r} must be > 0 (rad)")
+    return np.maximum(factor * np.abs(q - q_d).max(axis=0), floor_rad)
+
+
+__all__ = ["calibrate_tracking_error", "joint_inertia_bound", "pd_tracking_estimate"]

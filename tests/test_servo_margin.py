@@ -49,7 +49,12 @@ from ptsf_drake.examples.teleop_scene import (
 from ptsf_drake.robot_terms import ControlPoint
 from ptsf_drake.scene import scene_barriers
 from ptsf_drake.schedules import ExponentialSchedule
-from ptsf_drake.servo import _response, joint_inertia_bound, pd_tracking_estimate
+from ptsf_drake.servo import (
+    _response,
+    calibrate_tracking_error,
+    joint_inertia_bound,
+    pd_tracking_estimate,
+)
 from ptsf_drake.velocity_filter import (
     AddVelocitySafetyFilter,
     MakeVelocityEngine,
@@ -785,6 +790,29 @@ def test_the_right_wirings_pass_without_a_warning():
 
 
 # ---- the PD servo's tracking bound -----------------------------------------------
+
+
+@pytest.mark.slow
+def test_calibrate_tracking_error_is_the_scaled_worst_per_joint(floor_runs):
+    """e_bar = 1.5 x the worst |q - q_d| per joint of a logged run (as the
+    floor runs' fixture computes it by hand), floored; bad input refused."""
+    rng = np.random.default_rng(2)
+    q_d = rng.normal(size=(50, 3))
+    err = np.zeros((50, 3))
+    err[7] = [0.01, -0.002, 0.0]
+    np.testing.assert_allclose(
+        calibrate_tracking_error(q_d + err, q_d), [0.015, 0.003, 1e-4], rtol=1e-9
+    )
+    bare, _, e_bar = floor_runs
+    n = e_bar.size
+    # The fixture's e_bar from the same |q - q_d| samples.
+    np.testing.assert_allclose(
+        calibrate_tracking_error(bare["error"], np.zeros_like(bare["error"])), e_bar
+    )
+    with pytest.raises(ConfigurationError, match=r"same non-empty"):
+        calibrate_tracking_error(np.zeros((4, n)), np.zeros((5, n)))
+    with pytest.raises(ConfigurationError, match=r"factor=0.5"):
+        calibrate_tracking_error(q_d, q_d, factor=0.5)
 
 
 def test_servo_response_integrals_match_the_closed_forms():
