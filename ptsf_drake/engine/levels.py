@@ -33,7 +33,11 @@ import numpy as np
 from pydrake.multibody.plant import MultibodyPlant
 from scipy.linalg import lapack
 
-from ptsf_drake.engine.diagnostics import QP_SOLVED, violations
+from ptsf_drake.engine.diagnostics import (
+    QP_SOLVED,
+    QP_SOLVED_MEASURED_VIOLATION,
+    violations,
+)
 from ptsf_drake.engine.objective import TaskSpaceObjective
 from ptsf_drake.engine.options import (
     check_damping_step,
@@ -368,6 +372,10 @@ class TorqueLevel:
         diag[at["qp_rounds"]] = ws.rounds
         return nu
 
+    def Flag(self, ws, status) -> int:
+        """The tick's status (the torque level reads the measured state)."""
+        return status
+
     def Hold(self, ws, tau_nom, failures, previous) -> None:
         """No rows: tau_safe = tau_nom (clipped to the torque limits)."""
         diag, at = ws.diag, self._at
@@ -414,6 +422,10 @@ class VelocityLevel:
         ("rows_solved", 1),
         ("qp_rounds", 1),
         ("max_violation", 1),
+        ("h_measured", "m"),
+        ("measured_violation", 1),
+        ("tracking_margin", "m"),
+        ("tracking_error_ratio", 1),
     )
     boxed = True
 
@@ -430,6 +442,9 @@ class VelocityLevel:
         acceleration_limit=None,
         weights=None,
         objective=None,
+        tracking_margins=None,
+        tracking_error_rad=None,
+        tracking_hessian=None,
     ):
         self.n = n = plant.num_velocities()
         m = len(barriers)
@@ -477,6 +492,80 @@ class VelocityLevel:
                 )
             self._metric = objective.Bind(plant)
         self._static_box = self._BoxOf(self._lo, self._hi)
+        self._SetTracking(m, tracking_margins, tracking_error_rad, tracking_hessian)
+
+    def _SetTracking(self, m, tracking_margins, tracking_error_rad, terms) -> None:
+        """delta_i (S3, units of h) of every row and e_bar (rad per joint),
+        or 0 and None without a tracking bound; with ``terms`` (the rows'
+        ``HessianTerms``, S7; NaN kappa: a row on the global delta_i), the
+        local margin (S8-S11)."""
+        n = self.n
+        self.tracking_error_rad = None
+        self.tracking_margins = np.zeros(m)
+        self._local = None  # rows on the local margin (S8), or None
+        if tracking_error_rad is None:
+            if terms is not None:
+                raise ConfigurationError(
+                    "tracking_hessian is the local tracking margin's: give "
+                    "tracking_error_rad too (or leave it None)"
+                )
+            return
+        e_bar = np.broadcast_to(
+            np.asarray(tracking_error_rad, dtype=float), (n,)
+        ).copy()
+        if not (np.all(np.isfinite(e_bar)) and np.all(e_bar > 0)):
+            raise ConfigurationError(
+                f"tracking_error_rad={tracking_error_rad!r} must be one finite "
+                f"number > 0 or {n} of them (rad, |q_j - q_d,j| per joint)"
+            )
+        delta = np.asarray(tracking_margins, dtype=float).reshape(-1)
+        if delta.shape != (m,) or not np.all(np.isfinite(delta)) or np.any(delta < 0):
+            raise ConfigurationError(
+                f"tracking_margins={tracking_margins!r} must be {m} finite "
+                "numbers >= 0 (one per row)"
+            )
+        self.tracking_error_rad = e_bar
+        self.tracking_margins = delta
+        if terms is None:
+            return
+        if np.shape(terms.local) != (m,) or np.shape(terms.lengths) != (m, n):
+            raise ConfigurationError(
+                f"tracking_hessian has {np.shape(terms.local)} rows and lengths "
+                f"{np.shape(terms.lengths)}: it must be {m} rows of {n} joints"
+            )
+        local = np.asarray(terms.local, bool)
+        if not local.any():
+            return
+        self._local = local
+        self._hessian = terms
+        self._abs_e_bar = np.where(local[:, None], e_bar[None, :], 0.0)
+        # S7: the points stay within rho of q_d's, for |q - q_d| <= e_bar and
+        # over a tick at the velocity limits (a constant, so beta is one
+        # function of q_d).
+        v_lim = np.nan_to_num(np.maximum(np.abs(self._lo), np.abs(self._hi)))
+        self._reach = terms.lengths @ (e_bar + v_lim * self.period_s)
+        self._eDe = np.einsum("j,ijk,k->i", e_bar, terms.D, e_bar)  # e' D e
+        self._eD = np.einsum("j,ijk->ik", e_bar, terms.D)  # e' D
+        self._hLe = terms.hessian_p * (terms.lengths @ e_bar)  # |H_p| L . e
+        # d|d|/ds <= L . |v| where G follows |d| (S10); none for a constant G
+        self._moves = np.where(np.isnan(terms.gradient), self._eDe, 0.0)
+
+    def LocalMargins(self, A, h):
+        """(beta, G): beta_i(q_d) = |b_i(q_d)| . e_bar + G_i e_bar' D_i e_bar / 2
+        (S8) from the rows' gradients A (m x n) and h at q_d, G_i their
+        gradient bound near q_d (S7); inf on a row without one."""
+        G = self._hessian.gradient_near(h, self._reach)
+        beta = np.einsum("ij,ij->i", np.abs(A), self._abs_e_bar)
+        beta += 0.5 * G * self._eDe
+        return np.where(self._local, beta, math.inf), G
+
+    def TrackingMargins(self, A, h) -> np.ndarray:
+        """min(beta_i(q_d), delta_i) (S11) from the rows' A and h at q_d:
+        h_i(q_d) above it keeps h_i >= 0 at the measured arm (delta_i alone
+        without a local margin)."""
+        if self._local is None:
+            return self.tracking_margins
+        return np.minimum(self.LocalMargins(A, h)[0], self.tracking_margins)
 
     @property
     def velocity_limits(self) -> tuple[np.ndarray, np.ndarray]:
@@ -521,6 +610,13 @@ class VelocityLevel:
         ws.nominal = ws.diag[sl["nominal_velocity"]]
         ws.alpha = 0.0
         ws.box = self._static_box
+        ws.h_measured = ws.diag[sl["h_measured"]]
+        ws.h_margin = ws.h  # h - delta (S3): ws.h itself without tracking
+        ws.e_measured = np.zeros(m)
+        ws.measured = False  # the tick's measured h computed (Measure)
+        ws.tracking = ws.diag[sl["tracking_margin"]]
+        ws.tracking[:] = self.tracking_margins
+        ws.error_ratio = 0.0
 
     @staticmethod
     def State(q, v) -> np.ndarray:
@@ -543,6 +639,30 @@ class VelocityLevel:
         lb = ws.lb
         np.multiply(ws.h, -alpha, out=lb)  # eqs. 12, 14 (the first stage)
         lb -= ws.e
+        if self._local is not None:  # S9: h - beta(q_d) >= 0, beta's rate
+            h, delta = ws.h, self.tracking_margins
+            v_abs = np.maximum(np.abs(box[0]), np.abs(box[1]))
+            beta, G = self.LocalMargins(ws.A, h)
+            # S10: beta's rate over the tick, |v_j| <= v_abs_j (the box):
+            # e' |d2h/dq2| |v| <= |H_p| (L . e)(L . |v|) + G e' D |v|, and G's
+            # own, e' D e (L . |v|)
+            Lv = self._hessian.lengths @ v_abs
+            rate = (self._hLe + self._moves) * Lv + G * (self._eD @ v_abs)
+            # S11: either form's h - margin >= 0 keeps the arm clear; take the
+            # cheaper row among those >= 0, else the larger h - margin.
+            use = np.where(
+                (h >= beta) & (h >= delta),
+                alpha * beta + rate < alpha * delta,
+                beta < delta,
+            )
+            margin = np.where(use, beta, delta)
+            ws.tracking[:] = margin
+            ws.h_margin = h - margin
+            lb += alpha * margin
+            lb += np.where(use, rate, 0.0)
+        elif self.tracking_error_rad is not None:  # S4: h - delta >= 0 at q_d
+            ws.h_margin = ws.h - self.tracking_margins
+            lb += alpha * self.tracking_margins
         if self._has_margin:  # mu_i = (dt / 2) lambda_i v_max^2
             np.multiply(
                 0.5 * self.period_s * box[4], self.curvature_bounds, out=ws.margin
@@ -595,7 +715,7 @@ class VelocityLevel:
         """The stop v = 0: h is unchanged over the period for every static
         obstacle, exactly; it meets every row when ``alpha h_i + e_i >= 0``
         (the row without its margin). (0, slack, that, 0 in the box)."""
-        exact = ws.alpha * ws.h + ws.e
+        exact = ws.alpha * ws.h_margin + ws.e
         certified = bool(np.all(exact >= -1e-12 * (1.0 + np.abs(ws.lb))))
         lo, hi = ws.box[0], ws.box[1]
         in_box = bool(np.all(lo <= 0.0) and np.all(hi >= 0.0))
@@ -624,6 +744,38 @@ class VelocityLevel:
         diag[at["velocity_limits_active"]] = _count_at_bounds(v, ws.box[3])
         diag[at["rows_solved"]] = ws.rows_solved
         diag[at["qp_rounds"]] = ws.rounds
+
+    # ---- the measured state ----------------------------------------------
+
+    def Measure(self, ws, rows, t, q_measured, q_set) -> None:
+        """h of every row at the measured q (``rows`` at v = 0, into
+        ``h_measured``), and ``max_j |q_j - q_d,j| / e_bar_j``; before the
+        tick's rows at q_d (which then overwrite A)."""
+        n = self.n
+        q = np.asarray(q_measured, dtype=float)[:n]
+        terms = ws.terms.Update(q, ws.zero, dynamics=False, bias_acceleration=False)
+        rows.fill(terms, q, ws.zero, ws.A, ws.h_measured, ws.e_measured, ws.drift)
+        ws.measured = True
+        e_bar = self.tracking_error_rad
+        if e_bar is not None:
+            ws.error_ratio = float(np.max(np.abs(q - q_set[:n]) / e_bar))
+
+    def Flag(self, ws, status) -> int:
+        """``measured_violation`` (rows with h < 0 at the measured state) and
+        the tick's status: ``QP_SOLVED_MEASURED_VIOLATION`` for a solved QP
+        with a violated row there."""
+        diag, at = ws.diag, self._at
+        if not ws.measured:  # the rows' own q is the measured one
+            ws.h_measured[:] = ws.h
+        ws.measured = False
+        h = ws.h_measured
+        count = 0 if h.min() >= 0.0 else int(np.count_nonzero(~(h >= 0.0)))
+        diag[at["measured_violation"]] = count
+        diag[at["tracking_error_ratio"]] = ws.error_ratio
+        if count and status == QP_SOLVED:
+            status = QP_SOLVED_MEASURED_VIOLATION
+            diag[at["qp_status"]] = status
+        return status
 
     def Hold(self, ws, v_nom, failures, previous) -> None:
         """No rows: v_nom clipped to the tick's box."""
