@@ -163,6 +163,18 @@ class FilterSystem(ObstacleInputs, LeafSystem):
                 "barrier; violated: " + ", ".join(unsafe)
             )
 
+    def SetHeldOutput(self, context, value) -> None:
+        """Sets the held output (the state behind the output port) in
+        ``context``: the velocity level's last command v_prev, which its
+        acceleration bound starts from (for replaying a logged tick)."""
+        value = np.asarray(value, dtype=float)
+        size = context.get_discrete_state(self._output_index).size()
+        if value.shape != (size,) or not np.all(np.isfinite(value)):
+            raise ConfigurationError(
+                f"the held output must be {size} finite numbers, got {value.tolist()}"
+            )
+        context.SetDiscreteState(self._output_index, value)
+
     def _Failures(self, context) -> float:
         return context.get_discrete_state(self._diag_index).GetAtIndex(
             self._failures_index

@@ -221,3 +221,31 @@ def test_the_dead_beat_ik_arrives_with_the_task_space_objective():
     assert task.summary["time_to_goal_s"] <= 1.1 * t_drake
     assert task.distance_commanded_step_m.min() >= -EXACT_M
     assert task.distance_step_m.min() >= -SERVO_LAG_M
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("robot", ["baxter", "panda"])
+def test_tracking_margin_keeps_the_measured_arm_out(robot):
+    """The scene's e_bar wired as the servo's tracking margin: the filter
+    reads the measured arm (h_measured) and q_d (the rows), the arm stays out
+    at every plant step while the servo is within e_bar, and q_d keeps at
+    least the margin the rows carry (more clearance than without it)."""
+    e_bar = np.array(teleop.robot_scene(robot).tracking_error_rad)
+    path = dict(duration_s=3.5, tick_samples=5)  # the scene's own path
+    run = teleop.simulate_teleop(robot, "ptsf", tracking_error_rad="scene", **path)
+    bare = teleop.simulate_teleop(robot, "ptsf", **path)
+    s = run.summary
+    ratio = np.max(np.abs(run.q_step - run.q_d_step) / e_bar)
+    assert ratio <= 1.0  # the premise held on this path (every plant step)
+    assert 0.05 < s["tracking_error_ratio_max"] <= 1.0  # and at the ticks
+    assert run.distance_step_m.min() >= -EXACT_M
+    assert s["h_measured_min"] >= -EXACT_M and s["measured_violation_ticks"] == 0
+    # The margin is spent on q_d: its closest distance grows by millimetres.
+    assert run.distance_commanded_m.min() > bare.distance_commanded_m.min() + 2e-3
+    assert s["filter_tick_us"]["median"] > 0  # the replay feeds both ports
+
+
+def test_tracking_error_must_be_scene_none_or_positive():
+    for bad in ("auto", -0.01, [0.01] * 6, float("nan")):
+        with pytest.raises(ConfigurationError, match="tracking_error_rad"):
+            teleop.MakeTeleopDiagram("baxter", "ptsf", tracking_error_rad=bad)

@@ -86,6 +86,9 @@ from ptsf_drake.examples.teleop_scene import (
 )
 from ptsf_drake.scene import scene_barriers
 from ptsf_drake.schedules import ExponentialSchedule, PrescribedTimeSchedule
+from ptsf_drake.velocity_filter import (
+    QP_SOLVED_MEASURED_VIOLATION as MEASURED_VIOLATION,
+)
 from ptsf_drake.velocity_filter import TaskSpaceObjective, VelocitySafetyFilter
 
 METHODS = ("ptsf", "esf", "drake", "none")
@@ -137,6 +140,30 @@ def _check_method(method: str) -> str:
             f"filter={method!r} is not one of {', '.join(METHODS)}"
         )
     return method
+
+
+def _check_tracking_error(value, scene: RobotScene):
+    """e_bar (rad per joint) from ``value``: ``"scene"``, None or numbers."""
+    if isinstance(value, str):
+        if value != "scene":
+            raise ConfigurationError(
+                f"tracking_error_rad={value!r} must be 'scene', None or e_bar "
+                "(rad, one number or one per joint)"
+            )
+        return np.array(scene.tracking_error_rad)
+    if value is None:
+        return None
+    e_bar = np.asarray(value, dtype=float)
+    if e_bar.size == 1:
+        e_bar = np.full(scene.q_start.shape, float(e_bar.reshape(-1)[0]))
+    if e_bar.shape != scene.q_start.shape or not (
+        np.all(np.isfinite(e_bar)) and np.all(e_bar > 0)
+    ):
+        raise ConfigurationError(
+            f"tracking_error_rad={value!r} must be finite and > 0 (rad, one "
+            f"number or {scene.q_start.size})"
+        )
+    return e_bar.copy()
 
 
 def _check_positive(value, name: str) -> float:
@@ -253,13 +280,20 @@ def MakeTeleopDiagram(
     k_vx: float = K_VX,
     acceleration_limit: float = ACCELERATION_LIMIT,
     objective: str = "task",
+    tracking_error_rad=None,
     meshcat: Meshcat | None = None,
 ) -> TeleopDiagram:
     """The example's diagram (module docstring) for ``robot`` and ``method``
     (``k_vx``: the IK's pose gain K_VX; ``acceleration_limit``: the filter's,
-    rad/s^2; ``objective``: the filter's cost, one of ``OBJECTIVES``)."""
+    rad/s^2; ``objective``: the filter's cost, one of ``OBJECTIVES``;
+    ``tracking_error_rad``: the servo's e_bar per joint for the filter's
+    tracking margin (the rows on q_d, the measured arm's h reported), or
+    ``"scene"`` for the scene's; None (default): the filter on q_d alone,
+    no guarantee at the measured arm; docs/velocity.md, "Safe where the arm
+    is")."""
     scene = robot_scene(robot)
     method = _check_method(method)
+    e_bar = _check_tracking_error(tracking_error_rad, scene)
     move_s = _check_positive(move_s, "move_s")
     period_s = _check_positive(period_s, "period_s")
     k_vx = _check_positive(k_vx, "k_vx")
@@ -382,10 +416,18 @@ def MakeTeleopDiagram(
                     if objective == "task"
                     else None
                 ),
-                positions_input=True,
+                **(
+                    {"positions_input": True}
+                    if e_bar is None
+                    else {"set_point_input": True, "tracking_error_rad": e_bar}
+                ),
             ),
         )
-        builder.Connect(q_d, dut.get_state_input_port())
+        if e_bar is None:
+            builder.Connect(q_d, dut.get_state_input_port())
+        else:  # the rows on q_d with the margin; the measured arm's h reported
+            builder.Connect(plant.get_state_output_port(), dut.get_state_input_port())
+            builder.Connect(q_d, dut.get_set_point_input_port())
         builder.Connect(
             diff_ik.get_output_port_commanded_velocity(),
             dut.get_nominal_velocity_input_port(),
@@ -503,6 +545,7 @@ def simulate_teleop(
     k_vx: float = K_VX,
     acceleration_limit: float = ACCELERATION_LIMIT,
     objective: str = "task",
+    tracking_error_rad=None,
     meshcat: Meshcat | None = None,
     realtime_rate: float = 0.0,
     tick_samples: int = 200,
@@ -517,6 +560,7 @@ def simulate_teleop(
         k_vx=k_vx,
         acceleration_limit=acceleration_limit,
         objective=objective,
+        tracking_error_rad=tracking_error_rad,
         meshcat=meshcat,
     )
     plant, diagram = teleop.plant, teleop.diagram
@@ -570,14 +614,28 @@ def simulate_teleop(
     run.summary = measure(teleop, run, period_s)
     with _quiet_stdout():
         run.summary.update(_ticks(teleop, run, tick_samples))
+    run.summary.update(
+        h_measured_min=None, measured_violation_ticks=0, tracking_error_ratio_max=None
+    )
     if "diagnostics" in logs:
         sl = teleop.filter.diagnostics_slices()
         diag = logs["diagnostics"].data()[:, 1:]  # the t = 0 sample precedes the
         # filter's initialization tick
         run.summary["h_min"] = float(diag[sl["h"]].min())
+        run.summary["h_measured_min"] = float(diag[sl["h_measured"]].min())
+        run.summary["measured_violation_ticks"] = int(
+            np.count_nonzero(diag[sl["measured_violation"]][0] > 0)
+        )
+        run.summary["tracking_error_ratio_max"] = (
+            float(diag[sl["tracking_error_ratio"]].max())
+            if teleop.filter.tracking_error_rad is not None
+            else None
+        )
         run.summary["qp_failures"] = int(diag[sl["qp_failures"]].max())
         status = diag[sl["qp_status"]][0]
-        failed = np.flatnonzero(status != 0)
+        # Solved, but a row is violated at the measured arm: not a failure of
+        # the QP (counted in measured_violation_ticks).
+        failed = np.flatnonzero((status != 0) & (status != MEASURED_VIOLATION))
         run.summary["qp_failures_note"] = qp_failures_note(
             logs["diagnostics"].sample_times()[1:][failed], status[failed]
         )
@@ -651,6 +709,9 @@ SUMMARY_FIELDS = (
     "ik_tick_us",
     "filter_tick_us",
     "rows",
+    "h_measured_min",
+    "measured_violation_ticks",
+    "tracking_error_ratio_max",
 )
 
 
@@ -723,11 +784,20 @@ def _ticks(teleop: TeleopDiagram, run: TeleopRun, samples: int) -> dict:
     dut = teleop.filter
     if dut is not None:
         ctx = dut.CreateDefaultContext()
+        servo = dut.tracking_error_rad is not None
         times = []
         for k in index:
             ctx.SetTime(run.t[k])
-            dut.get_state_input_port().FixValue(ctx, run.q_d[k])
+            if servo:  # the measured arm on state, q_d on set_point
+                dut.get_state_input_port().FixValue(
+                    ctx, np.concatenate([run.q[k], run.v[k]])
+                )
+                dut.get_set_point_input_port().FixValue(ctx, run.q_d[k])
+            else:
+                dut.get_state_input_port().FixValue(ctx, run.q_d[k])
             dut.get_nominal_velocity_input_port().FixValue(ctx, run.v_nom[k])
+            # The command of the tick before: the acceleration bound's start.
+            dut.SetHeldOutput(ctx, run.v_cmd[k - 1] if k else np.zeros(run.q.shape[1]))
             start = time.perf_counter()
             dut.EvalUniquePeriodicDiscreteUpdate(ctx)
             times.append(time.perf_counter() - start)
@@ -750,7 +820,8 @@ def _median_max(seconds) -> dict:
 def compare(
     robot: str = "baxter", *, duration_s: float = DURATION_S, move_s: float = 2.5,
     k_vx: float = K_VX, acceleration_limit: float = ACCELERATION_LIMIT,
-    objective: str = "task", tick_samples: int = 200, progress: bool = False,
+    objective: str = "task", tracking_error_rad=None, tick_samples: int = 200,
+    progress: bool = False,
 ) -> list[dict]:  # fmt: skip
     """The four methods (``METHODS``) on the same scene and scripted path:
     each run's :func:`measure` summary and ticks. ``progress``: a line on
@@ -769,6 +840,7 @@ def compare(
                 k_vx=k_vx,
                 acceleration_limit=acceleration_limit,
                 objective=objective,
+                tracking_error_rad=tracking_error_rad,
                 tick_samples=tick_samples,
             ).summary
         )
@@ -792,8 +864,8 @@ def comparison_markdown(rows: list[dict]) -> str:
         "| at q_d (mm) "
         "| peak accel. near contact (rad/s²) | peak jerk near contact (rad/s³) "
         "| time to goal (s) | IK tick (µs, median/max) "
-        "| filter tick (µs, median/max) | rows |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| filter tick (µs, median/max) | rows | tracking error / e_bar (max) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         ft = r["filter_tick_us"]
@@ -806,7 +878,8 @@ def comparison_markdown(rows: list[dict]) -> str:
             f"| {_fmt(r['time_to_goal_s'], 2)} "
             f"| {r['ik_tick_us']['median']:.0f} / {r['ik_tick_us']['max']:.0f} "
             f"| {'-' if ft is None else f'{ft["median"]:.0f} / {ft["max"]:.0f}'} "
-            f"| {r['rows']} |"
+            f"| {r['rows']} "
+            f"| {_fmt(r.get('tracking_error_ratio_max'), 2).replace('never', '-')} |"
         )
     return "\n".join(lines) + "\n"
 
@@ -845,8 +918,16 @@ def main(argv=None) -> int:
         help="the filter's cost: task (|J_E dv|^2 + eps |dv|^2 at the end "
         "effector, default) or joint (|dv|^2)",
     )  # fmt: skip
+    parser.add_argument(
+        "--tracking-error", choices=("none", "scene"), default="none",
+        help="the filter's tracking margin for the servo: none (the rows on "
+        "q_d, default) or scene (the scene's e_bar per joint: the rows on q_d "
+        "with the margin that keeps h >= 0 at the measured arm while "
+        "|q - q_d| <= e_bar)",
+    )  # fmt: skip
     parser.add_argument("--output-dir", type=Path, default=None)
     args = parser.parse_args(argv)
+    e_bar = None if args.tracking_error == "none" else "scene"
     with exit_on_error(parser):
         if args.compare and args.meshcat:
             raise ConfigurationError("--compare runs headless: drop --meshcat")
@@ -865,6 +946,7 @@ def main(argv=None) -> int:
                 k_vx=args.k_vx,
                 acceleration_limit=args.acceleration_limit,
                 objective=args.objective,
+                tracking_error_rad=e_bar,
                 progress=True,
             )
             table = comparison_markdown(rows)
@@ -888,6 +970,7 @@ def main(argv=None) -> int:
             k_vx=args.k_vx,
             acceleration_limit=args.acceleration_limit,
             objective=args.objective,
+            tracking_error_rad=e_bar,
             meshcat=meshcat,
             realtime_rate=1.0 if meshcat is not None else 0.0,
         )

@@ -101,6 +101,10 @@ class RobotScene:
         obstacles: welded to the world.
         velocity_limit: |v_j| limits (rad/s), for the filter and the IK.
         kp, kd: the position servo's gains per joint (N m / rad, N m s / rad).
+        tracking_error_rad: e_bar per joint (rad), the servo's tracking bound
+            that the filter's tracking margin assumes (``|q - q_d| <= e_bar``):
+            1.5 times the worst |q_j - q_d,j| of the filters' runs without a
+            margin (``servo.calibrate_tracking_error``; docs/velocity.md).
     """
 
     name: str
@@ -111,6 +115,7 @@ class RobotScene:
     velocity_limit: np.ndarray
     kp: np.ndarray
     kd: np.ndarray
+    tracking_error_rad: tuple = ()
     gravity_compensation: bool = True
     extra: dict = field(default_factory=dict)
 
@@ -129,6 +134,9 @@ BAXTER = RobotScene(
     velocity_limit=np.array([1.5, 1.5, 1.5, 1.5, 4.0, 4.0, 4.0]),
     kp=np.array([600.0, 600.0, 400.0, 400.0, 100.0, 100.0, 50.0]),
     kd=np.array([40.0, 40.0, 25.0, 25.0, 6.0, 6.0, 3.0]),
+    # 1.5 x the worst of the PTSf's and the ESf's runs without a margin
+    # (K_VX 0.02; mrad: 14.72 2.20 6.38 5.23 3.92 9.87 2.19).
+    tracking_error_rad=(0.0221, 0.0033, 0.0096, 0.0079, 0.0059, 0.0148, 0.0033),
 )
 
 
@@ -148,6 +156,9 @@ PANDA = RobotScene(
     velocity_limit=np.full(7, 2.0),
     kp=np.array([600.0, 600.0, 500.0, 500.0, 200.0, 200.0, 100.0]),
     kd=np.array([40.0, 40.0, 30.0, 30.0, 10.0, 10.0, 5.0]),
+    # 1.5 x the worst of the PTSf's and the ESf's runs without a margin
+    # (K_VX 0.02; mrad: 7.12 12.99 9.42 9.59 4.22 3.14 0.62).
+    tracking_error_rad=(0.0170, 0.0304, 0.0217, 0.0154, 0.0063, 0.0086, 0.0052),
 )
 
 SCENES = {"baxter": BAXTER, "panda": PANDA}
