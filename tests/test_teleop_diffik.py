@@ -31,7 +31,7 @@ from ptsf_drake.examples.teleop_scene import (
 )
 from ptsf_drake.scene import scene_barriers
 from ptsf_drake.schedules import PrescribedTimeSchedule
-from ptsf_drake.velocity_filter import AddVelocitySafetyFilter
+from ptsf_drake.velocity_filter import AddVelocitySafetyFilter, ServoWiringWarning
 
 PERIOD_S = 2e-3
 PLANT_STEP_S = 1e-3
@@ -105,20 +105,22 @@ def run_panda(objective):
         robot_instances=[robot],
         control_points=panda_control_points(plant, scene_graph, robot),
     )
-    dut = AddVelocitySafetyFilter(
-        builder=builder,
-        plant=plant,
-        nominal_velocity=ik.get_output_port(),
-        barriers=barriers,
-        schedule=PrescribedTimeSchedule(T=HOLD_S + MOVE_S, c=2.0, mu2_max=25.0),
-        period_s=PERIOD_S,
-        state=q_d,
-        safe_velocity=integrator.get_input_port(),
-        velocity_limits=(-scene.velocity_limit, scene.velocity_limit),
-        acceleration_limit=20.0,
-        objective=objective,
-        positions_input=True,
-    )
+    # The filter on q_d alone (no tracking margin): warned as such.
+    with pytest.warns(ServoWiringWarning, match="certifies the set point"):
+        dut = AddVelocitySafetyFilter(
+            builder=builder,
+            plant=plant,
+            nominal_velocity=ik.get_output_port(),
+            barriers=barriers,
+            schedule=PrescribedTimeSchedule(T=HOLD_S + MOVE_S, c=2.0, mu2_max=25.0),
+            period_s=PERIOD_S,
+            state=q_d,
+            safe_velocity=integrator.get_input_port(),
+            velocity_limits=(-scene.velocity_limit, scene.velocity_limit),
+            acceleration_limit=20.0,
+            objective=objective,
+            positions_input=True,
+        )
     mux = builder.AddSystem(Multiplexer([n, n]))
     builder.Connect(q_d, mux.get_input_port(0))
     builder.Connect(dut.get_safe_velocity_output_port(), mux.get_input_port(1))
