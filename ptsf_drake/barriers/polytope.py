@@ -281,7 +281,7 @@ def _one_polytope(stack: PolytopeStack, x: np.ndarray, hessian: bool):
     face = np.where(inside >= 0, s * s, np.inf)
     ex = x[:, None, :] - stack.e0_0
     t = np.einsum("mek,ek->me", ex, stack.e_over_ee_0)
-    np.clip(t, 0.0, 1.0, out=t)
+    np.minimum(np.maximum(t, 0.0, out=t), 1.0, out=t)
     gap = ex - t[..., None] * stack.e_0
     edge = np.einsum("mek,mek->me", gap, gap)
     kf, ke = np.argmin(face, axis=1), np.argmin(edge, axis=1)
