@@ -199,6 +199,20 @@ class RobotTerms:
         self.SetState(q, v)
         return self._Calc(v, dynamics, kinematics, bias_acceleration)
 
+    def UpdatePositions(self, q):
+        """Sets (q, 0) and recomputes the control points' positions ``P``
+        alone (bit for bit :meth:`Update`'s); J, Jdot v and J v are left as
+        they were (stale)."""
+        self.SetState(q, self._zero_vdot)
+        self.has_mass_matrix = False
+        plant, ctx, world = self.plant, self.context, self._world
+        for frame, p_BQ, at, _, origin in self._groups:
+            if origin is not None:  # one point, the frame's origin
+                origin[0][:] = frame.CalcPoseInWorld(ctx).translation()
+            else:
+                self.P[at] = plant.CalcPointsPositions(ctx, frame, p_BQ, world).T
+        return self
+
     def UpdateFromState(
         self, x: np.ndarray, *, dynamics: bool = True, kinematics: bool = True
     ):

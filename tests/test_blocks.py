@@ -380,3 +380,39 @@ def test_robot_terms_points_are_copies_the_next_update_leaves_alone():
             np.testing.assert_array_equal(point.p, fresh.P[k])
             np.testing.assert_array_equal(point.J, fresh.J[k])
             np.testing.assert_array_equal(point.Jdot_v, fresh.Jdot_v[k])
+
+
+def test_h_from_the_points_positions_alone_is_bit_for_bit_the_filled_h(plant):
+    """``RowSet.values`` after ``RobotTerms.UpdatePositions`` (the servo's
+    h at the measured arm: Jacobians stale, from another state) gives the h
+    of a full fill at v = 0 bit for bit, for every point-shape family, a
+    moving obstacle and a block of two rows filled row by row."""
+    rng = np.random.default_rng(23)
+    every = [
+        PointBarrier(barrier=shape, point=cp) for shape in _shapes(rng) for cp in POINTS
+    ]
+    lone = SphereBarrier(center_m=[0.7, -0.3, 0.2], radius_m=0.05, name="lone")
+    pair = [PointBarrier(barrier=lone, point=cp) for cp in POINTS[:2]]
+    limit = JointLimitBarrier(joint="right_e1", side="lower", limit=-0.1)
+    assert not build_row_set(plant, [*pair, limit]).positions_only
+    for barriers in (every, pair):
+        rows = build_row_set(plant, barriers)
+        assert rows.positions_only
+        by_row = [b._by_row is not None for b in rows.blocks]
+        assert by_row == [barriers is pair] * len(by_row)
+        terms, full = RobotTerms(plant, rows.points), RobotTerms(plant, rows.points)
+        m, n = len(barriers), plant.num_velocities()
+        zero = np.zeros(n)
+        for (q, _v), (q_stale, v_stale) in zip(
+            _states(plant, rng, 10), _states(plant, rng, 10), strict=True
+        ):
+            for name in rows.inputs:
+                rows.inputs[name][:] = rng.normal(size=9)
+            terms.Update(q_stale, v_stale, dynamics=False)
+            h = np.full(m, np.nan)
+            rows.values(terms.UpdatePositions(q), q, np.zeros((m, n)), h)
+            A, want, hdot, drift = np.zeros((m, n)), *np.full((3, m), np.nan)
+            kin = full.Update(q, zero, dynamics=False, bias_acceleration=False)
+            rows.fill(kin, q, zero, A, want, hdot, drift)
+            np.testing.assert_array_equal(terms.P, kin.P)
+            np.testing.assert_array_equal(h, want)

@@ -342,6 +342,13 @@ class ShapeRows(ABC):
         3, n + 2): writes ``b[i] = dh/dp J`` (eq. 24) into ``b`` (N, n) and
         returns the arrays (h, hdot, hddot_drift), each (N,)."""
 
+    def values(self, p: np.ndarray, K: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """h alone of every row at the points ``p`` (N, 3), bit for bit
+        :meth:`evaluate`'s (its rows need not be filled: ``K`` and ``b`` may
+        be stale). Default: :meth:`evaluate`'s h; a family with a cheaper h
+        overrides it."""
+        return self.evaluate(p, K, b)[0]
+
 
 class GenericShapeRows(ShapeRows):
     """Any shape, row by row through its :meth:`Barrier.fill_row` (for a

@@ -71,6 +71,15 @@ class RowBlock(ABC):
         """Writes ``A[rows] = b_i`` (eq. 24), ``h[rows]``, ``hdot[rows]`` and
         ``drift[rows]`` (hddot at nu = 0, eq. 22) at the state (q, v)."""
 
+    positions_only: bool = False
+    """Whether :meth:`values` gives its h from the control points' positions
+    ``kin.P`` (and q) alone, the Jacobians in ``kin`` stale."""
+
+    def values(self, kin, q, A, h) -> None:
+        """Writes ``h[rows]`` alone (as :meth:`fill` would, bit for bit) when
+        :attr:`positions_only`; ``A`` is scratch."""
+        raise NotImplementedError(f"{type(self).__name__} fills its rows whole")
+
 
 _BY_ROW = 2
 """A static block of at most this many rows is filled row by row with each
@@ -144,34 +153,52 @@ class PointRows(RowBlock):
         )
         self._views = None
 
-    def fill(self, kin, q, v, A, h, hdot, drift):
-        if self._by_row is not None:
-            views = self._views
-            if views is None or views[0] is not A or views[1] is not kin:
-                # Each row's views of A, P and K, made once per workspace.
-                P, K = kin.P, kin.K
-                views = self._views = (
-                    A,
-                    kin,
-                    [(i, A[i], P[k], K[k], s.fill_row) for i, k, s in self._by_row],
-                )
-            for i, b, p, K, fill_row in views[2]:
-                h[i], hdot[i], drift[i] = fill_row(b, p, K)
-            return
+    positions_only = True  # a shape's h reads its point's position alone
+
+    def _row_views(self, A, kin):
+        """Each row's (index, A row, p, K, fill_row), made once per workspace."""
+        views = self._views
+        if views is None or views[0] is not A or views[1] is not kin:
+            P, K = kin.P, kin.K
+            views = self._views = (
+                A,
+                kin,
+                [(i, A[i], P[k], K[k], s.fill_row) for i, k, s in self._by_row],
+            )
+        return views[2]
+
+    def _points(self, kin):
+        """The rows' points and motion matrices (relative to a moving
+        obstacle's)."""
         if self._motions is None and self._all_points:
-            p, K = kin.P, kin.K
-        else:
-            p, K = kin.P[self._k], _gather(kin.K, self._k)
+            return kin.P, kin.K
+        p, K = kin.P[self._k], _gather(kin.K, self._k)
         if self._motions is not None:
             motion = np.array(self._motions)[self._motion_of_row]
             p = p - motion[:, 0:3]
             K[:, :, -2] -= motion[:, 6:9]
             K[:, :, -1] -= motion[:, 3:6]
+        return p, K
+
+    def fill(self, kin, q, v, A, h, hdot, drift):
+        if self._by_row is not None:
+            for i, b, p, K, fill_row in self._row_views(A, kin):
+                h[i], hdot[i], drift[i] = fill_row(b, p, K)
+            return
+        p, K = self._points(kin)
         at = self._at
         b = A[at] if isinstance(at, slice) else self._b
         h[at], hdot[at], drift[at] = self.kernel.evaluate(p, K, b)
         if b is self._b:
             A[at] = b
+
+    def values(self, kin, q, A, h):
+        if self._by_row is not None:
+            for i, b, p, K, fill_row in self._row_views(A, kin):
+                h[i] = fill_row(b, p, K)[0]
+            return
+        p, K = self._points(kin)
+        h[self._at] = self.kernel.values(p, K, self._b)
 
 
 class BoundRows(RowBlock):
@@ -247,6 +274,8 @@ class RowSet:
         if bound_rows:
             blocks.append(BoundRows(bound_functions, bound_rows))
         self.blocks: list[RowBlock] = sorted(blocks, key=lambda b: int(b.rows[0]))
+        self.positions_only = all(b.positions_only for b in self.blocks)
+        """Whether :meth:`values` can give every h from the points' positions."""
         self._plant = plant
         self._input_sizes = dict(input_sizes)
 
@@ -254,6 +283,12 @@ class RowSet:
         """Every block's rows (:meth:`RowBlock.fill`)."""
         for block in self.blocks:
             block.fill(kin, q, v, A, h, hdot, drift)
+
+    def values(self, kin, q, A, h) -> None:
+        """Every h alone (:meth:`RowBlock.values`; :attr:`positions_only`),
+        ``A`` scratch."""
+        for block in self.blocks:
+            block.values(kin, q, A, h)
 
     def __deepcopy__(self, memo):
         out = RowSet(self._plant, self.items, self._input_sizes)

@@ -21,6 +21,9 @@ class PlaneRows(ShapeRows):
         h = row_dots(self.normal, p) - self.offset
         return h, row[:, -1].copy(), row[:, -2].copy()
 
+    def values(self, p, K, b):
+        return row_dots(self.normal, p) - self.offset
+
 
 class PlaneBarrier(Barrier):
     r"""Keeps a point on the positive side of a plane (paper eq. 57).

@@ -399,6 +399,9 @@ class PolytopeRows(ShapeRows):
             drift = drift + np.einsum("mi,mij,mj->m", jv, H, jv)
         return d - self._clearance, out[:, -1], drift
 
+    def values(self, p, K, b):
+        return signed_distances(self._stack, p, hessian=False)[0] - self._clearance
+
 
 PolytopeBarrier.block_type = PolytopeRows
 

@@ -23,6 +23,10 @@ class SphereRows(ShapeRows):
         h = row_dots(d, d) - self.radius2
         return h, 2.0 * row[:, -1], 2.0 * row[:, -2] + 2.0 * row_dots(jv, jv)
 
+    def values(self, p, K, b):
+        d = p - self.center
+        return row_dots(d, d) - self.radius2
+
 
 class SphereBarrier(Barrier):
     r"""Keeps a point outside a ball (paper eq. 56).

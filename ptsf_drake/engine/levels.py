@@ -753,8 +753,13 @@ class VelocityLevel:
         tick's rows at q_d (which then overwrite A)."""
         n = self.n
         q = np.asarray(q_measured, dtype=float)[:n]
-        terms = ws.terms.Update(q, ws.zero, dynamics=False, bias_acceleration=False)
-        rows.fill(terms, q, ws.zero, ws.A, ws.h_measured, ws.e_measured, ws.drift)
+        if rows.positions_only:  # h alone: the points' positions, no Jacobians
+            rows.values(ws.terms.UpdatePositions(q), q, ws.A, ws.h_measured)
+        else:
+            terms = ws.terms.Update(
+                q, ws.zero, dynamics=False, bias_acceleration=False
+            )
+            rows.fill(terms, q, ws.zero, ws.A, ws.h_measured, ws.e_measured, ws.drift)
         ws.measured = True
         e_bar = self.tracking_error_rad
         if e_bar is not None:
