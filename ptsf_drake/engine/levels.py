@@ -756,9 +756,7 @@ class VelocityLevel:
         if rows.positions_only:  # h alone: the points' positions, no Jacobians
             rows.values(ws.terms.UpdatePositions(q), q, ws.A, ws.h_measured)
         else:
-            terms = ws.terms.Update(
-                q, ws.zero, dynamics=False, bias_acceleration=False
-            )
+            terms = ws.terms.Update(q, ws.zero, dynamics=False, bias_acceleration=False)
             rows.fill(terms, q, ws.zero, ws.A, ws.h_measured, ws.e_measured, ws.drift)
         ws.measured = True
         e_bar = self.tracking_error_rad
