@@ -278,3 +278,40 @@ def test_the_relaxation_works_in_the_metric(plant):
     assert step * np.abs(b).sum() - b @ v <= 1e-5 * step * np.abs(b).sum()
     assert step * np.abs(b).sum() - b @ v >= -1e-9 * step * np.abs(b).sum()
     assert lb[0] - b @ v < lb[0]  # less violated than the stop
+
+
+def test_a_nominal_meeting_every_row_skips_the_metric_and_the_next_qp_has_its_own(
+    plant,
+):
+    """A nominal inside every row and the box is the QP's solution in any
+    metric: returned as it is, the tick's metric not computed. Ticks that
+    solve before and after such a tick (one workspace) equal a fresh
+    engine's at their own q: the rows back in x = L' v with L at that q."""
+    rng = np.random.default_rng(11)
+    objective = TaskSpaceObjective("right_tool", EPS_M2)
+    offset = tool_position(plant, np.array(Q_START))[2] - 0.02
+    dut = engine(plant, table_rows(offset), objective)
+    q0 = np.array(Q_START)
+    down = np.linalg.lstsq(fd_jacobian(plant, q0), [0.02, 0.0, -0.2], rcond=None)[0]
+    for k in range(6):
+        q = q0 + rng.normal(scale=0.02, size=7)
+        v_nom = (1.0 if k % 2 == 0 else -1.0) * down
+        fresh = engine(plant, table_rows(offset), objective)  # a new workspace
+        want = fresh.Solve(0.0, q, None, v_nom)
+        got = dut.Solve(0.0, q, None, v_nom)
+        metric = dut._solve_workspace.metric
+        if k % 2:  # away from the table: every row met
+            np.testing.assert_array_equal(got.v_safe, v_nom)
+            np.testing.assert_array_equal(metric.L, L_before)  # not computed
+        else:  # into the table: the row binds (closed form, Q at this q)
+            A, lb, _, _ = fresh.CalcRows(0.0, q, None, fresh.BindRows())
+            b = A[0]
+            assert b @ v_nom < lb[0]
+            np.testing.assert_array_equal(got.v_safe, want.v_safe)
+            J = fd_jacobian(plant, q)
+            Qinv_b = np.linalg.solve(J.T @ J + EPS_M2 * np.eye(7), b)
+            t = (lb[0] - b @ v_nom) / (b @ Qinv_b)
+            np.testing.assert_allclose(
+                got.v_safe, v_nom + t * Qinv_b, rtol=2e-6, atol=1e-8
+            )
+        L_before = metric.L.copy()

@@ -602,6 +602,7 @@ class VelocityLevel:
         m = ws.lb.size
         plain = self._sqrt_w is None and self._metric is None
         ws.A_qp = ws.A if plain else np.zeros_like(ws.A, order="F")
+        ws.A_metric = ws.A_qp  # the rows in x = L' v (Nominal points A_qp there)
         # The task metric is per workspace (its factor changes every tick).
         ws.metric = None if self._metric is None else self._metric.Copy()
         ws.zero = np.zeros(self.n)
@@ -670,9 +671,6 @@ class VelocityLevel:
             lb += ws.margin
         if self._sqrt_w is not None:  # x = W^(1/2) v
             np.divide(ws.A, self._sqrt_w, out=ws.A_qp)
-        elif ws.metric is not None:  # x = L' v, Q = L L' at q
-            ws.metric.Update(terms.plant, terms.context)
-            ws.metric.RowsToX(ws.A, ws.A_qp)
         np.multiply(self._tol, 1.0 + np.abs(lb), out=ws.active_threshold)
 
     def RowsAt(self, ws, rows, t, q, v, previous):
@@ -686,6 +684,14 @@ class VelocityLevel:
     def Nominal(self, ws, terms, v_nom, given, extra):
         ws.nominal[:] = v_nom
         if ws.metric is not None:
+            # v_nom meeting every row and the box is the QP's solution in
+            # either variable: then x = v this tick, and no metric.
+            if _inside(v_nom, ws.box[2]) and (ws.A @ v_nom - ws.lb).min() >= 0.0:
+                ws.A_qp = ws.A
+                return v_nom
+            ws.A_qp = ws.A_metric  # x = L' v, Q = L L' at q
+            ws.metric.Update(terms.plant, terms.context)
+            ws.metric.RowsToX(ws.A, ws.A_qp)
             return ws.metric.ToX(v_nom)
         return v_nom if self._sqrt_w is None else self._sqrt_w * v_nom
 
