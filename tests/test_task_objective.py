@@ -293,6 +293,7 @@ def test_a_nominal_meeting_every_row_skips_the_metric_and_the_next_qp_has_its_ow
     dut = engine(plant, table_rows(offset), objective)
     q0 = np.array(Q_START)
     down = np.linalg.lstsq(fd_jacobian(plant, q0), [0.02, 0.0, -0.2], rcond=None)[0]
+    L_before = None  # the metric's factor after the tick before
     for k in range(6):
         q = q0 + rng.normal(scale=0.02, size=7)
         v_nom = (1.0 if k % 2 == 0 else -1.0) * down
