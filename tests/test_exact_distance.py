@@ -34,8 +34,6 @@ from ptsf_drake.barriers.polytope import (
     ConvexPolytope,
     PolytopeBarrier,
     PolytopeRows,
-    PolytopeStack,
-    signed_distances,
 )
 from ptsf_drake.barriers.scene_distance import (
     SceneDistanceBarrier,
@@ -242,32 +240,6 @@ def test_the_block_equals_each_row_for_polytopes_of_different_sizes(hull14, rng)
             exact_distance(shape.polytope.vertices_m, p[i]) - shape.clearance_m,
             abs=EXACT_TOL_M,
         )
-
-
-def test_one_polytope_on_many_points_equals_the_stacked_rows(hull14, rng):
-    """Every row on one polytope (2-D products, ``_one_polytope``) gives the
-    rows of the same polytope stacked per row (distinct copies), on both
-    sides and near every feature, the Hessian's drift included."""
-    P = polytope_of(hull14)
-    x = near_features(rng, P)
-    copies = [polytope_of(hull14) for _ in x]
-    shared, stacked = PolytopeStack([P] * len(x)), PolytopeStack(copies)
-    assert shared.shared and not stacked.shared
-    d, g, H = signed_distances(shared, x)
-    d0, g0, H0 = signed_distances(stacked, x)
-    assert (d < 0).sum() > 40 and (d > 0).sum() > 40
-    assert np.abs(H).max() > 1.0  # edges and vertices among the points
-    np.testing.assert_allclose(d, d0, rtol=0, atol=1e-15)
-    np.testing.assert_allclose(g, g0, rtol=0, atol=1e-12)
-    np.testing.assert_allclose(H, H0, rtol=0, atol=1e-12 / np.abs(d0).min())
-    n = 4
-    K = rng.normal(size=(len(x), 3, n + 2))
-    b, b0 = np.zeros((len(x), n)), np.zeros((len(x), n))
-    rows = PolytopeRows([PolytopeBarrier(P, 0.02)] * len(x)).evaluate(x, K, b)
-    rows0 = PolytopeRows([PolytopeBarrier(Q, 0.02) for Q in copies]).evaluate(x, K, b0)
-    for r, r0 in zip(rows, rows0, strict=True):
-        np.testing.assert_allclose(r, r0, rtol=1e-12, atol=1e-14)
-    np.testing.assert_allclose(b, b0, rtol=1e-12, atol=1e-14)
 
 
 # ---- rows on a robot ---------------------------------------------------------------

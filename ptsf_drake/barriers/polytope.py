@@ -187,16 +187,6 @@ class PolytopeStack:
         self.e = np.ascontiguousarray(seg[:, :, 1] - seg[:, :, 0])
         self.ee = np.einsum("mek,mek->me", self.e, self.e)
         self.e_over_ee = self.e / self.ee[..., None]
-        # Every row on one polytope (an obstacle against many control
-        # points): its own arrays, for 2-D products (_one_polytope).
-        first = self.polytopes[0]
-        self.shared = all(P is first for P in self.polytopes)
-        if self.shared:
-            self.planes_T = np.ascontiguousarray(self.planes[0].T)  # (3, 4T)
-            self.planes_o0 = self.planes_o[0]
-            self.normals0 = self.planes[0, :T]
-            self.e0_0, self.e_0 = self.e0[0], self.e[0]
-            self.ee_0, self.e_over_ee_0 = self.ee[0], self.e_over_ee[0]
 
     def plane_n_at(self, rows, faces):
         """The outward normals of faces ``faces[i]`` of rows ``rows[i]``."""
@@ -211,8 +201,6 @@ def signed_distances(stack: PolytopeStack, x: np.ndarray, hessian: bool = True):
         (d (M,), n (M, 3), H (M, 3, 3)); H is None unless ``hessian``.
     """
     x = np.asarray(x, dtype=float)
-    if stack.shared:
-        return _one_polytope(stack, x, hessian)
     rows = np.arange(len(x))
     T = stack.T
     # Every face plane and every triangle's edge planes, in one product: the
@@ -230,7 +218,7 @@ def signed_distances(stack: PolytopeStack, x: np.ndarray, hessian: bool = True):
     face = np.where(inside >= 0, s * s, np.inf)  # squared distances from here
     ex = x[:, None, :] - stack.e0
     t = np.einsum("mek,mek->me", ex, stack.e_over_ee)
-    t = np.minimum(np.maximum(t, 0.0), 1.0)
+    np.minimum(np.maximum(t, 0.0, out=t), 1.0, out=t)
     gap = ex - t[..., None] * stack.e
     edge = np.einsum("mek,mek->me", gap, gap)
     kf, ke = np.argmin(face, axis=1), np.argmin(edge, axis=1)
@@ -253,58 +241,6 @@ def signed_distances(stack: PolytopeStack, x: np.ndarray, hessian: bool = True):
     te = t[rows, ke]
     interior = ((te > 0) & (te < 1)) / np.sqrt(stack.ee[rows, ke])
     u = stack.e[rows, ke] * interior[:, None]  # the unit edge, or 0 at a vertex
-    H -= u[:, :, None] * u[:, None, :]
-    H /= safe[:, None, None]
-    H[on_face | tiny | ~out] = 0.0
-    return d, n, H
-
-
-def _one_polytope(stack: PolytopeStack, x: np.ndarray, hessian: bool):
-    """:func:`signed_distances` when every row's polytope is the same: the
-    same candidates (face planes, in-triangle tests, edge points), from 2-D
-    products with that polytope's arrays and fewer array operations; equal
-    to the stacked form to round-off (``tests/test_exact_distance.py``)."""
-    M, T = len(x), stack.T
-    rows = np.arange(M)
-    w = x @ stack.planes_T
-    w -= stack.planes_o0
-    s = w[:, :T]
-    f = np.argmax(s, axis=1)
-    d = s[rows, f]
-    normals = stack.normals0
-    n = normals[f]
-    out = d > 0
-    if not out.any():
-        return d, n, (np.zeros((M, 3, 3)) if hessian else None)
-    # Inside a triangle: on the inner side of its three edge planes.
-    inside = w[:, T:].reshape(M, 3, T).min(axis=1)
-    face = np.where(inside >= 0, s * s, np.inf)
-    ex = x[:, None, :] - stack.e0_0
-    t = np.einsum("mek,ek->me", ex, stack.e_over_ee_0)
-    np.minimum(np.maximum(t, 0.0, out=t), 1.0, out=t)
-    gap = ex - t[..., None] * stack.e_0
-    edge = np.einsum("mek,mek->me", gap, gap)
-    kf, ke = np.argmin(face, axis=1), np.argmin(edge, axis=1)
-    df, de = face[rows, kf], edge[rows, ke]
-    on_face = df <= de
-    dist = np.sqrt(np.where(on_face, df, de))
-    safe = np.maximum(dist, _TINY_M)
-    gap_k = gap[rows, ke]
-    g = np.where(on_face[:, None], normals[kf], gap_k / safe[:, None])
-    tiny = dist < _TINY_M
-    if tiny.any():
-        g[tiny] = n[tiny]
-    if out.all():
-        d, n = dist, g
-    else:
-        d = np.where(out, dist, d)
-        n = np.where(out[:, None], g, n)
-    if not hessian:
-        return d, n, None
-    H = np.eye(3) - g[:, :, None] * g[:, None, :]
-    te = t[rows, ke]
-    interior = ((te > 0) & (te < 1)) / np.sqrt(stack.ee_0[ke])
-    u = stack.e_0[ke] * interior[:, None]
     H -= u[:, :, None] * u[:, None, :]
     H /= safe[:, None, None]
     H[on_face | tiny | ~out] = 0.0
