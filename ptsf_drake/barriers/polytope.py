@@ -207,10 +207,10 @@ def signed_distances(stack: PolytopeStack, x: np.ndarray, hessian: bool = True):
     # depth inside (H-side), the height and the inside-a-face test outside.
     w = (stack.planes @ x[:, :, None])[:, :, 0] - stack.planes_o
     s = w[:, :T]
-    f = np.argmax(s, axis=1)
-    d = s[rows, f]
-    n = stack.plane_n_at(rows, f)
+    d = s.max(axis=1)
     out = d > 0
+    every_out = bool(out.all())  # then no deepest face is needed
+    n = None if every_out else stack.plane_n_at(rows, np.argmax(s, axis=1))
     if not out.any():
         return d, n, (np.zeros((len(x), 3, 3)) if hessian else None)
     # Outside: the nearest face interior or edge point (V-side).
@@ -231,9 +231,15 @@ def signed_distances(stack: PolytopeStack, x: np.ndarray, hessian: bool = True):
         on_face[:, None], stack.plane_n_at(rows, kf), gap[rows, ke] / safe[:, None]
     )
     tiny = dist < _TINY_M
-    g[tiny] = n[tiny]
-    d = np.where(out, dist, d)
-    n = np.where(out[:, None], g, n)
+    if tiny.any():
+        if n is None:
+            n = stack.plane_n_at(rows, np.argmax(s, axis=1))
+        g[tiny] = n[tiny]
+    if every_out:
+        d, n = dist, g
+    else:
+        d = np.where(out, dist, d)
+        n = np.where(out[:, None], g, n)
     if not hessian:
         return d, n, None
     # The Hessian: 0 on a face, (I - g g' [- u u']) / d at a vertex [an edge].
