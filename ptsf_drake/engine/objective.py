@@ -28,7 +28,9 @@ The QP keeps its form ``min |x - x_nom|^2`` by a change of variables, per
 tick: ``Q = L L'`` (Cholesky), ``x = L' v``. A row ``b' v >= lb`` becomes
 ``(L^-1 b)' x >= lb``; the velocity limits and the acceleration bound, a box
 in v, become the general rows ``lo <= L^-T x <= hi`` (the torque level's box
-has the same form).
+has the same form). A tick whose nominal meets every row and the box needs
+no QP: its v is v_nom in any metric, and the metric is not computed
+(``VelocityLevel.Nominal``).
 """
 
 import math
