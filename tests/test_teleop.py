@@ -249,3 +249,61 @@ def test_tracking_error_must_be_scene_none_or_positive():
     for bad in ("auto", -0.01, [0.01] * 6, float("nan")):
         with pytest.raises(ConfigurationError, match="tracking_error_rad"):
             teleop.MakeTeleopDiagram("baxter", "ptsf", tracking_error_rad=bad)
+
+
+@pytest.mark.slow
+def test_the_panda_is_clear_of_the_ball_on_exact_distances():
+    """The measured Panda against the ball on exact distances, not SceneGraph's
+    pair query (which overestimates a ball against a Mesh's hull): the ball's
+    centre to each link's hull (ConvexPolytope, in the link geometry's
+    frame), minus its radius, at every 5th plant step of a PTSf run."""
+    from pydrake.geometry import Role
+    from pydrake.math import RigidTransform
+
+    from ptsf_drake.barriers.polytope import (
+        ConvexPolytope,
+        PolytopeStack,
+        signed_distances,
+    )
+
+    run = teleop.simulate_teleop("panda", "ptsf", **SHORT)
+    t = teleop.MakeTeleopDiagram("panda", "ptsf")
+    plant, scene_graph = t.plant, t.scene_graph
+    context = t.diagram.CreateDefaultContext()
+    plant_context = plant.GetMyMutableContextFromRoot(context)
+    sg_context = scene_graph.GetMyContextFromRoot(context)
+    inspector = scene_graph.model_inspector()
+    ids = inspector.GetAllGeometryIds(Role.kProximity)
+    (ball,) = [g for g in ids if inspector.GetName(g) == "ball"]
+    radius = inspector.GetShape(ball).radius()
+
+    def on_robot(g):
+        body = plant.GetBodyFromFrameId(inspector.GetFrameId(g))
+        return body is not None and body.model_instance() == t.robot
+
+    links = [g for g in ids if on_robot(g) and not inspector.CollisionFiltered(g, ball)]
+    stack = PolytopeStack(
+        [
+            ConvexPolytope.FromShape(
+                inspector.GetShape(g), RigidTransform(), inspector.GetConvexHull(g)
+            )
+            for g in links
+        ]
+    )
+    exact, pair = [], []
+    for q in run.q_step[::5]:
+        plant.SetPositions(plant_context, t.robot, q)
+        query = scene_graph.get_query_output_port().Eval(sg_context)
+        c = query.GetPoseInWorld(ball).translation()
+        x = np.array([query.GetPoseInWorld(g).inverse() @ c for g in links])
+        exact.append(signed_distances(stack, x, hessian=False)[0].min() - radius)
+        pair.append(
+            min(query.ComputeSignedDistancePairClosestPoints(g, ball).distance
+                for g in links)
+        )  # fmt: skip
+    exact, pair = np.array(exact), np.array(pair)
+    assert exact.min() >= -EXACT_M  # clear of the ball, exactly
+    assert exact.min() < 0.05  # and the run did come near it
+    # At the closest approach the pair query and the exact distance agree.
+    k = int(np.argmin(exact))
+    assert abs(pair[k] - exact[k]) <= 1e-4
