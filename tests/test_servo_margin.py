@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from pydrake.geometry import Role
 from pydrake.multibody.plant import AddMultibodyPlantSceneGraph
-from pydrake.multibody.tree import JacobianWrtVariable, PdControllerGains
+from pydrake.multibody.tree import JacobianWrtVariable
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import (
@@ -45,6 +45,7 @@ from ptsf_drake.examples.teleop import GravityFeedforward
 from ptsf_drake.examples.teleop_scene import (
     AddTeleopScene,
     FinalizeTeleopScene,
+    SetServoGains,
     panda_control_points,
     robot_scene,
 )
@@ -76,10 +77,7 @@ def servoed_panda(builder=None):
     plant, scene_graph = AddMultibodyPlantSceneGraph(builder, PLANT_STEP_S)
     robot = AddTeleopScene(plant, PANDA)
     FinalizeTeleopScene(plant, scene_graph, robot)
-    for index in plant.GetJointActuatorIndices(robot):
-        actuator = plant.get_joint_actuator(index)
-        j = actuator.joint().velocity_start()
-        actuator.set_controller_gains(PdControllerGains(p=PANDA.kp[j], d=PANDA.kd[j]))
+    SetServoGains(plant, PANDA, robot)
     gravity = builder.AddSystem(GravityFeedforward(plant))
     builder.Connect(plant.get_state_output_port(), gravity.get_input_port())
     builder.Connect(gravity.get_output_port(), plant.get_actuation_input_port())

@@ -16,7 +16,6 @@ from pydrake.multibody.inverse_kinematics import (
     DoDifferentialInverseKinematics,
 )
 from pydrake.multibody.plant import AddMultibodyPlantSceneGraph
-from pydrake.multibody.tree import PdControllerGains
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder, LeafSystem
 from pydrake.systems.primitives import Integrator, Multiplexer, VectorLogSink
@@ -27,6 +26,7 @@ from ptsf_drake.examples.teleop_scene import (
     PANDA,
     AddTeleopScene,
     FinalizeTeleopScene,
+    SetServoGains,
     panda_control_points,
 )
 from ptsf_drake.scene import scene_barriers
@@ -85,10 +85,7 @@ def run_panda(objective):
     plant, scene_graph = AddMultibodyPlantSceneGraph(builder, PLANT_STEP_S)
     robot = AddTeleopScene(plant, scene)
     FinalizeTeleopScene(plant, scene_graph, robot)
-    for index in plant.GetJointActuatorIndices(robot):
-        actuator = plant.get_joint_actuator(index)
-        j = actuator.joint().velocity_start()
-        actuator.set_controller_gains(PdControllerGains(p=scene.kp[j], d=scene.kd[j]))
+    SetServoGains(plant, scene, robot)
     n = plant.num_positions()
     frame = plant.GetFrameByName(scene.end_effector)
     X_WE0 = frame.CalcPoseInWorld(plant.CreateDefaultContext())

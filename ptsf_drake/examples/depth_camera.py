@@ -48,7 +48,7 @@ from pydrake.geometry import (
 )
 from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.multibody.plant import AddMultibodyPlantSceneGraph, MultibodyPlant
-from pydrake.multibody.tree import JacobianWrtVariable, PdControllerGains
+from pydrake.multibody.tree import JacobianWrtVariable
 from pydrake.perception import DepthImageToPointCloud, PointCloud
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder, LeafSystem
@@ -76,6 +76,7 @@ from ptsf_drake.examples.teleop_scene import (
     AddTeleopScene,
     FinalizeTeleopScene,
     RobotScene,
+    SetServoGains,
     panda_control_points,
     robot_scene,
 )
@@ -323,12 +324,7 @@ def MakeDepthCameraDiagram(
     FinalizeTeleopScene(plant, scene_graph, instance)
     n = plant.num_positions()
     if velocity:
-        for index in plant.GetJointActuatorIndices(instance):
-            actuator = plant.get_joint_actuator(index)
-            j = actuator.joint().velocity_start()
-            actuator.set_controller_gains(
-                PdControllerGains(p=scene.kp[j], d=scene.kd[j])
-            )
+        SetServoGains(plant, scene, instance)
     X_WC = camera_pose(*CAMERAS[scene.name])
     camera = AddDepthCamera(builder, scene_graph, X_WC)
     converter = builder.AddNamedSystem(

@@ -54,7 +54,6 @@ from pydrake.math import RigidTransform
 from pydrake.multibody.inverse_kinematics import DifferentialInverseKinematicsSystem
 from pydrake.multibody.math import SpatialVelocity
 from pydrake.multibody.plant import AddMultibodyPlantSceneGraph
-from pydrake.multibody.tree import PdControllerGains
 from pydrake.planning import (
     CollisionCheckerParams,
     DofMask,
@@ -81,6 +80,7 @@ from ptsf_drake.examples.teleop_scene import (
     AddTeleopScene,
     FinalizeTeleopScene,
     RobotScene,
+    SetServoGains,
     panda_control_points,
     robot_scene,
 )
@@ -307,10 +307,7 @@ def MakeTeleopDiagram(
     plant, scene_graph = AddMultibodyPlantSceneGraph(builder, PLANT_STEP_S)
     instance = AddTeleopScene(plant, scene)
     FinalizeTeleopScene(plant, scene_graph, instance)
-    for index in plant.GetJointActuatorIndices(instance):
-        actuator = plant.get_joint_actuator(index)
-        j = actuator.joint().velocity_start()
-        actuator.set_controller_gains(PdControllerGains(p=scene.kp[j], d=scene.kd[j]))
+    SetServoGains(plant, scene, instance)
     n = plant.num_positions()
 
     # Drake's collision checker owns its own copy of the scene.

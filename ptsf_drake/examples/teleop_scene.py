@@ -42,7 +42,7 @@ from pydrake.geometry import (
 from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import CoulombFriction, MultibodyPlant
-from pydrake.multibody.tree import ModelInstanceIndex
+from pydrake.multibody.tree import ModelInstanceIndex, PdControllerGains
 
 from ptsf_drake.barriers import CapsuleBarrier
 from ptsf_drake.baxter.model import AddBaxterRightArm
@@ -203,6 +203,18 @@ def AddTeleopScene(plant: MultibodyPlant, scene: RobotScene) -> ModelInstanceInd
     return robot
 
 
+def SetServoGains(
+    plant: MultibodyPlant, scene: RobotScene, robot: ModelInstanceIndex
+) -> None:
+    """Gives each of ``robot``'s joint actuators the scene's PD gains (its
+    position servo, following the plant's ``desired_state``). Before
+    ``plant.Finalize()``."""
+    for index in plant.GetJointActuatorIndices(robot):
+        actuator = plant.get_joint_actuator(index)
+        j = actuator.joint().velocity_start()
+        actuator.set_controller_gains(PdControllerGains(p=scene.kp[j], d=scene.kd[j]))
+
+
 def FinalizeTeleopScene(
     plant: MultibodyPlant, scene_graph: SceneGraph, robot: ModelInstanceIndex
 ) -> None:
@@ -292,6 +304,7 @@ __all__ = [
     "AddTeleopScene",
     "FinalizeTeleopScene",
     "RobotScene",
+    "SetServoGains",
     "octahedron",
     "panda_control_points",
     "robot_scene",
